@@ -1,0 +1,62 @@
+"""The target zone and the paper's success criterion.
+
+The target zone is the sphere of normalised radius r_eps = sqrt(2 eps) around the emitter: inside
+it the collected intensity exceeds 1 - eps (to first order). t_focus is the first iteration whose
+position lies in the zone; a run succeeds when, after first entering, the intensity it collects
+stays above 1 - eps on average.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _validate
+from .psf import gaussian_psf
+
+
+@dataclass(frozen=True)
+class TargetZone:
+    """Target zone for an intensity tolerance ``eps`` (0 < eps < 1; the paper uses 0.1)."""
+
+    eps: float = 0.1
+
+    def __post_init__(self) -> None:
+        _validate.epsilon(self.eps)
+
+    @property
+    def radius(self) -> float:
+        """Get the zone radius r_eps = sqrt(2 eps) in normalised units."""
+        return float(np.sqrt(2.0 * self.eps))
+
+    def contains(self, u: np.ndarray) -> np.ndarray:
+        """Return True where the normalised offset ``u`` (..., 3) from the emitter is inside."""
+        u = np.asarray(u, dtype=float)
+        return np.einsum("...i,...i->...", u, u) <= self.radius**2
+
+    def t_focus(self, offsets: np.ndarray) -> np.ndarray:
+        """Return, per run, the first iteration inside the zone (-1 if never).
+
+        ``offsets`` has shape (T+1, N, 3): the normalised position minus the emitter position at
+        iterations 0..T (iteration 0 is the start).
+        """
+        inside = self.contains(offsets)
+        first = np.argmax(inside, axis=0)
+        return np.where(inside.any(axis=0), first, -1)
+
+    def success(self, offsets: np.ndarray, intensity: np.ndarray | None = None) -> np.ndarray:
+        """Return, per run, whether it entered the zone and then collected on average > 1 - eps.
+
+        ``intensity`` (T+1, N) is the intensity collected at each iteration's position; by
+        default the noiseless g at ``offsets``.
+        """
+        if intensity is None:
+            intensity = gaussian_psf(offsets)
+        t0 = self.t_focus(offsets)
+        steps = np.arange(intensity.shape[0])[:, None]
+        after = steps >= np.where(t0 < 0, intensity.shape[0], t0)[None, :]
+        count = after.sum(axis=0)
+        total = np.where(after, intensity, 0.0).sum(axis=0)
+        mean = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
+        return (t0 >= 0) & (mean >= 1.0 - self.eps)
