@@ -38,7 +38,10 @@ def epsilon(value: float) -> float:
 def finite_array(name: str, value, shape: tuple[int | None, ...]) -> np.ndarray:
     """Return ``value`` as a float array of ``shape`` (None = any length), all finite."""
     arr = np.asarray(value, dtype=float)
-    if arr.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, arr.shape)):
+    mismatch = arr.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, arr.shape, strict=True)
+    )
+    if mismatch:
         want = "x".join("N" if s is None else str(s) for s in shape)
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     if np.any(~np.isfinite(arr)):
