@@ -1,0 +1,590 @@
+"""The simulated sample: point-like emitters seen through a Gaussian confocal PSF.
+
+Pure numpy, no I/O. Positions are in µm, rates in counts/s (cps), times in s.
+
+Physics model (what :meth:`Sample.detect` integrates over one dwell ``[t, t + T]``):
+
+* Each :class:`Emitter` has a true position ``p`` (µm), a peak rate ``I_max`` (cps, the rate
+  collected with the focus exactly on it) and a PSF sigma per axis (µm); the rate collected with
+  the focus at ``f`` is ``I_max * exp(-sum(((f - p) / sigma)**2) / 2)``.
+* Blinking is a two-state telegraph process (on -> off at ``blink_off_rate_per_s``, off -> on at
+  ``blink_on_rate_per_s``); bleaching is a single exponential survival time drawn per emitter
+  (rate ``bleach_rate_per_s``, independent of the illumination). The per-dwell weight of an
+  emitter is the fraction of the dwell it spends on and unbleached.
+* An optional per-emitter ``flicker_rel`` is a relative Gaussian fluctuation of that emitter's
+  brightness per dwell (charge-state flicker, spectral wandering), used to give a field of
+  emitters a spread of SNRs as in the paper.
+* :class:`Drift` moves the whole sample relative to the focus: constant velocity plus a random
+  walk.
+* ``background_cps`` is laser-induced background (scales with the excitation), the
+  :class:`Detector` adds dark counts, an optional technical (laser) noise as a relative Gaussian
+  fluctuation of the excitation per dwell, and non-paralysable dead-time saturation
+  ``R_measured = R / (1 + R * tau)``.
+* Counts are Poisson with mean ``T * R_measured``. (A real SPAD with dead time is slightly
+  sub-Poissonian; at the rates here, R * tau < 1 %, the difference is negligible.)
+
+SNR (as in the paper, from an in-focus intensity trace): with ``N`` the emitter's counts per
+dwell at focus and ``B`` the background plus dark counts per dwell, the per-dwell counts have
+mean ``N + B`` and variance ``N + B`` (Poisson) plus the variance of the technical/flicker
+fluctuations of the mean; we define ``SNR = N / std`` (:func:`in_focus_snr`), i.e. the peak in
+units of the per-dwell noise. For pure Poisson noise and small background this is
+``N / sqrt(N + B)``; when ``B << N`` it equals mean/std of the trace.
+
+Time ordering: the random processes (blinking, drift random walk, counting) are advanced
+monotonically. Each emitter's switching and bleaching times are drawn from its own random
+stream, so an emitter's on/off history does not depend on when or how often it is queried.
+A query at a time earlier than the latest one already served uses the current state for the
+part of the window that lies in the past (it does not rewind).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from enum import Enum
+
+import numpy as np
+
+PAPER_SIGMA_UM: tuple[float, float, float] = (0.12, 0.10, 0.37)
+"""PSF sigmas (x, y, z) in µm from the paper's Fig. 3a."""
+
+
+def _vec3(value: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers (x, y, z), got {value!r}")
+    return arr
+
+
+def _nonneg(value: float, name: str) -> float:
+    value = float(value)
+    if not (value >= 0.0 and math.isfinite(value)):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return value
+
+
+class EmitterState(str, Enum):
+    """Photophysical state of an emitter at one instant."""
+
+    ON = "on"
+    OFF = "off"
+    BLEACHED = "bleached"
+
+
+@dataclass
+class Emitter:
+    """One point-like emitter.
+
+    ``position_um`` (x, y, z) in µm at t = 0 (before drift); ``peak_rate_cps`` the rate collected
+    with the focus on it (counts/s); ``sigma_um`` PSF sigmas per axis (µm); blinking rates in 1/s
+    (``blink_off_rate_per_s`` on -> off, ``blink_on_rate_per_s`` off -> on; an on -> off rate of 0
+    means the emitter never blinks, an off -> on rate of 0 means that once off it stays off);
+    ``bleach_rate_per_s`` exponential bleaching rate (0: photostable); ``flicker_rel`` relative
+    Gaussian brightness fluctuation per dwell (0: none).
+    """
+
+    position_um: np.ndarray
+    peak_rate_cps: float
+    sigma_um: tuple[float, float, float] | np.ndarray = PAPER_SIGMA_UM
+    blink_off_rate_per_s: float = 0.0
+    blink_on_rate_per_s: float = 0.0
+    bleach_rate_per_s: float = 0.0
+    flicker_rel: float = 0.0
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        self.position_um = _vec3(self.position_um, "position_um")
+        sigma = _vec3(self.sigma_um, "sigma_um")
+        if np.any(sigma <= 0):
+            raise ValueError(f"sigma_um must be > 0 µm on every axis, got {self.sigma_um!r}")
+        self.sigma_um = sigma
+        self.peak_rate_cps = _nonneg(self.peak_rate_cps, "peak_rate_cps")
+        self.blink_off_rate_per_s = _nonneg(self.blink_off_rate_per_s, "blink_off_rate_per_s")
+        self.blink_on_rate_per_s = _nonneg(self.blink_on_rate_per_s, "blink_on_rate_per_s")
+        self.bleach_rate_per_s = _nonneg(self.bleach_rate_per_s, "bleach_rate_per_s")
+        self.flicker_rel = _nonneg(self.flicker_rel, "flicker_rel")
+
+    @property
+    def blinks(self) -> bool:
+        """Get whether this emitter blinks (on -> off rate > 0)."""
+        return self.blink_off_rate_per_s > 0.0
+
+    @property
+    def duty_cycle(self) -> float:
+        """Get the stationary fraction of time spent on: k_on / (k_on + k_off)."""
+        if not self.blinks:
+            return 1.0
+        k_off, k_on = self.blink_off_rate_per_s, self.blink_on_rate_per_s
+        return k_on / (k_on + k_off)
+
+
+@dataclass
+class Detector:
+    """Photon detector (SPAD) and excitation noise.
+
+    ``dark_cps`` dark count rate (counts/s); ``dead_time_s`` non-paralysable dead time (s);
+    ``technical_noise_rel`` relative Gaussian fluctuation of the excitation (laser) per dwell,
+    applied to emitters and laser background alike (0: none).
+    """
+
+    dark_cps: float = 100.0
+    dead_time_s: float = 22e-9
+    technical_noise_rel: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.dark_cps = _nonneg(self.dark_cps, "dark_cps")
+        self.dead_time_s = _nonneg(self.dead_time_s, "dead_time_s")
+        self.technical_noise_rel = _nonneg(self.technical_noise_rel, "technical_noise_rel")
+
+    def saturate(self, rate_cps: float) -> float:
+        """Return the measured rate (counts/s) for a true rate: R / (1 + R * dead_time)."""
+        return rate_cps / (1.0 + rate_cps * self.dead_time_s)
+
+
+class Drift:
+    """Motion of the sample relative to the focus: constant velocity plus a random walk.
+
+    ``velocity_um_per_s`` (x, y, z) in µm/s; ``diffusion_um_per_sqrt_s`` (x, y, z): the random
+    walk's standard deviation grows as ``D * sqrt(t)`` per axis. The walk is generated on a fixed
+    time grid of ``step_s`` and interpolated linearly, so the trajectory for a given ``seed`` does
+    not depend on the query times. Offsets are zero at t = 0. Evaluate at increasing times; an
+    earlier time than the last grid point generated reuses the walk's current grid segment
+    (the velocity part is always exact).
+    """
+
+    def __init__(
+        self,
+        velocity_um_per_s: Sequence[float] = (0.0, 0.0, 0.0),
+        diffusion_um_per_sqrt_s: Sequence[float] = (0.0, 0.0, 0.0),
+        seed: int | None = 0,
+        step_s: float = 1e-3,
+    ) -> None:
+        self.velocity_um_per_s = _vec3(velocity_um_per_s, "velocity_um_per_s")
+        diff = _vec3(diffusion_um_per_sqrt_s, "diffusion_um_per_sqrt_s")
+        if np.any(diff < 0):
+            raise ValueError(
+                f"diffusion_um_per_sqrt_s must be >= 0, got {diffusion_um_per_sqrt_s!r}")
+        self.diffusion_um_per_sqrt_s = diff
+        if not step_s > 0:
+            raise ValueError(f"step_s must be > 0 s, got {step_s!r}")
+        self.step_s = float(step_s)
+        self._rng = np.random.default_rng(seed)
+        self._has_walk = bool(np.any(diff > 0))
+        self._has_velocity = bool(np.any(self.velocity_um_per_s != 0))
+        self._k = 0  # index of the latest grid point generated
+        self._walk_prev = np.zeros(3)  # walk at grid point k - 1
+        self._walk_k = np.zeros(3)  # walk at grid point k
+        self._zero = np.zeros(3)
+
+    @property
+    def is_static(self) -> bool:
+        """Get whether the drift is identically zero."""
+        return not (self._has_walk or self._has_velocity)
+
+    def _advance_to(self, k: int) -> None:
+        n = k - self._k
+        scale = self.diffusion_um_per_sqrt_s * math.sqrt(self.step_s)
+        while n > 0:
+            m = min(n, 100_000)
+            steps = self._rng.standard_normal((m, 3)) * scale
+            if m >= 2:
+                self._walk_prev = self._walk_k + steps[:-1].sum(axis=0)
+            else:
+                self._walk_prev = self._walk_k
+            self._walk_k = self._walk_prev + steps[-1]
+            self._k += m
+            n -= m
+
+    def walk_um(self, t_s: float) -> np.ndarray:
+        """Return the random-walk part of the offset (µm) at time ``t_s`` (s)."""
+        if not self._has_walk or t_s <= 0:
+            return self._zero.copy()
+        x = t_s / self.step_s
+        k = math.ceil(x)
+        if k > self._k:
+            self._advance_to(k)
+        if k < self._k:  # in the past of the generated grid: served from the current segment
+            return self._walk_prev.copy()
+        frac = x - (k - 1)
+        return self._walk_prev + (self._walk_k - self._walk_prev) * frac
+
+    def offset_um(self, t_s: float) -> np.ndarray:
+        """Return the sample displacement (x, y, z) in µm at time ``t_s`` (s)."""
+        if self.is_static:
+            return self._zero.copy()
+        return self.velocity_um_per_s * t_s + self.walk_um(t_s)
+
+
+class _Telegraph:
+    """Lazily advanced on/off telegraph process of one emitter, with its own random stream."""
+
+    __slots__ = ("k_off", "k_on", "rng", "on", "t", "next_switch")
+
+    def __init__(self, k_off: float, k_on: float, rng: np.random.Generator) -> None:
+        self.k_off = k_off
+        self.k_on = k_on
+        self.rng = rng
+        duty = k_on / (k_on + k_off) if k_on > 0 else 1.0
+        # Start from the stationary distribution (always on if it can never come back).
+        self.on = bool(rng.random() < duty) if k_on > 0 else True
+        self.t = 0.0
+        self.next_switch = self._dwell_time()
+
+    def _dwell_time(self) -> float:
+        rate = self.k_off if self.on else self.k_on
+        return self.t + (self.rng.exponential(1.0 / rate) if rate > 0 else math.inf)
+
+    def on_time(self, a: float, b: float) -> float:
+        """Return the time (s) spent on within [a, b], advancing the process to b."""
+        if b <= a:
+            return 0.0
+        total = 0.0
+        if a < self.t:  # the past: served from the current state
+            past_end = min(b, self.t)
+            if self.on:
+                total += past_end - a
+            a = past_end
+        while self.next_switch <= b:
+            if self.on:
+                total += self.next_switch - max(a, self.t)
+            self.t = self.next_switch
+            self.on = not self.on
+            self.next_switch = self._dwell_time()
+        if b > self.t:
+            if self.on:
+                total += b - max(a, self.t)
+            self.t = b
+        return total
+
+    def state_at(self, t: float) -> bool:
+        """Return whether on at ``t`` (advancing to ``t`` if it is in the future)."""
+        if t > self.t:
+            self.on_time(self.t, t)
+        return self.on
+
+
+def in_focus_snr(
+    signal_counts: float,
+    background_counts: float = 0.0,
+    dark_counts: float = 0.0,
+    technical_noise_rel: float = 0.0,
+    flicker_rel: float = 0.0,
+) -> float:
+    """Return the in-focus SNR = N / std of the per-dwell counts.
+
+    ``signal_counts`` N: the emitter's mean counts per dwell at focus; ``background_counts``:
+    laser background counts per dwell (fluctuates with the technical noise); ``dark_counts``:
+    dark counts per dwell. The variance is Poisson (N + background + dark) plus the variance of
+    the mean ``(1 + a) * (N * (1 + b) + background)`` with ``a`` the technical and ``b`` the
+    flicker fluctuation (independent Gaussians, relative std ``technical_noise_rel`` and
+    ``flicker_rel``). Without technical noise and flicker this is ``N / sqrt(N + B)``.
+    """
+    n, bl, d = float(signal_counts), float(background_counts), float(dark_counts)
+    if n < 0 or bl < 0 or d < 0:
+        raise ValueError("counts must be >= 0")
+    sa2, sb2 = technical_noise_rel**2, flicker_rel**2
+    mean_sq = (1 + sa2) * (n * n * (1 + sb2) + 2 * n * bl + bl * bl)
+    var = n + bl + d + mean_sq - (n + bl) ** 2
+    return n / math.sqrt(var) if var > 0 else math.inf
+
+
+def background_for_snr(
+    peak_rate_cps: float,
+    dwell_s: float,
+    target_snr: float,
+    dark_cps: float = 100.0,
+    technical_noise_rel: float = 0.0,
+) -> float:
+    """Return the laser background rate (counts/s) giving ``target_snr`` at focus for an emitter
+    of ``peak_rate_cps`` measured with ``dwell_s`` (the inverse of :func:`in_focus_snr`).
+
+    Raises ValueError when the target is unreachable (above the background-free SNR).
+    """
+    if not (peak_rate_cps > 0 and dwell_s > 0 and target_snr > 0):
+        raise ValueError("peak_rate_cps, dwell_s and target_snr must be > 0")
+    n = peak_rate_cps * dwell_s
+    d = dark_cps * dwell_s
+    r2 = technical_noise_rel**2
+    # var(x) = n + x + d + r2 (n + x)^2 must equal (n / snr)^2, x = background counts
+    a = r2
+    b = 1 + 2 * r2 * n
+    c = n + d + r2 * n * n - (n / target_snr) ** 2
+    if c > 0:
+        best = in_focus_snr(n, 0.0, d, technical_noise_rel)
+        raise ValueError(
+            f"target_snr {target_snr!r} is unreachable for {peak_rate_cps!r} cps in {dwell_s!r} s "
+            f"(at most {best:.3g} without background)")
+    x = -c / b if a == 0 else (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
+    return x / dwell_s
+
+
+def flicker_for_snr(signal_counts: float, background_counts: float, dark_counts: float,
+                    target_snr: float) -> float:
+    """Return the per-emitter ``flicker_rel`` giving ``target_snr`` (no technical noise), or 0
+    when Poisson noise alone already gives an SNR at or below the target."""
+    n = float(signal_counts)
+    extra = (n / target_snr) ** 2 - (n + background_counts + dark_counts)
+    return math.sqrt(extra) / n if extra > 0 and n > 0 else 0.0
+
+
+class Sample:
+    """Emitters plus background, detector and drift, advanced in time.
+
+    ``emitters``: the emitters; ``background_cps``: laser background (counts/s, uniform);
+    ``detector``: dark counts, dead time, technical noise; ``drift``: sample motion (None: none);
+    ``seed``: seeds the counting noise and each emitter's own photophysics stream.
+    """
+
+    #: emitters whose PSF weight is below this in a dwell are skipped (their state is advanced
+    #: lazily when next needed, which leaves their history unchanged)
+    CUTOFF = 1e-12
+
+    def __init__(
+        self,
+        emitters: Sequence[Emitter],
+        background_cps: float = 0.0,
+        detector: Detector | None = None,
+        drift: Drift | None = None,
+        seed: int | None = 0,
+    ) -> None:
+        self.emitters: list[Emitter] = list(emitters)
+        self.background_cps = _nonneg(background_cps, "background_cps")
+        self.detector = detector if detector is not None else Detector()
+        self.drift = drift if drift is not None else Drift(seed=None)
+        seq = np.random.SeedSequence(seed)
+        noise_seq, *emitter_seqs = seq.spawn(1 + len(self.emitters))
+        self._rng = np.random.default_rng(noise_seq)
+        n = len(self.emitters)
+        self._pos = np.array([e.position_um for e in self.emitters], dtype=float).reshape(n, 3)
+        self._inv_sigma = np.array([1.0 / e.sigma_um for e in self.emitters]).reshape(n, 3)
+        self._peak = np.array([e.peak_rate_cps for e in self.emitters], dtype=float)
+        self._flicker = np.array([e.flicker_rel for e in self.emitters], dtype=float)
+        self._any_flicker = bool(np.any(self._flicker > 0))
+        self._bleach_t = np.full(n, math.inf)
+        self._blink: list[_Telegraph | None] = [None] * n
+        for i, (e, s) in enumerate(zip(self.emitters, emitter_seqs, strict=True)):
+            rng = np.random.default_rng(s)
+            if e.bleach_rate_per_s > 0:
+                self._bleach_t[i] = rng.exponential(1.0 / e.bleach_rate_per_s)
+            if e.blinks:
+                self._blink[i] = _Telegraph(e.blink_off_rate_per_s, e.blink_on_rate_per_s, rng)
+        self._blinking = [i for i, b in enumerate(self._blink) if b is not None]
+        self._any_bleach = bool(np.isfinite(self._bleach_t).any())
+
+    # -- truth ---------------------------------------------------------------------------
+    def emitter_position_um(self, i: int, t_s: float) -> np.ndarray:
+        """Return emitter ``i``'s true (x, y, z) position in µm at ``t_s`` (s), drift included."""
+        return self._pos[self._index(i)] + self.drift.offset_um(t_s)
+
+    def emitter_state(self, i: int, t_s: float) -> EmitterState:
+        """Return emitter ``i``'s state (on / off / bleached) at ``t_s`` (s)."""
+        i = self._index(i)
+        if t_s >= self._bleach_t[i]:
+            return EmitterState.BLEACHED
+        blink = self._blink[i]
+        if blink is not None and not blink.state_at(t_s):
+            return EmitterState.OFF
+        return EmitterState.ON
+
+    def bleach_time_s(self, i: int) -> float:
+        """Get the time (s) at which emitter ``i`` bleaches (inf: never)."""
+        return float(self._bleach_t[self._index(i)])
+
+    def _index(self, i: int) -> int:
+        n = len(self.emitters)
+        if not -n <= i < n:
+            raise ValueError(f"emitter index i={i!r} out of range for {n} emitters")
+        return i % n
+
+    # -- rates ---------------------------------------------------------------------------
+    def _psf_weights(self, focus_um: np.ndarray, t_s: float) -> np.ndarray:
+        pos = self._pos if self.drift.is_static else self._pos + self.drift.offset_um(t_s)
+        u = (focus_um - pos) * self._inv_sigma
+        return np.exp(-0.5 * (u * u).sum(axis=1))
+
+    def _on_fractions(self, w: np.ndarray, a: float, b: float) -> np.ndarray:
+        """Fraction of [a, b] each emitter spends on and unbleached (for emitters with weight)."""
+        dur = b - a
+        if self._any_bleach:
+            frac = np.clip((self._bleach_t - a) / dur, 0.0, 1.0)
+        else:
+            frac = np.ones_like(w)
+        for i in self._blinking:
+            if w[i] < self.CUTOFF or frac[i] == 0.0:
+                continue
+            end = min(b, self._bleach_t[i])
+            frac[i] = self._blink[i].on_time(a, end) / dur
+        return frac
+
+    def expected_rate_cps(self, focus_um: Sequence[float] | np.ndarray, t_s: float) -> float:
+        """Return the expected measured rate (counts/s) with the focus at ``focus_um`` (x, y, z)
+        at the instant ``t_s`` (s): emitters that are on and unbleached, plus background and dark
+        counts, saturated by the dead time (no technical noise)."""
+        f = np.asarray(focus_um, dtype=float)
+        w = self._psf_weights(f, t_s)
+        on = np.array([self.emitter_state(i, t_s) is EmitterState.ON
+                       for i in range(len(self.emitters))], dtype=float)
+        rate = float(np.dot(self._peak * on, w)) + self.background_cps + self.detector.dark_cps
+        return self.detector.saturate(rate)
+
+    def detect(self, focus_um: Sequence[float] | np.ndarray, t_start_s: float,
+               duration_s: float) -> int:
+        """Return the photon counts in the window [t_start_s, t_start_s + duration_s] (s) with
+        the focus held at ``focus_um`` (x, y, z, µm).
+
+        Emitter positions are taken at the window's midpoint, on/off/bleached states are
+        integrated over the window, the technical and flicker fluctuations are drawn once per
+        call, and dead-time saturation is applied to the window-averaged rate (exact when no
+        state changes within the window).
+        """
+        if not duration_s > 0:
+            if duration_s == 0:
+                return 0
+            raise ValueError(f"duration_s must be >= 0 s, got {duration_s!r}")
+        t_end = t_start_s + duration_s
+        f = np.asarray(focus_um, dtype=float)
+        w = self._psf_weights(f, t_start_s + 0.5 * duration_s)
+        if self._blinking or self._any_bleach:
+            w = w * self._on_fractions(w, t_start_s, t_end)
+        signal = self._peak * w
+        if self._any_flicker:
+            signal = signal * np.maximum(
+                0.0, 1.0 + self._flicker * self._rng.standard_normal(len(signal)))
+        excited = float(signal.sum()) + self.background_cps
+        det = self.detector
+        if det.technical_noise_rel > 0:
+            excited *= max(0.0, 1.0 + det.technical_noise_rel * float(self._rng.standard_normal()))
+        rate = det.saturate(excited + det.dark_cps)
+        return int(self._rng.poisson(rate * duration_s))
+
+    # -- summaries -----------------------------------------------------------------------
+    def in_focus_snr(self, dwell_s: float, i: int = 0) -> float:
+        """Return the SNR (see :func:`in_focus_snr`) of emitter ``i`` at focus for ``dwell_s``
+        (s), with measured (saturated) rates and this sample's background and detector."""
+        e = self.emitters[self._index(i)]
+        det = self.detector
+        bg = self.background_cps
+        total = det.saturate(e.peak_rate_cps + bg + det.dark_cps)
+        base = det.saturate(bg + det.dark_cps)
+        frac_bg = bg / (bg + det.dark_cps) if bg + det.dark_cps > 0 else 0.0
+        return in_focus_snr(
+            (total - base) * dwell_s, base * frac_bg * dwell_s, base * (1 - frac_bg) * dwell_s,
+            det.technical_noise_rel, e.flicker_rel)
+
+
+# -- fields of emitters ----------------------------------------------------------------------
+@dataclass
+class FieldSpec:
+    """How :func:`random_field` draws emitters (rates in counts/s, distances in µm, times in s).
+
+    Peak rates and SNRs are drawn log-uniformly in their ranges; the SNR is realised at
+    ``reference_dwell_s`` through each emitter's ``flicker_rel`` (capped by the Poisson limit,
+    so dim emitters may end below the drawn SNR, as in the paper where SNR and I_max correlate).
+    """
+
+    peak_range_cps: tuple[float, float] = (25e3, 250e3)
+    snr_range: tuple[float, float] = (5.0, 50.0)
+    reference_dwell_s: float = 0.01
+    background_cps: float = 1000.0
+    dark_cps: float = 100.0
+    sigma_um: tuple[float, float, float] = PAPER_SIGMA_UM
+    min_spacing_um: float = 4.0
+    blinking_fraction: float = 0.0
+    blink_off_rate_per_s: float = 20.0
+    blink_on_rate_per_s: float = 30.0
+    bleach_rate_per_s: float = 0.0
+
+
+def random_field(
+    n: int,
+    region_um: Sequence[Sequence[float]],
+    rng: np.random.Generator | int | None = 0,
+    spec: FieldSpec | None = None,
+    **spec_overrides,
+) -> list[Emitter]:
+    """Return ``n`` emitters at random positions inside ``region_um`` ((x0, x1), (y0, y1),
+    (z0, z1)) µm, at least ``spec.min_spacing_um`` apart laterally, with peak rates and SNRs drawn
+    as in the paper (I_max 25-250 kcps, SNR 5-50 at the reference dwell). ``spec_overrides`` are
+    :class:`FieldSpec` fields (e.g. ``min_spacing_um=3.0``)."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n!r}")
+    spec = spec if spec is not None else FieldSpec()
+    for key in spec_overrides:
+        if key not in FieldSpec.__dataclass_fields__:
+            raise ValueError(f"unknown random_field option {key!r}")
+    spec = replace(spec, **spec_overrides)
+    region = np.asarray(region_um, dtype=float)
+    if region.shape != (3, 2) or np.any(region[:, 1] < region[:, 0]):
+        raise ValueError(f"region_um must be ((x0, x1), (y0, y1), (z0, z1)), got {region_um!r}")
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    positions: list[np.ndarray] = []
+    attempts = 0
+    while len(positions) < n:
+        attempts += 1
+        if attempts > 1000 * max(n, 1):
+            raise ValueError(
+                f"cannot place {n} emitters {spec.min_spacing_um} µm apart in {region_um!r}")
+        p = rng.uniform(region[:, 0], region[:, 1])
+        if positions:
+            d = np.linalg.norm(np.array(positions)[:, :2] - p[:2], axis=1)
+            if np.any(d < spec.min_spacing_um):
+                continue
+        positions.append(p)
+    lo_i, hi_i = spec.peak_range_cps
+    lo_s, hi_s = spec.snr_range
+    emitters = []
+    for k, p in enumerate(positions):
+        peak = float(np.exp(rng.uniform(np.log(lo_i), np.log(hi_i))))
+        snr = float(np.exp(rng.uniform(np.log(lo_s), np.log(hi_s))))
+        t = spec.reference_dwell_s
+        flicker = flicker_for_snr(peak * t, spec.background_cps * t, spec.dark_cps * t, snr)
+        blinks = rng.random() < spec.blinking_fraction
+        emitters.append(Emitter(
+            position_um=p, peak_rate_cps=peak, sigma_um=spec.sigma_um,
+            blink_off_rate_per_s=spec.blink_off_rate_per_s if blinks else 0.0,
+            blink_on_rate_per_s=spec.blink_on_rate_per_s if blinks else 0.0,
+            bleach_rate_per_s=spec.bleach_rate_per_s, flicker_rel=flicker,
+            name=f"E{k:03d}"))
+    return emitters
+
+
+def coarse_positions_um(
+    emitters: Sequence[Emitter],
+    rng: np.random.Generator | int | None = 0,
+    error_sigmas: float | tuple[float, float] = (0.5, 2.0),
+) -> np.ndarray:
+    """Return (n, 3) coarse positions in µm: each true position displaced in a random direction
+    by a normalised distance (in units of that emitter's sigmas) drawn uniformly in
+    ``error_sigmas`` (a fixed value when a single number)."""
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    lo, hi = (error_sigmas, error_sigmas) if np.isscalar(error_sigmas) else error_sigmas
+    if not 0 <= lo <= hi:
+        raise ValueError(f"error_sigmas must be >= 0 with lo <= hi, got {error_sigmas!r}")
+    out = np.empty((len(emitters), 3))
+    for k, e in enumerate(emitters):
+        u = rng.standard_normal(3)
+        u /= np.linalg.norm(u)
+        out[k] = e.position_um + e.sigma_um * u * rng.uniform(lo, hi)
+    return out
+
+
+def emitter_list_csv(
+    emitters: Sequence[Emitter],
+    positions_um: np.ndarray | None = None,
+    rng: np.random.Generator | int | None = 0,
+    error_sigmas: float | tuple[float, float] = (0.5, 2.0),
+) -> str:
+    """Return a CSV ``name,x_um,y_um,z_um`` (header line first) of coarse emitter positions:
+    ``positions_um`` (n, 3) when given, else :func:`coarse_positions_um` with ``error_sigmas``."""
+    if positions_um is None:
+        positions_um = coarse_positions_um(emitters, rng, error_sigmas)
+    positions_um = np.asarray(positions_um, dtype=float)
+    if positions_um.shape != (len(emitters), 3):
+        raise ValueError(f"positions_um must have shape ({len(emitters)}, 3), "
+                         f"got {positions_um.shape}")
+    lines = ["name,x_um,y_um,z_um"]
+    for k, (e, p) in enumerate(zip(emitters, positions_um, strict=True)):
+        name = e.name or f"E{k:03d}"
+        lines.append(f"{name},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f}")
+    return "\n".join(lines) + "\n"
