@@ -43,7 +43,7 @@ class GradientStep:
     def __init__(self, learning_rate=1.0) -> None:
         _validate.positive("learning_rate", learning_rate)
         self.learning_rate = learning_rate
-        self._lam = _validate.per_axis("learning_rate", learning_rate, 1)
+        self._lam = np.zeros((0, 3))  # broadcast to the batch by reset()
 
     def reset(self, n_runs: int) -> None:
         """Broadcast the learning rate to the batch."""
