@@ -1,0 +1,119 @@
+"""The :class:`~find_plugin.instruments.interfaces.Stage` protocol on a PI GCS controller.
+
+Which controller axis is x, y or z is configuration (``axis_map``). Positions are in µm in
+(x, y, z) order, times in s. This layer refuses targets outside the controller's travel limits
+(``TMN?``/``TMX?``, via :meth:`PIGCSController.move_all`) but applies no other safety policy.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+
+import numpy as np
+
+from .pi_gcs import PIGCSController
+
+AXIS_NAMES = ("x", "y", "z")
+
+
+class GCSStage:
+    """An XYZ stage on a :class:`PIGCSController`.
+
+    :param controller: the GCS controller (connected lazily on first use).
+    :param axis_map: controller axis id for each of ``"x"``, ``"y"``, ``"z"``.
+    :param sleep: sleep function used while waiting (s); a simulator passes ``clock.sleep``.
+    :param monotonic: time source for timeouts (s); a simulator passes ``clock.now``.
+    :param poll_s: ``ONT?`` polling interval in s while waiting on target.
+    """
+
+    def __init__(
+        self,
+        controller: PIGCSController,
+        axis_map: Mapping[str, str] | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+        monotonic: Callable[[], float] = time.monotonic,
+        poll_s: float = 1e-3,
+    ) -> None:
+        mapping = dict(axis_map) if axis_map is not None else {"x": "1", "y": "2", "z": "3"}
+        if sorted(mapping) != sorted(AXIS_NAMES):
+            raise ValueError(f"axis_map must map exactly 'x', 'y', 'z', got {mapping!r}")
+        ids = tuple(str(mapping[name]) for name in AXIS_NAMES)
+        if len(set(ids)) != 3:
+            raise ValueError(f"axis_map must use three distinct controller axes, got {mapping!r}")
+        if not poll_s > 0:
+            raise ValueError(f"poll_s must be > 0 s, got {poll_s!r}")
+        self.controller = controller
+        self.axis_map = {name: mapping[name] for name in AXIS_NAMES}
+        self.axis_ids = ids  # controller axis ids in (x, y, z) order
+        self._sleep = sleep
+        self._monotonic = monotonic
+        self.poll_s = float(poll_s)
+        self._checked = False
+
+    def _axes(self) -> tuple[str, ...]:
+        if not self._checked:
+            known = self.controller.connect()
+            missing = [a for a in self.axis_ids if a not in known]
+            if missing:
+                raise ValueError(f"axis_map names axes {missing} that the controller does not "
+                                 f"have (SAI?: {known})")
+            self._checked = True
+        return self.axis_ids
+
+    def _xyz(self, values: Mapping[str, float]) -> np.ndarray:
+        return np.array([values[a] for a in self._axes()], dtype=float)
+
+    def position_um(self) -> np.ndarray:
+        """Measure the (x, y, z) sensor position in µm (one ``POS?`` query)."""
+        return self._xyz(self.controller.positions(self._axes()))
+
+    def target_um(self) -> np.ndarray:
+        """Get the last commanded (x, y, z) target in µm (one ``MOV?`` query)."""
+        return self._xyz(self.controller.targets(self._axes()))
+
+    def limits_um(self) -> tuple[np.ndarray, np.ndarray]:
+        """Get the (lower, upper) travel limits in µm, each as (x, y, z) (cached TMN?/TMX?)."""
+        limits = self.controller.travel_limits(self._axes())
+        lower = np.array([limits[a][0] for a in self.axis_ids])
+        upper = np.array([limits[a][1] for a in self.axis_ids])
+        return lower, upper
+
+    def move_to_um(self, position_um: np.ndarray) -> None:
+        """Set a simultaneous absolute move of x, y, z (µm) in one ``MOV`` line.
+
+        Raises ValueError (nothing sent) for a target outside the travel limits and
+        :class:`~find_plugin.instruments.pi_gcs.GCSError` when the controller refuses the move.
+        """
+        target = np.asarray(position_um, dtype=float)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            raise ValueError(f"position_um must be 3 finite values (x, y, z) in µm, "
+                             f"got {position_um!r}")
+        axes = self._axes()
+        self.controller.move_all({a: float(v) for a, v in zip(axes, target, strict=True)})
+
+    def wait_on_target(self, timeout_s: float, should_stop: Callable[[], bool] | None = None
+                       ) -> bool:
+        """Wait until x, y and z are on target (True); False on timeout (``timeout_s`` s) or
+        when ``should_stop()`` becomes true (checked at least every poll, never > 1 s apart)."""
+        return self.controller.wait_until_on_target(
+            timeout_s, should_stop=should_stop, poll_s=self.poll_s, sleep=self._sleep,
+            monotonic=self._monotonic, axes=self._axes())
+
+    def servo_on(self) -> bool:
+        """Get whether the closed-loop servo is on for x, y and z (one ``SVO?`` query)."""
+        return all(self.controller.servo_states(self._axes()).values())
+
+    def enable_servo(self) -> None:
+        """Switch the closed-loop servo of x, y and z on (one ``SVO`` line)."""
+        self.controller.set_servo(True, self._axes())
+
+    def halt(self) -> None:
+        """Stop all motion now (``HLT`` on x, y, z); the stage holds where it is. The error 10
+        that HLT latches is read and cleared (other codes raise GCSError)."""
+        self.controller.halt(self._axes())
+
+    def close(self) -> None:
+        """Release the connection (the stage keeps its position)."""
+        self.controller.shutdown()
+        self.controller.adapter.close()
