@@ -1,0 +1,307 @@
+"""PyMeasure windows for FiND: focus, track and survey (``find-plugin gui [focus|track|survey]``).
+
+Each window is a ``ManagedWindow`` (inputs dock, Queue/Abort, browser, PyMeasure's "Results Graph"
+and "Experiment Log") plus one FiND tab from :mod:`find_plugin.procedures.plots`. On top of
+PyMeasure's behaviour the windows:
+
+- never reuse a data file: :meth:`FindWindow.queue` always asks ``unique_filename`` for a name that
+  does not exist yet (``Results`` on an existing file silently reloads it instead of writing);
+- work with or without the file-input widget (``enable_file_input``);
+- tear down cleanly on close: abort a running procedure and wait for it, stop the estimator
+  thread, and remove the log handler ``ManagedWindow`` put on the root logger (PyMeasure 0.16
+  does neither; see the notes);
+- Focus only: "Add emitters from file..." queues one FocusProcedure per emitter of an emitter list
+  (:meth:`FocusWindow.queue_emitters`), because PyMeasure's sequencer only builds Cartesian
+  products and cannot pair x, y, z.
+
+The procedure classes are imported lazily, so importing this module does not import them.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from pymeasure.display.Qt import QtCore, QtWidgets
+from pymeasure.display.windows import ManagedWindow
+from pymeasure.experiment import Procedure, Results, unique_filename
+from pymeasure.experiment.parameters import Parameter
+
+from . import columns as col
+from .plots import FocusTab, ResultsTab, SurveyTab, TrackTab
+
+log = logging.getLogger(__name__)
+
+#: kind -> (module, class) of the procedure each window runs.
+PROCEDURES: dict[str, tuple[str, str]] = {
+    "focus": ("find_plugin.procedures.focus_procedure", "FocusProcedure"),
+    "track": ("find_plugin.procedures.track_procedure", "TrackProcedure"),
+    "survey": ("find_plugin.procedures.survey_procedure", "SurveyProcedure"),
+}
+
+#: Seconds ``release()`` waits for an aborted procedure to return.
+ABORT_WAIT_S = 10.0
+
+
+def load_procedure_class(kind: str) -> type[Procedure]:
+    """Return the Procedure class of a window kind ("focus", "track" or "survey")."""
+    if kind not in PROCEDURES:
+        raise ValueError(f"kind must be one of {sorted(PROCEDURES)}, got {kind!r}")
+    module, name = PROCEDURES[kind]
+    return getattr(importlib.import_module(module), name)
+
+
+def parameter_names(cls: type[Procedure]) -> list[str]:
+    """Return the Parameter attribute names of a Procedure class in declaration order."""
+    names: list[str] = []
+    for klass in reversed(inspect.getmro(cls)):
+        for name, value in vars(klass).items():
+            if isinstance(value, Parameter) and name not in names:
+                names.append(name)
+    return names
+
+
+class FindWindow(ManagedWindow):
+    """A ``ManagedWindow`` with one FiND tab, safe file naming and a clean teardown.
+
+    ``procedure_class`` defaults to the window kind's procedure; ``inputs`` to all its
+    parameters; ``directory`` is where data files go (default: ``./find-data``). Further keyword
+    arguments go to ``ManagedWindow`` (e.g. ``enable_file_input=False``).
+    """
+
+    kind = "focus"
+    title = "FiND"
+    file_prefix = "find_"
+    x_axis_default = col.ITERATION
+    y_axis_default = col.INTENSITY
+    #: Parameters shown as columns in the browser (those the procedure has).
+    display_candidates: Sequence[str] = ()
+
+    def __init__(self, procedure_class: type[Procedure] | None = None, *,
+                 directory: str | os.PathLike | None = None,
+                 inputs: Sequence[str] | None = None, displays: Sequence[str] | None = None,
+                 tab: ResultsTab | None = None, **kwargs):
+        cls = procedure_class if procedure_class is not None else load_procedure_class(self.kind)
+        names = parameter_names(cls)
+        if inputs is None:
+            inputs = names
+        if displays is None:
+            displays = [n for n in self.display_candidates if n in names] or list(inputs)[:3]
+        self.tab = tab if tab is not None else self.make_tab()
+        kwargs.setdefault("inputs_in_scrollarea", True)
+        kwargs.setdefault("x_axis", self.x_axis_default)
+        kwargs.setdefault("y_axis", self.y_axis_default)
+        widget_list = tuple(kwargs.pop("widget_list", ())) + (self.tab,)
+        super().__init__(cls, inputs=list(inputs), displays=list(displays),
+                         widget_list=widget_list, **kwargs)
+        self.data_directory = str(Path(directory) if directory is not None
+                                  else Path.cwd() / "find-data")
+        self._temp_directory: str | None = None
+        self._released = False
+        if self.enable_file_input:
+            self.directory = self.data_directory
+            self.filename = self.file_prefix.rstrip("_")
+        self.setWindowTitle(self.title)
+        self.tabs.setCurrentWidget(self.tab)
+
+    def make_tab(self) -> ResultsTab:
+        """Return the FiND tab of this window."""
+        raise NotImplementedError
+
+    # -- queueing -------------------------------------------------------------------------------
+    def new_filename(self, procedure: Procedure) -> str:
+        """Return a data file name that does not exist yet (never reuse: Results would reload)."""
+        if not self.enable_file_input:
+            return unique_filename(self.data_directory, prefix=self.file_prefix)
+        if not self.store_measurement:
+            if self._temp_directory is None:
+                self._temp_directory = tempfile.mkdtemp(prefix="find_plugin_")
+            return unique_filename(self._temp_directory, prefix=self.file_prefix)
+        directory = self.directory or self.data_directory
+        base = self.file_input.filename_base or self.file_prefix.rstrip("_")
+        ext = self.file_input.filename_extension
+        try:
+            return unique_filename(directory, prefix=base, datetimeformat="",
+                                   procedure=procedure, ext=ext)
+        except KeyError as error:  # an unknown {placeholder} in the template
+            log.error("Invalid filename template %r: %s; using %r", base, error, self.file_prefix)
+        except ValueError as error:  # a Metadata placeholder that is not set before the run
+            log.error("Filename template %r cannot be filled before the run: %s", base, error)
+        return unique_filename(directory, prefix=self.file_prefix, ext=ext)
+
+    def queue(self, procedure: Procedure | None = None):
+        """Queue ``procedure`` (default: from the inputs) in a new data file; return the Experiment.
+
+        Works with and without ``enable_file_input`` and accepts ``procedure=`` for the sequencer.
+        """
+        if procedure is None:
+            procedure = self.make_procedure()
+        filename = self.new_filename(procedure)
+        if os.path.exists(filename):  # unique_filename guarantees it; Results would reload it
+            raise FileExistsError(f"refusing to reuse the data file {filename}")
+        results = Results(procedure, filename)
+        experiment = self.new_experiment(results)
+        self.manager.queue(experiment)
+        return experiment
+
+    # -- teardown -------------------------------------------------------------------------------
+    def release(self, wait_s: float = ABORT_WAIT_S) -> None:
+        """Abort a running procedure (waiting up to ``wait_s``), stop the estimator thread and
+        remove this window's log handler from the root logger. Idempotent."""
+        if self._released:
+            return
+        self._released = True
+        app = QtCore.QCoreApplication.instance()
+        if self.manager.is_running():
+            try:
+                self.abort()
+            except Exception:  # noqa: BLE001 - teardown must go on
+                log.exception("Abort on close failed")
+            deadline = time.monotonic() + wait_s
+            while self.manager.is_running() and time.monotonic() < deadline:
+                if app is not None:
+                    app.processEvents(QtCore.QEventLoop.AllEvents, 50)
+                time.sleep(0.01)
+        if getattr(self, "use_estimator", False):
+            thread = self.estimator.update_thread
+            thread.stop()
+            thread.wait(5000)
+        logging.getLogger().removeHandler(self.log_widget.handler)
+        self.tab.timer.stop()
+        if app is not None:
+            try:
+                app.aboutToQuit.disconnect(self.quit)
+            except (RuntimeError, TypeError):
+                pass
+
+    def closeEvent(self, event) -> None:  # noqa: N802 - Qt override
+        """Release the worker, estimator thread and log handler, then close."""
+        self.release()
+        super().closeEvent(event)
+
+
+class FocusWindow(FindWindow):
+    """Focus one emitter: intensity, XY/XZ trajectory with the target zone, and the force map.
+
+    Menu "Emitters > Add emitters from file..." queues one run per emitter of a list.
+    """
+
+    kind = "focus"
+    title = "FiND focus"
+    file_prefix = "focus_"
+    display_candidates = ("scenario", "seed", "snr", "delta", "learning_rate")
+
+    def __init__(self, procedure_class=None, **kwargs):
+        super().__init__(procedure_class, **kwargs)
+        menu = self.menuBar().addMenu("&Emitters")
+        self.add_emitters_action = menu.addAction("Add emitters from file...")
+        self.add_emitters_action.triggered.connect(self._ask_emitters_file)
+
+    def make_tab(self) -> ResultsTab:
+        return FocusTab()
+
+    def _ask_emitters_file(self, checked: bool = False) -> None:
+        path, _ = QtWidgets.QFileDialog.getOpenFileName(
+            self, "Emitter list", self.data_directory, "CSV files (*.csv);;All files (*)")
+        if not path:
+            return
+        try:
+            self.queue_emitters(path)
+        except (OSError, ValueError) as error:
+            QtWidgets.QMessageBox.warning(self, "Emitter list", str(error))
+
+    def queue_emitters(self, path: str | os.PathLike, limits_um=None) -> list[Procedure]:
+        """Queue one FocusProcedure per emitter in ``path``, each starting at that emitter.
+
+        The other parameters are the current inputs. ``limits_um`` goes to ``read_emitter_list``
+        (positions outside it are rejected). Returns the queued procedures, in file order.
+        """
+        from .emitters import read_emitter_list
+
+        targets = read_emitter_list(path, limits_um=limits_um)
+        values = self.make_procedure().parameter_values()
+        queued = []
+        for target in targets:
+            procedure = self.procedure_class()
+            procedure.set_parameters(values)
+            set_start_position(procedure, target.position_um)
+            if hasattr(procedure, "emitter_name"):
+                procedure.emitter_name = str(target.name)
+            self.queue(procedure=procedure)
+            queued.append(procedure)
+        log.info("Queued %d focus runs from %s", len(queued), path)
+        return queued
+
+
+def set_start_position(procedure: Procedure, position_um: Sequence[float]) -> None:
+    """Set a focus procedure's start position (µm), whichever way its parameters spell it."""
+    x, y, z = (float(v) for v in position_um)
+    params = procedure.parameter_objects()
+    for vector in ("start_um", "start_position_um"):
+        if vector in params:
+            procedure.set_parameters({vector: [x, y, z]})
+            return
+    for pattern in ("start_{}_um", "{}0_um", "{}_start_um", "start_{}"):
+        names = [pattern.format(axis) for axis in col.AXES]
+        if all(name in params for name in names):
+            procedure.set_parameters(dict(zip(names, (x, y, z), strict=True)))
+            return
+    raise ValueError(f"{type(procedure).__name__} has no start-position parameters "
+                     f"(looked for start_um or start_x_um/start_y_um/start_z_um)")
+
+
+class TrackWindow(FindWindow):
+    """Track one emitter: rolling, decimated intensity and x, y, z vs time."""
+
+    kind = "track"
+    title = "FiND tracking"
+    file_prefix = "track_"
+    x_axis_default = col.ELAPSED
+    y_axis_default = col.INTENSITY
+    display_candidates = ("scenario", "seed", "duration_s", "snr")
+
+    def make_tab(self) -> ResultsTab:
+        return TrackTab()
+
+
+class SurveyWindow(FindWindow):
+    """Survey a list of emitters: SNR vs I_max by outcome, and the t_focus histogram."""
+
+    kind = "survey"
+    title = "FiND survey"
+    file_prefix = "survey_"
+    x_axis_default = col.I_MAX
+    y_axis_default = col.SNR
+    display_candidates = ("scenario", "seed", "emitter_file", "emitters_file")
+
+    def make_tab(self) -> ResultsTab:
+        return SurveyTab()
+
+
+WINDOWS: dict[str, type[FindWindow]] = {
+    "focus": FocusWindow,
+    "track": TrackWindow,
+    "survey": SurveyWindow,
+}
+
+
+def main(kind: str = "focus", argv: Sequence[str] | None = None) -> int:
+    """Open the window of ``kind`` ("focus", "track" or "survey") and run the Qt application.
+
+    Returns the application's exit code.
+    """
+    if kind not in WINDOWS:
+        raise ValueError(f"kind must be one of {sorted(WINDOWS)}, got {kind!r}")
+    app = QtWidgets.QApplication.instance()
+    if app is None:
+        app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
+    window = WINDOWS[kind]()
+    window.show()
+    return int(app.exec())
