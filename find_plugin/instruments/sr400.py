@@ -252,6 +252,13 @@ class CounterT(_PresetMixin, _CounterChannel):
 _INT_REPLY = re.compile(r"^[+-]?\d+$")
 
 
+def _checked_count(value, command: str) -> int:
+    """get_process of count queries: PyMeasure keeps an uncastable reply as str; refuse it."""
+    if isinstance(value, int):
+        return value
+    raise CounterError(f"SR400: unexpected reply {value!r} to {command!r}")
+
+
 class SR400(Instrument):
     """SRS SR400 gated photon counter.
 
@@ -362,19 +369,19 @@ class SR400(Instrument):
 
     counts_a = Instrument.measurement(
         "QA", """Measure the most recent complete count of A (QA); -1 when there is no data.""",
-        cast=int)
+        cast=int, get_process=lambda v: _checked_count(v, "QA"))
 
     counts_b = Instrument.measurement(
         "QB", """Measure the most recent complete count of B (QB); -1 when there is no data.""",
-        cast=int)
+        cast=int, get_process=lambda v: _checked_count(v, "QB"))
 
     current_a = Instrument.measurement(
         "XA", """Measure the present contents of counter A (XA), whatever the state.""",
-        cast=int)
+        cast=int, get_process=lambda v: _checked_count(v, "XA"))
 
     current_b = Instrument.measurement(
         "XB", """Measure the present contents of counter B (XB), whatever the state.""",
-        cast=int)
+        cast=int, get_process=lambda v: _checked_count(v, "XB"))
 
     @property
     def dwell_s(self) -> float:
@@ -396,6 +403,10 @@ class SR400(Instrument):
         try:
             reply = super().read()
         except (TimeoutError, serial.SerialTimeoutException) as exc:
+            partial = getattr(exc, "partial", b"")
+            if partial:
+                raise CounterError(f"SR400: incomplete reply {partial!r} to "
+                                   f"{self._last_command!r} (no CR within the timeout)") from exc
             log.debug("read timed out: %s", exc)
             return None
         except VisaIOError as exc:
