@@ -8,8 +8,8 @@ handful of pyqtgraph items that show ONE run in that tab.
 
 The plots are file-driven, like PyMeasure's own: a ``QTimer`` (``refresh_time``, s) re-reads
 ``Results.data`` (the CSV the Worker writes) for every run that is RUNNING, plus once more when a
-run leaves RUNNING (so the last rows of an aborted run are drawn too). Nothing is passed from the
-procedure to the window besides the CSV rows and the procedure's parameters.
+run changes status (so the last rows of an aborted run are drawn too). Nothing is passed from
+the procedure to the window besides the CSV rows and the procedure's parameters.
 
 Tabs:
 
@@ -181,7 +181,7 @@ class RunView:
     items: dict[str, Any] = field(default_factory=dict)
     placements: list[tuple[Any, Any]] = field(default_factory=list)
     state: dict[str, Any] = field(default_factory=dict)
-    was_running: bool = False
+    last_status: int | None = None
 
     def add(self, role: str, plot: Any, item: Any) -> Any:
         """Register ``item`` under ``role`` to be shown in ``plot``; returns the item."""
@@ -280,12 +280,12 @@ class ResultsTab(TabWidget, QtWidgets.QWidget):
 
     # -- refresh --------------------------------------------------------------------------------
     def refresh_running(self) -> None:
-        """Redraw runs that are RUNNING, and once more each run that just stopped running."""
+        """Redraw runs that are RUNNING, and once more each run whose status just changed."""
         for view in list(self.views):
-            running = view.results.procedure.status == Procedure.RUNNING
-            if running or view.was_running:
+            status = view.results.procedure.status
+            if status == Procedure.RUNNING or status != view.last_status:
                 view.update_data()
-            view.was_running = running
+            view.last_status = status
 
     def refresh(self, view: RunView) -> None:
         """Re-read ``view.results.data`` and draw it."""
@@ -502,7 +502,9 @@ class SurveyTab(ResultsTab):
         self.scatter_plot = self._plot(0, 0, "SNR vs I_max by outcome", "I_max (kcps)", "SNR")
         self.histogram_plot = self._plot(0, 1, "t_focus of focused emitters",
                                          "t_focus (iterations)", "Emitters")
-        legend = self.scatter_plot.addLegend(offset=(10, 10), labelTextColor=_FOREGROUND)
+        legend = self.scatter_plot.addLegend(offset=(-10, 10), labelTextColor=_FOREGROUND,
+                                             brush=pg.mkBrush(255, 255, 255, 210),
+                                             pen=pg.mkPen("#999999"))
         for outcome, color in OUTCOME_COLORS.items():
             legend.addItem(pg.ScatterPlotItem(symbol="o", size=8, brush=color, pen=None), outcome)
         self.legend = legend
@@ -518,7 +520,7 @@ class SurveyTab(ResultsTab):
         histogram = view.items["histogram"]
         histogram.setPen(self._pen(view))
         histogram.setBrush(fill)
-        view.items["scatter"].setPen(self._pen(view, 1.0))
+        view.items["scatter"].setPen(pg.mkPen("#333333", width=0.8))
 
     def _draw(self, view: RunView, data) -> None:
         i_max_kcps = _column(data, col.I_MAX) / 1e3
