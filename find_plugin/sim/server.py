@@ -91,6 +91,7 @@ class EmulatorServer:
                 continue
             self.clients_served += 1
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            _quick_ack(conn)
             conn.settimeout(_POLL_S)
             self.emulator.clear_output()  # no stale replies from a previous client
             done = threading.Event()
@@ -115,6 +116,7 @@ class EmulatorServer:
                     break
                 if not data:  # the client hung up
                     break
+                _quick_ack(conn)
                 self.emulator.feed(data)
         finally:
             self._end_client(conn, done)
@@ -161,6 +163,19 @@ class EmulatorServer:
 
     def __repr__(self) -> str:
         return f"<EmulatorServer {self.name} on {self.address}>"
+
+
+def _quick_ack(sock: socket.socket) -> None:
+    """Acknowledge received segments at once (Linux TCP_QUICKACK; it has to be re-armed after
+    every receive). Without it, a client that writes two short commands back to back (``MOV``
+    then ``ERR?``) waits ~40 ms for its second segment: Nagle on the client meets delayed ACK
+    here. An embedded controller's stack does not delay its ACKs like this."""
+    quickack = getattr(socket, "TCP_QUICKACK", None)
+    if quickack is not None:
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, quickack, 1)
+        except OSError:
+            pass
 
 
 def _close(sock: socket.socket) -> None:
