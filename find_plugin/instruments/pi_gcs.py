@@ -770,6 +770,23 @@ def _is_visa_resource(address: str) -> bool:
     return "::" in address and (head.startswith(("ASRL", "TCPIP", "USB", "GPIB")))
 
 
+def _disable_nagle_visa(adapter: Adapter) -> None:
+    """Best effort: switch Nagle's algorithm off on a pyvisa-py TCPIP SOCKET session.
+
+    A set command and its ``ERR?`` are two small writes without a reply in between; with Nagle
+    the second one waits for a delayed ACK (~40 ms). pyvisa-py 0.8 maps VI_ATTR_TCPIP_NODELAY to
+    a setter that refuses it, so the session's socket is reached directly.
+    """
+    connection = getattr(adapter, "connection", None)
+    try:
+        session = connection.visalib.sessions[connection.session]
+        sock = getattr(session, "interface", None)
+        if isinstance(sock, socket.socket):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except Exception:  # noqa: BLE001 - other VISA libraries: leave their defaults
+        pass
+
+
 def open_gcs(address: str, timeout_s: float = 1.0, axes: Sequence[str] | None = None,
              name: str = "PI GCS 2.0 controller", **kwargs: Any) -> PIGCSController:
     """Open a GCS controller from an address and return the (not yet connected) controller.
@@ -787,10 +804,17 @@ def open_gcs(address: str, timeout_s: float = 1.0, axes: Sequence[str] | None = 
         raise ValueError(f"address must be a non-empty string, got {address!r}")
     if _is_visa_resource(address):
         kwargs.setdefault("timeout", int(round(timeout_s * 1000)))
-        return PIGCSController(address, name=name, axes=axes, **kwargs)
+        controller = PIGCSController(address, name=name, axes=axes, **kwargs)
+        _disable_nagle_visa(controller.adapter)
+        return controller
     if "://" in address:
         port = serial.serial_for_url(address, timeout=timeout_s, write_timeout=timeout_s,
                                      **kwargs)
+        sock = getattr(port, "_socket", None)  # pyserial socket:// does not disable Nagle
+        if isinstance(sock, socket.socket):
+            # A set command and its ERR? are two small writes without a reply in between:
+            # with Nagle's algorithm the second waits for a delayed ACK (~40 ms).
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     else:
         port = serial.serial_for_url(address, baudrate=115200, bytesize=serial.EIGHTBITS,
                                      parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
