@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import socket
 import time
 from collections.abc import Callable
 from decimal import ROUND_HALF_UP, Decimal
@@ -669,6 +670,17 @@ class SR400(Instrument):
             super().shutdown()
 
 
+def _disable_nagle(connection: serial.SerialBase) -> None:
+    """Send each small command at once on a pyserial ``socket://`` link (TCP_NODELAY): a CR
+    followed by a CS would otherwise wait for the peer's delayed ACK (~40 ms)."""
+    sock = getattr(connection, "_socket", None)
+    if sock is not None:
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError as exc:  # not a TCP socket
+            log.debug("TCP_NODELAY not set: %s", exc)
+
+
 def open_sr400(address: str, timeout_s: float = 1.0, baud_rate: int = DEFAULT_BAUD,
                **kwargs) -> SR400:
     """Open an SR400 from an address string, with a read timeout of ``timeout_s`` s.
@@ -690,6 +702,7 @@ def open_sr400(address: str, timeout_s: float = 1.0, baud_rate: int = DEFAULT_BA
                      **kwargs)
     if "://" in address:
         connection = serial.serial_for_url(address, timeout=timeout_s, write_timeout=timeout_s)
+        _disable_nagle(connection)
     elif address.startswith("/dev/") or re.fullmatch(r"COM\d+", address, re.IGNORECASE):
         connection = serial.Serial(address, baudrate=baud_rate, bytesize=serial.EIGHTBITS,
                                    parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_TWO,

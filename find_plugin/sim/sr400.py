@@ -145,10 +145,11 @@ class SR400Emulator(ByteEmulator):
         self._start = t0
         self._end = t0 + self.period_s
 
-    def _start_scan(self, t0: float) -> None:
+    def _start_scan(self, t0: float, restart: bool = False) -> None:
         self.buffer_a, self.buffer_b = [], []
         self._period_index = 0
-        self.status &= ~SCAN_FINISHED
+        if not restart:  # an automatic restart (NE1) leaves "scan finished" set
+            self.status &= ~SCAN_FINISHED
         self.counting = True
         self.paused = False
         self._begin_period(t0)
@@ -174,7 +175,7 @@ class SR400Emulator(ByteEmulator):
         if self._period_index >= self.periods:
             self.status |= SCAN_FINISHED
             if self.end_of_scan == 1:
-                self._start_scan(end + self.dwell_between_s)
+                self._start_scan(end + self.dwell_between_s, restart=True)
                 return
             self.counting = False
             self._end = math.inf
