@@ -409,3 +409,53 @@ def test_sim_server_command_prints_one_line_per_port_and_exits_0_on_interrupt():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_counts_through_the_real_drivers_are_poisson():
+    m = SimulatedMicroscope("default", seed=4)
+    stage, counter = _drivers(m, m.stage_adapter(1.0), m.counter_adapter(1.0))
+    target = m.true_emitter_position_um(0) + [0.05, 0.0, 0.1]  # on the flank, not the top
+    stage.move_all({m.axis_map[k]: target[j] for j, k in enumerate("xyz")})
+    assert stage.wait_until_on_target(1.0, sleep=m.clock.sleep, monotonic=m.clock.now)
+    n, dwell = 1500, 2e-3
+    c = np.array([counter.count(dwell) for _ in range(n)], dtype=float)
+    mu = m.sample.expected_rate_cps(m.focus_position_um(), m.clock.now()) * dwell
+    assert abs(c.mean() - mu) < 4 * np.sqrt(mu / n) + 0.01 * mu  # 1 %: sensor-noise servo jitter
+    assert abs(c.var(ddof=1) / c.mean() - 1) < 4 * np.sqrt(2 / n)
+
+
+def test_microscope_over_pyvisa_py_tcpip_socket():
+    pytest.importorskip("pyvisa_py")
+    from find_plugin.instruments.pi_gcs import PIGCSController
+    from find_plugin.instruments.sr400 import SR400
+
+    m = SimulatedMicroscope("default", seed=5)
+    gcs, cnt = serve_microscope(m, 0, 0)
+    try:
+        stage = PIGCSController(f"TCPIP::127.0.0.1::{gcs.port}::SOCKET", visa_library="@py",
+                                timeout=500)
+        counter = SR400(f"TCPIP::127.0.0.1::{cnt.port}::SOCKET", visa_library="@py",
+                        timeout=500, sleep=m.clock.sleep, monotonic=m.clock.now)
+        try:
+            assert stage.connect() == ("1", "2", "3")
+            pos = stage.positions()
+            assert np.allclose([pos[a] for a in "123"], m.focus_position_um(), atol=0.02)
+            assert counter.connect(0.01) == pytest.approx(0.01)
+            assert counter.count(0.01) > 0
+        finally:
+            stage.adapter.close()
+            counter.adapter.close()
+    finally:
+        gcs.close()
+        cnt.close()
+
+
+def test_realtime_microscope_uses_a_real_clock():
+    from find_plugin.sim.clock import RealClock
+
+    m = SimulatedMicroscope("drift", seed=0, realtime=True)
+    assert isinstance(m.clock, RealClock)
+    t0 = m.clock.now()
+    time.sleep(0.02)
+    assert m.clock.now() - t0 >= 0.02
+    assert m.true_emitter_position_um(0, t=100.0)[0] == pytest.approx(50.0 + 0.3, abs=0.05)

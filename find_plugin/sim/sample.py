@@ -40,6 +40,7 @@ part of the window that lies in the past (it does not rewind).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
@@ -371,11 +372,13 @@ class Sample:
                 self._blink[i] = _Telegraph(e.blink_off_rate_per_s, e.blink_on_rate_per_s, rng)
         self._blinking = [i for i, b in enumerate(self._blink) if b is not None]
         self._any_bleach = bool(np.isfinite(self._bleach_t).any())
+        self._lock = threading.RLock()  # the counter's server thread and a GUI may both ask
 
     # -- truth ---------------------------------------------------------------------------
     def emitter_position_um(self, i: int, t_s: float) -> np.ndarray:
         """Return emitter ``i``'s true (x, y, z) position in µm at ``t_s`` (s), drift included."""
-        return self._pos[self._index(i)] + self.drift.offset_um(t_s)
+        with self._lock:
+            return self._pos[self._index(i)] + self.drift.offset_um(t_s)
 
     def emitter_state(self, i: int, t_s: float) -> EmitterState:
         """Return emitter ``i``'s state (on / off / bleached) at ``t_s`` (s)."""
@@ -383,8 +386,10 @@ class Sample:
         if t_s >= self._bleach_t[i]:
             return EmitterState.BLEACHED
         blink = self._blink[i]
-        if blink is not None and not blink.state_at(t_s):
-            return EmitterState.OFF
+        if blink is not None:
+            with self._lock:
+                if not blink.state_at(t_s):
+                    return EmitterState.OFF
         return EmitterState.ON
 
     def bleach_time_s(self, i: int) -> float:
@@ -422,6 +427,10 @@ class Sample:
         at the instant ``t_s`` (s): emitters that are on and unbleached, plus background and dark
         counts, saturated by the dead time (no technical noise)."""
         f = np.asarray(focus_um, dtype=float)
+        with self._lock:
+            return self._expected_rate_cps(f, t_s)
+
+    def _expected_rate_cps(self, f: np.ndarray, t_s: float) -> float:
         w = self._psf_weights(f, t_s)
         on = np.array([self.emitter_state(i, t_s) is EmitterState.ON
                        for i in range(len(self.emitters))], dtype=float)
@@ -442,8 +451,12 @@ class Sample:
             if duration_s == 0:
                 return 0
             raise ValueError(f"duration_s must be >= 0 s, got {duration_s!r}")
-        t_end = t_start_s + duration_s
         f = np.asarray(focus_um, dtype=float)
+        with self._lock:
+            return self._detect(f, t_start_s, duration_s)
+
+    def _detect(self, f: np.ndarray, t_start_s: float, duration_s: float) -> int:
+        t_end = t_start_s + duration_s
         w = self._psf_weights(f, t_start_s + 0.5 * duration_s)
         if self._blinking or self._any_bleach:
             w = w * self._on_fractions(w, t_start_s, t_end)
