@@ -306,6 +306,26 @@ def test_fault_period_never_ends(fault_rig):
     _raises_in_time(CounterTimeoutError, lambda: fault_rig.sr.count(0.01))
 
 
+@pytest.mark.parametrize("fault", ["drop", "trig"])
+def test_faults_bounded_with_the_driver_on_simulated_time(fault):
+    """Wired as the simulator does (sleep/monotonic from the SimClock), waits still end."""
+    clock = SimClock()
+    emulator = SR400Emulator(clock, PoissonSource(1e5))
+    sr = SR400(EmulatorAdapter(emulator, TIMEOUT_S, read_termination="\r",
+                               write_termination="\r"),
+               sleep=clock.sleep, monotonic=clock.now, timeout_margin_s=MARGIN_S)
+    sr.connect(0.01)
+    assert sr.trace(3, 0.01).shape == (3,)
+    if fault == "drop":
+        emulator.faults.drop_reply = 1.0
+        _raises_in_time(CounterTimeoutError, lambda: sr.trace(3, 0.01))
+    else:
+        sr.counter_t.input = "TRIG"
+        t0 = clock.now()
+        _raises_in_time(CounterTimeoutError, lambda: sr.count(0.01))
+        assert clock.now() - t0 >= 0.01 + MARGIN_S       # it waited in simulated time
+
+
 # -- the emulator's protocol, byte for byte -----------------------------------------------------
 def _emulator(rate_cps: float = 1e5, **kwargs):
     clock = SimClock()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 
 import numpy as np
 import pytest
@@ -460,3 +461,20 @@ def test_open_sr400_rejects_unknown_addresses(address):
 def test_open_sr400_rejects_bad_timeout():
     with pytest.raises(ValueError, match="timeout_s"):
         open_sr400("socket://127.0.0.1:1", timeout_s=0)
+
+
+# -- the preset rule, property-based ---------------------------------------------------------------
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(st.floats(min_value=1e-7, max_value=9e4, allow_nan=False, allow_infinity=False))
+def test_preset_is_the_nearest_one_digit_value(dwell_s):
+    preset = preset_for_dwell(dwell_s)
+    assert is_one_digit(preset) and 1 <= preset <= 9e11
+    ticks = dwell_s / 1e-7
+    exponent = math.floor(math.log10(ticks))
+    candidates = [d * 10.0**e for e in (exponent - 1, exponent, exponent + 1) for d in range(1, 10)]
+    best = min(abs(c - ticks) for c in candidates if 1 <= c <= 9e11)
+    assert abs(preset - ticks) <= best * (1 + 1e-9) + 1e-9 * ticks
+    assert achieved_dwell(dwell_s) == pytest.approx(preset * 1e-7, rel=1e-12)

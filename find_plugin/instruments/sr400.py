@@ -598,12 +598,13 @@ class SR400(Instrument):
         start = self._monotonic()
         expected_end = start + period_s
         deadline = expected_end + self.timeout_margin_s
+        wall_deadline = time.monotonic() + period_s + self.timeout_margin_s
         while True:
             status = self._read_status(context)
             if Status.DATA_READY in status:
                 return
             now = self._monotonic()
-            if now > deadline:
+            if now > deadline or time.monotonic() > wall_deadline:
                 raise CounterTimeoutError(
                     f"SR400: no data ready {now - start:.3g} s after {context!r} (count period "
                     f"{period_s:.3g} s, margin {self.timeout_margin_s:.3g} s; status "
@@ -613,7 +614,8 @@ class SR400(Instrument):
     def count(self, dwell_s: float) -> int:
         """Measure the counts on A over one period of (achieved) ``dwell_s`` s.
 
-        Sends CR, CS, polls SS until data ready (at most dwell + ``timeout_margin_s``), then QA.
+        Sends CR, CS, polls SS until data ready (at most dwell + ``timeout_margin_s`` on the
+        injected ``monotonic`` clock and on the wall clock, whichever ends first), then QA.
         The preset is only re-sent when the achieved dwell changes."""
         achieved = self._ensure_dwell(dwell_s)
         self._ensure_periods(1)
@@ -649,9 +651,10 @@ class SR400(Instrument):
         counts = np.empty(n_periods, dtype=np.int64)
         for i in range(n_periods):
             deadline = self._monotonic() + per_line_s
+            wall_deadline = time.monotonic() + per_line_s  # also bounds a simulated clock
             line = self._read_line()
             while line is None:
-                if self._monotonic() > deadline:
+                if self._monotonic() > deadline or time.monotonic() > wall_deadline:
                     self._raise_no_reply(f"FA (point {i + 1} of {n_periods})")
                 line = self._read_line()
             counts[i] = self._parse_int(line, f"FA (point {i + 1} of {n_periods})")
