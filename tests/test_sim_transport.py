@@ -459,3 +459,29 @@ def test_realtime_microscope_uses_a_real_clock():
     time.sleep(0.02)
     assert m.clock.now() - t0 >= 0.02
     assert m.true_emitter_position_um(0, t=100.0)[0] == pytest.approx(50.0 + 0.3, abs=0.05)
+
+
+def test_sim_server_run_reports_a_busy_port_and_serves_until_stopped(capsys):
+    import argparse
+
+    from find_plugin.sim import server as srv
+
+    parser = argparse.ArgumentParser()
+    srv.add_arguments(parser)
+    with EmulatorServer(EchoEmulator()) as busy:
+        args = parser.parse_args(["--gcs-port", str(busy.port), "--counter-port", "0"])
+        assert srv.run(args) == 2
+        assert "cannot listen" in capsys.readouterr().err
+    stop = threading.Event()
+    args = parser.parse_args(["--gcs-port", "0", "--counter-port", "0", "--scenario", "field"])
+    runner = threading.Thread(target=lambda: srv.run(args, stop))
+    runner.start()
+    deadline = time.monotonic() + 5.0
+    out = ""
+    while out.count("\n") < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+        out += capsys.readouterr().out
+    stop.set()
+    runner.join(timeout=2.0)
+    assert not runner.is_alive()
+    assert out.count("listening on 127.0.0.1:") == 2

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import socket
+import sys
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -226,11 +227,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     """Run ``find-plugin sim-server``: print one line per listening port, serve until
-    interrupted (KeyboardInterrupt, or ``stop`` set), then close cleanly; returns 0."""
+    interrupted (KeyboardInterrupt, or ``stop`` set), then close cleanly; returns 0 (2 when a
+    port cannot be opened)."""
     from .microscope import SimulatedMicroscope
 
     microscope = SimulatedMicroscope(args.scenario, seed=args.seed, realtime=args.realtime)
-    servers = serve_microscope(microscope, args.gcs_port, args.counter_port)
+    try:
+        servers = serve_microscope(microscope, args.gcs_port, args.counter_port)
+    except OSError as exc:  # e.g. the port is taken: say so plainly, no traceback
+        print(f"find-plugin sim-server: {exc}", file=sys.stderr)
+        return 2
     try:
         for server in servers:
             print(f"{server.name} listening on {server.address}", flush=True)
