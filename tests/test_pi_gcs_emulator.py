@@ -461,6 +461,11 @@ def test_fault_delayed_reply_beyond_timeout(link):
     lk.emu.faults.delay_s = 3 * TIMEOUT_S
     err = _bounded(lk.ctrl.positions, 2 * TIMEOUT_S + 0.5)
     assert isinstance(err, GCSTimeoutError)
+    # recovery: once the late replies are in, the next exchange discards them first
+    lk.emu.faults.delay_s = 0.0
+    time.sleep(3 * TIMEOUT_S)
+    lk.ctrl.move_all({"1": 42})
+    assert lk.ctrl.targets(["1"]) == {"1": 42.0}
 
 
 def test_fault_spurious_error(link):

@@ -344,6 +344,7 @@ class PIGCSController(Instrument):
         self._rx = bytearray()
         self._last_command = ""
         self._stray_lf_possible = False
+        self._flush_before_next = False
         self._axis_ids: tuple[str, ...] | None = None
         self._limits: dict[str, tuple[float, float]] = {}
         super().__init__(adapter, name, includeSCPI=False, **kwargs)
@@ -365,6 +366,9 @@ class PIGCSController(Instrument):
     def _send(self, data: bytes, label: str) -> None:
         if label.strip().upper() != "ERR?":
             self._last_command = label
+        if self._flush_before_next:  # late bytes of a failed exchange must not become replies
+            self._flush_before_next = False
+            self._flush_input()
         try:
             self.adapter.write_bytes(data)
         except Exception as exc:
@@ -432,13 +436,18 @@ class PIGCSController(Instrument):
             raise GCSReplyError(self._last_command, f"unreadable ERR? reply {lines!r}")
         return int(text)
 
-    def _resync(self) -> None:
-        """Drop buffered and pending input after a framing problem."""
+    def _flush_input(self) -> None:
         self._rx.clear()
         try:
             self.adapter.flush_read_buffer()
         except Exception:  # noqa: BLE001 - best effort; the next exchange will tell
             pass
+
+    def _resync(self) -> None:
+        """Drop buffered and pending input after a framing problem, now and again before the
+        next command (bytes of the failed exchange may still be on their way)."""
+        self._flush_input()
+        self._flush_before_next = True
 
     def _missing_reply(self, partial: bytes) -> GCSError:
         """Build the exception for a query that got no complete reply: ask ``ERR?``."""
@@ -447,12 +456,14 @@ class PIGCSController(Instrument):
         try:
             code = self._read_error_code()
         except _NoReply:
+            self._resync()
             return GCSTimeoutError(command, detail + "; no reply to ERR? either "
                                    "(controller off or connection lost?)")
         except GCSReplyError as exc:
             return GCSReplyError(command, f"{detail}; then {exc.detail}")
         if code:
             return GCSError(code, command)
+        self._resync()  # a reply may still arrive late
         return GCSTimeoutError(command, detail + "; ERR? reports no error")
 
     def read(self, **kwargs: Any) -> str:
