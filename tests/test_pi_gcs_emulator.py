@@ -6,7 +6,10 @@
 from __future__ import annotations
 
 import math
+import os
 import re
+import select
+import threading
 import time
 
 import numpy as np
@@ -521,3 +524,54 @@ def test_open_gcs_validates_arguments():
         open_gcs("socket://127.0.0.1:1", timeout_s=0)
     with pytest.raises(ValueError, match="address"):
         open_gcs("")
+
+
+# -- RS-232 path: a pseudo-terminal stands in for /dev/ttyUSB0 -------------------------------
+@pytest.fixture
+def pty_emulator():
+    tty = pytest.importorskip("tty")  # POSIX only
+    if not hasattr(os, "openpty"):
+        pytest.skip("no pseudo-terminals on this platform")
+    clock = SimClock()
+    emu = E727Emulator(clock)
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stop = threading.Event()
+
+    def pump():
+        while not stop.is_set():
+            ready, _, _ = select.select([master], [], [], 0.01)
+            if ready:
+                emu.feed(os.read(master, 4096))
+            out = emu.take(-1, 0.0)
+            if out:
+                os.write(master, out)
+
+    thread = threading.Thread(target=pump, daemon=True)
+    thread.start()
+    yield emu, os.ttyname(slave)
+    stop.set()
+    thread.join(timeout=1.0)
+    os.close(master)
+    os.close(slave)
+
+
+@pytest.mark.parametrize("form", ["device", "visa"])
+def test_serial_device_path_and_asrl_resource(pty_emulator, form):
+    emu, path = pty_emulator
+    if form == "device":
+        ctrl = open_gcs(path, timeout_s=TIMEOUT_S)
+        assert ctrl.adapter.connection.baudrate == 115200
+    else:
+        ctrl = open_gcs(f"ASRL{path}::INSTR", timeout_s=TIMEOUT_S, visa_library="@py")
+        assert ctrl.adapter.connection.baud_rate == 115200
+    try:
+        assert ctrl.connect() == ("1", "2", "3")
+        assert ctrl.ready() is True
+        ctrl.move_all({"1": 10, "2": 20, "3": 30})
+        assert emu.target_um().tolist() == [10, 20, 30]
+        with pytest.raises(GCSError) as info:
+            ctrl.query("POS? 9")
+        assert info.value.code == 15
+    finally:
+        ctrl.adapter.close()
