@@ -1,0 +1,282 @@
+"""Headless runs of the FiND procedures: Results + Worker, a text progress bar, a summary.
+
+``run_headless(procedure, output)`` writes a PyMeasure Results CSV (a fresh file: PyMeasure
+silently reloads an existing one instead of writing) and waits for the Worker by polling (a bare
+``Worker.join()`` aborts the run). ``add_*_arguments`` / ``run_*_cli`` are the command-line
+front ends the ``find-plugin focus|track|survey`` commands call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+from pymeasure.experiment import Procedure, Results, Worker, unique_filename
+
+from . import columns as C
+
+log = logging.getLogger(__name__)
+
+_PREFIX = {"FocusProcedure": "focus_", "TrackProcedure": "track_",
+           "SurveyProcedure": "survey_"}
+
+
+class HeadlessRunError(RuntimeError):
+    """A headless run failed or was aborted; ``path`` is the (valid) CSV written so far."""
+
+    def __init__(self, message: str, path: Path, status: int) -> None:
+        super().__init__(message)
+        self.path = path
+        self.status = status
+
+
+def fresh_output_path(output: str | Path, procedure: Procedure | None = None) -> Path:
+    """Return a CSV path that does not exist yet.
+
+    A directory (existing, or given with a trailing separator) gets a unique name from
+    PyMeasure's ``unique_filename``; an existing file gets ``<stem>_<n><suffix>`` beside it.
+    """
+    text = str(output)
+    path = Path(output)
+    if path.is_dir() or text.endswith(("/", "\\")):
+        path.mkdir(parents=True, exist_ok=True)
+        prefix = _PREFIX.get(type(procedure).__name__, "find_") if procedure else "find_"
+        return Path(unique_filename(str(path), prefix=prefix))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.suffix:
+        path = path.with_suffix(".csv")
+    if not path.exists():
+        return path
+    n = 1
+    while True:
+        candidate = path.with_name(f"{path.stem}_{n}{path.suffix}")
+        if not candidate.exists():
+            return candidate
+        n += 1
+
+
+def _bar(fraction: float, width: int = 30) -> str:
+    filled = int(round(max(0.0, min(1.0, fraction)) * width))
+    return "[" + "#" * filled + "-" * (width - filled) + f"] {100 * fraction:5.1f} %"
+
+
+def run_headless(procedure: Procedure, output: str | Path, progress: bool = True,
+                 stream: TextIO | None = None, timeout_s: float | None = None,
+                 stop_after_s: float | None = None) -> Path:
+    """Run ``procedure`` in a PyMeasure Worker, writing a fresh CSV under ``output``.
+
+    Prints a progress bar on stderr (``progress``) and returns the CSV path. Raises
+    HeadlessRunError if the run FAILED or was ABORTED (the CSV stays valid). ``timeout_s``
+    aborts a run that takes longer (wall clock); ``stop_after_s`` requests a clean stop after
+    that many wall-clock seconds (like the window's Abort). Ctrl-C stops the run cleanly.
+    """
+    stream = stream if stream is not None else sys.stderr
+    path = fresh_output_path(output, procedure)
+    procedure.output_path = path
+    results = Results(procedure, str(path))
+    worker = Worker(results)
+    t0 = time.monotonic()
+    last_fraction, last_print = 0.0, 0.0
+    worker.start()
+    try:
+        while worker.is_alive():
+            try:
+                item = worker.monitor_queue.get(timeout=0.05)
+            except queue.Empty:
+                item = ("tick", None)
+            if item is None:
+                continue
+            topic, record = item
+            if topic == "progress":
+                last_fraction = float(record) / 100.0
+            elapsed = time.monotonic() - t0
+            if progress and elapsed - last_print >= 0.2:
+                stream.write("\r" + _bar(last_fraction) + f"  {elapsed:6.1f} s")
+                stream.flush()
+                last_print = elapsed
+            if timeout_s is not None and elapsed > timeout_s:
+                log.warning("headless run exceeded %s s; aborting", timeout_s)
+                worker.stop()
+            if stop_after_s is not None and elapsed > stop_after_s:
+                worker.stop()
+    except KeyboardInterrupt:
+        stream.write("\ninterrupted: stopping the run cleanly ...\n")
+        worker.stop()
+        while worker.is_alive():
+            worker.join(timeout=0.5)
+    worker.join(timeout=5.0)  # already finished: returns at once (never a bare join())
+    if progress:
+        stream.write("\r" + _bar(1.0 if procedure.status == Procedure.FINISHED
+                                 else last_fraction) + "\n")
+        stream.flush()
+    status = procedure.status
+    if status != Procedure.FINISHED:
+        label = Procedure.STATUS_STRINGS.get(status, str(status)) if hasattr(
+            Procedure, "STATUS_STRINGS") else str(status)
+        raise HeadlessRunError(f"run {label.lower()}; data so far in {path}", path, status)
+    return path
+
+
+# -- command line -----------------------------------------------------------------------------
+def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
+    parser.add_argument("--output", default=".", metavar="PATH",
+                        help="CSV file or directory (a unique name is made in a directory); "
+                             "default: the current directory")
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    parser.add_argument("--scenario", default=default_scenario,
+                        help=f"simulated scenario (default {default_scenario})")
+    parser.add_argument("--stage", default="simulated", metavar="ADDRESS",
+                        help="E-727 address, e.g. socket://192.168.0.5:50000 "
+                             "(default: simulated)")
+    parser.add_argument("--counter", default="simulated", metavar="ADDRESS",
+                        help="SR400 address, e.g. /dev/ttyUSB0 (default: simulated)")
+    parser.add_argument("--dwell", type=float, default=None, help="dwell per sample in s")
+    parser.add_argument("--max-iterations", type=int, default=None)
+    parser.add_argument("--eps", type=float, default=None, help="target-zone tolerance")
+    parser.add_argument("--snr", type=float, default=None,
+                        help="SNR for the auto FiND parameters")
+    parser.add_argument("--peak-rate", type=float, default=None, help="I_max in counts/s")
+    parser.add_argument("--background", type=float, default=None, help="background counts/s")
+    parser.add_argument("--delta", type=float, default=None, help="normalised step (0 auto)")
+    parser.add_argument("--learning-rate", type=float, default=None,
+                        help="normalised learning rate (0 auto)")
+    parser.add_argument("--box", type=float, default=None,
+                        help="bounding-box half-size in µm")
+    parser.add_argument("--max-step", type=float, default=None, help="max step in µm")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+_COMMON_MAP = {"dwell": "dwell", "max_iterations": "max_iterations", "eps": "eps",
+               "snr": "snr", "peak_rate": "peak_rate", "background": "background",
+               "delta": "delta", "learning_rate": "learning_rate", "box": "box_half_size",
+               "max_step": "max_step"}
+
+
+def _procedure_kwargs(args: argparse.Namespace) -> dict:
+    kw = {"stage_address": args.stage, "counter_address": args.counter,
+          "scenario": args.scenario, "seed": args.seed}
+    for arg, param in _COMMON_MAP.items():
+        value = getattr(args, arg, None)
+        if value is not None:
+            kw[param] = value
+    return kw
+
+
+def _check_hardware_args(args: argparse.Namespace) -> None:
+    from .hardware import check_address
+
+    check_address("--stage", args.stage)
+    check_address("--counter", args.counter)
+
+
+def _last_data_row(path: Path) -> dict | None:
+    lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if not ln.startswith("#")]
+    if len(lines) < 2:
+        return None
+    header = lines[0].split(",")
+    cells = lines[-1].split(",")
+    return dict(zip(header, cells, strict=False))
+
+
+def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``find-plugin focus`` options to ``parser`` and return it."""
+    _add_common(parser, "default")
+    return parser
+
+
+def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
+    """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
+    from .focus_procedure import FocusProcedure
+
+    out = stream if stream is not None else sys.stdout
+    _check_hardware_args(args)
+    procedure = FocusProcedure(**_procedure_kwargs(args))
+    path, code = _run(procedure, args)
+    out.write(f"wrote {path}\n")
+    row = _last_data_row(path)
+    if row is not None:
+        out.write(f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
+                  f"{row.get(C.REASON, '-')}) at x={row.get(C.X)} y={row.get(C.Y)} "
+                  f"z={row.get(C.Z)} µm, intensity {row.get(C.INTENSITY)}\n")
+    return code
+
+
+def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``find-plugin track`` options (``--duration SECONDS``) to ``parser``."""
+    _add_common(parser, "drift")
+    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS",
+                        help="tracking duration in s (simulated time on the simulator)")
+    parser.add_argument("--decimate", type=int, default=None,
+                        help="write every n-th iteration row")
+    return parser
+
+
+def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
+    """Run headless tracking from parsed arguments; print the CSV and where it ended."""
+    from .track_procedure import TrackProcedure
+
+    out = stream if stream is not None else sys.stdout
+    _check_hardware_args(args)
+    kw = _procedure_kwargs(args)
+    kw["duration"] = args.duration
+    if args.decimate is not None:
+        kw["decimate"] = args.decimate
+    procedure = TrackProcedure(**kw)
+    path, code = _run(procedure, args)
+    out.write(f"wrote {path}\n")
+    row = _last_data_row(path)
+    if row is not None:
+        out.write(f"tracking ended {row.get(C.STATUS, '?')} after {row.get(C.ELAPSED)} s at "
+                  f"x={row.get(C.X)} y={row.get(C.Y)} z={row.get(C.Z)} µm, drift "
+                  f"({row.get(C.VX)}, {row.get(C.VY)}, {row.get(C.VZ)}) µm/s\n")
+    return code
+
+
+def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``find-plugin survey`` options (``--emitters FILE``) to ``parser``."""
+    _add_common(parser, "field")
+    parser.add_argument("--emitters", default="", metavar="FILE",
+                        help="emitter list CSV name,x_um,y_um,z_um (default: generate a "
+                             "simulated field and write its list next to the output)")
+    parser.add_argument("--trace-periods", type=int, default=None,
+                        help="intensity-trace periods recorded at focus (0: none)")
+    return parser
+
+
+def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
+    """Run a headless survey; resume when ``--output`` is an existing survey CSV."""
+    from .emitters import read_emitter_list
+    from .survey_procedure import SurveyProcedure
+
+    out = stream if stream is not None else sys.stdout
+    _check_hardware_args(args)
+    if args.emitters:
+        read_emitter_list(args.emitters)  # one clear error before anything is opened
+    kw = _procedure_kwargs(args)
+    kw["emitter_file"] = args.emitters
+    if args.trace_periods is not None:
+        kw["trace_periods"] = args.trace_periods
+    output = Path(args.output)
+    if output.is_file():
+        kw["resume_from"] = str(output)
+        out.write(f"resuming the survey in {output}\n")
+    procedure = SurveyProcedure(**kw)
+    path, code = _run(procedure, args)
+    if procedure.generated_list is not None:
+        out.write(f"wrote {procedure.generated_list}\n")
+    out.write(f"wrote {path}\n")
+    out.write(procedure.summary_text + "\n")
+    return code
+
+
+def _run(procedure: Procedure, args: argparse.Namespace) -> tuple[Path, int]:
+    try:
+        return run_headless(procedure, args.output, progress=not args.quiet), 0
+    except HeadlessRunError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return exc.path, 1

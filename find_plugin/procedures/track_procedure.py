@@ -1,0 +1,85 @@
+"""TrackProcedure: continuous FiND tracking as a PyMeasure Procedure (one row per iteration).
+
+Runs :func:`~.tracking.track` for a duration (or until aborted). For hours-long runs the CSV can
+be decimated (``Row decimation``: write every n-th iteration; rows whose status changes are
+always written), which keeps PyMeasure's whole-file re-reads cheap.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from pymeasure.experiment import FloatParameter, IntegerParameter, ListParameter, Metadata
+
+from . import columns as C
+from .focus_procedure import SCENARIOS, FindProcedure
+from .tracking import TRACKING, track
+
+log = logging.getLogger(__name__)
+
+
+class TrackProcedure(FindProcedure):
+    """Keep the focus on a (drifting) emitter with continuous FiND iterations.
+
+    The last row is a summary: Status is the outcome (finished / stopped / lost / detector
+    overload / motion refused / error), Intensity the run's mean centre intensity.
+    """
+
+    scenario = ListParameter("Scenario", choices=SCENARIOS, default="drift")
+    box_half_size = FloatParameter("Bounding box half-size", units="um", default=10.0,
+                                   minimum=0.01, maximum=100.0)
+    duration = FloatParameter("Duration", units="s", default=60.0, minimum=1e-3, maximum=1e7)
+    lost_threshold = FloatParameter("Lost threshold", default=0.3, minimum=0.01, maximum=0.99)
+    lost_iterations = IntegerParameter("Lost iterations", default=5, minimum=1, maximum=10000)
+    max_refocus = IntegerParameter("Max re-focus", default=3, minimum=0, maximum=1000)
+    velocity_window = FloatParameter("Drift window", units="s", default=30.0, minimum=0.01,
+                                     maximum=1e5)
+    decimate = IntegerParameter("Row decimation", default=1, minimum=1, maximum=100000)
+
+    planned_duration = Metadata("Planned duration (s)", default=0.0, fmt="%.6g")
+
+    DATA_COLUMNS = list(C.TRACK_COLUMNS)
+
+    def startup(self) -> None:
+        """Open the hardware (see FindProcedure.startup) and record the planned duration."""
+        super().startup()
+        self.planned_duration = float(self.duration)
+
+    def execute(self) -> None:
+        """Run tracking.track() and emit (decimated) rows, progress and the summary row."""
+        assert self.hardware is not None
+        d, lam, snr = self.find_parameters()
+        duration = float(self.duration)
+        every = int(self.decimate)
+        last = {"status": TRACKING, "row": None}
+
+        def on_iteration(row: dict) -> None:
+            changed = row[C.STATUS] != last["status"]
+            last["status"], last["row"] = row[C.STATUS], row
+            if changed or row[C.ITERATION] % every == 0:
+                self.emit("results", row)
+                self.emit("progress", float(min(100.0, 100.0 * row[C.ELAPSED] / duration)))
+
+        outcome = track(self.hardware.stage, self.hardware.counter, self.calibration(),
+                        duration, delta=d, learning_rate=lam, snr=snr, eps=float(self.eps),
+                        bounding_box_um=float(self.box_half_size),
+                        max_step_um=float(self.max_step), max_rate_cps=float(self.max_rate),
+                        lost_threshold=float(self.lost_threshold),
+                        lost_iterations=int(self.lost_iterations),
+                        max_refocus=int(self.max_refocus),
+                        velocity_window_s=float(self.velocity_window),
+                        should_stop=self.should_stop, on_iteration=on_iteration,
+                        clock=self.clock())
+        self.outcome = outcome
+        x, y, z = (float(v) for v in outcome.final_um)
+        vx, vy, vz = (float(v) for v in np.asarray(outcome.drift_um_per_s))
+        prev = last["row"] or {}
+        self.emit("results", {
+            C.ITERATION: int(outcome.iterations), C.ELAPSED: float(outcome.duration_s),
+            C.X: x, C.Y: y, C.Z: z, C.RATE: float(prev.get(C.RATE, float("nan"))),
+            C.INTENSITY: float(outcome.mean_intensity), C.VX: vx, C.VY: vy, C.VZ: vz,
+            C.REFOCUS: int(outcome.refocus_count), C.STATUS: outcome.status})
+        self._safe_um = np.asarray(outcome.final_um, dtype=float)
+        self._completed = True
+        log.info("TrackProcedure: %s", outcome.summary())
