@@ -90,6 +90,7 @@ class FindProcedure(Procedure):
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
         self.hardware: Hardware | None = None
+        self.closed_hardware: Hardware | None = None
         self._start_um: np.ndarray | None = None
         self._safe_um: np.ndarray | None = None
         self._completed = False
@@ -144,6 +145,7 @@ class FindProcedure(Procedure):
         hw, self.hardware = self.hardware, None
         if hw is None:
             return
+        self.closed_hardware = hw  # kept for inspection after the run (tests, windows)
         try:
             hw.stage.halt()
             if not self._completed and self._safe_um is not None:

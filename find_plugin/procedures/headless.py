@@ -174,6 +174,13 @@ def _check_hardware_args(args: argparse.Namespace) -> None:
     check_address("--counter", args.counter)
 
 
+def _f(value, digits: int = 4) -> str:
+    try:
+        return f"{float(value):.{digits}f}"
+    except (TypeError, ValueError):
+        return str(value)
+
+
 def _last_data_row(path: Path) -> dict | None:
     lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if not ln.startswith("#")]
     if len(lines) < 2:
@@ -201,8 +208,8 @@ def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     row = _last_data_row(path)
     if row is not None:
         out.write(f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
-                  f"{row.get(C.REASON, '-')}) at x={row.get(C.X)} y={row.get(C.Y)} "
-                  f"z={row.get(C.Z)} µm, intensity {row.get(C.INTENSITY)}\n")
+                  f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
+                  f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}\n")
     return code
 
 
@@ -231,9 +238,10 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     out.write(f"wrote {path}\n")
     row = _last_data_row(path)
     if row is not None:
-        out.write(f"tracking ended {row.get(C.STATUS, '?')} after {row.get(C.ELAPSED)} s at "
-                  f"x={row.get(C.X)} y={row.get(C.Y)} z={row.get(C.Z)} µm, drift "
-                  f"({row.get(C.VX)}, {row.get(C.VY)}, {row.get(C.VZ)}) µm/s\n")
+        out.write(f"tracking ended {row.get(C.STATUS, '?')} after {_f(row.get(C.ELAPSED), 1)} s "
+                  f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
+                  f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
+                  f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s\n")
     return code
 
 

@@ -1,0 +1,57 @@
+"""The emitter-list reader rejects malformed files with the line number and the field."""
+
+from __future__ import annotations
+
+import pytest
+
+from find_plugin.procedures.emitters import (
+    EmitterListError,
+    read_emitter_list,
+    write_emitter_list,
+)
+
+LIMITS = ((0.0, 0.0, 0.0), (100.0, 100.0, 100.0))
+
+
+def write(tmp_path, text: str):
+    path = tmp_path / "emitters.csv"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_reads_a_good_list_with_comments_blank_lines_and_short_headers(tmp_path):
+    path = write(tmp_path, "# coarse positions\nname,x,y,z\nA,1,2,3\n\nB, 4.5 ,5,6\n")
+    targets = read_emitter_list(path, LIMITS)
+    assert [(t.name, t.position_um, t.line) for t in targets] == [
+        ("A", (1.0, 2.0, 3.0), 3), ("B", (4.5, 5.0, 6.0), 5)]
+    again = read_emitter_list(write_emitter_list(tmp_path / "copy.csv", targets))
+    assert [t.position_um for t in again] == [t.position_um for t in targets]
+
+
+@pytest.mark.parametrize(("text", "line", "field", "words"), [
+    ("name,x_um,y_um\nA,1,2\n", 1, "z_um or z", "missing column"),
+    ("name,x_um,y_um,z_um\nA,1,2,3\nB,1,two,3\n", 3, "y_um", "not a number: 'two'"),
+    ("name,x_um,y_um,z_um\nA,1,2,\n", 2, "z_um", "empty value"),
+    ("name,x_um,y_um,z_um\nA,1,2,3\nA,4,5,6\n", 3, "name", "duplicate name 'A'"),
+    ("name,x_um,y_um,z_um\nA,1,2,3\nB,1,2,150\n", 3, "z_um", "outside the travel"),
+    ("name,x_um,y_um,z_um\nA,nan,2,3\n", 2, "x_um", "not finite"),
+    ("name,x_um,y_um,z_um\n", 0, "rows", "no emitters"),
+    ("", 0, "header", "empty file"),
+])
+def test_malformed_lists_name_line_and_field(tmp_path, text, line, field, words):
+    with pytest.raises(EmitterListError) as info:
+        read_emitter_list(write(tmp_path, text), LIMITS)
+    exc = info.value
+    assert (exc.line, exc.field) == (line, field)
+    assert words in str(exc) and isinstance(exc, ValueError)
+    if line:
+        assert f"line {line}" in str(exc)
+
+
+def test_missing_file_and_binary_file(tmp_path):
+    with pytest.raises(EmitterListError, match="no such file"):
+        read_emitter_list(tmp_path / "nope.csv")
+    bad = tmp_path / "bin.csv"
+    bad.write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(EmitterListError):
+        read_emitter_list(bad)

@@ -1,0 +1,146 @@
+"""focus() and track() on the simulated microscope through the real drivers and emulators
+(in-process PyMeasure adapters); the simulator's truth is used only to grade the runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from find_plugin.core import Calibration, TargetZone
+from find_plugin.procedures import columns as C
+from find_plugin.procedures import focus
+from find_plugin.procedures.hardware import open_hardware
+from find_plugin.procedures.tracking import DriftEstimator, track
+
+
+def calibration_for(hw, dwell_s=None) -> Calibration:
+    """The calibration a user would measure for the scenario's emitter 0."""
+    sample = hw.microscope.sample
+    return Calibration(sigma_um=tuple(sample.emitters[0].sigma_um),
+                       peak_rate_cps=sample.emitters[0].peak_rate_cps,
+                       background_cps=sample.background_cps + sample.detector.dark_cps,
+                       dwell_s=dwell_s or hw.microscope.scenario.dwell_s)
+
+
+def test_focus_acceptance_200_seeds():
+    """Issue 4: default scenario (paper PSF, SNR ~20, start one sigma off in a random
+    direction): focused in <= 10 iterations for >= 95 % of 200 seeds (all 200 are run)."""
+    zone = TargetZone(0.1)
+    reported, true_entry, ended_inside = [], [], []
+    for seed in range(200):
+        hw = open_hardware(seed=seed)
+        try:
+            cal = calibration_for(hw)
+            assert 19 < hw.microscope.scenario.target_snr < 21
+            out = focus(hw.stage, hw.counter, cal, snr=20, max_iterations=60, clock=hw.clock)
+            emitter = hw.microscope.true_emitter_position_um(0)
+            offsets = cal.to_normalised(out.trajectory_um - emitter)[:, None, :]
+            reported.append(out.t_focus if out.focused else 10**6)
+            true_entry.append(int(zone.t_focus(offsets)[0]))
+            ended_inside.append(bool(zone.contains(cal.to_normalised(out.final_um - emitter))))
+        finally:
+            hw.close()
+    reported, true_entry = np.array(reported), np.array(true_entry)
+    assert np.mean(reported <= 10) >= 0.95  # measured: 200/200, t_focus 2-4 (window of 3)
+    assert np.mean((true_entry >= 0) & (true_entry <= 10)) >= 0.95  # measured: 200/200
+    assert np.mean(ended_inside) >= 0.95
+
+
+def test_focus_rows_are_floats_and_match_the_outcome():
+    hw = open_hardware(seed=7)
+    rows = []
+    try:
+        out = focus(hw.stage, hw.counter, calibration_for(hw), on_iteration=rows.append,
+                    clock=hw.clock)
+    finally:
+        hw.close()
+    assert out.focused and rows[0][C.STATUS] == "start"
+    assert len(rows) == out.iterations + 1
+    assert set(C.FOCUS_COLUMNS) == set(rows[-1])
+    assert all(type(v) in (float, int) for k, v in rows[-1].items() if k != C.STATUS)
+    assert rows[-1][C.IN_ZONE] == 1.0 and out.t_focus == rows[-1][C.ITERATION]
+    np.testing.assert_allclose([rows[-1][C.X], rows[-1][C.Y], rows[-1][C.Z]], out.final_um)
+
+
+def test_should_stop_ends_the_run_within_one_sample_point():
+    hw = open_hardware(seed=1)
+    log = hw.microscope.stage_emulator.moves_log
+
+    def stop() -> bool:
+        return len(log) >= 4  # centre + 3 sample points sent
+
+    try:
+        start = hw.stage.target_um()
+        out = focus(hw.stage, hw.counter, calibration_for(hw), should_stop=stop,
+                    clock=hw.clock)
+    finally:
+        hw.close()
+    assert out.status == "not focused" and out.reason == "stopped" and out.iterations == 0
+    # no 5th sample point: after the stop only the return to the best (= start) position
+    assert len(log) <= 5
+    np.testing.assert_allclose(out.final_um, start, atol=1e-9)
+
+
+def test_dark_position_reports_not_found_and_returns_to_the_best_position():
+    hw = open_hardware(seed=2, stage_start_um=(47.0, 47.0, 50.0))  # 3 µm away: no signal
+    try:
+        out = focus(hw.stage, hw.counter, calibration_for(hw), clock=hw.clock,
+                    bounding_box_um=1.0)
+    finally:
+        hw.close()
+    assert out.status == "not found" and "never reached" in out.reason
+    np.testing.assert_allclose(out.final_um, out.best_um)
+
+
+def test_bleaching_emitter_is_reported():
+    hw = open_hardware(scenario="bleaching", seed=4)
+    try:
+        cal = calibration_for(hw)
+        out = focus(hw.stage, hw.counter, cal, clock=hw.clock, stop_when_focused=False,
+                    max_iterations=1000)
+        bleach_t = hw.microscope.sample.bleach_time_s(0)
+    finally:
+        hw.close()
+    assert out.status == "bleached", out
+    assert out.times_s[-1] > bleach_t - 1.0
+
+
+def test_drift_estimator_recovers_a_linear_drift():
+    est = DriftEstimator(window_s=10.0)
+    rng = np.random.default_rng(0)
+    for t in np.arange(0, 30, 0.1):
+        v = est.add(t, np.array([0.003, -0.004, 0.0]) * t + rng.normal(0, 0.002, 3))
+    np.testing.assert_allclose(v, [0.003, -0.004, 0.0], atol=4e-4)
+
+
+@pytest.mark.parametrize("seed", [1])
+def test_tracking_acceptance_10_minutes(seed):
+    """Issue 4: SNR 25 (3 ms dwell: measured SNR 24.4), 5 nm/s drift, 10 simulated minutes:
+    mean normalised intensity >= 0.9 and RMS error vs the true emitter position <= 10 nm in
+    x, y and <= 30 nm in z (paper: ~9, 8, 9 nm). Measured: 0.993; 4.5, 3.8, 14.0 nm."""
+    hw = open_hardware(scenario="drift", seed=seed)
+    rows, truth = [], []
+
+    def record(row):
+        rows.append(row)
+        truth.append(hw.microscope.true_emitter_position_um(0))
+
+    try:
+        cal = calibration_for(hw, dwell_s=3e-3)
+        snr = hw.microscope.sample.in_focus_snr(3e-3)
+        assert 24 < snr < 26
+        out = track(hw.stage, hw.counter, cal, 600.0, snr=snr, on_iteration=record,
+                    clock=hw.clock)
+    finally:
+        hw.close()
+    assert out.status == "finished" and out.duration_s >= 600.0
+    intensity = np.array([r[C.INTENSITY] for r in rows])
+    positions = np.array([[r[C.X], r[C.Y], r[C.Z]] for r in rows])
+    err_nm = (positions - np.array(truth))[20:] * 1e3  # after the initial focusing
+    rms = np.sqrt(np.mean(err_nm**2, axis=0))
+    print(f"tracking: {len(rows)} iterations, mean intensity {intensity.mean():.3f}, "
+          f"RMS x {rms[0]:.1f} nm y {rms[1]:.1f} nm z {rms[2]:.1f} nm")
+    assert intensity.mean() >= 0.9
+    assert rms[0] <= 10 and rms[1] <= 10 and rms[2] <= 30
+    v = np.array([rows[-1][C.VX], rows[-1][C.VY]])
+    np.testing.assert_allclose(v, [0.003, 0.004], atol=1.5e-3)  # drift (3, 4) nm/s found
