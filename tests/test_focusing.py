@@ -144,3 +144,16 @@ def test_tracking_acceptance_10_minutes(seed):
     assert rms[0] <= 10 and rms[1] <= 10 and rms[2] <= 30
     v = np.array([rows[-1][C.VX], rows[-1][C.VY]])
     np.testing.assert_allclose(v, [0.003, 0.004], atol=1.5e-3)  # drift (3, 4) nm/s found
+
+
+def test_tracking_a_bleached_emitter_gives_up_after_max_refocus():
+    hw = open_hardware(scenario="bleaching", seed=4)
+    rows = []
+    try:
+        out = track(hw.stage, hw.counter, calibration_for(hw), 120.0, max_refocus=2,
+                    refocus_iterations=20, on_iteration=rows.append, clock=hw.clock)
+    finally:
+        hw.close()
+    assert out.status == "lost" and out.refocus_count == 2 and "after 2 re-focus" in out.reason
+    assert [r[C.STATUS] for r in rows].count("refocusing") == 2 and rows[-1][C.STATUS] == "lost"
+    assert out.duration_s < 120.0

@@ -167,3 +167,27 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     i_true = np.array([by_name[r[C.NAME]].peak_rate_cps for r in rows])
     i_meas = np.array([r[C.I_MAX] for r in rows])
     assert np.median(np.abs(i_meas / i_true - 1)) < 0.1
+
+
+def test_a_failing_emitter_never_stops_the_survey():
+    from find_plugin.procedures.emitters import EmitterTarget
+    from find_plugin.procedures.hardware import open_hardware
+    from find_plugin.procedures.survey import survey
+
+    hw = open_hardware(scenario="field", seed=0)
+    try:
+        good = [EmitterTarget(e.name, tuple(p)) for e, p in
+                zip(hw.microscope.scenario.emitters[:2],
+                    hw.microscope.scenario.coarse_positions_um[:2], strict=True)]
+        edge = EmitterTarget("EDGE", (99.95, 50.0, 50.0))  # samples would leave the travel
+        from find_plugin.core import Calibration
+
+        cal = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+        result = survey(hw.stage, hw.counter, cal, [good[0], edge, good[1]],
+                        done_names={"nobody"}, trace_periods=20, clock=hw.clock)
+    finally:
+        hw.close()
+    outcomes = {r[C.NAME]: (r[C.OUTCOME], r[C.REASON]) for r in result.rows}
+    assert outcomes[good[0].name][0] == "focused" and outcomes[good[1].name][0] == "focused"
+    assert outcomes["EDGE"][0] in ("not focused", "error") and outcomes["EDGE"][1] != "-"
+    assert "," not in outcomes["EDGE"][1]
