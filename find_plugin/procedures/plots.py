@@ -99,29 +99,31 @@ def procedure_eps(procedure: Procedure) -> float:
     return eps if 0.0 < eps < 1.0 else 0.1
 
 
-def procedure_snr(procedure: Procedure) -> float:
-    """Return the procedure's SNR (the paper's 26 if it has none or it is "auto")."""
-    snr = procedure_number(procedure, ("snr", "SNR"), 26.0)
-    return snr if snr > 0 else 26.0
+def find_parameters(procedure: Procedure) -> tuple[float, float, float, bool]:
+    """Return (learning_rate, delta, snr, is_auto) the procedure runs with (normalised units).
 
-
-def operating_point(procedure: Procedure) -> tuple[float, float, bool]:
-    """Return (learning_rate, delta, is_auto) the procedure runs with, in normalised units.
-
-    Values that are missing, non-positive or "auto" come from the theory for the procedure's SNR
-    and eps (:func:`find_plugin.core.theory.optimal_parameters`); so does everything when the
-    procedure has a true ``auto_find`` / ``auto_parameters`` flag.
+    A FiND procedure resolves its own "auto" values (``find_parameters()``, the theory's optimum
+    for its SNR); for any other procedure missing or non-positive values fall back to
+    :func:`find_plugin.core.theory.optimal_parameters` (SNR 26, the paper's, if it has none).
     """
-    auto_flag = any(getattr(procedure, name, False) is True
-                    for name in ("auto_find", "auto_parameters", "auto_find_parameters"))
-    lam = procedure_number(procedure, ("learning_rate", "lambda_", "lam"))
-    delta = procedure_number(procedure, ("delta",))
-    if auto_flag or lam is None or delta is None or lam <= 0 or delta <= 0:
-        best = optimal_parameters(procedure_snr(procedure), eps=procedure_eps(procedure))
-        lam = best.learning_rate if (auto_flag or lam is None or lam <= 0) else lam
-        delta = best.delta if (auto_flag or delta is None or delta <= 0) else delta
-        return lam, delta, True
-    return lam, delta, False
+    resolve = getattr(procedure, "find_parameters", None)
+    if callable(resolve):
+        try:
+            delta, lam, snr = resolve()
+            auto = not (procedure_number(procedure, ("delta",), 0.0) > 0
+                        and procedure_number(procedure, ("learning_rate",), 0.0) > 0)
+            return float(lam), float(delta), float(snr), auto
+        except (TypeError, ValueError):
+            pass
+    snr = procedure_number(procedure, ("snr",), 0.0)
+    snr = snr if snr > 0 else 26.0
+    lam = procedure_number(procedure, ("learning_rate",), 0.0)
+    delta = procedure_number(procedure, ("delta",), 0.0)
+    if lam > 0 and delta > 0:
+        return lam, delta, snr, False
+    best = optimal_parameters(snr, eps=procedure_eps(procedure))
+    return (lam if lam > 0 else best.learning_rate, delta if delta > 0 else best.delta, snr,
+            True)
 
 
 def ellipse_xy(center: Sequence[float], radii: Sequence[float], n: int = 97
@@ -131,17 +133,23 @@ def ellipse_xy(center: Sequence[float], radii: Sequence[float], n: int = 97
     return center[0] + radii[0] * np.cos(t), center[1] + radii[1] * np.sin(t)
 
 
-def rolling_decimate(n_rows: int, window_rows: int, max_points: int) -> slice:
-    """Return the slice of rows to draw: the last ``window_rows`` rows, every k-th so <= max_points.
+def rolling_decimate(n_rows: int, window_rows: int, max_points: int) -> np.ndarray:
+    """Return the row indices to draw: the last ``window_rows`` rows, every k-th, <= max_points.
 
-    The stride is aligned to absolute row numbers so points do not shimmer as rows are appended.
+    The stride is aligned to absolute row numbers (so points do not shimmer as rows arrive) and
+    the newest row is always included.
     """
     if window_rows < 1 or max_points < 2:
         raise ValueError("window_rows must be >= 1 and max_points >= 2")
+    if n_rows <= 0:
+        return np.zeros(0, dtype=int)
     start = max(0, n_rows - window_rows)
-    stride = max(1, math.ceil((n_rows - start) / max_points))
+    stride = max(1, math.ceil((n_rows - start) / (max_points - 1)))
     start = start + (-start) % stride
-    return slice(start, n_rows, stride)
+    rows = np.arange(start, n_rows, stride)
+    if rows.size == 0 or rows[-1] != n_rows - 1:
+        rows = np.append(rows, n_rows - 1)
+    return rows
 
 
 def _column(data, name: str) -> np.ndarray:
@@ -335,7 +343,8 @@ class FocusTab(ResultsTab):
 
     def _build_plots(self) -> None:
         self.intensity_plot = self._plot(0, 0, "Intensity", "Iteration", "Normalised intensity")
-        self.force_plot = self._plot(0, 1, "Force map -F_res(r_eps)", "lambda", "delta")
+        self.force_plot = self._plot(0, 1, "Force map -F_res(r_eps)", "learning rate lambda",
+                                     "step size delta")
         self.xy_plot = self._plot(1, 0, "Trajectory XY", "x (µm)", "y (µm)")
         self.xz_plot = self._plot(1, 1, "Trajectory XZ", "x (µm)", "z (µm)")
         for plot in (self.xy_plot, self.xz_plot):
@@ -348,8 +357,12 @@ class FocusTab(ResultsTab):
         self.force_bar = pg.ColorBarItem(values=(0.0, 1.0), colorMap=pg.colormap.get("viridis"),
                                          interactive=False, label="-F_res (attraction)")
         self.graphics.addItem(self.force_bar, row=0, col=2)
+        self.force_legend = self.force_plot.addLegend(
+            offset=(-5, 5), labelTextColor=_FOREGROUND, brush=pg.mkBrush(255, 255, 255, 210),
+            pen=pg.mkPen("#999999"))
         self.optimum = pg.ScatterPlotItem(symbol="+", size=14, pen=pg.mkPen("#000000", width=2),
-                                          brush=None)
+                                          brush=pg.mkBrush("#000000"), name="theory optimum")
+        self.optimum.setZValue(10)
         self.force_plot.addItem(self.optimum)
         self.force_plot.setXRange(self.LEARNING_RATES[0], self.LEARNING_RATES[-1], padding=0)
         self.force_plot.setYRange(self.DELTAS[0], self.DELTAS[-1], padding=0)
@@ -358,8 +371,8 @@ class FocusTab(ResultsTab):
     def _build_view(self, view: RunView) -> None:
         procedure = view.results.procedure
         eps = procedure_eps(procedure)
-        lam, delta, _ = operating_point(procedure)
-        view.state.update(eps=eps, sigma_um=procedure_sigma_um(procedure),
+        lam, delta, snr, auto = find_parameters(procedure)
+        view.state.update(eps=eps, snr=snr, sigma_um=procedure_sigma_um(procedure),
                           radius=TargetZone(eps).radius, learning_rate=lam, delta=delta)
         view.add("intensity", self.intensity_plot,
                  pg.PlotDataItem(symbol="o", symbolSize=5))
@@ -373,7 +386,8 @@ class FocusTab(ResultsTab):
         view.add("xy_zone", self.xy_plot, pg.PlotDataItem())
         view.add("xz_zone", self.xz_plot, pg.PlotDataItem())
         view.add("operating_point", self.force_plot,
-                 pg.ScatterPlotItem([lam], [delta], symbol="star", size=16))
+                 pg.ScatterPlotItem([lam], [delta], symbol="star", size=20,
+                                    name="operating point" + (" (auto)" if auto else "")))
 
     def restyle(self, view: RunView) -> None:
         pen = self._pen(view)
@@ -389,8 +403,7 @@ class FocusTab(ResultsTab):
         view.items["operating_point"].setBrush(view.color)
 
     def _on_load(self, view: RunView) -> None:
-        procedure = view.results.procedure
-        self.set_force_map(procedure_snr(procedure), procedure_eps(procedure))
+        self.set_force_map(view.state["snr"], view.state["eps"])
 
     def set_force_map(self, snr: float, eps: float) -> None:
         """Draw -F_res(lambda, delta) at r_eps for ``snr``; transparent where repulsive."""
@@ -412,14 +425,24 @@ class FocusTab(ResultsTab):
         self.optimum.setData([best.learning_rate], [best.delta])
         self.force_snr = float(snr)
         self.force_plot.titleLabel.setText(
-            f"Force map -F_res(r_eps), SNR {snr:g} (blank: repulsive)",
+            f"Force map -F_res(r_eps), SNR {snr:.3g} (blank: repulsive)",
             color=_FOREGROUND)
 
     def _draw(self, view: RunView, data) -> None:
-        intensity = _column(data, col.INTENSITY)
+        # A FocusProcedure ends with a summary row (t_focus filled, X/Y/Z = where the stage was
+        # left): it is the zone centre and the trajectory's last point, not an intensity sample.
+        summary = np.isfinite(_column(data, col.T_FOCUS))
+        intensity = np.where(summary, np.nan, _column(data, col.INTENSITY))
         iteration = _column(data, col.ITERATION)
         x, y, z = (_column(data, c) for c in (col.X, col.Y, col.Z))
         view.items["intensity"].setData(*_finite(iteration, intensity))
+        if summary.any() and col.STATUS in data:
+            k = int(np.flatnonzero(summary)[-1])
+            view.state["outcome"] = str(data[col.STATUS].iloc[k])
+            view.state["t_focus"] = int(_column(data, col.T_FOCUS)[k])
+            self.intensity_plot.titleLabel.setText(
+                f"Intensity: {view.state['outcome']}, t_focus {view.state['t_focus']}",
+                color=_FOREGROUND)
         view.items["xy_path"].setData(*_finite(x, y))
         view.items["xz_path"].setData(*_finite(x, z))
         xs, ys, zs = _finite(x, y, z)
@@ -481,8 +504,7 @@ class TrackTab(ResultsTab):
             view.add(role, self.plots[role], item)
 
     def _draw(self, view: RunView, data) -> None:
-        rows = rolling_decimate(len(data), self.window_rows, self.max_points)
-        part = data.iloc[rows]
+        part = data.iloc[rolling_decimate(len(data), self.window_rows, self.max_points)]
         time_s = _column(part, col.ELAPSED)
         for role, name in self._SERIES:
             view.items[role].setData(*_finite(time_s, _column(part, name)))
@@ -502,7 +524,7 @@ class SurveyTab(ResultsTab):
         self.scatter_plot = self._plot(0, 0, "SNR vs I_max by outcome", "I_max (kcps)", "SNR")
         self.histogram_plot = self._plot(0, 1, "t_focus of focused emitters",
                                          "t_focus (iterations)", "Emitters")
-        legend = self.scatter_plot.addLegend(offset=(-10, 10), labelTextColor=_FOREGROUND,
+        legend = self.scatter_plot.addLegend(offset=(10, 10), labelTextColor=_FOREGROUND,
                                              brush=pg.mkBrush(255, 255, 255, 210),
                                              pen=pg.mkPen("#999999"))
         for outcome, color in OUTCOME_COLORS.items():

@@ -14,7 +14,8 @@ PyMeasure's behaviour the windows:
   (:meth:`FocusWindow.queue_emitters`), because PyMeasure's sequencer only builds Cartesian
   products and cannot pair x, y, z.
 
-The procedure classes are imported lazily, so importing this module does not import them.
+Track and survey procedures are imported when their window is made; the focus procedure is
+imported here because :class:`EmitterFocusProcedure` extends it.
 """
 
 from __future__ import annotations
@@ -29,13 +30,21 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 from pymeasure.display.Qt import QtCore, QtWidgets
 from pymeasure.display.windows import ManagedWindow
-from pymeasure.experiment import Procedure, Results, unique_filename
+from pymeasure.experiment import (
+    FloatParameter,
+    Procedure,
+    Results,
+    unique_filename,
+)
 from pymeasure.experiment.parameters import Parameter
 
 from . import columns as col
+from .focus_procedure import FocusProcedure
 from .plots import FocusTab, ResultsTab, SurveyTab, TrackTab
+from .safety import SafeStage
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +75,12 @@ def parameter_names(cls: type[Procedure]) -> list[str]:
             if isinstance(value, Parameter) and name not in names:
                 names.append(name)
     return names
+
+
+def _file_tag(name: object) -> str:
+    """Return ``name`` reduced to file-name-safe characters (empty for no name)."""
+    text = "".join(c if (c.isalnum() or c in "-.") else "_" for c in str(name or "").strip())
+    return text.strip("._")[:40]
 
 
 class FindWindow(ManagedWindow):
@@ -109,6 +124,7 @@ class FindWindow(ManagedWindow):
             self.directory = self.data_directory
             self.filename = self.file_prefix.rstrip("_")
         self.setWindowTitle(self.title)
+        self.resize(1280, 860)
         self.tabs.setCurrentWidget(self.tab)
 
     def make_tab(self) -> ResultsTab:
@@ -117,24 +133,30 @@ class FindWindow(ManagedWindow):
 
     # -- queueing -------------------------------------------------------------------------------
     def new_filename(self, procedure: Procedure) -> str:
-        """Return a data file name that does not exist yet (never reuse: Results would reload)."""
+        """Return a data file name that does not exist yet (never reuse: Results would reload).
+
+        An emitter run's name carries the emitter's name (``focus_E007_1.csv``).
+        """
+        tag = _file_tag(getattr(procedure, "emitter_name", ""))
+        prefix = self.file_prefix + (f"{tag}_" if tag else "")
         if not self.enable_file_input:
-            return unique_filename(self.data_directory, prefix=self.file_prefix)
+            return unique_filename(self.data_directory, prefix=prefix)
         if not self.store_measurement:
             if self._temp_directory is None:
                 self._temp_directory = tempfile.mkdtemp(prefix="find_plugin_")
-            return unique_filename(self._temp_directory, prefix=self.file_prefix)
+            return unique_filename(self._temp_directory, prefix=prefix)
         directory = self.directory or self.data_directory
         base = self.file_input.filename_base or self.file_prefix.rstrip("_")
+        base = f"{base}_{tag}" if tag else base
         ext = self.file_input.filename_extension
         try:
             return unique_filename(directory, prefix=base, datetimeformat="",
                                    procedure=procedure, ext=ext)
         except KeyError as error:  # an unknown {placeholder} in the template
-            log.error("Invalid filename template %r: %s; using %r", base, error, self.file_prefix)
+            log.error("Invalid filename template %r: %s; using %r", base, error, prefix)
         except ValueError as error:  # a Metadata placeholder that is not set before the run
             log.error("Filename template %r cannot be filled before the run: %s", base, error)
-        return unique_filename(directory, prefix=self.file_prefix, ext=ext)
+        return unique_filename(directory, prefix=prefix, ext=ext)
 
     def queue(self, procedure: Procedure | None = None):
         """Queue ``procedure`` (default: from the inputs) in a new data file; return the Experiment.
@@ -146,6 +168,8 @@ class FindWindow(ManagedWindow):
         filename = self.new_filename(procedure)
         if os.path.exists(filename):  # unique_filename guarantees it; Results would reload it
             raise FileExistsError(f"refusing to reuse the data file {filename}")
+        if hasattr(procedure, "output_path"):
+            procedure.output_path = Path(filename)  # e.g. where a survey writes its own list
         results = Results(procedure, filename)
         experiment = self.new_experiment(results)
         self.manager.queue(experiment)
@@ -196,13 +220,14 @@ class FocusWindow(FindWindow):
     kind = "focus"
     title = "FiND focus"
     file_prefix = "focus_"
-    display_candidates = ("scenario", "seed", "snr", "delta", "learning_rate")
+    display_candidates = ("scenario", "seed", "snr", "delta", "learning_rate", "emitter_name")
 
     def __init__(self, procedure_class=None, **kwargs):
         super().__init__(procedure_class, **kwargs)
         menu = self.menuBar().addMenu("&Emitters")
         self.add_emitters_action = menu.addAction("Add emitters from file...")
         self.add_emitters_action.triggered.connect(self._ask_emitters_file)
+        self.manager.failed.connect(self._continue_after_failure)
 
     def make_tab(self) -> ResultsTab:
         return FocusTab()
@@ -218,43 +243,70 @@ class FocusWindow(FindWindow):
             QtWidgets.QMessageBox.warning(self, "Emitter list", str(error))
 
     def queue_emitters(self, path: str | os.PathLike, limits_um=None) -> list[Procedure]:
-        """Queue one FocusProcedure per emitter in ``path``, each starting at that emitter.
+        """Queue one :class:`EmitterFocusProcedure` per emitter in ``path``, in file order.
 
-        The other parameters are the current inputs. ``limits_um`` goes to ``read_emitter_list``
-        (positions outside it are rejected). Returns the queued procedures, in file order.
+        Each run first travels to its emitter's coarse position, then focuses; all other
+        parameters are the current inputs. ``limits_um`` (lower, upper) goes to
+        ``read_emitter_list`` (positions outside are rejected, naming the line and field).
+        Returns the queued procedures. A run that fails does not stall the rest (see
+        :meth:`_continue_after_failure`).
         """
         from .emitters import read_emitter_list
 
         targets = read_emitter_list(path, limits_um=limits_um)
         values = self.make_procedure().parameter_values()
-        queued = []
+        queued: list[Procedure] = []
         for target in targets:
-            procedure = self.procedure_class()
-            procedure.set_parameters(values)
-            set_start_position(procedure, target.position_um)
-            if hasattr(procedure, "emitter_name"):
-                procedure.emitter_name = str(target.name)
+            procedure = EmitterFocusProcedure()
+            procedure.set_parameters(values, except_missing=False)
+            procedure.set_parameters(emitter_parameters(target.name, target.position_um))
             self.queue(procedure=procedure)
             queued.append(procedure)
         log.info("Queued %d focus runs from %s", len(queued), path)
         return queued
 
+    def _continue_after_failure(self, experiment) -> None:
+        """Start the next queued run after a failed emitter run (PyMeasure would stall)."""
+        if (isinstance(experiment.procedure, EmitterFocusProcedure)
+                and not self.manager.is_running() and self.manager.experiments.has_next()):
+            self.manager.next()
 
-def set_start_position(procedure: Procedure, position_um: Sequence[float]) -> None:
-    """Set a focus procedure's start position (µm), whichever way its parameters spell it."""
+
+class EmitterFocusProcedure(FocusProcedure):
+    """A FocusProcedure that first travels to one listed emitter's coarse position (µm).
+
+    The move goes in checked steps of at most ``Transit step`` (µm) inside the stage travel;
+    the run then focuses from there exactly like FocusProcedure (its bounding box is around the
+    emitter's coarse position), and an unfinished run returns there.
+    """
+
+    emitter_name = Parameter("Emitter", default="")
+    start_x = FloatParameter("Start x", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    start_y = FloatParameter("Start y", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    start_z = FloatParameter("Start z", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    transit_step = FloatParameter("Transit step", units="um", default=10.0, minimum=0.01,
+                                  maximum=100.0)
+
+    def startup(self) -> None:
+        """Open the hardware (FocusProcedure.startup), then travel to the emitter."""
+        super().startup()
+        goal = np.array([float(self.start_x), float(self.start_y), float(self.start_z)])
+        transit = SafeStage(self.hardware.stage, max_step_um=float(self.transit_step))
+        if not transit.travel_to_um(goal, self.should_stop, settle_timeout_s=1.0):
+            if self.should_stop():
+                return
+            raise RuntimeError(f"stage did not reach emitter {self.emitter_name!r} at "
+                               f"{goal.tolist()} µm")
+        self._start_um = goal.copy()
+        self._safe_um = goal.copy()
+        self.start_position = "(" + ", ".join(f"{v:.6f}" for v in goal) + ")"
+        log.info("at emitter %s, %s µm", self.emitter_name, self.start_position)
+
+
+def emitter_parameters(name: str, position_um: Sequence[float]) -> dict[str, object]:
+    """Return the EmitterFocusProcedure parameter values for one emitter (µm)."""
     x, y, z = (float(v) for v in position_um)
-    params = procedure.parameter_objects()
-    for vector in ("start_um", "start_position_um"):
-        if vector in params:
-            procedure.set_parameters({vector: [x, y, z]})
-            return
-    for pattern in ("start_{}_um", "{}0_um", "{}_start_um", "start_{}"):
-        names = [pattern.format(axis) for axis in col.AXES]
-        if all(name in params for name in names):
-            procedure.set_parameters(dict(zip(names, (x, y, z), strict=True)))
-            return
-    raise ValueError(f"{type(procedure).__name__} has no start-position parameters "
-                     f"(looked for start_um or start_x_um/start_y_um/start_z_um)")
+    return {"emitter_name": str(name), "start_x": x, "start_y": y, "start_z": z}
 
 
 class TrackWindow(FindWindow):
@@ -265,7 +317,7 @@ class TrackWindow(FindWindow):
     file_prefix = "track_"
     x_axis_default = col.ELAPSED
     y_axis_default = col.INTENSITY
-    display_candidates = ("scenario", "seed", "duration_s", "snr")
+    display_candidates = ("scenario", "seed", "duration", "snr")
 
     def make_tab(self) -> ResultsTab:
         return TrackTab()
@@ -279,7 +331,7 @@ class SurveyWindow(FindWindow):
     file_prefix = "survey_"
     x_axis_default = col.I_MAX
     y_axis_default = col.SNR
-    display_candidates = ("scenario", "seed", "emitter_file", "emitters_file")
+    display_candidates = ("scenario", "seed", "emitter_file", "resume_from")
 
     def make_tab(self) -> ResultsTab:
         return SurveyTab()
