@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pymeasure.display.Qt import QtCore
+from pymeasure.display.Qt import QtCore, QtWidgets
 from pymeasure.experiment import IntegerParameter, Procedure, Results
 
 from find_plugin.core import TargetZone, optimal_parameters
@@ -159,12 +159,21 @@ def test_queue_emitters_queues_one_focus_run_per_emitter(qtbot, tmp_path):
     assert len(window.tab.views) == 3
 
 
-def test_queue_emitters_rejects_a_malformed_list_and_queues_nothing(qtbot, tmp_path):
+def test_emitters_menu_action_reports_a_malformed_list_and_queues_nothing(qtbot, tmp_path,
+                                                                         monkeypatch):
     window = _open(qtbot, FocusWindow, tmp_path)
     bad = tmp_path / "bad.csv"
     bad.write_text("name,x_um,y_um,z_um\nE1,1,2,3\nE2,1,two,3\n", encoding="utf-8")
-    with pytest.raises(ValueError, match="y"):
+    with pytest.raises(ValueError, match="line 3, field 'y"):
         window.queue_emitters(bad)
+    # The menu action: file dialog -> queue_emitters -> a warning naming line and field.
+    warnings = []
+    monkeypatch.setattr(QtWidgets.QFileDialog, "getOpenFileName",
+                        staticmethod(lambda *a, **k: (str(bad), "")))
+    monkeypatch.setattr(QtWidgets.QMessageBox, "warning",
+                        staticmethod(lambda parent, title, text: warnings.append(text)))
+    window.add_emitters_action.trigger()
+    assert len(warnings) == 1 and "line 3" in warnings[0] and "'y" in warnings[0]
     assert len(window.manager.experiments.queue) == 0
 
 
