@@ -306,26 +306,40 @@ def paper_method(snr: float, eps: float = 0.1) -> Method:
     return Method("FiND-6 (paper)", SixPointStencil(), GradientStep(opt.learning_rate), opt.delta)
 
 
+#: Equivalent SNR below which the six-point stencil is the default (benchmark: ML-6 has the
+#: smaller fix95 at SNR 1, 2, 5; ML-4 at SNR 10, 20).
+DEFAULT_STENCIL_SWITCH_SNR = 7.0
+
+
 def default_method(snr: float | None = None, photons: float | None = None,
                    background: float = 0.0, fit_amplitude: bool = True,
                    start_distance: float = 1.0) -> Method:
-    """Return the default focusing method: the maximum-likelihood step on the 4-point stencil.
+    """Return the default focusing method: the maximum-likelihood Gaussian step.
 
     Give the noise as ``snr`` (additive Gaussian) or as ``photons`` at the peak per sample plus
-    ``background`` photons per sample (Poisson). Chosen by ``find-plugin bench compare`` (see
-    benchmarks/compare.md): it has the smallest fix95 of all FiND variants at every tested SNR
-    and photon number, within 1-2 iterations of the Cramér-Rao bound at SNR >= 5, and it needs
-    no schedule tuning because averaging near focus (the lock-in) is implicit in the fit. The
-    tetrahedral stencil gives the finest granularity (4 measurements per step) at the same
-    information per measurement as the six-point stencil; delta = 1 puts the samples where a
-    Gaussian of known width carries the most position information (|u| = 1) once the focus is
-    on the emitter. ``fit_amplitude`` (default True) fits the emitter's brightness, so an
-    emitter dimmer or brighter than calibrated (the survey) is handled. ``start_distance``
-    (normalised; 1.0 ~ 60 % of the peak, e.g. from the intensity at the start,
-    r0 = sqrt(-2 ln I0)) sets the prior width start_distance / sqrt(3) per axis.
+    ``background`` photons per sample (Poisson; the equivalent SNR is N / sqrt(N + B)).
+
+    Why (``find-plugin bench compare``, benchmarks/compare.md): the ML step has the smallest
+    fix95 of all FiND variants and baselines at every tested SNR and photon number, about 1.4x
+    the Cramér-Rao bound at SNR 1-5 and one or two iterations at SNR >= 10; averaging near focus
+    (the lock-in) is implicit in the fit, so no schedule needs tuning. Below an equivalent SNR
+    of :data:`DEFAULT_STENCIL_SWITCH_SNR` the six-point stencil wins (its first iteration
+    carries more information from a start one sigma away), above it the tetrahedral stencil
+    (4 measurements per step, the same information per measurement, finer granularity) does.
+    delta = 1 puts the samples where a Gaussian of known width carries the most position
+    information (|u| = 1) once the focus is on the emitter. ``fit_amplitude`` (default True)
+    fits the emitter's brightness, so an emitter dimmer or brighter than calibrated (the
+    survey) is handled. ``start_distance`` (normalised; 1.0 ~ 60 % of the peak, e.g. from the
+    intensity at the start, r0 = sqrt(-2 ln I0)) sets the prior width start_distance / sqrt(3)
+    per axis.
     """
     _validate.positive("start_distance", start_distance)
+    if (snr is None) == (photons is None):
+        raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
+    eq_snr = float(snr) if snr is not None else float(photons) / np.sqrt(photons + background)
     rule = MaximumLikelihoodStep(snr=snr, photons=photons, background=background,
                                  fit_amplitude=fit_amplitude,
                                  prior_sigma=max(float(start_distance), 0.5) / np.sqrt(3.0))
+    if eq_snr < DEFAULT_STENCIL_SWITCH_SNR:
+        return Method("FiND-ML-6 (default)", SixPointStencil(), rule, 1.0)
     return Method("FiND-ML-4 (default)", TetrahedralStencil(), rule, 1.0)
