@@ -1,0 +1,270 @@
+"""Core plug-ins of issue 5: stencils, schedules, shot-noise parameters, ML step, CRB, default."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from find_plugin.bench.montecarlo import random_starts, run_focus
+from find_plugin.bench.noise import GaussianNoise, PoissonNoise
+from find_plugin.core import Focuser, GradientStep, SixPointStencil, TargetZone, gaussian_psf
+from find_plugin.core.cramer_rao import (
+    crb_measurements,
+    information_per_sample,
+    max_information_per_sample,
+)
+from find_plugin.core.rules_extra import (
+    DEFAULT_STENCIL_SWITCH_SNR,
+    MaximumLikelihoodStep,
+    ScheduledGradientStep,
+    default_method,
+    harmonic_schedule,
+    lock_in_step,
+    paper_method,
+    shot_noise_level,
+    shot_noise_parameters,
+)
+from find_plugin.core.stencils_extra import RepeatedStencil, ScheduledStencil, TetrahedralStencil
+from find_plugin.core.theory import resultant_force
+
+ZONE = TargetZone()
+
+
+# -- stencils ------------------------------------------------------------------------------
+def test_tetrahedron_geometry():
+    st = TetrahedralStencil()
+    off = st.offsets(np.full((2, 3), 0.7))
+    assert off.shape == (2, 4, 3)
+    np.testing.assert_allclose(np.linalg.norm(off, axis=2), 0.7)
+    np.testing.assert_allclose(off.sum(axis=1), 0.0, atol=1e-15)
+    v = off[0] / 0.7
+    np.testing.assert_allclose(v.T @ v, 4.0 / 3.0 * np.eye(3), atol=1e-14)
+    cos = v @ v.T
+    np.testing.assert_allclose(cos[~np.eye(4, dtype=bool)], -1.0 / 3.0)
+
+
+def test_tetrahedral_gradient_is_exact_for_a_plane_and_per_axis_delta():
+    st = TetrahedralStencil()
+    delta = np.array([[0.5, 1.0, 2.0]])
+    grad = np.array([0.3, -1.2, 0.7])
+    values = 5.0 + st.offsets(delta)[0] @ grad
+    np.testing.assert_allclose(st.gradient(values[None], delta)[0], grad, rtol=1e-12)
+
+
+def test_tetrahedral_gradient_noise_is_three_quarters_nbar2_over_delta2():
+    rng = np.random.default_rng(0)
+    n, nbar, d = 40000, 0.5, 0.8
+    st = TetrahedralStencil()
+    g = st.gradient(nbar * rng.standard_normal((n, 4)), np.full((n, 3), d))
+    expected = 0.75 * nbar**2 / d**2
+    # variance of a sample variance: relative standard error sqrt(2/n) = 0.7 %; allow 4 sigma
+    np.testing.assert_allclose(g.var(axis=0), expected, rtol=4 * math.sqrt(2 / n))
+
+
+def test_repeated_stencil_averages_the_repeats():
+    base = SixPointStencil()
+    st = RepeatedStencil(base, 3)
+    delta = np.ones((1, 3))
+    assert st.n_points == 18
+    assert st.offsets(delta).shape == (1, 18, 3)
+    vals = np.arange(18.0)[None]
+    expected = base.gradient(vals.reshape(1, 3, 6).mean(axis=1), delta)
+    np.testing.assert_allclose(st.gradient(vals, delta), expected)
+    with pytest.raises(ValueError, match="repeats"):
+        RepeatedStencil(base, 0)
+
+
+def test_scheduled_stencil_scales_delta_per_iteration():
+    st = ScheduledStencil(SixPointStencil(), (0.5, 1.0))
+    delta = np.ones((1, 3))
+    assert np.abs(st.offsets(delta)).max() == 0.5
+    assert np.abs(st.offsets(delta)).max() == 1.0
+    assert np.abs(st.offsets(delta)).max() == 1.0
+    st.reset()
+    assert np.abs(st.offsets(delta)).max() == 0.5
+    with pytest.raises(ValueError, match="scales"):
+        ScheduledStencil(SixPointStencil(), (0.0,))
+
+
+# -- schedules / lock-in ---------------------------------------------------------------------
+def test_harmonic_schedule_values():
+    s = harmonic_schedule(3, 2.0)
+    np.testing.assert_allclose(s(np.array([0, 3, 4, 7])), [1.0, 1.0, 1 / 1.5, 1 / 3.0])
+    with pytest.raises(ValueError, match="tau"):
+        harmonic_schedule(1, 0.0)
+    with pytest.raises(ValueError, match="lock_in_after"):
+        harmonic_schedule(-1, 1.0)
+
+
+def test_scheduled_step_is_the_core_gradient_step_times_the_schedule():
+    rng = np.random.default_rng(1)
+    pos = rng.normal(size=(5, 3))
+    st = SixPointStencil()
+    delta = np.ones((5, 3))
+    samples = pos[:, None] + st.offsets(delta)
+    vals = gaussian_psf(samples)
+    rule = lock_in_step(0.8, lock_in_after=1, tau=1.0)
+    rule.reset(5)
+    core = GradientStep(0.8)
+    core.reset(5)
+    ref = core.step(pos, samples, vals, st, delta)
+    np.testing.assert_allclose(rule.step(pos, samples, vals, st, delta), ref)  # t = 0
+    np.testing.assert_allclose(rule.step(pos, samples, vals, st, delta), ref)  # t = 1
+    np.testing.assert_allclose(rule.step(pos, samples, vals, st, delta), ref / 2)  # t = 2
+    assert isinstance(rule, ScheduledGradientStep)
+
+
+def test_lock_in_beats_constant_lambda_at_snr_2():
+    """At SNR 2 the constant step settles at ~90 % in zone; the anneal keeps improving."""
+    n, snr = 600, 2.0
+    starts = random_starts(n, 1.01, np.random.default_rng(2))
+    m = paper_method(snr)
+    tau = math.exp(m.delta**2 / 2) / m.rule.learning_rate
+    const = run_focus(Focuser(starts, delta=m.delta, rule=GradientStep(m.rule.learning_rate)),
+                      GaussianNoise(snr), 40, np.random.default_rng(3))
+    lock = run_focus(Focuser(starts, delta=m.delta,
+                             rule=lock_in_step(m.rule.learning_rate, 6, tau)),
+                     GaussianNoise(snr), 40, np.random.default_rng(3))
+    p_const = ZONE.contains(const.offsets[-1]).mean()
+    p_lock = ZONE.contains(lock.offsets[-1]).mean()
+    # binomial standard error <= 0.02 each; require a 3-sigma improvement
+    assert p_lock - p_const > 3 * math.sqrt(2) * 0.013
+    assert p_lock > 0.95
+
+
+# -- shot noise --------------------------------------------------------------------------------
+def test_shot_noise_level_is_the_mean_sample_variance():
+    n, b, d, r = 20.0, 2.0, 1.0, 0.44
+    g = np.exp(-0.5 * (r**2 + d**2)) * np.array(
+        [np.exp(r * d), np.exp(-r * d), 1, 1, 1, 1])
+    expected = math.sqrt(np.mean((n * g + b) / n**2))
+    assert shot_noise_level(d, n, b, r) == pytest.approx(expected, rel=1e-12)
+
+
+def test_shot_noise_parameters_maximise_the_attraction():
+    opt = shot_noise_parameters(10.0, 1.0)
+    r = ZONE.radius
+    for d in (0.6, 0.9, 1.3, 1.8):
+        snr = 1.0 / shot_noise_level(d, 10.0, 1.0, r)
+        for lam in (0.2, 0.5, 1.0):
+            assert -resultant_force(r, lam, d, snr) <= opt.attraction + 1e-9
+    assert opt.attraction > 0
+
+
+# -- maximum-likelihood step ------------------------------------------------------------------
+@pytest.mark.parametrize("stencil", [TetrahedralStencil(), SixPointStencil()])
+def test_ml_step_finds_a_noiseless_emitter(stencil):
+    starts = np.array([[1.0, 0.0, 0.0], [0.3, -0.8, 0.5], [-0.6, 0.6, -0.6], [0.0, 0.0, 1.5]])
+    rule = MaximumLikelihoodStep(snr=1e6, fit_amplitude=True)
+    f = Focuser(starts, delta=1.0, stencil=stencil, rule=rule)
+    runs = run_focus(f, GaussianNoise(np.inf), 6, np.random.default_rng(0),
+                     brightness=lambda i, r: np.full(4, 0.5))
+    np.testing.assert_allclose(runs.offsets[-1], 0.0, atol=1e-4)
+    np.testing.assert_allclose(rule.amplitude, 0.5, rtol=1e-3)
+
+
+def test_ml_step_batch_equals_single_runs():
+    starts = random_starts(3, 1.01, np.random.default_rng(4))
+    noise = GaussianNoise(5.0)
+    batch = MaximumLikelihoodStep(snr=5.0)
+    fb = Focuser(starts, delta=1.0, stencil=TetrahedralStencil(), rule=batch)
+    rng = np.random.default_rng(5)
+    draws = [rng.standard_normal((3, 4)) / 5.0 for _ in range(5)]
+    for d in draws:
+        fb.tell(gaussian_psf(fb.ask()) + d)
+    for i in range(3):
+        single = Focuser(starts[i], delta=1.0, stencil=TetrahedralStencil(),
+                         rule=MaximumLikelihoodStep(snr=5.0))
+        for d in draws:
+            single.tell(gaussian_psf(single.ask()) + d[i:i + 1])
+        np.testing.assert_allclose(single.position[0], fb.position[i], atol=1e-10)
+    assert noise.snr == 5.0
+
+
+def test_ml_step_with_poisson_weights_converges():
+    n = 400
+    starts = random_starts(n, 1.01, np.random.default_rng(6))
+    m = default_method(photons=30.0, background=3.0)
+    runs = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
+                     PoissonNoise(30.0, 3.0), 8, np.random.default_rng(7))
+    assert ZONE.contains(runs.offsets[-1]).mean() >= 0.97  # measured 1.000 at N = 1000
+
+
+def test_ml_step_validation():
+    with pytest.raises(ValueError, match="exactly one"):
+        MaximumLikelihoodStep()
+    with pytest.raises(ValueError, match="snr"):
+        MaximumLikelihoodStep(snr=-1.0)
+    with pytest.raises(ValueError, match="window"):
+        MaximumLikelihoodStep(snr=5.0, window=2)
+    with pytest.raises(ValueError, match="refine_iterations"):
+        MaximumLikelihoodStep(snr=5.0, refine_iterations=0)
+
+
+# -- the default and its acceptance figures (small N, bounds from the binomial error) --------
+def _stay_fraction(runs, iteration):
+    inside = ZONE.contains(runs.offsets)
+    return inside[iteration:].all(axis=0).mean()
+
+
+def test_default_at_snr_20_is_in_zone_after_one_tetrahedral_step():
+    n = 400
+    starts = random_starts(n, 1.01, np.random.default_rng(8))
+    m = default_method(snr=20.0)
+    assert m.stencil.n_points == 4
+    runs = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
+                     GaussianNoise(20.0), 6, np.random.default_rng(9))
+    assert _stay_fraction(runs, 1) >= 0.97  # fix95 = 4 measurements (measured 1.000)
+
+
+def test_default_at_snr_5_settles_within_24_measurements_and_beats_the_paper():
+    n = 600
+    starts = random_starts(n, 1.01, np.random.default_rng(10))
+    m = default_method(snr=5.0)
+    assert m.stencil.n_points == 6
+    ml = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
+                   GaussianNoise(5.0), 10, np.random.default_rng(11))
+    p = paper_method(5.0)
+    paper = run_focus(Focuser(starts, delta=p.delta, stencil=p.stencil, rule=p.rule),
+                      GaussianNoise(5.0), 10, np.random.default_rng(11))
+    # measured: ML-6 96 % stays from 18 measurements on, 99 % from 24; the paper ~85 % at 24
+    assert _stay_fraction(ml, 4) >= 0.96
+    assert _stay_fraction(ml, 4) > _stay_fraction(paper, 4) + 0.05
+
+
+def test_default_method_switches_stencil_and_validates():
+    assert default_method(snr=DEFAULT_STENCIL_SWITCH_SNR - 1).stencil.n_points == 6
+    assert default_method(snr=DEFAULT_STENCIL_SWITCH_SNR + 1).stencil.n_points == 4
+    assert default_method(photons=100.0).stencil.n_points == 4  # SNR 10
+    assert default_method(photons=10.0, background=1.0).stencil.n_points == 6
+    with pytest.raises(ValueError, match="exactly one"):
+        default_method()
+    with pytest.raises(ValueError, match="start_distance"):
+        default_method(snr=5.0, start_distance=0.0)
+
+
+# -- Cramér-Rao bound --------------------------------------------------------------------------
+def test_crb_closed_forms():
+    chi = 7.814727903251178  # chi2_3(0.95)
+    for snr in (1.0, 2.0, 5.0):
+        assert crb_measurements(snr=snr) == pytest.approx(3 * chi * math.e / (0.2 * snr**2))
+    assert crb_measurements(snr=5.0) == pytest.approx(12.7456, rel=1e-4)
+    assert crb_measurements(snr=100.0) == 3.0
+    assert crb_measurements(photons=10.0) == pytest.approx(3 * chi * math.e / (0.2 * 20.0),
+                                                           rel=1e-6)
+    assert crb_measurements(photons=10.0, background=1.0) > crb_measurements(photons=10.0)
+
+
+def test_single_sample_information_peaks_where_stated():
+    rho = np.linspace(0.01, 4, 4000)
+    u = np.stack([rho, 0 * rho, 0 * rho], axis=1)
+    j = information_per_sample(u, snr=3.0)
+    assert rho[np.argmax(j)] == pytest.approx(1.0, abs=2e-3)
+    assert max_information_per_sample(snr=3.0)[0] == pytest.approx(j.max(), rel=1e-5)
+    jp, best = max_information_per_sample(photons=10.0)
+    assert best == pytest.approx(math.sqrt(2), abs=1e-4)
+    assert jp == pytest.approx(20 / math.e, rel=1e-6)
+    with pytest.raises(ValueError, match="probability"):
+        crb_measurements(snr=1.0, probability=1.5)
