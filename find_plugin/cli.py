@@ -17,7 +17,7 @@ COMMANDS = {
     "focus": ("find_plugin.procedures.headless:focus", "focus on one emitter, headless"),
     "track": ("find_plugin.procedures.headless:track", "track one emitter for a duration"),
     "survey": ("find_plugin.procedures.headless:survey", "focus on a list of emitters"),
-    "gui": ("find_plugin.procedures.windows:cli", "open the experiment window"),
+    "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
 }
 BENCHMARKS = {
@@ -39,6 +39,19 @@ def _load(spec: str):
     if name == "cli":
         return module.add_arguments, module.run
     return getattr(module, f"add_{name}_arguments"), getattr(module, f"run_{name}_cli")
+
+
+def add_gui_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``gui`` options."""
+    parser.add_argument("kind", nargs="?", default="focus", choices=("focus", "track", "survey"),
+                        help="which window to open (default: focus)")
+
+
+def run_gui_cli(args: argparse.Namespace) -> int:
+    """Open the chosen PyMeasure window and run the Qt event loop until it is closed."""
+    from .procedures.windows import main as window_main
+
+    return window_main(args.kind)
 
 
 def _add(subparsers, table: dict, made: dict) -> None:

@@ -137,7 +137,7 @@ def track_table(n: int, rng: np.random.Generator, iterations: int = 400) -> list
     """Fig. 5: steady-state tracking at SNR 25 under drift."""
     snr = 25
     opt = optimal_parameters(snr, EPS)
-    sigma_nm = np.asarray(PAPER_SIGMA_UM) * 1e3
+    paper_psf = Calibration(sigma_um=PAPER_SIGMA_UM)
     rows = []
     cases = [("none", 0.0)] + [(kind, s) for kind in ("random walk", "constant velocity")
                                for s in (0.01, 0.03, 0.05)]
@@ -153,14 +153,14 @@ def track_table(n: int, rng: np.random.Generator, iterations: int = 400) -> list
                           keep_trajectory=False)
         runs = run_focus(focuser, GaussianNoise(snr), iterations, rng, drift=drift)
         steady = runs.offsets[50:]
-        rms_axes = np.sqrt(np.mean(steady**2, axis=(0, 1)))
+        rms_nm = paper_psf.to_um(np.sqrt(np.mean(steady**2, axis=(0, 1)))) * 1e3
         rows.append({
             "drift": kind, "size (sigma/iteration)": size,
             "mean intensity": float(runs.intensity[50:].mean()),
             "RMS error (sigma)": float(np.sqrt(np.mean(np.sum(steady**2, axis=2)))),
-            "RMS x (nm)": float(rms_axes[0] * sigma_nm[0]),
-            "RMS y (nm)": float(rms_axes[1] * sigma_nm[1]),
-            "RMS z (nm)": float(rms_axes[2] * sigma_nm[2]),
+            "RMS x (nm)": float(rms_nm[0]),
+            "RMS y (nm)": float(rms_nm[1]),
+            "RMS z (nm)": float(rms_nm[2]),
         })
     return rows
 

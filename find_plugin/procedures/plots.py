@@ -36,7 +36,7 @@ from pymeasure.display.Qt import QtCore, QtGui, QtWidgets
 from pymeasure.display.widgets.tab_widget import TabWidget
 from pymeasure.experiment import Procedure
 
-from ..core.calibration import PAPER_SIGMA_UM
+from ..core.calibration import PAPER_SIGMA_UM, Calibration
 from ..core.theory import force_map, optimal_parameters
 from ..core.zone import TargetZone
 from . import columns as col
@@ -452,7 +452,8 @@ class FocusTab(ResultsTab):
             view.state["zone_center_um"] = None
             return
         center = np.array([xs[-1], ys[-1], zs[-1]])
-        radii = view.state["radius"] * view.state["sigma_um"]
+        radii = Calibration(sigma_um=view.state["sigma_um"]).to_um(
+            np.full(3, view.state["radius"]))
         view.state["zone_center_um"] = center
         view.items["xy_zone"].setData(*ellipse_xy(center[[0, 1]], radii[[0, 1]]))
         view.items["xz_zone"].setData(*ellipse_xy(center[[0, 2]], radii[[0, 2]]))
