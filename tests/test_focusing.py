@@ -154,6 +154,9 @@ def test_tracking_a_bleached_emitter_gives_up_after_max_refocus():
                     refocus_iterations=20, on_iteration=rows.append, clock=hw.clock)
     finally:
         hw.close()
-    assert out.status == "lost" and out.refocus_count == 2 and "after 2 re-focus" in out.reason
-    assert [r[C.STATUS] for r in rows].count("refocusing") == 2 and rows[-1][C.STATUS] == "lost"
+    # issue 6: a bleached emitter is reported as such (intensity at background), not "lost"
+    assert out.status == "bleached" and out.refocus_count == 2
+    assert "after 2 re-focus" in out.reason and "background" in out.reason
+    assert [r[C.STATUS] for r in rows].count("refocusing") == 2
+    assert rows[-1][C.STATUS] == "bleached"
     assert out.duration_s < 120.0

@@ -24,7 +24,16 @@ import numpy as np
 from ..core import Calibration, Focuser, TargetZone, optimal_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
-from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
+from .recovery import InstrumentFault
+from .safety import (
+    DetectorOverload,
+    MotionRefused,
+    SafeCounter,
+    SafeStage,
+    ServoOff,
+    halt_quietly,
+    travel_quietly,
+)
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +54,11 @@ class FocusError(RuntimeError):
 class FocusOutcome:
     """Result of one :func:`focus` run (positions µm, rates counts/s, times s).
 
-    ``status``: focused / not focused / bleached / lost / not found; ``reason`` says why a run
-    did not focus (max iterations, stopped, detector overload, motion refused, ...).
+    ``status``: focused / not focused / bleached / lost / not found / error; ``reason`` says
+    why a run did not focus (max iterations, stopped, detector overload, motion refused,
+    hardware fault, ...). ``fault``: the hardware-state exception that ended the run (an
+    :class:`~.recovery.InstrumentFault` after a failed recovery, or servo off), else None: a
+    caller running many emitters should stop, not go on to the next one.
     ``t_focus``: first iteration flagged in zone (-1: never). ``trajectory_um`` (T+1, 3) and
     ``centre_rates_cps`` (T+1,) are the centre position and rate at iterations 0..T.
     """
@@ -66,6 +78,7 @@ class FocusOutcome:
     trajectory_um: np.ndarray = field(repr=False)
     centre_rates_cps: np.ndarray = field(repr=False)
     times_s: np.ndarray = field(repr=False)
+    fault: BaseException | None = field(default=None, repr=False)
 
     @property
     def focused(self) -> bool:
@@ -253,6 +266,7 @@ def focus(
     window: deque[float] = deque(maxlen=int(zone_window))
     best_um, best_i = start.copy(), -np.inf
     t_focus, status, reason = -1, NOT_FOCUSED, "max iterations"
+    fault: BaseException | None = None
     low_run, peak_seen = 0, -np.inf
     iteration = 0
 
@@ -306,24 +320,31 @@ def focus(
             status, reason = FOCUSED, ""
     except _Stopped:
         status, reason = NOT_FOCUSED, "stopped"
-        safe.halt()
+        halt_quietly(safe)
     except DetectorOverload as exc:
-        status, reason = NOT_FOCUSED, f"detector overload: {exc}"
+        # stop counting (nothing more is measured) and go back to the last safe position
+        status, reason = NOT_FOCUSED, str(exc)
         safe.retreat(settle_timeout_s)
     except MotionRefused as exc:
         status, reason = NOT_FOCUSED, f"motion refused: {exc}"
-        safe.halt()
+        fault = exc if isinstance(exc, ServoOff) else None
+        halt_quietly(safe)
     except FocusError as exc:
         status, reason = NOT_FOCUSED, str(exc)
-        safe.halt()
+        halt_quietly(safe)
+    except InstrumentFault as exc:
+        status, reason, fault = ERROR, f"hardware fault: {exc}", exc
+        halt_quietly(safe)
+    except BaseException:
+        # anything unexpected: halt and go back to the last safe position, then re-raise
+        if halt_quietly(safe):
+            safe.retreat(settle_timeout_s)
+        raise
 
-    if status != FOCUSED and "detector overload" not in reason:
+    if status != FOCUSED and fault is None and not reason.startswith("detector overload"):
         if best_i == -np.inf and rates:
             best_um = start.copy()
-        try:
-            safe.travel_to_um(best_um, None, settle_timeout_s)
-        except MotionRefused:
-            log.exception("could not return to the best position %s µm", best_um)
+        travel_quietly(safe, best_um, settle_timeout_s)
     final = safe.target_um()
     final_i = float(np.mean(window)) if window else float("nan")
     outcome = FocusOutcome(
@@ -332,7 +353,7 @@ def focus(
         best_intensity=float(best_i) if np.isfinite(best_i) else float("nan"),
         final_intensity=final_i, delta=d, learning_rate=lam, elapsed_s=float(now() - t0),
         trajectory_um=np.array(trajectory), centre_rates_cps=np.array(rates),
-        times_s=np.array(times) - t0)
+        times_s=np.array(times) - t0, fault=fault)
     log.info("focus: %s", outcome.summary())
     return outcome
 
@@ -342,12 +363,22 @@ class _Stopped(Exception):
 
 
 def _classify_loss(peak_seen: float, smoothed: float, threshold: float) -> tuple[str, str]:
-    """Return (status, reason) for an intensity that stayed under ``threshold``."""
-    if peak_seen >= 2.0 * threshold and smoothed < 0.1:
-        return BLEACHED, f"intensity fell from {peak_seen:.2f} to background ({smoothed:.2f})"
+    """Return (status, reason) for an intensity that stayed under ``threshold``.
+
+    From intensities alone a bleached emitter and one that left the focal volume at once look
+    the same (background everywhere nearby): both are "bleached", the reason says so. "lost"
+    keeps some signal (between background and the threshold); "not found" never had any.
+    """
+    if peak_seen >= 2.0 * threshold and smoothed < BACKGROUND_LEVEL:
+        return BLEACHED, (f"intensity fell from {peak_seen:.2f} to background ({smoothed:.2f}): "
+                          f"bleached (or gone from the focal volume)")
     if peak_seen >= threshold:
-        return LOST, f"intensity stayed under {threshold:g} (now {smoothed:.2f})"
+        return LOST, f"emitter lost: intensity stayed under {threshold:g} (now {smoothed:.2f})"
     return NOT_FOUND, f"intensity never reached {threshold:g} (best {peak_seen:.2f})"
+
+
+#: Normalised intensity under which only background is seen (the emitter is not there).
+BACKGROUND_LEVEL = 0.1
 
 
 def retrospective_t_focus(trajectory_um, rates_cps, calibration: Calibration, peak_rate_cps,

@@ -7,6 +7,11 @@ adapter, so every byte a real instrument would see is exchanged. Any other addre
 :func:`~find_plugin.instruments.pi_gcs.open_gcs` and
 :func:`~find_plugin.instruments.sr400.open_sr400`.
 Addresses are validated before anything is opened, and nothing moves here.
+
+Both instruments are returned wrapped in :class:`~.recovery.RecoveringStage` /
+:class:`~.recovery.RecoveringCounter` (one recovery attempt on a communication fault, then a
+clear error), and every read is bounded by ``timeout_s`` (default :data:`DEFAULT_TIMEOUT_S`),
+so that no call blocks a procedure's ``should_stop()`` polling for more than about a second.
 """
 
 from __future__ import annotations
@@ -22,6 +27,14 @@ from ..instruments.interfaces import Counter, Stage
 log = logging.getLogger(__name__)
 
 SIMULATED = "simulated"
+
+#: Read timeout of every instrument exchange (s). The E-727 answers in a few ms (TCP or
+#: 115200 baud) and the SR400 in ~10 ms at 9600 baud; a lost reply costs two timeouts in the
+#: drivers (the query and its error check), a recovery one more, a repeated call two: < 1 s.
+DEFAULT_TIMEOUT_S = 0.2
+
+#: Extra time (s) the SR400 driver allows on top of a dwell before "no data ready".
+COUNTER_MARGIN_S = 0.5
 
 _ADDRESS_PATTERNS = (
     re.compile(r"^[a-z][a-z0-9+.-]*://\S+$", re.IGNORECASE),  # pyserial URL, socket://host:port
@@ -81,14 +94,18 @@ class Hardware:
 
 def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULATED,
                   scenario: str = "default", seed: int = 0, realtime: bool = False,
-                  timeout_s: float = 1.0, **sim_overrides: Any) -> Hardware:
+                  timeout_s: float = DEFAULT_TIMEOUT_S, recovery: bool = True,
+                  **sim_overrides: Any) -> Hardware:
     """Open the stage and counter; "simulated" builds the simulated microscope for both.
 
     Either both addresses are "simulated" or neither is. ``scenario``/``seed``/``realtime``
     and ``sim_overrides`` (``stage_*``/``counter_*``, see SimulatedMicroscope) apply to the
     simulator only. The stage's servo state is NOT changed here (SafeStage refuses moves with
-    the servo off).
+    the servo off). ``timeout_s`` bounds every read (s); ``recovery`` False returns the bare
+    drivers' Stage/Counter (tests of the drivers themselves).
     """
+    if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s <= 60):
+        raise HardwareError(f"timeout_s must be in (0, 60] s, got {timeout_s!r}")
     stage_address = check_address("stage address", stage_address)
     counter_address = check_address("counter address", counter_address)
     if (stage_address == SIMULATED) != (counter_address == SIMULATED):
@@ -96,8 +113,15 @@ def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULAT
             "stage and counter must both be 'simulated' or both real addresses "
             f"(got stage {stage_address!r}, counter {counter_address!r})")
     if stage_address == SIMULATED:
-        return _open_simulated(scenario, int(seed), realtime, timeout_s, **sim_overrides)
-    return _open_real(stage_address, counter_address, timeout_s)
+        hw = _open_simulated(scenario, int(seed), realtime, timeout_s, **sim_overrides)
+    else:
+        hw = _open_real(stage_address, counter_address, timeout_s)
+    if recovery:
+        from .recovery import RecoveringCounter, RecoveringStage
+
+        hw.stage = RecoveringStage(hw.stage)
+        hw.counter = RecoveringCounter(hw.counter)
+    return hw
 
 
 def _open_simulated(scenario: str, seed: int, realtime: bool, timeout_s: float,
@@ -114,7 +138,7 @@ def _open_simulated(scenario: str, seed: int, realtime: bool, timeout_s: float,
     stage = GCSStage(controller, axis_map=microscope.axis_map or DEFAULT_AXIS_MAP,
                      sleep=clock.sleep, monotonic=clock.now)
     sr400 = SR400(microscope.counter_adapter(timeout_s), name="SR400 (simulated)",
-                  sleep=clock.sleep, monotonic=clock.now)
+                  sleep=clock.sleep, monotonic=clock.now, timeout_margin_s=COUNTER_MARGIN_S)
     counter = SR400Counter(sr400, connect=True, dwell_s=microscope.scenario.dwell_s)
     return Hardware(stage=stage, counter=counter, microscope=microscope, clock=clock)
 
@@ -130,7 +154,8 @@ def _open_real(stage_address: str, counter_address: str, timeout_s: float) -> Ha
     except Exception as exc:
         raise HardwareError(f"cannot open the stage at {stage_address!r}: {exc}") from exc
     try:
-        sr400 = open_sr400(counter_address, timeout_s=timeout_s)
+        sr400 = open_sr400(counter_address, timeout_s=timeout_s,
+                           timeout_margin_s=COUNTER_MARGIN_S)
         counter = SR400Counter(sr400, connect=True)
     except Exception as exc:
         try:

@@ -223,14 +223,39 @@ class SafeStage:
         self.safe_position_um = p
 
     def retreat(self, settle_timeout_s: float = 1.0) -> bool:
-        """Halt, then travel to the safe position in capped steps. Returns True when there."""
-        self.halt()
+        """Halt, then travel to the safe position in capped steps. Returns True when there.
+
+        Never raises: a refused or failed move is logged and the stage holds where it is.
+        """
+        if not halt_quietly(self):
+            return False
         try:
             return self.travel_to_um(self.safe_position_um, None, settle_timeout_s)
         except MotionRefused:
             log.exception("retreat to %s µm refused; the stage holds where it is",
                           self.safe_position_um)
-            return False
+        except Exception:  # noqa: BLE001 - a failing link: nothing more can be done here
+            log.exception("retreat to %s µm failed", self.safe_position_um)
+        return False
+
+
+def halt_quietly(stage: Stage) -> bool:
+    """Halt ``stage``; return False (and log why) instead of raising when that fails."""
+    try:
+        stage.halt()
+        return True
+    except Exception:  # noqa: BLE001 - used on error paths, which must not raise again
+        log.exception("could not halt the stage")
+        return False
+
+
+def travel_quietly(stage: SafeStage, position_um, settle_timeout_s: float = 1.0) -> bool:
+    """Travel to ``position_um`` in checked steps; False (logged) instead of raising."""
+    try:
+        return stage.travel_to_um(position_um, None, settle_timeout_s)
+    except Exception:  # noqa: BLE001 - used on error paths, which must not raise again
+        log.exception("could not travel to %s µm", np.round(np.asarray(position_um), 4))
+        return False
 
 
 class SafeCounter:

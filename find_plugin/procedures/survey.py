@@ -8,7 +8,13 @@ and record an intensity trace (paper Methods): I_max = mean rate - background, S
 of the raw trace. t_focus follows the paper's Methods too (:func:`~.focusing.retrospective_t_focus`
 with the measured I_max). Outcomes: focused / not focused / not found (no signal in the trace) /
 bleached (signal seen while focusing, none in the trace) / error (with the reason). A failure
-never stops the survey.
+of one emitter never stops the survey; a detector overload (a too bright emitter) ends that
+emitter ("not focused", reason "detector overload ...") after going back to its coarse position.
+
+A hardware fault is not an emitter's failure: when the stage or counter link fails after its one
+recovery attempt (:class:`~.recovery.InstrumentFault`) or the servo is off, the survey halts the
+stage and re-raises at once, WITHOUT a row for the emitter in progress, so that a resume after
+the fix redoes it (and the emitters after it are not recorded as failures).
 """
 
 from __future__ import annotations
@@ -34,7 +40,19 @@ from .focusing import (
     focus,
     retrospective_t_focus,
 )
-from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
+from .recovery import InstrumentFault
+from .safety import (
+    DetectorOverload,
+    MotionRefused,
+    SafeCounter,
+    SafeStage,
+    ServoOff,
+    halt_quietly,
+    travel_quietly,
+)
+
+#: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
+HARDWARE_FAULTS = (InstrumentFault, ServoOff)
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +67,7 @@ class SurveyOutcome:
     rows: list[dict] = field(default_factory=list)
     skipped: int = 0
     stopped: bool = False
+    error: str = ""  # the hardware fault that ended the survey ("" if none)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -63,6 +82,8 @@ class SurveyOutcome:
         parts = ", ".join(f"{n} {k}" for k, n in sorted(self.counts.items()))
         extra = f", {self.skipped} already done" if self.skipped else ""
         stop = " (stopped)" if self.stopped else ""
+        if self.error:
+            stop = f" (stopped by a hardware fault: {self.error})"
         return f"survey of {len(self.rows)} emitters{stop}: {parts or 'none'}{extra}"
 
 
@@ -139,13 +160,16 @@ def survey(
                               trace_periods=int(trace_periods), trace_dwell_s=trace_dwell,
                               n_average=int(n_average), should_stop=should_stop,
                               settle_timeout_s=settle_timeout_s, clock=clock)
+        except HARDWARE_FAULTS as exc:
+            log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
+            halt_quietly(transit)
+            result.stopped, result.error = True, str(exc)
+            log.info("%s", result.summary())
+            raise
         except Exception as exc:  # noqa: BLE001 - one emitter's failure never stops the survey
             log.exception("survey: emitter %s failed", target.name)
-            try:
-                transit.halt()
-                final = transit.target_um()
-            except Exception:  # noqa: BLE001
-                final = np.full(3, np.nan)
+            halt_quietly(transit)
+            final = transit.target_um()
             row = _row(target, final, -1, ERROR, math.nan, math.nan,
                        f"{type(exc).__name__}: {exc}")
         if row is None:  # stopped mid-emitter: not recorded, a resume redoes it
@@ -176,7 +200,10 @@ def _survey_one(transit: SafeStage, counter: SafeCounter, calibration: Calibrati
                         lost_threshold=None, should_stop=should_stop,
                         settle_timeout_s=settle_timeout_s, **focus_kw)
     except DetectorOverload as exc:
+        travel_quietly(transit, goal, settle_timeout_s)
         return _row(target, transit.target_um(), -1, NOT_FOCUSED, math.nan, math.nan, str(exc))
+    if outcome.fault is not None:
+        raise outcome.fault
     if outcome.reason == "stopped":
         return None
     if outcome.status != FOCUSED and outcome.reason != "max iterations":
@@ -191,7 +218,11 @@ def _survey_one(transit: SafeStage, counter: SafeCounter, calibration: Calibrati
             trace = counter.trace_cps(trace_periods, trace_dwell_s)
         else:
             trace = rates[-n_average:]
+    except ServoOff:
+        raise
     except (MotionRefused, DetectorOverload) as exc:
+        if isinstance(exc, DetectorOverload):  # stop counting, back to the coarse position
+            travel_quietly(transit, goal, settle_timeout_s)
         return _row(target, transit.target_um(), -1, NOT_FOCUSED, math.nan, math.nan, str(exc))
     if should_stop():
         return None

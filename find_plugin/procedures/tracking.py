@@ -5,7 +5,11 @@ Each iteration is the same :class:`~.focusing.FindLoop` iteration :func:`~.focus
 line through the centre positions of the last ``velocity_window_s`` seconds. An emitter whose
 windowed intensity stays under ``lost_threshold`` for ``lost_iterations`` iterations is
 re-focused with :func:`~.focusing.focus`; after ``max_refocus`` re-focus attempts the run gives
-up with status "lost". Memory is bounded: nothing grows with the run's duration.
+up with status "bleached" (the intensity fell to background after the emitter had been seen)
+or "lost" (some signal left). Detector overload: stop counting, go back to the last position
+that was in zone (or the start) and end with status "detector overload". A hardware fault
+(a communication failure the recovery could not mend) ends the run with status "error".
+Memory is bounded: nothing grows with the run's duration.
 """
 
 from __future__ import annotations
@@ -22,14 +26,18 @@ from ..core import Calibration, Focuser, TargetZone
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .focusing import (
+    BLEACHED,
+    ERROR,
     LOST,
     FindLoop,
     FocusError,
+    _classify_loss,
     focus,
     move_cap_um,
     resolve_find_parameters,
 )
-from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
+from .recovery import InstrumentFault
+from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage, halt_quietly
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +51,7 @@ REFOCUSING = "refocusing"
 class TrackOutcome:
     """Summary of a :func:`track` run (µm, counts/s, s)."""
 
-    status: str  # finished / stopped / lost / detector overload / motion refused / error
+    status: str  # finished/stopped/lost/bleached/detector overload/motion refused/error
     reason: str
     iterations: int
     refocus_count: int
@@ -155,6 +163,7 @@ def track(
     intensity_sum, n_intensity = 0.0, 0
     status, reason = FINISHED, ""
     velocity = np.zeros(3)
+    peak_seen = -np.inf
     try:
         while now() - t0 < duration_s:
             result = loop.iterate()
@@ -171,18 +180,23 @@ def track(
             intensity_sum += intensity
             n_intensity += 1
             smoothed = float(np.mean(window))
+            peak_seen = max(peak_seen, smoothed)
             low_run = low_run + 1 if smoothed < lost_threshold else 0
             label = TRACKING
             if smoothed >= 1.0 - zone.eps:
                 safe.mark_safe(centre)
             if low_run >= lost_iterations:
-                label = REFOCUSING if refocus_count < max_refocus else LOST
+                if refocus_count < max_refocus:
+                    label = REFOCUSING
+                else:
+                    label, why = _classify_loss(peak_seen, smoothed, lost_threshold)
+                    label = BLEACHED if label == BLEACHED else LOST
             _emit(on_iteration, iteration, t - t0, centre, centre_rate, intensity, velocity,
                   refocus_count, label)
-            if label == LOST:
-                status = LOST
-                reason = (f"emitter lost: intensity under {lost_threshold:g} for "
-                          f"{lost_iterations} iterations after {refocus_count} re-focus")
+            if label in (LOST, BLEACHED):
+                status = label
+                reason = (f"{why}; under {lost_threshold:g} for {lost_iterations} iterations "
+                          f"after {refocus_count} re-focus")
                 break
             if label == REFOCUSING:
                 refocus_count += 1
@@ -195,6 +209,12 @@ def track(
                 if outcome.reason == "stopped":
                     status, reason = STOPPED, "stopped"
                     break
+                if outcome.status == ERROR or outcome.fault is not None:
+                    status, reason = ERROR, f"re-focus: {outcome.reason}"
+                    break
+                if outcome.reason.startswith("detector overload"):  # focus() went back
+                    status, reason = "detector overload", outcome.reason
+                    break
                 loop = new_loop(safe.target_um())
                 window.clear()
                 low_run = 0
@@ -203,12 +223,19 @@ def track(
         safe.retreat(settle_timeout_s)
     except MotionRefused as exc:
         status, reason = "motion refused", str(exc)
-        safe.halt()
+        halt_quietly(safe)
     except FocusError as exc:
-        status, reason = "error", str(exc)
-        safe.halt()
+        status, reason = ERROR, str(exc)
+        halt_quietly(safe)
+    except InstrumentFault as exc:
+        status, reason = ERROR, f"hardware fault: {exc}"
+        halt_quietly(safe)
+    except BaseException:
+        if halt_quietly(safe):
+            safe.retreat(settle_timeout_s)
+        raise
     if status == STOPPED:
-        safe.halt()
+        halt_quietly(safe)
     outcome = TrackOutcome(
         status=status, reason=reason, iterations=iteration, refocus_count=refocus_count,
         duration_s=float(now() - t0),

@@ -166,12 +166,30 @@ class E727Emulator(ByteEmulator):
         """Every complete command received, in order (the ByteEmulator ``log``)."""
         return self.log
 
-    def true_position_um(self) -> np.ndarray:
-        """Return the true (noise-free) position of every axis in µm at ``clock.now()``, in
-        controller axis order."""
+    def true_position_um(self, t_s: float | None = None) -> np.ndarray:
+        """Return the true (noise-free) position of every axis in µm at time ``t_s`` (s on the
+        emulator's clock; None: ``clock.now()``), in controller axis order.
+
+        A time before the current move started gives that move's start point: the emulator
+        keeps no older history, which is exact for any instant since the last ``MOV``.
+        """
         with self._lock:
-            t = self.clock.now()
+            t = self.clock.now() if t_s is None else float(t_s)
             return np.array([ax.position(t, self.settle_tau_s) for ax in self._axes])
+
+    def moving_mask(self) -> int:
+        """Return the bit mask of axes not yet within the on-target window now (what ``#5``
+        answers; bit i = i-th axis), without sending anything."""
+        with self._lock:
+            return self._moving_mask()
+
+    def restore_link(self) -> None:
+        """Undo an injected disconnect (the cable plugged back in): input is accepted again;
+        the controller keeps its state (targets, servo, latched error)."""
+        with self._lock:
+            self.disconnected = False
+            self._inbuf.clear()
+            self._out.clear()
 
     def target_um(self) -> np.ndarray:
         """Return the commanded target of every axis in µm, in controller axis order."""

@@ -7,12 +7,14 @@ TRUE position (not its noisy sensor reading), mapped from controller axes to (x,
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from .adapter import EmulatorAdapter
 from .clock import Clock, RealClock, SimClock
+from .emulator import ByteEmulator
 from .scenarios import Scenario, make_scenario
 
 DEFAULT_AXIS_MAP = {"x": "1", "y": "2", "z": "3"}
@@ -83,12 +85,45 @@ class SimulatedMicroscope:
 
     # -- physics glue ------------------------------------------------------------------------
     def _photons(self, t_start_s: float, duration_s: float) -> int:
-        """Photon source of the counter: counts in [t_start_s, t_start_s + duration_s]."""
-        return self.sample.detect(self.focus_position_um(), t_start_s, duration_s)
+        """Photon source of the counter: counts in [t_start_s, t_start_s + duration_s], with the
+        focus at the stage's true position at mid-dwell (not when the period is read out)."""
+        t_mid = t_start_s + 0.5 * duration_s
+        return self.sample.detect(self.focus_position_um(t_mid), t_start_s, duration_s)
 
-    def focus_position_um(self) -> np.ndarray:
-        """Return the stage's true (x, y, z) position in µm now (the focus in sample space)."""
-        return np.asarray(self.stage_emulator.true_position_um(), dtype=float)[self._axis_index]
+    def focus_position_um(self, t_s: float | None = None) -> np.ndarray:
+        """Return the stage's true (x, y, z) position in µm at ``t_s`` (s; None: now), i.e. the
+        focus in sample space."""
+        true = self.stage_emulator.true_position_um(t_s)
+        return np.asarray(true, dtype=float)[self._axis_index]
+
+    # -- sample faults (tests, soak runs) -----------------------------------------------------
+    def bleach_emitter(self, i: int = 0, t_s: float | None = None) -> None:
+        """Make emitter ``i`` bleach at ``t_s`` (s; None: now), irreversibly."""
+        sample = self.sample
+        t = self.clock.now() if t_s is None else float(t_s)
+        with sample._lock:
+            k = sample._index(i)
+            sample._bleach_t[k] = min(float(sample._bleach_t[k]), t)
+            sample._any_bleach = True
+
+    def displace_emitter(self, i: int, offset_um) -> None:
+        """Move emitter ``i`` by ``offset_um`` (x, y, z) µm at once (a jump of the sample)."""
+        offset = np.asarray(offset_um, dtype=float).reshape(3)
+        sample = self.sample
+        with sample._lock:
+            sample._pos[sample._index(i)] += offset
+
+    def scale_brightness(self, factor: float, i: int | None = None) -> None:
+        """Multiply the peak rate of emitter ``i`` (None: every emitter) by ``factor`` (e.g. a
+        laser power jump that drives the detector above its safe rate)."""
+        if not (np.isfinite(factor) and factor >= 0):
+            raise ValueError(f"factor must be a finite number >= 0, got {factor!r}")
+        sample = self.sample
+        with sample._lock:
+            if i is None:
+                sample._peak *= float(factor)
+            else:
+                sample._peak[sample._index(i)] *= float(factor)
 
     def true_emitter_position_um(self, i: int = 0, t: float | None = None) -> np.ndarray:
         """Return emitter ``i``'s true (x, y, z) position in µm at time ``t`` (s; None: now)."""
@@ -109,3 +144,31 @@ class SimulatedMicroscope:
     def __repr__(self) -> str:
         return (f"<SimulatedMicroscope scenario={self.scenario.name!r} seed={self.seed} "
                 f"clock={type(self.clock).__name__}>")
+
+
+def at_command(emulator: ByteEmulator, count: int, action: Callable[[], object],
+               then: Callable[[], object] | None = None) -> None:
+    """Call ``action()`` once, just before ``emulator`` executes its ``count``-th command
+    (1-based, counted on ``emulator.log``); ``then()`` (optional) once before the next one.
+
+    This is how a fault is armed "at a chosen point" of a run: e.g.
+    ``at_command(e727, 40, lambda: setattr(e727.faults, "drop_reply", 1.0),
+    lambda: setattr(e727.faults, "drop_reply", 0.0))`` drops exactly the reply to command 40.
+    A command counted before the call never triggers.
+    """
+    if int(count) < 1:
+        raise ValueError(f"count must be >= 1, got {count!r}")
+    original = emulator._count_command
+    state = {"fired": False, "undone": then is None}
+
+    def counting(command: bytes) -> None:
+        n = len(emulator.log) + 1  # this command's number
+        if not state["fired"] and n >= count:
+            state["fired"] = True
+            action()
+        elif state["fired"] and not state["undone"]:
+            state["undone"] = True
+            then()
+        original(command)
+
+    emulator._count_command = counting  # type: ignore[method-assign]

@@ -23,6 +23,8 @@ if TYPE_CHECKING:
 
 HOST = "127.0.0.1"
 _POLL_S = 0.05  # how often blocked threads look at the stop flag (s)
+#: How long a new client waits for a previous one that is hanging up right now (s).
+HANDOVER_S = 0.2
 
 
 class EmulatorServer:
@@ -41,6 +43,7 @@ class EmulatorServer:
         self._client: socket.socket | None = None
         self._client_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
+        self._done: threading.Event | None = None  # the current client's stop flag
         self.clients_served = 0
         self.clients_refused = 0
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -82,20 +85,18 @@ class EmulatorServer:
                 continue
             except OSError:
                 break
-            with self._client_lock:
-                busy = self._client is not None or getattr(self.emulator, "disconnected", False)
-                if not busy:
-                    self._client = conn
-            if busy:  # one client at a time: the second one gets nothing
-                self.clients_refused += 1
+            if getattr(self.emulator, "disconnected", False) or not self._hand_over():
+                self.clients_refused += 1  # one client at a time: the second one gets nothing
                 _close(conn)
                 continue
+            with self._client_lock:
+                self._client = conn
             self.clients_served += 1
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             _quick_ack(conn)
             conn.settimeout(_POLL_S)
             self.emulator.clear_output()  # no stale replies from a previous client
-            done = threading.Event()
+            done = threading.Event()  # this client's own stop flag
             threads = [
                 threading.Thread(target=self._rx_loop, args=(conn, done),
                                  name=f"{self.name}-rx", daemon=True),
@@ -103,8 +104,35 @@ class EmulatorServer:
                                  name=f"{self.name}-tx", daemon=True),
             ]
             self._threads = threads
+            self._done = done
             for t in threads:
                 t.start()
+
+    def _hand_over(self) -> bool:
+        """Return True when no earlier client's thread is left (waiting for a client that is
+        hanging up at this moment up to ``HANDOVER_S``): its transmit thread must have exited
+        before a new client is served, or it could take the new client's first reply."""
+        deadline = time.monotonic() + HANDOVER_S
+        done = self._done
+        if done is not None and not done.wait(timeout=HANDOVER_S):
+            return False  # still a live client: refuse the newcomer
+        for t in self._threads:
+            t.join(timeout=max(0.0, deadline - time.monotonic()) + 2 * _POLL_S)
+            if t.is_alive():
+                return False
+        return True
+
+    def drop_client(self) -> bool:
+        """Close the current client's connection from the server side (a network glitch; the
+        emulator keeps its state and new clients are accepted). Returns whether one was open."""
+        with self._client_lock:
+            client, done = self._client, self._done
+        if client is None:
+            return False
+        if done is not None:
+            done.set()
+        _close(client)
+        return True
 
     def _rx_loop(self, conn: socket.socket, done: threading.Event) -> None:
         try:
@@ -118,6 +146,8 @@ class EmulatorServer:
                 if not data:  # the client hung up
                     break
                 _quick_ack(conn)
+                if done.is_set():
+                    break
                 self.emulator.feed(data)
         finally:
             self._end_client(conn, done)
