@@ -172,3 +172,29 @@ def at_command(emulator: ByteEmulator, count: int, action: Callable[[], object],
         original(command)
 
     emulator._count_command = counting  # type: ignore[method-assign]
+
+
+def fault_next_reply(emulator: ByteEmulator, attribute: str, value: float) -> None:
+    """Apply the byte fault ``emulator.faults.<attribute> = value`` (``drop_reply``,
+    ``garble`` or ``delay_s``) to the emulator's next reply only, then switch it off again.
+
+    Commands that have no reply (a GCS ``MOV``, an SR400 ``CS``) do not use it up, so
+    ``at_command(e, k, lambda: fault_next_reply(e, "drop_reply", 1.0))`` drops exactly one
+    reply: the first one at or after command ``k``.
+    """
+    if not hasattr(emulator.faults, attribute):
+        raise ValueError(f"unknown byte fault {attribute!r}")
+    original = emulator._reply
+
+    def reply(data: bytes) -> None:
+        if not data or emulator.disconnected:
+            original(data)
+            return
+        emulator._reply = original  # type: ignore[method-assign]
+        setattr(emulator.faults, attribute, value)
+        try:
+            original(data)
+        finally:
+            setattr(emulator.faults, attribute, 0.0)
+
+    emulator._reply = reply  # type: ignore[method-assign]

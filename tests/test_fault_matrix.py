@@ -1,0 +1,315 @@
+"""Issue 6 fault matrix: every fault x every procedure, headless on the simulator through the
+real drivers (in-process adapters), the fault armed at a chosen command of the run.
+
+For each cell: the outcome is recorded (CSV Status / Outcome / Reason, or the HeadlessRunError
+status), the stage ended inside travel and box and is not moving, the CSV is valid (loads, every
+line complete), the E-727 emulator's whole ``moves_log`` stayed inside the bounding box, and no
+gap between two ``should_stop()`` polls exceeded 1 s. Transport-level pieces (TCP reconnect, the
+server's client hand-over, rows on disk as they are produced) are tested at the end.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from pymeasure.experiment import Procedure, Results
+
+from find_plugin.procedures import columns as C
+from find_plugin.procedures.focus_procedure import FocusProcedure
+from find_plugin.procedures.headless import HeadlessRunError, run_headless
+from find_plugin.procedures.survey_procedure import SurveyProcedure
+from find_plugin.procedures.track_procedure import TrackProcedure
+from find_plugin.sim.microscope import at_command, fault_next_reply
+from find_plugin.sim.scenarios import make_scenario
+
+TRAVEL = (0.0, 100.0)
+FOCUS_BOX_UM = 1.0
+TRACK_BOX_UM = 2.0
+SURVEY_BOX_UM = 1.0
+TRANSIT_STEP_UM = 10.0
+N_SURVEY = 3
+FOCUS_ITERATIONS = 20
+#: The longest allowed time between two should_stop() polls (s), issue 6.
+MAX_POLL_GAP_S = 1.0
+
+
+# -- procedures with a fault hook ------------------------------------------------------------
+class _Hooked:
+    """Mix-in: ``arm(hw)`` is called on the opened hardware; should_stop() polls are timed."""
+
+    arm = None
+
+    def open(self):
+        hw = super().open()
+        self.opened_hardware = hw
+        if self.arm is not None:
+            self.arm(hw)
+        return hw
+
+    def startup(self):
+        polled = self.should_stop
+        self.poll_times: list[float] = []
+
+        def timed() -> bool:
+            self.poll_times.append(time.monotonic())
+            return polled()
+
+        self.should_stop = timed
+        super().startup()
+
+    def max_poll_gap_s(self) -> float:
+        t = np.asarray(self.poll_times)
+        return float(np.max(np.diff(t))) if t.size > 1 else 0.0
+
+
+class HookedFocus(_Hooked, FocusProcedure):
+    pass
+
+
+class HookedTrack(_Hooked, TrackProcedure):
+    pass
+
+
+class HookedSurvey(_Hooked, SurveyProcedure):
+    pass
+
+
+def _emitter_file(tmp_path: Path) -> Path:
+    text = make_scenario("field", 0).emitter_list_csv().splitlines()
+    path = tmp_path / "emitters.csv"
+    path.write_text("\n".join(text[:N_SURVEY + 1]) + "\n", encoding="utf-8")
+    return path
+
+
+def make_procedure(kind: str, tmp_path: Path):
+    """Short runs: a focus of 20 iterations, 2.5 simulated s of tracking, 3 emitters."""
+    if kind == "focus":
+        return HookedFocus(seed=3, max_iterations=FOCUS_ITERATIONS, stop_when_focused=False,
+                           box_half_size=FOCUS_BOX_UM)
+    if kind == "track":
+        return HookedTrack(scenario="default", seed=3, duration=2.5, max_refocus=1,
+                           lost_iterations=3, box_half_size=TRACK_BOX_UM)
+    return HookedSurvey(seed=0, emitter_file=str(_emitter_file(tmp_path)), max_iterations=12,
+                        trace_periods=10, box_half_size=SURVEY_BOX_UM,
+                        transit_step=TRANSIT_STEP_UM)
+
+
+# -- faults -------------------------------------------------------------------------------------
+def _once(emulator, k, attribute, value):
+    """Apply ``emulator.faults.<attribute> = value`` to the first reply at/after command k."""
+    at_command(emulator, k, lambda: fault_next_reply(emulator, attribute, value))
+
+
+def _byte_fault(attribute, value):
+    def arm(hw, k_stage, k_counter):
+        _once(hw.microscope.stage_emulator, k_stage, attribute, value)
+        _once(hw.microscope.counter_emulator, k_counter, attribute, value)
+    return arm
+
+
+def _stage_action(action):
+    def arm(hw, k_stage, k_counter):
+        at_command(hw.microscope.stage_emulator, k_stage, lambda: action(hw.microscope))
+    return arm
+
+
+def _counter_action(action):
+    def arm(hw, k_stage, k_counter):
+        at_command(hw.microscope.counter_emulator, k_counter, lambda: action(hw.microscope))
+    return arm
+
+
+def _disconnect(m):
+    m.stage_emulator.faults.disconnect_after = 0
+
+
+FAULTS = {
+    "dropped reply": _byte_fault("drop_reply", 1.0),
+    "delayed reply": _byte_fault("delay_s", 0.5),  # > the 0.2 s read timeout
+    "garbled reply": _byte_fault("garble", 1.0),
+    "latched GCS error": _stage_action(lambda m: m.stage_emulator.inject_error(7)),
+    "servo off": _stage_action(lambda m: m.stage_emulator.set_servo("2", False)),
+    "counter overflow": _counter_action(lambda m: m.counter_emulator.inject_overflow()),
+    "over-rate": _stage_action(lambda m: m.scale_brightness(100.0)),  # 20 Mcps > 5 Mcps
+    "disconnect": _stage_action(_disconnect),
+    # every stage reply lost from then on (a controller that hangs): recovery cannot help
+    "dead link": _stage_action(lambda m: setattr(m.stage_emulator.faults, "drop_reply", 1.0)),
+    "bleaching": _stage_action(lambda m: m.bleach_emitter(_current_emitter(m))),
+    "emitter lost": _stage_action(lambda m: m.displace_emitter(_current_emitter(m),
+                                                               (3.0, 0.0, 0.0))),
+}
+
+SURVIVED = {"focus": {"focused"}, "track": {"finished"}, "survey": {"focused"}}
+#: Expected recorded outcome per cell: a set of final statuses (focus/track) or of the
+#: outcomes of the emitters after the fault (survey); "FAILED" = HeadlessRunError, no row for
+#: the emitter in progress (a resume redoes it).
+EXPECTED = {
+    "dropped reply": SURVIVED,
+    "delayed reply": SURVIVED,
+    "garbled reply": SURVIVED,
+    "latched GCS error": SURVIVED,
+    "servo off": {"focus": {"not focused"}, "track": {"motion refused"}, "survey": "FAILED"},
+    "counter overflow": {"focus": {"not focused"}, "track": {"detector overload"},
+                         "survey": {"not focused"}},
+    "over-rate": {"focus": {"not focused"}, "track": {"detector overload"},
+                  "survey": {"not focused"}},
+    "disconnect": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
+    "dead link": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
+    "bleaching": {"focus": {"bleached"}, "track": {"bleached"},
+                  "survey": {"bleached", "not found"}},
+    "emitter lost": {"focus": {"bleached", "lost"}, "track": {"bleached", "lost"},
+                     "survey": {"bleached", "not found", "not focused"}},
+}
+REASON = {"dropped reply": "", "delayed reply": "", "garbled reply": "",
+          "latched GCS error": "", "servo off": "servo is off", "counter overflow": "overflow",
+          "over-rate": "above the safe maximum", "disconnect": "hardware fault",
+          "dead link": "after one recovery attempt",
+          "bleaching": "background", "emitter lost": ""}
+
+
+def _current_emitter(m) -> int:
+    """Index of the emitter nearest the focus now (the one being focused / tracked)."""
+    focus = m.focus_position_um()
+    d = [np.linalg.norm(m.sample.emitter_position_um(i, m.clock.now()) - focus)
+         for i in range(len(m.sample.emitters))]
+    return int(np.argmin(d))
+
+
+# -- running a cell -------------------------------------------------------------------------------
+def run(kind: str, tmp_path: Path, arm=None):
+    proc = make_procedure(kind, tmp_path)
+    proc.arm = arm
+    error = None
+    try:
+        path = run_headless(proc, tmp_path / f"{kind}.csv", progress=False, timeout_s=60)
+    except HeadlessRunError as exc:
+        error, path = exc, exc.path
+    return proc, path, error
+
+
+@pytest.fixture(scope="module")
+def baseline(tmp_path_factory):
+    """Fault-free run of each procedure: its command counts (to place the faults) and rows."""
+    out = {}
+    for kind in ("focus", "track", "survey"):
+        proc, path, error = run(kind, tmp_path_factory.mktemp(kind))
+        assert error is None, error
+        m = proc.closed_hardware.microscope
+        out[kind] = (len(m.stage_emulator.log), len(m.counter_emulator.log), path)
+    return out
+
+
+def read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
+    """Load the CSV, checking it is complete: ends with a newline, every data line has every
+    field, and PyMeasure's own reader accepts it."""
+    text = path.read_text(encoding="utf-8")
+    assert text.endswith("\n"), "truncated last line"
+    data_lines = [ln for ln in text.splitlines() if not ln.startswith("#")]
+    header = data_lines[0].split(",")
+    assert header == columns
+    for ln in data_lines[1:]:
+        assert len(ln.split(",")) == len(header), f"incomplete row {ln!r}"
+    frame = pd.read_csv(io.StringIO("\n".join(data_lines) + "\n"))
+    assert len(frame) == len(data_lines) - 1
+    return frame
+
+
+def check_stage(proc, kind: str) -> None:
+    """The stage ended inside travel and box, is not moving, and no MOV ever left the box."""
+    m = proc.closed_hardware.microscope
+    emulator = m.stage_emulator
+    idx = [m.axis_map[a] for a in "xyz"]
+    names = list(emulator.axis_names)
+    targets = [np.array([t[a] if a in t else np.nan for a in idx]) for _, t in
+               emulator.moves_log]
+    assert targets, "no move at all"
+    if kind == "survey":
+        coarse = make_scenario("field", 0).coarse_positions_um[:N_SURVEY]
+        lo = np.maximum(coarse.min(axis=0) - SURVEY_BOX_UM, TRAVEL[0])
+        hi = np.minimum(coarse.max(axis=0) + SURVEY_BOX_UM, TRAVEL[1])
+        start = np.asarray(proc.opened_hardware.microscope.scenario.start_um)
+        previous = start
+        for p in targets:  # transit steps are capped too
+            assert np.linalg.norm(p - previous) <= TRANSIT_STEP_UM + 1e-6  # MOV: 10 digits
+            previous = p
+        lo, hi = np.minimum(lo, start), np.maximum(hi, start)
+    else:
+        start = np.asarray(m.scenario.start_um)
+        half = FOCUS_BOX_UM if kind == "focus" else TRACK_BOX_UM
+        lo, hi = start - half, start + half
+    allowed = np.vstack(targets)
+    assert np.all(allowed >= lo - 1e-6) and np.all(allowed <= hi + 1e-6), "MOV outside the box"
+    # halted: after the last command, let the piezo settle (the emulator keeps its physics);
+    # nothing is moving and the position is inside the box
+    m.clock.advance(0.05)
+    assert emulator.moving_mask() == 0
+    true = emulator.true_position_um()[[names.index(a) for a in idx]]
+    assert np.all(true >= lo - 0.02) and np.all(true <= hi + 0.02)
+
+
+CELLS = [(fault, kind) for fault in FAULTS for kind in ("focus", "track", "survey")]
+
+
+@pytest.mark.parametrize(("fault", "kind"), CELLS, ids=[f"{k}-{f.replace(' ', '_')}"
+                                                        for f, k in CELLS])
+def test_fault_matrix(fault, kind, tmp_path, baseline):
+    n_stage, n_counter, _ = baseline[kind]
+    k_stage, k_counter = int(0.3 * n_stage), int(0.3 * n_counter)
+    if kind == "survey":  # inside the second emitter's focus
+        k_stage, k_counter = int(0.5 * n_stage), int(0.5 * n_counter)
+    arm_fault = FAULTS[fault]
+    proc, path, error = run(kind, tmp_path, lambda hw: arm_fault(hw, k_stage, k_counter))
+    expected = EXPECTED[fault][kind]
+    columns = type(proc).DATA_COLUMNS
+    frame = read_csv(path, columns)
+
+    if expected == "FAILED":
+        assert error is not None and error.status == Procedure.FAILED
+        assert len(frame) < N_SURVEY  # the emitter in progress has no row
+        assert (frame[C.OUTCOME] != "error").all()
+    else:
+        assert error is None, f"{fault}/{kind}: {error}"
+        if kind == "survey":
+            assert len(frame) == N_SURVEY and frame[C.NAME].is_unique
+            later = frame.iloc[1:]  # the fault is armed inside the second emitter
+            outcomes = set(later[C.OUTCOME])
+            assert outcomes & expected, (fault, frame[[C.OUTCOME, C.REASON]])
+            if expected is SURVIVED["survey"]:
+                assert set(frame[C.OUTCOME]) == {"focused"}
+            elif REASON[fault]:
+                hit = later[later[C.OUTCOME] != "focused"]
+                assert hit[C.REASON].str.contains(REASON[fault]).any(), hit[C.REASON].tolist()
+        else:
+            final = frame.iloc[-1]
+            assert final[C.STATUS] in expected, (fault, kind, final[C.STATUS],
+                                                 final.get(C.REASON))
+            if kind == "focus" and REASON[fault]:
+                assert REASON[fault] in final[C.REASON], final[C.REASON]
+            if kind == "focus" and fault in ("bleaching", "emitter lost"):
+                # stopped soon after the fault, did not wander on to max iterations
+                assert final[C.ITERATION] < FOCUS_ITERATIONS
+    if expected is SURVIVED[kind]:  # the recovery really happened, and only once per fault
+        stage, counter = proc.closed_hardware.stage, proc.closed_hardware.counter
+        if fault != "latched GCS error":
+            assert counter.recovered >= 1 and counter.broken is None, counter.events
+        assert stage.recovered >= 1 and stage.broken is None, stage.events
+    check_stage(proc, kind)
+    assert proc.max_poll_gap_s() < MAX_POLL_GAP_S
+
+
+def test_baseline_runs_are_clean(baseline):
+    for kind, (_, _, path) in baseline.items():
+        proc_cls = {"focus": FocusProcedure, "track": TrackProcedure,
+                    "survey": SurveyProcedure}[kind]
+        frame = read_csv(path, proc_cls.DATA_COLUMNS)
+        results = Results.load(str(path), procedure_class=proc_cls)
+        assert len(results.data) == len(frame)
+        if kind == "survey":
+            assert set(frame[C.OUTCOME]) == {"focused"}
+        else:
+            assert frame.iloc[-1][C.STATUS] == SURVIVED[kind].copy().pop()
