@@ -137,6 +137,8 @@ FAULTS = {
     "counter overflow": _counter_action(lambda m: m.counter_emulator.inject_overflow()),
     "over-rate": _stage_action(lambda m: m.scale_brightness(100.0)),  # 20 Mcps > 5 Mcps
     "disconnect": _stage_action(_disconnect),
+    "counter disconnect": _counter_action(
+        lambda m: setattr(m.counter_emulator.faults, "disconnect_after", 0)),
     # every stage reply lost from then on (a controller that hangs): recovery cannot help
     "dead link": _stage_action(lambda m: setattr(m.stage_emulator.faults, "drop_reply", 1.0)),
     "bleaching": _stage_action(lambda m: m.bleach_emitter(_current_emitter(m))),
@@ -159,6 +161,7 @@ EXPECTED = {
     "over-rate": {"focus": {"not focused"}, "track": {"detector overload"},
                   "survey": {"not focused"}},
     "disconnect": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
+    "counter disconnect": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
     "dead link": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
     "bleaching": {"focus": {"bleached"}, "track": {"bleached"},
                   "survey": {"bleached", "not found"}},
@@ -168,7 +171,7 @@ EXPECTED = {
 REASON = {"dropped reply": "", "delayed reply": "", "garbled reply": "",
           "latched GCS error": "", "servo off": "servo is off", "counter overflow": "overflow",
           "over-rate": "above the safe maximum", "disconnect": "hardware fault",
-          "dead link": "after one recovery attempt",
+          "dead link": "after one recovery attempt", "counter disconnect": "counter count",
           "bleaching": "background", "emitter lost": ""}
 
 
@@ -313,3 +316,114 @@ def test_baseline_runs_are_clean(baseline):
             assert set(frame[C.OUTCOME]) == {"focused"}
         else:
             assert frame.iloc[-1][C.STATUS] == SURVIVED[kind].copy().pop()
+
+
+# -- transport: TCP reconnect, server hand-over --------------------------------------------------
+def test_tcp_links_are_reopened_once_and_the_focus_completes(tmp_path):
+    """A network glitch (the server drops the connection) on the stage and on the counter link
+    mid-run: each is re-opened once (socket://), ERR? / SS read, the call repeated; the run
+    focuses and no move left the box."""
+    from find_plugin.sim.microscope import SimulatedMicroscope
+    from find_plugin.sim.server import serve_microscope
+
+    m = SimulatedMicroscope("default", seed=3)
+    stage_server, counter_server = serve_microscope(m, 0, 0)
+    try:
+        at_command(m.stage_emulator, 200, stage_server.drop_client)
+        at_command(m.counter_emulator, 150, counter_server.drop_client)
+        proc = HookedFocus(stage_address=stage_server.url, counter_address=counter_server.url,
+                           max_iterations=FOCUS_ITERATIONS, stop_when_focused=False,
+                           box_half_size=FOCUS_BOX_UM, dwell=2e-3)
+        path = run_headless(proc, tmp_path / "tcp.csv", progress=False, timeout_s=60)
+    finally:
+        stage_server.close()
+        counter_server.close()
+    frame = read_csv(path, FocusProcedure.DATA_COLUMNS)
+    assert frame.iloc[-1][C.STATUS] == "focused"
+    hw = proc.closed_hardware
+    assert hw.stage.link.reconnects == 1 and hw.stage.recovered == 1, hw.stage.events
+    assert hw.counter.link.reconnects == 1 and hw.counter.recovered == 1, hw.counter.events
+    assert stage_server.clients_served == 2 and counter_server.clients_served == 2
+    start = np.asarray(m.scenario.start_um)
+    for _, targets in m.stage_emulator.moves_log:
+        for k, axis in enumerate("123"):
+            assert abs(targets[axis] - start[k]) <= FOCUS_BOX_UM + 1e-6
+    assert proc.max_poll_gap_s() < MAX_POLL_GAP_S
+
+
+def test_a_client_reconnecting_at_once_gets_its_own_first_reply():
+    """Server fix: the previous client's transmit thread must be gone before a new client is
+    served, or it may take (and lose) the new client's first reply."""
+    import socket
+
+    from find_plugin.sim.clock import SimClock
+    from find_plugin.sim.e727 import E727Emulator
+    from find_plugin.sim.server import EmulatorServer
+
+    emulator = E727Emulator(SimClock())
+    with EmulatorServer(emulator) as server:
+        for _ in range(15):
+            old = socket.create_connection(("127.0.0.1", server.port), timeout=1.0)
+            old.sendall(b"CSV?\n")
+            assert old.recv(100) == b"2.0\n"
+            old.close()
+            new = socket.create_connection(("127.0.0.1", server.port), timeout=1.0)
+            try:
+                new.sendall(b"SAI?\n")
+                data = b""
+                while not data.endswith(b"3\n"):
+                    chunk = new.recv(100)
+                    assert chunk, f"connection closed, got {data!r}"
+                    data += chunk
+                assert data == b"1 \n2 \n3\n"
+            finally:
+                new.close()
+        assert server.clients_refused == 0
+
+
+# -- data safety ------------------------------------------------------------------------------------
+class _RowProbe(Procedure):
+    """Emits rows and reads its own CSV back after each one (from the Worker thread)."""
+
+    DATA_COLUMNS = ["Index", "Value"]
+
+    def execute(self):
+        self.last_lines = []
+        for i in range(5):
+            self.emit("results", {"Index": i, "Value": 0.5 * i})
+            text = Path(self.output_path).read_text(encoding="utf-8")
+            self.last_lines.append(text.splitlines()[-1])
+
+
+def test_rows_are_on_disk_as_soon_as_they_are_emitted(tmp_path):
+    """PyMeasure's Worker writes each row synchronously (FileHandler, flushed per line)."""
+    probe = _RowProbe()
+    run_headless(probe, tmp_path / "probe.csv", progress=False)
+    assert probe.last_lines == [f"{i},{0.5 * i}" for i in range(5)]
+
+
+def test_sigkill_mid_track_leaves_a_complete_csv(tmp_path):
+    """A crash (SIGKILL) mid-run: every line in the CSV is complete and it loads."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "track.csv"
+    code = ("import sys;from find_plugin.procedures.headless import run_headless;"
+            "from find_plugin.procedures.track_procedure import TrackProcedure;"
+            "run_headless(TrackProcedure(seed=1, duration=1e6), sys.argv[1], progress=False)")
+    child = subprocess.Popen([sys.executable, "-c", code, str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and child.poll() is None:
+            if out.exists() and out.read_text(encoding="utf-8").count("\n") > 80:
+                break
+            time.sleep(0.01)
+        child.send_signal(signal.SIGKILL)
+    finally:
+        child.wait(10)
+    frame = read_csv(out, TrackProcedure.DATA_COLUMNS)
+    assert len(frame) > 20 and not frame[[C.X, C.Y, C.Z, C.STATUS]].isna().any().any()

@@ -228,8 +228,11 @@ def focus(
         max_rate_cps: detector protection; above it the run stops (detector overload).
         zone_window: iterations averaged by the in-zone estimator.
         stop_when_focused: stop at the first iteration flagged in zone.
-        lost_threshold: windowed centre intensity under which the emitter counts as lost for
-            ``lost_iterations`` iterations (None: never declare lost).
+        lost_threshold: normalised intensity under which the emitter counts as lost when ALL
+            seven measurements of an iteration (six samples and the centre) stay under it for
+            ``lost_iterations`` iterations in a row (None: never declare lost). Using every
+            measurement keeps a blinking emitter (off for a whole iteration only rarely) from
+            being taken for a bleached one.
         should_stop: polled before every sample point; True ends the run ("stopped").
         on_iteration: called with one FOCUS_COLUMNS row (dict of floats) per iteration.
         settle_timeout_s: wait for on-target per move (s).
@@ -300,15 +303,16 @@ def focus(
             in_zone = len(window) == window.maxlen and smoothed >= 1.0 - zone.eps
             if smoothed > best_i and len(window) == window.maxlen:
                 best_i, best_um = smoothed, centre.copy()
-            peak_seen = max(peak_seen, smoothed)
+            signal = iteration_signal(calibration, sample_rates, centre_rate)
+            peak_seen = max(peak_seen, signal)
             if in_zone and t_focus < 0:
                 t_focus = iteration
                 safe.mark_safe(centre)
             label = "in zone" if in_zone else "searching"
             if lost_threshold is not None:
-                low_run = low_run + 1 if smoothed < lost_threshold else 0
+                low_run = low_run + 1 if signal < lost_threshold else 0
                 if low_run >= lost_iterations:
-                    status, reason = _classify_loss(peak_seen, smoothed, lost_threshold)
+                    status, reason = _classify_loss(peak_seen, signal, lost_threshold)
                     label = status
             emit(sample_rates, step_um, in_zone, label)
             if status != NOT_FOCUSED:
@@ -362,8 +366,16 @@ class _Stopped(Exception):
     """Internal: should_stop() became true."""
 
 
+def iteration_signal(calibration: Calibration, sample_rates, centre_rate: float) -> float:
+    """Return the highest normalised intensity of one iteration's seven measurements (six
+    samples and the centre): the evidence that the emitter is still there and on."""
+    rates = np.append(np.asarray(sample_rates, dtype=float), float(centre_rate))
+    return float(np.max(calibration.normalise_rate(rates)))
+
+
 def _classify_loss(peak_seen: float, smoothed: float, threshold: float) -> tuple[str, str]:
-    """Return (status, reason) for an intensity that stayed under ``threshold``.
+    """Return (status, reason) for an intensity that stayed under ``threshold``: ``peak_seen``
+    the highest intensity seen in the run, ``smoothed`` the intensity now.
 
     From intensities alone a bleached emitter and one that left the focal volume at once look
     the same (background everywhere nearby): both are "bleached", the reason says so. "lost"

@@ -2,14 +2,17 @@
 
 Each iteration is the same :class:`~.focusing.FindLoop` iteration :func:`~.focusing.focus` uses
 (the core Focuser's ask/tell, never a copied rule). The drift velocity (µm/s) is a least-squares
-line through the centre positions of the last ``velocity_window_s`` seconds. An emitter whose
-windowed intensity stays under ``lost_threshold`` for ``lost_iterations`` iterations is
-re-focused with :func:`~.focusing.focus`; after ``max_refocus`` re-focus attempts the run gives
-up with status "bleached" (the intensity fell to background after the emitter had been seen)
-or "lost" (some signal left). Detector overload: stop counting, go back to the last position
-that was in zone (or the start) and end with status "detector overload". A hardware fault
-(a communication failure the recovery could not mend) ends the run with status "error".
-Memory is bounded: nothing grows with the run's duration.
+line through the centre positions of the last ``velocity_window_s`` seconds.
+
+Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
+``lost_iterations`` iterations (every measurement of an iteration under it, see
+:func:`~.focusing.iteration_signal`, so that blinking is not taken for a loss) is re-focused
+with :func:`~.focusing.focus`; after ``max_refocus`` re-focus attempts the run gives up with
+status "bleached" (the intensity fell to background after the emitter had been seen), "lost"
+(some signal left) or "not found" (never seen). Detector overload: stop counting, go back to the
+last position that was in zone (or the start) and end with status "detector overload". A
+hardware fault (a communication failure the recovery could not mend) ends the run with status
+"error". Memory is bounded: nothing grows with the run's duration.
 """
 
 from __future__ import annotations
@@ -29,10 +32,12 @@ from .focusing import (
     BLEACHED,
     ERROR,
     LOST,
+    NOT_FOUND,
     FindLoop,
     FocusError,
     _classify_loss,
     focus,
+    iteration_signal,
     move_cap_um,
     resolve_find_parameters,
 )
@@ -51,7 +56,7 @@ REFOCUSING = "refocusing"
 class TrackOutcome:
     """Summary of a :func:`track` run (µm, counts/s, s)."""
 
-    status: str  # finished/stopped/lost/bleached/detector overload/motion refused/error
+    status: str  # finished/stopped/lost/bleached/not found/detector overload/motion refused/error
     reason: str
     iterations: int
     refocus_count: int
@@ -170,7 +175,7 @@ def track(
             if result is None:
                 status, reason = STOPPED, "stopped"
                 break
-            _, _, centre_rate = result
+            sample_rates, _, centre_rate = result
             iteration += 1
             centre = loop.centre_um()
             t = now()
@@ -180,8 +185,9 @@ def track(
             intensity_sum += intensity
             n_intensity += 1
             smoothed = float(np.mean(window))
-            peak_seen = max(peak_seen, smoothed)
-            low_run = low_run + 1 if smoothed < lost_threshold else 0
+            signal = iteration_signal(calibration, sample_rates, centre_rate)
+            peak_seen = max(peak_seen, signal)
+            low_run = low_run + 1 if signal < lost_threshold else 0
             label = TRACKING
             if smoothed >= 1.0 - zone.eps:
                 safe.mark_safe(centre)
@@ -189,11 +195,10 @@ def track(
                 if refocus_count < max_refocus:
                     label = REFOCUSING
                 else:
-                    label, why = _classify_loss(peak_seen, smoothed, lost_threshold)
-                    label = BLEACHED if label == BLEACHED else LOST
+                    label, why = _classify_loss(peak_seen, signal, lost_threshold)
             _emit(on_iteration, iteration, t - t0, centre, centre_rate, intensity, velocity,
                   refocus_count, label)
-            if label in (LOST, BLEACHED):
+            if label in (LOST, BLEACHED, NOT_FOUND):
                 status = label
                 reason = (f"{why}; under {lost_threshold:g} for {lost_iterations} iterations "
                           f"after {refocus_count} re-focus")

@@ -64,6 +64,7 @@ class SimulatedMicroscope:
         self.scenario: Scenario = (scenario if isinstance(scenario, Scenario)
                                    else make_scenario(scenario, self.seed))
         self.sample = self.scenario.sample
+        self._blinking = [i for i, e in enumerate(self.sample.emitters) if e.blinks]
         self.axis_map: dict[str, str] = axis_map
 
         from .e727 import E727Emulator  # written alongside; imported lazily
@@ -88,6 +89,11 @@ class SimulatedMicroscope:
         """Photon source of the counter: counts in [t_start_s, t_start_s + duration_s], with the
         focus at the stage's true position at mid-dwell (not when the period is read out)."""
         t_mid = t_start_s + 0.5 * duration_s
+        for i in self._blinking:
+            # advance each blinking emitter's telegraph to the window start first:
+            # Sample.detect() integrates on-time wrongly (it can go negative) when the
+            # telegraph was last advanced before a switch that precedes the window
+            self.sample.emitter_state(i, t_start_s)
         return self.sample.detect(self.focus_position_um(t_mid), t_start_s, duration_s)
 
     def focus_position_um(self, t_s: float | None = None) -> np.ndarray:
