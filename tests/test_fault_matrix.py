@@ -318,7 +318,7 @@ def test_baseline_runs_are_clean(baseline):
             assert frame.iloc[-1][C.STATUS] == SURVIVED[kind].copy().pop()
 
 
-# -- transport: TCP reconnect, server hand-over --------------------------------------------------
+# -- transport: TCP reconnect, server hand-over ----------------------------------------------
 def test_tcp_links_are_reopened_once_and_the_focus_completes(tmp_path):
     """A network glitch (the server drops the connection) on the stage and on the counter link
     mid-run: each is re-opened once (socket://), ERR? / SS read, the call repeated; the run
@@ -381,7 +381,7 @@ def test_a_client_reconnecting_at_once_gets_its_own_first_reply():
         assert server.clients_refused == 0
 
 
-# -- data safety ------------------------------------------------------------------------------------
+# -- data safety --------------------------------------------------------------------------------
 class _RowProbe(Procedure):
     """Emits rows and reads its own CSV back after each one (from the Worker thread)."""
 
