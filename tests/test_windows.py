@@ -20,7 +20,6 @@ from find_plugin.procedures import columns as C
 from find_plugin.procedures.focus_procedure import FocusProcedure
 from find_plugin.procedures.plots import OTHER_OUTCOME_COLOR, OUTCOME_COLORS, rolling_decimate
 from find_plugin.procedures.windows import (
-    EmitterFocusProcedure,
     FocusWindow,
     SurveyWindow,
     TrackWindow,
@@ -143,16 +142,20 @@ def test_queue_emitters_queues_one_focus_run_per_emitter(qtbot, tmp_path):
     path, rows = _field_list(tmp_path, 3)
     queued = window.queue_emitters(path)
     assert [p.emitter_name for p in queued] == [r[0] for r in rows]
-    assert all(isinstance(p, EmitterFocusProcedure) and p.scenario == "field" for p in queued)
+    assert all(type(p) is FocusProcedure and p.scenario == "field" and p.go_to_start
+               for p in queued)
     assert window.manager.experiments.queue[-1].procedure is queued[-1]
-    qtbot.waitUntil(lambda: all(p.status == Procedure.FINISHED for p in queued),
-                    timeout=RUN_TIMEOUT_MS)
+    # Wait for the manager too: a procedure's status turns FINISHED in the worker thread before
+    # the manager has handled the run's end; a window deleted in between gets late signals.
+    qtbot.waitUntil(lambda: all(p.status == Procedure.FINISHED for p in queued)
+                    and not window.manager.is_running(), timeout=RUN_TIMEOUT_MS)
     files = [e.data_filename for e in window.manager.experiments.queue]
     assert len(set(files)) == 3
     for (name, *coarse), filename in zip(rows, files, strict=True):
         assert f"_{name}_" in Path(filename).name
         loaded = Results.load(filename)
-        assert isinstance(loaded.procedure, EmitterFocusProcedure)
+        assert isinstance(loaded.procedure, FocusProcedure)
+        assert loaded.procedure.emitter_name == name
         first = loaded.data[[C.X, C.Y, C.Z]].to_numpy()[0]
         # iteration 0 is at the emitter's coarse position
         np.testing.assert_allclose(first, np.array(coarse, dtype=float), atol=1e-3)
@@ -289,6 +292,46 @@ def test_close_stops_estimator_and_removes_log_handler(qtbot, tmp_path):
 
 
 def test_parameter_names_keep_declaration_order():
-    names = parameter_names(EmitterFocusProcedure)
+    names = parameter_names(FocusProcedure)
     assert names[:2] == ["stage_address", "counter_address"]
-    assert names[-5:] == ["emitter_name", "start_x", "start_y", "start_z", "transit_step"]
+    assert names[-6:] == ["emitter_name", "go_to_start", "start_x", "start_y", "start_z",
+                          "transit_step"]
+
+
+def test_queue_refuses_invalid_parameters_with_one_message(qtbot, tmp_path, monkeypatch):
+    window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
+    warnings = []
+    monkeypatch.setattr(QtWidgets.QMessageBox, "warning",
+                        staticmethod(lambda parent, title, text: warnings.append(text)))
+    procedure = window.make_procedure()
+    procedure.stage_address = "no such thing"
+    assert window.queue(procedure=procedure) is None
+    procedure = window.make_procedure()
+    procedure.start_x = float("nan")
+    assert window.queue(procedure=procedure) is None
+    assert len(warnings) == 2
+    assert "Stage address (stage_address)" in warnings[0]
+    assert "Start x (start_x) = nan" in warnings[1] and "[-100000, 100000] um" in warnings[1]
+    assert len(window.manager.experiments.queue) == 0
+
+
+def test_focus_run_goes_to_its_start_and_records_the_snr_used(qtbot, tmp_path):
+    window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
+    start = make_scenario("default", 0).start_um + np.array([3.0, -2.0, 1.0])
+    procedure = window.make_procedure()
+    procedure.set_parameters({"go_to_start": True, "start_x": start[0], "start_y": start[1],
+                              "start_z": start[2], "transit_step": 1.0, "emitter_name": "NV0",
+                              "snr": 0.0})
+    with qtbot.waitSignal(window.manager.finished, timeout=RUN_TIMEOUT_MS) as blocker:
+        window.queue(procedure=procedure)
+    experiment = blocker.args[0]
+    assert experiment.procedure.status == Procedure.FINISHED
+    assert "_NV0_" in Path(experiment.data_filename).name
+    loaded = Results.load(experiment.data_filename)
+    np.testing.assert_allclose(loaded.data[[C.X, C.Y, C.Z]].to_numpy()[0], start, atol=1e-6)
+    _, _, snr = experiment.procedure.find_parameters()  # snr 0: the shot-noise estimate
+    assert float(loaded.procedure.snr_used) == pytest.approx(snr, rel=1e-5) and snr > 0
+    emulator = experiment.procedure.closed_hardware.microscope.stage_emulator
+    moves = [t for _, t in emulator.moves_log]
+    steps = np.diff([[m["1"], m["2"], m["3"]] for m in moves if len(m) == 3], axis=0)
+    assert np.linalg.norm(steps, axis=1).max() <= 1.0 + 1e-6  # transit in 1 µm steps

@@ -1,8 +1,11 @@
 """Emitter lists: CSV files of named coarse emitter positions (µm), read strictly.
 
 Format: a header line ``name,x_um,y_um,z_um`` (``x,y,z`` also accepted; column order free, extra
-columns ignored), then one emitter per line. Blank lines and lines starting with ``#`` are
-skipped. Every problem raises :class:`EmitterListError` naming the line number and the field.
+columns ignored), then one emitter per line (LF, CR LF or CR line ends). Blank lines and lines
+starting with ``#`` are skipped. Numbers are plain decimals (``12.5``, ``-3``, ``1e-2``); names are
+at most 100 characters without commas, double quotes or control characters and do not start with
+``#`` (they go unquoted into PyMeasure CSV rows). Every problem raises :class:`EmitterListError`
+naming the line number and the field.
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +22,8 @@ import numpy as np
 
 _AXIS_FIELDS = {"x": ("x_um", "x"), "y": ("y_um", "y"), "z": ("z_um", "z")}
 _NAME_FIELD = "name"
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+MAX_NAME_LENGTH = 100
 
 
 class EmitterListError(ValueError):
@@ -48,8 +55,9 @@ def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
     """Read an emitter list (see the module docstring) from ``path``.
 
     ``limits_um``: optional ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) travel range in µm; a
-    position outside it is rejected. Raises EmitterListError (missing column, empty or
-    non-numeric value, duplicate name, position outside travel, no emitters).
+    position outside it is rejected. Raises EmitterListError (no such or unreadable file, not
+    UTF-8, binary junk, not CSV, missing column, empty, non-numeric or non-finite value, bad or
+    duplicate name, position outside travel, no emitters).
     """
     label = str(path)
     try:
@@ -58,7 +66,53 @@ def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
         raise EmitterListError(label, 0, "file", "no such file") from None
     except UnicodeDecodeError as exc:
         raise EmitterListError(label, 0, "file", f"not UTF-8 text ({exc.reason})") from None
+    except OSError as exc:  # a directory, no permission, an I/O error
+        raise EmitterListError(label, 0, "file",
+                               f"cannot be read ({exc.strerror or exc})") from None
     return parse_emitter_list(text, limits_um, label)
+
+
+def _name_problem(name: str) -> str | None:
+    """Return why ``name`` cannot be an emitter name, or None when it can."""
+    if len(name) > MAX_NAME_LENGTH:
+        return f"name longer than {MAX_NAME_LENGTH} characters"
+    if "," in name or '"' in name:
+        return f"name {name!r} contains a comma or a double quote"
+    if any(unicodedata.category(c) == "Cc" for c in name):
+        return f"name {name!r} contains a control character"
+    if name.startswith("#"):
+        return f"name {name!r} starts with '#' (a comment in CSV files)"
+    return None
+
+
+def _number(raw: str) -> float | str:
+    """Return ``raw`` as a finite float, or the text of the problem."""
+    if not _NUMBER.fullmatch(raw):
+        try:
+            value = float(raw)
+        except (ValueError, OverflowError):
+            return f"not a number: {raw!r}"
+        return f"not finite: {raw!r}" if not math.isfinite(value) else f"not a number: {raw!r}"
+    value = float(raw)
+    return value if math.isfinite(value) else f"not finite: {raw!r}"
+
+
+def _records(text: str, label: str) -> list[tuple[int, list[str]]]:
+    """Return the (line number, cells) of non-blank, non-comment CSV records of ``text``."""
+    text = text.replace("\r\n", "\n").replace("\r", "\n")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    records = []
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return records
+        except csv.Error as exc:
+            raise EmitterListError(label, reader.line_num, "file",
+                                   f"not a readable CSV line ({exc})") from None
+        line = reader.line_num
+        if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#"):
+            records.append((line, row))
 
 
 def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
@@ -70,8 +124,7 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
     if limits_um is not None:
         lower = np.asarray(limits_um[0], dtype=float).reshape(3)
         upper = np.asarray(limits_um[1], dtype=float).reshape(3)
-    rows = [(n, r) for n, r in enumerate(csv.reader(io.StringIO(text)), start=1)
-            if r and any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
+    rows = _records(text, label)
     if not rows:
         raise EmitterListError(label, 0, "header", "empty file (expected name,x_um,y_um,z_um)")
     header_line, header = rows[0]
@@ -81,8 +134,9 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
         found = [k for k in aliases if k in keys]
         if not found:
             want = " or ".join(aliases)
+            shown = ",".join(header)[:200]
             raise EmitterListError(label, header_line, want,
-                                   f"missing column (header is {','.join(header)!r})")
+                                   f"missing column (header is {shown!r})")
         index[field_name] = keys.index(found[0])
     targets: list[EmitterTarget] = []
     seen: dict[str, int] = {}
@@ -94,22 +148,19 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
             return row[i].strip()
 
         name = cell(_NAME_FIELD)
+        problem = _name_problem(name)
+        if problem:
+            raise EmitterListError(label, line, "name", problem)
         if name in seen:
             raise EmitterListError(label, line, "name",
                                    f"duplicate name {name!r} (first on line {seen[name]})")
-        if "," in name or "\n" in name:
-            raise EmitterListError(label, line, "name", f"name {name!r} contains a comma")
         values = []
         for k, axis in enumerate("xyz"):
             raw = cell(axis)
             field_label = header[index[axis]].strip()
-            try:
-                value = float(raw)
-            except ValueError:
-                raise EmitterListError(label, line, field_label,
-                                       f"not a number: {raw!r}") from None
-            if not math.isfinite(value):
-                raise EmitterListError(label, line, field_label, f"not finite: {raw!r}")
+            value = _number(raw[:100])
+            if isinstance(value, str):
+                raise EmitterListError(label, line, field_label, value)
             if lower is not None and not lower[k] <= value <= upper[k]:
                 raise EmitterListError(
                     label, line, field_label,

@@ -9,6 +9,8 @@ stage at a known safe position before closing both instruments.
 from __future__ import annotations
 
 import logging
+import math
+import unicodedata
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,7 @@ from pymeasure.experiment import (
 from ..core import PAPER_SIGMA_UM, Calibration
 from . import columns as C
 from .focusing import focus, resolve_find_parameters
-from .hardware import SIMULATED, Hardware, check_address, open_hardware
+from .hardware import SIMULATED, Hardware, HardwareError, check_address, open_hardware
 from .safety import SafeStage
 
 log = logging.getLogger(__name__)
@@ -39,6 +41,99 @@ FINAL_STATUSES = ("focused", "not focused", "bleached", "lost", "not found")
 
 def _fmt_um(p) -> str:
     return "(" + ", ".join(f"{float(v):.6f}" for v in p) + ")"
+
+
+class ParameterError(ValueError):
+    """A procedure parameter is missing or outside what it allows.
+
+    Attributes: ``parameter`` (attribute name, e.g. ``"dwell"``), ``label`` (the name shown in the
+    window, e.g. ``"Dwell"``), ``value`` (what was given) and ``allowed`` (a human description
+    of the allowed values, with units).
+    """
+
+    def __init__(self, parameter: str, label: str, value: object, allowed: str) -> None:
+        self.parameter = parameter
+        self.label = label
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{label} ({parameter}) = {value!r}: must be {allowed}")
+
+
+def _range_text(parameter, kind: str) -> str:
+    units = f" {parameter.units}" if getattr(parameter, "units", None) else ""
+    return f"{kind} in [{parameter.minimum:g}, {parameter.maximum:g}]{units}"
+
+
+def _number(name: str, parameter, value, integer: bool):
+    """Return ``value`` as a finite float/int inside the parameter's range (ParameterError)."""
+    kind = "an integer" if integer else "a finite number"
+    allowed = _range_text(parameter, kind)
+    raw = value
+    if isinstance(value, bool):
+        raise ParameterError(name, parameter.name, raw, allowed)
+    if isinstance(value, str):
+        text, _, units = value.strip().partition(" ")
+        if units and units != getattr(parameter, "units", None):
+            raise ParameterError(name, parameter.name, raw,
+                                 allowed + f" (units {units!r} do not match)")
+        value = text
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(name, parameter.name, raw, allowed) from None
+    if not math.isfinite(number) or (integer and number != int(number)):
+        raise ParameterError(name, parameter.name, raw, allowed)
+    if not parameter.minimum <= number <= parameter.maximum:
+        raise ParameterError(name, parameter.name, raw, allowed)
+    return int(number) if integer else number
+
+
+def check_text(name: str, label: str, value: object, max_length: int = 1000,
+               forbidden: str = "") -> str:
+    """Return ``value`` stripped if it is text fit for a PyMeasure CSV header line.
+
+    Refuses (ParameterError) non-strings, control characters (newlines, tabs, NUL: they would
+    break the header), the characters in ``forbidden`` and more than ``max_length`` characters.
+    """
+    extra = "".join(f", {c!r}" for c in forbidden)
+    allowed = f"text of at most {max_length} characters without control characters{extra}"
+    if not isinstance(value, str):
+        raise ParameterError(name, label, value, allowed)
+    text = value.strip()
+    if (len(text) > max_length or any(c in text for c in forbidden)
+            or any(unicodedata.category(c) == "Cc" for c in text)):
+        raise ParameterError(name, label, value, allowed)
+    return text
+
+
+def validate_parameter(name: str, parameter: Parameter, value: object) -> object:
+    """Return ``value`` converted for ``parameter`` (attribute ``name``); ParameterError naming
+    the parameter and its allowed values (range and units) otherwise.
+
+    Stricter than PyMeasure's own conversion: NaN and infinity are refused, an integer
+    parameter refuses 2.5 instead of truncating it, and a boolean refuses anything but
+    true/false/0/1.
+    """
+    if value is None:
+        raise ParameterError(name, parameter.name, value, "a value (it is not set)")
+    if isinstance(parameter, BooleanParameter):
+        if isinstance(value, (bool, np.bool_)):
+            return bool(value)
+        if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+            return value.strip().lower() == "true"
+        if isinstance(value, (int, float)) and value in (0, 1):
+            return bool(value)
+        raise ParameterError(name, parameter.name, value, "true or false")
+    if isinstance(parameter, IntegerParameter):
+        return _number(name, parameter, value, integer=True)
+    if isinstance(parameter, FloatParameter):
+        return _number(name, parameter, value, integer=False)
+    if isinstance(parameter, ListParameter):
+        choices = [str(c) for c in parameter.choices]
+        if str(value) not in choices:
+            raise ParameterError(name, parameter.name, value, "one of " + ", ".join(choices))
+        return parameter.convert(value)
+    return check_text(name, parameter.name, value)
 
 
 class FindProcedure(Procedure):
@@ -83,6 +178,7 @@ class FindProcedure(Procedure):
     start_position = Metadata("Start (um)", default="unknown")
     delta_used = Metadata("Delta used", default=0.0, fmt="%.6g")
     learning_rate_used = Metadata("Learning rate used", default=0.0, fmt="%.6g")
+    snr_used = Metadata("SNR used", default=0.0, fmt="%.6g")
 
     #: Set by run_headless() / a window before the run: where the CSV goes (optional).
     output_path: Path | None = None
@@ -94,6 +190,33 @@ class FindProcedure(Procedure):
         self._start_um: np.ndarray | None = None
         self._safe_um: np.ndarray | None = None
         self._completed = False
+
+    # -- validation ---------------------------------------------------------------------
+    def validate(self) -> None:
+        """Check every parameter; raise one ValueError naming the first bad one.
+
+        Called at the start of ``startup()`` (before any hardware is opened, so before any
+        motion) and by the headless command line before a run is started. Each value is
+        converted (see :func:`validate_parameter`: range, units, NaN/inf, integers) and stored
+        back; then the addresses (both "simulated" or both real), the calibration and the FiND
+        parameters are checked together. Subclasses extend :meth:`_validate_more`.
+        """
+        for name, parameter in self._parameters.items():
+            value = validate_parameter(name, parameter, getattr(self, name))
+            setattr(self, name, value)
+        stage = check_address("Stage address (stage_address)", str(self.stage_address))
+        counter = check_address("Counter address (counter_address)", str(self.counter_address))
+        if (stage == SIMULATED) != (counter == SIMULATED):
+            raise HardwareError(
+                "Stage address (stage_address) and Counter address (counter_address) must both "
+                f"be 'simulated' or both real addresses (got {self.stage_address!r} and "
+                f"{self.counter_address!r})")
+        self.calibration()  # ValueError naming sigma/I_max/background/dwell
+        self.find_parameters()  # ValueError naming snr/delta/learning_rate
+        self._validate_more()
+
+    def _validate_more(self) -> None:
+        """Subclass hook: checks that involve several parameters or files."""
 
     # -- helpers ------------------------------------------------------------------------
     def calibration(self) -> Calibration:
@@ -123,8 +246,8 @@ class FindProcedure(Procedure):
     # -- lifecycle ----------------------------------------------------------------------
     def startup(self) -> None:
         """Validate parameters, open the hardware and record where the run starts."""
-        self.calibration()  # raises ValueError naming a bad parameter
-        d, lam, _ = self.find_parameters()
+        self.validate()  # one clear ValueError before anything is opened or moved
+        d, lam, snr = self.find_parameters()
         self.hardware = self.open()
         if not self.hardware.stage.servo_on():
             raise RuntimeError("closed-loop servo is off on the stage; switch it on first")
@@ -137,6 +260,7 @@ class FindProcedure(Procedure):
         self.start_position = _fmt_um(self._start_um)
         self.delta_used = d
         self.learning_rate_used = lam
+        self.snr_used = snr
         log.info("%s: hardware %s, start %s µm", type(self).__name__, self.hardware_used,
                  self.start_position)
 
@@ -162,6 +286,12 @@ class FindProcedure(Procedure):
 class FocusProcedure(FindProcedure):
     """Focus on the emitter near the current stage position with FiND (one row per iteration).
 
+    With "Go to start" the stage first travels to (Start x, Start y, Start z) µm in checked
+    steps of at most "Transit step" µm inside the travel (as a survey does between emitters);
+    the run then focuses from there (its bounding box is around that start), and an unfinished
+    run returns there. "Emitter name" labels the run (e.g. one emitter of a list, see
+    ``FocusWindow.queue_emitters``).
+
     The last row is a summary: Status is the outcome (focused / not focused / bleached / lost /
     not found), t_focus and Reason are filled, X/Y/Z is where the stage was left.
     """
@@ -169,8 +299,54 @@ class FocusProcedure(FindProcedure):
     max_iterations = IntegerParameter("Max iterations", default=60, minimum=1, maximum=100000)
     zone_window = IntegerParameter("In-zone window", default=3, minimum=1, maximum=100)
     stop_when_focused = BooleanParameter("Stop when focused", default=True)
+    emitter_name = Parameter("Emitter name", default="",
+                             description="optional label of the emitter (no commas)")
+    go_to_start = BooleanParameter("Go to start", default=False)
+    start_x = FloatParameter("Start x", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    start_y = FloatParameter("Start y", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    start_z = FloatParameter("Start z", units="um", default=50.0, minimum=-1e5, maximum=1e5)
+    transit_step = FloatParameter("Transit step", units="um", default=10.0, minimum=0.01,
+                                  maximum=100.0)
 
     DATA_COLUMNS = [*C.FOCUS_COLUMNS, C.T_FOCUS, C.REASON]
+
+    def _validate_more(self) -> None:
+        """The emitter name is a CSV-safe label (as in an emitter list)."""
+        self.emitter_name = check_text("emitter_name", "Emitter name", self.emitter_name,
+                                       max_length=100, forbidden=',"')
+
+    def start_goal_um(self) -> np.ndarray:
+        """Get the (x, y, z) start position in µm from the Start x/y/z parameters."""
+        return np.array([float(self.start_x), float(self.start_y), float(self.start_z)])
+
+    def startup(self) -> None:
+        """Open the hardware (FindProcedure.startup); with "Go to start", travel there."""
+        super().startup()
+        if bool(self.go_to_start):
+            self._travel_to_start()
+
+    def _travel_to_start(self) -> None:
+        """Travel to the start position in checked transit steps (refused before any motion
+        when it is outside the stage travel)."""
+        assert self.hardware is not None
+        goal = self.start_goal_um()
+        lower, upper = (np.asarray(v, dtype=float) for v in self.hardware.stage.limits_um())
+        for k, axis in enumerate("xyz"):
+            if not lower[k] <= goal[k] <= upper[k]:
+                raise ParameterError(f"start_{axis}", f"Start {axis}", float(goal[k]),
+                                     f"a position inside the stage travel "
+                                     f"[{lower[k]:g}, {upper[k]:g}] um")
+        transit = SafeStage(self.hardware.stage, max_step_um=float(self.transit_step))
+        label = f" {self.emitter_name}" if self.emitter_name else ""
+        if not transit.travel_to_um(goal, self.should_stop, settle_timeout_s=1.0):
+            if self.should_stop():
+                return
+            raise RuntimeError(f"stage did not reach the start{label} at "
+                               f"{goal.tolist()} µm")
+        self._start_um = goal.copy()
+        self._safe_um = goal.copy()
+        self.start_position = _fmt_um(goal)
+        log.info("at the start%s, %s µm", label, self.start_position)
 
     def execute(self) -> None:
         """Run focusing.focus() and emit its rows, progress and the summary row."""

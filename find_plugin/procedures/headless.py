@@ -174,6 +174,12 @@ def _check_hardware_args(args: argparse.Namespace) -> None:
     check_address("--counter", args.counter)
 
 
+def _refuse(exc: ValueError) -> int:
+    """Print one clear error for bad input (no traceback) and return the exit code 2."""
+    sys.stderr.write(f"error: {exc}\n")
+    return 2
+
+
 def _f(value, digits: int = 4) -> str:
     try:
         return f"{float(value):.{digits}f}"
@@ -201,8 +207,12 @@ def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     from .focus_procedure import FocusProcedure
 
     out = stream if stream is not None else sys.stdout
-    _check_hardware_args(args)
-    procedure = FocusProcedure(**_procedure_kwargs(args))
+    try:  # bad input: one clear error before any hardware is opened
+        _check_hardware_args(args)
+        procedure = FocusProcedure(**_procedure_kwargs(args))
+        procedure.validate()
+    except ValueError as exc:
+        return _refuse(exc)
     path, code = _run(procedure, args)
     out.write(f"wrote {path}\n")
     row = _last_data_row(path)
@@ -228,12 +238,16 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     from .track_procedure import TrackProcedure
 
     out = stream if stream is not None else sys.stdout
-    _check_hardware_args(args)
     kw = _procedure_kwargs(args)
     kw["duration"] = args.duration
     if args.decimate is not None:
         kw["decimate"] = args.decimate
-    procedure = TrackProcedure(**kw)
+    try:  # bad input: one clear error before any hardware is opened
+        _check_hardware_args(args)
+        procedure = TrackProcedure(**kw)
+        procedure.validate()
+    except ValueError as exc:
+        return _refuse(exc)
     path, code = _run(procedure, args)
     out.write(f"wrote {path}\n")
     row = _last_data_row(path)
@@ -262,9 +276,6 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     from .survey_procedure import SurveyProcedure
 
     out = stream if stream is not None else sys.stdout
-    _check_hardware_args(args)
-    if args.emitters:
-        read_emitter_list(args.emitters)  # one clear error before anything is opened
     kw = _procedure_kwargs(args)
     kw["emitter_file"] = args.emitters
     if args.trace_periods is not None:
@@ -272,8 +283,16 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     output = Path(args.output)
     if output.is_file():
         kw["resume_from"] = str(output)
+    try:  # bad input: one clear error before any hardware is opened
+        _check_hardware_args(args)
+        if args.emitters:
+            read_emitter_list(args.emitters)
+        procedure = SurveyProcedure(**kw)
+        procedure.validate()
+    except ValueError as exc:
+        return _refuse(exc)
+    if output.is_file():
         out.write(f"resuming the survey in {output}\n")
-    procedure = SurveyProcedure(**kw)
     path, code = _run(procedure, args)
     if procedure.generated_list is not None:
         out.write(f"wrote {procedure.generated_list}\n")

@@ -22,7 +22,7 @@ from pymeasure.experiment import (
 
 from . import columns as C
 from .emitters import EmitterTarget, parse_emitter_list, read_emitter_list
-from .focus_procedure import SCENARIOS, FindProcedure
+from .focus_procedure import SCENARIOS, FindProcedure, ParameterError
 from .survey import read_survey_rows, survey
 
 log = logging.getLogger(__name__)
@@ -57,8 +57,32 @@ class SurveyProcedure(FindProcedure):
         self.generated_list: Path | None = None
         self.summary_text = "survey not run"
 
+    def _validate_more(self) -> None:
+        """The emitter list (when given) reads cleanly; "Resume from" is a survey CSV."""
+        listed = str(self.emitter_file).strip()
+        if listed:
+            parse_check = read_emitter_list(listed)  # EmitterListError: line and field
+            if not parse_check:  # pragma: no cover - read_emitter_list refuses empty lists
+                raise ParameterError("emitter_file", "Emitter list", listed, "a non-empty list")
+        elif str(self.stage_address).strip().lower() != "simulated":
+            raise ParameterError("emitter_file", "Emitter list", listed,
+                                 "an emitter list CSV (required on real hardware)")
+        previous = str(self.resume_from).strip()
+        if previous:
+            path = Path(previous)
+            if not path.is_file():
+                raise ParameterError("resume_from", "Resume from", previous,
+                                     "an existing survey CSV (no such file)")
+            try:
+                read_survey_rows(path)
+            except (ValueError, UnicodeError) as exc:
+                raise ParameterError("resume_from", "Resume from", previous,
+                                     f"a survey CSV ({exc})") from None
+
     def startup(self) -> None:
-        """Read (or generate) the emitter list and the rows to resume, then open hardware."""
+        """Validate, read (or generate) the emitter list and the rows to resume, then open
+        hardware."""
+        self.validate()  # before the resumed file is read and before any hardware is opened
         previous = str(self.resume_from).strip()
         self.previous_rows = read_survey_rows(previous) if previous else []
         super().startup()

@@ -10,12 +10,13 @@ PyMeasure's behaviour the windows:
 - tear down cleanly on close: abort a running procedure and wait for it, stop the estimator
   thread, and remove the log handler ``ManagedWindow`` put on the root logger (PyMeasure 0.16
   does neither; see the notes);
+- refuse to queue a procedure whose parameters do not validate (``procedure.validate()``), with
+  one message naming the parameter and its allowed range;
 - Focus only: "Add emitters from file..." queues one FocusProcedure per emitter of an emitter list
-  (:meth:`FocusWindow.queue_emitters`), because PyMeasure's sequencer only builds Cartesian
-  products and cannot pair x, y, z.
+  (:meth:`FocusWindow.queue_emitters`, "Go to start" at the emitter's coarse position), because
+  PyMeasure's sequencer only builds Cartesian products and cannot pair x, y, z.
 
-Track and survey procedures are imported when their window is made; the focus procedure is
-imported here because :class:`EmitterFocusProcedure` extends it.
+Track and survey procedures are imported when their window is made.
 """
 
 from __future__ import annotations
@@ -30,11 +31,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 from pymeasure.display.Qt import QtCore, QtWidgets
 from pymeasure.display.windows import ManagedWindow
 from pymeasure.experiment import (
-    FloatParameter,
     Procedure,
     Results,
     unique_filename,
@@ -44,7 +43,6 @@ from pymeasure.experiment.parameters import Parameter
 from . import columns as col
 from .focus_procedure import FocusProcedure
 from .plots import FocusTab, ResultsTab, SurveyTab, TrackTab
-from .safety import SafeStage
 
 log = logging.getLogger(__name__)
 
@@ -162,9 +160,18 @@ class FindWindow(ManagedWindow):
         """Queue ``procedure`` (default: from the inputs) in a new data file; return the Experiment.
 
         Works with and without ``enable_file_input`` and accepts ``procedure=`` for the sequencer.
+        A procedure whose ``validate()`` fails is not queued: the message (naming the parameter
+        and its allowed range) is logged and shown, and None is returned.
         """
         if procedure is None:
             procedure = self.make_procedure()
+        validate = getattr(procedure, "validate", None)
+        if callable(validate):
+            try:
+                validate()
+            except ValueError as error:
+                self.report_invalid(error)
+                return None
         filename = self.new_filename(procedure)
         if os.path.exists(filename):  # unique_filename guarantees it; Results would reload it
             raise FileExistsError(f"refusing to reuse the data file {filename}")
@@ -174,6 +181,11 @@ class FindWindow(ManagedWindow):
         experiment = self.new_experiment(results)
         self.manager.queue(experiment)
         return experiment
+
+    def report_invalid(self, error: Exception) -> None:
+        """Log and show (a warning box) why a procedure was not queued."""
+        log.error("Not queued: %s", error)
+        QtWidgets.QMessageBox.warning(self, "Invalid parameters", str(error))
 
     # -- teardown -------------------------------------------------------------------------------
     def release(self, wait_s: float = ABORT_WAIT_S) -> None:
@@ -243,70 +255,49 @@ class FocusWindow(FindWindow):
             QtWidgets.QMessageBox.warning(self, "Emitter list", str(error))
 
     def queue_emitters(self, path: str | os.PathLike, limits_um=None) -> list[Procedure]:
-        """Queue one :class:`EmitterFocusProcedure` per emitter in ``path``, in file order.
+        """Queue one :class:`FocusProcedure` per emitter in ``path``, in file order.
 
-        Each run first travels to its emitter's coarse position, then focuses; all other
+        Each run has "Go to start" on at its emitter's coarse position (µm) and "Emitter name"
+        set, so it first travels there in checked transit steps, then focuses; all other
         parameters are the current inputs. ``limits_um`` (lower, upper) goes to
         ``read_emitter_list`` (positions outside are rejected, naming the line and field).
-        Returns the queued procedures. A run that fails does not stall the rest (see
-        :meth:`_continue_after_failure`).
+        Nothing is queued when the list or the inputs are invalid (ValueError naming the line
+        and field, or the parameter). Returns the queued procedures. A run that fails does not
+        stall the rest (see :meth:`_continue_after_failure`).
         """
         from .emitters import read_emitter_list
 
         targets = read_emitter_list(path, limits_um=limits_um)
+        cls = (self.procedure_class if "go_to_start" in parameter_names(self.procedure_class)
+               else FocusProcedure)
         values = self.make_procedure().parameter_values()
-        queued: list[Procedure] = []
+        procedures: list[Procedure] = []
         for target in targets:
-            procedure = EmitterFocusProcedure()
+            procedure = cls()
             procedure.set_parameters(values, except_missing=False)
             procedure.set_parameters(emitter_parameters(target.name, target.position_um))
+            validate = getattr(procedure, "validate", None)
+            if callable(validate):
+                validate()  # all or nothing: raise before anything is queued
+            procedures.append(procedure)
+        for procedure in procedures:
             self.queue(procedure=procedure)
-            queued.append(procedure)
-        log.info("Queued %d focus runs from %s", len(queued), path)
-        return queued
+        log.info("Queued %d focus runs from %s", len(procedures), path)
+        return procedures
 
     def _continue_after_failure(self, experiment) -> None:
         """Start the next queued run after a failed emitter run (PyMeasure would stall)."""
-        if (isinstance(experiment.procedure, EmitterFocusProcedure)
+        if (bool(getattr(experiment.procedure, "go_to_start", False))
                 and not self.manager.is_running() and self.manager.experiments.has_next()):
             self.manager.next()
 
 
-class EmitterFocusProcedure(FocusProcedure):
-    """A FocusProcedure that first travels to one listed emitter's coarse position (µm).
-
-    The move goes in checked steps of at most ``Transit step`` (µm) inside the stage travel;
-    the run then focuses from there exactly like FocusProcedure (its bounding box is around the
-    emitter's coarse position), and an unfinished run returns there.
-    """
-
-    emitter_name = Parameter("Emitter", default="")
-    start_x = FloatParameter("Start x", units="um", default=50.0, minimum=-1e5, maximum=1e5)
-    start_y = FloatParameter("Start y", units="um", default=50.0, minimum=-1e5, maximum=1e5)
-    start_z = FloatParameter("Start z", units="um", default=50.0, minimum=-1e5, maximum=1e5)
-    transit_step = FloatParameter("Transit step", units="um", default=10.0, minimum=0.01,
-                                  maximum=100.0)
-
-    def startup(self) -> None:
-        """Open the hardware (FocusProcedure.startup), then travel to the emitter."""
-        super().startup()
-        goal = np.array([float(self.start_x), float(self.start_y), float(self.start_z)])
-        transit = SafeStage(self.hardware.stage, max_step_um=float(self.transit_step))
-        if not transit.travel_to_um(goal, self.should_stop, settle_timeout_s=1.0):
-            if self.should_stop():
-                return
-            raise RuntimeError(f"stage did not reach emitter {self.emitter_name!r} at "
-                               f"{goal.tolist()} µm")
-        self._start_um = goal.copy()
-        self._safe_um = goal.copy()
-        self.start_position = "(" + ", ".join(f"{v:.6f}" for v in goal) + ")"
-        log.info("at emitter %s, %s µm", self.emitter_name, self.start_position)
-
-
 def emitter_parameters(name: str, position_um: Sequence[float]) -> dict[str, object]:
-    """Return the EmitterFocusProcedure parameter values for one emitter (µm)."""
+    """Return the FocusProcedure parameter values for one listed emitter (µm): go to its
+    coarse position first, labelled with its name."""
     x, y, z = (float(v) for v in position_um)
-    return {"emitter_name": str(name), "start_x": x, "start_y": y, "start_z": z}
+    return {"emitter_name": str(name), "go_to_start": True, "start_x": x, "start_y": y,
+            "start_z": z}
 
 
 class TrackWindow(FindWindow):
