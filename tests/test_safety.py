@@ -3,6 +3,8 @@ controller (checked on the E-727 emulator's own command log), step cap, retreat,
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -191,3 +193,120 @@ def test_bad_addresses_give_one_clear_error_before_anything_opens():
         open_hardware("banana", "simulated")
     with pytest.raises(HardwareError, match="both be 'simulated'"):
         open_hardware("simulated", "socket://127.0.0.1:1")
+
+
+# -- communication faults: one recovery attempt, then a clear error (issue 6 item 4) -------------
+def test_dropped_stage_reply_flush_err_and_position_reread_then_the_call_is_repeated():
+    """Byte-exact on the E-727 emulator: the lost POS? reply is followed by the driver's ERR?,
+    then the recovery's ERR? and POS?, then the repeated POS?."""
+    from find_plugin.sim.microscope import fault_next_reply
+
+    hw = open_hardware(seed=1)
+    try:
+        emulator = hw.microscope.stage_emulator
+        hw.stage.position_um()
+        n = len(emulator.log)
+        fault_next_reply(emulator, "drop_reply", 1.0)
+        p = hw.stage.position_um()
+        assert emulator.log[n:] == [b"POS? 1 2 3\n", b"ERR?\n", b"ERR?\n", b"POS? 1 2 3\n",
+                                    b"POS? 1 2 3\n"]
+        assert np.all(np.abs(p - hw.microscope.scenario.start_um) < 0.05)
+        assert hw.stage.recovered == 1 and "ERR? 0" in hw.stage.events[0]
+    finally:
+        hw.close()
+
+
+def test_dropped_counter_reply_flush_ss_then_the_count_is_repeated():
+    from find_plugin.sim.microscope import fault_next_reply
+
+    hw = open_hardware(seed=1)
+    try:
+        emulator = hw.microscope.counter_emulator
+        hw.counter.rate_cps(2e-3)
+        n = len(emulator.log)
+        fault_next_reply(emulator, "drop_reply", 1.0)
+        assert hw.counter.rate_cps(2e-3) > 0
+        # CR CS SS(lost) SS(driver's diagnosis) | recovery: SS | repeated: CR CS SS QA
+        assert emulator.log[n:] == [b"CR", b"CS", b"SS", b"SS", b"SS", b"CR", b"CS", b"SS",
+                                    b"QA"]
+        assert hw.counter.recovered == 1
+    finally:
+        hw.close()
+
+
+def test_a_dead_link_gives_one_clear_error_within_a_second_and_no_second_recovery():
+    from find_plugin.procedures.recovery import StageFault
+
+    hw = open_hardware(seed=1)
+    try:
+        emulator = hw.microscope.stage_emulator
+        emulator.faults.drop_reply = 1.0
+        t0 = time.monotonic()
+        with pytest.raises(StageFault) as info:
+            hw.stage.position_um()
+        assert time.monotonic() - t0 < 1.0
+        msg = str(info.value)
+        assert "position read (POS?)" in msg and "one recovery attempt" in msg
+        assert "no reply" in msg and hw.stage.broken is info.value
+        n = len(emulator.log)
+        t0 = time.monotonic()
+        with pytest.raises(StageFault, match="not tried again"):
+            hw.stage.servo_on()
+        assert time.monotonic() - t0 < 0.6 and b"POS? 1 2 3\n" not in emulator.log[n:]
+        emulator.faults.drop_reply = 0.0  # the link is back: calls work and recover again
+        assert hw.stage.servo_on() and hw.stage.broken is None
+    finally:
+        hw.close()
+
+
+def test_refusals_and_overflow_are_not_communication_faults():
+    from find_plugin.instruments.sr400 import CounterOverflowError
+    from find_plugin.procedures.recovery import RecoveringCounter, RecoveringStage
+
+    class Refusing(FakeStage):
+        def move_to_um(self, p):
+            raise ValueError("target outside the travel range")
+
+    stage = RecoveringStage(Refusing())
+    with pytest.raises(ValueError, match="travel range"):
+        stage.move_to_um((50, 50, 50))
+    assert stage.recoveries == 0
+
+    class Overflowing(FakeCounter):
+        def rate_cps(self, dwell_s):
+            raise CounterOverflowError("overflow")
+
+    counter = SafeCounter(RecoveringCounter(Overflowing(FakeStage())))
+    with pytest.raises(DetectorOverload, match="overflow"):
+        counter.rate_cps(1e-3)
+    assert counter.counter.recoveries == 0
+
+
+def test_a_fault_that_persists_after_the_recovery_names_both_errors():
+    from find_plugin.instruments.pi_gcs import GCSTimeoutError
+    from find_plugin.procedures.recovery import RecoveringStage, StageFault
+
+    class Flaky(FakeStage):
+        fails = 2
+
+        def position_um(self):
+            if self.fails:
+                self.fails -= 1
+                raise GCSTimeoutError("POS? 1 2 3", "no reply within the timeout")
+            return super().position_um()
+
+        def target_um(self):
+            return self._t.copy()
+
+    once = Flaky()
+    once.fails = 1
+    assert np.allclose(RecoveringStage(once).target_um(), 50.0)  # untouched call
+    twice = RecoveringStage(Flaky())
+    with pytest.raises(StageFault) as info:
+        twice.position_um()  # first try fails, the recovery's POS? fails: gave up
+    assert info.value.first_error.code == -1 and "recovery: failed" in str(info.value)
+    ok = Flaky()
+    ok.fails = 1
+    wrapped = RecoveringStage(ok)
+    wrapped.target_um()
+    assert np.allclose(wrapped.position_um(), 50.0) and wrapped.recovered == 1
