@@ -29,6 +29,7 @@ between threads should wrap such accesses in ``with controller.lock:``.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import threading
 import time
@@ -143,21 +144,27 @@ def _axis_value(reply: str) -> str:
     return reply.split("=", 1)[1].strip()
 
 
+_GCS_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+
+
+def _is_gcs_number(text: str) -> bool:
+    """Return True for a finite decimal number as a controller sends it (``1.883e+01``); not
+    ``nan``, ``inf``, ``1_0`` or an overflowing ``1e999``, which only a garbled reply holds."""
+    return bool(_GCS_NUMBER.fullmatch(text)) and math.isfinite(float(text))
+
+
 def _axis_float(reply: str) -> str:
     value = _axis_value(reply)
-    try:
-        float(value)
-    except ValueError:
-        raise GCSReplyError(detail=f"not a number in reply {reply!r}") from None
+    if not _is_gcs_number(value):
+        raise GCSReplyError(detail=f"not a number in reply {reply!r}")
     return value
 
 
-def _axis_int(reply: str) -> str:
+def _axis_flag(reply: str) -> str:
+    """Return ``"0"`` or ``"1"`` from a single-line ``axis=flag`` reply; GCSReplyError else."""
     value = _axis_value(reply)
-    try:
-        int(value)
-    except ValueError:
-        raise GCSReplyError(detail=f"not an integer in reply {reply!r}") from None
+    if value not in ("0", "1"):
+        raise GCSReplyError(detail=f"not 0 or 1 in reply {reply!r}")
     return value
 
 
@@ -208,7 +215,7 @@ class PIGCSAxis(Channel):
         validator=strict_discrete_set,
         values={True: 1, False: 0},
         map_values=True,
-        preprocess_reply=_axis_int,
+        preprocess_reply=_axis_flag,
         cast=int,
         check_set_errors=True,
     )
@@ -218,7 +225,7 @@ class PIGCSAxis(Channel):
         """Get whether the axis is on target within its settling window (``ONT?``).""",
         values={True: 1, False: 0},
         map_values=True,
-        preprocess_reply=_axis_int,
+        preprocess_reply=_axis_flag,
         cast=int,
     )
 
@@ -550,7 +557,11 @@ class PIGCSController(Instrument):
         with self.lock:
             if self._axis_ids is None:
                 lines = self.query("SAI?")
-                self._create_axes(line.strip() for line in lines)
+                try:
+                    self._create_axes(line.strip() for line in lines)
+                except ValueError as exc:  # a garbled reply, not a caller error
+                    self._resync()
+                    raise GCSReplyError("SAI?", f"unusable axis list {lines!r}: {exc}") from None
             return self._axis_ids  # type: ignore[return-value]
 
     @property
@@ -606,11 +617,10 @@ class PIGCSController(Instrument):
 
     def _query_axes_float(self, mnemonic: str, axes: Iterable[str] | None) -> dict[str, float]:
         raw = self._query_axes(mnemonic, axes)
-        try:
-            return {a: float(v) for a, v in raw.items()}
-        except ValueError:
+        if not all(_is_gcs_number(v) for v in raw.values()):
             self._resync()
-            raise GCSReplyError(mnemonic, f"not a number in {raw!r}") from None
+            raise GCSReplyError(mnemonic, f"not a number in {raw!r}")
+        return {a: float(v) for a, v in raw.items()}
 
     def _query_axes_bool(self, mnemonic: str, axes: Iterable[str] | None) -> dict[str, bool]:
         raw = self._query_axes(mnemonic, axes)

@@ -254,8 +254,9 @@ _INT_REPLY = re.compile(r"^[+-]?\d+$")
 
 
 def _checked_count(value, command: str) -> int:
-    """get_process of count queries: PyMeasure keeps an uncastable reply as str; refuse it."""
-    if isinstance(value, int):
+    """get_process of count queries: PyMeasure keeps an uncastable reply as str; refuse it, and
+    a count outside -1 (no data) … 10⁹−1, which no SR400 period can hold."""
+    if isinstance(value, int) and -1 <= value <= MAX_COUNTS:
         return value
     raise CounterError(f"SR400: unexpected reply {value!r} to {command!r}")
 
@@ -348,7 +349,15 @@ class SR400(Instrument):
     def dwell_between(self) -> float:
         """Control the dwell between periods in s: 0 (external trigger) or 2E-3 … 6E1 s with one
         significant digit (DT). A value with more digits raises ValueError."""
-        value = float(self._dwell_between)
+        raw = self._dwell_between
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            raise CounterError(f"SR400: unexpected reply {raw!r} to 'DT'") from None
+        low, high = DWELL_BETWEEN_RANGE_S
+        if not (value == 0 or low <= value <= high):
+            raise CounterError(f"SR400: dwell between {value!r} s from 'DT' is outside 0 or "
+                               f"{low:g} … {high:g} s")
         self._dwell_between_s = value
         return value
 
@@ -507,11 +516,11 @@ class SR400(Instrument):
 
     def point_a(self, m: int) -> int:
         """Get point ``m`` (1 … 2000) of the A scan buffer (``QA m``); -1 when absent."""
-        return self._query_int(f"QA{self._point_index(m)}")
+        return _checked_count(self._query_int(f"QA{self._point_index(m)}"), "QA")
 
     def point_b(self, m: int) -> int:
         """Get point ``m`` (1 … 2000) of the B scan buffer (``QB m``); -1 when absent."""
-        return self._query_int(f"QB{self._point_index(m)}")
+        return _checked_count(self._query_int(f"QB{self._point_index(m)}"), "QB")
 
     @staticmethod
     def _point_index(m: int) -> int:
@@ -622,7 +631,7 @@ class SR400(Instrument):
         self.write("CR")
         self.write("CS")
         self._wait_data_ready(achieved, "CR; CS")
-        value = self._query_int("QA")
+        value = _checked_count(self._query_int("QA"), "QA")
         if value < 0:
             raise CounterError("SR400: QA returned -1 (no data) although data ready was set")
         return value
@@ -657,7 +666,11 @@ class SR400(Instrument):
                 if self._monotonic() > deadline or time.monotonic() > wall_deadline:
                     self._raise_no_reply(f"FA (point {i + 1} of {n_periods})")
                 line = self._read_line()
-            counts[i] = self._parse_int(line, f"FA (point {i + 1} of {n_periods})")
+            context = f"FA (point {i + 1} of {n_periods})"
+            value = self._parse_int(line, context)
+            if not 0 <= value <= MAX_COUNTS:
+                raise CounterError(f"SR400: unexpected count {value!r} in {context}")
+            counts[i] = value
         self._read_status(f"FA ({n_periods} points)")
         return counts
 
