@@ -222,12 +222,20 @@ def read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
     return frame
 
 
-def check_stage(proc, kind: str) -> None:
-    """The stage ended inside travel and box, is not moving, and no MOV ever left the box."""
+def check_stage(proc, kind: str, link_alive: bool = True) -> None:
+    """The stage ended inside travel and box, is not moving, no MOV ever left the box, no
+    AutoZero was ever sent, and (link alive) the last motion command was a halt."""
     m = proc.closed_hardware.microscope
     emulator = m.stage_emulator
+    mnemonics = [c.split(b" ")[0].strip().upper() for c in emulator.log]
+    assert b"ATZ" not in mnemonics
     idx = [m.axis_map[a] for a in "xyz"]
     names = list(emulator.axis_names)
+    if link_alive:  # halted last, or (after a failure) gone back to where the run started
+        motion = [c for c in mnemonics if c in (b"MOV", b"MVR", b"HLT", b"STP", b"\x18")]
+        final_target = emulator.target_um()[[names.index(a) for a in idx]]
+        assert motion[-1] == b"HLT" or np.allclose(final_target, m.scenario.start_um,
+                                                   atol=1e-6)
     targets = [np.array([t[a] if a in t else np.nan for a in idx]) for _, t in
                emulator.moves_log]
     assert targets, "no move at all"
@@ -293,6 +301,13 @@ def test_fault_matrix(fault, kind, tmp_path, baseline):
                                                  final.get(C.REASON))
             if kind == "focus" and REASON[fault]:
                 assert REASON[fault] in final[C.REASON], final[C.REASON]
+            if kind == "focus" and fault in ("counter overflow", "over-rate"):
+                # went back to the last safe position: the start or the first in-zone centre
+                rows = frame.iloc[:-1]
+                safe = [rows.iloc[0]] + [r for _, r in rows.iterrows() if r[C.IN_ZONE] == 1.0]
+                here = final[[C.X, C.Y, C.Z]].to_numpy(float)
+                assert min(np.abs(r[[C.X, C.Y, C.Z]].to_numpy(float) - here).max()
+                           for r in safe[:2]) < 1e-6
             if kind == "focus" and fault in ("bleaching", "emitter lost"):
                 # stopped soon after the fault, did not wander on to max iterations
                 assert final[C.ITERATION] < FOCUS_ITERATIONS
@@ -301,7 +316,7 @@ def test_fault_matrix(fault, kind, tmp_path, baseline):
         if fault != "latched GCS error":
             assert counter.recovered >= 1 and counter.broken is None, counter.events
         assert stage.recovered >= 1 and stage.broken is None, stage.events
-    check_stage(proc, kind)
+    check_stage(proc, kind, link_alive=fault != "disconnect")
     assert proc.max_poll_gap_s() < MAX_POLL_GAP_S
 
 
