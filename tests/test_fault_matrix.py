@@ -44,8 +44,11 @@ class _Hooked:
 
     arm = None
 
+    abort_requested = False
+
     def open(self):
         hw = super().open()
+        hw.procedure = self
         self.opened_hardware = hw
         if self.arm is not None:
             self.arm(hw)
@@ -57,7 +60,7 @@ class _Hooked:
 
         def timed() -> bool:
             self.poll_times.append(time.monotonic())
-            return polled()
+            return self.abort_requested or polled()
 
         self.should_stop = timed
         super().startup()
@@ -139,6 +142,10 @@ FAULTS = {
     "disconnect": _stage_action(_disconnect),
     "counter disconnect": _counter_action(
         lambda m: setattr(m.counter_emulator.faults, "disconnect_after", 0)),
+    # the user presses Abort (should_stop() becomes true) mid-run
+    "abort": lambda hw, k_stage, k_counter: at_command(
+        hw.microscope.stage_emulator, k_stage,
+        lambda: setattr(hw.procedure, "abort_requested", True)),
     # every stage reply lost from then on (a controller that hangs): recovery cannot help
     "dead link": _stage_action(lambda m: setattr(m.stage_emulator.faults, "drop_reply", 1.0)),
     "bleaching": _stage_action(lambda m: m.bleach_emitter(_current_emitter(m))),
@@ -162,6 +169,7 @@ EXPECTED = {
                   "survey": {"not focused"}},
     "disconnect": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
     "counter disconnect": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
+    "abort": {"focus": {"not focused"}, "track": {"stopped"}, "survey": "STOPPED"},
     "dead link": {"focus": {"error"}, "track": {"error"}, "survey": "FAILED"},
     "bleaching": {"focus": {"bleached"}, "track": {"bleached"},
                   "survey": {"bleached", "not found"}},
@@ -171,7 +179,8 @@ EXPECTED = {
 REASON = {"dropped reply": "", "delayed reply": "", "garbled reply": "",
           "latched GCS error": "", "servo off": "servo is off", "counter overflow": "overflow",
           "over-rate": "above the safe maximum", "disconnect": "hardware fault",
-          "dead link": "after one recovery attempt", "counter disconnect": "counter count",
+          "dead link": "after one recovery attempt", "abort": "stopped",
+          "counter disconnect": "counter count",
           "bleaching": "background", "emitter lost": ""}
 
 
@@ -279,7 +288,10 @@ def test_fault_matrix(fault, kind, tmp_path, baseline):
     columns = type(proc).DATA_COLUMNS
     frame = read_csv(path, columns)
 
-    if expected == "FAILED":
+    if expected == "STOPPED":  # the emitter in progress has no row; a resume redoes it
+        assert error is None and 1 <= len(frame) < N_SURVEY
+        assert set(frame[C.OUTCOME]) == {"focused"}
+    elif expected == "FAILED":
         assert error is not None and error.status == Procedure.FAILED
         assert len(frame) < N_SURVEY  # the emitter in progress has no row
         assert (frame[C.OUTCOME] != "error").all()
