@@ -16,8 +16,10 @@ from find_plugin.core.cramer_rao import (
     max_information_per_sample,
 )
 from find_plugin.core.rules_extra import (
-    DEFAULT_STENCIL_SWITCH_SNR,
+    DEFAULT_SINGLE_POINT_SNR,
     MaximumLikelihoodStep,
+    PlacedMaximumLikelihoodStep,
+    RulePlacedStencil,
     ScheduledGradientStep,
     default_method,
     harmonic_schedule,
@@ -26,7 +28,12 @@ from find_plugin.core.rules_extra import (
     shot_noise_level,
     shot_noise_parameters,
 )
-from find_plugin.core.stencils_extra import RepeatedStencil, ScheduledStencil, TetrahedralStencil
+from find_plugin.core.stencils_extra import (
+    CyclingStencil,
+    RepeatedStencil,
+    ScheduledStencil,
+    TetrahedralStencil,
+)
 from find_plugin.core.theory import resultant_force
 
 ZONE = TargetZone()
@@ -188,8 +195,8 @@ def test_ml_step_with_poisson_weights_converges():
     starts = random_starts(n, 1.01, np.random.default_rng(6))
     m = default_method(photons=30.0, background=3.0)
     runs = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
-                     PoissonNoise(30.0, 3.0), 8, np.random.default_rng(7))
-    assert ZONE.contains(runs.offsets[-1]).mean() >= 0.97  # measured 1.000 at N = 1000
+                     PoissonNoise(30.0, 3.0), 48 // m.stencil.n_points, np.random.default_rng(7))
+    assert ZONE.contains(runs.offsets[-1]).mean() >= 0.97  # 48 measurements (fix95 ~ 21)
 
 
 def test_ml_step_validation():
@@ -209,40 +216,133 @@ def _stay_fraction(runs, iteration):
     return inside[iteration:].all(axis=0).mean()
 
 
-def test_default_at_snr_20_is_in_zone_after_one_tetrahedral_step():
+KNOWN = dict(fit_amplitude=False, start_distance=1.01, start_distance_sd=0.15)
+
+
+def _run_method(m, starts, noise, measurements, seed):
+    f = Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule)
+    return run_focus(f, noise, measurements // m.stencil.n_points, np.random.default_rng(seed))
+
+
+def test_default_at_snr_20_stays_in_zone_from_six_measurements():
     n = 400
     starts = random_starts(n, 1.01, np.random.default_rng(8))
-    m = default_method(snr=20.0)
-    assert m.stencil.n_points == 4
-    runs = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
-                     GaussianNoise(20.0), 6, np.random.default_rng(9))
-    assert _stay_fraction(runs, 1) >= 0.97  # fix95 = 4 measurements (measured 1.000)
+    m = default_method(snr=20.0, **KNOWN)
+    assert m.stencil.n_points == 1
+    runs = _run_method(m, starts, GaussianNoise(20.0), 12, 9)
+    assert _stay_fraction(runs, 6) >= 0.97  # benchmark: fix95 = 4-5 (100 % from 6)
 
 
-def test_default_at_snr_5_settles_within_24_measurements_and_beats_the_paper():
-    n = 600
+def test_default_at_snr_5_settles_within_16_measurements_and_beats_the_paper():
+    n = 1000
     starts = random_starts(n, 1.01, np.random.default_rng(10))
-    m = default_method(snr=5.0)
-    assert m.stencil.n_points == 6
-    ml = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
-                   GaussianNoise(5.0), 10, np.random.default_rng(11))
-    p = paper_method(5.0)
-    paper = run_focus(Focuser(starts, delta=p.delta, stencil=p.stencil, rule=p.rule),
-                      GaussianNoise(5.0), 10, np.random.default_rng(11))
-    # measured: ML-6 96 % stays from 18 measurements on, 99 % from 24; the paper ~85 % at 24
-    assert _stay_fraction(ml, 4) >= 0.96
-    assert _stay_fraction(ml, 4) > _stay_fraction(paper, 4) + 0.05
+    ml = _run_method(default_method(snr=5.0, **KNOWN), starts, GaussianNoise(5.0), 40, 11)
+    paper = _run_method(paper_method(5.0), starts, GaussianNoise(5.0), 42, 11)
+    # measured on 2000-run batches: 95-96 % stay from 16 on (fix95 15-16); binomial standard
+    # error 0.7 % at n = 1000, so >= 93 % is a 3-sigma floor
+    assert _stay_fraction(ml, 16) >= 0.93
+    assert _stay_fraction(ml, 24) >= 0.98
+    assert _stay_fraction(ml, 24) > _stay_fraction(paper, 4) + 0.05  # paper at 24 measurements
 
 
-def test_default_method_switches_stencil_and_validates():
-    assert default_method(snr=DEFAULT_STENCIL_SWITCH_SNR - 1).stencil.n_points == 6
-    assert default_method(snr=DEFAULT_STENCIL_SWITCH_SNR + 1).stencil.n_points == 4
-    assert default_method(photons=100.0).stencil.n_points == 4  # SNR 10
-    assert default_method(photons=10.0, background=1.0).stencil.n_points == 6
+def test_default_method_picks_points_and_validates():
+    assert default_method(snr=DEFAULT_SINGLE_POINT_SNR + 0.1).stencil.n_points == 1
+    assert default_method(snr=DEFAULT_SINGLE_POINT_SNR - 0.1).stencil.n_points == 6
+    assert default_method(photons=1.0, background=0.1).stencil.n_points == 6  # SNR 0.95
+    assert default_method(snr=5.0, points=4).stencil.n_points == 4
+    m = default_method(snr=5.0, **KNOWN)
+    assert m.rule.start_distance == 1.01 and not m.rule.fit_amplitude
+    assert default_method(snr=5.0).rule.start_distance is None
     with pytest.raises(ValueError, match="exactly one"):
         default_method()
     with pytest.raises(ValueError, match="start_distance"):
         default_method(snr=5.0, start_distance=0.0)
+
+
+# -- cycling stencil and the placed ML step ------------------------------------------------------
+def test_cycling_stencil_walks_its_cycle():
+    st = CyclingStencil(1, "axes")
+    d = np.full((1, 3), 0.5)
+    got = [st.offsets(d)[0, 0] for _ in range(7)]
+    expected = 0.5 * np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0],
+                               [0, 0, -1], [1, 0, 0]])
+    np.testing.assert_allclose(got, expected)
+    cube = CyclingStencil(4, "cube")
+    v = cube.offsets(np.ones((1, 3)))[0]
+    np.testing.assert_allclose(v.T @ v, 4.0 / 3.0 * np.eye(3), atol=1e-14)
+    st.reset()
+    np.testing.assert_allclose(st.offsets(d)[0, 0], [0.5, 0, 0])
+    with pytest.raises(ValueError, match="points"):
+        CyclingStencil(0)
+    with pytest.raises(ValueError, match="cycle"):
+        CyclingStencil(1, "spiral")
+
+
+def test_cycling_pair_gradient_is_the_central_difference():
+    st = CyclingStencil(2, "pairs")
+    delta = np.array([[0.5, 1.0, 2.0]])
+    grad = np.array([0.3, -1.2, 0.7])
+    for axis in range(3):
+        off = st.offsets(delta)
+        values = 5.0 + off[0] @ grad
+        expected = np.zeros(3)
+        expected[axis] = grad[axis]
+        np.testing.assert_allclose(st.gradient(values[None], delta)[0], expected, atol=1e-12)
+
+
+def test_placed_step_samples_around_its_estimate():
+    starts = random_starts(5, 1.01, np.random.default_rng(12))
+    rule = PlacedMaximumLikelihoodStep(snr=5.0, fit_amplitude=False, points=1, max_step=50.0)
+    f = Focuser(starts, delta=1.0, stencil=RulePlacedStencil(rule), rule=rule)
+    rng = np.random.default_rng(13)
+    for i in range(8):
+        x = f.ask()
+        if i:
+            # sample = estimate + delta e_j, the axes cycle continuing from iteration 0
+            direction = CyclingStencil(1, "axes").directions(i)[0]
+            np.testing.assert_allclose(x[:, 0], rule.estimate + direction, atol=1e-12)
+        f.tell(gaussian_psf(x) + rng.standard_normal((5, 1)) / 5.0)
+        np.testing.assert_allclose(f.position, rule.estimate, atol=1e-12)  # no cap, no keep
+
+
+def test_placed_step_keeps_a_confident_focus():
+    starts = random_starts(200, 1.01, np.random.default_rng(14))
+    rule = PlacedMaximumLikelihoodStep(snr=20.0, fit_amplitude=False, points=1,
+                                       keep_probability=0.97)
+    f = Focuser(starts, delta=1.0, stencil=RulePlacedStencil(rule), rule=rule)
+    rng = np.random.default_rng(15)
+    kept_moves = []
+    for _ in range(20):
+        f.tell(gaussian_psf(f.ask()) + rng.standard_normal((200, 1)) / 20.0)
+        kept = rule.p_in_zone >= 0.97
+        kept_moves.append(np.abs(f.last_step[kept]).max(initial=0.0))
+    assert max(kept_moves) == 0.0
+    assert (rule.p_in_zone[-1:] >= 0.97).all() or rule.p_in_zone.mean() > 0.9
+    assert ZONE.contains(f.position).mean() >= 0.99
+    with pytest.raises(ValueError, match="keep_probability"):
+        PlacedMaximumLikelihoodStep(snr=5.0, keep_probability=1.0)
+    with pytest.raises(ValueError, match="placement"):
+        PlacedMaximumLikelihoodStep(snr=5.0, placement="random")
+
+
+def test_start_shell_prior_adds_radial_information_and_keeps_exact_fits():
+    starts = np.array([[1.01, 0.0, 0.0], [0.0, -1.01, 0.0]])
+    rule = MaximumLikelihoodStep(snr=1e6, fit_amplitude=False, start_distance=1.01,
+                                 start_distance_sd=0.15)
+    f = Focuser(starts, delta=1.0, stencil=SixPointStencil(), rule=rule)
+    run_focus(f, GaussianNoise(np.inf), 5, np.random.default_rng(0))
+    np.testing.assert_allclose(f.position, 0.0, atol=1e-3)
+    placed = PlacedMaximumLikelihoodStep(snr=5.0, fit_amplitude=False, start_distance=1.01,
+                                         start_distance_sd=0.15)
+    fr = Focuser(starts, delta=1.0, stencil=RulePlacedStencil(placed), rule=placed)
+    fr.tell(gaussian_psf(fr.ask()))
+    with_shell = placed.fisher()
+    placed.start_distance = None
+    extra = with_shell - placed.fisher()
+    radial = (placed.estimate - starts) / np.linalg.norm(placed.estimate - starts, axis=1,
+                                                         keepdims=True)
+    expected = radial[:, :, None] * radial[:, None, :] / 0.15**2
+    np.testing.assert_allclose(extra, expected, rtol=1e-6, atol=1e-6)
 
 
 # -- Cramér-Rao bound --------------------------------------------------------------------------

@@ -6,7 +6,7 @@ Poisson counts with N = 1, 3, 10, 30, 100 photons at the peak per sample, withou
 and with B = 0.1 N background photons per sample. Every sample is one measurement (one dwell).
 The budget per condition is B_max = clip(2.5 K_CR, 60, 800) measurements.
 
-Metrics per method (N runs, default 1000):
+Metrics per method (N runs: 2000 at budget 60, 500 up to 216, 600 above):
 
 - ``entry_med`` / ``entry_p95``: measurements at first entry into the target zone
   (|u| <= r_eps = sqrt(0.2)), median and 95th percentile (None: not reached in the budget);
@@ -34,8 +34,13 @@ within 156 measurements (= 26 six-point iterations).
 
 FiND variants all run through :func:`find_plugin.bench.montecarlo.run_focus` on a core
 ``Focuser``; the baselines are in :mod:`find_plugin.bench.baselines`, tuned per condition by a
-grid search on an independent tuning batch (cheapest raster with >= 95 % final success; smallest
-fix95 for the iterative optimisers).
+grid search on an independent tuning batch (rasters: 1000 runs, the cheapest grid with >= 95 %
+final in-zone; iterative optimisers: 200 runs, the smallest fix95).
+
+The default method (:func:`find_plugin.core.rules_extra.default_method`) is run twice: told what
+the single-emitter conditions give (:data:`DEFAULT_KNOWLEDGE`: the emitter's peak is the
+calibrated I_max, the start is at 60 % intensity known to about +- 9 % of I_max), and
+uninformed (amplitude fitted, no start shell).
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ import json
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from scipy import stats
@@ -71,6 +77,10 @@ SETTLE_S = 5e-3
 GAUSS_DWELL_S = 10e-3
 POISSON_PEAK_CPS = 100e3
 BACKGROUND_FRACTION = 0.1
+#: What the default method is told in the single-emitter conditions: the emitter's peak is the
+#: calibrated I_max (amplitude 1) and the start intensity is 60 % (r0 = 1.01), known to about
+#: +- 9 % of I_max (start_distance_sd 0.15).
+DEFAULT_KNOWLEDGE = dict(fit_amplitude=False, start_distance=R0, start_distance_sd=0.15)
 
 
 # -- conditions ------------------------------------------------------------------------------
@@ -132,7 +142,9 @@ def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
         "FiND-ML-4": lambda: Method("FiND-ML-4", TetrahedralStencil(),
                                     MaximumLikelihoodStep(
                                         **noise_kw, prior_sigma=1 / math.sqrt(3)), 1.0),
-        "default": lambda: default_method(**noise_kw),
+        "default, uninformed": lambda: _renamed(
+            default_method(**noise_kw), "FiND-ML placed (default, amplitude fitted, no shell)"),
+        "default": lambda: default_method(**noise_kw, **DEFAULT_KNOWLEDGE),
     }
     if c["kind"] == "poisson":
         shot = shot_noise_parameters(c["photons"], c["background"])
@@ -140,6 +152,10 @@ def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
             "FiND-6 shot-noise params", SixPointStencil(), GradientStep(shot.learning_rate),
             shot.delta)
     return methods
+
+
+def _renamed(method: Method, name: str) -> Method:
+    return Method(name, method.stencil, method.rule, method.delta)
 
 
 # -- metrics ---------------------------------------------------------------------------------
@@ -270,7 +286,7 @@ def survey(n: int, seed: int) -> list[dict]:
                                                  SixPointStencil(), GradientStep(l_iso), d_iso),
         "FiND-6 per-axis scaled": Method("FiND-6 per-axis scaled", SixPointStencil(),
                                          GradientStep(design.learning_rate), 1.0),
-        "default (FiND-ML-4)": default_method(snr=10.0, start_distance=2.0),
+        "default": default_method(snr=10.0, start_distance=2.0),
     }
     rows = []
     for i, method in enumerate(methods.values()):
@@ -314,6 +330,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="PATH", help="also write the tables as JSON")
     parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
     parser.add_argument("--quick", action="store_true", help="N / 10 everywhere (smoke run)")
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="worker processes (default 2; results do not depend on it)")
 
 
 def _fmt(v, ci=None) -> str:
@@ -326,58 +344,90 @@ def _fmt(v, ci=None) -> str:
     return s
 
 
+def _condition_runs(c: dict, n_runs: int) -> int:
+    """Return the runs per method of condition ``c`` (the ML fits cost O(budget^2) per run)."""
+    if c["budget"] <= 60:
+        return 2 * n_runs  # cheap; fix95 is resolved to one measurement here
+    return n_runs // 2 if c["budget"] <= 216 else n_runs * 6 // 10
+
+
+def run_condition(ci: int, c: dict, seed: int, n_runs: int, n_tune: int) -> dict:
+    """Return the metric rows of every method in condition number ``ci``."""
+    noise = make_noise(c)
+    n_c = _condition_runs(c, n_runs)
+    starts = random_starts(n_c, R0, np.random.default_rng([seed, ci, 999]))
+    rows = []
+    for mi, factory in enumerate(find_methods(c).values()):
+        tr = find_trace(factory(), starts, noise, c["budget"],
+                        np.random.default_rng([seed, ci, mi]))
+        rows.append(metrics(tr, c["dwell_s"]))
+    for mi, fn in enumerate((baselines.raster_fit, baselines.raster_argmax), start=50):
+        cfg = tune_raster(fn, c, 5 * n_tune, seed + 1000 * ci)  # cheap: a larger tuning batch
+        tr = fn(starts, noise, np.random.default_rng([seed, ci, mi]), n_xy=cfg["n_xy"],
+                n_z=cfg["n_z"], repeats=cfg["repeats"])
+        row = metrics(tr, c["dwell_s"])
+        row["method"] += f" ({cfg['n_xy']}x{cfg['n_xy']}+{cfg['n_z']}, x{cfg['repeats']})"
+        rows.append(row)
+    for mi, name in enumerate(OPTIMISER_GRIDS, start=60):
+        kw = tune_optimiser(name, c, n_tune, seed + 1000 * ci)
+        fn = OPTIMISER_GRIDS[name][0]
+        tr = fn(starts, noise, np.random.default_rng([seed, ci, mi]), budget=c["budget"], **kw)
+        row = metrics(tr, c["dwell_s"])
+        row["method"] += " (" + ", ".join(f"{k}={v:g}" for k, v in kw.items()) + ")"
+        rows.append(row)
+    return dict(label=c["label"], snr=c["snr"], photons=c["photons"],
+                background=c["background"], k_cr=round(c["k_cr"], 2), budget=c["budget"],
+                n=n_c, rows=rows)
+
+
+def _condition_lines(entry: dict) -> list[str]:
+    lines = [f"## {entry['label']} (SNR at peak {entry['snr']:.3g}; K_CR = {entry['k_cr']:.1f} "
+             f"measurements; budget {entry['budget']}; {entry['n']} runs)", "",
+             "| method | entry median | entry p95 | success [95 % CI] | fix95 [95 % CI] "
+             "| s to fix95 |", "|---|---|---|---|---|---|"]
+    for r in entry["rows"]:
+        sec = "-" if r["seconds"] is None else f"{r['seconds']:.3g}"
+        lines.append(f"| {r['method']} | {_fmt(r['entry_med'])} | {_fmt(r['entry_p95'])} | "
+                     f"{r['success']:.3f} [{r['success_ci'][0]:.3f}, "
+                     f"{r['success_ci'][1]:.3f}] | {_fmt(r['fix95'], r['fix95_ci'])} "
+                     f"| {sec} |")
+    return lines + [""]
+
+
+def _task(job: tuple) -> tuple:
+    kind, args = job
+    if kind == "survey":
+        return kind, survey(*args)
+    return kind, run_condition(*args)
+
+
 def run(args: argparse.Namespace) -> dict:
     """Run the benchmark, print markdown tables and optionally write JSON; return the result."""
     t_start = time.perf_counter()
     div = 10 if args.quick else 1
     n_runs, n_tune, n_survey = 1000 // div, 200 // div * (2 if div > 1 else 1), 10000 // div
     seed = int(args.seed)
+    jobs = max(1, int(getattr(args, "jobs", 2)))
     out = dict(N=n_runs, N_tune=n_tune, N_survey=n_survey, seed=seed, conditions=[])
-    lines = [f"# find-plugin bench compare (N = {n_runs} runs per method at budget 60, "
+    lines = [f"# find-plugin bench compare (N = {2 * n_runs} runs per method at budget 60, "
              f"fewer at longer budgets; seed {seed})", ""]
-    for ci, c in enumerate(conditions()):
-        noise = make_noise(c)
-        # long budgets cost O(budget^2) in the ML fit: fewer runs there (CIs say so)
-        n_c = n_runs if c["budget"] <= 60 else (n_runs // 2 if c["budget"] <= 216
-                                                else n_runs * 3 // 10)
-        starts = random_starts(n_c, R0, np.random.default_rng([seed, ci, 999]))
-        rows = []
-        for mi, factory in enumerate(find_methods(c).values()):
-            tr = find_trace(factory(), starts, noise, c["budget"],
-                            np.random.default_rng([seed, ci, mi]))
-            rows.append(metrics(tr, c["dwell_s"]))
-        for mi, fn in enumerate((baselines.raster_fit, baselines.raster_argmax), start=50):
-            cfg = tune_raster(fn, c, n_tune, seed + 1000 * ci)
-            tr = fn(starts, noise, np.random.default_rng([seed, ci, mi]), n_xy=cfg["n_xy"],
-                    n_z=cfg["n_z"], repeats=cfg["repeats"])
-            row = metrics(tr, c["dwell_s"])
-            row["method"] += f" ({cfg['n_xy']}x{cfg['n_xy']}+{cfg['n_z']}, x{cfg['repeats']})"
-            rows.append(row)
-        for mi, name in enumerate(OPTIMISER_GRIDS, start=60):
-            kw = tune_optimiser(name, c, n_tune, seed + 1000 * ci)
-            fn = OPTIMISER_GRIDS[name][0]
-            tr = fn(starts, noise, np.random.default_rng([seed, ci, mi]), budget=c["budget"],
-                    **kw)
-            row = metrics(tr, c["dwell_s"])
-            row["method"] += " (" + ", ".join(f"{k}={v:g}" for k, v in kw.items()) + ")"
-            rows.append(row)
-        entry = dict(label=c["label"], snr=c["snr"], photons=c["photons"],
-                     background=c["background"], k_cr=round(c["k_cr"], 2), budget=c["budget"],
-                     rows=rows)
+    conds = conditions()
+    # the longest tasks first, so that the two workers finish together
+    tasks = [("survey", (n_survey, seed))] + [
+        ("condition", (ci, c, seed, n_runs, n_tune)) for ci, c in
+        sorted(enumerate(conds), key=lambda t: -t[1]["budget"])]
+    if jobs == 1:
+        results = [_task(t) for t in tasks]
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            results = list(pool.map(_task, tasks))
+    by_label = {r["label"]: r for kind, r in results if kind == "condition"}
+    for c in conds:
+        entry = by_label[c["label"]]
         out["conditions"].append(entry)
-        lines += [f"## {c['label']} (SNR at peak {c['snr']:.3g}; K_CR = {c['k_cr']:.1f} "
-                  f"measurements; budget {c['budget']})", "",
-                  "| method | entry median | entry p95 | success [95 % CI] | fix95 [95 % CI] "
-                  "| s to fix95 |", "|---|---|---|---|---|---|"]
-        for r in rows:
-            sec = "-" if r["seconds"] is None else f"{r['seconds']:.3g}"
-            lines.append(f"| {r['method']} | {_fmt(r['entry_med'])} | {_fmt(r['entry_p95'])} | "
-                         f"{r['success']:.3f} [{r['success_ci'][0]:.3f}, "
-                         f"{r['success_ci'][1]:.3f}] | {_fmt(r['fix95'], r['fix95_ci'])} "
-                         f"| {sec} |")
-        lines.append("")
-        print("\n".join(lines[-(len(rows) + 5):]), flush=True)
-    srows = survey(n_survey, seed)
+        lines += _condition_lines(entry)
+    print("\n".join(lines), flush=True)
+    srows = next(r for kind, r in results if kind == "survey")
     out["survey"] = srows
     sl = ["## Survey, anisotropic PSF (sigma 0.12/0.10/0.37 µm)", "",
           "| method | within 26 it | within 40 it | within 60 it | within 156 meas |",
@@ -388,7 +438,7 @@ def run(args: argparse.Namespace) -> dict:
     print("\n".join(sl), flush=True)
     lines += sl
     out["wall_s"] = round(time.perf_counter() - t_start, 1)
-    lines += ["", f"wall time {out['wall_s']} s"]
+    lines += ["", f"wall time {out['wall_s']} s ({jobs} worker processes)"]
     print(f"\nwall time {out['wall_s']} s")
     out["markdown"] = "\n".join(lines)
     if args.json:

@@ -24,6 +24,17 @@ e.g. Gaussian noise, eps = 0.1, p = 0.95: K_CR = 3 * 7.815 * e / (0.2 SNR^2) = 3
 (SNR 1: 319, SNR 5: 12.7, SNR 20: 0.8 -> 3); Poisson without background: K_CR = 159.3 / N.
 It is a lower bound for any placement strategy (J_max is the best any single sample can give)
 and any unbiased estimator; it ignores the cost of first finding the emitter.
+
+Two caveats when comparing a method's fix95 with it (neither changes the formula):
+
+- fix95 asks that the focus *stays* in the zone from K on, which is stricter than being in it at
+  K: for an efficient running estimate (error ~ W(K)/K, W a 3D random walk) the 95 % quantile of
+  sup_{K' >= K} |error| is about 1.08 times that of |error(K)|, i.e. ~1.17 K_CR measurements.
+- K_CR counts only the information of the samples. A method that is also told where the
+  emitter can be (a prior, e.g. the start-intensity shell |mu - start| = r0 +- sd used by
+  :func:`~find_plugin.core.rules_extra.default_method` when ``start_distance_sd`` is given)
+  carries extra information and may come close to or below K_CR; the Bayesian version adds the
+  prior's information to F (for the shell: 1 / sd^2 along the radial direction).
 """
 
 from __future__ import annotations

@@ -15,6 +15,8 @@ core's :class:`~find_plugin.core.rules.GradientStep` for the FiND step itself.
 - :class:`MaximumLikelihoodStep`: the model-based step: fit a Gaussian of known width (and,
   optionally, free amplitude) to *all* samples so far by maximum likelihood under the noise
   model and move to the fitted emitter position.
+- :class:`PlacedMaximumLikelihoodStep` + :class:`RulePlacedStencil`: the ML step that samples
+  around its estimate and keeps the focus once it is confidently in the zone.
 - :func:`default_method`: the method the benchmark (``find-plugin bench compare``) selects.
 """
 
@@ -24,13 +26,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
+from scipy import optimize, stats
 
 from . import _validate
 from .autocal_math import batched_levenberg_marquardt
 from .rules import GradientStep, UpdateRule
 from .stencil import SixPointStencil, Stencil
-from .stencils_extra import TetrahedralStencil
+from .stencils_extra import CyclingStencil
 from .theory import OptimalParameters, best_learning_rate, optimal_parameters, resultant_force
 from .zone import TargetZone
 
@@ -164,7 +166,8 @@ class MaximumLikelihoodStep:
                  background: float = 0.0, fit_amplitude: bool = True, prior_sigma: float = 2.0,
                  amplitude_prior_sd: float = 1.0, max_step: float = 1.0, iterations: int = 4,
                  refine_iterations: int = 2, warmup_steps: int = 30,
-                 window: int | None = None) -> None:
+                 window: int | None = None, start_distance: float | None = None,
+                 start_distance_sd: float = 0.15) -> None:
         if (snr is None) == (photons is None):
             raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
         self.snr = None if snr is None else float(_validate.positive("snr", snr, allow_inf=True))
@@ -186,6 +189,10 @@ class MaximumLikelihoodStep:
         if window is not None and (int(window) != window or window < 4):
             raise ValueError(f"window must be an integer >= 4 or None, got {window!r}")
         self.window = None if window is None else int(window)
+        self.start_distance = (None if start_distance is None else
+                               float(_validate.positive("start_distance", start_distance)))
+        self.start_distance_sd = float(_validate.positive("start_distance_sd",
+                                                          start_distance_sd))
         self.reset(1)
 
     def reset(self, n_runs: int) -> None:
@@ -228,7 +235,8 @@ class MaximumLikelihoodStep:
         u0 = x - theta[:, None, :3]
         a0 = theta[:, 3:4] if fit_a else self.amplitude[:, None]
         w = 1.0 / np.sqrt(self._noise_var(a0 * np.exp(-0.5 * np.einsum("nmi,nmi->nm", u0, u0))))
-        n_prior = p
+        n_prior = p + (1 if self.start_distance is not None else 0)
+        shell = self.start_distance is not None
 
         def residuals(th: np.ndarray):
             u = x - th[:, None, :3]
@@ -244,9 +252,16 @@ class MaximumLikelihoodStep:
             idx = np.arange(3)
             jac[:, x.shape[1] + idx, idx] = 1.0 / self.prior_sigma
             parts = [r_data, r_prior]
+            row = x.shape[1] + 3
             if fit_a:
                 parts.append((th[:, 3:4] - 1.0) / self.amplitude_prior_sd)
-                jac[:, -1, 3] = 1.0 / self.amplitude_prior_sd
+                jac[:, row, 3] = 1.0 / self.amplitude_prior_sd
+                row += 1
+            if shell:
+                d = th[:, :3] - start
+                rad = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+                parts.append((rad - self.start_distance) / self.start_distance_sd)
+                jac[:, row, :3] = d / rad / self.start_distance_sd
             return np.concatenate(parts, axis=1), jac
 
         lower = np.array([-np.inf, -np.inf, -np.inf, 0.02])[:p]
@@ -286,6 +301,160 @@ class MaximumLikelihoodStep:
         return f"MaximumLikelihoodStep({noise}, fit_amplitude={self.fit_amplitude})"
 
 
+# -- information-optimal placement -----------------------------------------------------------
+def _candidate_offsets(radii) -> np.ndarray:
+    """Return the (C, 3) candidate sample offsets: 26 lattice directions times ``radii``."""
+    grid = np.array([[i, j, k] for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                     if (i, j, k) != (0, 0, 0)], dtype=float)
+    unit = grid / np.linalg.norm(grid, axis=1, keepdims=True)
+    return np.concatenate([unit * float(r) for r in np.atleast_1d(radii)])
+
+
+class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
+    """The maximum-likelihood step that separates where it samples from where the focus is.
+
+    - **Sampling** happens around the current *estimate*: the next ``points`` samples go to
+      estimate + delta * v for the next directions v of a :class:`~find_plugin.core.
+      stencils_extra.CyclingStencil` cycle (``placement="cycle"``), or, with
+      ``placement="a-optimal"``, to the candidate offsets (26 lattice directions x ``radii``)
+      that most reduce trace(F^-1), F the Fisher information of all samples so far at the
+      estimate (greedy, Sherman-Morrison rank-one updates).
+    - **The focus** (the Focuser position) moves to the estimate unless the current focus is
+      already in the target zone with posterior probability >= ``keep_probability`` (the
+      estimate's error taken as N(0, F^-1), isotropic with variance trace(F^-1) / 3: the
+      probability is a non-central chi-square cdf). None: always move. A focus that stays once
+      it is confidently in the zone does not follow the estimate's late random walk, which
+      otherwise costs ~15 % more measurements before 95 % of runs *stay* inside.
+
+    Use it with :class:`RulePlacedStencil` (which returns :attr:`next_offsets`, the planned
+    samples relative to the new focus); the rule assumes the Focuser applies its step
+    unchanged (no ``max_step`` cap in the Focuser).
+    """
+
+    def __init__(self, *args, points: int = 1, placement: str = "cycle", cycle: str = "axes",
+                 radii=(0.75, 1.0, 1.25), keep_probability: float | None = None,
+                 eps: float = 0.1, scales=(1.0,), **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        if int(points) != points or points < 1:
+            raise ValueError(f"points must be an integer >= 1, got {points!r}")
+        if placement not in ("cycle", "a-optimal"):
+            raise ValueError(f"placement must be 'cycle' or 'a-optimal', got {placement!r}")
+        if keep_probability is not None and not 0.0 < keep_probability < 1.0:
+            raise ValueError(f"keep_probability must be in (0, 1) or None, got "
+                             f"{keep_probability!r}")
+        self.points = int(points)
+        self.placement = placement
+        self.cycle = CyclingStencil(self.points, cycle)
+        self.radii = tuple(float(r) for r in np.atleast_1d(radii))
+        _validate.positive("radii", self.radii)
+        self._cands = _candidate_offsets(self.radii)
+        self.scales = np.asarray(scales, dtype=float).ravel()
+        _validate.positive("scales", self.scales)
+        self.keep_probability = keep_probability
+        self.zone_radius = TargetZone(eps).radius
+        self.next_offsets: np.ndarray | None = None
+        self.p_in_zone: np.ndarray | None = None
+
+    def reset(self, n_runs: int) -> None:
+        """Forget all samples, estimates and planned samples (batch of ``n_runs``)."""
+        super().reset(n_runs)
+        self.next_offsets = None
+        self.p_in_zone = None
+        if hasattr(self, "cycle"):
+            self.cycle.reset()
+            self.cycle.offsets(np.ones((1, 3)))  # the first iteration used the first directions
+
+    def fisher(self) -> np.ndarray:
+        """Return the (N, 3, 3) position information of all samples so far at the estimate."""
+        x = self._x[:, : self._m]
+        u = x - self.estimate[:, None, :]
+        g = np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
+        a = self.amplitude[:, None]
+        w2 = 1.0 / self._noise_var(a * g)
+        h = (np.sqrt(w2) * a * g)[..., None] * u  # d model / d mu, weighted
+        f = np.einsum("nmi,nmj->nij", h, h) + np.eye(3) / self.prior_sigma**2
+        if self.start_distance is not None:  # the start shell informs the radial direction
+            d = self.estimate - self._start
+            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            f = f + d[:, :, None] * d[:, None, :] / self.start_distance_sd**2
+        if self.fit_amplitude:
+            ha = np.sqrt(w2) * g  # d model / d A, weighted
+            faa = np.einsum("nm,nm->n", ha, ha) + 1.0 / self.amplitude_prior_sd**2
+            fpa = np.einsum("nmi,nm->ni", h, ha)
+            f = f - fpa[:, :, None] * fpa[:, None, :] / faa[:, None, None]
+        return f
+
+    def _plan_a_optimal(self, cov: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        c = self._cands[None, :, :] * delta[:, None, :]  # (N, C, 3)
+        chosen = np.empty((self.n_runs, self.points, 3))
+        rows = np.arange(self.n_runs)
+        for k in range(self.points):
+            g = np.exp(-0.5 * np.einsum("nci,nci->nc", c, c))
+            model = self.amplitude[:, None] * g
+            hs = (model / np.sqrt(self._noise_var(model)))[..., None] * c  # (N, C, 3)
+            ch = np.einsum("nij,ncj->nci", cov, hs)
+            gain = np.einsum("nci,nci->nc", ch, ch) / (1.0 + np.einsum("nci,nci->nc", hs, ch))
+            best = np.argmax(gain, axis=1)
+            chosen[:, k] = c[rows, best]
+            v = ch[rows, best]
+            denom = 1.0 + np.einsum("ni,ni->n", hs[rows, best], v)
+            cov = cov - v[:, :, None] * v[:, None, :] / denom[:, None, None]
+        return chosen
+
+    def step(self, position, samples, values, stencil, delta) -> np.ndarray:
+        """Fit, move the focus to the estimate (unless kept) and plan the next samples."""
+        move = super().step(position, samples, values, stencil, delta)
+        need_cov = self.keep_probability is not None or self.placement == "a-optimal"
+        cov = np.linalg.inv(self.fisher()) if need_cov else None
+        if self.keep_probability is not None:
+            var = np.maximum(np.einsum("nii->n", cov) / 3.0, 1e-300)
+            off = np.einsum("ni,ni->n", self.estimate - position, self.estimate - position)
+            self.p_in_zone = stats.ncx2.cdf(self.zone_radius**2 / var, 3, off / var)
+            keep = self.p_in_zone >= self.keep_probability
+            move = np.where(keep[:, None], 0.0, move)
+        if self.placement == "cycle":
+            scale = self.scales[min(self._steps, self.scales.size - 1)]
+            plan = self.cycle.offsets(delta * scale)
+        else:
+            plan = self._plan_a_optimal(cov, delta)
+        self.next_offsets = self.estimate[:, None, :] + plan - (position + move)[:, None, :]
+        return move
+
+    def __repr__(self) -> str:
+        base = super().__repr__().replace("MaximumLikelihoodStep(",
+                                          "PlacedMaximumLikelihoodStep(", 1)[:-1]
+        return (f"{base}, points={self.points}, placement={self.placement!r}, "
+                f"keep_probability={self.keep_probability!r})")
+
+
+class RulePlacedStencil:
+    """Stencil that measures where a :class:`PlacedMaximumLikelihoodStep` planned.
+
+    The first iteration (nothing planned yet) uses ``first`` (default: the first ``points``
+    directions of the cube cycle, |offset| = delta).
+    """
+
+    def __init__(self, rule: PlacedMaximumLikelihoodStep, first: Stencil | None = None) -> None:
+        self.rule = rule
+        self.n_points = rule.points
+        self.first = first if first is not None else CyclingStencil(rule.points, rule.cycle.cycle)
+        if self.first.n_points != self.n_points:
+            raise ValueError("first must have as many points as the rule plans")
+
+    def offsets(self, delta: np.ndarray) -> np.ndarray:
+        """Return the planned (N, K, 3) offsets (or the first stencil's before any plan)."""
+        if self.rule.next_offsets is None:
+            return self.first.offsets(delta)
+        return self.rule.next_offsets
+
+    def gradient(self, values: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Return zeros: the planned samples are for the model fit, not for finite differences."""
+        return np.zeros((values.shape[0], 3))
+
+    def __repr__(self) -> str:
+        return f"RulePlacedStencil(points={self.n_points})"
+
+
 # -- the default --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Method:
@@ -306,40 +475,54 @@ def paper_method(snr: float, eps: float = 0.1) -> Method:
     return Method("FiND-6 (paper)", SixPointStencil(), GradientStep(opt.learning_rate), opt.delta)
 
 
-#: Equivalent SNR below which the six-point stencil is the default (benchmark: ML-6 has the
-#: smaller fix95 at SNR 1, 2, 5; ML-4 at SNR 10, 20).
-DEFAULT_STENCIL_SWITCH_SNR = 7.0
+#: Equivalent SNR below which the default plans six samples per iteration instead of one (the
+#: granularity no longer matters there, and six per fit keeps the O(samples^2) fitting cost of
+#: budgets of several hundred measurements down).
+DEFAULT_SINGLE_POINT_SNR = 1.5
+#: Posterior probability of the focus being in the zone above which the default keeps it.
+DEFAULT_KEEP_PROBABILITY = 0.97
 
 
 def default_method(snr: float | None = None, photons: float | None = None,
                    background: float = 0.0, fit_amplitude: bool = True,
-                   start_distance: float = 1.0) -> Method:
-    """Return the default focusing method: the maximum-likelihood Gaussian step.
+                   amplitude_sd: float = 1.0, start_distance: float = 1.0,
+                   start_distance_sd: float | None = None, points: int | None = None) -> Method:
+    """Return the default focusing method: the placed maximum-likelihood step.
 
     Give the noise as ``snr`` (additive Gaussian) or as ``photons`` at the peak per sample plus
     ``background`` photons per sample (Poisson; the equivalent SNR is N / sqrt(N + B)).
 
-    Why (``find-plugin bench compare``, benchmarks/compare.md): the ML step has the smallest
-    fix95 of all FiND variants and baselines at every tested SNR and photon number, about 1.4x
-    the Cramér-Rao bound at SNR 1-5 and one or two iterations at SNR >= 10; averaging near focus
-    (the lock-in) is implicit in the fit, so no schedule needs tuning. Below an equivalent SNR
-    of :data:`DEFAULT_STENCIL_SWITCH_SNR` the six-point stencil wins (its first iteration
-    carries more information from a start one sigma away), above it the tetrahedral stencil
-    (4 measurements per step, the same information per measurement, finer granularity) does.
-    delta = 1 puts the samples where a Gaussian of known width carries the most position
-    information (|u| = 1) once the focus is on the emitter. ``fit_amplitude`` (default True)
-    fits the emitter's brightness, so an emitter dimmer or brighter than calibrated (the
-    survey) is handled. ``start_distance`` (normalised; 1.0 ~ 60 % of the peak, e.g. from the
-    intensity at the start, r0 = sqrt(-2 ln I0)) sets the prior width start_distance / sqrt(3)
-    per axis.
+    What it does (:class:`PlacedMaximumLikelihoodStep` on a :class:`RulePlacedStencil`): after
+    every iteration it fits the Gaussian PSF (known width) to all samples so far by maximum
+    likelihood under the noise model, samples next at estimate +- delta e_j (delta = 1, where a
+    sample carries the most position information), and moves the focus to the estimate unless
+    the focus is already in the zone with posterior probability >= 97 %. ``points`` samples per
+    iteration (default: 1 at equivalent SNR >= :data:`DEFAULT_SINGLE_POINT_SNR`, else 6).
+
+    What it is told (the benchmark's figures depend on it; see benchmarks/compare.md):
+
+    - ``fit_amplitude``: True fits the emitter's peak relative to I_max with a Gaussian prior
+      N(1, ``amplitude_sd``^2) (emitters of unknown brightness: the survey); False takes the
+      calibrated I_max as the emitter's peak (the single-emitter benchmark conditions, where
+      the emitter is the calibrated one).
+    - ``start_distance`` (normalised, r0 = sqrt(-2 ln I0) from the intensity I0 at the start;
+      1.01 for 60 %): the prior mu ~ N(start, r0^2 / 3) per axis (the second moment of a start
+      at distance r0 in a random direction).
+    - ``start_distance_sd``: when given, the emitter is also known to lie on the shell
+      |mu - start| = r0 +- start_distance_sd (a start intensity known to about
+      +- 0.6 start_distance_sd in I/I_max at 60 %); None: the start intensity is not known.
     """
     _validate.positive("start_distance", start_distance)
     if (snr is None) == (photons is None):
         raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
     eq_snr = float(snr) if snr is not None else float(photons) / np.sqrt(photons + background)
-    rule = MaximumLikelihoodStep(snr=snr, photons=photons, background=background,
-                                 fit_amplitude=fit_amplitude,
-                                 prior_sigma=max(float(start_distance), 0.5) / np.sqrt(3.0))
-    if eq_snr < DEFAULT_STENCIL_SWITCH_SNR:
-        return Method("FiND-ML-6 (default)", SixPointStencil(), rule, 1.0)
-    return Method("FiND-ML-4 (default)", TetrahedralStencil(), rule, 1.0)
+    if points is None:
+        points = 1 if eq_snr >= DEFAULT_SINGLE_POINT_SNR else 6
+    shell = {} if start_distance_sd is None else dict(start_distance=float(start_distance),
+                                                       start_distance_sd=start_distance_sd)
+    rule = PlacedMaximumLikelihoodStep(
+        snr=snr, photons=photons, background=background, fit_amplitude=fit_amplitude,
+        amplitude_prior_sd=amplitude_sd, prior_sigma=max(float(start_distance), 0.5) / np.sqrt(3.0),
+        points=points, cycle="axes" if points % 2 else "pairs",
+        keep_probability=DEFAULT_KEEP_PROBABILITY, **shell)
+    return Method(f"FiND-ML placed, {points} pt/it (default)", RulePlacedStencil(rule), rule, 1.0)

@@ -103,3 +103,69 @@ class ScheduledStencil:
 
     def __repr__(self) -> str:
         return f"ScheduledStencil({self.base!r}, scales={self.scales.tolist()!r})"
+
+
+_AXES_CYCLE = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
+                       dtype=float)
+_PAIRS_CYCLE = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                        dtype=float)
+_CUBE_CYCLE = np.concatenate([_TETRAHEDRON, -_TETRAHEDRON])
+
+
+class CyclingStencil:
+    """``points`` samples per iteration, taken in turn from a fixed cycle of unit directions.
+
+    ``cycle="axes"`` walks +x, +y, +z, -x, -y, -z, ``cycle="pairs"`` +x, -x, +y, -y, +z, -z
+    (with ``points=2`` every iteration is an opposite pair), ``cycle="cube"`` the four tetrahedral
+    vertices, then their mirror images (after any 4 consecutive cube samples, or any 6 axis
+    samples, the directions span the three axes evenly). Iteration i samples directions
+    ``i * points ... i * points + points - 1`` (mod the cycle length), scaled per axis by delta.
+
+    With a model-based rule that updates after every iteration (:class:`~find_plugin.core.
+    rules_extra.MaximumLikelihoodStep`), one or two points per iteration make the focus follow
+    the estimate after every measurement, so the measurements needed to settle are resolved to
+    1 or 2 instead of 6. Stateful: every ``offsets`` call is one iteration (the Focuser calls
+    it once per ``ask``); ``reset()`` starts the cycle again.
+
+    ``gradient`` is the minimum-norm least-squares gradient of a plane through this
+    iteration's samples (a pair of opposite points gives the central difference along their
+    direction; a single point gives zero): the plain FiND step can run on it, but the stencil
+    is meant for the model-based step, which uses the sample positions themselves.
+    """
+
+    def __init__(self, points: int = 1, cycle: str = "cube") -> None:
+        if int(points) != points or points < 1:
+            raise ValueError(f"points must be an integer >= 1, got {points!r}")
+        cycles = {"axes": _AXES_CYCLE, "pairs": _PAIRS_CYCLE, "cube": _CUBE_CYCLE}
+        if cycle not in cycles:
+            raise ValueError(f"cycle must be one of {sorted(cycles)}, got {cycle!r}")
+        self.cycle = cycle
+        self._dirs = cycles[cycle]
+        self.n_points = int(points)
+        self._calls = 0
+        self._last = self._dirs[: self.n_points]
+
+    def reset(self) -> None:
+        """Start the cycle again at its first direction."""
+        self._calls = 0
+
+    def directions(self, iteration: int) -> np.ndarray:
+        """Return the (points, 3) unit directions of iteration ``iteration``."""
+        idx = (iteration * self.n_points + np.arange(self.n_points)) % len(self._dirs)
+        return self._dirs[idx]
+
+    def offsets(self, delta: np.ndarray) -> np.ndarray:
+        """Return this iteration's (N, points, 3) offsets delta_j v_ij."""
+        self._last = self.directions(self._calls)
+        self._calls += 1
+        return self._last[None, :, :] * delta[:, None, :]
+
+    def gradient(self, values: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Return the minimum-norm plane gradient through the last iteration's samples."""
+        off = self._last[None, :, :] * delta[:, None, :]  # (N, K, 3)
+        centred = off - off.mean(axis=1, keepdims=True)
+        v = values - values.mean(axis=1, keepdims=True)
+        return np.einsum("nkj,nk->nj", np.linalg.pinv(centred).transpose(0, 2, 1), v)
+
+    def __repr__(self) -> str:
+        return f"CyclingStencil(points={self.n_points}, cycle={self.cycle!r})"
