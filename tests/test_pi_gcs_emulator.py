@@ -67,13 +67,13 @@ def test_set_commands_never_reply():
 
 def test_control_bytes_without_lf():
     emu, _ = make_emulator()
-    assert exchange(emu, b"\x07") == b"\xb1"
+    assert exchange(emu, b"\x07") == b"\xb1\n"
     assert exchange(emu, b"\x05") == b"0\n"
     assert exchange(emu, b"\x18") == b""
     assert exchange(emu, b"ERR?\n") == b"10\n"
     # a control byte inside a partial line acts at once
     assert exchange(emu, b"CSV") == b""
-    assert exchange(emu, b"\x07?\n") == b"\xb1" + b"2.0\n"
+    assert exchange(emu, b"\x07?\n") == b"\xb1\n" + b"2.0\n"
     assert emu.command_log[-2:] == [b"\x07", b"CSV?\n"]
 
 

@@ -360,3 +360,17 @@ def test_bleaching_and_blinking_scenarios_have_their_photophysics():
     assert bl.blinks and bl.duty_cycle == pytest.approx(0.6)
     bc = make_scenario("bleaching", 0)
     assert bc.emitters[0].bleach_rate_per_s > 0 and bc.sample.bleach_time_s(0) < math.inf
+
+
+def test_telegraph_on_time_is_never_negative_for_windows_after_a_gap():
+    # Regression: a switch between the last update and the window start used to subtract time.
+    from find_plugin.sim.sample import _Telegraph
+
+    rng = np.random.default_rng(12)
+    process = _Telegraph(k_off=200.0, k_on=300.0, rng=rng)
+    t = 0.0
+    for _ in range(2000):
+        gap, dwell = rng.exponential(0.01), 0.002
+        on = process.on_time(t + gap, t + gap + dwell)
+        assert 0.0 <= on <= dwell + 1e-12
+        t += gap + dwell

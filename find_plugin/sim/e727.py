@@ -17,8 +17,9 @@ Behaviour modelled:
   executed gets no reply;
 * ``HLT``/``STP``/``#24`` freeze the axes where they are (the target becomes that position) and
   latch error 10;
-* ``#5`` → hex mask of axes not yet within the window (``"0\\n"``), ``#7`` → the single byte 0xB1
-  (no LF).
+* ``#5`` → hex mask of axes not yet within the window (``"0\\n"``), ``#7`` → the byte 0xB1 and LF
+  (PI's own PIPython reads ``#7`` until an LF, so the controller sends one; our driver accepts
+  the byte with or without it).
 
 Error codes produced: 1 (a non-integer SVO flag), 2 (unknown command), 5 (move with servo off),
 7 (target outside limits), 8 (velocity outside (0, max_velocity_um_s]), 10 (stopped), 15 (invalid
@@ -279,7 +280,7 @@ class E727Emulator(ByteEmulator):
         if byte == 0x05:
             self._reply(f"{self._moving_mask():X}\n".encode("latin-1"))
         elif byte == 0x07:
-            self._reply(b"\xb1")
+            self._reply(b"\xb1\n")
         else:  # 0x18, #24
             self._stop_all()
 

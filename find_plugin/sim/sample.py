@@ -247,8 +247,8 @@ class _Telegraph:
                 total += past_end - a
             a = past_end
         while self.next_switch <= b:
-            if self.on:
-                total += self.next_switch - max(a, self.t)
+            if self.on:  # only the part of this on-period inside [a, b] counts
+                total += max(0.0, self.next_switch - max(a, self.t))
             self.t = self.next_switch
             self.on = not self.on
             self.next_switch = self._dwell_time()
