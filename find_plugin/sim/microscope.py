@@ -64,7 +64,6 @@ class SimulatedMicroscope:
         self.scenario: Scenario = (scenario if isinstance(scenario, Scenario)
                                    else make_scenario(scenario, self.seed))
         self.sample = self.scenario.sample
-        self._blinking = [i for i, e in enumerate(self.sample.emitters) if e.blinks]
         self.axis_map: dict[str, str] = axis_map
 
         from .e727 import E727Emulator  # written alongside; imported lazily
@@ -89,11 +88,6 @@ class SimulatedMicroscope:
         """Photon source of the counter: counts in [t_start_s, t_start_s + duration_s], with the
         focus at the stage's true position at mid-dwell (not when the period is read out)."""
         t_mid = t_start_s + 0.5 * duration_s
-        for i in self._blinking:
-            # advance each blinking emitter's telegraph to the window start first:
-            # Sample.detect() integrates on-time wrongly (it can go negative) when the
-            # telegraph was last advanced before a switch that precedes the window
-            self.sample.emitter_state(i, t_start_s)
         return self.sample.detect(self.focus_position_um(t_mid), t_start_s, duration_s)
 
     def focus_position_um(self, t_s: float | None = None) -> np.ndarray:
@@ -105,31 +99,16 @@ class SimulatedMicroscope:
     # -- sample faults (tests, soak runs) -----------------------------------------------------
     def bleach_emitter(self, i: int = 0, t_s: float | None = None) -> None:
         """Make emitter ``i`` bleach at ``t_s`` (s; None: now), irreversibly."""
-        sample = self.sample
-        t = self.clock.now() if t_s is None else float(t_s)
-        with sample._lock:
-            k = sample._index(i)
-            sample._bleach_t[k] = min(float(sample._bleach_t[k]), t)
-            sample._any_bleach = True
+        self.sample.bleach(i, self.clock.now() if t_s is None else float(t_s))
 
     def displace_emitter(self, i: int, offset_um) -> None:
         """Move emitter ``i`` by ``offset_um`` (x, y, z) µm at once (a jump of the sample)."""
-        offset = np.asarray(offset_um, dtype=float).reshape(3)
-        sample = self.sample
-        with sample._lock:
-            sample._pos[sample._index(i)] += offset
+        self.sample.displace(i, offset_um)
 
     def scale_brightness(self, factor: float, i: int | None = None) -> None:
         """Multiply the peak rate of emitter ``i`` (None: every emitter) by ``factor`` (e.g. a
         laser power jump that drives the detector above its safe rate)."""
-        if not (np.isfinite(factor) and factor >= 0):
-            raise ValueError(f"factor must be a finite number >= 0, got {factor!r}")
-        sample = self.sample
-        with sample._lock:
-            if i is None:
-                sample._peak *= float(factor)
-            else:
-                sample._peak[sample._index(i)] *= float(factor)
+        self.sample.scale_brightness(factor, i)
 
     def true_emitter_position_um(self, i: int = 0, t: float | None = None) -> np.ndarray:
         """Return emitter ``i``'s true (x, y, z) position in µm at time ``t`` (s; None: now)."""

@@ -396,6 +396,30 @@ class Sample:
         """Get the time (s) at which emitter ``i`` bleaches (inf: never)."""
         return float(self._bleach_t[self._index(i)])
 
+    # -- faults (tests, soak runs) -----------------------------------------------------------
+    def bleach(self, i: int, t_s: float) -> None:
+        """Make emitter ``i`` bleach at ``t_s`` (s), irreversibly (earlier bleaching stands)."""
+        with self._lock:
+            k = self._index(i)
+            self._bleach_t[k] = min(float(self._bleach_t[k]), float(t_s))
+            self._any_bleach = True
+
+    def displace(self, i: int, offset_um) -> None:
+        """Move emitter ``i`` by ``offset_um`` (x, y, z) µm at once (a jump of the sample)."""
+        offset = np.asarray(offset_um, dtype=float).reshape(3)
+        with self._lock:
+            self._pos[self._index(i)] += offset
+
+    def scale_brightness(self, factor: float, i: int | None = None) -> None:
+        """Multiply the peak rate of emitter ``i`` (None: every emitter) by ``factor`` >= 0."""
+        if not (np.isfinite(factor) and factor >= 0):
+            raise ValueError(f"factor must be a finite number >= 0, got {factor!r}")
+        with self._lock:
+            if i is None:
+                self._peak *= float(factor)
+            else:
+                self._peak[self._index(i)] *= float(factor)
+
     def _index(self, i: int) -> int:
         n = len(self.emitters)
         if not -n <= i < n:
