@@ -456,6 +456,12 @@ class PIGCSController(Instrument):
         self._flush_input()
         self._flush_before_next = True
 
+    def flush_input(self) -> None:
+        """Drop every byte received but not yet read, now and again before the next command
+        (for recovery after a timeout: late replies must not be taken for the next answer)."""
+        with self.lock:
+            self._resync()
+
     def _missing_reply(self, partial: bytes) -> GCSError:
         """Build the exception for a query that got no complete reply: ask ``ERR?``."""
         command = self._last_command

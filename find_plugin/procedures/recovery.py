@@ -268,7 +268,7 @@ class RecoveringStage(_Recovering):
         controller = getattr(stage, "controller", None)
         adapter = _adapter_of(controller)
         self.link = (Link(adapter, drain_s, connect_timeout_s,
-                          flush_hook=getattr(controller, "_resync", None))
+                          flush_hook=getattr(controller, "flush_input", None))
                      if adapter is not None else None)
 
     def __getattr__(self, name: str) -> Any:
