@@ -177,3 +177,25 @@ def test_noise_models_validate_and_have_the_right_statistics():
     p = PoissonNoise(20, 5).measure(g, rng)
     assert p.mean() == pytest.approx(0.5, abs=4 * np.sqrt(15) / 20 / np.sqrt(p.size))
     assert p.var() == pytest.approx((20 * 0.5 + 5) / 400, rel=0.03)
+
+
+def test_a_rule_can_plan_its_own_samples_independent_of_the_step_cap():
+    class Planner:
+        """Samples around a fixed point and always asks for a long step."""
+
+        def reset(self, n_runs):
+            self.planned = None
+
+        def step(self, position, samples, values, stencil, delta):
+            self.planned = np.full((position.shape[0], 6, 3), 0.25)
+            return np.full_like(position, 5.0)
+
+        def sample_positions(self, position, delta):
+            return self.planned
+
+    f = Focuser(np.zeros((2, 3)), delta=1.0, rule=Planner(), max_step=0.1)
+    first = f.ask()  # nothing planned yet: the stencil around the start
+    np.testing.assert_allclose(first, SixPointStencil().offsets(np.ones((2, 3))))
+    f.tell(np.zeros((2, 6)))
+    assert np.linalg.norm(f.position[0]) == pytest.approx(0.1)  # the step was capped ...
+    np.testing.assert_allclose(f.ask(), 0.25)  # ... but the planned samples are not shifted

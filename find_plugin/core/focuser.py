@@ -80,8 +80,20 @@ class Focuser:
         return np.stack(self._trajectory)
 
     def ask(self) -> np.ndarray:
-        """Return the (N, K, 3) positions to sample in this iteration."""
-        self._samples = self.position[:, None, :] + self.stencil.offsets(self.delta)
+        """Return the (N, K, 3) positions to sample in this iteration.
+
+        By default the stencil around the current position. A rule that plans its own samples
+        (e.g. around a model estimate rather than the focus) provides
+        ``sample_positions(position, delta) -> (N, K, 3) | None``; None falls back to the stencil.
+        """
+        plan = getattr(self.rule, "sample_positions", None)
+        planned = plan(self.position, self.delta) if plan is not None else None
+        if planned is None:
+            planned = self.position[:, None, :] + self.stencil.offsets(self.delta)
+        elif planned.shape != (self.n_runs, self.stencil.n_points, 3):
+            raise ValueError(f"rule planned samples of shape {planned.shape}, expected "
+                             f"({self.n_runs}, {self.stencil.n_points}, 3)")
+        self._samples = planned
         return self._samples
 
     def tell(self, values) -> np.ndarray:

@@ -33,6 +33,10 @@ class UpdateRule(Protocol):
         """Return the (N, 3) displacement from positions (N, 3), sample positions (N, K, 3),
         normalised intensities (N, K) and per-axis step sizes (N, 3)."""
 
+    # Optional: a rule that decides where to sample next defines
+    #     sample_positions(position (N, 3), delta (N, 3)) -> (N, K, 3) positions, or None
+    # and Focuser.ask() uses it instead of the stencil around the current position.
+
 
 class GradientStep:
     """The paper's FiND update: D = lambda * gradient, i.e. lambda/(2 delta) sum_j (s+ - s-) e_j.

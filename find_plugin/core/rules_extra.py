@@ -326,9 +326,9 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
       it is confidently in the zone does not follow the estimate's late random walk, which
       otherwise costs ~15 % more measurements before 95 % of runs *stay* inside.
 
-    Use it with :class:`RulePlacedStencil` (which returns :attr:`next_offsets`, the planned
-    samples relative to the new focus); the rule assumes the Focuser applies its step
-    unchanged (no ``max_step`` cap in the Focuser).
+    The Focuser asks :meth:`sample_positions` for the planned samples (absolute positions, so
+    a capped step or a ``move_to`` does not shift them); use it with :class:`RulePlacedStencil`,
+    which supplies the number of points and the first iteration's samples.
     """
 
     def __init__(self, *args, points: int = 1, placement: str = "cycle", cycle: str = "axes",
@@ -352,13 +352,13 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         _validate.positive("scales", self.scales)
         self.keep_probability = keep_probability
         self.zone_radius = TargetZone(eps).radius
-        self.next_offsets: np.ndarray | None = None
+        self.next_samples: np.ndarray | None = None
         self.p_in_zone: np.ndarray | None = None
 
     def reset(self, n_runs: int) -> None:
         """Forget all samples, estimates and planned samples (batch of ``n_runs``)."""
         super().reset(n_runs)
-        self.next_offsets = None
+        self.next_samples = None
         self.p_in_zone = None
         if hasattr(self, "cycle"):
             self.cycle.reset()
@@ -417,8 +417,12 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
             plan = self.cycle.offsets(delta * scale)
         else:
             plan = self._plan_a_optimal(cov, delta)
-        self.next_offsets = self.estimate[:, None, :] + plan - (position + move)[:, None, :]
+        self.next_samples = self.estimate[:, None, :] + plan
         return move
+
+    def sample_positions(self, position: np.ndarray, delta: np.ndarray) -> np.ndarray | None:
+        """Return the (N, K, 3) samples planned around the estimate (None before the first)."""
+        return self.next_samples
 
     def __repr__(self) -> str:
         base = super().__repr__().replace("MaximumLikelihoodStep(",
@@ -428,10 +432,10 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
 
 
 class RulePlacedStencil:
-    """Stencil that measures where a :class:`PlacedMaximumLikelihoodStep` planned.
-
-    The first iteration (nothing planned yet) uses ``first`` (default: the first ``points``
-    directions of the cube cycle, |offset| = delta).
+    """Stencil of a :class:`PlacedMaximumLikelihoodStep`: the rule's number of points, and the
+    first iteration's samples (nothing planned yet) from ``first`` (default: the first
+    ``points`` directions of the cube cycle, |offset| = delta). Later samples come from the
+    rule's :meth:`~PlacedMaximumLikelihoodStep.sample_positions`.
     """
 
     def __init__(self, rule: PlacedMaximumLikelihoodStep, first: Stencil | None = None) -> None:
@@ -442,10 +446,8 @@ class RulePlacedStencil:
             raise ValueError("first must have as many points as the rule plans")
 
     def offsets(self, delta: np.ndarray) -> np.ndarray:
-        """Return the planned (N, K, 3) offsets (or the first stencil's before any plan)."""
-        if self.rule.next_offsets is None:
-            return self.first.offsets(delta)
-        return self.rule.next_offsets
+        """Return the first iteration's offsets (later samples come from the rule's plan)."""
+        return self.first.offsets(delta)
 
     def gradient(self, values: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """Return zeros: the planned samples are for the model fit, not for finite differences."""
