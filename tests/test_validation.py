@@ -32,7 +32,7 @@ from find_plugin.procedures.track_procedure import TrackProcedure
 
 @pytest.mark.parametrize(("cls", "name", "value", "words"), [
     (FocusProcedure, "dwell", -1.0, "Dwell (dwell) = -1.0: must be a finite number in "
-                                    "[1e-05, 10] s"),
+                                    "[1e-05, 1] s"),
     (FocusProcedure, "dwell", math.nan, "Dwell (dwell) = nan"),
     (FocusProcedure, "peak_rate", math.inf, "I_max (peak_rate) = inf"),
     (FocusProcedure, "eps", 0.95, "Epsilon (eps) = 0.95: must be a finite number in [0.001, 0.9]"),

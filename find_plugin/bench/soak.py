@@ -313,8 +313,7 @@ class SoakHarness:
         elif kind == "sr400 command error":
             self.counter_link.arm("action", counter_n, emu_counter.inject_command_error)
         elif kind == "bleaching":  # bleaches 0.3-3 s (simulated) after the survey arrives
-            self.scope.sample._bleach_t[k] = self.hw.clock.now() + float(self.rng.uniform(0.3, 3))
-            self.scope.sample._any_bleach = True
+            self.scope.sample.bleach(k, self.hw.clock.now() + float(self.rng.uniform(0.3, 3)))
             self.current.fired = True
 
     def finish(self, row: dict) -> bool:

@@ -36,7 +36,7 @@ log = logging.getLogger(__name__)
 SCENARIOS = ["default", "dim", "blinking", "bleaching", "drift", "field"]
 
 #: Status values of the final summary row a procedure writes after its iteration rows.
-FINAL_STATUSES = ("focused", "not focused", "bleached", "lost", "not found")
+FINAL_STATUSES = ("focused", "not focused", "bleached", "lost", "not found", "error")
 
 
 def _fmt_um(p) -> str:
@@ -165,7 +165,8 @@ class FindProcedure(Procedure):
                            description="normalised step size; 0 = auto from the theory")
     learning_rate = FloatParameter("Learning rate", default=0.0, minimum=0.0, maximum=100.0,
                                    description="normalised learning rate; 0 = auto")
-    dwell = FloatParameter("Dwell", units="s", default=2e-3, minimum=1e-5, maximum=10.0)
+    # at most 1 s: a count cannot be interrupted, and an abort must take effect within 1 s
+    dwell = FloatParameter("Dwell", units="s", default=2e-3, minimum=1e-5, maximum=1.0)
     eps = FloatParameter("Epsilon", default=0.1, minimum=1e-3, maximum=0.9)
     box_half_size = FloatParameter("Bounding box half-size", units="um", default=2.0,
                                    minimum=0.01, maximum=100.0)
@@ -273,8 +274,9 @@ class FindProcedure(Procedure):
         try:
             hw.stage.halt()
             if not self._completed and self._safe_um is not None:
-                safe = SafeStage(hw.stage, max_step_um=float(self.max_step),
-                                 safe_position_um=self._safe_um)
+                # the way back may be long (a survey's start): use the transit step if larger
+                step = max(float(self.max_step), float(getattr(self, "transit_step", 0.0)))
+                safe = SafeStage(hw.stage, max_step_um=step, safe_position_um=self._safe_um)
                 safe.retreat()
                 log.info("returned to the safe position %s µm", _fmt_um(self._safe_um))
         except Exception:  # noqa: BLE001 - shutdown must still close the instruments

@@ -202,6 +202,17 @@ def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     return parser
 
 
+#: Exit code of a run that completed but ended on a hardware fault (status "error").
+EXIT_HARDWARE_FAULT = 3
+
+
+def _exit_code(code: int, row: dict | None) -> int:
+    """Return the process exit code: the run's own, or 3 when it recorded a hardware fault."""
+    if code == 0 and row is not None and row.get(C.STATUS) == "error":
+        return EXIT_HARDWARE_FAULT
+    return code
+
+
 def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
     """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
     from .focus_procedure import FocusProcedure
@@ -220,7 +231,7 @@ def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
         out.write(f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
                   f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
                   f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}\n")
-    return code
+    return _exit_code(code, row)
 
 
 def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -256,7 +267,7 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
                   f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
                   f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
                   f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s\n")
-    return code
+    return _exit_code(code, row)
 
 
 def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -56,7 +56,9 @@ HARDWARE_FAULTS = (InstrumentFault, ServoOff)
 
 log = logging.getLogger(__name__)
 
-#: Minimum signal-to-noise of the trace ((mean - background) / std) to count as an emitter.
+#: Minimum significance of the trace's signal, (mean - background) / (standard error of the
+#: mean), to count as an emitter. The standard error, not the per-period std, is the right
+#: yardstick: a blinking emitter has a large per-period std but a clearly non-zero mean.
 MIN_TRACE_SIGNIFICANCE = 3.0
 
 
@@ -230,7 +232,8 @@ def _survey_one(transit: SafeStage, counter: SafeCounter, calibration: Calibrati
     std = float(np.std(trace, ddof=1)) if len(trace) > 1 else math.nan
     i_max = mean - bg
     snr = mean / std if std > 0 else math.inf
-    significance = i_max / std if std > 0 else (math.inf if i_max > 0 else 0.0)
+    sem = std / math.sqrt(len(trace)) if len(trace) > 1 else math.nan
+    significance = i_max / sem if sem > 0 else (math.inf if i_max > 0 else 0.0)
     if not significance >= MIN_TRACE_SIGNIFICANCE:
         peak_seen = float(np.max(rates)) - bg
         noise = std if std > 0 else math.sqrt(max(mean, 1.0) / trace_dwell_s)
