@@ -91,7 +91,7 @@ def test_refusal_names_axis_value_and_range_and_is_logged(caplog):
     assert (exc.axis, exc.value_um, exc.allowed_um) == ("y", 52.5, (48.0, 52.0))
     assert "axis y" in str(exc) and "52.5" in str(exc) and "[48, 52]" in str(exc)
     assert "bounding box" in caplog.text
-    assert stage.moves_log == [] and safe.refusals == [exc]
+    assert stage.moves_log == [] and list(safe.refusals) == [exc]
 
 
 def test_travel_limit_refused_even_with_a_wide_box():

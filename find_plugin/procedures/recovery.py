@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import socket
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -202,7 +203,8 @@ class _Recovering:
         self.recoveries = 0  # recovery attempts made
         self.recovered = 0  # of which the repeated call then succeeded
         self.broken: InstrumentFault | None = None
-        self.events: list[str] = []  # one line per recovery, for reports and tests
+        # one line per recovery, for reports and tests (the latest 200: runs last for hours)
+        self.events: deque[str] = deque(maxlen=200)
 
     def _is_fault(self, exc: BaseException) -> bool:  # pragma: no cover - abstract
         raise NotImplementedError

@@ -11,6 +11,7 @@ Positions in µm, rates in counts/s, times in s.
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -101,7 +102,8 @@ class SafeStage:
         self.box_upper_um = hi
         self.max_step_um = float(max_step_um)
         self.check_servo = check_servo
-        self.refusals: list[MotionRefused] = []
+        # the latest refusals (bounded: a survey runs for hours; each is also logged)
+        self.refusals: deque[MotionRefused] = deque(maxlen=100)
         self._target = _vec3("stage target", stage.target_um())
         self.safe_position_um = (self._target.copy() if safe_position_um is None
                                  else _vec3("safe_position_um", safe_position_um))
