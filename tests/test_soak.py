@@ -48,7 +48,7 @@ def test_quick_soak_completes_every_emitter_and_loses_no_row(tmp_path):
     assert s["faults injected"] >= 8 and s["faults survived"] == s["faults injected"]
     rows = read_survey_rows(result["csv"])
     assert sorted(r["Name"] for r in rows) == [f"E{k:04d}" for k in range(30)]
-    assert s["focused (no fault, not blinking)"] >= 0.8
+    assert s["focused fraction (no fault, not blinking)"] >= 0.8
     assert [m["emitters done"] for m in result["memory"]][-1] == 30
 
 

@@ -519,7 +519,7 @@ def _summarise(state: SoakState, scenario, rows, data_lines, names, attempted, l
         "moves audited": state.moves_checked, "moves outside travel": state.moves_outside,
         "final stage target inside travel": bool(np.all((final_target >= TRAVEL_UM[0])
                                                         & (final_target <= TRAVEL_UM[1]))),
-        "focused (no fault, not blinking)": (sum(e.outcome == "focused" for e in clean)
+        "focused fraction (no fault, not blinking)": (sum(e.outcome == "focused" for e in clean)
                                              / max(len(clean), 1)),
         "wall time (s)": wall, "simulated time (s)": sim_s,
         "wall ms per emitter": 1e3 * wall / max(len(episodes), 1),
