@@ -1,13 +1,14 @@
 """The FiND windows under pytest-qt (offscreen, real Qt, real PyMeasure Manager and Worker).
 
 Each window is opened, a run is queued by clicking Queue, waited for, and its plot items are
-checked against the CSV it wrote; a screenshot goes to docs/screenshots/. The cleanup fixture in
+checked against the CSV it wrote; a screenshot is written (see SCREENSHOTS). The cleanup fixture in
 conftest.py (and the windows' own closeEvent) make the process exit with code 0 under PySide6.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,11 @@ from find_plugin.procedures.windows import (
 )
 from find_plugin.sim.scenarios import make_scenario
 
-SCREENSHOTS = Path(__file__).resolve().parents[1] / "docs" / "screenshots"
+# Screenshots go to tests/_artifacts/screenshots (ignored by git); to refresh the README's:
+#   FIND_PLUGIN_SCREENSHOTS=docs/screenshots python -m pytest tests/test_windows.py
+SCREENSHOTS = Path(os.environ.get(
+    "FIND_PLUGIN_SCREENSHOTS",
+    Path(__file__).resolve().parent / "_artifacts" / "screenshots"))
 LEFT = QtCore.Qt.MouseButton.LeftButton
 RUN_TIMEOUT_MS = 30_000
 
