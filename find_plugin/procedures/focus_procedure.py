@@ -220,8 +220,14 @@ class FindProcedure(Procedure):
         """Subclass hook: checks that involve several parameters or files."""
 
     # -- helpers ------------------------------------------------------------------------
+    #: Set by :meth:`auto_calibrate` (None: use the calibration parameters as given).
+    auto_calibration: Calibration | None = None
+    auto_snr: float | None = None
+
     def calibration(self) -> Calibration:
-        """Return the Calibration built from the calibration parameters."""
+        """Return the Calibration: auto-calibrated when that ran, else from the parameters."""
+        if self.auto_calibration is not None:
+            return self.auto_calibration
         return Calibration(sigma_um=(float(self.sigma_x), float(self.sigma_y),
                                      float(self.sigma_z)),
                            peak_rate_cps=float(self.peak_rate),
@@ -229,9 +235,33 @@ class FindProcedure(Procedure):
 
     def find_parameters(self) -> tuple[float, float, float]:
         """Return (delta, learning_rate, snr), "auto" (0) resolved from the theory."""
+        snr = self.auto_snr if self.auto_snr is not None else (self.snr or None)
         return resolve_find_parameters(self.calibration(), self.delta or None,
-                                       self.learning_rate or None, self.snr or None,
-                                       float(self.eps))
+                                       self.learning_rate or None, snr, float(self.eps))
+
+    def auto_calibrate(self) -> None:
+        """Measure I_max, background, SNR and the PSF sigma per axis at the current position
+        (:func:`~find_plugin.procedures.autocalibrate.autocalibrate_detailed`: a background
+        trace beside the emitter, three line scans, an in-focus trace), inside the bounding box;
+        the sigma parameters are the first guess. Later calibration()/find_parameters() use it.
+        """
+        from .autocalibrate import autocalibrate_detailed
+
+        assert self.hardware is not None and self._start_um is not None
+        half = float(self.box_half_size)
+        box = SafeStage(self.hardware.stage, box_lower_um=self._start_um - half,
+                        box_upper_um=self._start_um + half, max_step_um=2 * half * 3**0.5)
+        guess = (float(self.sigma_x), float(self.sigma_y), float(self.sigma_z))
+        result = autocalibrate_detailed(box, self.hardware.counter, dwell_s=float(self.dwell),
+                                        sigma_guess_um=guess, should_stop=self.should_stop)
+        self.auto_calibration = result.calibration
+        self.auto_snr = float(result.snr)
+        cal = result.calibration
+        log.info("auto-calibrated in %.0f measurements: sigma %s µm, I_max %.4g cps, "
+                 "background %.4g cps, SNR %.3g", result.measurements,
+                 _fmt_um(cal.sigma_um), cal.peak_rate_cps, cal.background_cps, self.auto_snr)
+        d, lam, snr = self.find_parameters()
+        self.delta_used, self.learning_rate_used, self.snr_used = d, lam, snr
 
     def clock(self):
         """Return the clock of the run (the simulator's, else None for wall-clock time)."""
@@ -301,6 +331,9 @@ class FocusProcedure(FindProcedure):
     max_iterations = IntegerParameter("Max iterations", default=60, minimum=1, maximum=100000)
     zone_window = IntegerParameter("In-zone window", default=3, minimum=1, maximum=100)
     stop_when_focused = BooleanParameter("Stop when focused", default=True)
+    auto_calibrate_first = BooleanParameter(
+        "Auto-calibrate", default=False,
+        description="measure sigma, I_max, background and SNR before focusing")
     emitter_name = Parameter("Emitter name", default="",
                              description="optional label of the emitter (no commas)")
     go_to_start = BooleanParameter("Go to start", default=False)
@@ -326,6 +359,8 @@ class FocusProcedure(FindProcedure):
         super().startup()
         if bool(self.go_to_start):
             self._travel_to_start()
+        if bool(self.auto_calibrate_first) and not self.should_stop():
+            self.auto_calibrate()
 
     def _travel_to_start(self) -> None:
         """Travel to the start position in checked transit steps (refused before any motion

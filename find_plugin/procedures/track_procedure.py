@@ -10,7 +10,13 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from pymeasure.experiment import FloatParameter, IntegerParameter, ListParameter, Metadata
+from pymeasure.experiment import (
+    BooleanParameter,
+    FloatParameter,
+    IntegerParameter,
+    ListParameter,
+    Metadata,
+)
 
 from . import columns as C
 from .focus_procedure import SCENARIOS, FindProcedure
@@ -41,9 +47,16 @@ class TrackProcedure(FindProcedure):
 
     DATA_COLUMNS = list(C.TRACK_COLUMNS)
 
+    auto_calibrate_first = BooleanParameter(
+        "Auto-calibrate", default=False,
+        description="measure sigma, I_max, background and SNR before tracking")
+
     def startup(self) -> None:
-        """Open the hardware (see FindProcedure.startup) and record the planned duration."""
+        """Open the hardware (see FindProcedure.startup), optionally auto-calibrate, and record
+        the planned duration."""
         super().startup()
+        if bool(self.auto_calibrate_first) and not self.should_stop():
+            self.auto_calibrate()
         self.planned_duration = float(self.duration)
 
     def execute(self) -> None:
