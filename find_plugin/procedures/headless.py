@@ -13,6 +13,7 @@ import logging
 import queue
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TextIO
 
@@ -213,25 +214,40 @@ def _exit_code(code: int, row: dict | None) -> int:
     return code
 
 
-def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
-    """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
-    from .focus_procedure import FocusProcedure
+def _make_procedure(cls, kw: dict, args: argparse.Namespace,
+                    check: Callable[[], object] | None = None) -> Procedure:
+    """Build and validate a procedure: raises ValueError before any hardware is opened."""
+    _check_hardware_args(args)
+    if check is not None:
+        check()
+    procedure = cls(**kw)
+    procedure.validate()
+    return procedure
 
-    out = stream if stream is not None else sys.stdout
-    try:  # bad input: one clear error before any hardware is opened
-        _check_hardware_args(args)
-        procedure = FocusProcedure(**_procedure_kwargs(args))
-        procedure.validate()
-    except ValueError as exc:
-        return _refuse(exc)
+
+def _run_and_report(procedure: Procedure, args: argparse.Namespace, out: TextIO,
+                    describe: Callable[[dict], str]) -> int:
+    """Run ``procedure``, print its CSV path and ``describe(last row)``; return the exit code."""
     path, code = _run(procedure, args)
     out.write(f"wrote {path}\n")
     row = _last_data_row(path)
     if row is not None:
-        out.write(f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
-                  f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
-                  f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}\n")
+        out.write(describe(row) + "\n")
     return _exit_code(code, row)
+
+
+def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
+    """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
+    from .focus_procedure import FocusProcedure
+
+    try:  # bad input: one clear error before any hardware is opened
+        procedure = _make_procedure(FocusProcedure, _procedure_kwargs(args), args)
+    except ValueError as exc:
+        return _refuse(exc)
+    return _run_and_report(procedure, args, stream or sys.stdout, lambda row: (
+        f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
+        f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
+        f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}"))
 
 
 def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -248,26 +264,19 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     """Run headless tracking from parsed arguments; print the CSV and where it ended."""
     from .track_procedure import TrackProcedure
 
-    out = stream if stream is not None else sys.stdout
     kw = _procedure_kwargs(args)
     kw["duration"] = args.duration
     if args.decimate is not None:
         kw["decimate"] = args.decimate
     try:  # bad input: one clear error before any hardware is opened
-        _check_hardware_args(args)
-        procedure = TrackProcedure(**kw)
-        procedure.validate()
+        procedure = _make_procedure(TrackProcedure, kw, args)
     except ValueError as exc:
         return _refuse(exc)
-    path, code = _run(procedure, args)
-    out.write(f"wrote {path}\n")
-    row = _last_data_row(path)
-    if row is not None:
-        out.write(f"tracking ended {row.get(C.STATUS, '?')} after {_f(row.get(C.ELAPSED), 1)} s "
-                  f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
-                  f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
-                  f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s\n")
-    return _exit_code(code, row)
+    return _run_and_report(procedure, args, stream or sys.stdout, lambda row: (
+        f"tracking ended {row.get(C.STATUS, '?')} after {_f(row.get(C.ELAPSED), 1)} s "
+        f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
+        f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
+        f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s"))
 
 
 def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -295,11 +304,8 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     if output.is_file():
         kw["resume_from"] = str(output)
     try:  # bad input: one clear error before any hardware is opened
-        _check_hardware_args(args)
-        if args.emitters:
-            read_emitter_list(args.emitters)
-        procedure = SurveyProcedure(**kw)
-        procedure.validate()
+        procedure = _make_procedure(SurveyProcedure, kw, args, check=(
+            (lambda: read_emitter_list(args.emitters)) if args.emitters else None))
     except ValueError as exc:
         return _refuse(exc)
     if output.is_file():
