@@ -146,6 +146,17 @@ class Link:
         """Get whether :meth:`reconnect` can re-open this link."""
         return self.url is not None
 
+    def restore(self, exc: BaseException) -> list[str]:
+        """Re-open the link if ``exc`` says it was lost (and it can be), then flush; return
+        what was done, for the recovery report."""
+        seen = []
+        if _link_lost(exc) and self.reconnectable:
+            self.reconnect()
+            seen.append(f"re-opened {self.url}")
+        self.flush()
+        seen.append("flushed")
+        return seen
+
     def flush(self) -> None:
         """Drop pending input now, wait ``drain_s`` for late bytes, and drop them too."""
         for k in range(2):
@@ -288,11 +299,7 @@ class RecoveringStage(_Recovering):
             lock.acquire()
         try:
             if self.link is not None:
-                if _link_lost(exc) and self.link.reconnectable:
-                    self.link.reconnect()
-                    seen.append("re-opened " + str(self.link.url))
-                self.link.flush()
-                seen.append("flushed")
+                seen += self.link.restore(exc)
                 controller = self.stage.controller
                 code = int(controller.error)  # ERR?: read and clear
                 seen.append(f"ERR? {code}")
@@ -369,11 +376,7 @@ class RecoveringCounter(_Recovering):
     def _recover(self, exc: BaseException) -> str:
         seen = []
         if self.link is not None:
-            if _link_lost(exc) and self.link.reconnectable:
-                self.link.reconnect()
-                seen.append("re-opened " + str(self.link.url))
-            self.link.flush()
-            seen.append("flushed")
+            seen += self.link.restore(exc)
             status = self.counter.instrument.status  # SS: read and clear the event bits
             seen.append(f"SS {int(status)}")
         return ", ".join(seen) or "nothing to do"
