@@ -89,7 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments(leaves[known._spec])
     args = parser.parse_args(argv)
     try:
-        return int(run(args) or 0)
+        code = run(args)
+        return code if isinstance(code, int) else 0  # some runners return their results
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
