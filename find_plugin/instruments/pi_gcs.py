@@ -390,10 +390,11 @@ class PIGCSController(Instrument):
     def _fetch(self) -> bytes:
         """Return the next chunk of reply bytes (up to an LF where the adapter can), b"" on
         timeout."""
+        adapter = self.adapter  # one lookup: PyMeasure's attribute access is slow on hot paths
         try:
-            if isinstance(self.adapter, ProtocolAdapter):
-                return self.adapter.read_bytes(-1)
-            return self.adapter.read_bytes(-1, break_on_termchar=True)
+            if isinstance(adapter, ProtocolAdapter):
+                return adapter.read_bytes(-1)
+            return adapter.read_bytes(-1, break_on_termchar=True)
         except Exception as exc:
             if _is_timeout(exc):
                 return b""
@@ -403,18 +404,19 @@ class PIGCSController(Instrument):
 
     def _read_line_bytes(self) -> bytes:
         """Return one reply line including its LF, from the receive buffer or the adapter."""
+        rx = self._rx
         while True:
-            end = self._rx.find(b"\n")
+            end = rx.find(b"\n")
             if end >= 0:
-                line = bytes(self._rx[: end + 1])
-                del self._rx[: end + 1]
+                line = bytes(rx[: end + 1])
+                del rx[: end + 1]
                 return line
             chunk = self._fetch()
             if not chunk:
-                partial = bytes(self._rx)
-                self._rx.clear()
+                partial = bytes(rx)
+                rx.clear()
                 raise _NoReply(partial)
-            self._rx.extend(chunk)
+            rx.extend(chunk)
 
     def _read_lines(self) -> list[str]:
         """Read one complete reply by the space-before-LF rule; return its lines (latin-1,
