@@ -8,10 +8,15 @@
   at exit with "QThread: Destroyed while thread is still running"), and PyMeasure ``LogHandler`` s
   are removed from the root logger (otherwise later log records reach deleted widgets). Tests
   that do not use ``qtbot`` are not touched and never create a QApplication.
+- Python's cyclic garbage collector is paused while a GUI test runs and run at its start instead.
+  Otherwise it may free the wrappers of an earlier test's widgets at any moment, and PySide6 then
+  destroys those QObjects in the main thread while a running experiment's monitor thread holds a
+  Qt lock and waits for the GIL: a deadlock (seen as a hung GUI test).
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import time
@@ -63,5 +68,12 @@ def pymeasure_gui_cleanup(request):
         return
     # Requesting qtbot here makes this fixture's teardown run before qtbot's.
     request.getfixturevalue("qtbot")
-    yield
-    _cleanup_pymeasure_gui()
+    gc.collect()  # earlier tests' widgets go now, while no experiment thread runs
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        _cleanup_pymeasure_gui()
+        if enabled:
+            gc.enable()

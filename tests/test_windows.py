@@ -189,6 +189,9 @@ def test_abort_mid_run_leaves_aborted_run_and_valid_csv(qtbot, tmp_path):
     window = _open(qtbot, FocusWindow, tmp_path)
     window.inputs.max_iterations.setValue(5000)
     window.inputs.stop_when_focused.setValue(False)
+    # real time: the run lasts minutes of wall time, however fast the simulated chain is, so the
+    # abort always lands mid-run
+    window.inputs.realtime.setValue(True)
     with qtbot.waitSignal(window.manager.running, timeout=RUN_TIMEOUT_MS) as blocker:
         qtbot.mouseClick(window.queue_button, LEFT)
     experiment = blocker.args[0]

@@ -10,6 +10,9 @@ from __future__ import annotations
 import threading
 import time
 
+#: Wall time (s) between the short GIL yields of a simulated clock's sleep.
+YIELD_EVERY_S = 2e-3
+
 
 class SimClock:
     """Simulated time in s. ``sleep`` advances the clock instantly, so runs are much faster than
@@ -20,6 +23,7 @@ class SimClock:
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
         self._lock = threading.Lock()
+        self._last_yield = time.monotonic()
 
     def now(self) -> float:
         """Return the current simulated time in s."""
@@ -27,8 +31,18 @@ class SimClock:
             return self._t
 
     def sleep(self, duration_s: float) -> None:
-        """Advance simulated time by ``duration_s`` (s) without waiting."""
+        """Advance simulated time by ``duration_s`` (s) without waiting.
+
+        Every couple of ms of wall time it still yields the interpreter for an instant
+        (``time.sleep(0)``): a simulated run polling the stage would otherwise hold the GIL so
+        tightly that a GUI thread in the same process (PyMeasure's window re-reading the CSV)
+        is starved and the window freezes.
+        """
         self.advance(duration_s)
+        now = time.monotonic()
+        if now - self._last_yield > YIELD_EVERY_S:
+            self._last_yield = now
+            time.sleep(0)
 
     def advance(self, duration_s: float) -> None:
         """Advance simulated time by ``duration_s`` (s); negative durations are ignored."""
