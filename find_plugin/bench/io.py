@@ -11,13 +11,12 @@ socket). Two transports: the in-process adapter and the loopback TCP server thro
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .report import markdown_table, write_json
+from .report import markdown_table, publish
 
 
 def _stack(transport: str, seed: int):
@@ -97,10 +96,5 @@ def run(args: argparse.Namespace) -> int:
         "Software overhead per measurement (move, wait on target, count one dwell), simulated "
         "settle and dwell excluded. Targets: in-process <= 0.5 ms, TCP <= 3 ms.", "",
         markdown_table(rows)])
-    sys.stdout.write(text)
-    if args.json:
-        print(f"wrote {write_json(args.json, {'seed': args.seed, 'io': rows})}")
-    if args.markdown:
-        args.markdown.write_text(text, encoding="utf-8")
-        print(f"wrote {args.markdown}")
+    publish(text, {"seed": args.seed, "io": rows}, args.json, args.markdown)
     return 0

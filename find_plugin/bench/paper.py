@@ -21,7 +21,6 @@ Tables (each also a JSON key):
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
@@ -40,7 +39,7 @@ from ..core import (
 )
 from .montecarlo import random_directions, random_starts, run_focus
 from .noise import GaussianNoise
-from .report import markdown_table, write_json
+from .report import markdown_table, publish
 
 EPS = 0.1
 R_EPS = TargetZone(EPS).radius
@@ -237,12 +236,5 @@ def run(args: argparse.Namespace) -> int:
     """Run ``bench paper`` from parsed arguments."""
     seed = args.seed if args.seed is not None else int(np.random.SeedSequence().entropy % 2**31)
     payload = run_paper(seed, quick=args.quick)
-    text = render(payload)
-    sys.stdout.write(text)
-    if args.json:
-        print(f"wrote {write_json(args.json, payload)}")
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(text, encoding="utf-8")
-        print(f"wrote {args.markdown}")
+    publish(render(payload), payload, args.json, args.markdown)
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -49,3 +50,16 @@ def write_json(path: str | Path, payload: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(clean(payload), indent=2) + "\n", encoding="utf-8")
     return path
+
+
+def publish(text: str, payload: dict, json_path: str | Path | None = None,
+            markdown_path: str | Path | None = None) -> None:
+    """Print the markdown ``text``; also write it and the JSON ``payload`` where asked."""
+    sys.stdout.write(text)
+    if json_path:
+        print(f"wrote {write_json(json_path, payload)}")
+    if markdown_path:
+        markdown_path = Path(markdown_path)
+        markdown_path.parent.mkdir(parents=True, exist_ok=True)
+        markdown_path.write_text(text, encoding="utf-8")
+        print(f"wrote {markdown_path}")

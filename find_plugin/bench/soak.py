@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import markdown_table, write_json
+from .report import markdown_table, publish
 
 log = logging.getLogger(__name__)
 
@@ -596,14 +596,7 @@ def run(args: argparse.Namespace) -> int:
     command = "find-plugin bench soak " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in
         (("emitters", args.emitters), ("seed", args.seed)))
-    text = report_markdown(result, command)
-    sys.stdout.write(text)
-    if args.json:
-        print(f"wrote {write_json(args.json, result)}")
-    if args.markdown:
-        args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(text, encoding="utf-8")
-        print(f"wrote {args.markdown}")
+    publish(report_markdown(result, command), result, args.json, args.markdown)
     s = result["summary"]
     ok = s["rows lost"] == 0 and s["emitters done"] == args.emitters and \
         s["duplicate rows"] == 0 and s["moves outside travel"] == 0
