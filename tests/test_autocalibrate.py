@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from find_plugin.core.autocal_math import fit_gaussian_line, trace_statistics
+from find_plugin.core.fitting import fit_gaussian_line, trace_statistics
 from find_plugin.instruments.interfaces import Counter, Stage
 from find_plugin.procedures.autocalibrate import (
     AutoCalibrationError,

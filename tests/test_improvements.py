@@ -15,26 +15,15 @@ from find_plugin.core.cramer_rao import (
     information_per_sample,
     max_information_per_sample,
 )
-from find_plugin.core.rules_extra import (
-    DEFAULT_SINGLE_POINT_SNR,
+from find_plugin.core.likelihood import (
     MaximumLikelihoodStep,
     PlacedMaximumLikelihoodStep,
     RulePlacedStencil,
-    ScheduledGradientStep,
-    default_method,
-    harmonic_schedule,
-    lock_in_step,
-    paper_method,
-    shot_noise_level,
-    shot_noise_parameters,
 )
-from find_plugin.core.stencils_extra import (
-    CyclingStencil,
-    RepeatedStencil,
-    ScheduledStencil,
-    TetrahedralStencil,
-)
-from find_plugin.core.theory import resultant_force
+from find_plugin.core.methods import SINGLE_POINT_SNR, Knowledge, make_method
+from find_plugin.core.rules import ScheduledGradientStep, harmonic_schedule, lock_in_step
+from find_plugin.core.stencils import CyclingStencil, TetrahedralStencil
+from find_plugin.core.theory import resultant_force, shot_noise_level, shot_noise_parameters
 
 ZONE = TargetZone()
 
@@ -70,31 +59,6 @@ def test_tetrahedral_gradient_noise_is_three_quarters_nbar2_over_delta2():
     np.testing.assert_allclose(g.var(axis=0), expected, rtol=4 * math.sqrt(2 / n))
 
 
-def test_repeated_stencil_averages_the_repeats():
-    base = SixPointStencil()
-    st = RepeatedStencil(base, 3)
-    delta = np.ones((1, 3))
-    assert st.n_points == 18
-    assert st.offsets(delta).shape == (1, 18, 3)
-    vals = np.arange(18.0)[None]
-    expected = base.gradient(vals.reshape(1, 3, 6).mean(axis=1), delta)
-    np.testing.assert_allclose(st.gradient(vals, delta), expected)
-    with pytest.raises(ValueError, match="repeats"):
-        RepeatedStencil(base, 0)
-
-
-def test_scheduled_stencil_scales_delta_per_iteration():
-    st = ScheduledStencil(SixPointStencil(), (0.5, 1.0))
-    delta = np.ones((1, 3))
-    assert np.abs(st.offsets(delta)).max() == 0.5
-    assert np.abs(st.offsets(delta)).max() == 1.0
-    assert np.abs(st.offsets(delta)).max() == 1.0
-    st.reset()
-    assert np.abs(st.offsets(delta)).max() == 0.5
-    with pytest.raises(ValueError, match="scales"):
-        ScheduledStencil(SixPointStencil(), (0.0,))
-
-
 # -- schedules / lock-in ---------------------------------------------------------------------
 def test_harmonic_schedule_values():
     s = harmonic_schedule(3, 2.0)
@@ -127,7 +91,7 @@ def test_lock_in_beats_constant_lambda_at_snr_2():
     """At SNR 2 the constant step settles at ~90 % in zone; the anneal keeps improving."""
     n, snr = 600, 2.0
     starts = random_starts(n, 1.01, np.random.default_rng(2))
-    m = paper_method(snr)
+    m = make_method("paper", Knowledge(snr=snr))
     tau = math.exp(m.delta**2 / 2) / m.rule.learning_rate
     const = run_focus(Focuser(starts, delta=m.delta, rule=GradientStep(m.rule.learning_rate)),
                       GaussianNoise(snr), 40, np.random.default_rng(3))
@@ -193,7 +157,7 @@ def test_ml_step_batch_equals_single_runs():
 def test_ml_step_with_poisson_weights_converges():
     n = 400
     starts = random_starts(n, 1.01, np.random.default_rng(6))
-    m = default_method(photons=30.0, background=3.0)
+    m = make_method("ml-placed", Knowledge(photons=30.0, background=3.0))
     runs = run_focus(Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule),
                      PoissonNoise(30.0, 3.0), 48 // m.stencil.n_points, np.random.default_rng(7))
     assert ZONE.contains(runs.offsets[-1]).mean() >= 0.97  # 48 measurements (fix95 ~ 21)
@@ -216,7 +180,7 @@ def _stay_fraction(runs, iteration):
     return inside[iteration:].all(axis=0).mean()
 
 
-KNOWN = dict(fit_amplitude=False, start_distance=1.01, start_distance_sd=0.15)
+KNOWN = dict(amplitude_known=True, start_distance=1.01, start_distance_sd=0.15)
 
 
 def _run_method(m, starts, noise, measurements, seed):
@@ -227,7 +191,7 @@ def _run_method(m, starts, noise, measurements, seed):
 def test_default_at_snr_20_stays_in_zone_from_six_measurements():
     n = 400
     starts = random_starts(n, 1.01, np.random.default_rng(8))
-    m = default_method(snr=20.0, **KNOWN)
+    m = make_method("ml-placed", Knowledge(snr=20.0, **KNOWN))
     assert m.stencil.n_points == 1
     runs = _run_method(m, starts, GaussianNoise(20.0), 12, 9)
     assert _stay_fraction(runs, 6) >= 0.97  # benchmark: fix95 = 4-5 (100 % from 6)
@@ -236,8 +200,10 @@ def test_default_at_snr_20_stays_in_zone_from_six_measurements():
 def test_default_at_snr_5_settles_within_16_measurements_and_beats_the_paper():
     n = 1000
     starts = random_starts(n, 1.01, np.random.default_rng(10))
-    ml = _run_method(default_method(snr=5.0, **KNOWN), starts, GaussianNoise(5.0), 40, 11)
-    paper = _run_method(paper_method(5.0), starts, GaussianNoise(5.0), 42, 11)
+    ml = _run_method(make_method("ml-placed", Knowledge(snr=5.0, **KNOWN)), starts,
+                     GaussianNoise(5.0), 40, 11)
+    paper = _run_method(make_method("paper", Knowledge(snr=5.0)), starts, GaussianNoise(5.0),
+                        42, 11)
     # measured on 2000-run batches: 95-96 % stay from 16 on (fix95 15-16); binomial standard
     # error 0.7 % at n = 1000, so >= 93 % is a 3-sigma floor
     assert _stay_fraction(ml, 16) >= 0.93
@@ -245,18 +211,19 @@ def test_default_at_snr_5_settles_within_16_measurements_and_beats_the_paper():
     assert _stay_fraction(ml, 24) > _stay_fraction(paper, 4) + 0.05  # paper at 24 measurements
 
 
-def test_default_method_picks_points_and_validates():
-    assert default_method(snr=DEFAULT_SINGLE_POINT_SNR + 0.1).stencil.n_points == 1
-    assert default_method(snr=DEFAULT_SINGLE_POINT_SNR - 0.1).stencil.n_points == 6
-    assert default_method(photons=1.0, background=0.1).stencil.n_points == 6  # SNR 0.95
-    assert default_method(snr=5.0, points=4).stencil.n_points == 4
-    m = default_method(snr=5.0, **KNOWN)
+def test_placed_ml_method_picks_points_and_validates():
+    assert make_method("ml-placed", Knowledge(snr=SINGLE_POINT_SNR + 0.1)).stencil.n_points == 1
+    assert make_method("ml-placed", Knowledge(snr=SINGLE_POINT_SNR - 0.1)).stencil.n_points == 6
+    low = Knowledge(photons=1.0, background=0.1)  # SNR 0.95
+    assert make_method("ml-placed", low).stencil.n_points == 6
+    assert make_method("ml-placed", Knowledge(snr=5.0), points=4).stencil.n_points == 4
+    m = make_method("ml-placed", Knowledge(snr=5.0, **KNOWN))
     assert m.rule.start_distance == 1.01 and not m.rule.fit_amplitude
-    assert default_method(snr=5.0).rule.start_distance is None
+    assert make_method("ml-placed", Knowledge(snr=5.0)).rule.start_distance is None
     with pytest.raises(ValueError, match="exactly one"):
-        default_method()
+        make_method("ml-placed", Knowledge())
     with pytest.raises(ValueError, match="start_distance"):
-        default_method(snr=5.0, start_distance=0.0)
+        make_method("ml-placed", Knowledge(snr=5.0, start_distance=0.0))
 
 
 # -- cycling stencil and the placed ML step ------------------------------------------------------

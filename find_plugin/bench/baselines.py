@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import gaussian_psf
-from ..core.autocal_math import batched_levenberg_marquardt, fit_gaussian_line
+from ..core.fitting import batched_levenberg_marquardt, fit_gaussian_line
 
 
 @dataclass

@@ -37,7 +37,7 @@ FiND variants all run through :func:`find_plugin.bench.montecarlo.run_focus` on 
 grid search on an independent tuning batch (rasters: 1000 runs, the cheapest grid with >= 95 %
 final in-zone; iterative optimisers: 200 runs, the smallest fix95).
 
-The default method (:func:`find_plugin.core.rules_extra.default_method`) is run twice: told what
+The default method (:data:`find_plugin.core.methods.DEFAULT_METHOD`) is run twice: told what
 the single-emitter conditions give (:data:`DEFAULT_KNOWLEDGE`: the emitter's peak is the
 calibrated I_max, the start is at 60 % intensity known to about +- 9 % of I_max), and
 uninformed (amplitude fitted, no start shell).
@@ -55,17 +55,9 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 from scipy import stats
 
-from ..core import Calibration, Focuser, GradientStep, SixPointStencil, TargetZone
+from ..core import Calibration, GradientStep, SixPointStencil, TargetZone
 from ..core.cramer_rao import crb_measurements
-from ..core.rules_extra import (
-    MaximumLikelihoodStep,
-    Method,
-    default_method,
-    lock_in_step,
-    paper_method,
-    shot_noise_parameters,
-)
-from ..core.stencils_extra import TetrahedralStencil
+from ..core.methods import DEFAULT_METHOD, Knowledge, Method, make_method
 from ..core.theory import optimal_parameters
 from . import baselines
 from .baselines import MethodTrace
@@ -80,7 +72,7 @@ BACKGROUND_FRACTION = 0.1
 #: What the default method is told in the single-emitter conditions: the emitter's peak is the
 #: calibrated I_max (amplitude 1) and the start intensity is 60 % (r0 = 1.01), known to about
 #: +- 9 % of I_max (start_distance_sd 0.15).
-DEFAULT_KNOWLEDGE = dict(fit_amplitude=False, start_distance=R0, start_distance_sd=0.15)
+DEFAULT_KNOWLEDGE = dict(amplitude_known=True, start_distance=R0, start_distance_sd=0.15)
 
 
 # -- conditions ------------------------------------------------------------------------------
@@ -113,49 +105,43 @@ def make_noise(c: dict):
 def find_trace(method: Method, starts, noise, budget: int, rng, brightness=None
                ) -> MethodTrace:
     """Run ``method`` on a core Focuser via ``run_focus`` for ``budget`` measurements."""
-    focuser = Focuser(starts, delta=method.delta, stencil=method.stencil, rule=method.rule,
-                      keep_trajectory=True)
+    focuser = method.focuser(starts, keep_trajectory=True)
     k = focuser.measurements_per_iteration
     runs = run_focus(focuser, noise, budget // k, rng, brightness=brightness)
     m = np.arange(runs.offsets.shape[0]) * k
     return MethodTrace(method.name, runs.offsets, m, m + (m > 0))
 
 
+def condition_knowledge(c: dict, **told) -> Knowledge:
+    """Return the noise knowledge of condition ``c`` (plus what a method is ``told``)."""
+    if c["kind"] == "gauss":
+        return Knowledge(snr=c["snr"], **told)
+    return Knowledge(photons=c["photons"], background=c["background"], **told)
+
+
+#: Registered methods run in every condition (label -> registry name); "shot-noise" needs
+#: Poisson counts and runs in those conditions only.
+VARIANTS = {"FiND-6 (paper)": "paper", "FiND-4 tetrahedral": "tetrahedral",
+            "FiND-6 lock-in": "lock-in", "FiND-ML-6": "ml-6", "FiND-ML-4": "ml-4"}
+
+
 def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
     """Return the FiND variants for condition ``c`` (factories: rules keep per-run memory)."""
-    snr = c["snr"]
-    opt = optimal_parameters(snr)
-    tet = optimal_parameters(snr / math.sqrt(1.5))  # tetrahedral gradient noise is 1.5x
-    noise_kw = (dict(snr=snr) if c["kind"] == "gauss"
-                else dict(photons=c["photons"], background=c["background"]))
-    tau = math.exp(opt.delta**2 / 2) / opt.learning_rate
-    t_lock = 4 if snr >= 5 else int(math.ceil(12 / snr))
+    plain = condition_knowledge(c)
+    told = condition_knowledge(c, **DEFAULT_KNOWLEDGE)
     methods: dict[str, Callable[[], Method]] = {
-        "FiND-6 (paper)": lambda: paper_method(snr),
-        "FiND-4 tetrahedral": lambda: Method("FiND-4 tetrahedral", TetrahedralStencil(),
-                                             GradientStep(tet.learning_rate), tet.delta),
-        "FiND-6 lock-in": lambda: Method("FiND-6 lock-in", SixPointStencil(),
-                                         lock_in_step(opt.learning_rate, t_lock, tau), opt.delta),
-        "FiND-ML-6": lambda: Method("FiND-ML-6", SixPointStencil(),
-                                    MaximumLikelihoodStep(
-                                        **noise_kw, prior_sigma=1 / math.sqrt(3)), 1.0),
-        "FiND-ML-4": lambda: Method("FiND-ML-4", TetrahedralStencil(),
-                                    MaximumLikelihoodStep(
-                                        **noise_kw, prior_sigma=1 / math.sqrt(3)), 1.0),
-        "default, uninformed": lambda: _renamed(
-            default_method(**noise_kw), "FiND-ML placed (default, amplitude fitted, no shell)"),
-        "default": lambda: default_method(**noise_kw, **DEFAULT_KNOWLEDGE),
-    }
+        label: (lambda name=name: make_method(name, plain)) for label, name in VARIANTS.items()}
+    methods["default, uninformed"] = lambda: _renamed(
+        make_method(DEFAULT_METHOD, plain), "FiND-ML placed (default, amplitude fitted, no shell)")
+    methods["default"] = lambda: _renamed(make_method(DEFAULT_METHOD, told), None)
     if c["kind"] == "poisson":
-        shot = shot_noise_parameters(c["photons"], c["background"])
-        methods["FiND-6 shot-noise params"] = lambda: Method(
-            "FiND-6 shot-noise params", SixPointStencil(), GradientStep(shot.learning_rate),
-            shot.delta)
+        methods["FiND-6 shot-noise params"] = lambda: make_method("shot-noise", plain)
     return methods
 
 
-def _renamed(method: Method, name: str) -> Method:
-    return Method(name, method.stencil, method.rule, method.delta)
+def _renamed(method: Method, name: str | None) -> Method:
+    method.name = name if name is not None else f"{method.name} (default)"
+    return method
 
 
 # -- metrics ---------------------------------------------------------------------------------
@@ -286,7 +272,7 @@ def survey(n: int, seed: int) -> list[dict]:
                                                  SixPointStencil(), GradientStep(l_iso), d_iso),
         "FiND-6 per-axis scaled": Method("FiND-6 per-axis scaled", SixPointStencil(),
                                          GradientStep(design.learning_rate), 1.0),
-        "default": default_method(snr=10.0, start_distance=2.0),
+        "default": make_method(DEFAULT_METHOD, Knowledge(snr=10.0, start_distance=2.0)),
     }
     rows = []
     for i, method in enumerate(methods.values()):

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import _validate
 from .rules import GradientStep, UpdateRule
-from .stencil import SixPointStencil, Stencil
+from .stencils import SixPointStencil, Stencil
 
 
 class Focuser:

@@ -14,10 +14,3 @@ def gaussian_psf(u: np.ndarray) -> np.ndarray:
     """Return the normalised intensity exp(-|u|^2/2) for positions ``u`` of shape (..., 3)."""
     u = np.asarray(u, dtype=float)
     return np.exp(-0.5 * np.einsum("...i,...i->...", u, u))
-
-
-def radius_for_intensity(intensity: float) -> float:
-    """Return the normalised distance at which g falls to ``intensity`` (0 < intensity <= 1)."""
-    if not 0.0 < intensity <= 1.0:
-        raise ValueError(f"intensity must be in (0, 1], got {intensity!r}")
-    return float(np.sqrt(-2.0 * np.log(intensity)))

@@ -2,18 +2,26 @@
 
 An update rule is given the current positions, the sample positions and values of one iteration,
 and returns the displacement D (normalised units) for every run of the batch. The paper's FiND
-rule is :class:`GradientStep`; variants (schedules, lock-in, model-based steps) plug into the same
+rule is :class:`GradientStep`; :class:`ScheduledGradientStep` is the same step with a
+learning-rate schedule (:func:`harmonic_schedule`, :func:`lock_in_step`). The model-based steps
+live in :mod:`~find_plugin.core.likelihood`. All plug into the same
 :class:`~find_plugin.core.focuser.Focuser` loop.
+
+Lock-in: constant lambda while approaching, then annealed ~ 1/t near focus — a Robbins-Monro step
+of size lambda / (1 + n / tau) moves the focus to the running average of the n most recent
+gradient targets, so the position noise keeps falling instead of settling at the constant-lambda
+floor.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 
 from . import _validate
-from .stencil import Stencil
+from .stencils import Stencil
 
 
 class UpdateRule(Protocol):
@@ -59,3 +67,63 @@ class GradientStep:
 
     def __repr__(self) -> str:
         return f"GradientStep(learning_rate={self.learning_rate!r})"
+
+
+# -- schedules and lock-in ------------------------------------------------------------------
+Schedule = Callable[[np.ndarray], np.ndarray]
+
+
+# -- schedules and lock-in ------------------------------------------------------------------
+def harmonic_schedule(lock_in_after: int, tau: float) -> Schedule:
+    """Return the multiplier t -> 1 for t < lock_in_after, else 1 / (1 + (t - lock_in_after) / tau).
+
+    ``t`` is the iteration index (0 for the first step). tau is the averaging length in
+    iterations: after n lock-in iterations the step averages about tau + n gradient samples.
+    """
+    if int(lock_in_after) != lock_in_after or lock_in_after < 0:
+        raise ValueError(f"lock_in_after must be an integer >= 0, got {lock_in_after!r}")
+    _validate.positive("tau", tau)
+
+    def schedule(t: np.ndarray) -> np.ndarray:
+        return 1.0 / (1.0 + np.maximum(0.0, np.asarray(t, dtype=float) - lock_in_after) / tau)
+
+    schedule.lock_in_after = int(lock_in_after)  # type: ignore[attr-defined]
+    schedule.tau = float(tau)  # type: ignore[attr-defined]
+    return schedule
+
+
+class ScheduledGradientStep:
+    """The FiND gradient step with learning rate lambda * schedule(t), t = iterations so far.
+
+    The step itself is the core :class:`GradientStep`; only its size changes with t.
+    """
+
+    def __init__(self, learning_rate, schedule: Schedule) -> None:
+        self.base = GradientStep(learning_rate)
+        self.schedule = schedule
+        self._t = np.zeros(1, dtype=int)
+
+    @property
+    def learning_rate(self):
+        """Get the initial learning rate lambda (normalised)."""
+        return self.base.learning_rate
+
+    def reset(self, n_runs: int) -> None:
+        """Clear the iteration counters of a batch of ``n_runs`` runs."""
+        self.base.reset(n_runs)
+        self._t = np.zeros(n_runs, dtype=int)
+
+    def step(self, position, samples, values, stencil, delta) -> np.ndarray:
+        """Return schedule(t) times the FiND gradient step."""
+        factor = self.schedule(self._t)
+        self._t = self._t + 1
+        return np.asarray(factor, dtype=float).reshape(-1, 1) * self.base.step(
+            position, samples, values, stencil, delta)
+
+    def __repr__(self) -> str:
+        return f"ScheduledGradientStep(learning_rate={self.learning_rate!r})"
+
+
+def lock_in_step(learning_rate, lock_in_after: int, tau: float) -> ScheduledGradientStep:
+    """Return the FiND step with a lock-in phase: constant lambda, then harmonic annealing."""
+    return ScheduledGradientStep(learning_rate, harmonic_schedule(lock_in_after, tau))

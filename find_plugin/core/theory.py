@@ -8,7 +8,9 @@ delta, learning rate lambda and noise nbar = 1/SNR (additive Gaussian noise per 
             + 3 lambda^2 nbar^2 / (2 delta^2)
 
 Focusing needs F_res < 0 (an attractive net force). The parameters are chosen to maximise the
-attraction -F_res at the target-zone boundary r_eps = sqrt(2 eps).
+attraction -F_res at the target-zone boundary r_eps = sqrt(2 eps). With shot noise (Poisson counts)
+the noise depends on the intensity at each sample: :func:`shot_noise_level` and
+:func:`shot_noise_parameters`.
 """
 
 from __future__ import annotations
@@ -140,3 +142,47 @@ def force_map(learning_rates, deltas, snr, r: float | None = None, eps: float = 
     lam = np.asarray(learning_rates, dtype=float)[None, :]
     d = np.asarray(deltas, dtype=float)[:, None]
     return -resultant_force(radius, lam, d, snr)
+
+
+# -- shot noise -----------------------------------------------------------------------------
+def shot_noise_level(delta: float, photons: float, background: float = 0.0,
+                     r: float | None = None) -> float:
+    """Return the effective nbar of the six-point stencil at distance ``r`` under shot noise.
+
+    With k ~ Poisson(N g + B) and s = (k - B) / N a sample at intensity g has variance
+    (N g + B) / N^2. Eq. 1's noise term 3 lambda^2 nbar^2 / (2 delta^2) is lambda^2 / (4 delta^2)
+    times the summed variance of the six samples, so nbar^2 is their mean variance; with the
+    focus at distance r along an axis the six samples see g = exp(-(r^2 + delta^2)/2) *
+    (cosh(r delta), cosh(r delta), 1, 1, 1, 1) on average.
+    """
+    _validate.positive("delta", delta)
+    n = float(_validate.positive("photons", photons))
+    b = float(_validate.non_negative("background", background))
+    radius = TargetZone().radius if r is None else float(_validate.non_negative("r", r))
+    g_mean = np.exp(-0.5 * (radius**2 + delta**2)) * (np.cosh(radius * delta) + 2.0) / 3.0
+    return float(np.sqrt((n * g_mean + b) / n**2))
+
+
+def shot_noise_parameters(photons: float, background: float = 0.0, eps: float = 0.1
+                          ) -> OptimalParameters:
+    """Return (delta, lambda) maximising -F_res(r_eps) with intensity-dependent (Poisson) noise.
+
+    Unlike the paper's constant noise, the noise at a sample falls with its intensity, so larger
+    steps (sampling the dimmer flanks) cost less noise; the optimum uses Eq. 1 with
+    nbar = :func:`shot_noise_level` (delta) and the exact lambda(delta) of the core theory.
+    ``snr`` of the result is the equivalent constant-noise SNR 1 / nbar at the optimum.
+    """
+    radius = TargetZone(eps).radius
+
+    def neg_attraction(d: float) -> float:
+        snr = 1.0 / shot_noise_level(d, photons, background, radius)
+        lam = best_learning_rate(d, snr, radius)
+        return float(resultant_force(radius, lam, d, snr))
+
+    res = optimize.minimize_scalar(neg_attraction, bounds=(0.2, 3.0), method="bounded",
+                                   options={"xatol": 1e-6})
+    d = float(res.x)
+    snr = 1.0 / shot_noise_level(d, photons, background, radius)
+    lam = float(best_learning_rate(d, snr, radius))
+    return OptimalParameters(delta=d, learning_rate=lam, attraction=float(-res.fun), snr=snr,
+                             r=radius)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import PAPER_SIGMA_UM, Calibration
-from ..core.autocal_math import LineFit, fit_gaussian_line, trace_statistics
+from ..core.fitting import LineFit, fit_gaussian_line, trace_statistics
 from ..instruments.interfaces import Counter, Stage
 
 AXES = ("x", "y", "z")

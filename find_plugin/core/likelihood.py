@@ -1,145 +1,26 @@
-"""Update rules beyond the paper's constant gradient step (all plug into ``Focuser``).
+"""Model-based FiND steps: maximum-likelihood fits of the PSF to every sample so far.
 
 Normalised units throughout: positions per axis in PSF sigmas, intensities (rate - background) /
-I_max. Every rule here follows :class:`~find_plugin.core.rules.UpdateRule` (``reset(n_runs)``,
-``step(position, samples, values, stencil, delta) -> (N, 3) displacement``) and reuses the
-core's :class:`~find_plugin.core.rules.GradientStep` for the FiND step itself.
+I_max. Both rules follow :class:`~find_plugin.core.rules.UpdateRule`.
 
-- :class:`ScheduledGradientStep`: the FiND step with a learning-rate schedule per run
-  (:func:`harmonic_schedule`: constant while approaching, then annealed ~ 1/t near focus — the
-  lock-in phase: a Robbins-Monro step of size lambda / (1 + n / tau) moves the focus to the
-  running average of the n most recent gradient targets, so the position noise keeps falling
-  instead of settling at the constant-lambda floor).
-- :func:`shot_noise_parameters`: (delta, lambda) maximising the attraction -F_res(r_eps) when the
-  noise is Poisson, i.e. depends on the intensity at each sample point.
-- :class:`MaximumLikelihoodStep`: the model-based step: fit a Gaussian of known width (and,
-  optionally, free amplitude) to *all* samples so far by maximum likelihood under the noise
-  model and move to the fitted emitter position.
+- :class:`MaximumLikelihoodStep`: fit a Gaussian of known width (and, optionally, free
+  amplitude) to *all* samples so far by maximum likelihood under the noise model and move to the
+  fitted emitter position.
 - :class:`PlacedMaximumLikelihoodStep` + :class:`RulePlacedStencil`: the ML step that samples
   around its estimate and keeps the focus once it is confidently in the zone.
-- :func:`default_method`: the method the benchmark (``find-plugin bench compare``) selects.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-
 import numpy as np
-from scipy import optimize, stats
+from scipy import stats
 
 from . import _validate
-from .autocal_math import batched_levenberg_marquardt
-from .rules import GradientStep, UpdateRule
-from .stencil import SixPointStencil, Stencil
-from .stencils_extra import CyclingStencil
-from .theory import OptimalParameters, best_learning_rate, optimal_parameters, resultant_force
+from .fitting import batched_levenberg_marquardt
+from .stencils import CyclingStencil, Stencil
 from .zone import TargetZone
 
-Schedule = Callable[[np.ndarray], np.ndarray]
 
-
-# -- schedules and lock-in ------------------------------------------------------------------
-def harmonic_schedule(lock_in_after: int, tau: float) -> Schedule:
-    """Return the multiplier t -> 1 for t < lock_in_after, else 1 / (1 + (t - lock_in_after) / tau).
-
-    ``t`` is the iteration index (0 for the first step). tau is the averaging length in
-    iterations: after n lock-in iterations the step averages about tau + n gradient samples.
-    """
-    if int(lock_in_after) != lock_in_after or lock_in_after < 0:
-        raise ValueError(f"lock_in_after must be an integer >= 0, got {lock_in_after!r}")
-    _validate.positive("tau", tau)
-
-    def schedule(t: np.ndarray) -> np.ndarray:
-        return 1.0 / (1.0 + np.maximum(0.0, np.asarray(t, dtype=float) - lock_in_after) / tau)
-
-    schedule.lock_in_after = int(lock_in_after)  # type: ignore[attr-defined]
-    schedule.tau = float(tau)  # type: ignore[attr-defined]
-    return schedule
-
-
-class ScheduledGradientStep:
-    """The FiND gradient step with learning rate lambda * schedule(t), t = iterations so far.
-
-    The step itself is the core :class:`GradientStep`; only its size changes with t.
-    """
-
-    def __init__(self, learning_rate, schedule: Schedule) -> None:
-        self.base = GradientStep(learning_rate)
-        self.schedule = schedule
-        self._t = np.zeros(1, dtype=int)
-
-    @property
-    def learning_rate(self):
-        """Get the initial learning rate lambda (normalised)."""
-        return self.base.learning_rate
-
-    def reset(self, n_runs: int) -> None:
-        """Clear the iteration counters of a batch of ``n_runs`` runs."""
-        self.base.reset(n_runs)
-        self._t = np.zeros(n_runs, dtype=int)
-
-    def step(self, position, samples, values, stencil, delta) -> np.ndarray:
-        """Return schedule(t) times the FiND gradient step."""
-        factor = self.schedule(self._t)
-        self._t = self._t + 1
-        return np.asarray(factor, dtype=float).reshape(-1, 1) * self.base.step(
-            position, samples, values, stencil, delta)
-
-    def __repr__(self) -> str:
-        return f"ScheduledGradientStep(learning_rate={self.learning_rate!r})"
-
-
-def lock_in_step(learning_rate, lock_in_after: int, tau: float) -> ScheduledGradientStep:
-    """Return the FiND step with a lock-in phase: constant lambda, then harmonic annealing."""
-    return ScheduledGradientStep(learning_rate, harmonic_schedule(lock_in_after, tau))
-
-
-# -- shot noise -----------------------------------------------------------------------------
-def shot_noise_level(delta: float, photons: float, background: float = 0.0,
-                     r: float | None = None) -> float:
-    """Return the effective nbar of the six-point stencil at distance ``r`` under shot noise.
-
-    With k ~ Poisson(N g + B) and s = (k - B) / N a sample at intensity g has variance
-    (N g + B) / N^2. Eq. 1's noise term 3 lambda^2 nbar^2 / (2 delta^2) is lambda^2 / (4 delta^2)
-    times the summed variance of the six samples, so nbar^2 is their mean variance; with the
-    focus at distance r along an axis the six samples see g = exp(-(r^2 + delta^2)/2) *
-    (cosh(r delta), cosh(r delta), 1, 1, 1, 1) on average.
-    """
-    _validate.positive("delta", delta)
-    n = float(_validate.positive("photons", photons))
-    b = float(_validate.non_negative("background", background))
-    radius = TargetZone().radius if r is None else float(_validate.non_negative("r", r))
-    g_mean = np.exp(-0.5 * (radius**2 + delta**2)) * (np.cosh(radius * delta) + 2.0) / 3.0
-    return float(np.sqrt((n * g_mean + b) / n**2))
-
-
-def shot_noise_parameters(photons: float, background: float = 0.0, eps: float = 0.1
-                          ) -> OptimalParameters:
-    """Return (delta, lambda) maximising -F_res(r_eps) with intensity-dependent (Poisson) noise.
-
-    Unlike the paper's constant noise, the noise at a sample falls with its intensity, so larger
-    steps (sampling the dimmer flanks) cost less noise; the optimum uses Eq. 1 with
-    nbar = :func:`shot_noise_level` (delta) and the exact lambda(delta) of the core theory.
-    ``snr`` of the result is the equivalent constant-noise SNR 1 / nbar at the optimum.
-    """
-    radius = TargetZone(eps).radius
-
-    def neg_attraction(d: float) -> float:
-        snr = 1.0 / shot_noise_level(d, photons, background, radius)
-        lam = best_learning_rate(d, snr, radius)
-        return float(resultant_force(radius, lam, d, snr))
-
-    res = optimize.minimize_scalar(neg_attraction, bounds=(0.2, 3.0), method="bounded",
-                                   options={"xatol": 1e-6})
-    d = float(res.x)
-    snr = 1.0 / shot_noise_level(d, photons, background, radius)
-    lam = float(best_learning_rate(d, snr, radius))
-    return OptimalParameters(delta=d, learning_rate=lam, attraction=float(-res.fun), snr=snr,
-                             r=radius)
-
-
-# -- model-based maximum-likelihood step ----------------------------------------------------
 class MaximumLikelihoodStep:
     """Move to the maximum-likelihood emitter position given every sample measured so far.
 
@@ -315,7 +196,7 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
 
     - **Sampling** happens around the current *estimate*: the next ``points`` samples go to
       estimate + delta * v for the next directions v of a :class:`~find_plugin.core.
-      stencils_extra.CyclingStencil` cycle (``placement="cycle"``), or, with
+      stencils.CyclingStencil` cycle (``placement="cycle"``), or, with
       ``placement="a-optimal"``, to the candidate offsets (26 lattice directions x ``radii``)
       that most reduce trace(F^-1), F the Fisher information of all samples so far at the
       estimate (greedy, Sherman-Morrison rank-one updates).
@@ -455,76 +336,3 @@ class RulePlacedStencil:
 
     def __repr__(self) -> str:
         return f"RulePlacedStencil(points={self.n_points})"
-
-
-# -- the default --------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Method:
-    """A FiND variant ready for ``Focuser(start, delta=m.delta, stencil=m.stencil, rule=m.rule)``.
-
-    Build a fresh one per Focuser (rules keep per-run memory).
-    """
-
-    name: str
-    stencil: Stencil
-    rule: UpdateRule
-    delta: float
-
-
-def paper_method(snr: float, eps: float = 0.1) -> Method:
-    """Return the paper's FiND-6: six-point stencil, exact optimal (delta, lambda) at ``snr``."""
-    opt = optimal_parameters(snr, eps)
-    return Method("FiND-6 (paper)", SixPointStencil(), GradientStep(opt.learning_rate), opt.delta)
-
-
-#: Equivalent SNR below which the default plans six samples per iteration instead of one (the
-#: granularity no longer matters there, and six per fit keeps the O(samples^2) fitting cost of
-#: budgets of several hundred measurements down).
-DEFAULT_SINGLE_POINT_SNR = 1.5
-#: Posterior probability of the focus being in the zone above which the default keeps it.
-DEFAULT_KEEP_PROBABILITY = 0.97
-
-
-def default_method(snr: float | None = None, photons: float | None = None,
-                   background: float = 0.0, fit_amplitude: bool = True,
-                   amplitude_sd: float = 1.0, start_distance: float = 1.0,
-                   start_distance_sd: float | None = None, points: int | None = None) -> Method:
-    """Return the default focusing method: the placed maximum-likelihood step.
-
-    Give the noise as ``snr`` (additive Gaussian) or as ``photons`` at the peak per sample plus
-    ``background`` photons per sample (Poisson; the equivalent SNR is N / sqrt(N + B)).
-
-    What it does (:class:`PlacedMaximumLikelihoodStep` on a :class:`RulePlacedStencil`): after
-    every iteration it fits the Gaussian PSF (known width) to all samples so far by maximum
-    likelihood under the noise model, samples next at estimate +- delta e_j (delta = 1, where a
-    sample carries the most position information), and moves the focus to the estimate unless
-    the focus is already in the zone with posterior probability >= 97 %. ``points`` samples per
-    iteration (default: 1 at equivalent SNR >= :data:`DEFAULT_SINGLE_POINT_SNR`, else 6).
-
-    What it is told (the benchmark's figures depend on it; see benchmarks/compare.md):
-
-    - ``fit_amplitude``: True fits the emitter's peak relative to I_max with a Gaussian prior
-      N(1, ``amplitude_sd``^2) (emitters of unknown brightness: the survey); False takes the
-      calibrated I_max as the emitter's peak (the single-emitter benchmark conditions, where
-      the emitter is the calibrated one).
-    - ``start_distance`` (normalised, r0 = sqrt(-2 ln I0) from the intensity I0 at the start;
-      1.01 for 60 %): the prior mu ~ N(start, r0^2 / 3) per axis (the second moment of a start
-      at distance r0 in a random direction).
-    - ``start_distance_sd``: when given, the emitter is also known to lie on the shell
-      |mu - start| = r0 +- start_distance_sd (a start intensity known to about
-      +- 0.6 start_distance_sd in I/I_max at 60 %); None: the start intensity is not known.
-    """
-    _validate.positive("start_distance", start_distance)
-    if (snr is None) == (photons is None):
-        raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
-    eq_snr = float(snr) if snr is not None else float(photons) / np.sqrt(photons + background)
-    if points is None:
-        points = 1 if eq_snr >= DEFAULT_SINGLE_POINT_SNR else 6
-    shell = {} if start_distance_sd is None else dict(start_distance=float(start_distance),
-                                                       start_distance_sd=start_distance_sd)
-    rule = PlacedMaximumLikelihoodStep(
-        snr=snr, photons=photons, background=background, fit_amplitude=fit_amplitude,
-        amplitude_prior_sd=amplitude_sd, prior_sigma=max(float(start_distance), 0.5) / np.sqrt(3.0),
-        points=points, cycle="axes" if points % 2 else "pairs",
-        keep_probability=DEFAULT_KEEP_PROBABILITY, **shell)
-    return Method(f"FiND-ML placed, {points} pt/it (default)", RulePlacedStencil(rule), rule, 1.0)

@@ -1,4 +1,4 @@
-"""Pure fitting used by auto-calibration, the model-based FiND step and the fit baselines.
+"""Pure batched least-squares fitting: auto-calibration, the model-based steps, the baselines.
 
 - :func:`batched_levenberg_marquardt`: damped Gauss-Newton least squares over a batch of N
   independent problems at once (numpy, no Python loop over runs).

@@ -1,0 +1,269 @@
+"""The registry of focusing methods: each a name, a one-line description and a factory.
+
+A factory takes what the instrument knows (:class:`Knowledge`: a noise estimate, whether the
+emitter's peak is the calibrated I_max, a start-distance prior only if the caller has one) and
+returns a :class:`Method` ready for a :class:`~find_plugin.core.focuser.Focuser`. The Monte-Carlo
+benchmarks, the simulator and the hardware loops all select methods by name through
+:func:`make_method`, so a method is one module (its stencil or rule) plus one line in
+:data:`_REGISTRY`.
+
+Normalised units throughout (positions per-axis PSF sigma, intensities over I_max); the
+conversion from a :class:`~find_plugin.core.calibration.Calibration` lives in
+:mod:`~find_plugin.core.parameters`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _validate
+from .focuser import Focuser
+from .likelihood import MaximumLikelihoodStep, PlacedMaximumLikelihoodStep, RulePlacedStencil
+from .rules import GradientStep, UpdateRule, lock_in_step
+from .stencils import SixPointStencil, Stencil, TetrahedralStencil
+from .theory import optimal_parameters, shot_noise_parameters
+
+
+@dataclass(frozen=True)
+class Knowledge:
+    """What a method is told about the emitter and the noise when it is built.
+
+    Give the noise as ``snr`` (the paper's additive Gaussian model: noise std 1/SNR in units of
+    I_max) or as ``photons`` at the peak per measurement plus ``background`` photons per
+    measurement (Poisson counts; the equivalent SNR is N / sqrt(N + B)).
+
+    - ``amplitude_known``: the emitter's peak is the calibrated I_max (the single-emitter
+      benchmark conditions); False: it is fitted with a prior N(1, ``amplitude_sd``^2).
+    - ``start_distance``: the normalised distance the start is believed to be from the emitter
+      (sets the width of the position prior); ``start_distance_sd``: when given, the emitter is
+      also known to lie on the shell |mu - start| = start_distance +- start_distance_sd (a
+      start intensity measured beforehand). Only a caller that has such a prior gives one.
+    - ``eps``: intensity tolerance of the target zone.
+    """
+
+    snr: float | None = None
+    photons: float | None = None
+    background: float = 0.0
+    amplitude_known: bool = False
+    amplitude_sd: float = 1.0
+    start_distance: float = 1.0
+    start_distance_sd: float | None = None
+    eps: float = 0.1
+
+    def __post_init__(self) -> None:
+        if (self.snr is None) == (self.photons is None):
+            raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
+        if self.snr is not None:
+            _validate.positive("snr", self.snr, allow_inf=True)
+        else:
+            _validate.positive("photons", self.photons)
+        _validate.non_negative("background", self.background)
+        _validate.positive("amplitude_sd", self.amplitude_sd)
+        _validate.positive("start_distance", self.start_distance)
+        if self.start_distance_sd is not None:
+            _validate.positive("start_distance_sd", self.start_distance_sd)
+        _validate.epsilon(self.eps)
+
+    @property
+    def equivalent_snr(self) -> float:
+        """Get the SNR at the peak per measurement (N / sqrt(N + B) for Poisson counts)."""
+        if self.snr is not None:
+            return float(self.snr)
+        return float(self.photons / math.sqrt(self.photons + self.background))
+
+    def noise_kw(self) -> dict:
+        """Return the noise model as keyword arguments of the likelihood steps."""
+        if self.snr is not None:
+            return {"snr": float(self.snr)}
+        return {"photons": float(self.photons), "background": float(self.background)}
+
+
+@dataclass
+class Method:
+    """A focusing method ready for a :class:`Focuser` (build a fresh one per Focuser: rules keep
+    per-run memory).
+
+    ``delta``: step size or sample radius (normalised); ``learning_rate``: the gradient methods'
+    lambda (None for model-based ones); ``wants_centre``: the method's in-zone evidence is the
+    intensity at the focus, so a hardware loop measures there after each iteration.
+    """
+
+    name: str
+    stencil: Stencil
+    rule: UpdateRule
+    delta: float
+    learning_rate: float | None = None
+    wants_centre: bool = True
+
+    def focuser(self, start, **kwargs) -> Focuser:
+        """Return a Focuser running this method from ``start`` (``kwargs`` go to Focuser)."""
+        return Focuser(start, delta=self.delta, stencil=self.stencil, rule=self.rule, **kwargs)
+
+    @property
+    def estimate(self) -> np.ndarray | None:
+        """Get the (N, 3) emitter-position estimate of a model-based method (None otherwise)."""
+        return getattr(self.rule, "estimate", None)
+
+
+Factory = Callable[..., Method]
+
+
+@dataclass(frozen=True)
+class MethodInfo:
+    """A registered method: ``factory(knowledge, delta=None, learning_rate=None) -> Method``."""
+
+    name: str
+    description: str
+    factory: Factory
+
+
+# -- the built-in methods --------------------------------------------------------------------
+def _gradient_parameters(knowledge: Knowledge, delta, learning_rate, snr=None
+                         ) -> tuple[float, float]:
+    """Return (delta, lambda): the theory's optimum for the SNR unless given."""
+    if delta is None or learning_rate is None:
+        opt = optimal_parameters(knowledge.equivalent_snr if snr is None else snr,
+                                 knowledge.eps)
+        delta = opt.delta if delta is None else delta
+        learning_rate = opt.learning_rate if learning_rate is None else learning_rate
+    return float(_validate.positive("delta", delta)), float(
+        _validate.positive("learning_rate", learning_rate))
+
+
+def paper(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """FiND-6 as in the paper: six-point stencil, optimal (delta, lambda) from Eq. 1."""
+    d, lam = _gradient_parameters(knowledge, delta, learning_rate)
+    return Method("FiND-6 (paper)", SixPointStencil(), GradientStep(lam), d, lam)
+
+
+def tetrahedral(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """FiND-4: the tetrahedral stencil (its gradient noise is 1.5x the six-point one's)."""
+    d, lam = _gradient_parameters(knowledge, delta, learning_rate,
+                                  snr=knowledge.equivalent_snr / math.sqrt(1.5))
+    return Method("FiND-4 tetrahedral", TetrahedralStencil(), GradientStep(lam), d, lam)
+
+
+def lock_in(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """FiND-6 with a lock-in phase: constant lambda, then harmonic annealing near focus."""
+    d, lam = _gradient_parameters(knowledge, delta, learning_rate)
+    snr = knowledge.equivalent_snr
+    tau = math.exp(d**2 / 2) / lam
+    t_lock = 4 if snr >= 5 else int(math.ceil(12 / snr))
+    return Method("FiND-6 lock-in", SixPointStencil(), lock_in_step(lam, t_lock, tau), d, lam)
+
+
+def shot_noise(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """FiND-6 with (delta, lambda) optimal for Poisson noise (needs a photon number)."""
+    if knowledge.photons is None:
+        raise ValueError("method 'shot-noise' needs the noise as photons (Poisson counts)")
+    if delta is None or learning_rate is None:
+        opt = shot_noise_parameters(knowledge.photons, knowledge.background, knowledge.eps)
+        delta = opt.delta if delta is None else delta
+        learning_rate = opt.learning_rate if learning_rate is None else learning_rate
+    return Method("FiND-6 shot-noise params", SixPointStencil(), GradientStep(learning_rate),
+                  float(delta), float(learning_rate))
+
+
+def _ml(name: str, stencil: Stencil, knowledge: Knowledge, delta) -> Method:
+    rule = MaximumLikelihoodStep(**knowledge.noise_kw(), prior_sigma=1 / math.sqrt(3))
+    return Method(name, stencil, rule, 1.0 if delta is None else float(delta), None, False)
+
+
+def ml_six(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """The ML step on the six-point stencil around the focus."""
+    return _ml("FiND-ML-6", SixPointStencil(), knowledge, delta)
+
+
+def ml_four(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """The ML step on the tetrahedral stencil around the focus."""
+    return _ml("FiND-ML-4", TetrahedralStencil(), knowledge, delta)
+
+
+#: Equivalent SNR below which the placed ML step plans six samples per iteration instead of one
+#: (the granularity no longer matters there, and six per fit keeps the O(samples^2) fitting
+#: cost of budgets of several hundred measurements down).
+SINGLE_POINT_SNR = 1.5
+#: Posterior probability of the focus being in the zone above which the placed ML step keeps it.
+KEEP_PROBABILITY = 0.97
+
+
+def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int | None = None
+              ) -> Method:
+    """The placed maximum-likelihood step.
+
+    After every iteration it fits the Gaussian PSF (known width) to all samples so far by
+    maximum likelihood under the noise model, samples next at estimate +- delta e_j (delta = 1,
+    where a sample carries the most position information), and moves the focus to the estimate
+    unless the focus is already in the zone with posterior probability >= 97 %. ``points``
+    samples per iteration (default: 1 at equivalent SNR >= :data:`SINGLE_POINT_SNR`, else 6).
+    """
+    if points is None:
+        points = 1 if knowledge.equivalent_snr >= SINGLE_POINT_SNR else 6
+    shell = ({} if knowledge.start_distance_sd is None else
+             dict(start_distance=knowledge.start_distance,
+                  start_distance_sd=knowledge.start_distance_sd))
+    rule = PlacedMaximumLikelihoodStep(
+        **knowledge.noise_kw(), fit_amplitude=not knowledge.amplitude_known,
+        amplitude_prior_sd=knowledge.amplitude_sd,
+        prior_sigma=max(knowledge.start_distance, 0.5) / math.sqrt(3.0), points=points,
+        cycle="axes" if points % 2 else "pairs", keep_probability=KEEP_PROBABILITY,
+        eps=knowledge.eps, **shell)
+    return Method(f"FiND-ML placed, {points} pt/it", RulePlacedStencil(rule), rule,
+                  1.0 if delta is None else float(delta), None, False)
+
+
+# -- the registry ----------------------------------------------------------------------------
+_REGISTRY: dict[str, MethodInfo] = {}
+
+
+def register_method(name: str, description: str, factory: Factory) -> MethodInfo:
+    """Register ``factory`` under ``name`` (lower case, no spaces) and return its entry."""
+    if not name or name != name.strip().lower() or " " in name:
+        raise ValueError(f"method name must be lower case without spaces, got {name!r}")
+    if name in _REGISTRY:
+        raise ValueError(f"a method named {name!r} is already registered")
+    info = MethodInfo(name, description, factory)
+    _REGISTRY[name] = info
+    return info
+
+
+register_method("paper", "FiND-6 as in the paper: six points r +- delta e_j, "
+                "D = lambda/(2 delta) sum (s+ - s-) e_j, (delta, lambda) from Eq. 1", paper)
+register_method("tetrahedral", "FiND-4: the gradient step on four tetrahedral points",
+                tetrahedral)
+register_method("lock-in", "FiND-6 with a lock-in phase (harmonic learning-rate annealing)",
+                lock_in)
+register_method("shot-noise", "FiND-6 with (delta, lambda) optimal for Poisson counts",
+                shot_noise)
+register_method("ml-6", "maximum-likelihood PSF fit of all samples, six-point stencil", ml_six)
+register_method("ml-4", "maximum-likelihood PSF fit of all samples, tetrahedral stencil",
+                ml_four)
+register_method("ml-placed", "maximum-likelihood PSF fit, each sample placed at the "
+                "estimate +- 1 sigma where it carries the most information", ml_placed)
+
+#: The method the comparison benchmark (``find-plugin bench compare``) selects.
+DEFAULT_METHOD = "ml-placed"
+
+
+def method_names() -> list[str]:
+    """Return the registered method names, in registration order."""
+    return list(_REGISTRY)
+
+
+def method_info(name: str) -> MethodInfo:
+    """Return the registry entry of ``name`` (ValueError listing the names if unknown)."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown focusing method {name!r}; choose one of "
+                         f"{', '.join(_REGISTRY)}") from None
+
+
+def make_method(name: str, knowledge: Knowledge, **options) -> Method:
+    """Build the registered method ``name`` for ``knowledge`` (``options``: e.g. ``delta``,
+    ``learning_rate``; None means "from the theory")."""
+    return method_info(name).factory(knowledge, **options)

@@ -1,0 +1,92 @@
+"""The one resolver of a run's focusing parameters from a :class:`Calibration`.
+
+Everything that runs a method on an instrument (the hardware loops, the Procedures, the
+windows' force map) asks :func:`resolve_parameters` for the step size delta, the learning rate
+lambda, the SNR they were chosen for and the step cap; nothing else computes them. "Auto"
+(``None``, 0 or ``"auto"``) means: from the theory (:mod:`~find_plugin.core.theory`) for the SNR,
+which defaults to the calibration's shot-noise SNR.
+
+Units: delta and lambda normalised (per-axis PSF sigma, intensity / I_max), step caps in µm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .calibration import Calibration
+from .methods import Knowledge, Method, make_method, method_info
+
+
+def is_auto(value) -> bool:
+    """Return whether ``value`` asks for the theory's choice (None, 0 or "auto")."""
+    if value is None:
+        return True
+    if isinstance(value, str):
+        return value.strip().lower() == "auto"
+    return value == 0
+
+
+@dataclass(frozen=True)
+class RunParameters:
+    """The resolved focusing parameters of one run.
+
+    ``delta``: normalised step size (gradient methods) or sample radius (model-based ones);
+    ``learning_rate``: normalised lambda (None for methods without one); ``snr``: the SNR the
+    parameters were chosen for; ``max_step_um``: cap on the focus displacement per iteration;
+    ``move_cap_um``: the longest legitimate single move between two measurements.
+    """
+
+    method: str
+    delta: float
+    learning_rate: float | None
+    snr: float
+    eps: float
+    max_step_um: float
+    move_cap_um: float
+    knowledge: Knowledge
+
+    def build(self) -> Method:
+        """Return a fresh :class:`Method` with these parameters (one per Focuser)."""
+        return make_method(self.method, self.knowledge, delta=self.delta,
+                           learning_rate=self.learning_rate)
+
+
+def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=None,
+                       delta=None, learning_rate=None, eps: float = 0.1,
+                       max_step_um: float = 0.5) -> RunParameters:
+    """Return the :class:`RunParameters` of ``method`` for ``calibration``.
+
+    ``snr``, ``delta``, ``learning_rate``: values, or auto (None, 0, "auto"). Raises ValueError
+    naming the parameter for a value that is not finite and > 0, or an unknown method.
+    """
+    method_info(method)  # ValueError listing the methods
+    snr_value = calibration.shot_noise_snr if is_auto(snr) else _positive("snr", snr)
+    if not (np.isfinite(max_step_um) and max_step_um > 0):
+        raise ValueError(f"max_step_um must be > 0 µm, got {max_step_um!r}")
+    d = None if is_auto(delta) else _positive("delta", delta, "(normalised)")
+    lam = None if is_auto(learning_rate) else _positive("learning_rate", learning_rate,
+                                                         "(normalised)")
+    # auto SNR: the calibration's shot-noise model (Poisson counts at the calibrated I_max and
+    # background); a given SNR: the paper's additive noise at that SNR
+    knowledge = (Knowledge(photons=calibration.photons_at_peak,
+                           background=calibration.background_cps * calibration.dwell_s, eps=eps)
+                 if is_auto(snr) else Knowledge(snr=snr_value, eps=eps))
+    built = make_method(method, knowledge, delta=d, learning_rate=lam)
+    d_used = float(built.delta)
+    cap = float(max_step_um + 2.0 * np.max(calibration.delta_um(d_used)))
+    return RunParameters(method=method, delta=d_used, learning_rate=built.learning_rate,
+                         snr=float(snr_value), eps=float(eps), max_step_um=float(max_step_um),
+                         move_cap_um=cap, knowledge=knowledge)
+
+
+def _positive(name: str, value, unit: str = "") -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (np.isfinite(number) and number > 0):
+        unit = f" {unit}" if unit else ""
+        raise ValueError(f"{name} must be > 0{unit}, got {value!r}")
+    return number
