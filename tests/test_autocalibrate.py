@@ -7,7 +7,7 @@ import pytest
 
 from find_plugin.core.fitting import fit_gaussian_line, trace_statistics
 from find_plugin.instruments.interfaces import Counter, Stage
-from find_plugin.procedures.autocalibrate import (
+from find_plugin.loops.autocalibrate import (
     AutoCalibrationError,
     autocalibrate,
     autocalibrate_detailed,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from find_plugin.core import PAPER_SIGMA_UM
-from find_plugin.procedures.focus_procedure import FocusProcedure
+from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.procedures.headless import run_headless
 from find_plugin.sim.scenarios import make_scenario
 

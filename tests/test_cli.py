@@ -4,8 +4,8 @@ import subprocess
 import sys
 
 from find_plugin.cli import build_parser
-from find_plugin.procedures import columns as C
-from find_plugin.procedures.headless import EXIT_HARDWARE_FAULT, _exit_code
+from find_plugin.cli.commands import EXIT_HARDWARE_FAULT, _exit_code
+from find_plugin.loops import columns as C
 
 
 def find_plugin(*args, timeout=120):

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from find_plugin.core import Calibration, TargetZone
-from find_plugin.procedures import columns as C
-from find_plugin.procedures import focus
-from find_plugin.procedures.focusing import BACKGROUND_LEVEL, _classify_loss
-from find_plugin.procedures.hardware import open_hardware
-from find_plugin.procedures.tracking import track
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops import focus
+from find_plugin.loops.focus import BACKGROUND_LEVEL, classify_loss
+from find_plugin.loops.track import track
 from find_plugin.sim.microscope import at_command
 
 ZONE = TargetZone(0.1)
@@ -136,6 +136,6 @@ def test_tracking_from_a_dark_position_reports_not_found():
 @pytest.mark.parametrize(("peak", "now", "status"), [
     (0.9, 0.02, "bleached"), (0.9, 0.2, "lost"), (0.5, 0.05, "lost"), (0.2, 0.01, "not found")])
 def test_loss_classification(peak, now, status):
-    got, reason = _classify_loss(peak, now, 0.3)
+    got, reason = classify_loss(peak, now, 0.3)
     assert got == status and reason
     assert (now < BACKGROUND_LEVEL) or got != "bleached"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from find_plugin.procedures.emitters import (
+from find_plugin.loops.emitters import (
     EmitterListError,
     read_emitter_list,
     write_emitter_list,

@@ -19,11 +19,11 @@ import pandas as pd
 import pytest
 from pymeasure.experiment import Procedure, Results
 
-from find_plugin.procedures import columns as C
-from find_plugin.procedures.focus_procedure import FocusProcedure
+from find_plugin.loops import columns as C
+from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.procedures.headless import HeadlessRunError, run_headless
-from find_plugin.procedures.survey_procedure import SurveyProcedure
-from find_plugin.procedures.track_procedure import TrackProcedure
+from find_plugin.procedures.survey import SurveyProcedure
+from find_plugin.procedures.track import TrackProcedure
 from find_plugin.sim.microscope import at_command, fault_next_reply
 from find_plugin.sim.scenarios import make_scenario
 
@@ -438,7 +438,7 @@ def test_sigkill_mid_track_leaves_a_complete_csv(tmp_path):
 
     out = tmp_path / "track.csv"
     code = ("import sys;from find_plugin.procedures.headless import run_headless;"
-            "from find_plugin.procedures.track_procedure import TrackProcedure;"
+            "from find_plugin.procedures.track import TrackProcedure;"
             "run_headless(TrackProcedure(seed=1, duration=1e6), sys.argv[1], progress=False)")
     child = subprocess.Popen([sys.executable, "-c", code, str(out)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,

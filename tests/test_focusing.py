@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from find_plugin.core import Calibration, TargetZone
-from find_plugin.procedures import columns as C
-from find_plugin.procedures import focus
-from find_plugin.procedures.hardware import open_hardware
-from find_plugin.procedures.tracking import DriftEstimator, track
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops import focus
+from find_plugin.loops.track import DriftEstimator, track
 
 
 def calibration_for(hw, dwell_s=None) -> Calibration:

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from find_plugin.instruments.pi_gcs import GCSError, PIGCSController
 from find_plugin.instruments.sr400 import MAX_COUNTS, SR400, CounterError, Status
-from find_plugin.procedures.emitters import (
+from find_plugin.loops.emitters import (
     MAX_NAME_LENGTH,
     EmitterListError,
     parse_emitter_list,

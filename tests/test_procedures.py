@@ -16,19 +16,18 @@ import numpy as np
 import pytest
 from pymeasure.experiment import Procedure, Results
 
-from find_plugin.core import PAPER_SIGMA_UM, TargetZone
-from find_plugin.procedures import columns as C
-from find_plugin.procedures.focus_procedure import FocusProcedure
-from find_plugin.procedures.headless import (
-    HeadlessRunError,
+from find_plugin.cli.commands import (
     add_focus_arguments,
     add_survey_arguments,
     run_focus_cli,
-    run_headless,
     run_survey_cli,
 )
-from find_plugin.procedures.survey import read_survey_rows
-from find_plugin.procedures.track_procedure import TrackProcedure
+from find_plugin.core import PAPER_SIGMA_UM, TargetZone
+from find_plugin.loops import columns as C
+from find_plugin.loops.survey import read_survey_rows
+from find_plugin.procedures.focus import FocusProcedure
+from find_plugin.procedures.headless import HeadlessRunError, run_headless
+from find_plugin.procedures.track import TrackProcedure
 from find_plugin.sim.scenarios import make_scenario
 
 SIGMA = np.array(PAPER_SIGMA_UM)
@@ -128,7 +127,7 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     focused within 26 iterations, one row per emitter; a SIGKILL halfway and a rerun on the
     same output complete the rest without duplicating rows."""
     out = tmp_path / "survey.csv"
-    code = ("import argparse,sys;from find_plugin.procedures.headless import *;"
+    code = ("import argparse,sys;from find_plugin.cli.commands import *;"
             "p=add_survey_arguments(argparse.ArgumentParser());"
             "sys.exit(run_survey_cli(p.parse_args(sys.argv[1:])))")
     child = subprocess.Popen([sys.executable, "-c", code, "--output", str(out), "--quiet"],
@@ -170,9 +169,9 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
 
 
 def test_a_failing_emitter_never_stops_the_survey():
-    from find_plugin.procedures.emitters import EmitterTarget
-    from find_plugin.procedures.hardware import open_hardware
-    from find_plugin.procedures.survey import survey
+    from find_plugin.hardware import open_hardware
+    from find_plugin.loops.emitters import EmitterTarget
+    from find_plugin.loops.survey import survey
 
     hw = open_hardware(scenario="field", seed=0)
     try:

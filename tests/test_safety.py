@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from find_plugin.core import Calibration
-from find_plugin.procedures import focus
-from find_plugin.procedures.hardware import HardwareError, open_hardware
-from find_plugin.procedures.safety import (
+from find_plugin.hardware import HardwareError, open_hardware
+from find_plugin.loops import focus
+from find_plugin.loops.safety import (
     DetectorOverload,
     MotionRefused,
     SafeCounter,
@@ -235,7 +235,7 @@ def test_dropped_counter_reply_flush_ss_then_the_count_is_repeated():
 
 
 def test_a_dead_link_gives_one_clear_error_within_a_second_and_no_second_recovery():
-    from find_plugin.procedures.recovery import StageFault
+    from find_plugin.loops.recovery import StageFault
 
     hw = open_hardware(seed=1)
     try:
@@ -261,7 +261,7 @@ def test_a_dead_link_gives_one_clear_error_within_a_second_and_no_second_recover
 
 def test_refusals_and_overflow_are_not_communication_faults():
     from find_plugin.instruments.sr400 import CounterOverflowError
-    from find_plugin.procedures.recovery import RecoveringCounter, RecoveringStage
+    from find_plugin.loops.recovery import RecoveringCounter, RecoveringStage
 
     class Refusing(FakeStage):
         def move_to_um(self, p):
@@ -284,7 +284,7 @@ def test_refusals_and_overflow_are_not_communication_faults():
 
 def test_a_fault_that_persists_after_the_recovery_names_both_errors():
     from find_plugin.instruments.pi_gcs import GCSTimeoutError
-    from find_plugin.procedures.recovery import RecoveringStage, StageFault
+    from find_plugin.loops.recovery import RecoveringStage, StageFault
 
     class Flaky(FakeStage):
         fails = 2

@@ -10,7 +10,7 @@ import pytest
 
 from find_plugin.bench import soak
 from find_plugin.instruments.pi_gcs import GCSError, PIGCSController
-from find_plugin.procedures.survey import read_survey_rows
+from find_plugin.loops.survey import read_survey_rows
 from find_plugin.sim.adapter import EmulatorAdapter
 from find_plugin.sim.clock import SimClock
 from find_plugin.sim.e727 import E727Emulator

@@ -13,21 +13,21 @@ import numpy as np
 import pytest
 from pymeasure.experiment import Procedure
 
-from find_plugin.procedures.emitters import EmitterListError, read_emitter_list
-from find_plugin.procedures.focus_procedure import FocusProcedure, ParameterError
-from find_plugin.procedures.hardware import HardwareError
-from find_plugin.procedures.headless import (
-    HeadlessRunError,
+from find_plugin.cli.commands import (
     add_focus_arguments,
     add_survey_arguments,
     add_track_arguments,
     run_focus_cli,
-    run_headless,
     run_survey_cli,
     run_track_cli,
 )
-from find_plugin.procedures.survey_procedure import SurveyProcedure
-from find_plugin.procedures.track_procedure import TrackProcedure
+from find_plugin.hardware import HardwareError
+from find_plugin.loops.emitters import EmitterListError, read_emitter_list
+from find_plugin.procedures.focus import FocusProcedure
+from find_plugin.procedures.headless import HeadlessRunError, run_headless
+from find_plugin.procedures.survey import SurveyProcedure
+from find_plugin.procedures.track import TrackProcedure
+from find_plugin.procedures.validation import ParameterError
 
 
 @pytest.mark.parametrize(("cls", "name", "value", "words"), [

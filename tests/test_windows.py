@@ -17,15 +17,15 @@ from pymeasure.display.Qt import QtCore, QtWidgets
 from pymeasure.experiment import IntegerParameter, Procedure, Results
 
 from find_plugin.core import TargetZone, optimal_parameters
-from find_plugin.procedures import columns as C
-from find_plugin.procedures.focus_procedure import FocusProcedure
-from find_plugin.procedures.plots import OTHER_OUTCOME_COLOR, OUTCOME_COLORS, rolling_decimate
-from find_plugin.procedures.windows import (
+from find_plugin.gui.results_tab import OTHER_OUTCOME_COLOR, OUTCOME_COLORS, rolling_decimate
+from find_plugin.gui.windows import (
     FocusWindow,
     SurveyWindow,
     TrackWindow,
     parameter_names,
 )
+from find_plugin.loops import columns as C
+from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.sim.scenarios import make_scenario
 
 # Screenshots go to tests/_artifacts/screenshots (ignored by git); to refresh the README's:
@@ -104,7 +104,8 @@ def test_focus_window_runs_and_draws_zone_and_force_map(qtbot, tmp_path):
     assert zz.max() - zz.min() == pytest.approx(2 * r_eps * sigma[2], rel=1e-3)
     np.testing.assert_allclose(view.items["xz_path"].getData()[1], data[C.Z])
     # Force map for the run's SNR with its (auto: optimal) operating point marked.
-    delta, lam, snr = procedure.find_parameters()
+    params = procedure.run_parameters()
+    delta, lam, snr = params.delta, params.learning_rate, params.snr
     assert tab.force_snr == pytest.approx(snr)
     assert tab.force_values.shape == (tab.DELTAS.size, tab.LEARNING_RATES.size)
     assert (tab.force_values > 0).any() and (tab.force_values <= 0).any()
@@ -337,7 +338,7 @@ def test_focus_run_goes_to_its_start_and_records_the_snr_used(qtbot, tmp_path):
     assert "_NV0_" in Path(experiment.data_filename).name
     loaded = Results.load(experiment.data_filename)
     np.testing.assert_allclose(loaded.data[[C.X, C.Y, C.Z]].to_numpy()[0], start, atol=1e-6)
-    _, _, snr = experiment.procedure.find_parameters()  # snr 0: the shot-noise estimate
+    snr = experiment.procedure.run_parameters().snr  # snr 0: the shot-noise estimate
     assert float(loaded.procedure.snr_used) == pytest.approx(snr, rel=1e-5) and snr > 0
     emulator = experiment.procedure.closed_hardware.microscope.stage_emulator
     moves = [t for _, t in emulator.moves_log]

@@ -167,35 +167,21 @@ def soak_scenario(n: int, seed: int):
 
 
 def _open_faulty(scope, seed: int):
-    """Open drivers on ``scope`` (a SimulatedMicroscope) like procedures.hardware does (with the
-    one-recovery wrappers), with a FaultyLink between each adapter and its emulator."""
-    from ..instruments.counter import SR400Counter
-    from ..instruments.pi_gcs import PIGCSController
-    from ..instruments.sr400 import SR400
-    from ..instruments.stage import GCSStage
-    from ..procedures.hardware import Hardware
-    from ..procedures.recovery import RecoveringCounter, RecoveringStage
-    from ..sim.adapter import EmulatorAdapter
-    from ..sim.microscope import GCS_READ_TERMINATION, SR400_TERMINATION
+    """Open the hardware on ``scope`` (a SimulatedMicroscope) exactly as the procedures do
+    (:func:`~find_plugin.hardware.open_hardware`: real drivers, one-recovery wrappers), with a
+    :class:`FaultyLink` wrapped around each emulator link; return (hardware, stage link,
+    counter link)."""
+    from ..hardware import open_hardware
 
     rng = np.random.default_rng(seed + 1)
-    stage_link = FaultyLink(scope.stage_emulator, rng)
-    counter_link = FaultyLink(scope.counter_emulator, rng)
-    clock = scope.clock
-    controller = PIGCSController(
-        EmulatorAdapter(stage_link, LINK_TIMEOUT_S, read_termination=GCS_READ_TERMINATION),
-        name="E-727 (soak)")
-    stage = GCSStage(controller, axis_map=scope.axis_map, sleep=clock.sleep,
-                     monotonic=clock.now)
-    sr400 = SR400(EmulatorAdapter(counter_link, LINK_TIMEOUT_S,
-                                  read_termination=SR400_TERMINATION,
-                                  write_termination=SR400_TERMINATION),
-                  name="SR400 (soak)", sleep=clock.sleep, monotonic=clock.now,
-                  timeout_margin_s=0.2)
-    counter = SR400Counter(sr400, connect=True, dwell_s=scope.scenario.dwell_s)
-    hw = Hardware(stage=RecoveringStage(stage), counter=RecoveringCounter(counter),
-                  microscope=scope, clock=clock)
-    return hw, stage_link, counter_link
+    links: dict[int, FaultyLink] = {}
+
+    def wrap(emulator):
+        links[id(emulator)] = FaultyLink(emulator, rng)
+        return links[id(emulator)]
+
+    hw = open_hardware(microscope=scope, timeout_s=LINK_TIMEOUT_S, wrap_link=wrap)
+    return hw, links[id(scope.stage_emulator)], links[id(scope.counter_emulator)]
 
 
 # -- bookkeeping -------------------------------------------------------------------------------
@@ -319,7 +305,7 @@ class SoakHarness:
     def finish(self, row: dict) -> bool:
         """End the episode of the emitter whose summary row this is; restore and audit.
         Returns False for a row that is not the current emitter's (a resumed, copied row)."""
-        from ..procedures import columns as C
+        from ..loops import columns as C
 
         ep = self.current
         if ep is None or row.get(C.NAME) != ep.name:
@@ -360,19 +346,22 @@ class SoakHarness:
 
 
 def _soak_procedure_class():
-    from ..procedures import columns as C
-    from ..procedures.survey_procedure import SurveyProcedure
+    from ..loops import columns as C
+    from ..procedures.survey import SurveyProcedure
 
     class SoakSurveyProcedure(SurveyProcedure):
         """The real SurveyProcedure on the faulty simulated hardware, with the soak harness."""
 
-        soak: dict = {}
+        def __init__(self, hardware=None, harness: SoakHarness | None = None, **kwargs) -> None:
+            super().__init__(**kwargs)
+            self.soak_hardware = hardware
+            self.harness = harness
 
         def open(self):
-            return self.soak["hardware"]
+            return self.soak_hardware
 
         def execute(self) -> None:
-            harness: SoakHarness = self.soak["harness"]
+            harness = self.harness
             emit = self.emit
 
             names = [t.name for t in self.targets]
@@ -402,9 +391,9 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
     """Run the soak and return its results (see the module docstring)."""
     import tempfile
 
-    from ..procedures import columns as C
+    from ..loops import columns as C
+    from ..loops.survey import read_survey_rows
     from ..procedures.headless import HeadlessRunError, run_headless
-    from ..procedures.survey import read_survey_rows
 
     if n_emitters < 1:
         raise ValueError(f"n_emitters must be >= 1, got {n_emitters!r}")
@@ -437,8 +426,8 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
         while True:
             hw, stage_link, counter_link = _open_faulty(scope, seed + resumes)
             harness.attach(hw, stage_link, counter_link)
-            cls.soak = {"hardware": hw, "harness": harness}
-            procedure = cls(emitter_file=str(listed), resume_from=resume, scenario="field",
+            procedure = cls(hardware=hw, harness=harness, emitter_file=str(listed),
+                            resume_from=resume, scenario="field",
                             seed=seed, max_iterations=max_iterations,
                             trace_periods=trace_periods, box_half_size=2.0)
             try:
@@ -458,7 +447,6 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
         for lg, (propagate, level) in zip(loggers, saved, strict=True):
             lg.removeHandler(harness.warnings)
             lg.propagate, lg.level = propagate, level
-        cls.soak = {}
     wall = time.monotonic() - t0
     sim_s = scope.clock.now() - sim0
     final_target = scope.stage_emulator.target_um()
@@ -483,7 +471,7 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
 
 def _summarise(state: SoakState, scenario, rows, data_lines, names, attempted, lost, status,
                wall, sim_s, final_target, path, n_emitters, seed, fault_rate) -> dict:
-    from ..procedures import columns as C
+    from ..loops import columns as C
 
     episodes = state.episodes
     by_name = {e.name: i for i, e in enumerate(episodes)}

@@ -1,10 +1,20 @@
-"""The SR400 as a :class:`~find_plugin.instruments.interfaces.Counter` (counts, counts/s, s)."""
+"""The SR400 as a :class:`~find_plugin.instruments.interfaces.Counter` (counts, counts/s, s).
+
+:func:`open_sr400_counter` opens one from an address and checks that an SR400 answers (the
+backend registry's counter opener); :meth:`SR400Counter.recover` is the SR400 recovery a generic
+recovery layer calls after a communication fault.
+"""
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Callable
 
-from .sr400 import SR400, achieved_dwell
+import numpy as np
+from pymeasure.adapters import Adapter
+
+from .errors import OpenFailed
+from .sr400 import SR400, CounterError, achieved_dwell, open_sr400
+from .transport import Link, LinkWrapper
 
 
 class SR400Counter:
@@ -21,6 +31,8 @@ class SR400Counter:
 
     def __init__(self, instrument: SR400, connect: bool = False, dwell_s: float = 0.01) -> None:
         self.instrument = instrument
+        #: transport-level recovery (flush, re-open a lost TCP link) used by :meth:`recover`
+        self.link = Link(instrument.adapter)
         if connect:
             instrument.connect(dwell_s)
 
@@ -45,3 +57,40 @@ class SR400Counter:
     def close(self) -> None:
         """Stop counting and release the connection."""
         self.instrument.shutdown()
+
+    def recover(self, error: BaseException) -> str:
+        """Recover from a communication fault ``error``: re-open a lost TCP link, flush the
+        input and read the status byte (``SS``, which clears its event bits). Returns what was
+        done and seen; raises if that fails too."""
+        seen = self.link.restore(error)
+        seen.append(f"SS {int(self.instrument.status)}")
+        return ", ".join(seen)
+
+
+def open_sr400_counter(address: str, *, timeout_s: float = 0.2,
+                       wrap_link: LinkWrapper | None = None, timeout_margin_s: float = 0.5,
+                       **kwargs) -> SR400Counter:
+    """Open an SR400Counter at ``address`` (see :func:`~.sr400.open_sr400`), configure counting
+    and check that an SR400 answers; raises :class:`~.errors.OpenFailed` naming the cause."""
+    sr400 = open_sr400(address, timeout_s=timeout_s, wrap_link=wrap_link,
+                       timeout_margin_s=timeout_margin_s, **kwargs)
+    try:
+        return SR400Counter(sr400, connect=True)
+    except CounterError as exc:
+        sr400.adapter.close()
+        raise OpenFailed(address, f"no valid reply from {address} to the SR400's status query "
+                         f"(SS): not an SR400 ({exc})",
+                         "is this the counter's address (and not the stage's)?") from exc
+    except BaseException:
+        sr400.adapter.close()
+        raise
+
+
+def sr400_counter_on(adapter: Adapter, *, name: str = "SRS SR400 photon counter",
+                     dwell_s: float = 0.01, sleep: Callable[[float], None] | None = None,
+                     monotonic: Callable[[], float] | None = None,
+                     timeout_margin_s: float = 0.5) -> SR400Counter:
+    """Return a connected SR400Counter on an already open PyMeasure ``adapter``."""
+    clock = {k: v for k, v in (("sleep", sleep), ("monotonic", monotonic)) if v is not None}
+    sr400 = SR400(adapter, name=name, timeout_margin_s=timeout_margin_s, **clock)
+    return SR400Counter(sr400, connect=True, dwell_s=dwell_s)

@@ -1,8 +1,17 @@
 """The two small interfaces the procedures use: a 3-axis stage and a photon counter.
 
 Procedures talk only to these protocols, so that other backends (NI-DAQmx counter input, a
-Swabian Time Tagger, another stage controller) can be added without touching a procedure.
-Positions are in µm, rates in counts/s, times in s.
+Swabian Time Tagger, another stage controller) can be added without touching a procedure (see
+:mod:`~.backends`). Positions are in µm, rates in counts/s, times in s.
+
+What a generic recovery layer needs from a backend:
+
+- errors from :mod:`~.errors`: :class:`~.errors.CommunicationError` (worth one recovery
+  attempt; :class:`~.errors.LinkLost` for a lost connection) and, from counters,
+  :class:`~.errors.DetectorOverflow` (never retried); ``ValueError`` for a refused request;
+- optionally ``recover(error) -> str``: mend the link after a communication fault (flush,
+  read and clear latched errors, re-open) and say what was done. Without it the recovery layer
+  only re-reads the stage position.
 """
 
 from __future__ import annotations

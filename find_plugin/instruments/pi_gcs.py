@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import math
 import re
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -41,6 +40,10 @@ from pymeasure.adapters import Adapter, SerialAdapter, VISAAdapter
 from pymeasure.adapters.protocol import ProtocolAdapter
 from pymeasure.instruments import Channel, Instrument
 from pymeasure.instruments.validators import strict_discrete_set
+
+from . import transport
+from .errors import CommunicationError, LinkLost, OpenFailed
+from .transport import LinkWrapper
 
 try:  # pyvisa is a pymeasure dependency, but keep the driver importable without it
     from pyvisa.constants import StatusCode as _VisaStatus
@@ -85,7 +88,7 @@ STOPPED_BY_COMMAND = 10
 _MAX_REPLY_LINES = 4096  # guards against an endless stream of continuation lines
 
 
-class GCSError(Exception):
+class GCSError(CommunicationError):
     """An error reported by (or while talking to) a GCS controller.
 
     :ivar code: controller error code (positive) or a host-side code (negative:
@@ -121,7 +124,7 @@ class GCSReplyError(GCSError):
         super().__init__(-2, command, detail)
 
 
-class GCSConnectionError(GCSError, ConnectionError):
+class GCSConnectionError(GCSError, LinkLost):
     """The transport failed (socket closed, serial port gone)."""
 
     def __init__(self, command: str = "", detail: str = "") -> None:
@@ -188,7 +191,7 @@ def _finite(value: Any, values: Any = None) -> float:
 
 
 def _is_timeout(exc: BaseException) -> bool:
-    if isinstance(exc, (TimeoutError, socket.timeout)):
+    if isinstance(exc, TimeoutError):
         return True
     if VisaIOError is not None and isinstance(exc, VisaIOError):
         return exc.error_code == _VisaStatus.error_timeout
@@ -794,59 +797,37 @@ class PIGCSController(Instrument):
 
 
 # -- opening a connection -----------------------------------------------------------------------
-def _is_visa_resource(address: str) -> bool:
-    head = address.split("::", 1)[0].upper()
-    return "::" in address and (head.startswith(("ASRL", "TCPIP", "USB", "GPIB")))
-
-
-def _disable_nagle_visa(adapter: Adapter) -> None:
-    """Best effort: switch Nagle's algorithm off on a pyvisa-py TCPIP SOCKET session.
-
-    A set command and its ``ERR?`` are two small writes without a reply in between; with Nagle
-    the second one waits for a delayed ACK (~40 ms). pyvisa-py 0.8 maps VI_ATTR_TCPIP_NODELAY to
-    a setter that refuses it, so the session's socket is reached directly.
-    """
-    connection = getattr(adapter, "connection", None)
-    try:
-        session = connection.visalib.sessions[connection.session]
-        sock = getattr(session, "interface", None)
-        if isinstance(sock, socket.socket):
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    except Exception:  # noqa: BLE001 - other VISA libraries: leave their defaults
-        pass
-
-
 def open_gcs(address: str, timeout_s: float = 1.0, axes: Sequence[str] | None = None,
-             name: str = "PI GCS 2.0 controller", **kwargs: Any) -> PIGCSController:
+             name: str = "PI GCS 2.0 controller", wrap_link: LinkWrapper | None = None,
+             **kwargs: Any) -> PIGCSController:
     """Open a GCS controller from an address and return the (not yet connected) controller.
 
     * ``"socket://127.0.0.1:50000"`` (any pyserial URL) or a device path (``"/dev/ttyUSB0"``,
-      ``"COM3"``): pyserial ``serial_for_url`` (115200 8N1 for ports) in a SerialAdapter;
+      ``"COM3"``): pyserial (115200 8N1 for ports) in a SerialAdapter;
     * a VISA resource (``"TCPIP::192.168.0.5::50000::SOCKET"``, ``"ASRL/dev/ttyUSB0::INSTR"``):
       a VISAAdapter (``kwargs`` go to pyvisa, e.g. ``visa_library="@py"``).
 
-    Reads and writes time out after ``timeout_s`` s.
+    Reads and writes time out after ``timeout_s`` s; ``wrap_link`` wraps the pyserial port
+    (fault injection). Raises :class:`~.errors.OpenFailed` naming the cause.
     """
     if not (math.isfinite(timeout_s) and 0 < timeout_s <= 60):
         raise ValueError(f"timeout_s must be in (0, 60] s, got {timeout_s!r}")
     if not isinstance(address, str) or not address:
         raise ValueError(f"address must be a non-empty string, got {address!r}")
-    if _is_visa_resource(address):
+    if transport.address_kind(address) == "visa":
+        if "visa_library" not in kwargs:
+            transport.require_visa()
         kwargs.setdefault("timeout", int(round(timeout_s * 1000)))
-        controller = PIGCSController(address, name=name, axes=axes, **kwargs)
-        _disable_nagle_visa(controller.adapter)
+        try:
+            controller = PIGCSController(address, name=name, axes=axes, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - pyvisa raises many kinds
+            raise OpenFailed(address, f"cannot open the VISA resource {address}: {exc}") from exc
+        transport.set_nodelay_visa(controller.adapter)
         return controller
-    if "://" in address:
-        port = serial.serial_for_url(address, timeout=timeout_s, write_timeout=timeout_s,
-                                     **kwargs)
-        sock = getattr(port, "_socket", None)  # pyserial socket:// does not disable Nagle
-        if isinstance(sock, socket.socket):
-            # A set command and its ERR? are two small writes without a reply in between:
-            # with Nagle's algorithm the second waits for a delayed ACK (~40 ms).
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    else:
-        port = serial.serial_for_url(address, baudrate=115200, bytesize=serial.EIGHTBITS,
-                                     parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
-                                     timeout=timeout_s, write_timeout=timeout_s, **kwargs)
+    port = transport.open_serial(address, timeout_s=timeout_s, baudrate=115200,
+                                 bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+                                 stopbits=serial.STOPBITS_ONE)
+    if wrap_link is not None:
+        port = wrap_link(port)
     adapter = SerialAdapter(port, write_termination="\n", read_termination="\n")
     return PIGCSController(adapter, name=name, axes=axes)

@@ -30,7 +30,6 @@ from __future__ import annotations
 import logging
 import math
 import re
-import socket
 import time
 from collections.abc import Callable
 from decimal import ROUND_HALF_UP, Decimal
@@ -43,6 +42,10 @@ from pymeasure.instruments import Channel, Instrument
 from pymeasure.instruments.validators import strict_discrete_set, strict_range
 from pyvisa.constants import Parity, StopBits
 from pyvisa.errors import VisaIOError
+
+from . import transport
+from .errors import CommunicationError, DetectorOverflow, OpenFailed
+from .transport import LinkWrapper
 
 log = logging.getLogger(__name__)
 log.addHandler(logging.NullHandler())
@@ -61,7 +64,7 @@ WRITE_TERMINATION = "\r"
 
 
 # -- exceptions ---------------------------------------------------------------------------------
-class CounterError(Exception):
+class CounterError(CommunicationError):
     """An SR400 operation failed (base class of the counter's errors)."""
 
 
@@ -69,7 +72,7 @@ class CounterCommandError(CounterError):
     """The SR400 rejected a command (status bit 7, "command error")."""
 
 
-class CounterOverflowError(CounterError):
+class CounterOverflowError(CounterError, DetectorOverflow):
     """A counter exceeded 10⁹−1 counts in one period (status bit 3)."""
 
 
@@ -686,19 +689,8 @@ class SR400(Instrument):
             super().shutdown()
 
 
-def _disable_nagle(connection: serial.SerialBase) -> None:
-    """Send each small command at once on a pyserial ``socket://`` link (TCP_NODELAY): a CR
-    followed by a CS would otherwise wait for the peer's delayed ACK (~40 ms)."""
-    sock = getattr(connection, "_socket", None)
-    if sock is not None:
-        try:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError as exc:  # not a TCP socket
-            log.debug("TCP_NODELAY not set: %s", exc)
-
-
 def open_sr400(address: str, timeout_s: float = 1.0, baud_rate: int = DEFAULT_BAUD,
-               **kwargs) -> SR400:
+               wrap_link: LinkWrapper | None = None, **kwargs) -> SR400:
     """Open an SR400 from an address string, with a read timeout of ``timeout_s`` s.
 
     * ``"socket://127.0.0.1:50001"`` (or any pyserial URL with ``://``): pyserial URL,
@@ -713,20 +705,20 @@ def open_sr400(address: str, timeout_s: float = 1.0, baud_rate: int = DEFAULT_BA
         raise ValueError(f"address must be a non-empty string, got {address!r}")
     if timeout_s <= 0:
         raise ValueError(f"timeout_s must be > 0 s, got {timeout_s!r}")
-    if "::" in address:
-        return SR400(address, baud_rate=baud_rate, timeout=int(round(timeout_s * 1000)),
-                     **kwargs)
-    if "://" in address:
-        connection = serial.serial_for_url(address, timeout=timeout_s, write_timeout=timeout_s)
-        _disable_nagle(connection)
-    elif address.startswith("/dev/") or re.fullmatch(r"COM\d+", address, re.IGNORECASE):
-        connection = serial.Serial(address, baudrate=baud_rate, bytesize=serial.EIGHTBITS,
-                                   parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_TWO,
-                                   timeout=timeout_s, write_timeout=timeout_s)
-    else:
-        raise ValueError(
-            f"address {address!r} is not a pyserial URL ('socket://host:port'), a serial port "
-            f"('/dev/ttyUSB1', 'COM3') or a VISA resource ('GPIB0::23::INSTR')")
+    kind = transport.address_kind(address)
+    if kind == "visa":
+        if "visa_library" not in kwargs:
+            transport.require_visa()
+        try:
+            return SR400(address, baud_rate=baud_rate, timeout=int(round(timeout_s * 1000)),
+                         **kwargs)
+        except Exception as exc:  # noqa: BLE001 - pyvisa raises many kinds
+            raise OpenFailed(address, f"cannot open the VISA resource {address}: {exc}") from exc
+    connection = transport.open_serial(address, timeout_s=timeout_s, baudrate=baud_rate,
+                                       bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+                                       stopbits=serial.STOPBITS_TWO)
+    if wrap_link is not None:
+        connection = wrap_link(connection)
     adapter = SerialAdapter(connection, read_termination=READ_TERMINATION,
                             write_termination=WRITE_TERMINATION)
     return SR400(adapter, baud_rate=baud_rate, **kwargs)

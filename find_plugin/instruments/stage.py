@@ -3,6 +3,10 @@
 Which controller axis is x, y or z is configuration (``axis_map``). Positions are in µm in
 (x, y, z) order, times in s. This layer refuses targets outside the controller's travel limits
 (``TMN?``/``TMX?``, via :meth:`PIGCSController.move_all`) but applies no other safety policy.
+
+:func:`open_gcs_stage` opens one from an address and checks that a GCS controller answers
+(the backend registry's stage opener); :meth:`GCSStage.recover` is the GCS recovery a generic
+recovery layer calls after a communication fault.
 """
 
 from __future__ import annotations
@@ -11,8 +15,11 @@ import time
 from collections.abc import Callable, Mapping
 
 import numpy as np
+from pymeasure.adapters import Adapter
 
-from .pi_gcs import PIGCSController
+from .errors import OpenFailed
+from .pi_gcs import GCSError, PIGCSController, open_gcs
+from .transport import Link, LinkWrapper
 
 AXIS_NAMES = ("x", "y", "z")
 
@@ -50,6 +57,8 @@ class GCSStage:
         self._monotonic = monotonic
         self.poll_s = float(poll_s)
         self._checked = False
+        #: transport-level recovery (flush, re-open a lost TCP link) used by :meth:`recover`
+        self.link = Link(controller.adapter, flush_hook=controller.flush_input)
 
     def _axes(self) -> tuple[str, ...]:
         if not self._checked:
@@ -117,3 +126,48 @@ class GCSStage:
         """Release the connection (the stage keeps its position)."""
         self.controller.shutdown()
         self.controller.adapter.close()
+
+    def recover(self, error: BaseException) -> str:
+        """Recover from a communication fault ``error``: re-open a lost TCP link, flush the
+        input (and late bytes), read and clear the latched error (``ERR?``) and re-read the
+        position (``POS?``). Returns what was done and seen; raises if that fails too."""
+        with self.controller.lock:
+            seen = self.link.restore(error)
+            seen.append(f"ERR? {int(self.controller.error)}")
+            p = self.position_um()
+        return ", ".join(seen + ["POS? (" + ", ".join(f"{v:.4f}" for v in p) + ") µm"])
+
+
+def identify(controller: PIGCSController, address: str) -> str:
+    """Return the controller's ``*IDN?``; OpenFailed when nothing GCS-like answers."""
+    try:
+        idn = str(controller.id)
+    except GCSError as exc:
+        raise OpenFailed(address, f"no reply to *IDN? from {address}: not a PI GCS controller",
+                         "is this the stage's address (and not the counter's)?") from exc
+    if "PI" not in idn and "Physik" not in idn:
+        raise OpenFailed(address, f"{address} answered *IDN? with {idn[:60]!r}: not a PI "
+                         "GCS controller", "is this the stage's address?")
+    return idn
+
+
+def open_gcs_stage(address: str, *, timeout_s: float = 0.2, wrap_link: LinkWrapper | None = None,
+                   axis_map: Mapping[str, str] | None = None, **kwargs) -> GCSStage:
+    """Open a GCSStage at ``address`` (see :func:`~.pi_gcs.open_gcs`) and check that a PI GCS
+    controller answers; raises :class:`~.errors.OpenFailed` naming the cause."""
+    controller = open_gcs(address, timeout_s=timeout_s, wrap_link=wrap_link, **kwargs)
+    try:
+        identify(controller, address)
+    except BaseException:
+        controller.adapter.close()
+        raise
+    return GCSStage(controller, axis_map=axis_map)
+
+
+def gcs_stage_on(adapter: Adapter, *, name: str = "PI GCS 2.0 controller",
+                 axis_map: Mapping[str, str] | None = None,
+                 sleep: Callable[[float], None] = time.sleep,
+                 monotonic: Callable[[], float] = time.monotonic) -> GCSStage:
+    """Return a GCSStage on an already open PyMeasure ``adapter`` (e.g. an emulator's)."""
+    return GCSStage(PIGCSController(adapter, name=name), axis_map=axis_map, sleep=sleep,
+                    monotonic=monotonic)

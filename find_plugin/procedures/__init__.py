@@ -1,20 +1,14 @@
-"""Procedures: FiND on hardware (focus, track, survey), their PyMeasure Procedures and safety.
+"""The PyMeasure Procedures: thin experiment wrappers around the hardware loops.
 
-Scripts call :func:`focus` (and :func:`~.tracking.track`, :func:`~.survey.survey`); the
-PyMeasure Procedures in :mod:`.focus_procedure`, :mod:`.track_procedure` and
-:mod:`.survey_procedure` call the same functions. Importing this package does not import
-PyMeasure's experiment machinery.
+:class:`~.base.FindProcedure` (shared parameters, validation and lifecycle),
+:class:`~.focus.FocusProcedure`, :class:`~.track.TrackProcedure` and
+:class:`~.survey.SurveyProcedure`; each opens its hardware in ``startup()``, calls one loop of
+:mod:`find_plugin.loops` in ``execute()`` and always leaves the stage safe in ``shutdown()``.
 """
 
-from .focusing import FocusError, FocusOutcome, focus
-from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
+from .base import FindProcedure
+from .focus import FocusProcedure
+from .survey import SurveyProcedure
+from .track import TrackProcedure
 
-__all__ = [
-    "DetectorOverload",
-    "FocusError",
-    "FocusOutcome",
-    "MotionRefused",
-    "SafeCounter",
-    "SafeStage",
-    "focus",
-]
+__all__ = ["FindProcedure", "FocusProcedure", "SurveyProcedure", "TrackProcedure"]

@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from ..instruments.interfaces import Counter, Stage
+from ..instruments.transport import LinkWrapper
 from .adapter import EmulatorAdapter
 from .clock import Clock, RealClock, SimClock
 from .emulator import ByteEmulator
@@ -115,16 +117,37 @@ class SimulatedMicroscope:
         return self.sample.emitter_position_um(i, self.clock.now() if t is None else t)
 
     # -- transports ---------------------------------------------------------------------------
-    def stage_adapter(self, timeout_s: float = 1.0) -> EmulatorAdapter:
-        """Return a new in-process adapter to the E-727 emulator (reads stop at LF)."""
-        return EmulatorAdapter(self.stage_emulator, timeout_s,
-                               read_termination=GCS_READ_TERMINATION)
+    def stage_adapter(self, timeout_s: float = 1.0, wrap_link: LinkWrapper | None = None
+                      ) -> EmulatorAdapter:
+        """Return a new in-process adapter to the E-727 emulator (reads stop at LF);
+        ``wrap_link`` wraps the emulator's feed/take link (fault injection)."""
+        link = self.stage_emulator if wrap_link is None else wrap_link(self.stage_emulator)
+        return EmulatorAdapter(link, timeout_s, read_termination=GCS_READ_TERMINATION)
 
-    def counter_adapter(self, timeout_s: float = 1.0) -> EmulatorAdapter:
+    def counter_adapter(self, timeout_s: float = 1.0, wrap_link: LinkWrapper | None = None
+                        ) -> EmulatorAdapter:
         """Return a new in-process adapter to the SR400 emulator (CR-terminated both ways)."""
-        return EmulatorAdapter(self.counter_emulator, timeout_s,
-                               read_termination=SR400_TERMINATION,
+        link = self.counter_emulator if wrap_link is None else wrap_link(self.counter_emulator)
+        return EmulatorAdapter(link, timeout_s, read_termination=SR400_TERMINATION,
                                write_termination=SR400_TERMINATION)
+
+    def open_drivers(self, timeout_s: float = 0.2, wrap_link: LinkWrapper | None = None,
+                     counter_margin_s: float = 0.5) -> tuple[Stage, Counter]:
+        """Return the real drivers (E-727 GCSStage, SR400Counter) on in-process adapters to
+        the emulators, on the simulated clock: every byte a real instrument would see is
+        exchanged. ``wrap_link`` wraps each emulator link (fault injection)."""
+        from ..instruments.counter import sr400_counter_on
+        from ..instruments.stage import gcs_stage_on
+
+        clock = self.clock
+        stage = gcs_stage_on(self.stage_adapter(timeout_s, wrap_link),
+                             name="E-727 (simulated)", axis_map=self.axis_map,
+                             sleep=clock.sleep, monotonic=clock.now)
+        counter = sr400_counter_on(self.counter_adapter(timeout_s, wrap_link),
+                                   name="SR400 (simulated)", dwell_s=self.scenario.dwell_s,
+                                   sleep=clock.sleep, monotonic=clock.now,
+                                   timeout_margin_s=counter_margin_s)
+        return stage, counter
 
     def __repr__(self) -> str:
         return (f"<SimulatedMicroscope scenario={self.scenario.name!r} seed={self.seed} "

@@ -3,8 +3,9 @@
 :class:`SafeStage` wraps any :class:`~find_plugin.instruments.interfaces.Stage` and refuses (never
 clamps) a move that leaves the controller's travel, leaves the procedure's bounding box, or is
 longer than the step cap; it checks the servo before moving and never sends AutoZero (it has no
-way to). :class:`SafeCounter` wraps any Counter and turns a rate above ``max_rate_cps`` or an
-SR400 overflow into :class:`DetectorOverload`, so the procedure can move back and report.
+way to). :class:`SafeCounter` wraps any Counter and turns a rate above ``max_rate_cps`` or a
+counter overflow (:class:`~find_plugin.instruments.errors.DetectorOverflow`) into
+:class:`DetectorOverload`, so the procedure can move back and report.
 Positions in µm, rates in counts/s, times in s.
 """
 
@@ -12,10 +13,11 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 
+from ..instruments.errors import DetectorOverflow
 from ..instruments.interfaces import Counter, Stage
 
 log = logging.getLogger(__name__)
@@ -263,7 +265,7 @@ def travel_quietly(stage: SafeStage, position_um, settle_timeout_s: float = 1.0)
 class SafeCounter:
     """A Counter that refuses to keep counting above ``max_rate_cps`` (SPAD protection).
 
-    A rate above the maximum (or an SR400 CounterOverflowError) raises :class:`DetectorOverload`
+    A rate above the maximum (or a counter's DetectorOverflow) raises :class:`DetectorOverload`
     after calling ``on_overload()`` (e.g. a stage retreat), so counting stops at once.
     """
 
@@ -287,10 +289,8 @@ class SafeCounter:
     def _guard(self, call: Callable[[], object]):
         try:
             return call()
-        except Exception as exc:
-            if _is_overflow(exc):
-                raise self._overload(float("inf"), f"counter overflow: {exc}") from exc
-            raise
+        except DetectorOverflow as exc:
+            raise self._overload(float("inf"), f"counter overflow: {exc}") from exc
 
     def rate_cps(self, dwell_s: float) -> float:
         """Measure the count rate in counts/s over one dwell; DetectorOverload above maximum."""
@@ -321,16 +321,3 @@ class SafeCounter:
     def close(self) -> None:
         """Release the wrapped counter."""
         self.counter.close()
-
-
-def _overflow_types() -> Sequence[type[BaseException]]:
-    try:
-        from ..instruments.sr400 import CounterOverflowError
-    except ImportError:  # the SR400 driver is optional for other counters
-        return ()
-    return (CounterOverflowError,)
-
-
-def _is_overflow(exc: BaseException) -> bool:
-    types = tuple(_overflow_types())
-    return bool(types) and isinstance(exc, types)

@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 # command -> (module, help); each module provides add_arguments(parser) and run(args) -> int
 COMMANDS = {
-    "focus": ("find_plugin.procedures.headless:focus", "focus on one emitter, headless"),
-    "track": ("find_plugin.procedures.headless:track", "track one emitter for a duration"),
-    "survey": ("find_plugin.procedures.headless:survey", "focus on a list of emitters"),
+    "focus": ("find_plugin.cli.commands:focus", "focus on one emitter, headless"),
+    "track": ("find_plugin.cli.commands:track", "track one emitter for a duration"),
+    "survey": ("find_plugin.cli.commands:survey", "focus on a list of emitters"),
     "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
 }
@@ -49,7 +49,7 @@ def add_gui_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_gui_cli(args: argparse.Namespace) -> int:
     """Open the chosen PyMeasure window and run the Qt event loop until it is closed."""
-    from .procedures.windows import main as window_main
+    from ..gui.windows import main as window_main
 
     return window_main(args.kind)
 

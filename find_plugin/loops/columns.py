@@ -1,4 +1,4 @@
-"""CSV column names of the procedures (shared by procedures, windows and readers).
+"""CSV column names of the loop records (shared by loops, procedures, windows and readers).
 
 Units sit in parentheses so that PyMeasure (Pint) validates them. Values in unit columns must be
 Python float/int (cast numpy scalars with float()).

@@ -18,9 +18,10 @@ from pymeasure.experiment import (
     Metadata,
 )
 
-from . import columns as C
-from .focus_procedure import SCENARIOS, FindProcedure
-from .tracking import TRACKING, track
+from ..loops import columns as C
+from ..loops.outcome import Status
+from ..loops.track import track
+from .base import SCENARIOS, FindProcedure
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +63,9 @@ class TrackProcedure(FindProcedure):
     def execute(self) -> None:
         """Run tracking.track() and emit (decimated) rows, progress and the summary row."""
         assert self.hardware is not None
-        d, lam, snr = self.find_parameters()
         duration = float(self.duration)
         every = int(self.decimate)
-        last = {"status": TRACKING, "row": None}
+        last = {"status": str(Status.TRACKING), "row": None}
 
         def on_iteration(row: dict) -> None:
             changed = row[C.STATUS] != last["status"]
@@ -75,9 +75,9 @@ class TrackProcedure(FindProcedure):
                 self.emit("progress", float(min(100.0, 100.0 * row[C.ELAPSED] / duration)))
 
         outcome = track(self.hardware.stage, self.hardware.counter, self.calibration(),
-                        duration, delta=d, learning_rate=lam, snr=snr, eps=float(self.eps),
+                        duration, parameters=self.run_parameters(),
                         bounding_box_um=float(self.box_half_size),
-                        max_step_um=float(self.max_step), max_rate_cps=float(self.max_rate),
+                        max_rate_cps=float(self.max_rate),
                         lost_threshold=float(self.lost_threshold),
                         lost_iterations=int(self.lost_iterations),
                         max_refocus=int(self.max_refocus),
@@ -92,7 +92,7 @@ class TrackProcedure(FindProcedure):
             C.ITERATION: int(outcome.iterations), C.ELAPSED: float(outcome.duration_s),
             C.X: x, C.Y: y, C.Z: z, C.RATE: float(prev.get(C.RATE, float("nan"))),
             C.INTENSITY: float(outcome.mean_intensity), C.VX: vx, C.VY: vy, C.VZ: vz,
-            C.REFOCUS: int(outcome.refocus_count), C.STATUS: outcome.status})
+            C.REFOCUS: int(outcome.refocus_count), C.STATUS: str(outcome.status)})
         self._safe_um = np.asarray(outcome.final_um, dtype=float)
         self._completed = True
         log.info("TrackProcedure: %s", outcome.summary())

@@ -40,17 +40,18 @@ from pymeasure.experiment import (
 )
 from pymeasure.experiment.parameters import Parameter
 
-from . import columns as col
-from .focus_procedure import FocusProcedure
-from .plots import FocusTab, ResultsTab, SurveyTab, TrackTab
+from ..loops import columns as col
+from ..procedures.focus import FocusProcedure
+from .plots import FocusTab, SurveyTab, TrackTab
+from .results_tab import ResultsTab
 
 log = logging.getLogger(__name__)
 
 #: kind -> (module, class) of the procedure each window runs.
 PROCEDURES: dict[str, tuple[str, str]] = {
-    "focus": ("find_plugin.procedures.focus_procedure", "FocusProcedure"),
-    "track": ("find_plugin.procedures.track_procedure", "TrackProcedure"),
-    "survey": ("find_plugin.procedures.survey_procedure", "SurveyProcedure"),
+    "focus": ("find_plugin.procedures.focus", "FocusProcedure"),
+    "track": ("find_plugin.procedures.track", "TrackProcedure"),
+    "survey": ("find_plugin.procedures.survey", "SurveyProcedure"),
 }
 
 #: Seconds ``release()`` waits for an aborted procedure to return.
@@ -265,7 +266,7 @@ class FocusWindow(FindWindow):
         and field, or the parameter). Returns the queued procedures. A run that fails does not
         stall the rest (see :meth:`_continue_after_failure`).
         """
-        from .emitters import read_emitter_list
+        from ..loops.emitters import read_emitter_list
 
         targets = read_emitter_list(path, limits_um=limits_um)
         cls = (self.procedure_class if "go_to_start" in parameter_names(self.procedure_class)

@@ -1,0 +1,274 @@
+"""Focusing on hardware: the one public entry, :func:`focus`.
+
+A small loop around a registered method's core :class:`~find_plugin.core.Focuser` (N = 1, see
+:class:`~.rig.FindLoop`): ask for sample positions, move a safe stage to each, count,
+normalise, tell, and (when the method wants it) measure at the new centre.
+
+In-zone estimator (hardware cannot see the emitter): the centre's normalised intensity averaged
+over the last ``zone_window`` iterations (a full window, the start counting as iteration 0) is
+>= 1 - eps. Inside the target zone the noiseless intensity is >= exp(-eps) ~ 1 - eps, so the
+window mean estimates "inside" with a noise of 1 / (SNR sqrt(zone_window)).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from ..core import Calibration, TargetZone
+from ..core.parameters import RunParameters, resolve_parameters
+from ..instruments.interfaces import Counter, Stage
+from . import columns as C
+from .outcome import Ending, FocusOutcome, Status
+from .rig import FindLoop, Halt, guarded, make_rig
+from .safety import travel_quietly
+
+log = logging.getLogger(__name__)
+
+#: Normalised intensity under which only background is seen (the emitter is not there).
+BACKGROUND_LEVEL = 0.1
+
+
+def iteration_signal(calibration: Calibration, sample_rates, centre_rate: float) -> float:
+    """Return the highest normalised intensity of one iteration's measurements (the samples and
+    the centre, when measured): the evidence that the emitter is still there and on."""
+    rates = np.append(np.asarray(sample_rates, dtype=float), float(centre_rate))
+    return float(np.nanmax(calibration.normalise_rate(rates)))
+
+
+def classify_loss(peak_seen: float, signal: float, threshold: float) -> tuple[Status, str]:
+    """Return (status, reason) for an intensity that stayed under ``threshold``: ``peak_seen``
+    the highest intensity seen in the run, ``signal`` the intensity now.
+
+    From intensities alone a bleached emitter and one that left the focal volume at once look
+    the same (background everywhere nearby): both are "bleached", the reason says so. "lost"
+    keeps some signal (between background and the threshold); "not found" never had any.
+    """
+    if peak_seen >= 2.0 * threshold and signal < BACKGROUND_LEVEL:
+        return Status.BLEACHED, (f"intensity fell from {peak_seen:.2f} to background "
+                                 f"({signal:.2f}): bleached (or gone from the focal volume)")
+    if peak_seen >= threshold:
+        return Status.LOST, (f"emitter lost: intensity stayed under {threshold:g} "
+                             f"(now {signal:.2f})")
+    return Status.NOT_FOUND, f"intensity never reached {threshold:g} (best {peak_seen:.2f})"
+
+
+def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
+        sample_rates, step_um: float, in_zone: bool, status: Status) -> dict:
+    """Return one FOCUS_COLUMNS row (floats, except the status text)."""
+    out = {C.ITERATION: int(iteration), C.ELAPSED: float(elapsed_s),
+           C.X: float(centre_um[0]), C.Y: float(centre_um[1]), C.Z: float(centre_um[2]),
+           C.RATE: float(rate_cps), C.INTENSITY: float(intensity),
+           C.STEP: float(step_um), C.IN_ZONE: float(in_zone), C.STATUS: str(status)}
+    rates = list(sample_rates)[:len(C.SAMPLE_RATES)]
+    rates += [float("nan")] * (len(C.SAMPLE_RATES) - len(rates))
+    for name, value in zip(C.SAMPLE_RATES, rates, strict=True):
+        out[name] = float(value)
+    return out
+
+
+def focus(
+    stage: Stage,
+    counter: Counter,
+    calibration: Calibration,
+    *,
+    method: str = "paper",
+    delta=None,
+    learning_rate=None,
+    snr=None,
+    parameters: RunParameters | None = None,
+    max_iterations: int = 60,
+    eps: float = 0.1,
+    bounding_box_um: float = 2.0,
+    max_step_um: float = 0.5,
+    max_rate_cps: float = 5e6,
+    zone_window: int = 3,
+    stop_when_focused: bool = True,
+    lost_threshold: float | None = 0.3,
+    lost_iterations: int = 5,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_iteration: Callable[[dict], object] | None = None,
+    settle_timeout_s: float = 0.5,
+    clock=None,
+) -> FocusOutcome:
+    """Focus on the emitter near the stage's current target.
+
+    Args:
+        stage, counter: any Stage / Counter (wrapped here in SafeStage / SafeCounter).
+        calibration: PSF sigma per axis (µm), I_max and background (counts/s), dwell (s).
+        method: a registered focusing method (:func:`~find_plugin.core.method_names`).
+        delta, learning_rate: normalised parameters; None/"auto" from the theory.
+        snr: SNR used for "auto" (default: the calibration's shot-noise SNR).
+        parameters: already resolved parameters (then method/delta/learning_rate/snr/eps/
+            max_step_um are taken from them).
+        max_iterations: iterations before giving up (>= 1).
+        eps: intensity tolerance of the target zone (0 < eps < 1).
+        bounding_box_um: half-size (µm) of the box around the start no move may leave.
+        max_step_um: cap (µm) on the centre's displacement per iteration.
+        max_rate_cps: detector protection; above it the run stops (detector overload).
+        zone_window: iterations averaged by the in-zone estimator.
+        stop_when_focused: stop at the first iteration flagged in zone.
+        lost_threshold: normalised intensity under which the emitter counts as lost when ALL
+            measurements of an iteration (samples and centre) stay under it for
+            ``lost_iterations`` iterations in a row (None: never declare lost). Using every
+            measurement keeps a blinking emitter (off for a whole iteration only rarely) from
+            being taken for a bleached one.
+        should_stop: polled before every sample point; True ends the run ("stopped").
+        on_iteration: called with one FOCUS_COLUMNS row (dict of floats) per iteration.
+        settle_timeout_s: wait for on-target per move (s).
+        clock: object with ``now()`` in s (default: time.monotonic).
+
+    Returns a :class:`FocusOutcome`; a run that does not focus ends at the best position seen.
+    """
+    max_iterations = int(max_iterations)
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations must be >= 1, got {max_iterations!r}")
+    if int(zone_window) < 1:
+        raise ValueError(f"zone_window must be >= 1, got {zone_window!r}")
+    if lost_threshold is not None and not 0 < lost_threshold < 1:
+        raise ValueError(f"lost_threshold must be in (0, 1) or None, got {lost_threshold!r}")
+    if parameters is None:
+        parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
+                                        learning_rate=learning_rate, eps=eps,
+                                        max_step_um=max_step_um)
+    rig = make_rig(stage, counter, calibration, parameters, bounding_box_um=bounding_box_um,
+                   max_rate_cps=max_rate_cps, should_stop=should_stop,
+                   settle_timeout_s=settle_timeout_s, clock=clock)
+    run = _FocusRun(rig, rig.loop(), TargetZone(parameters.eps), max_iterations,
+                    int(zone_window), stop_when_focused, lost_threshold, int(lost_iterations),
+                    on_iteration)
+    halt = guarded(rig, run.body)
+    return run.finish(halt)
+
+
+class _FocusRun:
+    """The state of one :func:`focus` run (its body runs inside :func:`~.rig.guarded`)."""
+
+    def __init__(self, rig, loop: FindLoop, zone: TargetZone, max_iterations: int,
+                 zone_window: int, stop_when_focused: bool, lost_threshold: float | None,
+                 lost_iterations: int, on_iteration) -> None:
+        self.rig, self.loop, self.zone = rig, loop, zone
+        self.max_iterations = max_iterations
+        self.stop_when_focused = stop_when_focused
+        self.lost_threshold, self.lost_iterations = lost_threshold, lost_iterations
+        self.on_iteration = on_iteration
+        self.t0 = rig.now()
+        self.trajectory = [rig.start_um.copy()]
+        self.rates: list[float] = []
+        self.times: list[float] = []
+        self.window: deque[float] = deque(maxlen=zone_window)
+        self.best_um, self.best_i = rig.start_um.copy(), -np.inf
+        self.t_focus, self.iteration = -1, 0
+        self.status, self.ending, self.reason = Status.NOT_FOCUSED, Ending.MAX_ITERATIONS, \
+            "max iterations"
+
+    def _emit(self, sample_rates, step_um: float, in_zone: bool, label: Status) -> None:
+        if self.on_iteration is not None:
+            rate = self.rates[-1]
+            self.on_iteration(row(self.iteration, self.times[-1] - self.t0, self.trajectory[-1],
+                                  rate, float(self.rig.calibration.normalise_rate(rate)),
+                                  sample_rates, step_um, in_zone, label))
+
+    def body(self) -> None:
+        cal, loop = self.rig.calibration, self.loop
+        rate0 = loop.measure_centre()
+        self.rates.append(rate0)
+        self.times.append(self.rig.now())
+        self.window.append(float(cal.normalise_rate(rate0)))
+        self._emit([], 0.0, False, Status.START)
+        low_run, peak_seen = 0, -np.inf
+        while self.iteration < self.max_iterations:
+            sample_rates, step_um, centre_rate = loop.iterate()
+            self.iteration += 1
+            centre = loop.centre_um()
+            self.trajectory.append(centre)
+            self.rates.append(centre_rate)
+            self.times.append(self.rig.now())
+            self.window.append(float(cal.normalise_rate(centre_rate)))
+            smoothed = float(np.mean(self.window))
+            full = len(self.window) == self.window.maxlen
+            in_zone = full and smoothed >= 1.0 - self.zone.eps
+            if full and smoothed > self.best_i:
+                self.best_i, self.best_um = smoothed, centre.copy()
+            signal = iteration_signal(cal, sample_rates, centre_rate)
+            peak_seen = max(peak_seen, signal)
+            if in_zone and self.t_focus < 0:
+                self.t_focus = self.iteration
+                self.rig.safe.mark_safe(centre)
+            label = Status.IN_ZONE if in_zone else Status.SEARCHING
+            if self.lost_threshold is not None:
+                low_run = low_run + 1 if signal < self.lost_threshold else 0
+                if low_run >= self.lost_iterations:
+                    self.status, self.reason = classify_loss(peak_seen, signal,
+                                                             self.lost_threshold)
+                    self.ending = Ending.EMITTER
+                    label = self.status
+            self._emit(sample_rates, step_um, in_zone, label)
+            if self.ending is Ending.EMITTER:
+                return
+            if in_zone and self.stop_when_focused:
+                self._focused()
+                return
+        if self.t_focus >= 0 and not self.stop_when_focused:
+            self._focused()
+
+    def _focused(self) -> None:
+        self.status, self.ending, self.reason = Status.FOCUSED, Ending.FOCUSED, ""
+
+    def finish(self, halt: Halt | None) -> FocusOutcome:
+        rig = self.rig
+        fault = None
+        if halt is not None:
+            self.ending, fault = halt.ending, halt.fault
+            self.status = Status.ERROR if halt.ending is Ending.HARDWARE_FAULT else \
+                Status.NOT_FOCUSED
+            self.reason = (f"motion refused: {halt.reason}" if halt.ending in (
+                Ending.MOTION_REFUSED, Ending.SERVO_OFF) else halt.reason)
+        # a run that did not focus goes back to the best position seen (not after an overload,
+        # which already retreated, nor on a hardware fault: nothing more is sent then)
+        if (self.status != Status.FOCUSED and fault is None
+                and self.ending is not Ending.DETECTOR_OVERLOAD):
+            if self.best_i == -np.inf and self.rates:
+                self.best_um = rig.start_um.copy()
+            travel_quietly(rig.safe, self.best_um, rig.settle_timeout_s)
+        params = rig.params
+        outcome = FocusOutcome(
+            status=self.status, ending=self.ending, reason=self.reason, t_focus=int(self.t_focus),
+            iterations=self.iteration, start_um=rig.start_um, final_um=rig.safe.target_um(),
+            best_um=np.asarray(self.best_um, dtype=float),
+            best_intensity=float(self.best_i) if np.isfinite(self.best_i) else float("nan"),
+            final_intensity=float(np.mean(self.window)) if self.window else float("nan"),
+            delta=params.delta, learning_rate=params.learning_rate,
+            elapsed_s=float(rig.now() - self.t0), trajectory_um=np.array(self.trajectory),
+            centre_rates_cps=np.array(self.rates), times_s=np.array(self.times) - self.t0,
+            fault=fault, method=params.method)
+        log.info("focus: %s", outcome.summary())
+        return outcome
+
+
+def retrospective_t_focus(trajectory_um, rates_cps, calibration: Calibration, peak_rate_cps,
+                          eps: float = 0.1, n_average: int = 10) -> tuple[int, np.ndarray | None]:
+    """Return (t_focus, emitter position estimate µm) as the paper's Methods do.
+
+    The emitter location is estimated by averaging the centre positions of the ``n_average``
+    iterations from the first one whose intensity, normalised to ``peak_rate_cps`` (above the
+    calibration's background), exceeds 1 - eps; t_focus is the first iteration whose centre lies
+    in the target zone around that estimate (-1 and None if the intensity never exceeds 1 - eps).
+    """
+    traj = np.asarray(trajectory_um, dtype=float)
+    rates = np.asarray(rates_cps, dtype=float)
+    if not peak_rate_cps > 0:
+        return -1, None
+    intensity = (rates - calibration.background_cps) / float(peak_rate_cps)
+    zone = TargetZone(eps)
+    above = np.flatnonzero(intensity >= 1.0 - zone.eps)
+    if above.size == 0:
+        return -1, None
+    k0 = int(above[0])
+    estimate = traj[k0:k0 + int(n_average)].mean(axis=0)
+    offsets = calibration.to_normalised(traj - estimate)[:, None, :]
+    return int(zone.t_focus(offsets)[0]), estimate
+

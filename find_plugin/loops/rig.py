@@ -1,0 +1,163 @@
+"""What every hardware loop shares: its setup, one iteration on hardware, and one fault ladder.
+
+- :func:`make_rig`: the stage and counter wrapped in the safety layer (a bounding box around
+  the start, the step cap of the resolved parameters, the detector's maximum rate), the clock
+  and the parameters, built once per run.
+- :class:`FindLoop`: one iteration of a method's core :class:`~find_plugin.core.Focuser` (N = 1)
+  on hardware: ask for sample positions, move, wait on target, count, normalise through the
+  :class:`~find_plugin.core.Calibration` (the only unit conversion), tell, and measure at the
+  new centre when the method wants it. Positions in the core are normalised per axis and
+  relative to the start.
+- :func:`guarded`: runs a loop body and turns every exception a run can meet into a typed
+  :class:`Halt` after leaving the stage safe (halted; after a detector overload or an
+  unexpected error, back at the last safe position).
+
+Positions in µm, rates in counts/s, times in s.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import Calibration
+from ..core.parameters import RunParameters
+from ..instruments.interfaces import Counter, Stage
+from .outcome import Ending
+from .recovery import InstrumentFault
+from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage, ServoOff, halt_quietly
+
+log = logging.getLogger(__name__)
+
+
+class FocusError(RuntimeError):
+    """A focusing run could not continue (e.g. the stage never settled); carries the reason."""
+
+
+class Stopped(Exception):
+    """should_stop() became true."""
+
+
+@dataclass(frozen=True)
+class Halt:
+    """How a run was cut short: the typed ``ending``, a ``reason`` for people, and the
+    hardware-state ``fault`` (servo off, a failed recovery) that a survey must stop on."""
+
+    ending: Ending
+    reason: str
+    fault: BaseException | None = None
+
+
+@dataclass
+class Rig:
+    """The hardware of one run behind the safety layer, its parameters and its clock."""
+
+    safe: SafeStage
+    counter: SafeCounter
+    calibration: Calibration
+    params: RunParameters
+    start_um: np.ndarray
+    should_stop: Callable[[], bool]
+    settle_timeout_s: float
+    now: Callable[[], float]
+
+    def loop(self, centre_um=None) -> FindLoop:
+        """Return a new :class:`FindLoop` (a fresh method) centred at ``centre_um`` (default:
+        the start)."""
+        centre = self.start_um if centre_um is None else np.asarray(centre_um, dtype=float)
+        method = self.params.build()
+        focuser = method.focuser(self.calibration.to_normalised(centre - self.start_um),
+                                 max_step=self.params.max_step_um,
+                                 step_scale=self.calibration.sigma, keep_trajectory=False)
+        return FindLoop(self, method.wants_centre, focuser)
+
+
+def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: RunParameters, *,
+             bounding_box_um: float, max_rate_cps: float, should_stop: Callable[[], bool],
+             settle_timeout_s: float, clock=None) -> Rig:
+    """Wrap ``stage``/``counter`` for one run starting at the stage's current target."""
+    now = clock.now if clock is not None else time.monotonic
+    start = np.asarray(stage.target_um(), dtype=float)
+    safe = SafeStage.around(stage, start, bounding_box_um, params.move_cap_um)
+    return Rig(safe=safe, counter=SafeCounter(counter, max_rate_cps), calibration=calibration,
+               params=params, start_um=start, should_stop=should_stop,
+               settle_timeout_s=float(settle_timeout_s), now=now)
+
+
+class FindLoop:
+    """One method iteration on hardware (see the module docstring)."""
+
+    def __init__(self, rig: Rig, wants_centre: bool, focuser) -> None:
+        self.rig = rig
+        self.wants_centre = wants_centre
+        self.focuser = focuser
+
+    def centre_um(self) -> np.ndarray:
+        """Get the focuser's current centre in µm."""
+        return self.rig.start_um + self.rig.calibration.to_um(self.focuser.position[0])
+
+    def measure_at(self, position_um: np.ndarray) -> float:
+        """Move, wait on target and count; raises Stopped when should_stop() is true."""
+        rig = self.rig
+        if rig.should_stop():
+            raise Stopped
+        rig.safe.move_to_um(position_um)
+        if not rig.safe.wait_on_target(rig.settle_timeout_s, rig.should_stop):
+            if rig.should_stop():
+                raise Stopped
+            raise FocusError(f"stage not on target within {rig.settle_timeout_s} s at "
+                             f"{np.round(position_um, 4).tolist()} µm")
+        return float(rig.counter.rate_cps(rig.calibration.dwell_s))
+
+    def measure_centre(self) -> float:
+        """Move to the centre and return its rate (counts/s)."""
+        return self.measure_at(self.centre_um())
+
+    def iterate(self) -> tuple[np.ndarray, float, float]:
+        """Run one iteration; return (sample rates cps, step µm, centre rate cps: NaN when the
+        method takes no centre measurement)."""
+        cal = self.rig.calibration
+        samples = self.rig.start_um + cal.to_um(self.focuser.ask()[0])
+        rates = np.array([self.measure_at(p) for p in samples])
+        step = self.focuser.tell(cal.normalise_rate(rates)[None, :])
+        step_um = float(np.linalg.norm(cal.to_um(step[0])))
+        centre_rate = self.measure_centre() if self.wants_centre else float("nan")
+        return rates, step_um, centre_rate
+
+
+def guarded(rig: Rig, body: Callable[[], object]) -> Halt | None:
+    """Run ``body()``; return None when it returns, else the :class:`Halt` it ended with.
+
+    Every expected exception leaves the stage halted (after a detector overload: back at the
+    last safe position, counting stopped); anything unexpected halts, retreats and re-raises.
+    """
+    safe = rig.safe
+    try:
+        body()
+        return None
+    except Stopped:
+        halt_quietly(safe)
+        return Halt(Ending.STOPPED, "stopped")
+    except DetectorOverload as exc:
+        safe.retreat(rig.settle_timeout_s)
+        return Halt(Ending.DETECTOR_OVERLOAD, str(exc))
+    except ServoOff as exc:
+        halt_quietly(safe)
+        return Halt(Ending.SERVO_OFF, str(exc), exc)
+    except MotionRefused as exc:
+        halt_quietly(safe)
+        return Halt(Ending.MOTION_REFUSED, str(exc))
+    except FocusError as exc:
+        halt_quietly(safe)
+        return Halt(Ending.NOT_SETTLED, str(exc))
+    except InstrumentFault as exc:
+        halt_quietly(safe)
+        return Halt(Ending.HARDWARE_FAULT, f"hardware fault: {exc}", exc)
+    except BaseException:
+        if halt_quietly(safe):
+            safe.retreat(rig.settle_timeout_s)
+        raise

@@ -1,0 +1,236 @@
+"""Continuous tracking: :func:`track` keeps the focus on a drifting emitter.
+
+Each iteration is the same :class:`~.rig.FindLoop` iteration :func:`~.focus.focus` uses (the
+method's core Focuser ask/tell, never a copied rule). The drift velocity (µm/s) is a
+least-squares line through the centre positions of the last ``velocity_window_s`` seconds.
+
+Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
+``lost_iterations`` iterations (every measurement of an iteration under it, see
+:func:`~.focus.iteration_signal`, so that blinking is not taken for a loss) is re-focused with
+:func:`~.focus.focus`; after ``max_refocus`` re-focus attempts the run gives up with status
+"bleached" (the intensity fell to background after the emitter had been seen), "lost" (some
+signal left) or "not found" (never seen). Detector overload: stop counting, go back to the last
+position that was in zone (or the start) and end with status "detector overload". A hardware
+fault (a communication failure the recovery could not mend) ends the run with status "error".
+Memory is bounded: nothing grows with the run's duration.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from ..core import Calibration, TargetZone
+from ..core.parameters import RunParameters, resolve_parameters
+from ..instruments.interfaces import Counter, Stage
+from . import columns as C
+from .focus import classify_loss, focus, iteration_signal
+from .outcome import EMITTER_GONE, Ending, Status, TrackOutcome
+from .rig import Halt, Rig, Stopped, guarded, make_rig
+
+log = logging.getLogger(__name__)
+
+#: The tracking status after each way a run can be cut short.
+_HALT_STATUS = {Ending.STOPPED: Status.STOPPED, Ending.DETECTOR_OVERLOAD: Status.DETECTOR_OVERLOAD,
+                Ending.MOTION_REFUSED: Status.MOTION_REFUSED,
+                Ending.SERVO_OFF: Status.MOTION_REFUSED}
+
+
+class DriftEstimator:
+    """Least-squares drift velocity (µm/s) over a sliding time window of positions."""
+
+    def __init__(self, window_s: float = 30.0) -> None:
+        if not window_s > 0:
+            raise ValueError(f"velocity_window_s must be > 0 s, got {window_s!r}")
+        self.window_s = float(window_s)
+        self._t: deque[float] = deque()
+        self._p: deque[np.ndarray] = deque()
+
+    def add(self, t_s: float, position_um) -> np.ndarray:
+        """Add a sample and return the current (3,) velocity estimate in µm/s (0 if < 3)."""
+        self._t.append(float(t_s))
+        self._p.append(np.asarray(position_um, dtype=float))
+        while self._t and self._t[0] < t_s - self.window_s:
+            self._t.popleft()
+            self._p.popleft()
+        return self.velocity()
+
+    def velocity(self) -> np.ndarray:
+        """Return the slope of position vs time per axis (µm/s)."""
+        if len(self._t) < 3:
+            return np.zeros(3)
+        t = np.asarray(self._t)
+        t = t - t.mean()
+        denom = float(t @ t)
+        if denom <= 0:
+            return np.zeros(3)
+        p = np.asarray(self._p)
+        return (t @ (p - p.mean(axis=0))) / denom
+
+
+def track(
+    stage: Stage,
+    counter: Counter,
+    calibration: Calibration,
+    duration_s: float,
+    *,
+    method: str = "paper",
+    delta=None,
+    learning_rate=None,
+    snr=None,
+    parameters: RunParameters | None = None,
+    eps: float = 0.1,
+    bounding_box_um: float = 10.0,
+    max_step_um: float = 0.5,
+    max_rate_cps: float = 5e6,
+    lost_threshold: float = 0.3,
+    lost_iterations: int = 5,
+    max_refocus: int = 3,
+    refocus_iterations: int = 60,
+    intensity_window: int = 3,
+    velocity_window_s: float = 30.0,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_iteration: Callable[[dict], object] | None = None,
+    settle_timeout_s: float = 0.5,
+    clock=None,
+) -> TrackOutcome:
+    """Track the emitter near the stage's target for ``duration_s`` seconds (of ``clock``).
+
+    Rows (TRACK_COLUMNS, floats except Status) go to ``on_iteration``; see the module docstring
+    for the drift estimate and the lost-emitter rule. ``bounding_box_um`` is the half-size of
+    the box around the start that tracking may never leave (drift included). ``method``,
+    ``delta``, ``learning_rate``, ``snr`` or ``parameters``: as for :func:`~.focus.focus`.
+    """
+    if not (np.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"duration_s must be > 0 s, got {duration_s!r}")
+    if not 0 < lost_threshold < 1:
+        raise ValueError(f"lost_threshold must be in (0, 1), got {lost_threshold!r}")
+    if int(lost_iterations) < 1:
+        raise ValueError(f"lost_iterations must be >= 1, got {lost_iterations!r}")
+    if int(max_refocus) < 0:
+        raise ValueError(f"max_refocus must be >= 0, got {max_refocus!r}")
+    if parameters is None:
+        parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
+                                        learning_rate=learning_rate, eps=eps,
+                                        max_step_um=max_step_um)
+    rig = make_rig(stage, counter, calibration, parameters, bounding_box_um=bounding_box_um,
+                   max_rate_cps=max_rate_cps, should_stop=should_stop,
+                   settle_timeout_s=settle_timeout_s, clock=clock)
+    run = _TrackRun(rig, float(duration_s), float(lost_threshold), int(lost_iterations),
+                    int(max_refocus), int(refocus_iterations), int(intensity_window),
+                    DriftEstimator(velocity_window_s), float(bounding_box_um),
+                    float(max_rate_cps), clock, on_iteration)
+    halt = guarded(rig, run.body)
+    return run.finish(halt)
+
+
+class _TrackRun:
+    """The state of one :func:`track` run (its body runs inside :func:`~.rig.guarded`)."""
+
+    def __init__(self, rig: Rig, duration_s: float, lost_threshold: float, lost_iterations: int,
+                 max_refocus: int, refocus_iterations: int, intensity_window: int,
+                 drift: DriftEstimator, bounding_box_um: float, max_rate_cps: float, clock,
+                 on_iteration) -> None:
+        self.rig, self.duration_s = rig, duration_s
+        self.lost_threshold, self.lost_iterations = lost_threshold, lost_iterations
+        self.max_refocus, self.refocus_iterations = max_refocus, refocus_iterations
+        self.window: deque[float] = deque(maxlen=intensity_window)
+        self.drift = drift
+        self.box_um, self.max_rate_cps, self.clock = bounding_box_um, max_rate_cps, clock
+        self.on_iteration = on_iteration
+        self.zone = TargetZone(rig.params.eps)
+        self.t0 = rig.now()
+        self.iteration, self.refocus_count = 0, 0
+        self.intensity_sum, self.n_intensity = 0.0, 0
+        self.status, self.ending, self.reason = Status.FINISHED, Ending.FINISHED, ""
+        self.velocity = np.zeros(3)
+
+    def body(self) -> None:
+        rig, cal = self.rig, self.rig.calibration
+        loop = rig.loop()
+        low_run, peak_seen = 0, -np.inf
+        while rig.now() - self.t0 < self.duration_s:
+            sample_rates, _, centre_rate = loop.iterate()
+            self.iteration += 1
+            centre = loop.centre_um()
+            t = rig.now()
+            self.velocity = self.drift.add(t, centre)
+            intensity = float(cal.normalise_rate(centre_rate))
+            self.window.append(intensity)
+            self.intensity_sum += intensity
+            self.n_intensity += 1
+            signal = iteration_signal(cal, sample_rates, centre_rate)
+            peak_seen = max(peak_seen, signal)
+            low_run = low_run + 1 if signal < self.lost_threshold else 0
+            label, why = Status.TRACKING, ""
+            if float(np.mean(self.window)) >= 1.0 - self.zone.eps:
+                rig.safe.mark_safe(centre)
+            if low_run >= self.lost_iterations:
+                if self.refocus_count < self.max_refocus:
+                    label = Status.REFOCUSING
+                else:
+                    label, why = classify_loss(peak_seen, signal, self.lost_threshold)
+            self._emit(t, centre, centre_rate, intensity, label)
+            if label in EMITTER_GONE:
+                self.status, self.ending = label, Ending.EMITTER
+                self.reason = (f"{why}; under {self.lost_threshold:g} for "
+                               f"{self.lost_iterations} iterations after {self.refocus_count} "
+                               f"re-focus")
+                return
+            if label == Status.REFOCUSING:
+                if not self._refocus():
+                    return
+                loop = rig.loop(rig.safe.target_um())
+                self.window.clear()
+                low_run = 0
+
+    def _refocus(self) -> bool:
+        """Re-focus a lost emitter; False (with the run's status set) when the run must end."""
+        rig = self.rig
+        self.refocus_count += 1
+        log.info("tracking: emitter lost, re-focus %d of %d", self.refocus_count,
+                 self.max_refocus)
+        outcome = focus(rig.safe, rig.counter, rig.calibration, parameters=rig.params,
+                        max_iterations=self.refocus_iterations, bounding_box_um=self.box_um,
+                        max_rate_cps=self.max_rate_cps, should_stop=rig.should_stop,
+                        settle_timeout_s=rig.settle_timeout_s, clock=self.clock)
+        if outcome.ending is Ending.STOPPED:
+            raise Stopped
+        if outcome.status == Status.ERROR or outcome.fault is not None:
+            self.status, self.ending = Status.ERROR, outcome.ending
+            self.reason = f"re-focus: {outcome.reason}"
+            return False
+        if outcome.ending is Ending.DETECTOR_OVERLOAD:  # focus() went back
+            self.status, self.ending = Status.DETECTOR_OVERLOAD, outcome.ending
+            self.reason = outcome.reason
+            return False
+        return True
+
+    def _emit(self, t: float, centre_um, rate_cps: float, intensity: float,
+              status: Status) -> None:
+        if self.on_iteration is None:
+            return
+        v = self.velocity
+        self.on_iteration({
+            C.ITERATION: int(self.iteration), C.ELAPSED: float(t - self.t0),
+            C.X: float(centre_um[0]), C.Y: float(centre_um[1]), C.Z: float(centre_um[2]),
+            C.RATE: float(rate_cps), C.INTENSITY: float(intensity),
+            C.VX: float(v[0]), C.VY: float(v[1]), C.VZ: float(v[2]),
+            C.REFOCUS: int(self.refocus_count), C.STATUS: str(status)})
+
+    def finish(self, halt: Halt | None) -> TrackOutcome:
+        if halt is not None:
+            self.ending, self.reason = halt.ending, halt.reason
+            self.status = _HALT_STATUS.get(halt.ending, Status.ERROR)
+        outcome = TrackOutcome(
+            status=self.status, ending=self.ending, reason=self.reason,
+            iterations=self.iteration, refocus_count=self.refocus_count,
+            duration_s=float(self.rig.now() - self.t0),
+            mean_intensity=(self.intensity_sum / self.n_intensity if self.n_intensity
+                            else float("nan")),
+            final_um=self.rig.safe.target_um(), drift_um_per_s=self.velocity)
+        log.info("track: %s", outcome.summary())
+        return outcome
