@@ -15,16 +15,21 @@ Behaviour modelled:
   error 5; ``MVR`` is relative to the last commanded target;
 * latched errors, first error wins until ``ERR?`` reads and clears it; a query that cannot be
   executed gets no reply;
+* a line longer than ``MAX_LINE_BYTES`` (1024 bytes without its LF; the real input-buffer size
+  is not documented, so this cap is unverified) is discarded up to its LF and latches error 3
+  (command length out of limits); control bytes inside it still act. Input is framed in time
+  linear in its length, so no stream of bytes can make the framing stall;
 * ``HLT``/``STP``/``#24`` freeze the axes where they are (the target becomes that position) and
   latch error 10;
 * ``#5`` → hex mask of axes not yet within the window (``"0\\n"``), ``#7`` → the byte 0xB1 and LF
   (PI's own PIPython reads ``#7`` until an LF, so the controller sends one; our driver accepts
   the byte with or without it).
 
-Error codes produced: 1 (a non-integer SVO flag), 2 (unknown command), 5 (move with servo off),
-7 (target outside limits), 8 (velocity outside (0, max_velocity_um_s]), 10 (stopped), 15 (invalid
-axis), 17 (SVO flag other than 0/1), 24 (wrong number of parameters: a set command needs
-axis/value pairs, STP/ERR?/CSV?/*IDN? take none), 25 (a value that is not a float).
+Error codes produced: 1 (a non-integer SVO flag), 2 (unknown command), 3 (line too long), 5 (move
+with servo off), 7 (target outside limits), 8 (velocity outside (0, max_velocity_um_s]),
+10 (stopped), 15 (invalid axis), 17 (SVO flag other than 0/1), 24 (wrong number of parameters: a
+set command needs axis/value pairs, STP/ERR?/CSV?/*IDN? take none), 25 (a value that is not a
+float).
 
 Not modelled: VEL does not shape the motion (it is stored and reported), ``SPA``/``DCO``/``ATZ``,
 wave generator and data recorder (all answer as unknown commands, error 2). The servo is on at
@@ -46,7 +51,9 @@ from .emulator import ByteEmulator
 
 DEFAULT_IDN = "(c)2015 Physik Instrumente (PI) GmbH & Co. KG, E-727, 0116044408, 13.21.00.09"
 
-_CONTROL_BYTES = {0x05, 0x07, 0x18}
+#: Longest command line accepted, bytes without its LF (unverified: PI documents no input-buffer
+#: size for the E-727; generous for any GCS line a host sends, small like a controller's buffer).
+MAX_LINE_BYTES = 1024
 _QUERIES_WITHOUT_ARGS = {"*IDN?", "CSV?", "ERR?"}
 
 
@@ -105,6 +112,9 @@ class E727Emulator(ByteEmulator):
     """
 
     max_velocity_um_s = 1.0e5  # VEL accepted in (0, max_velocity_um_s]
+    terminators = b"\n"
+    control_bytes = b"\x05\x07\x18"  # #5, #7, #24
+    max_line_bytes = MAX_LINE_BYTES
 
     def __init__(
         self,
@@ -189,7 +199,7 @@ class E727Emulator(ByteEmulator):
         the controller keeps its state (targets, servo, latched error)."""
         with self._lock:
             self.disconnected = False
-            self._inbuf.clear()
+            self._clear_input()
             self._out.clear()
 
     def target_um(self) -> np.ndarray:
@@ -220,33 +230,25 @@ class E727Emulator(ByteEmulator):
             ax.servo = bool(on)
 
     # -- byte handling -----------------------------------------------------------------------
-    def _handle_input(self) -> None:
-        buf = self._inbuf
-        while buf and not self.disconnected:
-            lf = buf.find(b"\n")
-            ctrl = next((i for i, b in enumerate(buf) if b in _CONTROL_BYTES
-                         and (lf < 0 or i < lf)), -1)
-            if ctrl >= 0:  # control bytes act at once, even inside a partial line
-                byte = buf[ctrl]
-                del buf[ctrl]
-                self._count_command(bytes([byte]))
-                if self.disconnected:
-                    return
-                self._tick()
-                self._control(byte)
-                continue
-            if lf < 0:
-                return
-            line = bytes(buf[:lf])
-            del buf[: lf + 1]
-            line = line.rstrip(b"\r")
-            if not line.strip():
-                continue
-            self._count_command(line + b"\n")
-            if self.disconnected:
-                return
-            self._tick()
-            self._command(line.decode("latin-1"))
+    def _on_control(self, byte: int) -> None:
+        self._count_command(bytes([byte]))
+        if self.disconnected:
+            return
+        self._tick()
+        self._control(byte)
+
+    def _on_line(self, line: bytes) -> None:
+        line = line.rstrip(b"\r")
+        if not line.strip():
+            return
+        self._count_command(line + b"\n")
+        if self.disconnected:
+            return
+        self._tick()
+        self._command(line.decode("latin-1"))
+
+    def _on_overlong_line(self) -> None:
+        self._latch(3)  # command length out of limits; the line is discarded up to its LF
 
     def _tick(self) -> None:
         if not getattr(self.clock, "realtime", False) and self.command_latency_s:

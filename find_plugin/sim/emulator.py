@@ -9,6 +9,7 @@ both drive it through these two calls, so drivers meet exactly the same bytes ei
 from __future__ import annotations
 
 import random
+import re
 import threading
 import time
 from collections import deque
@@ -42,14 +43,39 @@ class ByteFaults:
 class ByteEmulator:
     """Base class: buffers input, splits it into commands, queues replies.
 
-    Subclasses implement :meth:`_handle_input`, which consumes bytes from ``self._inbuf``,
-    calls :meth:`_count_command` once per complete command and :meth:`_reply` with complete
-    reply bytes. Byte-level faults (:class:`ByteFaults`, attribute ``faults``) are applied in
-    :meth:`_reply`. All public methods are thread-safe.
+    :meth:`feed` appends the host's bytes to ``self._inbuf`` and calls :meth:`_handle_input`.
+    The default :meth:`_handle_input` frames them as a device's input buffer would, in time
+    linear in the number of bytes (each byte is scanned once):
+
+    * a run of :attr:`terminators` ends a command line; the line (without terminator, never
+      empty) goes to :meth:`_on_line`;
+    * each of :attr:`control_bytes` is a complete command by itself and goes to
+      :meth:`_on_control` at once, even in the middle of a line (it is not part of the line);
+    * a line longer than :attr:`max_line_bytes` overflows the input buffer: what was received of
+      it is discarded, :meth:`_on_overlong_line` is called once, and everything up to the next
+      terminator is dropped. An over-long line is not recorded in :attr:`log`.
+
+    Subclasses implement those hooks, call :meth:`_count_command` once per complete command and
+    :meth:`_reply` with complete reply bytes; or they override :meth:`_handle_input` and consume
+    ``self._inbuf`` themselves. Byte-level faults (:class:`ByteFaults`, attribute ``faults``) are
+    applied in :meth:`_reply`. All public methods are thread-safe.
     """
 
+    #: Bytes that end a command line.
+    terminators: bytes = b"\n"
+    #: Single bytes that are whole commands, acted on as soon as they arrive.
+    control_bytes: bytes = b""
+    #: Longest command line accepted (bytes, terminator excluded); a longer one is discarded.
+    max_line_bytes: int = 1024
+
     def __init__(self) -> None:
-        self._inbuf = bytearray()
+        self._inbuf = bytearray()  # bytes fed and not framed yet
+        self._line = bytearray()  # the command line being received (no terminator seen yet)
+        self._discarding = False  # dropping the rest of an over-long line up to its terminator
+        specials = b"[" + re.escape(self.terminators) + b"]+"
+        if self.control_bytes:
+            specials += b"|[" + re.escape(self.control_bytes) + b"]"
+        self._specials = re.compile(specials)
         self._out: deque[bytes] = deque()
         self._lock = threading.RLock()
         self._ready = threading.Condition(self._lock)
@@ -118,7 +144,13 @@ class ByteEmulator:
         with self._lock:
             self.disconnected = True
             self._out.clear()
-            self._inbuf.clear()
+            self._clear_input()
+
+    def _clear_input(self) -> None:
+        """Forget all input not acted on yet (the partial line too)."""
+        self._inbuf.clear()
+        self._line.clear()
+        self._discarding = False
 
     def _reply(self, data: bytes) -> None:
         if not data or self.disconnected:
@@ -137,5 +169,41 @@ class ByteEmulator:
             self._out.append(bytes(data))
             self._ready.notify_all()
 
-    def _handle_input(self) -> None:  # pragma: no cover - abstract
+    def _handle_input(self) -> None:
+        """Frame the bytes in ``self._inbuf`` (see the class docstring) and empty it."""
+        data = bytes(self._inbuf)
+        self._inbuf.clear()
+        pos = 0
+        while pos < len(data) and not self.disconnected:
+            special = self._specials.search(data, pos)
+            end = len(data) if special is None else special.start()
+            if not self._discarding:
+                if len(self._line) + end - pos > self.max_line_bytes:
+                    self._line.clear()
+                    self._discarding = True
+                    self._on_overlong_line()
+                else:
+                    self._line += data[pos:end]
+            if special is None:
+                return
+            pos = special.end()
+            if data[end] in self.control_bytes:
+                self._on_control(data[end])
+            elif self._discarding:
+                self._discarding = False  # the over-long line ends here
+            elif self._line:
+                line = bytes(self._line)
+                self._line.clear()
+                self._on_line(line)
+
+    def _on_line(self, line: bytes) -> None:  # pragma: no cover - abstract
+        """Act on one complete command line (terminator stripped, not empty)."""
+        raise NotImplementedError
+
+    def _on_control(self, byte: int) -> None:  # pragma: no cover - abstract
+        """Act on one of :attr:`control_bytes`."""
+        raise NotImplementedError
+
+    def _on_overlong_line(self) -> None:  # pragma: no cover - abstract
+        """React to a line longer than :attr:`max_line_bytes` (it is being discarded)."""
         raise NotImplementedError

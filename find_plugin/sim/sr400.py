@@ -3,7 +3,7 @@
 Framing: two-letter commands, parameters separated by commas, CR and/or LF ends a line, spaces
 ignored, case-insensitive, ``;`` separates several commands on one line. A command without its
 value is a query; replies end with CR. A bad command gives NO reply: status bit 7 is set and the
-rest of the line is dropped.
+rest of the line is dropped. Input is framed in time linear in its length.
 
 Counting: with T on the 10 MHz clock a period lasts ``preset × 100 ns``. Counts on A (and on B
 when B ← INPUT 1) come from ``photon_source(t_start_s, duration_s)``; a counter on 10 MHz counts
@@ -23,6 +23,9 @@ Choices where the reference is silent (documented, not verified on hardware):
 * ``DT 0`` (external trigger) is emulated as no dwell between periods.
 * ``FA``/``FB``/``FT`` stream NP points (FT: A then B per period), also with NE1.
 * A count above 10⁹−1 wraps modulo 10⁹ and sets status bit 3.
+* A line longer than ``MAX_LINE_BYTES`` (256 bytes without its terminator, unverified) is
+  treated as a bad command: status bit 7 is set, nothing of the line is executed, and input up
+  to the next CR/LF is dropped.
 """
 
 from __future__ import annotations
@@ -35,6 +38,9 @@ from find_plugin.sim.clock import Clock
 from find_plugin.sim.emulator import ByteEmulator
 
 TICK_S = 100e-9
+#: Longest command line accepted, bytes without its CR/LF (unverified: the manual gives no
+#: input-buffer size, only that the last 254 characters received can be viewed on the display).
+MAX_LINE_BYTES = 256
 OVERFLOW_AT = 10**9
 MAX_POINTS = 2000
 
@@ -75,6 +81,9 @@ class SR400Emulator(ByteEmulator):
     :param command_latency_s: simulated time (s) each command takes (simulated clock only).
     :param seed: seed of the byte-fault generator (:attr:`faults`).
     """
+
+    terminators = b"\r\n"
+    max_line_bytes = MAX_LINE_BYTES
 
     def __init__(self, clock: Clock, photon_source: PhotonSource,
                  command_latency_s: float = 1e-3, seed: int = 0) -> None:
@@ -198,21 +207,12 @@ class SR400Emulator(ByteEmulator):
         return remaining * self.period_s + max(remaining - 1, 0) * self.dwell_between_s
 
     # -- parsing ----------------------------------------------------------------------------
-    def _handle_input(self) -> None:
-        while True:
-            cut = [i for i in (self._inbuf.find(b"\r"), self._inbuf.find(b"\n")) if i >= 0]
-            if not cut:
-                return
-            end = min(cut)
-            line = bytes(self._inbuf[:end])
-            del self._inbuf[:end + 1]
-            self._handle_line(line)
-            if self.disconnected:
-                return
+    def _on_overlong_line(self) -> None:
+        self.status |= COMMAND_ERROR  # as for a bad command: the rest of the line is dropped
 
-    def _handle_line(self, line: bytes) -> None:
+    def _on_line(self, line: bytes) -> None:
         for raw in line.split(b";"):
-            text = raw.decode("latin-1").replace(" ", "").upper()
+            text = raw.replace(b" ", b"").upper().decode("latin-1")  # bytes.upper: ASCII only
             if not text:
                 continue
             self._count_command(raw)
