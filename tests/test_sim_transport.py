@@ -471,7 +471,8 @@ def test_sim_server_run_reports_a_busy_port_and_serves_until_stopped(capsys):
     with EmulatorServer(EchoEmulator()) as busy:
         args = parser.parse_args(["--gcs-port", str(busy.port), "--counter-port", "0"])
         assert srv.run(args) == 2
-        assert "cannot listen" in capsys.readouterr().err
+        assert capsys.readouterr().err == (f"find-plugin sim-server: port {busy.port} is in use; "
+                                           "pick another with --gcs-port\n")
     stop = threading.Event()
     args = parser.parse_args(["--gcs-port", "0", "--counter-port", "0", "--scenario", "field"])
     runner = threading.Thread(target=lambda: srv.run(args, stop))

@@ -199,7 +199,7 @@ class E727Emulator(ByteEmulator):
         the controller keeps its state (targets, servo, latched error)."""
         with self._lock:
             self.disconnected = False
-            self._clear_input()
+            self.clear_input()
             self._out.clear()
 
     def target_um(self) -> np.ndarray:

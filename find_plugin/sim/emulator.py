@@ -129,6 +129,13 @@ class ByteEmulator:
         with self._lock:
             self._out.clear()
 
+    def clear_input(self) -> None:
+        """Forget input not acted on yet, the partial command line too (a new connection)."""
+        with self._lock:
+            self._inbuf.clear()
+            self._line.clear()
+            self._discarding = False
+
     # -- device side ---------------------------------------------------------------------
     def _count_command(self, command: bytes) -> None:
         """Record one complete host command (subclasses call this per command)."""
@@ -144,13 +151,7 @@ class ByteEmulator:
         with self._lock:
             self.disconnected = True
             self._out.clear()
-            self._clear_input()
-
-    def _clear_input(self) -> None:
-        """Forget all input not acted on yet (the partial line too)."""
-        self._inbuf.clear()
-        self._line.clear()
-        self._discarding = False
+            self.clear_input()
 
     def _reply(self, data: bytes) -> None:
         if not data or self.disconnected:

@@ -1,15 +1,25 @@
 """Loopback TCP servers for the emulators, and the ``find-plugin sim-server`` command.
 
 Each :class:`EmulatorServer` serves ONE emulator on 127.0.0.1 (never another interface), one
-client at a time like the E-727: a second simultaneous client is accepted and closed at once,
-so it reads nothing. Two background threads pump bytes socket -> ``emulator.feed`` and
-``emulator.take`` -> socket. When the emulator drops the link (an injected disconnect) the
-client socket is closed, as a cable pulled out would do.
+client at a time like the E-727 (whose second TCP client gets an empty answer). A second
+simultaneous client is turned away at once, cleanly: the server logs one warning naming both
+clients (on stderr under ``find-plugin sim-server``), sends nothing, and ends the connection
+with an orderly close, so the client reads end-of-file at once (not a reset, and never a hang);
+what it sends meanwhile is read and dropped for up to ``REFUSE_LINGER_S``. Queueing it instead
+would leave its commands unanswered until the first client leaves, which looks like a hang.
+Once the first client has disconnected, the next one is served.
+
+Two background threads per client pump bytes socket -> ``emulator.feed`` and ``emulator.take``
+-> socket, 4096 bytes at a time, so stopping the server takes effect within ``_POLL_S`` plus the
+emulator's handling of one such chunk, whatever a client streams. When the emulator drops the
+link (an injected disconnect) the client socket is closed, as a cable pulled out would do.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
+import logging
 import socket
 import sys
 import threading
@@ -25,6 +35,23 @@ HOST = "127.0.0.1"
 _POLL_S = 0.05  # how often blocked threads look at the stop flag (s)
 #: How long a new client waits for a previous one that is hanging up right now (s).
 HANDOVER_S = 0.2
+#: How long a turned-away client's bytes are read and dropped before its socket is closed (s).
+REFUSE_LINGER_S = 1.0
+#: At most this many turned-away clients linger at once; older ones are closed at once.
+MAX_LINGERING = 16
+
+_log = logging.getLogger(__name__)
+
+
+class PortInUseError(OSError):
+    """The TCP port is already taken by another program (attribute ``port``)."""
+
+    def __init__(self, message: str, port: int) -> None:
+        super().__init__(errno.EADDRINUSE, message)
+        self.port = port
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 class EmulatorServer:
@@ -44,6 +71,8 @@ class EmulatorServer:
         self._client_lock = threading.Lock()
         self._threads: list[threading.Thread] = []
         self._done: threading.Event | None = None  # the current client's stop flag
+        self._peer = ""  # host:port of the current client
+        self._lingering: list[tuple[socket.socket, float]] = []  # turned away, close-by time
         self.clients_served = 0
         self.clients_refused = 0
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -52,7 +81,10 @@ class EmulatorServer:
             self._listener.bind((HOST, int(port)))
         except OSError as exc:
             self._listener.close()
-            raise OSError(f"{self.name}: cannot listen on {HOST}:{port}: {exc}") from exc
+            message = f"{self.name}: cannot listen on {HOST}:{port}"
+            if exc.errno == errno.EADDRINUSE:
+                raise PortInUseError(f"{message}: port {port} is in use", int(port)) from exc
+            raise OSError(f"{message}: {exc}") from exc
         self._listener.listen(2)
         self._listener.settimeout(_POLL_S)
         self.port: int = self._listener.getsockname()[1]
@@ -78,49 +110,94 @@ class EmulatorServer:
 
     # -- threads -------------------------------------------------------------------------
     def _accept_loop(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._listener.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                break
-            if getattr(self.emulator, "disconnected", False) or not self._hand_over():
-                self.clients_refused += 1  # one client at a time: the second one gets nothing
+        try:
+            while not self._stop.is_set():
+                self._drain_lingering()
+                try:
+                    conn, peer = self._listener.accept()
+                except TimeoutError:
+                    continue
+                except OSError:
+                    break
+                self._serve(conn, f"{peer[0]}:{peer[1]}")
+        finally:
+            for conn, _ in self._lingering:
                 _close(conn)
-                continue
-            with self._client_lock:
-                self._client = conn
-            self.clients_served += 1
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            _quick_ack(conn)
-            conn.settimeout(_POLL_S)
-            self.emulator.clear_output()  # no stale replies from a previous client
-            done = threading.Event()  # this client's own stop flag
-            threads = [
-                threading.Thread(target=self._rx_loop, args=(conn, done),
-                                 name=f"{self.name}-rx", daemon=True),
-                threading.Thread(target=self._tx_loop, args=(conn, done),
-                                 name=f"{self.name}-tx", daemon=True),
-            ]
-            self._threads = threads
-            self._done = done
-            for t in threads:
-                t.start()
+            self._lingering.clear()
 
-    def _hand_over(self) -> bool:
-        """Return True when no earlier client's thread is left (waiting for a client that is
-        hanging up at this moment up to ``HANDOVER_S``): its transmit thread must have exited
-        before a new client is served, or it could take the new client's first reply."""
+    def _serve(self, conn: socket.socket, peer: str) -> None:
+        """Serve the new client ``conn`` (``peer`` = its host:port) or turn it away."""
+        if getattr(self.emulator, "disconnected", False):
+            self._turn_away(conn, peer, "the emulated link is down (an injected disconnect)")
+            return
+        busy = self._hand_over()
+        if busy is not None:
+            self._turn_away(conn, peer, busy)
+            return
+        with self._client_lock:
+            self._client = conn
+            self._peer = peer
+        self.clients_served += 1
+        _log.info("%s: client %s connected", self.name, peer)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        _quick_ack(conn)
+        conn.settimeout(_POLL_S)
+        self.emulator.clear_output()  # no stale replies from a previous client,
+        self.emulator.clear_input()  # nor the start of a line it did not finish
+        done = threading.Event()  # this client's own stop flag
+        threads = [
+            threading.Thread(target=self._rx_loop, args=(conn, done),
+                             name=f"{self.name}-rx", daemon=True),
+            threading.Thread(target=self._tx_loop, args=(conn, done),
+                             name=f"{self.name}-tx", daemon=True),
+        ]
+        self._threads = threads
+        self._done = done
+        for t in threads:
+            t.start()
+
+    def _turn_away(self, conn: socket.socket, peer: str, why: str) -> None:
+        """Refuse ``conn`` cleanly: log why, send end-of-file at once, and let it linger (its
+        input read and dropped) so that closing it does not reset the connection."""
+        self.clients_refused += 1
+        _log.warning("%s: turned away the client %s: %s", self.name, peer, why)
+        try:
+            conn.shutdown(socket.SHUT_WR)  # the client reads EOF: the device's empty answer
+            conn.setblocking(False)
+        except OSError:
+            _close(conn)
+            return
+        self._lingering.append((conn, time.monotonic() + REFUSE_LINGER_S))
+        while len(self._lingering) > MAX_LINGERING:
+            _close(self._lingering.pop(0)[0])
+
+    def _drain_lingering(self) -> None:
+        """Drop what turned-away clients sent; close those that hung up or overstayed."""
+        now = time.monotonic()
+        keep = []
+        for conn, close_by in self._lingering:
+            if _drain(conn) and now < close_by:
+                keep.append((conn, close_by))
+            else:
+                _close(conn)
+        self._lingering = keep
+
+    def _hand_over(self) -> str | None:
+        """Return None when no earlier client's thread is left (waiting up to ``HANDOVER_S`` for
+        a client that is hanging up at this moment), else why the newcomer must be turned away:
+        the earlier client's transmit thread must have exited before a new client is served, or
+        it could take the new client's first reply."""
         deadline = time.monotonic() + HANDOVER_S
         done = self._done
         if done is not None and not done.wait(timeout=HANDOVER_S):
-            return False  # still a live client: refuse the newcomer
+            return (f"it serves one client at a time, like the device, and {self._peer} is "
+                    "connected; close that one first")
         for t in self._threads:
             t.join(timeout=max(0.0, deadline - time.monotonic()) + 2 * _POLL_S)
             if t.is_alive():
-                return False
-        return True
+                return (f"the previous client {self._peer} has gone but its input is still "
+                        "being handled; try again shortly")
+        return None
 
     def drop_client(self) -> bool:
         """Close the current client's connection from the server side (a network glitch; the
@@ -169,8 +246,11 @@ class EmulatorServer:
     def _end_client(self, conn: socket.socket, done: threading.Event) -> None:
         done.set()
         with self._client_lock:
-            if self._client is conn:
+            ending, peer = self._client is conn, self._peer
+            if ending:
                 self._client = None
+        if ending:
+            _log.info("%s: client %s disconnected", self.name, peer)
         _close(conn)
 
     # -- lifetime ------------------------------------------------------------------------
@@ -209,6 +289,20 @@ def _quick_ack(sock: socket.socket) -> None:
             pass
 
 
+def _drain(sock: socket.socket, max_chunks: int = 64) -> bool:
+    """Read and drop what a non-blocking ``sock`` has received (at most ``max_chunks`` reads of
+    4096 bytes); return whether its peer may still send (False: EOF or an error)."""
+    for _ in range(max_chunks):
+        try:
+            if not sock.recv(4096):
+                return False
+        except BlockingIOError:
+            return True
+        except OSError:
+            return False
+    return True
+
+
 def _close(sock: socket.socket) -> None:
     try:
         sock.shutdown(socket.SHUT_RDWR)
@@ -240,33 +334,75 @@ def serve_microscope(
     return stage, counter
 
 
+def _port_arg(text: str) -> int:
+    """argparse type of a TCP port: 1-65535, or 0 for any free port."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"invalid port {text!r}: allowed 1-65535, or 0 for any free port")
+    return port
+
+
+def _seed_arg(text: str) -> int:
+    """argparse type of a random seed: an integer >= 0 (numpy's rule)."""
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if seed < 0:
+        raise argparse.ArgumentTypeError(f"invalid seed {text!r}: allowed an integer >= 0")
+    return seed
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``sim-server`` options to ``parser``."""
     from .scenarios import scenario_names
 
-    parser.add_argument("--gcs-port", type=int, default=50000,
-                        help="TCP port of the E-727 emulator (default 50000; 0: any free port)")
-    parser.add_argument("--counter-port", type=int, default=50001,
-                        help="TCP port of the SR400 emulator (default 50001; 0: any free port)")
+    parser.add_argument("--gcs-port", type=_port_arg, default=50000, metavar="PORT",
+                        help="TCP port of the E-727 emulator, 1-65535 (default 50000; 0: any "
+                             "free port)")
+    parser.add_argument("--counter-port", type=_port_arg, default=50001, metavar="PORT",
+                        help="TCP port of the SR400 emulator, 1-65535 (default 50001; 0: any "
+                             "free port)")
     parser.add_argument("--scenario", default="default", choices=scenario_names(),
                         help="simulated sample (default: default)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--seed", type=_seed_arg, default=0, metavar="SEED",
+                        help="random seed, an integer >= 0 (default 0)")
     parser.add_argument("--realtime", action="store_true",
                         help="run the simulation in real time (default: simulated time)")
 
 
 def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     """Run ``find-plugin sim-server``: print one line per listening port, serve until
-    interrupted (KeyboardInterrupt, or ``stop`` set), then close cleanly; returns 0 (2 when a
-    port cannot be opened)."""
+    interrupted (KeyboardInterrupt, or ``stop`` set), then close cleanly; returns 0, or 2 after
+    one line on stderr when a port cannot be opened. Connections and turned-away clients are
+    logged on stderr."""
     from .microscope import SimulatedMicroscope
 
+    if args.gcs_port and args.gcs_port == args.counter_port:
+        print(f"find-plugin sim-server: --gcs-port and --counter-port are both {args.gcs_port}; "
+              "give them different ports", file=sys.stderr)
+        return 2
     microscope = SimulatedMicroscope(args.scenario, seed=args.seed, realtime=args.realtime)
     try:
         servers = serve_microscope(microscope, args.gcs_port, args.counter_port)
-    except OSError as exc:  # e.g. the port is taken: say so plainly, no traceback
+    except PortInUseError as exc:
+        flag = "--gcs-port" if exc.port == args.gcs_port else "--counter-port"
+        print(f"find-plugin sim-server: port {exc.port} is in use; pick another with {flag}",
+              file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. no permission for that port: say so plainly, no traceback
         print(f"find-plugin sim-server: {exc}", file=sys.stderr)
         return 2
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("find-plugin sim-server: %(message)s"))
+    level, propagate = _log.level, _log.propagate
+    _log.addHandler(handler)
+    _log.setLevel(logging.INFO)
+    _log.propagate = False  # printed once, here, even when the root logger has handlers
     try:
         for server in servers:
             print(f"{server.name} listening on {server.address}", flush=True)
@@ -277,4 +413,7 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
     finally:
         for server in servers:
             server.close()
+        _log.removeHandler(handler)
+        _log.setLevel(level)
+        _log.propagate = propagate
     return 0
