@@ -225,6 +225,31 @@ def test_second_client_is_turned_away_cleanly_and_served_after_the_first_leaves(
         assert b"E-727" in _ask(server.port, b"*IDN?\n", b"\n")  # the next one is served
 
 
+def test_a_second_pipython_client_gets_the_devices_empty_answer_not_a_broken_pipe():
+    pytest.importorskip("pipython")
+    from pipython import GCSError
+    from pipython.pidevice.gcscommands import GCSCommands
+    from pipython.pidevice.gcsmessages import GCSMessages
+    from pipython.pidevice.interfaces.pisocket import PISocket
+
+    m = SimulatedMicroscope("default", seed=0)
+    with EmulatorServer(m.stage_emulator) as server:
+        with socket.create_connection((HOST, server.port), timeout=ANSWER_S) as first:
+            first.sendall(b"*IDN?\n")
+            assert b"E-727" in first.recv(4096)
+            with PISocket(host=HOST, port=server.port) as gateway:  # closes without an error
+                messages = GCSMessages(gateway)
+                messages.timeout = 200  # ms
+                with GCSCommands(messages) as second:
+                    for _ in range(2):  # a read timeout each time, never "Broken pipe"
+                        t0 = time.monotonic()
+                        with pytest.raises(GCSError, match="-7"):
+                            second.qIDN()
+                        assert time.monotonic() - t0 < 0.2 + ANSWER_S
+            first.sendall(b"ERR?\n")
+            assert first.recv(4096) == b"0\n"
+
+
 # -- the sim-server command ------------------------------------------------------------------------
 def _sim_server(*args: str, background: bool = False):
     """Run ``python -m find_plugin sim-server ARGS`` from this tree: to completion, or in the

@@ -1,18 +1,22 @@
 """Loopback TCP servers for the emulators, and the ``find-plugin sim-server`` command.
 
 Each :class:`EmulatorServer` serves ONE emulator on 127.0.0.1 (never another interface), one
-client at a time like the E-727 (whose second TCP client gets an empty answer). A second
-simultaneous client is turned away at once, cleanly: the server logs one warning naming both
-clients (on stderr under ``find-plugin sim-server``), sends nothing, and ends the connection
-with an orderly close, so the client reads end-of-file at once (not a reset, and never a hang);
-what it sends meanwhile is read and dropped for up to ``REFUSE_LINGER_S``. Queueing it instead
-would leave its commands unanswered until the first client leaves, which looks like a hang.
-Once the first client has disconnected, the next one is served.
+client at a time like the E-727, whose second TCP client gets an empty answer. A second
+simultaneous client is turned away within ``HANDOVER_S``, cleanly: the server logs one warning
+naming both clients (logger ``find_plugin.sim.server``; ``find-plugin sim-server`` prints it on
+stderr), sends nothing, and half-closes the connection: the client reads end-of-file at once
+(not a reset, and never a hang), and what it sends is read and dropped until it hangs up, so it
+never meets a reset either (PIPython, for one, sees the device's "empty answer": a read timeout,
+GCS error -7). At most ``MAX_LINGERING`` such clients are kept; older ones are closed. Queueing
+a second client instead would leave its commands unanswered until the first one leaves, which
+looks like a hang. Once the first client has disconnected, the next one is served, with empty
+input and output buffers.
 
-Two background threads per client pump bytes socket -> ``emulator.feed`` and ``emulator.take``
--> socket, 4096 bytes at a time, so stopping the server takes effect within ``_POLL_S`` plus the
-emulator's handling of one such chunk, whatever a client streams. When the emulator drops the
-link (an injected disconnect) the client socket is closed, as a cable pulled out would do.
+Two background threads per client pump bytes socket -> ``emulator.feed`` (4096 bytes at a time)
+and ``emulator.take`` -> socket, looking at the stop flag every ``_POLL_S`` and between chunks,
+so :meth:`EmulatorServer.close` takes effect at once whatever a client streams. When the
+emulator drops the link (an injected disconnect) the client socket is closed, as a cable pulled
+out would do.
 """
 
 from __future__ import annotations
@@ -35,9 +39,8 @@ HOST = "127.0.0.1"
 _POLL_S = 0.05  # how often blocked threads look at the stop flag (s)
 #: How long a new client waits for a previous one that is hanging up right now (s).
 HANDOVER_S = 0.2
-#: How long a turned-away client's bytes are read and dropped before its socket is closed (s).
-REFUSE_LINGER_S = 1.0
-#: At most this many turned-away clients linger at once; older ones are closed at once.
+#: At most this many turned-away clients linger (half-closed, input dropped) at once; older ones
+#: are closed.
 MAX_LINGERING = 16
 
 _log = logging.getLogger(__name__)
@@ -72,7 +75,7 @@ class EmulatorServer:
         self._threads: list[threading.Thread] = []
         self._done: threading.Event | None = None  # the current client's stop flag
         self._peer = ""  # host:port of the current client
-        self._lingering: list[tuple[socket.socket, float]] = []  # turned away, close-by time
+        self._lingering: list[socket.socket] = []  # turned away, still connected
         self.clients_served = 0
         self.clients_refused = 0
         self._listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -121,7 +124,7 @@ class EmulatorServer:
                     break
                 self._serve(conn, f"{peer[0]}:{peer[1]}")
         finally:
-            for conn, _ in self._lingering:
+            for conn in self._lingering:
                 _close(conn)
             self._lingering.clear()
 
@@ -157,8 +160,8 @@ class EmulatorServer:
             t.start()
 
     def _turn_away(self, conn: socket.socket, peer: str, why: str) -> None:
-        """Refuse ``conn`` cleanly: log why, send end-of-file at once, and let it linger (its
-        input read and dropped) so that closing it does not reset the connection."""
+        """Refuse ``conn`` cleanly: log why, send end-of-file at once, and keep it (its input
+        read and dropped) until the client hangs up, so that it never meets a reset."""
         self.clients_refused += 1
         _log.warning("%s: turned away the client %s: %s", self.name, peer, why)
         try:
@@ -167,17 +170,16 @@ class EmulatorServer:
         except OSError:
             _close(conn)
             return
-        self._lingering.append((conn, time.monotonic() + REFUSE_LINGER_S))
+        self._lingering.append(conn)
         while len(self._lingering) > MAX_LINGERING:
-            _close(self._lingering.pop(0)[0])
+            _close(self._lingering.pop(0))
 
     def _drain_lingering(self) -> None:
-        """Drop what turned-away clients sent; close those that hung up or overstayed."""
-        now = time.monotonic()
+        """Drop what turned-away clients sent; close those that hung up."""
         keep = []
-        for conn, close_by in self._lingering:
-            if _drain(conn) and now < close_by:
-                keep.append((conn, close_by))
+        for conn in self._lingering:
+            if _drain(conn):
+                keep.append(conn)
             else:
                 _close(conn)
         self._lingering = keep
