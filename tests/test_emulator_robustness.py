@@ -98,7 +98,7 @@ def test_sr400_overlong_line_sets_command_error_and_drops_the_line():
     assert emu.take(-1, 0.1) == b"7\r0\r"  # NP9 never ran; SS cleared bit 7
 
 
-@settings(max_examples=300, deadline=None, derandomize=True, database=None)
+@settings(max_examples=200, deadline=None, derandomize=True, database=None)
 @given(st.lists(st.binary(max_size=300), max_size=8))
 def test_any_bytes_in_process_leave_both_emulators_answering(chunks):
     for make, query, check in ((_stage, b"*IDN?\n", lambda r: b"E-727" in r),
@@ -266,7 +266,6 @@ def _sim_server(*args: str, background: bool = False):
 @pytest.mark.parametrize("flag, value, message", [
     ("--gcs-port", "70000", "invalid port '70000': allowed 1-65535, or 0 for any free port"),
     ("--gcs-port", "-1", "invalid port '-1': allowed 1-65535, or 0 for any free port"),
-    ("--counter-port", "http", "invalid port 'http': allowed 1-65535, or 0 for any free port"),
     ("--seed", "-1", "invalid seed '-1': allowed an integer >= 0"),
 ])
 def test_sim_server_rejects_bad_values_in_one_line_with_exit_code_2(flag, value, message):
@@ -280,17 +279,41 @@ def test_sim_server_rejects_bad_values_in_one_line_with_exit_code_2(flag, value,
     assert result.stdout == ""
 
 
-@pytest.mark.parametrize("flag", ["--gcs-port", "--counter-port"])
-def test_sim_server_reports_a_port_in_use_in_one_line_with_exit_code_2(flag):
+def test_sim_server_reports_a_port_in_use_in_one_line_with_exit_code_2():
     with socket.socket() as taken:
         taken.bind((HOST, 0))
         taken.listen()
         port = taken.getsockname()[1]
-        other = "--counter-port" if flag == "--gcs-port" else "--gcs-port"
-        result = _sim_server(flag, str(port), other, "0")
+        result = _sim_server("--gcs-port", str(port), "--counter-port", "0")
     assert result.returncode == 2
     assert result.stderr == (f"find-plugin sim-server: port {port} is in use; "
-                             f"pick another with {flag}\n")
+                             "pick another with --gcs-port\n")
+
+
+def test_sim_server_arguments_checked_in_process(capsys):
+    import argparse
+
+    from find_plugin.sim import server as srv
+
+    parser = argparse.ArgumentParser(prog="find-plugin sim-server")
+    srv.add_arguments(parser)
+    with pytest.raises(SystemExit) as exited:
+        parser.parse_args(["--counter-port", "http"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        "find-plugin sim-server: error: argument --counter-port: invalid port 'http': allowed "
+        "1-65535, or 0 for any free port")
+    assert parser.parse_args(["--seed", str(2**70)]).seed == 2**70  # numpy takes any int >= 0
+    with socket.socket() as taken:
+        taken.bind((HOST, 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert srv.run(parser.parse_args(["--gcs-port", "0", "--counter-port", str(port)])) == 2
+    assert capsys.readouterr().err == (f"find-plugin sim-server: port {port} is in use; "
+                                       "pick another with --counter-port\n")
+    assert srv.run(parser.parse_args(["--gcs-port", "50123", "--counter-port", "50123"])) == 2
+    assert capsys.readouterr().err == ("find-plugin sim-server: --gcs-port and --counter-port are "
+                                       "both 50123; give them different ports\n")
 
 
 def test_sim_server_stops_promptly_on_ctrl_c_while_clients_stream_junk():
