@@ -8,7 +8,7 @@ import argparse
 import numpy as np
 import pytest
 
-from find_plugin.bench import soak
+from find_plugin.bench import faults, soak
 from find_plugin.instruments.pi_gcs import GCSError, PIGCSController
 from find_plugin.loops.survey import read_survey_rows
 from find_plugin.sim.adapter import EmulatorAdapter
@@ -18,7 +18,7 @@ from find_plugin.sim.e727 import E727Emulator
 
 def test_faulty_link_drops_garbles_and_delays_one_reply():
     emulator = E727Emulator(SimClock())
-    link = soak.FaultyLink(emulator, np.random.default_rng(0))
+    link = faults.FaultyLink(emulator, np.random.default_rng(0))
     controller = PIGCSController(EmulatorAdapter(link, 0.02, read_termination="\n"),
                                  axes=("1", "2", "3"))
     assert controller.error == 0
@@ -27,7 +27,7 @@ def test_faulty_link_drops_garbles_and_delays_one_reply():
         controller.positions()
     assert link.fired
     link.arm("delay_short", 1)
-    link_delay = soak.DELAY_SHORT_S
+    link_delay = faults.DELAY_SHORT_S
     assert link_delay < 0.02
     assert set(controller.positions()) == {"1", "2", "3"}  # late but within the timeout
     link.arm("action", 1, lambda: emulator.inject_error(7))

@@ -32,7 +32,7 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
                         help="E-727 address, e.g. socket://192.168.0.5:50000 "
                              "(default: simulated)")
     parser.add_argument("--counter", default="simulated", metavar="ADDRESS",
-                        help="SR400 address, e.g. /dev/ttyUSB0 (default: simulated)")
+                        help="photon counter address, e.g. /dev/ttyUSB1 (default: simulated)")
     parser.add_argument("--dwell", type=float, default=None, help="dwell per sample in s")
     parser.add_argument("--max-iterations", type=int, default=None)
     parser.add_argument("--eps", type=float, default=None, help="target-zone tolerance")
@@ -69,7 +69,7 @@ def _check_hardware_args(args: argparse.Namespace) -> None:
     from ..hardware import check_address
 
     check_address("--stage", args.stage)
-    check_address("--counter", args.counter)
+    check_address("--counter", args.counter, "counter")
 
 
 def _refuse(exc: ValueError) -> int:

@@ -50,7 +50,7 @@ class FindProcedure(Procedure):
                               description="'simulated' or the E-727 address "
                                           "(socket://host:50000, /dev/ttyUSB0, VISA resource)")
     counter_address = Parameter("Counter address", default=SIMULATED,
-                                description="'simulated' or the SR400 address")
+                                description="'simulated' or the photon counter's address")
     scenario = ListParameter("Scenario", choices=SCENARIOS, default="default")
     seed = IntegerParameter("Seed", default=0, minimum=0, maximum=2**31 - 1)
     realtime = BooleanParameter("Real-time simulation", default=False)
@@ -115,7 +115,8 @@ class FindProcedure(Procedure):
             value = validate_parameter(name, parameter, getattr(self, name))
             setattr(self, name, value)
         stage = check_address("Stage address (stage_address)", str(self.stage_address))
-        counter = check_address("Counter address (counter_address)", str(self.counter_address))
+        counter = check_address("Counter address (counter_address)", str(self.counter_address),
+                                "counter")
         if (stage == SIMULATED) != (counter == SIMULATED):
             raise HardwareError(
                 "Stage address (stage_address) and Counter address (counter_address) must both "
@@ -189,9 +190,8 @@ class FindProcedure(Procedure):
 
     def open(self) -> Hardware:
         """Open the hardware from the parameters (validated first)."""
-        stage = check_address("Stage address", str(self.stage_address))
-        counter = check_address("Counter address", str(self.counter_address))
-        return open_hardware(stage, counter, scenario=str(self.scenario), seed=int(self.seed),
+        return open_hardware(str(self.stage_address), str(self.counter_address),
+                             scenario=str(self.scenario), seed=int(self.seed),
                              realtime=bool(self.realtime))
 
     # -- lifecycle ----------------------------------------------------------------------
