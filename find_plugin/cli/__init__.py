@@ -12,11 +12,11 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from . import commands
+
 # command -> (module, help); each module provides add_arguments(parser) and run(args) -> int
 COMMANDS = {
-    "focus": ("find_plugin.cli.commands:focus", "focus on one emitter, headless"),
-    "track": ("find_plugin.cli.commands:track", "track one emitter for a duration"),
-    "survey": ("find_plugin.cli.commands:survey", "focus on a list of emitters"),
+    **commands.COMMANDS,
     "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
 }

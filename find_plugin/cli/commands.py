@@ -12,12 +12,20 @@ import argparse
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TextIO
-
-from pymeasure.experiment import Procedure
+from typing import TYPE_CHECKING, TextIO
 
 from ..loops import columns as C
-from ..procedures.headless import HeadlessRunError, run_headless
+
+if TYPE_CHECKING:  # PyMeasure is imported only when a command runs
+    from pymeasure.experiment import Procedure
+
+#: The job commands: name -> ("module:prefix", help). ``prefix`` selects
+#: ``add_<prefix>_arguments`` and ``run_<prefix>_cli`` in that module.
+COMMANDS = {
+    "focus": ("find_plugin.cli.commands:focus", "focus on one emitter, headless"),
+    "track": ("find_plugin.cli.commands:track", "track one emitter for a duration"),
+    "survey": ("find_plugin.cli.commands:survey", "focus on a list of emitters"),
+}
 
 
 # -- command line -----------------------------------------------------------------------------
@@ -216,6 +224,8 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
 
 
 def _run(procedure: Procedure, args: argparse.Namespace) -> tuple[Path, int]:
+    from ..procedures.headless import HeadlessRunError, run_headless
+
     try:
         return run_headless(procedure, args.output, progress=not args.quiet), 0
     except HeadlessRunError as exc:
