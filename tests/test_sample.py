@@ -345,14 +345,15 @@ def test_default_scenario_start_is_one_sigma_off_and_seeded():
     assert np.allclose(a.start_um, b.start_um) and not np.allclose(a.start_um, c.start_um)
 
 
-def test_field_scenario_is_a_paper_like_survey():
-    sc = make_scenario("field", 0)
-    assert len(sc.emitters) == 100 == len(sc.coarse_positions_um)
+@pytest.mark.parametrize("name, n", [("field", 150), ("paper-field", 100)])
+def test_field_scenario_is_a_paper_like_survey(name, n):
+    sc = make_scenario(name, 0)
+    assert len(sc.emitters) == n == len(sc.coarse_positions_um)
     pos = np.array([e.position_um for e in sc.emitters])
     assert np.all((pos > 0) & (pos < 100))
-    snr = [sc.sample.in_focus_snr(sc.dwell_s, i) for i in range(100)]
+    snr = [sc.sample.in_focus_snr(sc.dwell_s, i) for i in range(n)]
     assert 4.9 <= min(snr) < 10 and 30 < max(snr) <= 50.1
-    assert len(sc.emitter_list_csv().splitlines()) == 101
+    assert len(sc.emitter_list_csv().splitlines()) == n + 1
 
 
 def test_bleaching_and_blinking_scenarios_have_their_photophysics():

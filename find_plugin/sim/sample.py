@@ -148,11 +148,21 @@ class Drift:
 
     ``velocity_um_per_s`` (x, y, z) in µm/s; ``diffusion_um_per_sqrt_s`` (x, y, z): the random
     walk's standard deviation grows as ``D * sqrt(t)`` per axis. The walk is generated on a fixed
-    time grid of ``step_s`` and interpolated linearly, so the trajectory for a given ``seed`` does
-    not depend on the query times. Offsets are zero at t = 0. Evaluate at increasing times; an
-    earlier time than the last grid point generated reuses the walk's current grid segment
-    (the velocity part is always exact).
+    time grid of ``step_s`` (s) and interpolated linearly, so the trajectory for a given ``seed``
+    does not depend on the query times; offsets are zero at t = 0.
+
+    Cost and memory: generating the walk costs one Gaussian triple per grid step (about 25 ns
+    each, so 0.5 s per simulated 2 h at the default 1 ms step; choose ``step_s`` = 0.05 s for
+    hour-long runs: the linear interpolation then departs from a true Brownian path by about
+    ``D * sqrt(step_s) / 2``, 0.1 nm for D = 1 nm/sqrt(s)). Only the two latest grid points are
+    kept, plus one checkpoint (walk value and random-generator state, under 1 kB) every
+    ``checkpoint_s`` (s) of simulated time. A query earlier than the latest grid point
+    regenerates the walk of its checkpoint interval from that checkpoint (the last such interval
+    is cached), so past queries return the same trajectory as forward ones.
     """
+
+    #: largest number of grid steps drawn at once (bounds the temporary memory, 2.4 MB)
+    CHUNK_STEPS = 100_000
 
     def __init__(
         self,
@@ -160,6 +170,7 @@ class Drift:
         diffusion_um_per_sqrt_s: Sequence[float] = (0.0, 0.0, 0.0),
         seed: int | None = 0,
         step_s: float = 1e-3,
+        checkpoint_s: float = 60.0,
     ) -> None:
         self.velocity_um_per_s = _vec3(velocity_um_per_s, "velocity_um_per_s")
         diff = _vec3(diffusion_um_per_sqrt_s, "diffusion_um_per_sqrt_s")
@@ -170,6 +181,11 @@ class Drift:
         if not step_s > 0:
             raise ValueError(f"step_s must be > 0 s, got {step_s!r}")
         self.step_s = float(step_s)
+        if not checkpoint_s > 0:
+            raise ValueError(f"checkpoint_s must be > 0 s, got {checkpoint_s!r}")
+        # grid steps per checkpoint interval
+        self._block = max(1, min(self.CHUNK_STEPS, round(checkpoint_s / self.step_s)))
+        self._scale = diff * math.sqrt(self.step_s)
         self._rng = np.random.default_rng(seed)
         self._has_walk = bool(np.any(diff > 0))
         self._has_velocity = bool(np.any(self.velocity_um_per_s != 0))
@@ -177,25 +193,55 @@ class Drift:
         self._walk_prev = np.zeros(3)  # walk at grid point k - 1
         self._walk_k = np.zeros(3)  # walk at grid point k
         self._zero = np.zeros(3)
+        # checkpoint j: (walk at grid point j * block, generator state before its next step)
+        self._checkpoints: list[tuple[np.ndarray, dict]] = [
+            (self._zero.copy(), self._rng.bit_generator.state)]
+        self._cached: tuple[int, np.ndarray] | None = None  # (j, walk at grid j*block, ...)
 
     @property
     def is_static(self) -> bool:
         """Get whether the drift is identically zero."""
         return not (self._has_walk or self._has_velocity)
 
+    @property
+    def checkpoints(self) -> int:
+        """Get the number of checkpoints kept (one per ``checkpoint_s`` of simulated time)."""
+        return len(self._checkpoints)
+
     def _advance_to(self, k: int) -> None:
-        n = k - self._k
-        scale = self.diffusion_um_per_sqrt_s * math.sqrt(self.step_s)
-        while n > 0:
-            m = min(n, 100_000)
-            steps = self._rng.standard_normal((m, 3)) * scale
+        """Generate the walk forward to grid point ``k``, storing checkpoints on the way."""
+        while self._k < k:
+            boundary = (self._k // self._block + 1) * self._block
+            m = min(k, boundary) - self._k
+            steps = self._rng.standard_normal((m, 3)) * self._scale
             if m >= 2:
                 self._walk_prev = self._walk_k + steps[:-1].sum(axis=0)
             else:
                 self._walk_prev = self._walk_k
             self._walk_k = self._walk_prev + steps[-1]
             self._k += m
-            n -= m
+            if self._k == boundary:
+                self._checkpoints.append((self._walk_k.copy(), self._rng.bit_generator.state))
+
+    def _grid_walk(self, i: int) -> np.ndarray:
+        """Return the walk at an already generated grid point ``i`` (0 <= i <= k)."""
+        if i == self._k:
+            return self._walk_k
+        if i == self._k - 1:
+            return self._walk_prev
+        j, offset = divmod(i, self._block)
+        cached = self._cached
+        if cached is None or cached[0] != j or offset >= len(cached[1]):
+            start, state = self._checkpoints[j]
+            m = min(self._block, self._k - j * self._block)
+            rng = np.random.Generator(type(self._rng.bit_generator)())
+            rng.bit_generator.state = state
+            values = np.empty((m + 1, 3))
+            values[0] = start
+            np.cumsum(rng.standard_normal((m, 3)) * self._scale, axis=0, out=values[1:])
+            values[1:] += start
+            cached = self._cached = (j, values)
+        return cached[1][offset]
 
     def walk_um(self, t_s: float) -> np.ndarray:
         """Return the random-walk part of the offset (µm) at time ``t_s`` (s)."""
@@ -205,10 +251,11 @@ class Drift:
         k = math.ceil(x)
         if k > self._k:
             self._advance_to(k)
-        if k < self._k:  # in the past of the generated grid: served from the current segment
-            return self._walk_prev.copy()
-        frac = x - (k - 1)
-        return self._walk_prev + (self._walk_k - self._walk_prev) * frac
+        if k == self._k:
+            prev, nxt = self._walk_prev, self._walk_k
+        else:  # in the past of the generated grid
+            prev, nxt = self._grid_walk(k - 1), self._grid_walk(k)
+        return prev + (nxt - prev) * (x - (k - 1))
 
     def offset_um(self, t_s: float) -> np.ndarray:
         """Return the sample displacement (x, y, z) in µm at time ``t_s`` (s)."""
@@ -340,6 +387,9 @@ class Sample:
     #: emitters whose PSF weight is below this in a dwell are skipped (their state is advanced
     #: lazily when next needed, which leaves their history unchanged)
     CUTOFF = 1e-12
+    #: from this many emitters on, a lateral grid index restricts the PSF sum to the emitters
+    #: within reach of the focus (weight >= CUTOFF); the others count as exactly 0
+    INDEX_MIN_EMITTERS = 64
 
     def __init__(
         self,
@@ -373,6 +423,7 @@ class Sample:
         self._blinking = [i for i, b in enumerate(self._blink) if b is not None]
         self._any_bleach = bool(np.isfinite(self._bleach_t).any())
         self._lock = threading.RLock()  # the counter's server thread and a GUI may both ask
+        self._build_index()
 
     # -- truth ---------------------------------------------------------------------------
     def emitter_position_um(self, i: int, t_s: float) -> np.ndarray:
@@ -409,6 +460,7 @@ class Sample:
         offset = np.asarray(offset_um, dtype=float).reshape(3)
         with self._lock:
             self._pos[self._index(i)] += offset
+            self._build_index()
 
     def scale_brightness(self, factor: float, i: int | None = None) -> None:
         """Multiply the peak rate of emitter ``i`` (None: every emitter) by ``factor`` >= 0."""
@@ -427,10 +479,51 @@ class Sample:
         return i % n
 
     # -- rates ---------------------------------------------------------------------------
+    def _build_index(self) -> None:
+        """Bin the emitters' lateral positions (at t = 0) on a grid of cells at least as wide as
+        the largest lateral reach of a PSF (the distance at which its weight falls to CUTOFF),
+        so that only the 3 x 3 cells around the focus can contribute."""
+        self._cells: dict[tuple[int, int], np.ndarray] | None = None
+        self._near_key: tuple[int, int] | None = None
+        self._near_idx = np.zeros(0, dtype=np.intp)
+        n = len(self.emitters)
+        if n < self.INDEX_MIN_EMITTERS:
+            return
+        reach = math.sqrt(2.0 * math.log(1.0 / self.CUTOFF)) / self._inv_sigma[:, :2]
+        self._cell_um = float(reach.max())
+        keys = np.floor(self._pos[:, :2] / self._cell_um).astype(np.int64)
+        cells: dict[tuple[int, int], list[int]] = {}
+        for i, (a, b) in enumerate(keys.tolist()):
+            cells.setdefault((a, b), []).append(i)
+        self._cells = {k: np.array(v, dtype=np.intp) for k, v in cells.items()}
+
+    def _near(self, x_um: float, y_um: float) -> np.ndarray:
+        """Return the (sorted) indices of the emitters binned within one cell of (x, y) µm
+        (sample coordinates at t = 0)."""
+        key = (math.floor(x_um / self._cell_um), math.floor(y_um / self._cell_um))
+        if key != self._near_key:
+            cells = self._cells
+            assert cells is not None
+            parts = [cells[c] for c in ((key[0] + a, key[1] + b) for a in (-1, 0, 1)
+                                        for b in (-1, 0, 1)) if c in cells]
+            self._near_idx = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
+            self._near_key = key
+        return self._near_idx
+
     def _psf_weights(self, focus_um: np.ndarray, t_s: float) -> np.ndarray:
-        pos = self._pos if self.drift.is_static else self._pos + self.drift.offset_um(t_s)
-        u = (focus_um - pos) * self._inv_sigma
-        return np.exp(-0.5 * (u * u).sum(axis=1))
+        offset = None if self.drift.is_static else self.drift.offset_um(t_s)
+        if self._cells is None:
+            pos = self._pos if offset is None else self._pos + offset
+            u = (focus_um - pos) * self._inv_sigma
+            return np.exp(-0.5 * (u * u).sum(axis=1))
+        f0 = focus_um if offset is None else focus_um - offset
+        idx = self._near(float(f0[0]), float(f0[1]))
+        w = np.zeros(len(self._pos))
+        if idx.size:
+            pos = self._pos[idx] if offset is None else self._pos[idx] + offset
+            u = (focus_um - pos) * self._inv_sigma[idx]
+            w[idx] = np.exp(-0.5 * (u * u).sum(axis=1))
+        return w
 
     def _on_fractions(self, w: np.ndarray, a: float, b: float) -> np.ndarray:
         """Fraction of [a, b] each emitter spends on and unbleached (for emitters with weight)."""
@@ -456,8 +549,10 @@ class Sample:
 
     def _expected_rate_cps(self, f: np.ndarray, t_s: float) -> float:
         w = self._psf_weights(f, t_s)
-        on = np.array([self.emitter_state(i, t_s) is EmitterState.ON
-                       for i in range(len(self.emitters))], dtype=float)
+        on = (t_s < self._bleach_t).astype(float)
+        for i in self._blinking:  # out-of-PSF emitters are advanced lazily, as in detect()
+            if on[i] and w[i] >= self.CUTOFF and not self._blink[i].state_at(t_s):
+                on[i] = 0.0
         rate = float(np.dot(self._peak * on, w)) + self.background_cps + self.detector.dark_cps
         return self.detector.saturate(rate)
 
@@ -546,11 +641,7 @@ def random_field(
     :class:`FieldSpec` fields (e.g. ``min_spacing_um=3.0``)."""
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n!r}")
-    spec = spec if spec is not None else FieldSpec()
-    for key in spec_overrides:
-        if key not in FieldSpec.__dataclass_fields__:
-            raise ValueError(f"unknown random_field option {key!r}")
-    spec = replace(spec, **spec_overrides)
+    spec = _field_spec(spec, spec_overrides)
     region = np.asarray(region_um, dtype=float)
     if region.shape != (3, 2) or np.any(region[:, 1] < region[:, 0]):
         raise ValueError(f"region_um must be ((x0, x1), (y0, y1), (z0, z1)), got {region_um!r}")
@@ -568,6 +659,30 @@ def random_field(
             if np.any(d < spec.min_spacing_um):
                 continue
         positions.append(p)
+    return field_emitters(positions, rng, spec)
+
+
+def _field_spec(spec: FieldSpec | None, overrides: dict) -> FieldSpec:
+    spec = spec if spec is not None else FieldSpec()
+    for key in overrides:
+        if key not in FieldSpec.__dataclass_fields__:
+            raise ValueError(f"unknown random_field option {key!r}")
+    return replace(spec, **overrides)
+
+
+def field_emitters(
+    positions_um: Sequence[Sequence[float]] | np.ndarray,
+    rng: np.random.Generator | int | None = 0,
+    spec: FieldSpec | None = None,
+    **spec_overrides,
+) -> list[Emitter]:
+    """Return emitters at the given (n, 3) positions (µm) with photophysics drawn as in
+    :func:`random_field` (peak rate and SNR log-uniform in ``spec``'s ranges, SNR realised at
+    ``spec.reference_dwell_s`` through ``flicker_rel``, a ``spec.blinking_fraction`` of
+    blinkers), named E000, E001, ... (E1000 and on past 999) in the given order."""
+    spec = _field_spec(spec, spec_overrides)
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    positions = np.asarray(positions_um, dtype=float).reshape(-1, 3)
     lo_i, hi_i = spec.peak_range_cps
     lo_s, hi_s = spec.snr_range
     emitters = []

@@ -14,8 +14,9 @@ also contains the off periods: there ``target_snr`` is the SNR while on).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -24,14 +25,18 @@ from .sample import (
     Detector,
     Drift,
     Emitter,
+    FieldSpec,
     Sample,
     background_for_snr,
     coarse_positions_um,
     emitter_list_csv,
+    field_emitters,
     random_field,
 )
 
 CENTRE_UM = (50.0, 50.0, 50.0)
+TRAVEL_UM = (0.0, 100.0)
+"""The stage's travel per axis (µm)."""
 
 
 @dataclass
@@ -52,6 +57,10 @@ class Scenario:
     description: str
     target_snr: float | None = None
     coarse_positions_um: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    close_pairs: list[tuple[int, int]] = field(default_factory=list)
+    """Index pairs (i, j), i < j, of emitters placed closer than ~1 PSF sigma laterally."""
+    region_um: np.ndarray | None = None
+    """((x0, x1), (y0, y1), (z0, z1)) µm the emitters were drawn in, for fields."""
 
     def emitter_list_csv(self) -> str:
         """Return the coarse emitter list as CSV ``name,x_um,y_um,z_um``."""
@@ -112,7 +121,7 @@ def _drift(seed: int) -> Scenario:
                    "plus a 1 nm/sqrt(s) random walk per axis.", drift=drift)
 
 
-def _field(seed: int) -> Scenario:
+def _paper_field(seed: int) -> Scenario:
     rng = np.random.default_rng(seed)
     dwell, bg, dark = 10e-3, 1000.0, 100.0
     emitters = random_field(100, ((10.0, 90.0), (10.0, 90.0), (49.5, 50.5)), rng,
@@ -121,11 +130,173 @@ def _field(seed: int) -> Scenario:
     sample = Sample(emitters, bg, Detector(dark_cps=dark), None, seed=seed)
     coarse = coarse_positions_um(emitters, rng, (0.5, 2.0))
     return Scenario(
-        name="field", seed=seed, sample=sample, emitters=emitters, start_um=coarse[0].copy(),
-        dwell_s=dwell, description="A survey field of 100 NV-NDs at least 4 µm apart in "
-        "x, y 10-90 µm, z 49.5-50.5 µm: I_max 25-250 kcps, SNR 5-50 at a 10 ms dwell; coarse "
+        name="paper-field", seed=seed, sample=sample, emitters=emitters,
+        start_um=coarse[0].copy(), dwell_s=dwell, description="The paper's Fig. 4 survey (the "
+        "'field' scenario before issue 12): 100 NV-NDs at least 4 µm apart in x, y 10-90 µm, "
+        "z 49.5-50.5 µm, no drift: I_max 25-250 kcps, SNR 5-50 at a 10 ms dwell; coarse "
         "positions 0.5-2 sigma off.",
-        target_snr=sample.in_focus_snr(dwell, 0), coarse_positions_um=coarse)
+        target_snr=sample.in_focus_snr(dwell, 0), coarse_positions_um=coarse,
+        region_um=np.array([[10.0, 90.0], [10.0, 90.0], [49.5, 50.5]]))
+
+
+# -- the realistic survey field (issue 12) ----------------------------------------------------
+FIELD_N_EMITTERS = 150
+FIELD_REGION_UM = ((30.0, 70.0), (30.0, 70.0))
+"""Default lateral region of :func:`field_scenario`: 40 x 40 µm centred on the travel."""
+
+
+def _partner_positions(rng: np.random.Generator, primaries: np.ndarray, region: np.ndarray,
+                       sigma_um: np.ndarray, sigmas: tuple[float, float]) -> np.ndarray:
+    """Return one partner per primary (n, 3) µm, at a normalised lateral distance drawn
+    uniformly in ``sigmas`` (in units of the lateral PSF sigmas) in a random direction, and
+    within +-sigma_z / 2 in z; an axis offset that would leave ``region`` is mirrored (which
+    keeps the distance), z is clipped (which can only bring the pair closer)."""
+    n = len(primaries)
+    s = rng.uniform(sigmas[0], sigmas[1], n)
+    theta = rng.uniform(0.0, 2.0 * math.pi, n)
+    d = np.column_stack([s * sigma_um[0] * np.cos(theta), s * sigma_um[1] * np.sin(theta),
+                         rng.uniform(-0.5, 0.5, n) * sigma_um[2]])
+    partners = primaries + d
+    for ax in (0, 1):
+        out = (partners[:, ax] < region[ax, 0]) | (partners[:, ax] > region[ax, 1])
+        partners[out, ax] = primaries[out, ax] - d[out, ax]
+    partners[:, 2] = np.clip(partners[:, 2], region[2, 0], region[2, 1])
+    return partners
+
+
+def field_scenario(
+    seed: int = 0,
+    *,
+    n_emitters: int = FIELD_N_EMITTERS,
+    region_um: Sequence[Sequence[float]] = FIELD_REGION_UM,
+    z_centre_um: float = 50.0,
+    z_spread_um: float = 0.5,
+    close_pair_fraction: float = 0.05,
+    close_pair_sigmas: tuple[float, float] = (0.3, 1.0),
+    drift_nm_per_s: float = 5.0,
+    drift_direction: Sequence[float] = (1.0, 1.0, 0.2),
+    random_walk_nm_per_sqrt_s: float = 1.0,
+    drift_step_s: float = 0.05,
+    dwell_s: float = 10e-3,
+    background_cps: float = 1000.0,
+    dark_cps: float = 100.0,
+    coarse_error_sigmas: tuple[float, float] = (0.5, 2.0),
+    name: str = "field",
+    **spec_overrides,
+) -> Scenario:
+    """Return a survey field: ``n_emitters`` NV-NDs at random 3D positions, some in close
+    pairs, on a drifting sample.
+
+    Geometry: lateral positions uniform (a Poisson field, no minimum spacing) in ``region_um``
+    ((x0, x1), (y0, y1)) µm, z uniform in ``z_centre_um`` +- ``z_spread_um`` µm. A fraction
+    ``close_pair_fraction`` of the emitters (rounded to whole pairs, both members counted) sit
+    in pairs whose lateral separation, normalised by the PSF's lateral sigmas, is uniform in
+    ``close_pair_sigmas`` (below 1 sigma: unresolved by the confocal PSF), their z within
+    +-sigma_z / 2. The emitters are then shuffled (pair members are not adjacent in the list).
+
+    The default, 150 emitters on 40 x 40 µm, is 0.094 emitters/µm² (mean nearest-neighbour
+    distance of a Poisson field 1 / (2 sqrt(density)) = 1.6 µm, 14 lateral sigmas). That is
+    the density one aims for when drop-casting a diluted NV-ND suspension for single-emitter
+    confocal work, as in the paper: sparse enough that most emitters are isolated in a coarse
+    scan (a neighbour within 0.5 µm for about 7 % of them by chance), dense enough to find
+    tens of emitters per scan; the extra close pairs stand for the aggregates drop-casting
+    always leaves.
+
+    Photophysics (``spec_overrides``: :class:`FieldSpec` fields such as ``peak_range_cps``,
+    ``snr_range``, ``sigma_um``, ``blinking_fraction``, ``bleach_rate_per_s``): as in the paper,
+    I_max 25-250 kcps and SNR 5-50 (log-uniform) at ``dwell_s`` (s), paper PSF sigmas, with
+    ``background_cps`` laser background and ``dark_cps`` dark counts (counts/s); photostable,
+    non-blinking by default.
+
+    Drift: a constant velocity of ``drift_nm_per_s`` (nm/s, magnitude) along
+    ``drift_direction`` plus a random walk of ``random_walk_nm_per_sqrt_s`` (nm/sqrt(s)) per
+    axis, generated on a ``drift_step_s`` (s) grid. The default direction (1, 1, 0.2) moves
+    the sample by (25.2, 25.2, 5.0) µm in 2 h, which keeps the default region inside the
+    stage's 0-100 µm travel.
+
+    Coarse positions (the user's emitter list, from a scan at t = 0): each true position
+    displaced by ``coarse_error_sigmas`` (0.5-2) sigmas in a random direction. Same ``seed``,
+    same field, drift and noise.
+    """
+    n = int(n_emitters)
+    if n < 1:
+        raise ValueError(f"n_emitters must be >= 1, got {n_emitters!r}")
+    lateral = np.asarray(region_um, dtype=float)
+    if lateral.shape != (2, 2) or np.any(lateral[:, 1] <= lateral[:, 0]):
+        raise ValueError(f"region_um must be ((x0, x1), (y0, y1)) with x0 < x1 and y0 < y1 µm, "
+                         f"got {region_um!r}")
+    if not z_spread_um >= 0:
+        raise ValueError(f"z_spread_um must be >= 0 µm, got {z_spread_um!r}")
+    region = np.vstack([lateral, [z_centre_um - z_spread_um, z_centre_um + z_spread_um]])
+    if np.any(region < TRAVEL_UM[0]) or np.any(region > TRAVEL_UM[1]):
+        raise ValueError(f"the field ({region.tolist()} µm) must lie inside the stage's travel "
+                         f"{TRAVEL_UM} µm")
+    if not 0 <= close_pair_fraction <= 1:
+        raise ValueError(f"close_pair_fraction must be in [0, 1], got {close_pair_fraction!r}")
+    lo, hi = close_pair_sigmas
+    if not 0 < lo <= hi:
+        raise ValueError(f"close_pair_sigmas must be 0 < lo <= hi, got {close_pair_sigmas!r}")
+    if not (drift_nm_per_s >= 0 and random_walk_nm_per_sqrt_s >= 0):
+        raise ValueError("drift_nm_per_s and random_walk_nm_per_sqrt_s must be >= 0")
+    direction = np.asarray(drift_direction, dtype=float).reshape(-1)
+    norm = float(np.linalg.norm(direction)) if direction.shape == (3,) else 0.0
+    if drift_nm_per_s > 0 and not (norm > 0 and math.isfinite(norm)):
+        raise ValueError(f"drift_direction must be a non-zero (x, y, z), got {drift_direction!r}")
+    if "min_spacing_um" in spec_overrides:
+        raise ValueError("field_scenario places emitters without a minimum spacing "
+                         "(use random_field for that)")
+    spec = FieldSpec(reference_dwell_s=dwell_s, background_cps=background_cps,
+                     dark_cps=dark_cps, min_spacing_um=0.0)
+    for key in spec_overrides:
+        if key not in FieldSpec.__dataclass_fields__:
+            raise ValueError(f"unknown field_scenario option {key!r}")
+    spec = replace(spec, **spec_overrides)
+    sigma = np.asarray(spec.sigma_um, dtype=float)
+
+    pos_seq, photo_seq, coarse_seq, drift_seq = np.random.SeedSequence(seed).spawn(4)
+    rng = np.random.default_rng(pos_seq)
+    n_pairs = int(math.floor(close_pair_fraction * n / 2 + 0.5))
+    n_primary = n - n_pairs
+    primaries = rng.uniform(region[:, 0], region[:, 1], (n_primary, 3))
+    paired = rng.choice(n_primary, n_pairs, replace=False) if n_pairs else np.zeros(0, int)
+    partners = _partner_positions(rng, primaries[paired], region, sigma,
+                                  (float(lo), float(hi)))
+    order = rng.permutation(n)  # list position k holds candidate order[k]
+    where = np.empty(n, dtype=int)
+    where[order] = np.arange(n)
+    positions = np.vstack([primaries, partners])[order]
+    pairs = sorted(tuple(sorted((int(where[a]), int(where[n_primary + b]))))
+                   for b, a in enumerate(paired))
+
+    emitters = field_emitters(positions, np.random.default_rng(photo_seq), spec)
+    velocity = (drift_nm_per_s * 1e-3 / norm) * direction if drift_nm_per_s > 0 else np.zeros(3)
+    walk = random_walk_nm_per_sqrt_s * 1e-3
+    drift = Drift(velocity, (walk, walk, walk), seed=int(drift_seq.generate_state(1)[0]),
+                  step_s=drift_step_s)
+    sample = Sample(emitters, background_cps, Detector(dark_cps=dark_cps), drift, seed=seed)
+    coarse = coarse_positions_um(emitters, np.random.default_rng(coarse_seq),
+                                 coarse_error_sigmas)
+    area = float(np.prod(lateral[:, 1] - lateral[:, 0]))
+    moved = velocity * 7200.0 * 1e3
+    description = (
+        f"A survey field of {n} NV-NDs at random 3D positions in x {lateral[0, 0]:g}-"
+        f"{lateral[0, 1]:g} µm, y {lateral[1, 0]:g}-{lateral[1, 1]:g} µm "
+        f"({n / area:.3g} emitters/µm²), z {z_centre_um:g} +- {z_spread_um:g} µm; "
+        f"{2 * n_pairs} of them in {n_pairs} close pairs ({lo:g}-{hi:g} lateral sigmas apart); "
+        f"I_max {spec.peak_range_cps[0] / 1e3:g}-{spec.peak_range_cps[1] / 1e3:g} kcps, "
+        f"SNR {spec.snr_range[0]:g}-{spec.snr_range[1]:g} at a {dwell_s * 1e3:g} ms dwell; "
+        f"drift {drift_nm_per_s:g} nm/s (({moved[0] / 1e3:.1f}, {moved[1] / 1e3:.1f}, "
+        f"{moved[2] / 1e3:.1f}) µm in 2 h) plus a {random_walk_nm_per_sqrt_s:g} nm/sqrt(s) "
+        f"random walk; coarse positions {coarse_error_sigmas[0]:g}-{coarse_error_sigmas[1]:g} "
+        f"sigma off.")
+    return Scenario(
+        name=name, seed=seed, sample=sample, emitters=emitters, start_um=coarse[0].copy(),
+        dwell_s=dwell_s, description=description, target_snr=sample.in_focus_snr(dwell_s, 0),
+        coarse_positions_um=coarse, close_pairs=pairs, region_um=region)
+
+
+def _field(seed: int) -> Scenario:
+    return field_scenario(seed)
 
 
 _SCENARIOS: dict[str, Callable[[int], Scenario]] = {
@@ -135,6 +306,7 @@ _SCENARIOS: dict[str, Callable[[int], Scenario]] = {
     "bleaching": _bleaching,
     "drift": _drift,
     "field": _field,
+    "paper-field": _paper_field,
 }
 
 
