@@ -1,0 +1,281 @@
+"""Readers for the survey report: the survey CSV, the coarse map and its candidate list.
+
+Tolerant of what may legitimately vary (columns added over time, NaN cells, a last line cut
+short by a crash), strict about what is broken: a malformed file raises ValueError naming the
+file and the line.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import columns as C
+
+_SCAN_TIME_RE = re.compile(
+    re.escape(C.META_SCAN_TIME) + r"\s*[:=]\s*([-+0-9.eE]+)\s*s\b", re.IGNORECASE)
+
+
+@dataclass
+class SurveyTable:
+    """The data rows of a survey CSV.
+
+    ``columns``: the header's column names in file order; ``numbers``: numeric columns as float
+    arrays (NaN for empty or "nan" cells); ``text``: the other columns as lists of strings;
+    ``metadata``: the '#' header lines (without the '#'); ``notes``: what the reader skipped.
+    """
+
+    path: Path
+    columns: list[str]
+    numbers: dict[str, np.ndarray]
+    text: dict[str, list[str]]
+    metadata: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        """Return the number of data rows."""
+        for values in (*self.numbers.values(), *self.text.values()):
+            return len(values)
+        return 0
+
+    def has(self, *names: str) -> bool:
+        """Return whether every column in ``names`` is present."""
+        return all(n in self.numbers or n in self.text for n in names)
+
+    def missing(self, *names: str) -> list[str]:
+        """Return the columns of ``names`` that are absent."""
+        return [n for n in names if not self.has(n)]
+
+    def scan_time_s(self) -> float | None:
+        """Return the coarse scan duration (s) stated in a '#' header line, if any."""
+        for line in self.metadata:
+            match = _SCAN_TIME_RE.search(line)
+            if match:
+                try:
+                    value = float(match.group(1))
+                except ValueError:
+                    continue
+                if math.isfinite(value) and value >= 0:
+                    return value
+        return None
+
+
+def _read_lines(path: Path) -> list[str]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    return text.splitlines(keepends=True)
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in next(csv.reader([line.rstrip("\r\n")]))]
+
+
+def _number(cell: str) -> float:
+    """Return ``cell`` as a float (NaN for an empty cell); ValueError if it is not a number."""
+    return math.nan if cell == "" else float(cell)
+
+
+def read_survey_csv(path: str | Path) -> SurveyTable:
+    """Read a survey CSV (PyMeasure Results format: '#' header lines, a CSV header line, rows).
+
+    '#' lines and blank lines are skipped anywhere; a last line without its line break that does
+    not parse (a write cut short) is ignored with a note. Raises ValueError naming the file and
+    line for a missing header, a duplicate or empty column name, a row with the wrong number of
+    fields or a non-number in a numeric column.
+    """
+    path = Path(path)
+    lines = _read_lines(path)
+    metadata: list[str] = []
+    header: list[str] | None = None
+    header_line = 0
+    raw_rows: list[tuple[int, list[str], bool]] = []  # (line number, cells, complete)
+    for number, line in enumerate(lines, start=1):
+        if line.startswith("#"):
+            if header is None:
+                metadata.append(line[1:].rstrip("\r\n"))
+            continue
+        if not line.strip():
+            continue
+        if header is None:
+            header, header_line = _cells(line), number
+            continue
+        raw_rows.append((number, _cells(line), line.endswith(("\n", "\r"))))
+    if header is None:
+        raise ValueError(f"{path}: no CSV header line (only '#' lines or nothing)")
+    for name in header:
+        if not name:
+            raise ValueError(f"{path}, line {header_line}: empty column name in the header")
+        if header.count(name) > 1:
+            raise ValueError(f"{path}, line {header_line}: duplicate column {name!r}")
+    known = C.NUMERIC_COLUMNS | {C.NAME, C.OUTCOME, C.REASON, C.METHOD, C.FALLBACK}
+    if not known.intersection(header):
+        raise ValueError(f"{path}, line {header_line}: not a survey CSV (none of the survey "
+                         f"columns in the header {header!r})")
+
+    numeric = [name in C.NUMERIC_COLUMNS for name in header]
+    values: list[list] = [[] for _ in header]
+    notes: list[str] = []
+    for k, (number, cells, complete) in enumerate(raw_rows):
+        last = k == len(raw_rows) - 1
+        try:
+            if len(cells) != len(header):
+                raise ValueError(f"{path}, line {number}: expected {len(header)} fields, "
+                                 f"got {len(cells)}")
+            row = []
+            for name, cell, is_num in zip(header, cells, numeric, strict=True):
+                if not is_num:
+                    row.append(cell)
+                    continue
+                try:
+                    row.append(_number(cell))
+                except ValueError:
+                    raise ValueError(f"{path}, line {number}: column {name!r}: {cell!r} is not "
+                                     f"a number") from None
+        except ValueError:
+            if last and not complete:
+                notes.append(f"ignored the partial last line {number} (cut short while "
+                             f"writing)")
+                break
+            raise
+        for column, value in zip(values, row, strict=True):
+            column.append(value)
+    numbers = {n: np.asarray(v, dtype=float) for n, v, is_num in zip(header, values, numeric,
+                                                                       strict=True) if is_num}
+    text = {n: list(v) for n, v, is_num in zip(header, values, numeric, strict=True)
+            if not is_num}
+    return SurveyTable(path, list(header), numbers, text, metadata, notes)
+
+
+@dataclass
+class CoarseMap:
+    """A coarse confocal scan: ``image_cps`` (ny, nx) counts/s on the grid ``x_um`` (nx,),
+    ``y_um`` (ny,) µm, both increasing; ``scan_time_s`` the scan's duration (s) if stored."""
+
+    path: Path
+    image_cps: np.ndarray
+    x_um: np.ndarray
+    y_um: np.ndarray
+    scan_time_s: float | None = None
+
+
+def read_map(path: str | Path) -> CoarseMap:
+    """Read a coarse map ``.npz`` with arrays ``image_cps`` (ny, nx), ``x_um`` (nx,), ``y_um``
+    (ny,) and optionally a scalar ``scan_time_s``; a decreasing axis is flipped to increasing.
+    Raises ValueError naming the file for a missing array or inconsistent shapes."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {k: np.asarray(npz[k]) for k in npz.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"{path}: not a readable .npz map ({exc})") from None
+    missing = [k for k in (C.MAP_IMAGE, C.MAP_X, C.MAP_Y) if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: missing array(s) {', '.join(missing)} (has "
+                         f"{', '.join(sorted(arrays)) or 'none'})")
+    try:
+        image = arrays[C.MAP_IMAGE].astype(float)
+        x = arrays[C.MAP_X].astype(float).reshape(-1)
+        y = arrays[C.MAP_Y].astype(float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: arrays must be numeric ({exc})") from None
+    if image.ndim != 2 or image.shape != (y.size, x.size) or image.size == 0:
+        raise ValueError(f"{path}: {C.MAP_IMAGE} must have shape ({C.MAP_Y}, {C.MAP_X}) = "
+                         f"({y.size}, {x.size}), got {image.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError(f"{path}: {C.MAP_X} and {C.MAP_Y} must be finite")
+    if x.size > 1 and np.all(np.diff(x) < 0):
+        image, x = image[:, ::-1], x[::-1]
+    if y.size > 1 and np.all(np.diff(y) < 0):
+        image, y = image[::-1, :], y[::-1]
+    for coords, name in ((x, C.MAP_X), (y, C.MAP_Y)):
+        if not np.all(np.diff(coords) > 0):
+            raise ValueError(f"{path}: {name} must be strictly monotonic")
+    scan_time = None
+    if C.MAP_SCAN_TIME in arrays:
+        st = arrays[C.MAP_SCAN_TIME]
+        if st.size == 1 and np.isfinite(float(st.reshape(-1)[0])):
+            scan_time = float(st.reshape(-1)[0])
+    return CoarseMap(path, image, x, y, scan_time)
+
+
+@dataclass
+class Candidates:
+    """An emitter list: ``names``; ``x_um``, ``y_um``, ``z_um`` positions (µm); ``edge`` and
+    ``close_pair`` flags (False where the list has no such column)."""
+
+    path: Path
+    names: list[str]
+    x_um: np.ndarray
+    y_um: np.ndarray
+    z_um: np.ndarray
+    edge: np.ndarray
+    close_pair: np.ndarray
+
+
+_TRUE = {"1", "true", "yes", "y", "t"}
+_FALSE = {"0", "false", "no", "n", "f", ""}
+
+
+def _flag(cell: str, path: Path, number: int, name: str) -> bool:
+    value = cell.strip().lower()
+    if value in _TRUE:
+        return True
+    if value in _FALSE:
+        return False
+    try:
+        return float(value) != 0.0
+    except ValueError:
+        raise ValueError(f"{path}, line {number}: column {name!r}: {cell!r} is not a flag "
+                         f"(0/1, true/false)") from None
+
+
+def read_candidates(path: str | Path) -> Candidates:
+    """Read an emitter-list CSV ``name,x_um,y_um,z_um[,rate_cps,edge,close_pair]`` (header
+    first; '#' and blank lines skipped). Raises ValueError naming the file and line."""
+    path = Path(path)
+    header: list[str] | None = None
+    names: list[str] = []
+    xyz: list[tuple[float, float, float]] = []
+    edge: list[bool] = []
+    pair: list[bool] = []
+    for number, line in enumerate(_read_lines(path), start=1):
+        if line.startswith("#") or not line.strip():
+            continue
+        cells = _cells(line)
+        if header is None:
+            header = [c.lower() for c in cells]
+            missing = [c for c in (C.CAND_NAME, C.CAND_X, C.CAND_Y, C.CAND_Z) if c not in header]
+            if missing:
+                raise ValueError(f"{path}, line {number}: not an emitter list (no "
+                                 f"{', '.join(missing)} column in {cells!r})")
+            continue
+        if len(cells) != len(header):
+            if not line.endswith(("\n", "\r")):
+                break  # a partial last line
+            raise ValueError(f"{path}, line {number}: expected {len(header)} fields, got "
+                             f"{len(cells)}")
+        row = dict(zip(header, cells, strict=True))
+        try:
+            p = tuple(float(row[c]) for c in (C.CAND_X, C.CAND_Y, C.CAND_Z))
+        except ValueError:
+            raise ValueError(f"{path}, line {number}: x_um, y_um, z_um must be numbers, got "
+                             f"{[row[c] for c in (C.CAND_X, C.CAND_Y, C.CAND_Z)]!r}") from None
+        names.append(row[C.CAND_NAME])
+        xyz.append(p)  # type: ignore[arg-type]
+        edge.append(_flag(row.get(C.CAND_EDGE, ""), path, number, C.CAND_EDGE))
+        pair.append(_flag(row.get(C.CAND_CLOSE_PAIR, ""), path, number, C.CAND_CLOSE_PAIR))
+    if header is None:
+        raise ValueError(f"{path}: no header line (expected name,x_um,y_um,z_um)")
+    pos = np.asarray(xyz, dtype=float).reshape(-1, 3)
+    return Candidates(path, names, pos[:, 0], pos[:, 1], pos[:, 2],
+                      np.asarray(edge, dtype=bool), np.asarray(pair, dtype=bool))
