@@ -279,6 +279,8 @@ th, td { border: 1px solid #bbb; padding: 0.25em 0.7em; text-align: left; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1em 0; } img { max-width: 100%; height: auto; }
 figcaption { font-size: 0.9em; color: #555; }
+.swatch { display: inline-block; width: 0.8em; height: 0.8em; margin-right: 0.4em;
+          border: 1px solid #555; border-radius: 50%; }
 .note { color: #8a5a00; } pre { background: #f4f4f4; padding: 0.5em; overflow-x: auto; }
 """
 
@@ -292,7 +294,8 @@ def _outcome_table(summary: SurveySummary) -> str:
     rows = []
     for outcome, count in summary.outcome_counts.items():
         pct = 100.0 * count / n if n else 0.0
-        swatch = (f'<span style="color:{figures.outcome_colour(outcome)}">&#9679;</span> ')
+        swatch = (f'<span class="swatch" style="background:{figures.outcome_colour(outcome)}">'
+                  '</span>')
         rows.append(f'<tr><td>{swatch}{_e(outcome)}</td><td class="num" data-value="{count}">'
                     f'{count}</td><td class="num" data-value="{pct:.6g}">{pct:.1f} %</td></tr>')
     rows.append(f'<tr><th>total</th><td class="num" data-value="{n}">{n}</td>'

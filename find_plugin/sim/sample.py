@@ -149,20 +149,23 @@ class Drift:
     ``velocity_um_per_s`` (x, y, z) in µm/s; ``diffusion_um_per_sqrt_s`` (x, y, z): the random
     walk's standard deviation grows as ``D * sqrt(t)`` per axis. The walk is generated on a fixed
     time grid of ``step_s`` (s) and interpolated linearly, so the trajectory for a given ``seed``
-    does not depend on the query times; offsets are zero at t = 0.
+    does not depend on the query times (nor on their order); offsets are zero at t = 0.
 
-    Cost and memory: generating the walk costs one Gaussian triple per grid step (about 25 ns
-    each, so 0.5 s per simulated 2 h at the default 1 ms step; choose ``step_s`` = 0.05 s for
-    hour-long runs: the linear interpolation then departs from a true Brownian path by about
-    ``D * sqrt(step_s) / 2``, 0.1 nm for D = 1 nm/sqrt(s)). Only the two latest grid points are
-    kept, plus one checkpoint (walk value and random-generator state, under 1 kB) every
-    ``checkpoint_s`` (s) of simulated time. A query earlier than the latest grid point
-    regenerates the walk of its checkpoint interval from that checkpoint (the last such interval
-    is cached), so past queries return the same trajectory as forward ones.
+    Cost and memory: the walk is drawn in blocks of at most BLOCK_STEPS grid steps, one
+    Gaussian triple per step (about 25 ns each: 0.5 s per simulated 2 h at the default 1 ms
+    step; with ``step_s`` = 0.05 s the linear interpolation departs from a true Brownian path by
+    about ``D * sqrt(step_s) / 2``, 0.1 nm for D = 1 nm/sqrt(s), and 2 h cost 10 ms). Only the
+    latest block is kept (under 0.3 MB with its segment coefficients), plus a checkpoint (the
+    walk and the random generator's state, under 1 kB) every ``checkpoint_s`` (s) of simulated
+    time. A query earlier than the latest block redraws the walk from the checkpoint before it
+    (at most ``checkpoint_s`` of steps; the redrawn block is cached and later past queries
+    continue from it), so past queries return the same trajectory as forward ones.
     """
 
-    #: largest number of grid steps drawn at once (bounds the temporary memory, 2.4 MB)
-    CHUNK_STEPS = 100_000
+    #: largest number of grid steps per block
+    BLOCK_STEPS = 2048
+    #: queries of the latest block after which its segment coefficients are tabulated
+    TABULATE_AFTER = 8
 
     def __init__(
         self,
@@ -183,20 +186,23 @@ class Drift:
         self.step_s = float(step_s)
         if not checkpoint_s > 0:
             raise ValueError(f"checkpoint_s must be > 0 s, got {checkpoint_s!r}")
-        # grid steps per checkpoint interval
-        self._block = max(1, min(self.CHUNK_STEPS, round(checkpoint_s / self.step_s)))
+        self._block = max(1, min(self.BLOCK_STEPS, round(checkpoint_s / self.step_s)))
+        # blocks per checkpoint
+        self._every = max(1, round(checkpoint_s / (self._block * self.step_s)))
         self._scale = diff * math.sqrt(self.step_s)
         self._rng = np.random.default_rng(seed)
         self._has_walk = bool(np.any(diff > 0))
         self._has_velocity = bool(np.any(self.velocity_um_per_s != 0))
-        self._k = 0  # index of the latest grid point generated
-        self._walk_prev = np.zeros(3)  # walk at grid point k - 1
-        self._walk_k = np.zeros(3)  # walk at grid point k
         self._zero = np.zeros(3)
-        # checkpoint j: (walk at grid point j * block, generator state before its next step)
-        self._checkpoints: list[tuple[np.ndarray, dict]] = [
-            (self._zero.copy(), self._rng.bit_generator.state)]
-        self._cached: tuple[int, np.ndarray] | None = None  # (j, walk at grid j*block, ...)
+        # block j covers grid points j * block .. (j + 1) * block; checkpoint c is the walk at
+        # the first grid point of block c * every and the generator's state before that block
+        self._checkpoints: list[tuple[np.ndarray, dict]] = []
+        self._j = -1  # latest block drawn
+        self._values = np.zeros((1, 3))  # walk at the grid points of block _j
+        self._coef: tuple[np.ndarray, np.ndarray] | None = None  # (c0, c1) of block _j
+        self._queries = 0  # offset queries of block _j so far
+        # the last past block redrawn: (j, its walk, the generator positioned after it)
+        self._past: tuple[int, np.ndarray, np.random.Generator] | None = None
 
     @property
     def is_static(self) -> bool:
@@ -208,59 +214,77 @@ class Drift:
         """Get the number of checkpoints kept (one per ``checkpoint_s`` of simulated time)."""
         return len(self._checkpoints)
 
-    def _advance_to(self, k: int) -> None:
-        """Generate the walk forward to grid point ``k``, storing checkpoints on the way."""
-        while self._k < k:
-            boundary = (self._k // self._block + 1) * self._block
-            m = min(k, boundary) - self._k
-            steps = self._rng.standard_normal((m, 3)) * self._scale
-            if m >= 2:
-                self._walk_prev = self._walk_k + steps[:-1].sum(axis=0)
-            else:
-                self._walk_prev = self._walk_k
-            self._walk_k = self._walk_prev + steps[-1]
-            self._k += m
-            if self._k == boundary:
-                self._checkpoints.append((self._walk_k.copy(), self._rng.bit_generator.state))
+    def _draw(self, rng: np.random.Generator, start: np.ndarray) -> np.ndarray:
+        """Return the walk at the block's block + 1 grid points, from ``start``."""
+        values = np.empty((self._block + 1, 3))
+        values[0] = start
+        np.cumsum(rng.standard_normal((self._block, 3)) * self._scale, axis=0, out=values[1:])
+        values[1:] += start
+        return values
 
-    def _grid_walk(self, i: int) -> np.ndarray:
-        """Return the walk at an already generated grid point ``i`` (0 <= i <= k)."""
-        if i == self._k:
-            return self._walk_k
-        if i == self._k - 1:
-            return self._walk_prev
-        j, offset = divmod(i, self._block)
-        cached = self._cached
-        if cached is None or cached[0] != j or offset >= len(cached[1]):
-            start, state = self._checkpoints[j]
-            m = min(self._block, self._k - j * self._block)
+    def _block_values(self, j: int) -> np.ndarray:
+        """Return the walk on block ``j``'s grid points, drawing forward or redrawing."""
+        if j == self._j:
+            return self._values
+        if j > self._j:
+            while self._j < j:
+                start = self._values[-1].copy()
+                if (self._j + 1) % self._every == 0:
+                    self._checkpoints.append((start, self._rng.bit_generator.state))
+                self._values = self._draw(self._rng, start)
+                self._j += 1
+            self._coef = None
+            self._queries = 0
+            return self._values
+        past = self._past
+        if past is None or not past[0] <= j < past[0] - past[0] % self._every + self._every:
+            c = j // self._every  # redraw from the checkpoint before block j
+            start, state = self._checkpoints[c]
             rng = np.random.Generator(type(self._rng.bit_generator)())
             rng.bit_generator.state = state
-            values = np.empty((m + 1, 3))
-            values[0] = start
-            np.cumsum(rng.standard_normal((m, 3)) * self._scale, axis=0, out=values[1:])
-            values[1:] += start
-            cached = self._cached = (j, values)
-        return cached[1][offset]
+            past = (c * self._every, self._draw(rng, start), rng)
+        i, values, rng = past
+        while i < j:  # on through the blocks between
+            values = self._draw(rng, values[-1].copy())
+            i += 1
+        self._past = (i, values, rng)
+        return values
+
+    def _locate(self, t_s: float) -> tuple[int, int, float]:
+        """Return (block j, segment a in it, fraction of the segment) for ``t_s`` > 0."""
+        x = t_s / self.step_s
+        k = math.ceil(x)  # the segment from grid point k - 1 to k
+        j, a = divmod(k - 1, self._block)
+        return j, a, x - (k - 1)
 
     def walk_um(self, t_s: float) -> np.ndarray:
         """Return the random-walk part of the offset (µm) at time ``t_s`` (s)."""
         if not self._has_walk or t_s <= 0:
             return self._zero.copy()
-        x = t_s / self.step_s
-        k = math.ceil(x)
-        if k > self._k:
-            self._advance_to(k)
-        if k == self._k:
-            prev, nxt = self._walk_prev, self._walk_k
-        else:  # in the past of the generated grid
-            prev, nxt = self._grid_walk(k - 1), self._grid_walk(k)
-        return prev + (nxt - prev) * (x - (k - 1))
+        j, a, frac = self._locate(t_s)
+        values = self._block_values(j)
+        return values[a] + (values[a + 1] - values[a]) * frac
 
     def offset_um(self, t_s: float) -> np.ndarray:
         """Return the sample displacement (x, y, z) in µm at time ``t_s`` (s)."""
         if self.is_static:
             return self._zero.copy()
+        if not self._has_walk or t_s <= 0:
+            return self.velocity_um_per_s * t_s
+        j, a, frac = self._locate(t_s)
+        if j >= self._j:  # the latest block (the common case): c0 + c1 * t
+            values = self._block_values(j)
+            if self._coef is None:
+                self._queries += 1
+                if self._queries < self.TABULATE_AFTER:  # few queries: not worth a table
+                    walk = values[a] + (values[a + 1] - values[a]) * frac
+                    return self.velocity_um_per_s * t_s + walk
+                slope = np.diff(values, axis=0)
+                first = np.arange(j * self._block, (j + 1) * self._block, dtype=float)
+                self._coef = (values[:-1] - slope * first[:, None],
+                              self.velocity_um_per_s + slope / self.step_s)
+            c0, c1 = self._coef
+            return c0[a] + c1[a] * t_s
         return self.velocity_um_per_s * t_s + self.walk_um(t_s)
 
 
@@ -486,6 +510,7 @@ class Sample:
         self._cells: dict[tuple[int, int], np.ndarray] | None = None
         self._near_key: tuple[int, int] | None = None
         self._near_idx = np.zeros(0, dtype=np.intp)
+        self._near_pos = self._near_inv_sigma = np.zeros((0, 3))
         n = len(self.emitters)
         if n < self.INDEX_MIN_EMITTERS:
             return
@@ -499,15 +524,17 @@ class Sample:
 
     def _near(self, x_um: float, y_um: float) -> np.ndarray:
         """Return the (sorted) indices of the emitters binned within one cell of (x, y) µm
-        (sample coordinates at t = 0)."""
+        (sample coordinates at t = 0); their positions and inverse sigmas are gathered in
+        ``_near_pos`` and ``_near_inv_sigma``."""
         key = (math.floor(x_um / self._cell_um), math.floor(y_um / self._cell_um))
         if key != self._near_key:
             cells = self._cells
             assert cells is not None
             parts = [cells[c] for c in ((key[0] + a, key[1] + b) for a in (-1, 0, 1)
                                         for b in (-1, 0, 1)) if c in cells]
-            self._near_idx = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
-            self._near_key = key
+            idx = np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
+            self._near_idx, self._near_key = idx, key
+            self._near_pos, self._near_inv_sigma = self._pos[idx], self._inv_sigma[idx]
         return self._near_idx
 
     def _psf_weights(self, focus_um: np.ndarray, t_s: float) -> np.ndarray:
@@ -520,8 +547,8 @@ class Sample:
         idx = self._near(float(f0[0]), float(f0[1]))
         w = np.zeros(len(self._pos))
         if idx.size:
-            pos = self._pos[idx] if offset is None else self._pos[idx] + offset
-            u = (focus_um - pos) * self._inv_sigma[idx]
+            pos = self._near_pos if offset is None else self._near_pos + offset
+            u = (focus_um - pos) * self._near_inv_sigma
             w[idx] = np.exp(-0.5 * (u * u).sum(axis=1))
         return w
 
