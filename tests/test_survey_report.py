@@ -298,10 +298,22 @@ def test_other_bad_inputs_are_refused_clearly(tmp_path):
     np.savez(tmp_path / "n.npz", image=np.zeros((3, 4)))
     with pytest.raises(ValueError, match=r"n\.npz: missing array\(s\) image_cps, x_um, y_um"):
         read_map(tmp_path / "n.npz")
+    (tmp_path / "s.npz").write_text("x_um,y_um\n", encoding="utf-8")
+    with pytest.raises(ValueError, match=r"s\.npz: not an \.npz archive"):
+        read_map(tmp_path / "s.npz")
     cand = tmp_path / "c.csv"
     cand.write_text("name,x_um,y_um,z_um\nA,1,2,3\nB,1,two,3\n", encoding="utf-8")
     with pytest.raises(ValueError, match=r"c\.csv, line 3: x_um, y_um, z_um must be numbers"):
         read_candidates(cand)
+
+
+def test_byte_order_mark_and_crlf_line_ends_are_read(tmp_path):
+    path = write_csv(tmp_path / "win.csv", synthetic_rows(5), OLD_COLUMNS)
+    text = path.read_text(encoding="utf-8").replace("\n", "\r\n")
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode("utf-8"))
+    table = read_survey_csv(path)
+    assert len(table) == 5 and table.columns == OLD_COLUMNS and not table.notes
+    assert table.text[C.NAME] == [f"E{k:03d}" for k in range(5)]
 
 
 def test_decreasing_map_axes_are_flipped(tmp_path):

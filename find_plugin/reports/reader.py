@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import math
 import re
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -67,7 +68,7 @@ class SurveyTable:
 
 def _read_lines(path: Path) -> list[str]:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ValueError(
             f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
@@ -174,9 +175,16 @@ def read_map(path: str | Path) -> CoarseMap:
     Raises ValueError naming the file for a missing array or inconsistent shapes."""
     path = Path(path)
     try:
+        with path.open("rb") as fh:
+            magic = fh.read(4)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the map ({exc.strerror or exc})") from None
+    if magic != b"PK\x03\x04":
+        raise ValueError(f"{path}: not an .npz archive (no zip signature)")
+    try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {k: np.asarray(npz[k]) for k in npz.files}
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a readable .npz map ({exc})") from None
     missing = [k for k in (C.MAP_IMAGE, C.MAP_X, C.MAP_Y) if k not in arrays]
     if missing:

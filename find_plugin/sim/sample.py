@@ -33,8 +33,13 @@ units of the per-dwell noise. For pure Poisson noise and small background this i
 Time ordering: the random processes (blinking, drift random walk, counting) are advanced
 monotonically. Each emitter's switching and bleaching times are drawn from its own random
 stream, so an emitter's on/off history does not depend on when or how often it is queried.
-A query at a time earlier than the latest one already served uses the current state for the
-part of the window that lies in the past (it does not rewind).
+A query at a time earlier than the latest one already served uses the current on/off state for
+the part of the window that lies in the past (it does not rewind); the drift, whose walk is
+checkpointed, is exact at any time.
+
+Cost: with many emitters (:attr:`Sample.INDEX_MIN_EMITTERS`), a lateral grid index limits each
+query to the emitters within reach of the focus (PSF weight >= :attr:`Sample.CUTOFF`), so a
+query costs about 20 µs whatever the size of the field.
 """
 
 from __future__ import annotations

@@ -2,6 +2,11 @@
 
 Positions in µm, rates in counts/s, times in s. The stage's travel is 0-100 µm per axis.
 
+Single emitters: "default", "dim", "blinking", "bleaching", "drift". Fields: "field", the
+realistic survey field of :func:`field_scenario` (150 NV-NDs on 40 x 40 µm, close pairs, 5 nm/s
+drift plus a random walk; build variants with :func:`field_scenario` itself), and
+"paper-field", the drift-free field of the paper's Fig. 4 (100 NV-NDs at least 4 µm apart).
+
 SNR convention (see :func:`find_plugin.sim.sample.in_focus_snr`): with N the emitter's counts per
 dwell at focus and B the background plus dark counts per dwell, SNR = N / std(per-dwell counts)
 = N / sqrt(N + B + technical-noise variance), the technical/flicker noise adding in quadrature
