@@ -327,8 +327,7 @@ def test_decreasing_map_axes_are_flipped(tmp_path):
 def test_command_line_writes_and_fails_with_exit_2(full_survey, tmp_path, capsys):
     rows, csv_path, map_path, cand_path = full_survey
     out = tmp_path / "cli.html"
-    assert main([str(csv_path), "--map", str(map_path), "--candidates", str(cand_path),
-                 "--output", str(out)]) == 0
+    assert main([str(csv_path), "--output", str(out), "--title", "CLI"]) == 0
     assert out.is_file() and "wrote" in capsys.readouterr().out
     missing = tmp_path / "nope.csv"
     assert main([str(missing)]) == 2

@@ -1,4 +1,4 @@
-"""Column names and outcome labels the survey report reads.
+"""Column names, outcome labels and outcome colours of the survey report.
 
 The survey columns mirror :data:`find_plugin.procedures.columns.SURVEY_COLUMNS` (spelled out
 here so that the report does not import the procedures, and PyMeasure with them); the planned
@@ -7,6 +7,8 @@ parentheses as in the procedures' columns.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 # -- survey columns (SURVEY_COLUMNS today) ------------------------------------------------
 NAME = "Name"
@@ -44,6 +46,30 @@ NOT_FOUND = "not found"
 ERROR = "error"
 OUTCOMES = (FOCUSED, NOT_FOCUSED, BLEACHED, LOST, NOT_FOUND, ERROR)
 NOT_SURVEYED = "not surveyed"  # a candidate of the map without a survey row
+
+#: outcome -> colour (ColorBrewer Set1, readable on white and on the grey-scale map)
+OUTCOME_COLOURS = {
+    FOCUSED: "#4daf4a",
+    NOT_FOCUSED: "#ff7f00",
+    BLEACHED: "#984ea3",
+    LOST: "#f781bf",
+    NOT_FOUND: "#377eb8",
+    ERROR: "#e41a1c",
+    NOT_SURVEYED: "#ffff33",
+}
+OTHER_COLOUR = "#a65628"  # any other outcome label
+
+
+def outcome_colour(outcome: str) -> str:
+    """Return the colour of an outcome label (a fixed one for labels not in OUTCOMES)."""
+    return OUTCOME_COLOURS.get(outcome, OTHER_COLOUR)
+
+
+def ordered_outcomes(labels: Sequence[str]) -> list[str]:
+    """Return the distinct labels, the known outcomes first in their canonical order."""
+    present = set(labels)
+    known = [o for o in (*OUTCOMES, NOT_SURVEYED) if o in present]
+    return known + sorted(present.difference(known))
 
 # -- candidates (coarse-scan emitter list) ------------------------------------------------------
 CAND_NAME, CAND_X, CAND_Y, CAND_Z = "name", "x_um", "y_um", "z_um"

@@ -18,33 +18,8 @@ from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 from . import columns as C
 from .reader import Candidates, CoarseMap
 
-#: outcome -> colour (ColorBrewer Set1, readable on white and on the grey-scale map)
-OUTCOME_COLOURS = {
-    C.FOCUSED: "#4daf4a",
-    C.NOT_FOCUSED: "#ff7f00",
-    C.BLEACHED: "#984ea3",
-    C.LOST: "#f781bf",
-    C.NOT_FOUND: "#377eb8",
-    C.ERROR: "#e41a1c",
-    C.NOT_SURVEYED: "#ffff33",
-}
-OTHER_COLOUR = "#a65628"  # any other outcome label
-
 FIGSIZE_IN = (6.4, 4.4)
 DPI = 100
-
-
-def outcome_colour(outcome: str) -> str:
-    """Return the colour of an outcome label (a fixed one for labels not in OUTCOMES)."""
-    return OUTCOME_COLOURS.get(outcome, OTHER_COLOUR)
-
-
-def ordered_outcomes(labels: Sequence[str]) -> list[str]:
-    """Return the distinct labels, the known outcomes first in their canonical order."""
-    present = set(labels)
-    known = [o for o in (*C.OUTCOMES, C.NOT_SURVEYED) if o in present]
-    return known + sorted(present.difference(known))
-
 
 def new_figure(figsize: tuple[float, float] = FIGSIZE_IN) -> Figure:
     """Return a Figure attached to its own Agg canvas."""
@@ -82,9 +57,9 @@ def snr_scatter(i_max_kcps: np.ndarray, snr: np.ndarray, outcomes: Sequence[str]
     fig = new_figure()
     ax = fig.add_subplot()
     labels = np.asarray(outcomes, dtype=object)
-    for outcome in ordered_outcomes(list(labels)):
+    for outcome in C.ordered_outcomes(list(labels)):
         sel = labels == outcome
-        ax.scatter(i_max_kcps[sel], snr[sel], s=22, color=outcome_colour(outcome),
+        ax.scatter(i_max_kcps[sel], snr[sel], s=22, color=C.outcome_colour(outcome),
                    edgecolors="black", linewidths=0.3, alpha=0.85,
                    label=f"{outcome} ({int(sel.sum())})")
     _log_if_positive(ax, "x", i_max_kcps)
@@ -104,7 +79,7 @@ def t_focus_histogram(t_focus: np.ndarray, quantile_90: float) -> Figure:
     ax = fig.add_subplot()
     top = int(np.ceil(t_focus.max())) if t_focus.size else 1
     bins = np.arange(-0.5, top + 1.5, max(1, int(np.ceil((top + 1) / 60))))
-    ax.hist(t_focus, bins=bins, color=OUTCOME_COLOURS[C.FOCUSED], edgecolor="black",
+    ax.hist(t_focus, bins=bins, color=C.OUTCOME_COLOURS[C.FOCUSED], edgecolor="black",
             linewidth=0.4)
     ax.axvline(quantile_90, color="#1f4e9c", linestyle="--", linewidth=1.5,
                label=f"90 % within {quantile_90:g} iterations")
@@ -134,8 +109,8 @@ def coarse_map(cmap: CoarseMap, candidates: Candidates | None,
         labels = [outcome_of.get(n, C.NOT_SURVEYED) for n in candidates.names]
         arr = np.asarray(labels, dtype=object)
         marker = np.where(candidates.edge, "s", np.where(candidates.close_pair, "D", "o"))
-        for outcome in ordered_outcomes(labels):
-            colour = outcome_colour(outcome)
+        for outcome in C.ordered_outcomes(labels):
+            colour = C.outcome_colour(outcome)
             for m in ("o", "s", "D"):
                 sel = (arr == outcome) & (marker == m)
                 if sel.any():

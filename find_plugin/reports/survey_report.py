@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from . import columns as C
-from . import figures
 from .reader import Candidates, CoarseMap, SurveyTable, read_candidates, read_map, read_survey_csv
 
 QUANTILE = 0.9  # the paper's "90 % of the emitters are focused within 26 iterations"
@@ -98,7 +97,7 @@ def survey_summary(table: SurveyTable, cmap: CoarseMap | None = None) -> SurveyS
     notes: list[str] = []
     if not table.has(C.OUTCOME):
         notes.append(f"no {C.OUTCOME!r} column: every row counts as 'unknown'")
-    counts = {o: labels.count(o) for o in figures.ordered_outcomes(labels)}
+    counts = {o: labels.count(o) for o in C.ordered_outcomes(labels)}
 
     focused_t = np.zeros(0)
     q90_focused = q90_all = None
@@ -189,6 +188,8 @@ class ReportFigure:
 
 
 def _scatter(table: SurveyTable, labels: list[str], notes: list[str]) -> ReportFigure | None:
+    from . import figures  # matplotlib, only when a figure is drawn
+
     missing = table.missing(C.I_MAX, C.SNR)
     if missing:
         notes.append(f"no {' / '.join(map(repr, missing))} column: Fig. 4 scatter skipped")
@@ -207,6 +208,8 @@ def _scatter(table: SurveyTable, labels: list[str], notes: list[str]) -> ReportF
 
 
 def _histogram(summary: SurveySummary, notes: list[str]) -> ReportFigure | None:
+    from . import figures  # matplotlib, only when a figure is drawn
+
     if not summary.has_t_focus:
         return None  # noted by survey_summary
     if summary.t_focus_q90_focused is None:
@@ -220,6 +223,8 @@ def _histogram(summary: SurveySummary, notes: list[str]) -> ReportFigure | None:
 
 def _map(table: SurveyTable, labels: list[str], cmap: CoarseMap | None,
          candidates: Candidates | None, notes: list[str]) -> ReportFigure | None:
+    from . import figures  # matplotlib, only when a figure is drawn
+
     if cmap is None:
         if candidates is not None:
             notes.append("candidates given without a map: map figure skipped")
@@ -245,6 +250,8 @@ def _map(table: SurveyTable, labels: list[str], cmap: CoarseMap | None,
 
 
 def _drift(table: SurveyTable, notes: list[str]) -> ReportFigure | None:
+    from . import figures  # matplotlib, only when a figure is drawn
+
     present = [c for c in C.DRIFT_COLUMNS if table.has(c)]
     if not present:
         notes.append("no drift columns (Drift x/y/z (um)): drift figure skipped")
@@ -294,7 +301,7 @@ def _outcome_table(summary: SurveySummary) -> str:
     rows = []
     for outcome, count in summary.outcome_counts.items():
         pct = 100.0 * count / n if n else 0.0
-        swatch = (f'<span class="swatch" style="background:{figures.outcome_colour(outcome)}">'
+        swatch = (f'<span class="swatch" style="background:{C.outcome_colour(outcome)}">'
                   '</span>')
         rows.append(f'<tr><td>{swatch}{_e(outcome)}</td><td class="num" data-value="{count}">'
                     f'{count}</td><td class="num" data-value="{pct:.6g}">{pct:.1f} %</td></tr>')
