@@ -254,8 +254,10 @@ def check_stage(proc, kind: str, link_alive: bool = True) -> None:
         hi = np.minimum(coarse.max(axis=0) + SURVEY_BOX_UM, TRAVEL[1])
         start = np.asarray(proc.opened_hardware.microscope.scenario.start_um)
         previous = start
-        for p in targets:  # transit steps are capped too
-            assert np.linalg.norm(p - previous) <= TRANSIT_STEP_UM + 1e-6  # MOV: 10 digits
+        for p in targets:  # transit steps are capped too; after a halt the controller's
+            # target is where the stage stopped (its settle error from the last MOV, < 1 nm
+            # here), and the next capped step is measured from there
+            assert np.linalg.norm(p - previous) <= TRANSIT_STEP_UM + 1e-3
             previous = p
         lo, hi = np.minimum(lo, start), np.maximum(hi, start)
     else:

@@ -12,7 +12,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from find_plugin.sim.sample import PAPER_SIGMA_UM, Drift, Sample, random_field
+from find_plugin.sim.field import random_field
+from find_plugin.sim.sample import PAPER_SIGMA_UM, Drift, Sample
 from find_plugin.sim.scenarios import field_scenario, make_scenario
 
 SIGMA = np.array(PAPER_SIGMA_UM)

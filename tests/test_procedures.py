@@ -130,7 +130,8 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     code = ("import argparse,sys;from find_plugin.cli.commands import *;"
             "p=add_survey_arguments(argparse.ArgumentParser());"
             "sys.exit(run_survey_cli(p.parse_args(sys.argv[1:])))")
-    child = subprocess.Popen([sys.executable, "-c", code, "--output", str(out), "--quiet"],
+    child = subprocess.Popen([sys.executable, "-c", code, "--output", str(out), "--quiet",
+                              "--scenario", "paper-field"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
@@ -144,7 +145,7 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     assert 40 <= len(first) < 100
 
     args = add_survey_arguments(argparse.ArgumentParser()).parse_args(
-        ["--output", str(out), "--quiet"])
+        ["--output", str(out), "--quiet", "--scenario", "paper-field"])
     assert run_survey_cli(args) == 0
     resumed = tmp_path / "survey_1.csv"
     rows = read_survey_rows(resumed)
@@ -157,7 +158,7 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     t_focus = np.array([r[C.T_FOCUS] for r in rows])
     focused = np.array([r[C.OUTCOME] == "focused" for r in rows])
     assert np.mean(focused & (t_focus >= 0) & (t_focus <= 26)) >= 0.90
-    truth = make_scenario("field", 0)
+    truth = make_scenario("paper-field", 0)
     by_name = {e.name: e for e in truth.emitters}
     inside = [TargetZone(0.1).contains(
         (np.array([r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]]) - by_name[r[C.NAME]].position_um)

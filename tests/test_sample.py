@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.optimize import curve_fit
 
+from find_plugin.sim.field import coarse_positions_um, emitter_list_csv, random_field
 from find_plugin.sim.sample import (
     PAPER_SIGMA_UM,
     Detector,
@@ -19,10 +20,7 @@ from find_plugin.sim.sample import (
     EmitterState,
     Sample,
     background_for_snr,
-    coarse_positions_um,
-    emitter_list_csv,
     in_focus_snr,
-    random_field,
 )
 from find_plugin.sim.scenarios import make_scenario, scenario_names
 

@@ -45,7 +45,8 @@ TRAVEL_UM = (0.0, 100.0)  # the emulated P-561 travel per axis (µm)
 # -- the simulated field -----------------------------------------------------------------------
 def soak_scenario(n: int, seed: int):
     """Return a Scenario with ``n`` emitters in x, y 3-97 µm, z 49.5-50.5 µm (10 % blinking)."""
-    from ..sim.sample import Detector, Sample, coarse_positions_um, random_field
+    from ..sim.field import coarse_positions_um, random_field
+    from ..sim.sample import Detector, Sample
     from ..sim.scenarios import Scenario
 
     rng = np.random.default_rng(seed)

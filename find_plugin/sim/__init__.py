@@ -12,6 +12,7 @@ from typing import Any
 from .adapter import EmulatorAdapter, EmulatorDisconnectedError, EmulatorTimeoutError
 from .clock import RealClock, SimClock
 from .emulator import ByteEmulator, ByteFaults
+from .field import FieldSpec, coarse_positions_um, emitter_list_csv, random_field
 from .microscope import SimulatedMicroscope
 from .sample import (
     PAPER_SIGMA_UM,
@@ -19,13 +20,9 @@ from .sample import (
     Drift,
     Emitter,
     EmitterState,
-    FieldSpec,
     Sample,
     background_for_snr,
-    coarse_positions_um,
-    emitter_list_csv,
     in_focus_snr,
-    random_field,
 )
 from .scenarios import Scenario, make_scenario, scenario_names
 from .server import EmulatorServer, serve_microscope

@@ -25,19 +25,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .sample import (
-    PAPER_SIGMA_UM,
-    Detector,
-    Drift,
-    Emitter,
-    FieldSpec,
-    Sample,
-    background_for_snr,
-    coarse_positions_um,
-    emitter_list_csv,
-    field_emitters,
-    random_field,
-)
+from .field import FieldSpec, coarse_positions_um, emitter_list_csv, field_emitters, random_field
+from .sample import PAPER_SIGMA_UM, Detector, Drift, Emitter, Sample, background_for_snr
 
 CENTRE_UM = (50.0, 50.0, 50.0)
 TRAVEL_UM = (0.0, 100.0)
