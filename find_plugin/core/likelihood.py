@@ -13,7 +13,6 @@ I_max. Both rules follow :class:`~find_plugin.core.rules.UpdateRule`.
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
 
 from . import _validate
 from .fitting import batched_levenberg_marquardt
@@ -176,6 +175,30 @@ class MaximumLikelihoodStep:
         length = np.linalg.norm(move, axis=1, keepdims=True)
         return move * np.minimum(1.0, self.max_step / np.maximum(length, 1e-300))
 
+    def fisher(self) -> np.ndarray:
+        """Return the (N, 3, 3) position information of all samples so far at the estimate."""
+        x = self._x[:, : self._m]
+        u = x - self.estimate[:, None, :]
+        g = np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
+        a = self.amplitude[:, None]
+        w2 = 1.0 / self._noise_var(a * g)
+        h = (np.sqrt(w2) * a * g)[..., None] * u  # d model / d mu, weighted
+        f = np.einsum("nmi,nmj->nij", h, h) + np.eye(3) / self.prior_sigma**2
+        if self.start_distance is not None:  # the start shell informs the radial direction
+            d = self.estimate - self._start
+            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            f = f + d[:, :, None] * d[:, None, :] / self.start_distance_sd**2
+        if self.fit_amplitude:
+            ha = np.sqrt(w2) * g  # d model / d A, weighted
+            faa = np.einsum("nm,nm->n", ha, ha) + 1.0 / self.amplitude_prior_sd**2
+            fpa = np.einsum("nmi,nm->ni", h, ha)
+            f = f - fpa[:, :, None] * fpa[:, None, :] / faa[:, None, None]
+        return f
+
+    def covariance(self) -> np.ndarray:
+        """Return the (N, 3, 3) posterior covariance of the estimate (Laplace: F^-1)."""
+        return np.linalg.inv(self.fisher())
+
     def __repr__(self) -> str:
         noise = f"snr={self.snr!r}" if self.photons is None else (
             f"photons={self.photons!r}, background={self.background!r}")
@@ -232,7 +255,7 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         self.scales = np.asarray(scales, dtype=float).ravel()
         _validate.positive("scales", self.scales)
         self.keep_probability = keep_probability
-        self.zone_radius = TargetZone(eps).radius
+        self.zone = TargetZone(eps)
         self.next_samples: np.ndarray | None = None
         self.p_in_zone: np.ndarray | None = None
 
@@ -244,26 +267,6 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         if hasattr(self, "cycle"):
             self.cycle.reset()
             self.cycle.offsets(np.ones((1, 3)))  # the first iteration used the first directions
-
-    def fisher(self) -> np.ndarray:
-        """Return the (N, 3, 3) position information of all samples so far at the estimate."""
-        x = self._x[:, : self._m]
-        u = x - self.estimate[:, None, :]
-        g = np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
-        a = self.amplitude[:, None]
-        w2 = 1.0 / self._noise_var(a * g)
-        h = (np.sqrt(w2) * a * g)[..., None] * u  # d model / d mu, weighted
-        f = np.einsum("nmi,nmj->nij", h, h) + np.eye(3) / self.prior_sigma**2
-        if self.start_distance is not None:  # the start shell informs the radial direction
-            d = self.estimate - self._start
-            d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-            f = f + d[:, :, None] * d[:, None, :] / self.start_distance_sd**2
-        if self.fit_amplitude:
-            ha = np.sqrt(w2) * g  # d model / d A, weighted
-            faa = np.einsum("nm,nm->n", ha, ha) + 1.0 / self.amplitude_prior_sd**2
-            fpa = np.einsum("nmi,nm->ni", h, ha)
-            f = f - fpa[:, :, None] * fpa[:, None, :] / faa[:, None, None]
-        return f
 
     def _plan_a_optimal(self, cov: np.ndarray, delta: np.ndarray) -> np.ndarray:
         c = self._cands[None, :, :] * delta[:, None, :]  # (N, C, 3)
@@ -286,11 +289,9 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         """Fit, move the focus to the estimate (unless kept) and plan the next samples."""
         move = super().step(position, samples, values, stencil, delta)
         need_cov = self.keep_probability is not None or self.placement == "a-optimal"
-        cov = np.linalg.inv(self.fisher()) if need_cov else None
+        cov = self.covariance() if need_cov else None
         if self.keep_probability is not None:
-            var = np.maximum(np.einsum("nii->n", cov) / 3.0, 1e-300)
-            off = np.einsum("ni,ni->n", self.estimate - position, self.estimate - position)
-            self.p_in_zone = stats.ncx2.cdf(self.zone_radius**2 / var, 3, off / var)
+            self.p_in_zone = self.zone.probability_inside(self.estimate - position, cov)
             keep = self.p_in_zone >= self.keep_probability
             move = np.where(keep[:, None], 0.0, move)
         if self.placement == "cycle":

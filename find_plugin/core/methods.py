@@ -108,6 +108,14 @@ class Method:
         """Get the (N, 3) emitter-position estimate of a model-based method (None otherwise)."""
         return getattr(self.rule, "estimate", None)
 
+    def posterior(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Return (estimate (N, 3), covariance (N, 3, 3)) of a model-based method after its
+        first fit; None for a method without an estimate (or before the first fit)."""
+        covariance = getattr(self.rule, "covariance", None)
+        if self.estimate is None or covariance is None:
+            return None
+        return self.estimate, covariance()
+
 
 Factory = Callable[..., Method]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import stats
 
 from . import _validate
 from .psf import gaussian_psf
@@ -60,3 +61,15 @@ class TargetZone:
         total = np.where(after, intensity, 0.0).sum(axis=0)
         mean = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
         return (t0 >= 0) & (mean >= 1.0 - self.eps)
+
+    def probability_inside(self, offset: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """Return, per run, the posterior probability that a point lies in the zone.
+
+        ``offset`` (N, 3): estimated emitter position minus the point (normalised);
+        ``covariance`` (N, 3, 3): the estimate's posterior covariance. The error is taken as
+        isotropic with variance trace / 3, so |point - emitter|^2 / var is non-central
+        chi-square with 3 degrees of freedom and non-centrality |offset|^2 / var.
+        """
+        var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)
+        nc = np.einsum("ni,ni->n", offset, offset) / var
+        return stats.ncx2.cdf(self.radius**2 / var, 3, nc)

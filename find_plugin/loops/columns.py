@@ -18,9 +18,16 @@ SAMPLE_RATES = tuple(f"Rate {sign}{axis} (cps)" for axis in AXES for sign in "+-
 STEP = "Step (um)"
 IN_ZONE = "In zone"
 STATUS = "Status"
+MEASUREMENTS = "Measurements"  # dwells so far (samples and centre measurements)
+# a model-based method's emitter estimate, its 1-sigma uncertainty per axis, and the posterior
+# probability that the estimate is within the target zone (NaN for methods without one)
+EST_X, EST_Y, EST_Z = "Estimate x (um)", "Estimate y (um)", "Estimate z (um)"
+EST_SD_X, EST_SD_Y, EST_SD_Z = "Estimate sd x (um)", "Estimate sd y (um)", "Estimate sd z (um)"
+P_ZONE = "P in zone"
+ESTIMATE_COLUMNS = [EST_X, EST_Y, EST_Z, EST_SD_X, EST_SD_Y, EST_SD_Z, P_ZONE]
 
 FOCUS_COLUMNS = [ITERATION, ELAPSED, X, Y, Z, RATE, INTENSITY, *SAMPLE_RATES, STEP, IN_ZONE,
-                 STATUS]
+                 STATUS, MEASUREMENTS, *ESTIMATE_COLUMNS]
 
 # -- TrackProcedure: one row per iteration ------------------------------------------------
 VX, VY, VZ = "Drift x (um/s)", "Drift y (um/s)", "Drift z (um/s)"

@@ -4,10 +4,17 @@ A small loop around a registered method's core :class:`~find_plugin.core.Focuser
 :class:`~.rig.FindLoop`): ask for sample positions, move a safe stage to each, count,
 normalise, tell, and (when the method wants it) measure at the new centre.
 
-In-zone estimator (hardware cannot see the emitter): the centre's normalised intensity averaged
-over the last ``zone_window`` iterations (a full window, the start counting as iteration 0) is
->= 1 - eps. Inside the target zone the noiseless intensity is >= exp(-eps) ~ 1 - eps, so the
-window mean estimates "inside" with a noise of 1 / (SNR sqrt(zone_window)).
+In-zone decision (hardware cannot see the emitter):
+
+- a method that keeps an estimate of the emitter (the model-based ones) decides from it: the
+  posterior probability that the estimate lies within r_eps of the emitter is >= 0.95
+  (:data:`ZONE_PROBABILITY`); the run finishes with a move to the estimate, and every row
+  records the estimate and its uncertainty;
+- otherwise (the memoryless gradient methods, which measure at the centre after each
+  iteration) the centre's normalised intensity averaged over the last ``zone_window`` iterations
+  (a full window, the start counting as iteration 0) is >= 1 - eps. Inside the target zone the
+  noiseless intensity is >= exp(-eps) ~ 1 - eps, so the window mean estimates "inside" with a
+  noise of 1 / (SNR sqrt(zone_window)).
 """
 
 from __future__ import annotations
@@ -30,6 +37,9 @@ log = logging.getLogger(__name__)
 
 #: Normalised intensity under which only background is seen (the emitter is not there).
 BACKGROUND_LEVEL = 0.1
+#: Posterior probability of the estimate being in the target zone that counts as "in zone".
+ZONE_PROBABILITY = 0.95
+_NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
 
 def iteration_signal(calibration: Calibration, sample_rates, centre_rate: float) -> float:
@@ -57,12 +67,19 @@ def classify_loss(peak_seen: float, signal: float, threshold: float) -> tuple[St
 
 
 def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
-        sample_rates, step_um: float, in_zone: bool, status: Status) -> dict:
-    """Return one FOCUS_COLUMNS row (floats, except the status text)."""
+        sample_rates, step_um: float, in_zone: bool, status: Status, measurements: int = 0,
+        estimate=_NO_ESTIMATE) -> dict:
+    """Return one FOCUS_COLUMNS row (floats, except the status text); ``estimate`` is
+    (estimate µm, 1-sigma µm, P in zone) of a model-based method."""
     out = {C.ITERATION: int(iteration), C.ELAPSED: float(elapsed_s),
            C.X: float(centre_um[0]), C.Y: float(centre_um[1]), C.Z: float(centre_um[2]),
            C.RATE: float(rate_cps), C.INTENSITY: float(intensity),
-           C.STEP: float(step_um), C.IN_ZONE: float(in_zone), C.STATUS: str(status)}
+           C.STEP: float(step_um), C.IN_ZONE: float(in_zone), C.STATUS: str(status),
+           C.MEASUREMENTS: int(measurements), C.P_ZONE: float(estimate[2])}
+    for names, values in ((C.ESTIMATE_COLUMNS[:3], estimate[0]),
+                          (C.ESTIMATE_COLUMNS[3:6], estimate[1])):
+        for name, value in zip(names, values, strict=True):
+            out[name] = float(value)
     rates = list(sample_rates)[:len(C.SAMPLE_RATES)]
     rates += [float("nan")] * (len(C.SAMPLE_RATES) - len(rates))
     for name, value in zip(C.SAMPLE_RATES, rates, strict=True):
@@ -161,6 +178,7 @@ class _FocusRun:
         self.times: list[float] = []
         self.window: deque[float] = deque(maxlen=zone_window)
         self.best_um, self.best_i = rig.start_um.copy(), -np.inf
+        self.estimate = _NO_ESTIMATE
         self.t_focus, self.iteration = -1, 0
         self.status, self.ending, self.reason = Status.NOT_FOCUSED, Ending.MAX_ITERATIONS, \
             "max iterations"
@@ -170,11 +188,25 @@ class _FocusRun:
             rate = self.rates[-1]
             self.on_iteration(row(self.iteration, self.times[-1] - self.t0, self.trajectory[-1],
                                   rate, float(self.rig.calibration.normalise_rate(rate)),
-                                  sample_rates, step_um, in_zone, label))
+                                  sample_rates, step_um, in_zone, label,
+                                  self.loop.measurements, self.estimate))
+
+    def _judge(self, centre: np.ndarray) -> bool:
+        """Return whether the run is in the zone now (see the module docstring)."""
+        post = self.loop.posterior_um(self.zone)
+        if post is not None:
+            self.estimate = post
+            self.best_um = post[0]
+            return post[2] >= ZONE_PROBABILITY
+        smoothed = float(np.mean(self.window))
+        full = len(self.window) == self.window.maxlen
+        if full and smoothed > self.best_i:
+            self.best_i, self.best_um = smoothed, centre.copy()
+        return full and smoothed >= 1.0 - self.zone.eps
 
     def body(self) -> None:
         cal, loop = self.rig.calibration, self.loop
-        rate0 = loop.measure_centre()
+        rate0 = loop.measure_centre() if loop.wants_centre else float("nan")
         self.rates.append(rate0)
         self.times.append(self.rig.now())
         self.window.append(float(cal.normalise_rate(rate0)))
@@ -188,16 +220,12 @@ class _FocusRun:
             self.rates.append(centre_rate)
             self.times.append(self.rig.now())
             self.window.append(float(cal.normalise_rate(centre_rate)))
-            smoothed = float(np.mean(self.window))
-            full = len(self.window) == self.window.maxlen
-            in_zone = full and smoothed >= 1.0 - self.zone.eps
-            if full and smoothed > self.best_i:
-                self.best_i, self.best_um = smoothed, centre.copy()
+            in_zone = self._judge(centre)
             signal = iteration_signal(cal, sample_rates, centre_rate)
             peak_seen = max(peak_seen, signal)
             if in_zone and self.t_focus < 0:
                 self.t_focus = self.iteration
-                self.rig.safe.mark_safe(centre)
+                self.rig.safe.mark_safe(centre if self.loop.wants_centre else self.best_um)
             label = Status.IN_ZONE if in_zone else Status.SEARCHING
             if self.lost_threshold is not None:
                 low_run = low_run + 1 if signal < self.lost_threshold else 0
@@ -211,12 +239,25 @@ class _FocusRun:
                 return
             if in_zone and self.stop_when_focused:
                 self._focused()
+                self._go_to_estimate()
                 return
         if self.t_focus >= 0 and not self.stop_when_focused:
             self._focused()
+        self._go_to_estimate()
 
     def _focused(self) -> None:
         self.status, self.ending, self.reason = Status.FOCUSED, Ending.FOCUSED, ""
+
+    def _go_to_estimate(self) -> None:
+        """A model-based method finishes at its estimate and measures there once."""
+        if self.loop.wants_centre or not np.all(np.isfinite(self.estimate[0])):
+            return
+        rate = self.loop.measure_at(self.estimate[0])
+        self.trajectory.append(self.rig.safe.target_um())
+        self.rates.append(rate)
+        self.times.append(self.rig.now())
+        self.window.clear()
+        self.window.append(float(self.rig.calibration.normalise_rate(rate)))
 
     def finish(self, halt: Halt | None) -> FocusOutcome:
         rig = self.rig
@@ -231,7 +272,7 @@ class _FocusRun:
         # which already retreated, nor on a hardware fault: nothing more is sent then)
         if (self.status != Status.FOCUSED and fault is None
                 and self.ending is not Ending.DETECTOR_OVERLOAD):
-            if self.best_i == -np.inf and self.rates:
+            if self.best_i == -np.inf and self.rates and self.loop.wants_centre:
                 self.best_um = rig.start_um.copy()
             travel_quietly(rig.safe, self.best_um, rig.settle_timeout_s)
         params = rig.params
@@ -244,7 +285,9 @@ class _FocusRun:
             delta=params.delta, learning_rate=params.learning_rate,
             elapsed_s=float(rig.now() - self.t0), trajectory_um=np.array(self.trajectory),
             centre_rates_cps=np.array(self.rates), times_s=np.array(self.times) - self.t0,
-            fault=fault, method=params.method)
+            fault=fault, method=params.method, measurements=self.loop.measurements,
+            estimate_um=self.estimate[0], estimate_sd_um=self.estimate[1],
+            p_in_zone=self.estimate[2])
         log.info("focus: %s", outcome.summary())
         return outcome
 

@@ -95,6 +95,12 @@ class FocusOutcome:
     times_s: np.ndarray = field(repr=False)
     fault: BaseException | None = field(default=None, repr=False)
     method: str = "paper"
+    measurements: int = 0  # dwells used (samples and centre measurements)
+    # a model-based method's final emitter estimate (µm), its 1-sigma per axis (µm) and the
+    # posterior probability that it is in the target zone (NaN without an estimate)
+    estimate_um: np.ndarray = field(default_factory=lambda: np.full(3, np.nan), repr=False)
+    estimate_sd_um: np.ndarray = field(default_factory=lambda: np.full(3, np.nan), repr=False)
+    p_in_zone: float = float("nan")
 
     @property
     def focused(self) -> bool:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
+from ..core.methods import Method
 from ..core.parameters import RunParameters
 from ..instruments.interfaces import Counter, Stage
 from .outcome import Ending
@@ -73,7 +74,7 @@ class Rig:
         focuser = method.focuser(self.calibration.to_normalised(centre - self.start_um),
                                  max_step=self.params.max_step_um,
                                  step_scale=self.calibration.sigma, keep_trajectory=False)
-        return FindLoop(self, method.wants_centre, focuser)
+        return FindLoop(self, method, focuser)
 
 
 def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: RunParameters, *,
@@ -91,27 +92,50 @@ def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: R
 class FindLoop:
     """One method iteration on hardware (see the module docstring)."""
 
-    def __init__(self, rig: Rig, wants_centre: bool, focuser) -> None:
+    def __init__(self, rig: Rig, method: Method, focuser) -> None:
         self.rig = rig
-        self.wants_centre = wants_centre
+        self.method = method
+        self.wants_centre = method.wants_centre
         self.focuser = focuser
+        self.measurements = 0  # dwells counted so far (samples and centre measurements)
 
     def centre_um(self) -> np.ndarray:
         """Get the focuser's current centre in µm."""
         return self.rig.start_um + self.rig.calibration.to_um(self.focuser.position[0])
 
     def measure_at(self, position_um: np.ndarray) -> float:
-        """Move, wait on target and count; raises Stopped when should_stop() is true."""
+        """Move (in capped steps when further than the step cap, e.g. to a sample a model-based
+        method placed around a new estimate), wait on target and count; raises Stopped when
+        should_stop() is true."""
         rig = self.rig
         if rig.should_stop():
             raise Stopped
-        rig.safe.move_to_um(position_um)
-        if not rig.safe.wait_on_target(rig.settle_timeout_s, rig.should_stop):
+        target = np.asarray(position_um, dtype=float)
+        far = np.linalg.norm(target - rig.safe.target_um()) > rig.safe.max_step_um
+        if far:
+            arrived = rig.safe.travel_to_um(target, rig.should_stop, rig.settle_timeout_s)
+        else:
+            rig.safe.move_to_um(target)
+            arrived = rig.safe.wait_on_target(rig.settle_timeout_s, rig.should_stop)
+        if not arrived:
             if rig.should_stop():
                 raise Stopped
             raise FocusError(f"stage not on target within {rig.settle_timeout_s} s at "
-                             f"{np.round(position_um, 4).tolist()} µm")
+                             f"{np.round(target, 4).tolist()} µm")
+        self.measurements += 1
         return float(rig.counter.rate_cps(rig.calibration.dwell_s))
+
+    def posterior_um(self, zone) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Return the method's (estimate µm (3,), 1-sigma per axis µm (3,), posterior
+        probability that the focus is in ``zone``), or None without an estimate."""
+        post = self.method.posterior()
+        if post is None:
+            return None
+        estimate, cov = post
+        cal = self.rig.calibration
+        p = float(zone.probability_inside(estimate - self.focuser.position, cov)[0])
+        sd = cal.to_um(np.sqrt(np.maximum(np.diagonal(cov[0]), 0.0)))
+        return self.rig.start_um + cal.to_um(estimate[0]), sd, p
 
     def measure_centre(self) -> float:
         """Move to the centre and return its rate (counts/s)."""
