@@ -1,0 +1,310 @@
+"""Follow the sample drift during a long survey from the offsets that focusing reveals.
+
+Each emitter i has a listed position p_i (from a coarse scan or a user's list) and, once FiND
+has focused on it at time t_i, a focused position f_i. The offset ``d_i = f_i - p_i`` is the
+sample drift at t_i plus the emitter's listing error. :class:`DriftTracker` filters these offsets
+and predicts the drift at the next emitter's time, to be added to that emitter's listed position
+before focusing (the drift of a 2 h survey is tens of µm, FiND's capture range ~3 sigma).
+
+Model, per axis (x, y, z independent; µm and s throughout):
+
+- the drift is ``d(t)`` with velocity ``v(t)``; ``d`` diffuses with ``random_walk_um_per_sqrt_s``
+  (its spread grows as ``rw * sqrt(dt)``) and ``v`` with ``velocity_walk_um_per_s_per_sqrt_s``
+  (a slowly changing drift speed);
+- a measured offset is ``d(t_i) + e_i``, ``e_i`` with standard deviation
+  ``measurement_sigma_um`` (the listing error, ~0.5-2 PSF sigma, and the focus error).
+
+It is a Kalman filter on the state (d, v) per axis. A measurement is tested before use: its
+innovation (measured minus predicted offset) over the innovation covariance gives a chi-square
+with 3 degrees of freedom, rejected above the ``gate_probability`` quantile (a wrong emitter,
+off by a neighbour's distance, or a failed focus). Rejections that come ``readmit_after`` in a row
+and agree with each other (after the estimated velocity is taken out; chi-square test on their
+scatter) are taken as a real jump of the sample: the offset is re-initialised from them, the
+velocity kept. A measurement flagged ``ok=False`` (a focus that reported failure) is ignored.
+
+The filter's own ``prediction_sigma_um`` is the standard deviation of its prediction error when
+the model holds; :func:`steady_state_prediction_sigma` gives its long-run value for regularly
+spaced emitters, the figure to compare with the capture range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import linalg, stats
+
+from . import _validate
+
+#: Default per-axis measurement noise (µm): a listing error of one PSF sigma (x, y, z).
+DEFAULT_MEASUREMENT_SIGMA_UM = (0.12, 0.10, 0.37)
+
+
+@dataclass(frozen=True)
+class DriftUpdate:
+    """What :meth:`DriftTracker.update` did with one measurement.
+
+    ``status`` is ``"accepted"``, ``"rejected"`` (outside the gate; kept pending in case it is
+    the start of a jump), ``"readmitted"`` (this and the previous rejections agreed: a jump was
+    re-acquired) or ``"ignored"`` (``ok=False``). ``chi2`` is the innovation's chi-square
+    (3 degrees of freedom; nan when ignored), ``innovation_um`` the measured minus the predicted
+    offset (µm).
+    """
+
+    status: str
+    chi2: float
+    innovation_um: np.ndarray
+
+    @property
+    def accepted(self) -> bool:
+        """Return True when the measurement went into the estimate."""
+        return self.status in ("accepted", "readmitted")
+
+
+def _per_axis(name: str, value) -> np.ndarray:
+    arr = _validate.positive(name, value)
+    if arr.ndim == 0:
+        arr = np.full(3, float(arr))
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must be a scalar or (x, y, z), got {value!r}")
+    return arr.astype(float)
+
+
+def _per_axis_nonneg(name: str, value) -> np.ndarray:
+    arr = _validate.non_negative(name, value)
+    if arr.ndim == 0:
+        arr = np.full(3, float(arr))
+    if arr.shape != (3,):
+        raise ValueError(f"{name} must be a scalar or (x, y, z), got {value!r}")
+    return arr.astype(float)
+
+
+def _transition(dt: float, q_d: np.ndarray, q_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """F (2, 2) and per-axis Q (3, 2, 2) for a time step dt."""
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    q = np.zeros((3, 2, 2))
+    q[:, 0, 0] = q_d * dt + q_v * dt**3 / 3.0
+    q[:, 0, 1] = q[:, 1, 0] = q_v * dt**2 / 2.0
+    q[:, 1, 1] = q_v * dt
+    return f, q
+
+
+def steady_state_prediction_sigma(
+    interval_s: float,
+    measurement_sigma_um=DEFAULT_MEASUREMENT_SIGMA_UM,
+    random_walk_um_per_sqrt_s=0.002,
+    velocity_walk_um_per_s_per_sqrt_s=2e-5,
+) -> np.ndarray:
+    """Return the long-run (3,) standard deviation (µm) of the drift prediction error.
+
+    For emitters every ``interval_s`` and every measurement accepted, the filter's prediction
+    covariance converges to the solution of the discrete Riccati equation; this is the square
+    root of its offset term per axis: the bound on the RMS prediction error when the model holds.
+    """
+    dt = float(_validate.positive("interval_s", interval_s))
+    r = _per_axis("measurement_sigma_um", measurement_sigma_um) ** 2
+    q_d = _per_axis_nonneg("random_walk_um_per_sqrt_s", random_walk_um_per_sqrt_s) ** 2
+    q_v = _per_axis_nonneg("velocity_walk_um_per_s_per_sqrt_s",
+                           velocity_walk_um_per_s_per_sqrt_s) ** 2
+    f, q = _transition(dt, q_d, q_v)
+    h = np.array([[1.0], [0.0]])
+    out = np.empty(3)
+    for k in range(3):
+        qk = q[k] + 1e-30 * np.eye(2)  # keep the equation well posed when a noise term is 0
+        p = linalg.solve_discrete_are(f.T, h, qk, np.array([[r[k]]]))
+        out[k] = math.sqrt(p[0, 0])
+    return out
+
+
+class DriftTracker:
+    """Kalman filter of the sample drift (offset and velocity per axis), with outlier gating.
+
+    Parameters (physical units; defaults a survey of nanodiamonds would accept):
+
+    measurement_sigma_um
+        Standard deviation of one measured offset per axis (µm): the listing error plus the focus
+        error. Default one PSF sigma, (0.12, 0.10, 0.37); a list from a fine coarse scan can use
+        its fitted position errors (pass ``sigma_um`` to :meth:`update`).
+    random_walk_um_per_sqrt_s
+        Random-walk part of the drift (µm/sqrt(s)): its unpredictable spread after dt seconds is
+        this times sqrt(dt). Default 0.002 (2 nm/sqrt(s): 8 nm between emitters 15 s apart).
+    velocity_walk_um_per_s_per_sqrt_s
+        How fast the drift velocity itself wanders (µm/s per sqrt(s)). Default 2e-5 (the
+        velocity changes by ~1 nm/s per hour).
+    initial_offset_sigma_um
+        Prior uncertainty of the drift before the first measurement (µm). Default 10.
+    initial_velocity_sigma_um_per_s
+        Prior uncertainty of the drift velocity (µm/s). Default 0.02 (20 nm/s).
+    gate_probability
+        Share of good measurements the chi-square gate lets through. Default 0.999.
+    readmit_after
+        Consecutive, mutually consistent rejections that are taken as a real jump. Default 3.
+    """
+
+    def __init__(
+        self,
+        *,
+        measurement_sigma_um=DEFAULT_MEASUREMENT_SIGMA_UM,
+        random_walk_um_per_sqrt_s=0.002,
+        velocity_walk_um_per_s_per_sqrt_s=2e-5,
+        initial_offset_sigma_um=10.0,
+        initial_velocity_sigma_um_per_s=0.02,
+        gate_probability: float = 0.999,
+        readmit_after: int = 3,
+    ) -> None:
+        self._r = _per_axis("measurement_sigma_um", measurement_sigma_um) ** 2
+        self._q_d = _per_axis_nonneg("random_walk_um_per_sqrt_s", random_walk_um_per_sqrt_s) ** 2
+        self._q_v = _per_axis_nonneg("velocity_walk_um_per_s_per_sqrt_s",
+                                     velocity_walk_um_per_s_per_sqrt_s) ** 2
+        p_d = _per_axis("initial_offset_sigma_um", initial_offset_sigma_um) ** 2
+        p_v = _per_axis("initial_velocity_sigma_um_per_s", initial_velocity_sigma_um_per_s) ** 2
+        gp = float(gate_probability)
+        if not np.isfinite(gp) or not 0.0 < gp < 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1), got {gate_probability!r}")
+        if int(readmit_after) != readmit_after or readmit_after < 2:
+            raise ValueError(f"readmit_after must be an integer >= 2, got {readmit_after!r}")
+        self._gate = float(stats.chi2.ppf(gp, 3))
+        self._gate_probability = gp
+        self._readmit_after = int(readmit_after)
+        self._x = np.zeros((3, 2))  # (offset, velocity) per axis
+        self._p = np.zeros((3, 2, 2))
+        self._p[:, 0, 0] = p_d
+        self._p[:, 1, 1] = p_v
+        self._prior = self._p.copy()
+        self._t: float | None = None
+        self._pending: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.n_accepted = 0
+        self.n_rejected = 0
+        self.n_readmitted = 0
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float | None:
+        """Get the time of the last measurement (s), None before the first."""
+        return self._t
+
+    @property
+    def velocity_um_per_s(self) -> np.ndarray:
+        """Get the (3,) estimated drift velocity (µm/s)."""
+        return self._x[:, 1].copy()
+
+    @property
+    def velocity_sigma_um_per_s(self) -> np.ndarray:
+        """Get the (3,) standard deviation of the velocity estimate (µm/s)."""
+        return np.sqrt(self._p[:, 1, 1])
+
+    def _propagate(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._t is None:
+            return self._x.copy(), self._p.copy()
+        dt = t_s - self._t
+        f, q = _transition(dt, self._q_d, self._q_v)
+        x = self._x @ f.T
+        p = f @ self._p @ f.T + q
+        return x, p
+
+    def _check_time(self, t_s) -> float:
+        t = float(t_s)
+        if not np.isfinite(t):
+            raise ValueError(f"t_s must be finite, got {t_s!r}")
+        if self._t is not None and t < self._t:
+            raise ValueError(f"t_s must not be before the last measurement ({self._t} s), "
+                             f"got {t_s!r}")
+        return t
+
+    def predict(self, t_s: float) -> np.ndarray:
+        """Return the (3,) predicted drift offset (µm) at time ``t_s`` (not before the last)."""
+        x, _ = self._propagate(self._check_time(t_s))
+        return x[:, 0].copy()
+
+    def prediction_sigma_um(self, t_s: float) -> np.ndarray:
+        """Return the (3,) standard deviation (µm) of the predicted drift at ``t_s``."""
+        _, p = self._propagate(self._check_time(t_s))
+        return np.sqrt(p[:, 0, 0])
+
+    def start_sigma_um(self, t_s: float) -> np.ndarray:
+        """Return the (3,) expected spread (µm) of a listed emitter around its corrected start.
+
+        That is the drift prediction's uncertainty and the listing error in quadrature: compare
+        with FiND's capture range to decide whether a search may be needed.
+        """
+        _, p = self._propagate(self._check_time(t_s))
+        return np.sqrt(p[:, 0, 0] + self._r)
+
+    def covariance(self, t_s: float) -> np.ndarray:
+        """Return the per-axis (3, 2, 2) covariance of (offset µm, velocity µm/s) at ``t_s``."""
+        _, p = self._propagate(self._check_time(t_s))
+        return p
+
+    # -- measurements ----------------------------------------------------------------------
+    def update(self, t_s: float, offset_um, *, ok: bool = True, sigma_um=None) -> DriftUpdate:
+        """Take the offset ``f - p`` (µm, (3,)) measured at time ``t_s`` (s).
+
+        ``ok=False`` records a focus that reported failure: nothing is learnt from it.
+        ``sigma_um`` overrides ``measurement_sigma_um`` for this measurement (scalar or (3,)).
+        Times must not decrease.
+        """
+        t = self._check_time(t_s)
+        z = _validate.finite_array("offset_um", offset_um, (3,))
+        r = self._r if sigma_um is None else _per_axis("sigma_um", sigma_um) ** 2
+        if not ok:
+            return DriftUpdate("ignored", math.nan, np.full(3, math.nan))
+        x, p = self._propagate(t)
+        innov = z - x[:, 0]
+        s = p[:, 0, 0] + r
+        chi2 = float(np.sum(innov**2 / s))
+        if chi2 <= self._gate:
+            self._apply(t, x, p, z, r)
+            self._pending.clear()
+            self.n_accepted += 1
+            return DriftUpdate("accepted", chi2, innov)
+        self._pending.append((t, z, r))
+        self.n_rejected += 1
+        if len(self._pending) >= self._readmit_after and self._pending_agree():
+            self._reacquire()
+            self.n_readmitted += 1
+            return DriftUpdate("readmitted", chi2, innov)
+        return DriftUpdate("rejected", chi2, innov)
+
+    def _apply(self, t: float, x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray):
+        s = p[:, 0, 0] + r
+        gain = p[:, :, 0] / s[:, None]  # (3, 2)
+        self._x = x + gain * (z - x[:, 0])[:, None]
+        ikh = np.eye(2)[None] - gain[:, :, None] * np.array([1.0, 0.0])[None, None, :]
+        # Joseph form: stays symmetric positive definite
+        self._p = ikh @ p @ ikh.transpose(0, 2, 1) + r[:, None, None] * (
+            gain[:, :, None] * gain[:, None, :])
+        self._t = t
+
+    def _pending_agree(self) -> bool:
+        recent = self._pending[-self._readmit_after :]
+        t_ref = recent[-1][0]
+        v = self._x[:, 1]
+        zs = np.array([z + v * (t_ref - t) for t, z, _ in recent])
+        rs = np.array([r for _, _, r in recent])
+        w = 1.0 / rs
+        mean = np.sum(zs * w, axis=0) / np.sum(w, axis=0)
+        chi2 = float(np.sum((zs - mean) ** 2 * w))
+        dof = 3 * (len(recent) - 1)
+        return chi2 <= float(stats.chi2.ppf(self._gate_probability, dof))
+
+    def _reacquire(self) -> None:
+        """Re-initialise the offset from the agreeing rejections, keeping the velocity.
+
+        The offset's variance is reset to the prior's and the rejected measurements are applied
+        in order, so they alone fix the new offset.
+        """
+        recent = self._pending[-self._readmit_after :]
+        self._pending.clear()
+        t0 = recent[0][0]
+        x = self._x.copy()
+        x[:, 0] = recent[0][1]
+        p = self._p.copy()
+        p[:, 0, 0] = self._prior[:, 0, 0]  # offset unknown again; the agreeing ones decide it
+        p[:, 0, 1] = p[:, 1, 0] = 0.0
+        self._x, self._p, self._t = x, p, t0
+        for t, z, r in recent:
+            xp, pp = self._propagate(t)
+            self._apply(t, xp, pp, z, r)
+        self.n_accepted += len(recent)
+        self.n_rejected -= len(recent)
