@@ -444,6 +444,8 @@ def find_candidates(
     for j, i in peaks:
         xf, yf, amp, err = _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, fit_hw)
         found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, False])
+    for _ in range(2):  # neighbours within a few sigma bias each other's fits
+        found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
 
     # Residual passes: maxima hidden on the flank of a brighter neighbour.
     kf = kernel.astype(float)
@@ -465,7 +467,8 @@ def find_candidates(
         for j, i in new:
             xf, yf, amp, err = _fit_peak(counts, x, y, j, i, b + model, sigma, pitch, fit_hw)
             found.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, True])
-        found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
+        for _ in range(2):
+            found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
 
     raw = [[f[0], f[1], f[2] / dwell, *f[3:]] for f in found]
     merged = _merge_close(raw, sigma, min_sep)
@@ -612,6 +615,8 @@ def _render(found: list, shape: tuple[int, int], x: np.ndarray, y: np.ndarray,
 
 def _refit_crowded(found, counts, x, y, b, sigma, pitch, half_width, reach: float = 6.0):
     """Refit, once, every candidate with another within ``reach`` sigma, neighbours fixed."""
+    if len(found) < 2:
+        return found
     pos = np.array([f[:2] for f in found]) / sigma
     out = [list(f) for f in found]
     for k, f in enumerate(found):
@@ -619,7 +624,8 @@ def _refit_crowded(found, counts, x, y, b, sigma, pitch, half_width, reach: floa
         d[k] = np.inf
         if d.min() > reach:
             continue
-        others = _render(out, counts.shape, x, y, sigma, skip=k)
+        near = [out[q] for q in np.flatnonzero(d <= reach + 2.0 + half_width)]
+        others = _render(near, counts.shape, x, y, sigma)
         xf, yf, amp, err = _fit_peak(counts, x, y, f[6], f[7], b + others, sigma, pitch,
                                      half_width)
         out[k][:6] = [xf, yf, amp, f[3], err[0], err[1]]

@@ -18,9 +18,11 @@ It is a Kalman filter on the state (d, v) per axis. A measurement is tested befo
 innovation (measured minus predicted offset) over the innovation covariance gives a chi-square
 with 3 degrees of freedom, rejected above the ``gate_probability`` quantile (a wrong emitter,
 off by a neighbour's distance, or a failed focus). Rejections that come ``readmit_after`` in a row
-and agree with each other (after the estimated velocity is taken out; chi-square test on their
-scatter) are taken as a real jump of the sample: the offset is re-initialised from them, the
-velocity kept. A measurement flagged ``ok=False`` (a focus that reported failure) is ignored.
+and agree with each other are taken as real: if they share one offset once the estimated velocity
+is taken out, as a jump of the sample (the offset is re-initialised from them, the velocity kept);
+if they only lie on a common straight line, as a wrong velocity estimate (both re-initialised;
+this happens when the very first measurement was an outlier). A measurement flagged ``ok=False``
+(a focus that reported failure) is ignored.
 
 The filter's own ``prediction_sigma_um`` is the standard deviation of its prediction error when
 the model holds; :func:`steady_state_prediction_sigma` gives its long-run value for regularly
@@ -260,8 +262,9 @@ class DriftTracker:
             return DriftUpdate("accepted", chi2, innov)
         self._pending.append((t, z, r))
         self.n_rejected += 1
-        if len(self._pending) >= self._readmit_after and self._pending_agree():
-            self._reacquire()
+        mode = self._pending_agree() if len(self._pending) >= self._readmit_after else None
+        if mode is not None:
+            self._reacquire(mode)
             self.n_readmitted += 1
             return DriftUpdate("readmitted", chi2, innov)
         return DriftUpdate("rejected", chi2, innov)
@@ -276,33 +279,54 @@ class DriftTracker:
             gain[:, :, None] * gain[:, None, :])
         self._t = t
 
-    def _pending_agree(self) -> bool:
+    def _pending_agree(self) -> str | None:
+        """Whether the recent rejections agree: "offset", "velocity" or None.
+
+        "offset": they share one offset once the estimated velocity is taken out (a jump).
+        "velocity": they lie on one straight line, the velocity estimate being wrong (e.g.
+        after an early outlier was accepted). Both are chi-square tests of their scatter at
+        ``gate_probability``.
+        """
         recent = self._pending[-self._readmit_after :]
-        t_ref = recent[-1][0]
-        v = self._x[:, 1]
-        zs = np.array([z + v * (t_ref - t) for t, z, _ in recent])
-        rs = np.array([r for _, _, r in recent])
-        w = 1.0 / rs
-        mean = np.sum(zs * w, axis=0) / np.sum(w, axis=0)
-        chi2 = float(np.sum((zs - mean) ** 2 * w))
-        dof = 3 * (len(recent) - 1)
-        return chi2 <= float(stats.chi2.ppf(self._gate_probability, dof))
+        ts = np.array([t for t, _, _ in recent])
+        zs = np.array([z for _, z, _ in recent])
+        w = 1.0 / np.array([r for _, _, r in recent])
+        dt = ts - ts[-1]
+        shifted = zs - self._x[:, 1] * dt[:, None]
+        mean = np.sum(shifted * w, axis=0) / np.sum(w, axis=0)
+        chi2 = float(np.sum((shifted - mean) ** 2 * w))
+        n = len(recent)
+        if chi2 <= float(stats.chi2.ppf(self._gate_probability, 3 * (n - 1))):
+            return "offset"
+        if n < 3 or np.ptp(ts) <= 0:
+            return None
+        chi2 = 0.0
+        for k in range(3):  # weighted straight-line fit per axis
+            a = np.column_stack([np.ones(n), dt]) * np.sqrt(w[:, k])[:, None]
+            coef, *_ = np.linalg.lstsq(a, zs[:, k] * np.sqrt(w[:, k]), rcond=None)
+            chi2 += float(np.sum((a @ coef - zs[:, k] * np.sqrt(w[:, k])) ** 2))
+        if chi2 <= float(stats.chi2.ppf(self._gate_probability, 3 * (n - 2))):
+            return "velocity"
+        return None
 
-    def _reacquire(self) -> None:
-        """Re-initialise the offset from the agreeing rejections, keeping the velocity.
+    def _reacquire(self, mode: str) -> None:
+        """Re-initialise from the agreeing rejections.
 
-        The offset's variance is reset to the prior's and the rejected measurements are applied
-        in order, so they alone fix the new offset.
+        The offset's variance (and for ``mode="velocity"`` the velocity's too) is reset to the
+        prior's and the rejected measurements are applied in order, so they alone fix the new
+        offset (and velocity).
         """
         recent = self._pending[-self._readmit_after :]
         self._pending.clear()
-        t0 = recent[0][0]
         x = self._x.copy()
         x[:, 0] = recent[0][1]
         p = self._p.copy()
-        p[:, 0, 0] = self._prior[:, 0, 0]  # offset unknown again; the agreeing ones decide it
+        p[:, 0, 0] = self._prior[:, 0, 0]
         p[:, 0, 1] = p[:, 1, 0] = 0.0
-        self._x, self._p, self._t = x, p, t0
+        if mode == "velocity":
+            x[:, 1] = 0.0
+            p[:, 1, 1] = self._prior[:, 1, 1]
+        self._x, self._p, self._t = x, p, recent[0][0]
         for t, z, r in recent:
             xp, pp = self._propagate(t)
             self._apply(t, xp, pp, z, r)
