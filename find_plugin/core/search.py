@@ -56,7 +56,8 @@ def shell_offsets(max_radius: float = 6.0, spacing: float = DEFAULT_SPACING, *,
     """Return BCC lattice offsets (n, 3) covering the ball of ``max_radius``, nearest first.
 
     Every point u with ``|u| <= max_radius`` is within :func:`covering_radius` of a returned
-    offset (lattice points out to ``max_radius + covering_radius`` are included for that). The
+    offset or of the origin (lattice points out to ``max_radius + covering_radius`` are
+    included for that). The
     order is by distance from the origin, then by azimuth and height within a shell. The origin
     (the start itself, already measured) is left out unless ``include_origin``.
     """
@@ -103,6 +104,17 @@ def count_threshold(background_counts: float, alpha: float) -> int:
     while stats.poisson.sf(n - 1, b) > al:
         n += 1
     return n
+
+
+def _scalar(name: str, value, strict: bool) -> float:
+    """One finite float, > 0 if ``strict`` else >= 0 (a fast check for the ask/tell loop)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (strict and v == 0):
+        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} 0, got {value!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -257,8 +269,8 @@ class ShellSearch:
 
     def tell_rate(self, rate_cps: float, dwell_s: float, background_cps: float) -> None:
         """Tell a measured rate (counts/s); it is turned back into counts over ``dwell_s``."""
-        rate = float(_validate.non_negative("rate_cps", rate_cps))
-        dwell = float(_validate.positive("dwell_s", dwell_s))
+        rate = _scalar("rate_cps", rate_cps, strict=False)
+        dwell = _scalar("dwell_s", dwell_s, strict=True)
         self.tell(int(round(rate * dwell)), dwell, background_cps)
 
     def tell(self, counts: int, dwell_s: float, background_cps: float) -> None:
@@ -267,12 +279,15 @@ class ShellSearch:
         ``background_cps`` is the background + dark rate there (counts/s), known from a longer
         measurement away from emitters.
         """
-        n = _validate.non_negative("counts", counts)
-        if n.ndim != 0 or float(n) != int(n):
+        try:
+            n_f = float(counts)
+        except (TypeError, ValueError):
+            raise ValueError(f"counts must be one integer >= 0, got {counts!r}") from None
+        if not math.isfinite(n_f) or n_f < 0 or n_f != int(n_f):
             raise ValueError(f"counts must be one integer >= 0, got {counts!r}")
-        n = int(n)
-        dwell = float(_validate.positive("dwell_s", dwell_s))
-        bg = float(_validate.non_negative("background_cps", background_cps))
+        n = int(n_f)
+        dwell = _scalar("dwell_s", dwell_s, strict=True)
+        bg = _scalar("background_cps", background_cps, strict=False)
         if self._pending is None:
             raise RuntimeError("tell() without a pending ask()")
         offset, stage = self._pending
