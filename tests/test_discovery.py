@@ -185,11 +185,12 @@ def test_faint_neighbour_on_a_bright_flank_is_found_by_the_residual_pass():
     dwell = 5e-3
     em = [(3.0, 3.0, 200e3), (3.55, 3.02, 30e3)]  # 4.6 sigma_x apart, 1/7 as bright
     img = poisson_map(rng, render(x, y, em), dwell)
-    one = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, passes=1)
+    one = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, passes=1,
+                          split=False)
     two = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
     assert len(one) == 1
-    assert len(two) == 2 and sum(c.from_residual for c in two) == 1
-    faint = next(c for c in two if c.from_residual)
+    assert len(two) == 2 and sum(c.origin == "residual" for c in two) == 1
+    faint = next(c for c in two if c.origin == "residual")
     assert math.hypot(faint.x_um - 3.55, faint.y_um - 3.02) < 0.1
 
 

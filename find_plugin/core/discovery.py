@@ -39,7 +39,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage, special
+from scipy import ndimage, special, stats
 
 from . import _validate
 
@@ -133,7 +133,10 @@ class Candidate:
     - ``nearest_sigmas``: normalised lateral distance to the nearest other kept candidate (inf
       if none).
     - ``pixel``: (row, column) of the peak pixel in the image.
-    - ``from_residual``: found by the residual pass, next to a brighter candidate.
+    - ``origin``: how it was found: ``"peak"`` (a local maximum of the filtered map),
+      ``"residual"`` (a maximum left after brighter neighbours' PSFs were taken out) or
+      ``"split"`` (one of two PSFs that fit a peak better than one; its ``significance`` is then
+      the square root of that likelihood ratio for the fainter of the two).
     """
 
     x_um: float
@@ -147,7 +150,7 @@ class Candidate:
     n_merged: int = 1
     nearest_sigmas: float = math.inf
     pixel: tuple[int, int] = (-1, -1)
-    from_residual: bool = False
+    origin: str = "peak"
 
 
 @dataclass(frozen=True)
@@ -374,6 +377,8 @@ def find_candidates(
     fit_half_width_sigmas: float = 2.0,
     passes: int = 2,
     model_error: float = 0.1,
+    split: bool = True,
+    split_min_sigmas: float = 1.5,
 ) -> Discovery:
     """Find emitter candidates in a coarse confocal map (see the module docstring).
 
@@ -408,6 +413,12 @@ def find_candidates(
         Relative error of a fitted PSF assumed in the residual test (its filtered model times
         this is added in quadrature to the shot noise), so that a real PSF's departure from a
         Gaussian by up to about this fraction does not create false neighbours.
+    split
+        Test every candidate for two emitters in one peak (likelihood ratio of a two-PSF over
+        a one-PSF fit, chi-square(3) threshold at ``false_alarms_per_map / n_candidates``).
+    split_min_sigmas
+        Least separation (normalised) of an accepted split; a PSF up to ~20 % wider than
+        ``sigma_um`` is fitted by two components closer than 1.5 sigma and so is not split.
     """
     image = _validate.finite_array("image_cps", image_cps, (None, None))
     if np.any(image < 0):
@@ -423,6 +434,7 @@ def find_candidates(
     if int(passes) != passes or passes < 1:
         raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
     model_error = float(_validate.non_negative("model_error", model_error))
+    split_min_sigmas = float(_validate.non_negative("split_min_sigmas", split_min_sigmas))
     pitch = np.array([x[1] - x[0], y[1] - y[0]])
 
     counts = np.rint(image * dwell).astype(np.int64)
@@ -440,10 +452,10 @@ def find_candidates(
     peaks = _local_maxima(s, s >= null.threshold, pitch, sigma)
     snr = null.snr(s)
     bmap = np.full(counts.shape, b)
-    found = []  # [x, y, amp_counts, significance, err_x, err_y, j, i, from_residual]
+    found = []  # [x, y, amp_counts, significance, err_x, err_y, j, i, origin]
     for j, i in peaks:
         xf, yf, amp, err = _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, fit_hw)
-        found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, False])
+        found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, "peak"])
     for _ in range(2):  # neighbours within a few sigma bias each other's fits
         found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
 
@@ -466,9 +478,22 @@ def find_candidates(
             break
         for j, i in new:
             xf, yf, amp, err = _fit_peak(counts, x, y, j, i, b + model, sigma, pitch, fit_hw)
-            found.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, True])
+            found.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, "residual"])
         for _ in range(2):
             found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
+
+    if split and found:
+        # unresolved pairs: a peak that two PSFs fit much better than one
+        lr_threshold = float(stats.chi2.isf(min(0.5, fa / len(found)), 3))
+        model = _render(found, counts.shape, x, y, sigma)
+        out = []
+        for k, f in enumerate(found):
+            own = _render([f], counts.shape, x, y, sigma)
+            rows = _try_split(f, counts, x, y, b + model - own, sigma, pitch, fit_hw,
+                              lr_threshold, split_min_sigmas)
+            out.extend(rows if rows is not None else [f])
+            del k
+        found = out
 
     raw = [[f[0], f[1], f[2] / dwell, *f[3:]] for f in found]
     merged = _merge_close(raw, sigma, min_sep)
@@ -478,7 +503,7 @@ def find_candidates(
     margin = np.maximum(sigma, pitch)
     cands = []
     for k, (row, n_merged, nearest) in enumerate(merged):
-        xf, yf, rate, z, ex, ey, j, i, from_residual = row
+        xf, yf, rate, z, ex, ey, j, i, origin = row
         del k
         pos = np.array([xf, yf])
         edge = bool(np.any(pos - lo < margin) or np.any(hi - pos < margin))
@@ -486,7 +511,7 @@ def find_candidates(
             x_um=float(xf), y_um=float(yf), rate_cps=float(rate), significance=float(z),
             edge=edge, close_pair=n_merged > 1, x_err_um=float(ex), y_err_um=float(ey),
             n_merged=int(n_merged), nearest_sigmas=float(nearest), pixel=(int(j), int(i)),
-            from_residual=bool(from_residual),
+            origin=str(origin),
         ))
     cands.sort(key=lambda c: -c.significance)
     return Discovery(
@@ -529,56 +554,40 @@ def _local_maxima(s: np.ndarray, above: np.ndarray, pitch: np.ndarray,
     return out
 
 
-def _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, half_width, iterations: int = 30):
-    """Poisson ML fit of bmap + A g around pixel (j, i): (x, y, A counts, (err_x, err_y)).
+def _fit_k(n, xg, yg, bb, sigma, theta, lo, hi, iterations: int = 40):
+    """Poisson ML fit of ``bb + sum_k A_k g(x - x_k, y - y_k)`` (fixed sigma) on pixels.
 
-    ``bmap`` is the expected count map without this emitter (background, plus fitted
-    neighbours).
-
-    Fisher scoring with step halving, the position kept within one pixel of the peak pixel and
-    A >= 0; the errors are the Cramér-Rao bounds at the fit.
+    ``theta`` (K, 3) rows (x, y, A) start the fit; ``lo``/``hi`` (K, 3) bound it. Fisher
+    scoring with step halving. Returns (theta, nll, fisher) at the fit.
     """
-    ny, nx = counts.shape
-    hx, hy = np.maximum(1, np.ceil(half_width * sigma / pitch)).astype(int)
-    js = slice(max(0, j - hy), min(ny, j + hy + 1))
-    is_ = slice(max(0, i - hx), min(nx, i + hx + 1))
-    n = counts[js, is_].astype(float).ravel()
-    xg, yg = (a.ravel() for a in np.meshgrid(x[is_], y[js]))
-    bb = np.maximum(bmap[js, is_].ravel(), 1e-9)
-    lo = np.array([x[i] - pitch[0], y[j] - pitch[1], 0.0])
-    hi = np.array([x[i] + pitch[0], y[j] + pitch[1], np.inf])
+    theta = np.array(theta, dtype=float)
+    k_em = theta.shape[0]
 
-    def parts(theta):
-        dx = (xg - theta[0]) / sigma[0]
-        dy = (yg - theta[1]) / sigma[1]
-        g = np.exp(-0.5 * (dx * dx + dy * dy))
-        lam = bb + theta[2] * g
-        jac = np.column_stack([theta[2] * g * dx / sigma[0], theta[2] * g * dy / sigma[1], g])
-        return lam, jac
+    def parts(th):
+        dx = (xg[:, None] - th[:, 0]) / sigma[0]
+        dy = (yg[:, None] - th[:, 1]) / sigma[1]
+        g = np.exp(-0.5 * (dx * dx + dy * dy))  # (pixels, K)
+        lam = bb + g @ th[:, 2]
+        jac = np.stack([th[:, 2] * g * dx / sigma[0], th[:, 2] * g * dy / sigma[1], g], axis=2)
+        return lam, jac.reshape(len(n), 3 * k_em)
 
     def nll(lam):
         return float(np.sum(lam - n * np.log(lam)))
 
-    # start: centroid of the excess counts in the 3x3 pixels around the peak
-    near = (np.abs(xg - x[i]) <= 1.01 * pitch[0]) & (np.abs(yg - y[j]) <= 1.01 * pitch[1])
-    excess = np.clip(n - bb, 0.0, None) * near
-    if excess.sum() > 0:
-        theta = np.array([np.sum(excess * xg) / excess.sum(), np.sum(excess * yg) / excess.sum(),
-                          max(float(counts[j, i] - bmap[j, i]), 1.0)])
-    else:
-        theta = np.array([x[i], y[j], 1.0])
     lam, jac = parts(theta)
     f_old = nll(lam)
+    eye = np.eye(3 * k_em)
     for _ in range(iterations):
         score = jac.T @ (n / lam - 1.0)
         fisher = (jac / lam[:, None]).T @ jac
         try:
-            step = np.linalg.solve(fisher + 1e-12 * np.eye(3) * np.trace(fisher), score)
+            step = np.linalg.solve(fisher + 1e-12 * eye * np.trace(fisher), score)
         except np.linalg.LinAlgError:
             break
+        step = step.reshape(k_em, 3)
         for _half in range(20):
             trial = np.clip(theta + step, lo, hi)
-            trial[2] = max(trial[2], 1e-6)
+            trial[:, 2] = np.maximum(trial[:, 2], 1e-6)
             lam_t, jac_t = parts(trial)
             f_new = nll(lam_t)
             if f_new <= f_old + 1e-12:
@@ -588,14 +597,98 @@ def _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, half_width, iterations: in
             break
         moved = np.abs(trial - theta)
         theta, lam, jac, f_old = trial, lam_t, jac_t, f_new
-        if moved[0] < 1e-5 * sigma[0] and moved[1] < 1e-5 * sigma[1]:
+        if np.all(moved[:, 0] < 1e-5 * sigma[0]) and np.all(moved[:, 1] < 1e-5 * sigma[1]):
             break
     fisher = (jac / lam[:, None]).T @ jac
+    return theta, f_old, fisher
+
+
+def _errors(fisher: np.ndarray) -> np.ndarray:
+    """(K, 3) Cramér-Rao standard errors from a Fisher matrix (nan if singular)."""
     try:
-        err = np.sqrt(np.maximum(np.diag(np.linalg.inv(fisher))[:2], 0.0))
+        var = np.diag(np.linalg.inv(fisher))
     except np.linalg.LinAlgError:
-        err = np.array([math.nan, math.nan])
-    return float(theta[0]), float(theta[1]), float(theta[2]), err
+        var = np.full(fisher.shape[0], np.nan)
+    return np.sqrt(np.maximum(var, 0.0)).reshape(-1, 3)
+
+
+def _window(counts, x, y, j, i, bmap, sigma, pitch, half_width):
+    ny, nx = counts.shape
+    hx, hy = np.maximum(1, np.ceil(half_width * sigma / pitch)).astype(int)
+    js = slice(max(0, j - hy), min(ny, j + hy + 1))
+    is_ = slice(max(0, i - hx), min(nx, i + hx + 1))
+    n = counts[js, is_].astype(float).ravel()
+    xg, yg = (a.ravel() for a in np.meshgrid(x[is_], y[js]))
+    bb = np.maximum(bmap[js, is_].ravel(), 1e-9)
+    return n, xg, yg, bb
+
+
+def _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, half_width):
+    """Poisson ML fit of bmap + A g around pixel (j, i): (x, y, A counts, (err_x, err_y)).
+
+    ``bmap`` is the expected count map without this emitter (background, plus fitted
+    neighbours). The position is kept within one pixel of the peak pixel and A >= 0; the
+    errors are the Cramér-Rao bounds at the fit.
+    """
+    n, xg, yg, bb = _window(counts, x, y, j, i, bmap, sigma, pitch, half_width)
+    # start: centroid of the excess counts in the 3x3 pixels around the peak
+    near = (np.abs(xg - x[i]) <= 1.01 * pitch[0]) & (np.abs(yg - y[j]) <= 1.01 * pitch[1])
+    excess = np.clip(n - bb, 0.0, None) * near
+    if excess.sum() > 0:
+        start = [np.sum(excess * xg) / excess.sum(), np.sum(excess * yg) / excess.sum(),
+                 max(float(counts[j, i] - bmap[j, i]), 1.0)]
+    else:
+        start = [x[i], y[j], 1.0]
+    lo = np.array([[x[i] - pitch[0], y[j] - pitch[1], 0.0]])
+    hi = np.array([[x[i] + pitch[0], y[j] + pitch[1], np.inf]])
+    theta, _, fisher = _fit_k(n, xg, yg, bb, sigma, [start], lo, hi)
+    err = _errors(fisher)[0]
+    return float(theta[0, 0]), float(theta[0, 1]), float(theta[0, 2]), err[:2]
+
+
+def _try_split(f, counts, x, y, bmap, sigma, pitch, half_width, lr_threshold, min_split):
+    """Test whether candidate ``f`` is two emitters; return the two rows, or None.
+
+    Fits one and two PSFs (plus ``bmap``) in a window of ``half_width + 1`` sigma; accepts two
+    when the likelihood ratio ``2 (nll_1 - nll_2)`` exceeds ``lr_threshold``, both amplitudes
+    are > 3 of their errors and the components are at least ``min_split`` sigma apart (a PSF
+    somewhat wider than assumed is fitted by two closer components, not split).
+    """
+    j, i = int(f[6]), int(f[7])
+    n, xg, yg, bb = _window(counts, x, y, j, i, bmap, sigma, pitch, half_width + 1.0)
+    big = np.array([[xg.min(), yg.min(), 0.0]] * 2)
+    top = np.array([[xg.max(), yg.max(), np.inf]] * 2)
+    one, nll1, _ = _fit_k(n, xg, yg, bb, sigma, [f[:3]], big[:1], top[:1])
+    # principal axis of the excess light (normalised coordinates)
+    w = np.clip(n - bb, 0.0, None)
+    if w.sum() <= 0:
+        return None
+    u = np.column_stack([(xg - one[0, 0]) / sigma[0], (yg - one[0, 1]) / sigma[1]])
+    cov = (u * w[:, None]).T @ u / w.sum()
+    evals, evecs = np.linalg.eigh(cov)
+    axis = evecs[:, -1] * sigma
+    best = None
+    for half_sep in (0.75, 1.5):
+        start = [[one[0, 0] + half_sep * axis[0], one[0, 1] + half_sep * axis[1], one[0, 2] / 2],
+                 [one[0, 0] - half_sep * axis[0], one[0, 1] - half_sep * axis[1], one[0, 2] / 2]]
+        two, nll2, fisher = _fit_k(n, xg, yg, bb, sigma, start, big, top)
+        if best is None or nll2 < best[1]:
+            best = (two, nll2, fisher)
+    two, nll2, fisher = best
+    lr = 2.0 * (nll1 - nll2)
+    err = _errors(fisher)
+    sep = float(np.hypot(*((two[0, :2] - two[1, :2]) / sigma)))
+    if not (lr >= lr_threshold and sep >= min_split and np.all(two[:, 2] > 3.0 * err[:, 2])):
+        return None
+    rows = []
+    order = np.argsort(-two[:, 2])
+    for rank, k in enumerate(order):
+        jj = int(np.argmin(np.abs(y - two[k, 1])))
+        ii = int(np.argmin(np.abs(x - two[k, 0])))
+        z = f[3] if rank == 0 else math.sqrt(max(lr, 0.0))
+        rows.append([two[k, 0], two[k, 1], two[k, 2], z, err[k, 0], err[k, 1], jj, ii,
+                     "split"])
+    return rows
 
 
 def _render(found: list, shape: tuple[int, int], x: np.ndarray, y: np.ndarray,
