@@ -194,6 +194,40 @@ def test_faint_neighbour_on_a_bright_flank_is_found_by_the_residual_pass():
     assert math.hypot(faint.x_um - 3.55, faint.y_um - 3.02) < 0.1
 
 
+def test_an_unresolved_pair_in_one_peak_is_split_into_two():
+    rng = np.random.default_rng(12)
+    pts, shape, x, y = scan_path(0, 0, 6, 6, 0.25)
+    dwell = 2e-3
+    em = [(3.0, 3.0, 120e3), (3.36, 3.05, 90e3)]  # 3 sigma_x apart: one peak at 0.25 µm pixels
+    img = poisson_map(rng, render(x, y, em), dwell)
+    whole = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, split=False,
+                            passes=1)
+    assert len(whole) == 1
+    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, passes=1)
+    assert len(res) == 2 and {c.origin for c in res} == {"split"}
+    for ex, ey, _ in em:
+        assert min(math.hypot(c.x_um - ex, c.y_um - ey) for c in res) < 0.1
+    assert len(find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)) == 2
+
+
+def test_a_somewhat_wider_psf_is_not_split():
+    rng = np.random.default_rng(13)
+    pts, shape, x, y = scan_path(0, 0, 12, 12, 0.2)
+    dwell = 2e-3
+    cx, cy = np.meshgrid(np.arange(1.5, 11, 3.0), np.arange(1.5, 11, 3.0))
+    xx, yy = np.meshgrid(x, y)
+    img = np.full(xx.shape, BG)
+    for ex, ey in zip(cx.ravel(), cy.ravel(), strict=True):  # PSF 10 % wider than assumed
+        img += 200e3 * np.exp(-0.5 * (((xx - ex) / (1.1 * SIG[0])) ** 2
+                                      + ((yy - ey) / (1.1 * SIG[1])) ** 2))
+    img = poisson_map(rng, img, dwell)
+    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+    assert len(res) == cx.size and all(c.origin == "peak" for c in res)
+    # without the least-separation guard the mismatch would be split: the guard is what works
+    loose = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, split_min_sigmas=0.0)
+    assert any(c.close_pair for c in loose)
+
+
 def test_close_maxima_are_merged_into_the_brighter_and_flagged():
     rng = np.random.default_rng(9)
     pts, shape, x, y = scan_path(0, 0, 4, 4, 0.05)
