@@ -210,22 +210,42 @@ def test_an_unresolved_pair_in_one_peak_is_split_into_two():
     assert len(find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)) == 2
 
 
-def test_a_somewhat_wider_psf_is_not_split():
-    rng = np.random.default_rng(13)
+def wide_psf_maps(rng, widen, maps=3):
+    """Maps of 16 bright emitters whose PSF is ``widen`` times wider than assumed."""
     pts, shape, x, y = scan_path(0, 0, 12, 12, 0.2)
     dwell = 2e-3
     cx, cy = np.meshgrid(np.arange(1.5, 11, 3.0), np.arange(1.5, 11, 3.0))
     xx, yy = np.meshgrid(x, y)
-    img = np.full(xx.shape, BG)
-    for ex, ey in zip(cx.ravel(), cy.ravel(), strict=True):  # PSF 10 % wider than assumed
-        img += 200e3 * np.exp(-0.5 * (((xx - ex) / (1.1 * SIG[0])) ** 2
-                                      + ((yy - ey) / (1.1 * SIG[1])) ** 2))
-    img = poisson_map(rng, img, dwell)
-    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
-    assert len(res) == cx.size and all(c.origin == "peak" for c in res)
-    # without the least-separation guard the mismatch would be split: the guard is what works
-    loose = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, split_min_sigmas=0.0)
-    assert any(c.close_pair for c in loose)
+    out = []
+    for _ in range(maps):
+        img = np.full(xx.shape, BG)
+        for ex, ey in zip(cx.ravel(), cy.ravel(), strict=True):
+            img += 200e3 * np.exp(-0.5 * (((xx - ex) / (widen * SIG[0])) ** 2
+                                          + ((yy - ey) / (widen * SIG[1])) ** 2))
+        out.append(poisson_map(rng, img, dwell))
+    return out, x, y, dwell, cx.size
+
+
+def test_single_emitters_are_not_split():
+    rng = np.random.default_rng(13)
+    maps, x, y, dwell, n = wide_psf_maps(rng, 1.0)
+    for img in maps:  # the right PSF: a false split is a < 0.01-per-map event
+        res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+        assert len(res) == n and all(c.origin == "peak" and not c.close_pair for c in res)
+
+
+def test_a_20_percent_wider_psf_is_not_flagged_thanks_to_the_split_separation_guard():
+    rng = np.random.default_rng(14)
+    maps, x, y, dwell, n = wide_psf_maps(rng, 1.2)
+    flags = [sum(c.close_pair for c in find_candidates(img, x, y, dwell_s=dwell,
+                                                       background_cps=BG))
+             for img in maps]
+    loose = [sum(c.close_pair for c in find_candidates(img, x, y, dwell_s=dwell,
+                                                       background_cps=BG,
+                                                       split_min_sigmas=1.0))
+             for img in maps]
+    assert sum(flags) == 0
+    assert sum(loose) > 0  # without the guard the mismatch is split into false close pairs
 
 
 def test_close_maxima_are_merged_into_the_brighter_and_flagged():

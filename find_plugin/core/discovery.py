@@ -22,12 +22,24 @@ Detection.
    is ignored).
 3. Local maxima of ``S`` above threshold (one per plateau) are refined to sub-pixel positions by
    a Poisson maximum-likelihood fit of ``b + A g`` on the raw counts (fixed sigma), which also
-   gives the peak rate above background and its Cramér-Rao position error.
+   gives the peak rate above background and its Cramér-Rao position error. Candidates a few
+   sigma apart are refitted with their neighbours' fitted PSFs held fixed.
+3a. Residual pass (``passes=2``): maxima of the filtered map minus the fitted PSFs, tested
+   against shot noise plus ``model_error`` of the fitted light, find a faint emitter on a bright
+   neighbour's flank. Split test (``split=True``): a peak that two PSFs fit better than one
+   (likelihood ratio, chi-square(3) at ``false_alarms_per_map / n_candidates`` and at least the
+   detection threshold squared), with the two at
+   least ``split_min_sigmas`` apart, becomes two candidates: pairs 3-6 sigma apart often make a
+   single peak in a coarse map. These two tests are approximate (Gaussian shot noise, the
+   asymptotic likelihood-ratio law) and assume the PSF is Gaussian to ~10 %; the exact bound of
+   step 2 covers the peaks of step 3 only. ``passes=1, split=False`` gives step 3 alone.
 4. Candidates closer than ``min_separation_sigmas`` (normalised lateral distance) are merged into
    the brighter one, flagged ``close_pair``. A survey focuses each candidate with FiND, whose
    capture range (~3 sigma) would take two starts that close to the same emitter, and a focus on
    either collects light from both; one start, marked as a possible double, serves it better than
    two. ``nearest_sigmas`` tells how far the next kept candidate is, for pairs resolved but close.
+   Emitters closer than ~1.5-2 sigma usually make one peak that passes as a single emitter
+   (one candidate, not flagged): a coarse map cannot tell them apart.
 5. A candidate within ``max(sigma, pixel)`` of the scanned region's border is kept with
    ``edge=True`` (part of its PSF may lie outside the map: the rate and position are less sure).
 """
@@ -378,7 +390,7 @@ def find_candidates(
     passes: int = 2,
     model_error: float = 0.1,
     split: bool = True,
-    split_min_sigmas: float = 1.5,
+    split_min_sigmas: float = 2.0,
 ) -> Discovery:
     """Find emitter candidates in a coarse confocal map (see the module docstring).
 
@@ -414,11 +426,13 @@ def find_candidates(
         this is added in quadrature to the shot noise), so that a real PSF's departure from a
         Gaussian by up to about this fraction does not create false neighbours.
     split
-        Test every candidate for two emitters in one peak (likelihood ratio of a two-PSF over
-        a one-PSF fit, chi-square(3) threshold at ``false_alarms_per_map / n_candidates``).
+        Test every candidate for two emitters in one peak: the likelihood ratio of a two-PSF
+        over a one-PSF fit must pass the chi-square(3) threshold at
+        ``false_alarms_per_map / n_candidates`` and, as a detection must, ``threshold_snr^2``.
     split_min_sigmas
-        Least separation (normalised) of an accepted split; a PSF up to ~20 % wider than
-        ``sigma_um`` is fitted by two components closer than 1.5 sigma and so is not split.
+        Least separation (normalised) of an accepted split. A PSF wider than ``sigma_um`` is
+        fitted by two close components (~0.9 sigma apart for 10 % wider, ~1.3 for 20 %); the
+        default 2 keeps a PSF up to ~20 % too wide from being split or flagged.
     """
     image = _validate.finite_array("image_cps", image_cps, (None, None))
     if np.any(image < 0):
@@ -484,7 +498,8 @@ def find_candidates(
 
     if split and found:
         # unresolved pairs: a peak that two PSFs fit much better than one
-        lr_threshold = float(stats.chi2.isf(min(0.5, fa / len(found)), 3))
+        lr_threshold = max(float(stats.chi2.isf(min(0.5, fa / len(found)), 3)),
+                           null.interior_snr**2)
         model = _render(found, counts.shape, x, y, sigma)
         out = []
         for k, f in enumerate(found):
