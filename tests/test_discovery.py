@@ -16,6 +16,8 @@ from find_plugin.core.discovery import (
 
 SIG = np.array([0.12, 0.10])
 BG = 1100.0
+#: For tests that count candidates exactly: a noise detection anywhere is then a 1e-4 event.
+TIGHT = 1e-4
 
 
 def render(x, y, emitters, bg=BG):
@@ -25,6 +27,12 @@ def render(x, y, emitters, bg=BG):
     for ex, ey, a in emitters:
         img += a * np.exp(-0.5 * (((xx - ex) / SIG[0]) ** 2 + ((yy - ey) / SIG[1]) ** 2))
     return img
+
+
+def find_tight(img, x, y, dwell, **kwargs):
+    """find_candidates with the true background and TIGHT false alarms."""
+    return find_candidates(img, x, y, dwell_s=dwell, background_cps=BG,
+                           false_alarms_per_map=TIGHT, **kwargs)
 
 
 def poisson_map(rng, rate, dwell):
@@ -163,7 +171,7 @@ def test_isolated_emitters_are_found_with_positions_consistent_with_their_errors
     amp = rng.uniform(60e3, 200e3, len(truth))
     img = poisson_map(rng, render(x, y, [(*p, a) for p, a in zip(truth, amp, strict=True)]),
                       dwell)
-    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+    res = find_tight(img, x, y, dwell)
     assert len(res) == len(truth)
     pos = res.positions_um()
     match = np.argmin(np.hypot(*(truth[:, None] - pos[None]).transpose(2, 0, 1)), axis=1)
@@ -185,9 +193,8 @@ def test_faint_neighbour_on_a_bright_flank_is_found_by_the_residual_pass():
     dwell = 5e-3
     em = [(3.0, 3.0, 200e3), (3.55, 3.02, 30e3)]  # 4.6 sigma_x apart, 1/7 as bright
     img = poisson_map(rng, render(x, y, em), dwell)
-    one = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, passes=1,
-                          split=False)
-    two = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+    one = find_tight(img, x, y, dwell, passes=1, split=False)
+    two = find_tight(img, x, y, dwell)
     assert len(one) == 1
     assert len(two) == 2 and sum(c.origin == "residual" for c in two) == 1
     faint = next(c for c in two if c.origin == "residual")
@@ -200,14 +207,13 @@ def test_an_unresolved_pair_in_one_peak_is_split_into_two():
     dwell = 2e-3
     em = [(3.0, 3.0, 120e3), (3.36, 3.05, 90e3)]  # 3 sigma_x apart: one peak at 0.25 µm pixels
     img = poisson_map(rng, render(x, y, em), dwell)
-    whole = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, split=False,
-                            passes=1)
+    whole = find_tight(img, x, y, dwell, split=False, passes=1)
     assert len(whole) == 1
-    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG, passes=1)
+    res = find_tight(img, x, y, dwell, passes=1)
     assert len(res) == 2 and {c.origin for c in res} == {"split"}
     for ex, ey, _ in em:
         assert min(math.hypot(c.x_um - ex, c.y_um - ey) for c in res) < 0.1
-    assert len(find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)) == 2
+    assert len(find_tight(img, x, y, dwell)) == 2
 
 
 def wide_psf_maps(rng, widen, maps=3):
@@ -230,19 +236,16 @@ def test_single_emitters_are_not_split():
     rng = np.random.default_rng(13)
     maps, x, y, dwell, n = wide_psf_maps(rng, 1.0)
     for img in maps:  # the right PSF: a false split is a < 0.01-per-map event
-        res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+        res = find_tight(img, x, y, dwell)
         assert len(res) == n and all(c.origin == "peak" and not c.close_pair for c in res)
 
 
 def test_a_20_percent_wider_psf_is_not_flagged_thanks_to_the_split_separation_guard():
     rng = np.random.default_rng(14)
     maps, x, y, dwell, n = wide_psf_maps(rng, 1.2)
-    flags = [sum(c.close_pair for c in find_candidates(img, x, y, dwell_s=dwell,
-                                                       background_cps=BG))
+    flags = [sum(c.close_pair for c in find_tight(img, x, y, dwell))
              for img in maps]
-    loose = [sum(c.close_pair for c in find_candidates(img, x, y, dwell_s=dwell,
-                                                       background_cps=BG,
-                                                       split_min_sigmas=1.0))
+    loose = [sum(c.close_pair for c in find_tight(img, x, y, dwell, split_min_sigmas=1.0))
              for img in maps]
     assert sum(flags) == 0
     assert sum(loose) > 0  # without the guard the mismatch is split into false close pairs
@@ -254,11 +257,10 @@ def test_close_maxima_are_merged_into_the_brighter_and_flagged():
     dwell = 2e-3
     em = [(2.0, 2.0, 150e3), (2.42, 2.0, 100e3)]  # 3.5 sigma_x apart: two maxima
     img = poisson_map(rng, render(x, y, em), dwell)
-    apart = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+    apart = find_tight(img, x, y, dwell)
     assert len(apart) == 2 and not any(c.close_pair for c in apart)
     assert all(abs(c.nearest_sigmas - 3.5) < 0.5 for c in apart)
-    merged = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG,
-                             min_separation_sigmas=4.0)
+    merged = find_tight(img, x, y, dwell, min_separation_sigmas=4.0)
     assert len(merged) == 1
     c = merged[0]
     assert c.close_pair and c.n_merged == 2
@@ -271,7 +273,7 @@ def test_candidates_at_the_border_are_kept_and_flagged():
     dwell = 2e-3
     em = [(0.06, 2.5, 150e3), (2.5, 4.95, 150e3), (2.5, 2.5, 150e3)]
     img = poisson_map(rng, render(x, y, em), dwell)
-    res = find_candidates(img, x, y, dwell_s=dwell, background_cps=BG)
+    res = find_tight(img, x, y, dwell)
     assert len(res) == 3
     by_pos = sorted(res, key=lambda c: (round(c.x_um), round(c.y_um)))
     assert by_pos[0].edge and by_pos[2].edge and not by_pos[1].edge

@@ -11,13 +11,20 @@ from find_plugin.core.drift import DriftTracker, steady_state_prediction_sigma
 SIG = np.array([0.12, 0.10, 0.37])  # µm
 V = np.array([0.004, 0.003, 0.002])  # µm/s
 RW = 0.002  # µm/sqrt(s)
+VW = 2e-5  # µm/s/sqrt(s): the velocity wanders too, as the filter assumes
 DT = 14.4  # s between emitters (500 emitters in 2 h)
 
 
-def trajectory(rng, n, p_wrong=0.0):
-    """Times, true drift and measured offsets (listing error 1 sigma, wrong emitters)."""
+def trajectory(rng, n, p_wrong=0.0, velocity=False):
+    """Times, true drift and measured offsets (listing error 1 sigma, wrong emitters).
+
+    The truth follows the filter's model: drift = integral of a wandering velocity (from V)
+    plus a random walk. With ``velocity`` the true velocities are returned too.
+    """
     t = DT * np.arange(1, n + 1)
-    drift = V * t[:, None] + np.cumsum(rng.normal(0, RW * math.sqrt(DT), (n, 3)), axis=0)
+    v = V + np.cumsum(rng.normal(0, VW * math.sqrt(DT), (n, 3)), axis=0)
+    drift = np.cumsum(v * DT, axis=0) + np.cumsum(rng.normal(0, RW * math.sqrt(DT), (n, 3)),
+                                                  axis=0)
     meas = drift + rng.normal(0, 1, (n, 3)) * SIG
     wrong = rng.random(n) < p_wrong
     wrong[:3] = False  # keep the first measurements honest (a separate test covers that)
@@ -25,6 +32,8 @@ def trajectory(rng, n, p_wrong=0.0):
     dist = rng.uniform(1.0, 3.0, n)  # a neighbour 1-3 µm away
     meas[wrong, 0] += dist[wrong] * np.cos(ang[wrong])
     meas[wrong, 1] += dist[wrong] * np.sin(ang[wrong])
+    if velocity:
+        return t, drift, meas, wrong, v
     return t, drift, meas, wrong
 
 
@@ -61,16 +70,14 @@ def test_velocity_estimate_converges_within_its_uncertainty():
     runs, n = 60, 120
     z2, sv = [], []
     for _ in range(runs):
-        t, drift, meas, _ = trajectory(rng, n)
+        t, drift, meas, _, v = trajectory(rng, n, velocity=True)
         tr = tracker()
         for k in range(n):
             tr.update(t[k], meas[k])
-        z2.append(np.sum(((tr.velocity_um_per_s - V) / tr.velocity_sigma_um_per_s) ** 2))
+        z2.append(np.sum(((tr.velocity_um_per_s - v[-1]) / tr.velocity_sigma_um_per_s) ** 2))
         sv.append(tr.velocity_sigma_um_per_s)
     dof = 3 * runs
-    # the filter also allows the velocity to wander (2e-5 µm/s/sqrt(s)) where the truth keeps
-    # it constant, so its stated sigma is if anything too large: an upper chi-square bound
-    assert np.sum(z2) <= stats.chi2.ppf(1 - 1e-4, dof)
+    assert stats.chi2.ppf(1e-4, dof) <= np.sum(z2) <= stats.chi2.ppf(1 - 1e-4, dof)
     # and it is sharp: better than 1 nm/s after 120 emitters (30 min)
     assert np.all(np.mean(sv, axis=0) < 1e-3)
 
@@ -91,20 +98,21 @@ def test_wrong_emitters_are_rejected_and_good_ones_kept():
 
 def test_an_early_outlier_does_not_capture_the_tracker():
     rng = np.random.default_rng(4)
-    t, drift, meas, _ = trajectory(rng, 40)
+    n = 40
+    t, drift, meas, _ = trajectory(rng, n + 1)
     meas[0, :2] += [1.5, -1.0]  # the very first emitter was the wrong one
     tr = tracker()
-    for k in range(40):
+    for k in range(n):
         tr.update(t[k], meas[k])
-    e = tr.predict(t[-1] + DT) - (drift[-1] + V * DT)
-    assert np.all(np.abs(e) <= 4.0 * tr.prediction_sigma_um(t[-1] + DT) + 4 * RW * math.sqrt(DT))
+    e = tr.predict(t[n]) - drift[n]  # at the next emitter
+    assert np.all(np.abs(e) <= 4.0 * tr.prediction_sigma_um(t[n]))
     assert tr.n_readmitted >= 1
 
 
 def test_a_sample_jump_is_reacquired_after_readmit_after_emitters():
     rng = np.random.default_rng(5)
     n, k_jump = 80, 50
-    t, drift, meas, _ = trajectory(rng, n)
+    t, drift, meas, _ = trajectory(rng, n + 1)
     jump = np.array([1.2, -0.8, 0.5])
     drift[k_jump:] += jump
     meas[k_jump:] += jump
@@ -113,10 +121,9 @@ def test_a_sample_jump_is_reacquired_after_readmit_after_emitters():
     assert status[k_jump : k_jump + 2] == ["rejected", "rejected"]
     assert status[k_jump + 2] == "readmitted"
     assert all(s == "accepted" for s in status[k_jump + 3 : k_jump + 6])
-    # right after re-acquisition the prediction is within 4 of its own sigma
-    e = tr.predict(t[-1] + DT) - (drift[-1] + V * DT)
-    s = np.hypot(tr.prediction_sigma_um(t[-1] + DT), RW * math.sqrt(DT))
-    assert np.all(np.abs(e) <= 4.0 * s)
+    # after re-acquisition the prediction at the next emitter is within 4 of its own sigma
+    e = tr.predict(t[n]) - drift[n]
+    assert np.all(np.abs(e) <= 4.0 * tr.prediction_sigma_um(t[n]))
 
 
 def test_failed_focus_is_ignored():
