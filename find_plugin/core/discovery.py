@@ -502,12 +502,11 @@ def find_candidates(
                            null.interior_snr**2)
         model = _render(found, counts.shape, x, y, sigma)
         out = []
-        for k, f in enumerate(found):
+        for f in found:
             own = _render([f], counts.shape, x, y, sigma)
             rows = _try_split(f, counts, x, y, b + model - own, sigma, pitch, fit_hw,
                               lr_threshold, split_min_sigmas)
             out.extend(rows if rows is not None else [f])
-            del k
         found = out
 
     raw = [[f[0], f[1], f[2] / dwell, *f[3:]] for f in found]
@@ -517,9 +516,8 @@ def find_candidates(
     hi = np.array([x[-1], y[-1]]) + pitch / 2.0
     margin = np.maximum(sigma, pitch)
     cands = []
-    for k, (row, n_merged, nearest) in enumerate(merged):
+    for row, n_merged, nearest in merged:
         xf, yf, rate, z, ex, ey, j, i, origin = row
-        del k
         pos = np.array([xf, yf])
         edge = bool(np.any(pos - lo < margin) or np.any(hi - pos < margin))
         cands.append(Candidate(
