@@ -101,6 +101,9 @@ class FocusOutcome:
     estimate_um: np.ndarray = field(default_factory=lambda: np.full(3, np.nan), repr=False)
     estimate_sd_um: np.ndarray = field(default_factory=lambda: np.full(3, np.nan), repr=False)
     p_in_zone: float = float("nan")
+    #: why the run fell back from its model-based method to the paper's six-point step ("" if
+    #: it did not)
+    fallback: str = ""
 
     @property
     def focused(self) -> bool:
