@@ -53,7 +53,6 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
-from scipy import stats
 
 from ..core import Calibration, GradientStep, SixPointStencil, TargetZone
 from ..core.cramer_rao import crb_measurements
@@ -61,11 +60,11 @@ from ..core.methods import DEFAULT_METHOD, Knowledge, Method, make_method
 from ..core.theory import optimal_parameters
 from . import baselines
 from .baselines import MethodTrace
+from .metrics import metrics
 from .montecarlo import random_directions, random_starts, run_focus
 from .noise import GaussianNoise, PoissonNoise
 
 R0 = 1.01
-SETTLE_S = 5e-3
 GAUSS_DWELL_S = 10e-3
 POISSON_PEAK_CPS = 100e3
 BACKGROUND_FRACTION = 0.1
@@ -142,63 +141,6 @@ def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
 def _renamed(method: Method, name: str | None) -> Method:
     method.name = name if name is not None else f"{method.name} (default)"
     return method
-
-
-# -- metrics ---------------------------------------------------------------------------------
-def _stay_index(trace: MethodTrace, zone: TargetZone) -> np.ndarray:
-    inside = zone.contains(trace.offsets)
-    t = inside.shape[0]
-    out = ~inside
-    last_out = np.where(out.any(axis=0), t - 1 - np.argmax(out[::-1], axis=0), -1)
-    return np.where(inside[-1], last_out + 1, t)  # t = never settles
-
-
-def _quantile_ci(sorted_idx: np.ndarray, q: float, m: np.ndarray) -> tuple:
-    n = sorted_idx.size
-    k = int(math.ceil(q * n)) - 1
-    lo = int(stats.binom.ppf(0.025, n, q)) - 1
-    hi = int(stats.binom.ppf(0.975, n, q))
-
-    def val(i):
-        i = min(max(i, 0), n - 1)
-        j = sorted_idx[i]
-        return None if j >= m.size else int(m[j])
-
-    return val(k), val(lo), val(hi)
-
-
-def _wilson(k: int, n: int) -> tuple[float, float]:
-    z = 1.959964
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
-
-
-def metrics(trace: MethodTrace, dwell_s: float, settle_s: float = SETTLE_S,
-            zone: TargetZone | None = None) -> dict:
-    """Return the metric row of ``trace`` (see the module docstring)."""
-    zone = zone or TargetZone()
-    m = trace.measurements
-    t_in = zone.t_focus(trace.offsets)
-    entered = t_in >= 0
-    entry = np.where(entered, m[np.maximum(t_in, 0)], np.inf)
-    n = entry.size
-    med = float(np.median(entry))
-    p95 = float(np.quantile(entry, 0.95, method="higher"))
-    succ = zone.success(trace.offsets)
-    k = int(succ.sum())
-    lo, hi = _wilson(k, n)
-    stay = np.sort(_stay_index(trace, zone))
-    fix, fix_lo, fix_hi = _quantile_ci(stay, 0.95, m)
-    seconds = None
-    if fix is not None:
-        j = int(np.searchsorted(m, fix))
-        seconds = float(m[j] * dwell_s + trace.moves[j] * settle_s)
-    return dict(method=trace.name, entry_med=None if math.isinf(med) else med,
-                entry_p95=None if math.isinf(p95) else p95, success=k / n,
-                success_ci=(round(lo, 4), round(hi, 4)), fix95=fix, fix95_ci=(fix_lo, fix_hi),
-                seconds=seconds, budget=int(m[-1]), n=n)
 
 
 # -- baseline tuning -----------------------------------------------------------------------
