@@ -78,17 +78,34 @@ def test_fix95_entry_and_seconds_on_a_hand_made_trace():
 
 
 def test_conditions_carry_the_bound_and_a_budget():
+    """Each condition's budget is clip(2.5 K_CR, 60, 800) rounded up to whole 12-measurement
+    blocks, K_CR being the condition's own bound; the Poisson SNR is N / sqrt(N + B)."""
+    from find_plugin.core.cramer_rao import crb_measurements
+
     conds = compare.conditions()
-    assert len(conds) == 15
-    by = {c["label"]: c for c in conds}
-    assert by["SNR 5"]["k_cr"] == pytest.approx(12.75, abs=0.01)
-    assert by["SNR 1"]["budget"] == 804
-    assert by["N 10"]["k_cr"] == pytest.approx(15.93, abs=0.01)
-    assert all(c["budget"] % 12 == 0 and c["budget"] >= 60 for c in conds)
+    assert {c["label"] for c in conds} >= {"SNR 1", "SNR 5", "SNR 20", "N 10", "N 100, B 10"}
+    for c in conds:
+        bound = (crb_measurements(snr=c["snr"]) if c["kind"] == "gauss" else
+                 crb_measurements(photons=c["photons"], background=c["background"]))
+        assert c["k_cr"] == pytest.approx(bound)
+        want = min(800.0, max(60.0, 2.5 * bound))
+        assert c["budget"] % 12 == 0 and want <= c["budget"] < want + 12
+        if c["kind"] == "poisson":
+            assert c["snr"] == pytest.approx(c["photons"] / math.sqrt(c["photons"]
+                                                                      + c["background"]))
 
 
-def test_qudi_raster_needs_several_times_the_default_at_snr_5():
-    """Tuned raster + fit vs the default method at SNR 5 (full benchmark: 90 vs 18)."""
+def test_tuned_raster_needs_several_times_the_default_at_snr_5():
+    """At SNR 5 the cheapest raster + fit that ends in the zone 95 % of the time costs at
+    least 3x the measurements after which 95 % of the default method's runs stay there (full
+    benchmark: ~90 vs ~16-20)."""
+    from find_plugin.core.methods import DEFAULT_METHOD, Knowledge, make_method
+
     c = next(c for c in compare.conditions() if c["label"] == "SNR 5")
     cfg = compare.tune_raster(baselines.raster_fit, c, 200, seed=5)
-    assert cfg["cost"] is not None and cfg["cost"] >= 60
+    assert cfg["cost"] is not None
+    starts = random_starts(600, 1.01, np.random.default_rng(6))
+    default = compare.find_trace(make_method(DEFAULT_METHOD, Knowledge(snr=5.0)), starts,
+                                 GaussianNoise(5.0), 60, np.random.default_rng(7))
+    fix = compare.metrics(default, 0.01)["fix95"]
+    assert fix is not None and cfg["cost"] >= 3 * fix

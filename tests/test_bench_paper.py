@@ -67,6 +67,19 @@ def test_bench_paper_command_writes_json(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "Fig. 3e" in proc.stdout
     data = json.loads(out.read_text())
-    for key in ("force", "snr", "r0", "survey", "track", "N", "seed", "wall_time_s"):
-        assert key in data
-    assert data["seed"] == 5
+    assert data["seed"] == 5 and data["quick"] is True
+    # the JSON holds the figures the tables print, and they say what the paper says (quick
+    # run: N = 1000 per SNR, so the 3-sigma binomial floor of a 100 % rate is ~99 %)
+    by_snr = {row["SNR"]: row for row in data["snr"]}
+    n = data["N"]["snr"]
+    fig3e = proc.stdout.split("Fig. 3e", 1)[1].splitlines()
+    for snr, row in by_snr.items():
+        line = next(ln for ln in fig3e if ln.startswith(f"| {snr:g} |"))
+        assert f"| {row['t_focus median']:g} |" in line
+    assert by_snr[5]["t_focus median"] <= 3
+    assert by_snr[5]["success within 60"] >= 1 - 3 * math.sqrt(0.01 * 0.99 / n) - 0.01
+    assert by_snr[20]["t_focus median"] <= 2
+    optimum = [row for row in data["force"] if row["table"] == "optimum"]
+    assert all(1.0 <= row["delta*"] <= 1.07 for row in optimum)  # the paper's delta_opt 1.03
+    # the survey's design learning rate (SNR 10): the paper's 1.48
+    assert data["survey"][0]["lambda design"] == pytest.approx(1.48, abs=0.005)

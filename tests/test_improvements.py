@@ -138,7 +138,6 @@ def test_ml_step_finds_a_noiseless_emitter(stencil):
 
 def test_ml_step_batch_equals_single_runs():
     starts = random_starts(3, 1.01, np.random.default_rng(4))
-    noise = GaussianNoise(5.0)
     batch = MaximumLikelihoodStep(snr=5.0)
     fb = Focuser(starts, delta=1.0, stencil=TetrahedralStencil(), rule=batch)
     rng = np.random.default_rng(5)
@@ -151,7 +150,6 @@ def test_ml_step_batch_equals_single_runs():
         for d in draws:
             single.tell(gaussian_psf(single.ask()) + d[i:i + 1])
         np.testing.assert_allclose(single.position[0], fb.position[i], atol=1e-10)
-    assert noise.snr == 5.0
 
 
 def test_ml_step_with_poisson_weights_converges():
@@ -284,8 +282,14 @@ def test_placed_step_keeps_a_confident_focus():
         kept = rule.p_in_zone >= 0.97
         kept_moves.append(np.abs(f.last_step[kept]).max(initial=0.0))
     assert max(kept_moves) == 0.0
-    assert (rule.p_in_zone[-1:] >= 0.97).all() or rule.p_in_zone.mean() > 0.9
-    assert ZONE.contains(f.position).mean() >= 0.99
+    # the keep decision is calibrated: of the runs kept at >= 97 % posterior probability, the
+    # share truly in the zone is >= 97 % minus 3 binomial standard errors
+    kept = rule.p_in_zone >= 0.97
+    n_kept = int(kept.sum())
+    assert n_kept >= 150
+    inside = ZONE.contains(f.position)
+    assert inside[kept].mean() >= 0.97 - 3 * math.sqrt(0.97 * 0.03 / n_kept)
+    assert inside.mean() >= 0.99
     with pytest.raises(ValueError, match="keep_probability"):
         PlacedMaximumLikelihoodStep(snr=5.0, keep_probability=1.0)
     with pytest.raises(ValueError, match="placement"):
@@ -313,14 +317,33 @@ def test_start_shell_prior_adds_radial_information_and_keeps_exact_fits():
 
 
 # -- Cramér-Rao bound --------------------------------------------------------------------------
-def test_crb_closed_forms():
-    chi = 7.814727903251178  # chi2_3(0.95)
-    for snr in (1.0, 2.0, 5.0):
-        assert crb_measurements(snr=snr) == pytest.approx(3 * chi * math.e / (0.2 * snr**2))
-    assert crb_measurements(snr=5.0) == pytest.approx(12.7456, rel=1e-4)
+def test_crb_predicts_the_in_zone_share_of_an_efficient_estimator():
+    """K samples at the emitter +- 1 sigma along the axes (K/3 per axis, J_max each) and a
+    prior-free ML fit: the share of estimates in the zone approaches the bound's prediction
+    chi2_3.cdf(r_eps^2 K J_max / 3) from below (Monte-Carlo, 4000 runs), and K_CR is where
+    that prediction reaches 95 %."""
+    from scipy import stats
+
+    snr, k, n = 5.0, 24, 4000
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1.0]])
+    rng = np.random.default_rng(31)
+    rule = MaximumLikelihoodStep(snr=snr, fit_amplitude=False, prior_sigma=1e3, iterations=8)
+    rule.reset(n)
+    for i in range(k):
+        x = np.repeat(axes[i % 6][None, None, :], n, axis=0)
+        y = gaussian_psf(x) + rng.standard_normal((n, 1)) / snr
+        rule.step(np.zeros((n, 3)), x, y, None, np.ones((n, 3)))
+    share = ZONE.contains(rule.estimate).mean()
+    j_max = max_information_per_sample(snr=snr)[0]
+    predicted = stats.chi2.cdf(ZONE.radius**2 * k * j_max / 3, 3)
+    se = math.sqrt(predicted * (1 - predicted) / n)
+    assert predicted - 0.03 <= share <= predicted + 3 * se
+    k_cr = crb_measurements(snr=snr)
+    assert stats.chi2.cdf(ZONE.radius**2 * k_cr * j_max / 3, 3) == pytest.approx(0.95)
+    # the bound scales as 1 / SNR^2 (Gaussian noise) and 1 / N (shot noise), floor 3
+    assert crb_measurements(snr=1.0) / crb_measurements(snr=2.0) == pytest.approx(4.0)
+    assert crb_measurements(photons=10.0) / crb_measurements(photons=20.0) == pytest.approx(2.0)
     assert crb_measurements(snr=100.0) == 3.0
-    assert crb_measurements(photons=10.0) == pytest.approx(3 * chi * math.e / (0.2 * 20.0),
-                                                           rel=1e-6)
     assert crb_measurements(photons=10.0, background=1.0) > crb_measurements(photons=10.0)
 
 
