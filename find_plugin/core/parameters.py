@@ -19,6 +19,11 @@ from .calibration import Calibration
 from .methods import Knowledge, Method, make_method, method_info
 
 
+#: A given SNR may exceed the calibration's shot-noise limit N / sqrt(N + B) by this factor (the
+#: calibration's I_max may be off); beyond it the two contradict each other.
+SNR_SLACK = 2.0
+
+
 def is_auto(value) -> bool:
     """Return whether ``value`` asks for the theory's choice (None, 0 or "auto")."""
     if value is None:
@@ -63,6 +68,13 @@ def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=N
     """
     method_info(method)  # ValueError listing the methods
     snr_value = calibration.shot_noise_snr if is_auto(snr) else _positive("snr", snr)
+    limit = calibration.shot_noise_snr
+    if snr_value > SNR_SLACK * limit:
+        raise ValueError(
+            f"snr {snr_value:g} is above what the calibration allows: I_max "
+            f"{calibration.peak_rate_cps:g} cps x dwell {calibration.dwell_s:g} s = "
+            f"{calibration.photons_at_peak:.3g} photons at the peak give a shot-noise SNR of "
+            f"at most {limit:.3g}; lengthen the dwell or lower the SNR")
     if not (np.isfinite(max_step_um) and max_step_um > 0):
         raise ValueError(f"max_step_um must be > 0 µm, got {max_step_um!r}")
     d = None if is_auto(delta) else _positive("delta", delta, "(normalised)")
