@@ -18,7 +18,6 @@ import numpy as np
 from .calibration import Calibration
 from .methods import Knowledge, Method, make_method, method_info
 
-
 #: A given SNR may exceed the calibration's shot-noise limit N / sqrt(N + B) by this factor (the
 #: calibration's I_max may be off); beyond it the two contradict each other.
 SNR_SLACK = 2.0
