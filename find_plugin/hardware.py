@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .instruments import backends
+from .instruments.errors import OpenFailed
 from .instruments.interfaces import Counter, Stage
 from .instruments.transport import ADDRESS_FORMS, AddressError, LinkWrapper
 from .loops.recovery import RecoveringCounter, RecoveringStage
@@ -33,6 +34,34 @@ DEFAULT_TIMEOUT_S = backends.DEFAULT_TIMEOUT_S
 
 class HardwareError(ValueError):
     """A hardware address is malformed or the hardware could not be opened (names which)."""
+
+
+class OpenError(HardwareError):
+    """The ``role`` ("stage" or "counter") at ``address`` could not be opened.
+
+    ``cause`` says why in one line (connection refused, no reply to ``*IDN?``, ...) and ``hint``
+    what to try; the message is ``"<role> <address>: <cause>; <hint>"``.
+    """
+
+    def __init__(self, role: str, address: str, cause: str, hint: str = "") -> None:
+        self.role = role
+        self.address = address
+        self.cause = cause
+        self.hint = hint
+        super().__init__(f"{role} {address}: {cause}" + (f"; {hint}" if hint else ""))
+
+
+def _open_one(role: str, address: str, **options: Any) -> Any:
+    """Open the ``role`` at ``address`` with its backend; OpenError naming the cause."""
+    opener = backends.open_stage if role == "stage" else backends.open_counter
+    try:
+        return opener(address, **options)
+    except OpenFailed as exc:
+        raise OpenError(role, address, exc.cause, exc.hint) from exc
+    except Exception as exc:  # noqa: BLE001 - a backend's own error: still one line
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        raise OpenError(role, address, f"cannot open it ({type(exc).__name__}: {text})",
+                        f"is this the {role}'s address?") from exc
 
 
 def check_address(argument: str, address: str, role: str = "stage") -> str:
@@ -90,6 +119,8 @@ def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULAT
     ``wrap_link`` wraps each byte link before the drivers see it (fault injection). The
     stage's servo state is NOT changed here (SafeStage refuses moves with the servo off).
     ``timeout_s`` bounds every read (s); ``recovery`` False returns the bare drivers.
+    Raises HardwareError for bad addresses and :class:`OpenError` (naming the stage or the
+    counter, the cause and what to try) when a device cannot be opened.
     """
     if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s <= 60):
         raise HardwareError(f"timeout_s must be in (0, 60] s, got {timeout_s!r}")
@@ -109,10 +140,10 @@ def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULAT
         hw = Hardware(stage=stage, counter=counter, microscope=microscope,
                       clock=microscope.clock)
     else:
-        stage = backends.open_stage(stage_address, timeout_s=timeout_s, wrap_link=wrap_link)
+        stage = _open_one("stage", stage_address, timeout_s=timeout_s, wrap_link=wrap_link)
         try:
-            counter = backends.open_counter(counter_address, timeout_s=timeout_s,
-                                            wrap_link=wrap_link)
+            counter = _open_one("counter", counter_address, timeout_s=timeout_s,
+                                wrap_link=wrap_link)
         except BaseException:
             stage.close()
             raise

@@ -4,7 +4,8 @@ import subprocess
 import sys
 
 from find_plugin.cli import build_parser
-from find_plugin.cli.commands import EXIT_HARDWARE_FAULT, _exit_code
+from find_plugin.cli.commands import _exit_code
+from find_plugin.cli.errors import EXIT_HARDWARE_FAULT
 from find_plugin.loops import columns as C
 
 
@@ -32,7 +33,7 @@ def test_focus_on_the_simulator_prints_the_csv_and_where_it_ended(tmp_path):
 def test_bad_parameter_is_one_clear_error_and_exit_2(tmp_path):
     proc = find_plugin("focus", "--dwell", "-1", "--output", str(tmp_path))
     assert proc.returncode == 2
-    assert "Dwell" in proc.stderr and "Traceback" not in proc.stderr
+    assert "--dwell = -1.0: must be" in proc.stderr and "Traceback" not in proc.stderr
     assert not list(tmp_path.glob("*.csv"))  # refused before any hardware or file
 
 

@@ -41,7 +41,7 @@ from find_plugin.procedures.validation import ParameterError
     (FocusProcedure, "max_iterations", 2.5, "Max iterations (max_iterations) = 2.5: must be an "
                                             "integer in [1, 100000]"),
     (FocusProcedure, "max_iterations", 0, "[1, 100000]"),
-    (FocusProcedure, "seed", -3, "Seed (seed) = -3"),
+    (FocusProcedure, "seed", -3, "Seed (seed) = -3: must be an integer in [0, 2147483647]"),
     (FocusProcedure, "stop_when_focused", "maybe", "must be true or false"),
     (FocusProcedure, "scenario", "moon", "must be one of default, dim, blinking"),
     (FocusProcedure, "emitter_name", "NV,1", "Emitter name (emitter_name)"),
@@ -107,29 +107,31 @@ def test_survey_files_are_checked(tmp_path):
 
 def test_startup_validates_before_opening_anything(tmp_path):
     procedure = FocusProcedure(dwell=math.nan)
-    with pytest.raises(HeadlessRunError) as info:
+    with pytest.raises(ParameterError, match="Dwell"):
         run_headless(procedure, tmp_path, progress=False)
-    assert info.value.status == Procedure.FAILED and procedure.closed_hardware is None
+    assert procedure.closed_hardware is None and not list(tmp_path.iterdir())
 
 
-def test_a_start_outside_the_travel_is_refused_before_any_motion(tmp_path):
+def test_a_start_outside_the_travel_is_refused_before_any_motion_and_any_file(tmp_path):
     procedure = FocusProcedure(go_to_start=True, start_x=150.0)
-    with pytest.raises(HeadlessRunError):
+    with pytest.raises(ParameterError, match=r"Start x .* inside the stage travel \[0, 100\]"):
         run_headless(procedure, tmp_path, progress=False)
     emulator = procedure.closed_hardware.microscope.stage_emulator
     assert not emulator.moves_log
     assert not any(c.startswith((b"MOV ", b"MVR ")) for c in emulator.log)
+    assert not list(tmp_path.iterdir())
 
 
-def test_a_survey_list_outside_the_travel_is_refused_before_any_motion(tmp_path):
+def test_a_survey_list_outside_the_travel_is_refused_before_any_motion_and_any_file(tmp_path):
     listed = tmp_path / "far.csv"
     listed.write_text("name,x_um,y_um,z_um\nA,50,50,50\nB,50,50,101\n", encoding="utf-8")
     procedure = SurveyProcedure(emitter_file=str(listed))
-    with pytest.raises(HeadlessRunError):
+    with pytest.raises(EmitterListError, match="line 3, field 'z_um': 101 µm outside the travel"):
         run_headless(procedure, tmp_path / "out", progress=False)
     emulator = procedure.closed_hardware.microscope.stage_emulator
     assert not emulator.moves_log
     assert not any(c.startswith((b"MOV ", b"MVR ")) for c in emulator.log)
+    assert not (tmp_path / "out").exists()
 
 
 def _cli(add, run, argv, capsys):
@@ -140,12 +142,16 @@ def _cli(add, run, argv, capsys):
 
 
 @pytest.mark.parametrize(("command", "argv", "words"), [
-    ("focus", ["--dwell", "nan"], "error: Dwell (dwell) = nan"),
-    ("focus", ["--max-iterations", "0"], "Max iterations (max_iterations) = 0"),
+    ("focus", ["--dwell", "nan"], "error: --dwell = nan"),
+    ("focus", ["--max-iterations", "0"], "--max-iterations = 0: must be an integer in [1, "),
     ("focus", ["--stage", "bogus"], "error: --stage 'bogus'"),
-    ("focus", ["--stage", "socket://127.0.0.1:1"], "must both be 'simulated'"),
-    ("track", ["--duration", "-1"], "Duration (duration) = -1.0"),
-    ("survey", ["--eps", "1.5"], "Epsilon (eps) = 1.5"),
+    ("focus", ["--stage", "socket://127.0.0.1:1"], "--stage and --counter must both be"),
+    ("track", ["--duration", "-1"], "--duration = -1.0"),
+    ("survey", ["--eps", "1.5"], "--eps = 1.5"),
+    ("focus", ["--box", "500"], "--box = 500.0: must be a finite number in [0.01, 100] um"),
+    ("focus", ["--peak-rate", "0"], "--peak-rate = 0.0"),
+    ("focus", ["--seed", "-1"], "--seed = -1: must be an integer in [0, 2147483647]"),
+    ("focus", ["--sigma", "0.1,0.1,20"], "--sigma (z) = 20.0: must be a finite number in"),
 ])
 def test_cli_prints_one_error_and_exits_2(tmp_path, capsys, command, argv, words):
     add, run = {"focus": (add_focus_arguments, run_focus_cli),
@@ -173,9 +179,6 @@ def test_cli_refuses_a_malformed_emitter_list(tmp_path, capsys, content, words):
     code, out, err = _cli(add_survey_arguments, run_survey_cli,
                           ["--emitters", str(listed), "--output", str(out_dir) + "/",
                            "--quiet"], capsys)
-    if "outside the travel" in words:  # travel is known only once the stage is open
-        assert code == 1 and "error:" in err
-        return
     assert code == 2 and words in err and str(listed) in err and err.count("\n") == 1
     assert not out_dir.exists()
 
@@ -201,7 +204,7 @@ def test_cli_has_no_traceback_for_bad_input():
     result = subprocess.run([sys.executable, "-m", "find_plugin.cli", "focus", "--dwell", "-2",
                              "--quiet"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
-    assert "Traceback" not in result.stderr and "Dwell (dwell) = -2.0" in result.stderr
+    assert "Traceback" not in result.stderr and "--dwell = -2.0" in result.stderr
 
 
 def test_validation_accepts_numpy_values():

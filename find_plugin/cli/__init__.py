@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 
 from . import commands
+from .errors import EXIT_INTERRUPTED, configure_logging, report
 
 # command -> (module, help); each module provides add_arguments(parser) and run(args) -> int
 COMMANDS = {
@@ -71,6 +74,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
         prog="find-plugin",
         description="FiND: few-shot 3D focusing on point-like emitters (simulator by default).",
     )
+    commands.add_logging_arguments(parser)
     made: dict[str, argparse.ArgumentParser] = {}
     sub = parser.add_subparsers(dest="command", required=True)
     _add(sub, COMMANDS, made)
@@ -79,8 +83,19 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     return parser, made
 
 
+def _interrupt(signum, frame) -> None:
+    from ..procedures.headless import Interrupted
+
+    raise Interrupted(signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the process exit code."""
+    """Run the command line; returns the process exit code (README "Exit codes").
+
+    SIGTERM and SIGHUP are handled like Ctrl-C (a clean stop, exit code 130). Any error is one
+    line on stderr (:func:`~.errors.report`); tracebacks only with ``--verbose`` or in the
+    ``--log-file``.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, leaves = build_parser()
     # First pass (help flags held back) finds the command; then its options are added.
@@ -88,12 +103,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments, run = _load(known._spec)
     add_arguments(leaves[known._spec])
     args = parser.parse_args(argv)
+    verbose = bool(getattr(args, "verbose", False))
+    try:
+        undo_logging = configure_logging(verbose, getattr(args, "log_file", None))
+    except OSError as exc:
+        sys.stderr.write(f"error: --log-file {args.log_file}: {exc.strerror or exc}\n")
+        return 2
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        for name in ("SIGTERM", "SIGHUP"):
+            if hasattr(signal, name):
+                saved[name] = signal.signal(getattr(signal, name), _interrupt)
     try:
         code = run(args)
         return code if isinstance(code, int) else 0  # some runners return their results
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        sys.stderr.write(f"\ninterrupted ({exc.args[0] if exc.args else 'SIGINT'})\n")
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - the one place: a line, no traceback
+        return report(exc, commands.FLAGS, verbose=verbose)
+    finally:
+        for name, handler in saved.items():
+            signal.signal(getattr(signal, name), handler)
+        undo_logging()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,9 +1,10 @@
 """The ``find-plugin focus | track | survey`` commands: arguments, validation, run, report.
 
-Each command builds its Procedure from the parsed arguments, validates it before any hardware is
-opened (one clear error, exit code 2), runs it headless
-(:func:`~find_plugin.procedures.headless.run_headless`) and prints the CSV path and a one-line
-summary.
+Each command builds its Procedure from the parsed arguments, validates it, then runs it headless
+(:func:`~find_plugin.procedures.headless.run_headless`), which opens the hardware and checks
+positions against the stage travel before the CSV is made; it prints the CSV path and a
+one-line summary. Every failure is one line from :func:`~.errors.report` with its exit code
+(:data:`~.errors.EXIT_CODES`): bad input or a device that cannot be opened leave no file.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 from ..loops import columns as C
+from .errors import EXIT_HARDWARE_FAULT, EXIT_OK, hardware_fault_text, is_hardware_fault, report
 
 if TYPE_CHECKING:  # PyMeasure is imported only when a command runs
     from pymeasure.experiment import Procedure
@@ -27,8 +29,36 @@ COMMANDS = {
     "survey": ("find_plugin.cli.commands:survey", "focus on a list of emitters"),
 }
 
+#: argument -> procedure parameter, for the options every job command has.
+_COMMON_MAP = {"dwell": "dwell", "max_iterations": "max_iterations", "eps": "eps",
+               "snr": "snr", "peak_rate": "peak_rate", "background": "background",
+               "delta": "delta", "learning_rate": "learning_rate", "box": "box_half_size",
+               "max_step": "max_step"}
+
+#: procedure parameter (and other names errors use) -> the flag a user typed.
+FLAGS = {param: "--" + arg.replace("_", "-") for arg, param in _COMMON_MAP.items()} | {
+    "seed": "--seed", "scenario": "--scenario", "stage_address": "--stage",
+    "counter_address": "--counter", "duration": "--duration", "decimate": "--decimate",
+    "emitter_file": "--emitters", "trace_periods": "--trace-periods", "output": "--output",
+    "sigma_x": "--sigma (x)", "sigma_y": "--sigma (y)", "sigma_z": "--sigma (z)",
+    "resume_from": "--output (the survey to resume)"}
+
 
 # -- command line -----------------------------------------------------------------------------
+def _floats(count_options: tuple[int, ...], what: str) -> Callable[[str], tuple[float, ...]]:
+    """An argparse type: comma-separated finite numbers, as many as one of ``count_options``."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if len(values) not in count_options or not all(v == v and abs(v) < 1e300
+                                                       for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return values
+    return parse
+
+
 def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
     parser.add_argument("--output", default=".", metavar="PATH",
                         help="CSV file or directory (a unique name is made in a directory); "
@@ -48,6 +78,10 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
                         help="SNR for the auto FiND parameters")
     parser.add_argument("--peak-rate", type=float, default=None, help="I_max in counts/s")
     parser.add_argument("--background", type=float, default=None, help="background counts/s")
+    parser.add_argument("--sigma", type=_floats((1, 3), "one or three numbers (µm)"),
+                        default=None, metavar="S[,SY,SZ]",
+                        help="PSF sigma in µm: one value for x, y, z or three (default: the "
+                             "paper's 0.107,0.107,0.357)")
     parser.add_argument("--delta", type=float, default=None, help="normalised step (0 auto)")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="normalised learning rate (0 auto)")
@@ -55,12 +89,24 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
                         help="bounding-box half-size in µm")
     parser.add_argument("--max-step", type=float, default=None, help="max step in µm")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_logging_arguments(parser, suppress=True)
 
 
-_COMMON_MAP = {"dwell": "dwell", "max_iterations": "max_iterations", "eps": "eps",
-               "snr": "snr", "peak_rate": "peak_rate", "background": "background",
-               "delta": "delta", "learning_rate": "learning_rate", "box": "box_half_size",
-               "max_step": "max_step"}
+def add_logging_arguments(parser: argparse.ArgumentParser, suppress: bool = False) -> None:
+    """Add ``--verbose`` and ``--log-file`` (``suppress``: no default, so that a value given
+    before the command is kept)."""
+    default = argparse.SUPPRESS if suppress else None
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        default=argparse.SUPPRESS if suppress else False,
+                        help="log progress and show tracebacks on stderr")
+    parser.add_argument("--log-file", metavar="PATH", default=default,
+                        help="append the full log (with tracebacks) to this file")
+
+
+def _add_auto_calibrate(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--auto-calibrate", action="store_true",
+                        help="measure sigma, I_max, background and SNR at the start "
+                             "(about 170 measurements) instead of using the values given")
 
 
 def _procedure_kwargs(args: argparse.Namespace) -> dict:
@@ -70,20 +116,25 @@ def _procedure_kwargs(args: argparse.Namespace) -> dict:
         value = getattr(args, arg, None)
         if value is not None:
             kw[param] = value
+    if args.sigma is not None:
+        sigma = args.sigma * 3 if len(args.sigma) == 1 else args.sigma
+        kw["sigma_x"], kw["sigma_y"], kw["sigma_z"] = sigma
+    if getattr(args, "auto_calibrate", False):
+        kw["auto_calibrate_first"] = True
     return kw
 
 
 def _check_hardware_args(args: argparse.Namespace) -> None:
-    from ..hardware import check_address
+    from ..hardware import SIMULATED, HardwareError, check_address
 
-    check_address("--stage", args.stage)
-    check_address("--counter", args.counter, "counter")
-
-
-def _refuse(exc: ValueError) -> int:
-    """Print one clear error for bad input (no traceback) and return the exit code 2."""
-    sys.stderr.write(f"error: {exc}\n")
-    return 2
+    stage = check_address("--stage", args.stage)
+    counter = check_address("--counter", args.counter, "counter")
+    if (stage == SIMULATED) != (counter == SIMULATED):
+        raise HardwareError("--stage and --counter must both be 'simulated' or both real "
+                            f"addresses (got {args.stage!r} and {args.counter!r})")
+    if stage != SIMULATED and stage.lower() == counter.lower():
+        raise HardwareError(f"--stage and --counter are the same address {stage!r}: the "
+                            "counter has its own port or device (e.g. the next TCP port)")
 
 
 def _f(value, digits: int = 4) -> str:
@@ -102,19 +153,9 @@ def _last_data_row(path: Path) -> dict | None:
     return dict(zip(header, cells, strict=False))
 
 
-def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``find-plugin focus`` options to ``parser`` and return it."""
-    _add_common(parser, "default")
-    return parser
-
-
-#: Exit code of a run that completed but ended on a hardware fault (status "error").
-EXIT_HARDWARE_FAULT = 3
-
-
 def _exit_code(code: int, row: dict | None) -> int:
     """Return the process exit code: the run's own, or 3 when it recorded a hardware fault."""
-    if code == 0 and row is not None and row.get(C.STATUS) == "error":
+    if code == EXIT_OK and row is not None and row.get(C.STATUS) == "error":
         return EXIT_HARDWARE_FAULT
     return code
 
@@ -130,39 +171,108 @@ def _make_procedure(cls, kw: dict, args: argparse.Namespace,
     return procedure
 
 
-def _run_and_report(procedure: Procedure, args: argparse.Namespace, out: TextIO,
-                    describe: Callable[[dict], str]) -> int:
-    """Run ``procedure``, print its CSV path and ``describe(last row)``; return the exit code."""
-    path, code = _run(procedure, args)
+def _verbose(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "verbose", False))
+
+
+def _run_job(procedure_cls, kw: dict, args: argparse.Namespace, out: TextIO,
+             describe: Callable[[Procedure, dict | None], str | None],
+             check: Callable[[], object] | None = None, resume_hint: str = "",
+             on_start: Callable[[Procedure, Path], object] | None = None) -> int:
+    """Validate, run and report one job; every failure is one line (see :mod:`.errors`)."""
+    from ..procedures.headless import HeadlessRunError, run_headless
+
+    flags = FLAGS
+    try:
+        procedure = _make_procedure(procedure_cls, kw, args, check)
+        path = run_headless(procedure, args.output, progress=not args.quiet,
+                            on_start=(lambda p: on_start(procedure, p)) if on_start else None)
+    except HeadlessRunError as exc:  # the run started: its CSV holds the rows so far
+        out.write(f"wrote {exc.path}\n")
+        line = describe(procedure, _last_data_row(exc.path))
+        if line:
+            out.write(line + "\n")
+        out.flush()
+        return report(exc, flags, resume_hint, verbose=_verbose(args))
+    except Exception as exc:  # noqa: BLE001 - bad input, a device that cannot be opened, a bug
+        return report(exc, flags, verbose=_verbose(args))
+    generated = getattr(procedure, "generated_list", None)
+    if generated is not None:
+        out.write(f"wrote {generated}\n")
     out.write(f"wrote {path}\n")
     row = _last_data_row(path)
-    if row is not None:
-        out.write(describe(row) + "\n")
-    return _exit_code(code, row)
+    line = describe(procedure, row)
+    if line:
+        out.write(line + "\n")
+    code = _exit_code(EXIT_OK, row)
+    fault = _run_fault(procedure)
+    if code == EXIT_OK and fault is not None:
+        code = EXIT_HARDWARE_FAULT
+    if code == EXIT_HARDWARE_FAULT:
+        out.flush()
+        why = fault or _ending_reason(procedure, row) or "see the CSV"
+        sys.stderr.write(f"error: the run ended on a hardware fault: {why}; data in {path}"
+                         + (f"; {resume_hint}" if resume_hint else "") + "\n")
+    return code
+
+
+def _run_fault(procedure: Procedure) -> str | None:
+    """Return the hardware fault that ended a completed run (a FocusOutcome's ``fault``)."""
+    fault = getattr(getattr(procedure, "outcome", None), "fault", None)
+    return hardware_fault_text(fault) if is_hardware_fault(fault) else None
+
+
+def _ending_reason(procedure: Procedure, row: dict | None) -> str:
+    """Return why the run ended: the outcome's reason, else the CSV's Reason column."""
+    reason = str(getattr(getattr(procedure, "outcome", None), "reason", "") or "")
+    if not reason and row is not None:
+        reason = str(row.get(C.REASON, "") or "")
+    return " ".join(reason.split()) if reason not in ("", "-") else ""
+
+
+def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``find-plugin focus`` options to ``parser`` and return it."""
+    _add_common(parser, "default")
+    _add_auto_calibrate(parser)
+    return parser
+
+
+def _describe_focus(procedure: Procedure, row: dict | None) -> str | None:
+    if row is None:
+        return None
+    return (f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
+            f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
+            f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}")
 
 
 def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
     """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
     from ..procedures.focus import FocusProcedure
 
-    try:  # bad input: one clear error before any hardware is opened
-        procedure = _make_procedure(FocusProcedure, _procedure_kwargs(args), args)
-    except ValueError as exc:
-        return _refuse(exc)
-    return _run_and_report(procedure, args, stream or sys.stdout, lambda row: (
-        f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
-        f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
-        f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}"))
+    return _run_job(FocusProcedure, _procedure_kwargs(args), args, stream or sys.stdout,
+                    _describe_focus)
 
 
 def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``find-plugin track`` options (``--duration SECONDS``) to ``parser``."""
     _add_common(parser, "drift")
+    _add_auto_calibrate(parser)
     parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS",
                         help="tracking duration in s (simulated time on the simulator)")
     parser.add_argument("--decimate", type=int, default=None,
                         help="write every n-th iteration row")
     return parser
+
+
+def _describe_track(procedure: Procedure, row: dict | None) -> str | None:
+    if row is None:
+        return None
+    reason = _ending_reason(procedure, None)
+    why = f" ({reason})" if reason else ""
+    return (f"tracking ended {row.get(C.STATUS, '?')}{why} after {_f(row.get(C.ELAPSED), 1)} s "
+            f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
+            f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
+            f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s")
 
 
 def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
@@ -173,30 +283,42 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     kw["duration"] = args.duration
     if args.decimate is not None:
         kw["decimate"] = args.decimate
-    try:  # bad input: one clear error before any hardware is opened
-        procedure = _make_procedure(TrackProcedure, kw, args)
-    except ValueError as exc:
-        return _refuse(exc)
-    return _run_and_report(procedure, args, stream or sys.stdout, lambda row: (
-        f"tracking ended {row.get(C.STATUS, '?')} after {_f(row.get(C.ELAPSED), 1)} s "
-        f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
-        f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "
-        f"{_f(row.get(C.VY), 5)}, {_f(row.get(C.VZ), 5)}) µm/s"))
+    return _run_job(TrackProcedure, kw, args, stream or sys.stdout, _describe_track)
 
 
 def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``find-plugin survey`` options (``--emitters FILE``) to ``parser``."""
+    """Add the ``find-plugin survey`` options (``--emitters FILE``, ``--travel``)."""
     _add_common(parser, "field")
     parser.add_argument("--emitters", default="", metavar="FILE",
                         help="emitter list CSV name,x_um,y_um,z_um (default: generate a "
                              "simulated field and write its list next to the output)")
     parser.add_argument("--trace-periods", type=int, default=None,
                         help="intensity-trace periods recorded at focus (0: none)")
+    parser.add_argument("--travel", type=_floats((2, 6), "LO,HI or X0,X1,Y0,Y1,Z0,Z1 (µm)"),
+                        default=None, metavar="LO,HI",
+                        help="stage travel in µm (LO,HI for every axis, or X0,X1,Y0,Y1,Z0,Z1) "
+                             "to check the emitter list against before connecting; the "
+                             "connected stage's own limits are always checked too")
     return parser
 
 
+def travel_limits(values: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Return ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) µm from ``--travel`` values."""
+    pairs = [values[0:2]] * 3 if len(values) == 2 else [values[0:2], values[2:4], values[4:6]]
+    for (lo, hi), axis in zip(pairs, "xyz", strict=True):
+        if not lo < hi:
+            raise ValueError(f"--travel: the {axis} range [{lo:g}, {hi:g}] µm is empty "
+                             "(give LO,HI with LO < HI)")
+    return tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
+
+
+def _describe_survey(procedure: Procedure, row: dict | None) -> str | None:
+    return getattr(procedure, "summary_text", None)
+
+
 def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
-    """Run a headless survey; resume when ``--output`` is an existing survey CSV."""
+    """Run a headless survey; an existing survey CSV as ``--output`` is resumed (with the
+    numbered files earlier resumes of it wrote) into a new numbered file."""
     from ..loops.emitters import read_emitter_list
     from ..procedures.survey import SurveyProcedure
 
@@ -208,26 +330,21 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     output = Path(args.output)
     if output.is_file():
         kw["resume_from"] = str(output)
-    try:  # bad input: one clear error before any hardware is opened
-        procedure = _make_procedure(SurveyProcedure, kw, args, check=(
-            (lambda: read_emitter_list(args.emitters)) if args.emitters else None))
-    except ValueError as exc:
-        return _refuse(exc)
-    if output.is_file():
-        out.write(f"resuming the survey in {output}\n")
-    path, code = _run(procedure, args)
-    if procedure.generated_list is not None:
-        out.write(f"wrote {procedure.generated_list}\n")
-    out.write(f"wrote {path}\n")
-    out.write(procedure.summary_text + "\n")
+
+    def check() -> None:
+        travel = travel_limits(args.travel) if args.travel is not None else None
+        if args.emitters:
+            read_emitter_list(args.emitters, travel)
+
+    def on_start(procedure: Procedure, path: Path) -> None:
+        if not procedure.resumed_files:
+            return
+        files = ", ".join(str(p) for p in procedure.resumed_files)
+        out.write(f"resuming the survey of {files}: {procedure.emitters_done_before} of "
+                  f"{procedure.emitters_total} emitters done; writing {path}\n")
+        out.flush()
+
+    code = _run_job(SurveyProcedure, kw, args, out, _describe_survey, check=check,
+                    resume_hint=f"rerun the same command (--output {output}) to resume",
+                    on_start=on_start)
     return code
-
-
-def _run(procedure: Procedure, args: argparse.Namespace) -> tuple[Path, int]:
-    from ..procedures.headless import HeadlessRunError, run_headless
-
-    try:
-        return run_headless(procedure, args.output, progress=not args.quiet), 0
-    except HeadlessRunError as exc:
-        sys.stderr.write(f"error: {exc}\n")
-        return exc.path, 1

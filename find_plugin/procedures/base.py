@@ -26,7 +26,14 @@ from pymeasure.experiment import (
 from ..core import PAPER_SIGMA_UM, Calibration
 from ..core.methods import method_names
 from ..core.parameters import RunParameters, resolve_parameters
-from ..hardware import SIMULATED, Hardware, HardwareError, check_address, open_hardware
+from ..hardware import (
+    SIMULATED,
+    Hardware,
+    HardwareError,
+    OpenError,
+    check_address,
+    open_hardware,
+)
 from ..loops.safety import SafeStage
 from ..sim.scenarios import scenario_names
 from .validation import validate_parameter
@@ -91,6 +98,8 @@ class FindProcedure(Procedure):
 
     #: Set by run_headless() / a window before the run: where the CSV goes (optional).
     output_path: Path | None = None
+    #: (lower, upper) travel limits of the opened stage, each (x, y, z) in µm (prepare()).
+    travel_um: tuple[np.ndarray, np.ndarray] | None = None
 
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
@@ -195,13 +204,61 @@ class FindProcedure(Procedure):
                              realtime=bool(self.realtime))
 
     # -- lifecycle ----------------------------------------------------------------------
-    def startup(self) -> None:
-        """Validate parameters, open the hardware and record where the run starts."""
+    def prepare(self) -> None:
+        """Validate, open the hardware and check all that needs it, before any file is made.
+
+        The headless runner calls this before it creates the Results file, so that a bad value,
+        a device that cannot be opened (:class:`~find_plugin.hardware.OpenError`), a servo that
+        is off or a position outside the stage travel leaves no file behind; ``startup()``
+        calls it when it has not run yet (the windows). Reads the travel limits
+        (:attr:`travel_um`, µm) and runs :meth:`_prepare_more`. On failure the hardware is
+        closed again (kept as ``closed_hardware``) and the error raised. Nothing moves here.
+        """
+        if self.hardware is not None:
+            return
         self.validate()  # one clear ValueError before anything is opened or moved
         self.run_parameters()
-        self.hardware = self.open()
-        if not self.hardware.stage.servo_on():
-            raise RuntimeError("closed-loop servo is off on the stage; switch it on first")
+        hw = self.open()
+        self.hardware = hw
+        try:
+            servo = self._ask_stage(hw, "SVO?", hw.stage.servo_on)
+            if not servo:
+                raise HardwareError(
+                    f"stage {self.stage_address}: the closed-loop servo is off; switch it on "
+                    "(SVO) first: find-plugin never moves an open-loop stage")
+            lower, upper = self._ask_stage(hw, "TMN?/TMX?", hw.stage.limits_um)
+            self.travel_um = (np.asarray(lower, dtype=float), np.asarray(upper, dtype=float))
+            self._prepare_more()
+        except BaseException:
+            self.release_hardware()
+            raise
+
+    def _ask_stage(self, hw: Hardware, what: str, query):
+        """Return ``query()``; a device that cannot answer it becomes an OpenError."""
+        try:
+            return query()
+        except (HardwareError, ValueError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - the stage is not usable: say so in one line
+            raise OpenError("stage", str(self.stage_address),
+                            f"it did not answer {what} ({' '.join(str(exc).split())})",
+                            "check the controller and its address") from exc
+
+    def _prepare_more(self) -> None:
+        """Subclass hook of :meth:`prepare`: checks against the opened hardware (travel)."""
+
+    def release_hardware(self) -> None:
+        """Close the hardware opened by :meth:`prepare` without moving (a run that never
+        started); kept as ``closed_hardware``."""
+        hw, self.hardware = self.hardware, None
+        if hw is not None:
+            self.closed_hardware = hw
+            hw.close()
+
+    def startup(self) -> None:
+        """Prepare (validate and open) unless done, and record where the run starts."""
+        self.prepare()
+        assert self.hardware is not None
         self._start_um = np.asarray(self.hardware.stage.target_um(), dtype=float)
         self._safe_um = self._start_um.copy()
         self.hardware_used = (

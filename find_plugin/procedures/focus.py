@@ -63,17 +63,17 @@ class FocusProcedure(FindProcedure):
         if bool(self.auto_calibrate_first) and not self.should_stop():
             self.auto_calibrate()
 
+    def _prepare_more(self) -> None:
+        """With "Go to start": the start must be inside the opened stage's travel."""
+        if bool(self.go_to_start) and self.travel_um is not None:
+            check_start_in_travel(self.start_goal_um(), self.travel_um)
+
     def _travel_to_start(self) -> None:
-        """Travel to the start position in checked transit steps (refused before any motion
-        when it is outside the stage travel)."""
+        """Travel to the start position in checked transit steps (a start outside the stage
+        travel was refused by prepare(), before any motion)."""
         assert self.hardware is not None
         goal = self.start_goal_um()
-        lower, upper = (np.asarray(v, dtype=float) for v in self.hardware.stage.limits_um())
-        for k, axis in enumerate("xyz"):
-            if not lower[k] <= goal[k] <= upper[k]:
-                raise ParameterError(f"start_{axis}", f"Start {axis}", float(goal[k]),
-                                     f"a position inside the stage travel "
-                                     f"[{lower[k]:g}, {upper[k]:g}] um")
+        check_start_in_travel(goal, self.hardware.stage.limits_um())
         transit = SafeStage(self.hardware.stage, max_step_um=float(self.transit_step))
         label = f" {self.emitter_name}" if self.emitter_name else ""
         if not transit.travel_to_um(goal, self.should_stop, settle_timeout_s=1.0):
@@ -108,6 +108,17 @@ class FocusProcedure(FindProcedure):
         self.emit("results", summary_row(outcome))
         self._completed = True
         log.info("FocusProcedure: %s", outcome.summary())
+
+
+def check_start_in_travel(goal_um, travel_um) -> None:
+    """Raise ParameterError (naming Start x/y/z and the travel, µm) when ``goal_um`` lies
+    outside ``travel_um`` = (lower, upper)."""
+    lower, upper = (np.asarray(v, dtype=float) for v in travel_um)
+    for k, axis in enumerate("xyz"):
+        if not lower[k] <= goal_um[k] <= upper[k]:
+            raise ParameterError(f"start_{axis}", f"Start {axis}", float(goal_um[k]),
+                                 f"a position inside the stage travel "
+                                 f"[{lower[k]:g}, {upper[k]:g}] um")
 
 
 def summary_row(outcome) -> dict:

@@ -1,17 +1,33 @@
 """Headless runs of the FiND procedures: Results + Worker and a text progress bar.
 
-``run_headless(procedure, output)`` writes a PyMeasure Results CSV (a fresh file: PyMeasure
-silently reloads an existing one instead of writing) and waits for the Worker by polling (a bare
-``Worker.join()`` aborts the run). The command line (:mod:`find_plugin.cli`) and the soak
-benchmark run procedures through it.
+``run_headless(procedure, output)`` does things in the order that leaves nothing behind when
+something is wrong:
+
+1. checks the output path (:func:`check_output`: no file or directory is made; a bad path is an
+   :class:`OutputError`);
+2. ``procedure.prepare()`` when the procedure has it (a FiND procedure: validate the parameters,
+   open the hardware, check positions against the stage travel; each failure raises its own
+   one-line error and closes what was opened);
+3. only then makes the fresh CSV (a new file: PyMeasure silently reloads an existing one
+   instead of writing) and runs a Worker, polling it (a bare ``Worker.join()`` aborts the run).
+
+Ctrl-C, SIGTERM and SIGHUP stop the run cleanly (like the window's Abort: the procedure halts
+the stage and writes its summary row); :class:`HeadlessRunError` then says which signal. The
+exception that failed a run is kept (``HeadlessRunError.cause``). The command line
+(:mod:`find_plugin.cli`) and the soak benchmark run procedures through it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import queue
+import signal
 import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TextIO
 
@@ -22,29 +38,100 @@ log = logging.getLogger(__name__)
 _PREFIX = {"FocusProcedure": "focus_", "TrackProcedure": "track_",
            "SurveyProcedure": "survey_"}
 
+#: Signals that stop a headless run cleanly, like Ctrl-C (a service manager, a closed terminal).
+STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
+                     if hasattr(signal, name))
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop signal arrived (``signum``; SIGINT is Ctrl-C)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class OutputError(ValueError):
+    """The output path cannot take a CSV: ``path``, ``cause`` and ``hint`` (what to try)."""
+
+    def __init__(self, path: str | Path, cause: str, hint: str = "") -> None:
+        self.path = str(path)
+        self.cause = cause
+        self.hint = hint
+        super().__init__(f"{path}: {cause}" + (f"; {hint}" if hint else ""))
+
 
 class HeadlessRunError(RuntimeError):
-    """A headless run failed or was aborted; ``path`` is the (valid) CSV written so far."""
+    """A headless run failed or was aborted; ``path`` is the (valid) CSV written so far.
 
-    def __init__(self, message: str, path: Path, status: int) -> None:
+    ``status`` is the PyMeasure status, ``cause`` the exception that failed the run (None when
+    aborted) and ``signal_name`` the stop signal that interrupted it ("SIGINT", "SIGTERM",
+    "SIGHUP"; None otherwise).
+    """
+
+    def __init__(self, message: str, path: Path, status: int,
+                 cause: BaseException | None = None, signal_name: str | None = None) -> None:
         super().__init__(message)
         self.path = path
         self.status = status
+        self.cause = cause
+        self.signal_name = signal_name
+
+
+def _is_directory_output(output: str | Path) -> bool:
+    return Path(output).is_dir() or str(output).endswith(("/", "\\"))
+
+
+def check_output(output: str | Path) -> None:
+    """Refuse (OutputError) an output path a CSV cannot be written to; creates nothing.
+
+    ``output`` is a directory (existing, or given with a trailing separator) or a file (a new
+    one, or an existing regular file: a numbered name is made beside it); at most the last
+    directory of the path is made, when its parent exists. Refused: a non-regular file
+    (``/dev/null``, a FIFO), a path under a regular file, a deeper missing directory (not made
+    silently) and a directory without write permission.
+    """
+    text = str(output)
+    if not text.strip():
+        raise OutputError(text, "empty path", "give a file or a directory")
+    path = Path(output)
+    if _is_directory_output(output):
+        directory = path
+        if path.exists() and not path.is_dir():
+            raise OutputError(text, "not a directory", "give a directory or a .csv file")
+    else:
+        if path.exists() and not path.is_file():
+            raise OutputError(text, "not a regular file or a directory",
+                              "give a .csv file or a directory")
+        directory = path.parent
+    target = directory if directory.exists() else directory.parent
+    for parent in [target, *target.parents]:
+        if parent.exists() and not parent.is_dir():
+            raise OutputError(text, f"{parent} is a file, not a directory",
+                              "choose a path in a directory")
+    if not target.exists():
+        raise OutputError(text, f"the directory {target} does not exist",
+                          f"create it first (mkdir -p {directory}) or choose another path")
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise OutputError(text, f"no permission to write in {target}",
+                          "choose a directory you can write to")
 
 
 def fresh_output_path(output: str | Path, procedure: Procedure | None = None) -> Path:
-    """Return a CSV path that does not exist yet.
+    """Return a CSV path that does not exist yet (see :func:`check_output` for the forms).
 
-    A directory (existing, or given with a trailing separator) gets a unique name from
-    PyMeasure's ``unique_filename``; an existing file gets ``<stem>_<n><suffix>`` beside it.
+    A directory gets a unique name from PyMeasure's ``unique_filename`` (it is made when only
+    its last part is missing); an existing file gets ``<stem>_<n><suffix>`` beside it.
     """
-    text = str(output)
+    check_output(output)
     path = Path(output)
-    if path.is_dir() or text.endswith(("/", "\\")):
-        path.mkdir(parents=True, exist_ok=True)
+    if _is_directory_output(output):
+        if not path.exists():
+            path.mkdir()
         prefix = _PREFIX.get(type(procedure).__name__, "find_") if procedure else "find_"
         return Path(unique_filename(str(path), prefix=prefix))
-    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.parent.exists():
+        path.parent.mkdir()
     if not path.suffix:
         path = path.with_suffix(".csv")
     if not path.exists():
@@ -62,26 +149,109 @@ def _bar(fraction: float, width: int = 30) -> str:
     return "[" + "#" * filled + "-" * (width - filled) + f"] {100 * fraction:5.1f} %"
 
 
+class _Worker(Worker):
+    """PyMeasure's Worker, keeping the exception that failed the run (``error``)."""
+
+    error: BaseException | None = None
+
+    def handle_error(self) -> None:
+        self.error = sys.exc_info()[1]
+        super().handle_error()
+
+
+def _raise_interrupted(signum, frame) -> None:
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt() -> Iterator[None]:
+    """While inside: SIGINT, SIGTERM and SIGHUP raise :class:`Interrupted` in the main thread
+    (elsewhere, or where signals cannot be set, nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    saved = {}
+    try:
+        for signum in STOP_SIGNALS:
+            saved[signum] = signal.signal(signum, _raise_interrupted)
+        yield
+    finally:
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
+
+
+def _make_results(procedure: Procedure, output: str | Path) -> Results:
+    """Create the fresh CSV (after prepare()); OutputError when the system refuses it (a
+    partly written file is removed: it was new)."""
+    path = None
+    try:
+        path = fresh_output_path(output, procedure)
+        procedure.output_path = path
+        return Results(procedure, str(path))
+    except OSError as exc:
+        if path is not None and path.is_file():
+            path.unlink()
+        where = Path(exc.filename).parent if getattr(exc, "filename", None) else output
+        raise OutputError(output, f"cannot create a file in {where} ({exc.strerror or exc})",
+                          "choose another path") from None
+
+
 def run_headless(procedure: Procedure, output: str | Path, progress: bool = True,
                  stream: TextIO | None = None, timeout_s: float | None = None,
-                 stop_after_s: float | None = None) -> Path:
+                 stop_after_s: float | None = None,
+                 on_start: Callable[[Path], object] | None = None) -> Path:
     """Run ``procedure`` in a PyMeasure Worker, writing a fresh CSV under ``output``.
 
-    Prints a progress bar on stderr (``progress``) and returns the CSV path. Raises
-    HeadlessRunError if the run FAILED or was ABORTED (the CSV stays valid). ``timeout_s``
-    aborts a run that takes longer (wall clock); ``stop_after_s`` requests a clean stop after
-    that many wall-clock seconds (like the window's Abort). Ctrl-C stops the run cleanly.
+    Before any file is made: :func:`check_output`, then ``procedure.prepare()`` if it has one
+    (their errors propagate: OutputError, ParameterError, OpenError, EmitterListError, ...).
+    ``on_start(path)`` is called once the CSV exists. Prints a progress bar on ``stream``
+    (default stderr) when ``progress``, and returns the CSV path. Raises HeadlessRunError if the
+    run FAILED or was ABORTED (the CSV stays valid). ``timeout_s`` aborts a run that takes
+    longer (wall clock, s); ``stop_after_s`` requests a clean stop after that many wall-clock
+    seconds (like the window's Abort). Ctrl-C, SIGTERM and SIGHUP stop the run cleanly.
     """
     stream = stream if stream is not None else sys.stderr
-    path = fresh_output_path(output, procedure)
-    procedure.output_path = path
-    results = Results(procedure, str(path))
-    worker = Worker(results)
+    check_output(output)
+    with stop_signals_interrupt():
+        prepare = getattr(procedure, "prepare", None)
+        if callable(prepare):
+            prepare()
+        try:
+            results = _make_results(procedure, output)
+        except BaseException:
+            release = getattr(procedure, "release_hardware", None)
+            if callable(release):
+                release()
+            raise
+        path = Path(procedure.output_path)
+        worker = _Worker(results)
+        worker.start()
+        signal_name = _wait(worker, procedure, progress, stream, timeout_s, stop_after_s,
+                            (lambda: on_start(path)) if on_start is not None else None)
+    status = procedure.status
+    if status != Procedure.FINISHED:
+        strings = getattr(Procedure, "STATUS_STRINGS", {})
+        label = str(strings.get(status, status)).lower()
+        if signal_name is not None:
+            label = f"interrupted by {signal_name}"
+        raise HeadlessRunError(f"run {label}; data so far in {path}", path, status,
+                               cause=worker.error, signal_name=signal_name)
+    return path
+
+
+def _wait(worker: Worker, procedure: Procedure, progress: bool, stream: TextIO,
+          timeout_s: float | None, stop_after_s: float | None,
+          first: Callable[[], object] | None = None) -> str | None:
+    """Poll ``worker`` until it ends (progress bar, time limits, stop signals); return the name
+    of the stop signal that interrupted the run, if any. ``first()`` is called at once."""
     t0 = time.monotonic()
     last_fraction, last_print = 0.0, 0.0
-    worker.start()
-    try:
-        while worker.is_alive():
+    signal_name: str | None = None
+    while worker.is_alive() or first is not None:
+        try:
+            if first is not None:
+                call, first = first, None
+                call()
             try:
                 item = worker.monitor_queue.get(timeout=0.05)
             except queue.Empty:
@@ -101,19 +271,16 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
                 worker.stop()
             if stop_after_s is not None and elapsed > stop_after_s:
                 worker.stop()
-    except KeyboardInterrupt:
-        stream.write("\ninterrupted: stopping the run cleanly ...\n")
-        worker.stop()
-        while worker.is_alive():
-            worker.join(timeout=0.5)
+        except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: stop cleanly, keep waiting
+            name = exc.args[0] if isinstance(exc, Interrupted) else "SIGINT"
+            if signal_name is None:
+                stream.write(f"\n{name}: stopping the run cleanly ...\n")
+                stream.flush()
+            signal_name = signal_name or name
+            worker.stop()
     worker.join(timeout=5.0)  # already finished: returns at once (never a bare join())
     if progress:
-        stream.write("\r" + _bar(1.0 if procedure.status == Procedure.FINISHED
-                                 else last_fraction) + "\n")
+        done = procedure.status == Procedure.FINISHED
+        stream.write("\r" + _bar(1.0 if done else last_fraction) + "\n")
         stream.flush()
-    status = procedure.status
-    if status != Procedure.FINISHED:
-        label = Procedure.STATUS_STRINGS.get(status, str(status)) if hasattr(
-            Procedure, "STATUS_STRINGS") else str(status)
-        raise HeadlessRunError(f"run {label.lower()}; data so far in {path}", path, status)
-    return path
+    return signal_name

@@ -2,13 +2,17 @@
 
 ``Emitter list`` "" on the simulator generates the "field" scenario's coarse list and writes it
 next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names an earlier
-(interrupted) survey CSV: its complete rows are copied first into this run's CSV and those
-emitters are skipped, so the new file holds exactly one row per emitter.
+(interrupted) survey CSV: its complete rows, and those of its numbered siblings
+(``k.csv``, ``k_1.csv``, ``k_2.csv``: what earlier resumes of it wrote), are copied first into
+this run's CSV and those emitters are skipped, so the new file holds exactly one row per
+emitter. Every listed position is checked against the opened stage's travel in ``prepare()``,
+before the CSV is made.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import tempfile
 from pathlib import Path
 
@@ -22,11 +26,50 @@ from pymeasure.experiment import (
 
 from ..loops import columns as C
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
-from ..loops.survey import read_survey_rows, survey
+from ..loops.survey import HARDWARE_FAULTS, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
 from .validation import ParameterError
 
 log = logging.getLogger(__name__)
+
+
+def resume_family(path: str | Path) -> list[Path]:
+    """Return ``path`` and its numbered siblings ``<stem>_<n><suffix>`` (the files earlier
+    resumes of the same output wrote), in order of ``n``."""
+    path = Path(path)
+    pattern = re.compile(re.escape(path.stem) + r"_(\d+)" + re.escape(path.suffix))
+    try:
+        entries = list(path.parent.iterdir())
+    except OSError:
+        entries = []
+    numbered = sorted((int(m.group(1)), p) for p in entries
+                      if (m := pattern.fullmatch(p.name)) and p.is_file())
+    return [path] + [p for _, p in numbered]
+
+
+def read_resume_rows(paths: list[Path]) -> list[dict]:
+    """Return the complete survey rows of ``paths``, one per emitter name (the first seen).
+
+    The first path must be a survey CSV (ValueError otherwise); a sibling that is not one is
+    skipped with a warning. So a survey killed twice and rerun on the same output continues
+    from all the work done, whichever file holds it.
+    """
+    rows: list[dict] = []
+    seen: set[str] = set()
+    for k, path in enumerate(paths):
+        try:
+            found = read_survey_rows(path)
+        except (OSError, ValueError, UnicodeError) as exc:
+            if k == 0:
+                raise ParameterError("resume_from", "Resume from", str(path),
+                                     f"a survey CSV ({exc})") from None
+            log.warning("not resuming from %s: %s", path, exc)
+            continue
+        for row in found:
+            if row[C.NAME] not in seen:
+                seen.add(row[C.NAME])
+                rows.append(row)
+    return rows
 
 
 class SurveyProcedure(FindProcedure):
@@ -56,6 +99,8 @@ class SurveyProcedure(FindProcedure):
         self.targets: list[EmitterTarget] = []
         self.previous_rows: list[dict] = []
         self.generated_list: Path | None = None
+        self.resumed_files: list[Path] = []
+        self._generated_text: str | None = None
         self.summary_text = "survey not run"
 
     def _validate_more(self) -> None:
@@ -80,32 +125,42 @@ class SurveyProcedure(FindProcedure):
                 raise ParameterError("resume_from", "Resume from", previous,
                                      f"a survey CSV ({exc})") from None
 
-    def startup(self) -> None:
-        """Validate, read (or generate) the emitter list and the rows to resume, then open
-        hardware."""
-        self.validate()  # before the resumed file is read and before any hardware is opened
+    def _prepare_more(self) -> None:
+        """Read the rows to resume (the named CSV and its numbered siblings) and the emitter
+        list (or the simulated field's), every position checked against the opened stage's
+        travel: EmitterListError naming the line and field, before any file is made."""
+        assert self.hardware is not None
         previous = str(self.resume_from).strip()
-        self.previous_rows = read_survey_rows(previous) if previous else []
-        super().startup()
-        lower, upper = self.hardware.stage.limits_um()
+        self.resumed_files = resume_family(previous) if previous else []
+        self.previous_rows = read_resume_rows(self.resumed_files)
         listed = str(self.emitter_file).strip()
         if listed:
-            self.targets = read_emitter_list(listed, (lower, upper))
+            self.targets = read_emitter_list(listed, self.travel_um)
             self.emitter_list_used = listed
         else:
             if self.hardware.microscope is None:
-                raise ValueError("Emitter list is required on real hardware (got '')")
-            text = self.hardware.microscope.scenario.emitter_list_csv()
-            self.generated_list = self._generated_list_path()
-            self.generated_list.write_text(text, encoding="utf-8")
-            self.targets = parse_emitter_list(text, (lower, upper), str(self.generated_list))
-            self.emitter_list_used = str(self.generated_list)
+                raise ParameterError("emitter_file", "Emitter list", listed,
+                                     "an emitter list CSV (required on real hardware)")
+            self._generated_text = self.hardware.microscope.scenario.emitter_list_csv()
+            self.targets = parse_emitter_list(self._generated_text, self.travel_um,
+                                              "<simulated field>")
         names = {t.name for t in self.targets}
         self.previous_rows = [r for r in self.previous_rows if r[C.NAME] in names]
         self.emitters_total = len(self.targets)
         self.emitters_done_before = len(self.previous_rows)
 
+    def startup(self) -> None:
+        """Prepare (validate, open, read the lists) unless done; write a generated list next
+        to the output CSV."""
+        super().startup()
+        if self._generated_text is not None:
+            self.generated_list = self._generated_list_path()
+            self.generated_list.write_text(self._generated_text, encoding="utf-8")
+            self.emitter_list_used = str(self.generated_list)
+
     def _generated_list_path(self) -> Path:
+        """Return ``<output stem>_emitters.csv`` beside the output (a temporary directory
+        when the output is not known)."""
         if self.output_path is not None:
             out = Path(self.output_path)
             return out.with_name(f"{out.stem}_emitters.csv")
@@ -131,15 +186,20 @@ class SurveyProcedure(FindProcedure):
             self.emit("results", row)
             self.emit("progress", float(100.0 * done / total))
 
-        outcome = survey(self.hardware.stage, self.hardware.counter, self.calibration(),
-                         self.targets, parameters=self.run_parameters(),
-                         max_iterations=int(self.max_iterations),
-                         bounding_box_um=float(self.box_half_size),
-                         transit_step_um=float(self.transit_step),
-                         max_rate_cps=float(self.max_rate),
-                         trace_periods=int(self.trace_periods), done_names=seen,
-                         should_stop=self.should_stop, on_emitter=on_emitter,
-                         clock=self.clock())
+        try:
+            outcome = survey(self.hardware.stage, self.hardware.counter, self.calibration(),
+                             self.targets, parameters=self.run_parameters(),
+                             max_iterations=int(self.max_iterations),
+                             bounding_box_um=float(self.box_half_size),
+                             transit_step_um=float(self.transit_step),
+                             max_rate_cps=float(self.max_rate),
+                             trace_periods=int(self.trace_periods), done_names=seen,
+                             should_stop=self.should_stop, on_emitter=on_emitter,
+                             clock=self.clock())
+        except HARDWARE_FAULTS:
+            self.summary_text = (f"survey stopped by a hardware fault: {done} of "
+                                 f"{len(self.targets)} emitters done")
+            raise
         self.outcome = outcome
         self.summary_text = outcome.summary()
         # the stage is left at the last emitter's focus (inside travel, halted)

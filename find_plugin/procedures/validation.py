@@ -38,6 +38,8 @@ class ParameterError(ValueError):
 
 def _range_text(parameter, kind: str) -> str:
     units = f" {parameter.units}" if getattr(parameter, "units", None) else ""
+    if isinstance(parameter, IntegerParameter):  # 2147483647, not 2.14748e+09
+        return f"{kind} in [{int(parameter.minimum)}, {int(parameter.maximum)}]{units}"
     return f"{kind} in [{parameter.minimum:g}, {parameter.maximum:g}]{units}"
 
 
