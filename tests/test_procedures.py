@@ -73,11 +73,13 @@ def test_focus_cli_prints_csv_and_final_position(tmp_path, capsys):
     assert np.all(np.abs(np.array(pos) - 50.0) / SIGMA <= 0.45)  # near the emitter (50, 50, 50)
 
 
-def test_bad_parameter_fails_before_motion(tmp_path):
+def test_bad_parameter_fails_before_motion_and_before_any_file(tmp_path):
+    from find_plugin.hardware import HardwareError
+
     proc = FocusProcedure(stage_address="not an address", counter_address="simulated")
-    with pytest.raises(HeadlessRunError) as info:
+    with pytest.raises(HardwareError, match="Stage address"):
         run_headless(proc, tmp_path, progress=False)
-    assert info.value.status == Procedure.FAILED and proc.closed_hardware is None
+    assert proc.closed_hardware is None and not list(tmp_path.iterdir())
 
 
 def test_track_procedure_follows_the_drift(tmp_path):

@@ -211,6 +211,7 @@ def _run_job(procedure_cls, kw: dict, args: argparse.Namespace, out: TextIO,
     if code == EXIT_HARDWARE_FAULT:
         out.flush()
         why = fault or _ending_reason(procedure, row) or "see the CSV"
+        why = why.removeprefix("hardware fault: ")
         sys.stderr.write(f"error: the run ended on a hardware fault: {why}; data in {path}"
                          + (f"; {resume_hint}" if resume_hint else "") + "\n")
     return code
@@ -268,7 +269,7 @@ def _describe_track(procedure: Procedure, row: dict | None) -> str | None:
     if row is None:
         return None
     reason = _ending_reason(procedure, None)
-    why = f" ({reason})" if reason else ""
+    why = f" ({reason})" if reason and reason != row.get(C.STATUS) else ""
     return (f"tracking ended {row.get(C.STATUS, '?')}{why} after {_f(row.get(C.ELAPSED), 1)} s "
             f"at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, mean "
             f"intensity {_f(row.get(C.INTENSITY), 3)}, drift ({_f(row.get(C.VX), 5)}, "

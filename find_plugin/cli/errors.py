@@ -166,16 +166,21 @@ class OneLineFormatter(logging.Formatter):
 
 
 def _console_filter(verbose: bool) -> Callable[[logging.LogRecord], bool]:
+    """Verbose: every record. Otherwise find-plugin's warnings only (a recovery, a re-opened
+    link): errors are summed up by the command's own last line (and logged in full to the log
+    file), so that a lost link is one line, not a page of tracebacks."""
     def keep(record: logging.LogRecord) -> bool:
         if not getattr(record, "console", True):
             return False
-        return verbose or record.name.startswith("find_plugin")
+        return verbose or (record.name.startswith("find_plugin")
+                           and record.levelno < logging.ERROR)
     return keep
 
 
 def configure_logging(verbose: bool = False, log_file: str | Path | None = None,
                       stream: TextIO | None = None) -> Callable[[], None]:
-    """Log find-plugin's warnings to ``stream`` (stderr) one line each (``verbose``: INFO and
+    """Log find-plugin's warnings to ``stream`` (stderr) one line each, errors not (the command
+    reports the error that ended it in one line; ``verbose``: INFO and
     up from every library, with tracebacks), and everything from INFO up with tracebacks to
     ``log_file`` (made on the first record). Returns a function that undoes this."""
     root = logging.getLogger()

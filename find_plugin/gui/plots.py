@@ -3,7 +3,8 @@
 
 - :class:`FocusTab`: intensity vs iteration with the 1 - eps line; XY and XZ trajectory with the
   target zone (ellipse of normalised radius r_eps = sqrt(2 eps), i.e. r_eps * sigma in µm, around
-  the current estimate of the focus: the latest position); the force map -F_res(lambda, delta) at
+  the current estimate of the focus: the latest position), the start (triangle) and end (square)
+  marked, with a legend; the force map -F_res(lambda, delta) at
   r_eps for the run's SNR, transparent where the force is repulsive, with the run's operating point
   and the theoretical optimum marked (the paper's Fig. 3c).
 - :class:`TrackTab`: intensity and x, y, z vs time, rolling and decimated (see its docstring).
@@ -46,6 +47,9 @@ class FocusTab(ResultsTab):
     the theory's optimum by a cross.
     """
 
+    #: Marks of a run's first and last position in the trajectory plots.
+    START_SYMBOL, END_SYMBOL, MARK_SIZE = "t1", "s", 12
+
     #: Grid of the force map, normalised units.
     LEARNING_RATES = np.linspace(0.02, 3.0, 150)
     DELTAS = np.linspace(0.05, 3.0, 150)
@@ -61,6 +65,17 @@ class FocusTab(ResultsTab):
         self.xz_plot = self._plot(1, 1, "Trajectory XZ", "x (µm)", "z (µm)")
         for plot in (self.xy_plot, self.xz_plot):
             plot.setAspectLocked(True)
+        # one legend entry per kind of mark (not per run): zone, start, end
+        self.xy_legend = self.xy_plot.addLegend(
+            offset=(5, 5), labelTextColor=_FOREGROUND, brush=pg.mkBrush(255, 255, 255, 210),
+            pen=pg.mkPen("#999999"))
+        self.xy_legend.addItem(pg.PlotDataItem(pen=pg.mkPen("#555555", width=1.5,
+                                                            style=QtCore.Qt.DashLine)),
+                               "target zone (r_eps around the focus)")
+        for symbol, label in ((self.START_SYMBOL, "start"), (self.END_SYMBOL, "end")):
+            self.xy_legend.addItem(pg.ScatterPlotItem(symbol=symbol, size=self.MARK_SIZE,
+                                                      brush=pg.mkBrush("#555555"),
+                                                      pen=pg.mkPen("#000000")), label)
         self.force_image = pg.ImageItem()
         self.force_plot.addItem(self.force_image)
         self.force_zero = pg.IsocurveItem(level=0.0, pen=pg.mkPen("#444444", width=1,
@@ -97,6 +112,11 @@ class FocusTab(ResultsTab):
         view.add("xz_path", self.xz_plot, pg.PlotDataItem(symbol="o", symbolSize=4))
         view.add("xy_zone", self.xy_plot, pg.PlotDataItem())
         view.add("xz_zone", self.xz_plot, pg.PlotDataItem())
+        for plane, plot in (("xy", self.xy_plot), ("xz", self.xz_plot)):
+            for mark, symbol in (("start", self.START_SYMBOL), ("end", self.END_SYMBOL)):
+                item = pg.ScatterPlotItem(symbol=symbol, size=self.MARK_SIZE)
+                item.setZValue(5)
+                view.add(f"{plane}_{mark}", plot, item)
         # a model-based method has no learning rate: no operating point on the force map
         point = ([lam], [delta]) if lam is not None else ([], [])
         view.add("operating_point", self.force_plot,
@@ -113,6 +133,11 @@ class FocusTab(ResultsTab):
         for role in ("xy_zone", "xz_zone"):
             view.items[role].setPen(self._pen(view, 1.5, QtCore.Qt.DashLine))
         view.items["eps_line"].setPen(pg.mkPen("#555555", width=1, style=QtCore.Qt.DashLine))
+        for plane in ("xy", "xz"):
+            for mark in ("start", "end"):
+                item = view.items[f"{plane}_{mark}"]
+                item.setPen(pg.mkPen("#000000", width=1))
+                item.setBrush(view.color)
         view.items["operating_point"].setPen(pg.mkPen("#000000", width=1))
         view.items["operating_point"].setBrush(view.color)
 
@@ -160,6 +185,10 @@ class FocusTab(ResultsTab):
         view.items["xy_path"].setData(*_finite(x, y))
         view.items["xz_path"].setData(*_finite(x, z))
         xs, ys, zs = _finite(x, y, z)
+        ends = [0, -1] if len(xs) else []
+        for plane, other in (("xy", ys), ("xz", zs)):
+            view.items[f"{plane}_start"].setData(xs[ends[:1]], other[ends[:1]])
+            view.items[f"{plane}_end"].setData(xs[ends[1:]], other[ends[1:]])
         if len(xs) == 0:
             view.items["xy_zone"].setData([], [])
             view.items["xz_zone"].setData([], [])

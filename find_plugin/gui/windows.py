@@ -125,6 +125,8 @@ class FindWindow(ManagedWindow):
         self.setWindowTitle(self.title)
         self.resize(1280, 860)
         self.tabs.setCurrentWidget(self.tab)
+        self.manager.running.connect(self.show_used_parameters)
+        self.manager.finished.connect(self.show_used_parameters)
 
     def make_tab(self) -> ResultsTab:
         """Return the FiND tab of this window."""
@@ -181,7 +183,19 @@ class FindWindow(ManagedWindow):
         results = Results(procedure, filename)
         experiment = self.new_experiment(results)
         self.manager.queue(experiment)
+        self.show_used_parameters(experiment)
         return experiment
+
+    def show_used_parameters(self, experiment) -> None:
+        """Show in the browser the delta and learning rate the run uses (not 0, "auto").
+
+        At queue time they are resolved from the parameters; once the run has started they
+        are those it recorded (after an auto-calibration, the calibrated ones).
+        """
+        displayed = list(getattr(self.browser, "display_parameters", ()))
+        for name, text in used_parameter_texts(experiment.procedure).items():
+            if name in displayed:
+                experiment.browser_item.setText(displayed.index(name) + 4, text)
 
     def report_invalid(self, error: Exception) -> None:
         """Log and show (a warning box) why a procedure was not queued."""
@@ -261,13 +275,16 @@ class FocusWindow(FindWindow):
         Each run has "Go to start" on at its emitter's coarse position (µm) and "Emitter name"
         set, so it first travels there in checked transit steps, then focuses; all other
         parameters are the current inputs. ``limits_um`` (lower, upper) goes to
-        ``read_emitter_list`` (positions outside are rejected, naming the line and field).
+        ``read_emitter_list`` (positions outside are rejected, naming the line and field);
+        by default the stage's own travel (:meth:`stage_travel_um`).
         Nothing is queued when the list or the inputs are invalid (ValueError naming the line
         and field, or the parameter). Returns the queued procedures. A run that fails does not
         stall the rest (see :meth:`_continue_after_failure`).
         """
         from ..loops.emitters import read_emitter_list
 
+        if limits_um is None:
+            limits_um = self.stage_travel_um()
         targets = read_emitter_list(path, limits_um=limits_um)
         cls = (self.procedure_class if "go_to_start" in parameter_names(self.procedure_class)
                else FocusProcedure)
@@ -286,11 +303,55 @@ class FocusWindow(FindWindow):
         log.info("Queued %d focus runs from %s", len(procedures), path)
         return procedures
 
+    def stage_travel_um(self):
+        """Return the (lower, upper) travel in µm of the stage the inputs name, or None.
+
+        The travel a run on that stage read when it opened it, else read now from the stage,
+        opened briefly (only while no run holds it); None when no run knows it yet and one is
+        running. Raises ValueError (an OpenError naming the cause) when it cannot be opened.
+        """
+        current = self.make_procedure()
+        address = str(getattr(current, "stage_address", ""))
+        for experiment in reversed(self.manager.experiments.queue):
+            procedure = experiment.procedure
+            travel = getattr(procedure, "travel_um", None)
+            if travel is not None and str(getattr(procedure, "stage_address", "")) == address:
+                return travel
+        if self.manager.is_running() or not callable(getattr(current, "open", None)):
+            log.warning("stage travel not known yet: emitter positions are checked at run time")
+            return None
+        current.validate()
+        hardware = current.open()
+        try:
+            return hardware.stage.limits_um()
+        finally:
+            hardware.close()
+
     def _continue_after_failure(self, experiment) -> None:
         """Start the next queued run after a failed emitter run (PyMeasure would stall)."""
         if (bool(getattr(experiment.procedure, "go_to_start", False))
                 and not self.manager.is_running() and self.manager.experiments.has_next()):
             self.manager.next()
+
+
+def used_parameter_texts(procedure: Procedure) -> dict[str, str]:
+    """Return the browser texts of "delta" and "learning_rate": the value the run uses, with
+    "(auto)" when it came from the theory (the parameter is 0); {} for other procedures."""
+    resolve = getattr(procedure, "run_parameters", None)
+    if not callable(resolve):
+        return {}
+    if (bool(getattr(procedure, "auto_calibrate_first", False))
+            and getattr(procedure, "auto_calibration", None) is None):
+        return {"delta": "auto (after calibration)", "learning_rate": "auto (after calibration)"}
+    try:
+        params = resolve()
+    except ValueError:
+        return {}
+    texts = {}
+    for name, value in (("delta", params.delta), ("learning_rate", params.learning_rate)):
+        auto = not float(getattr(procedure, name, 0.0) or 0.0) > 0
+        texts[name] = "-" if value is None else f"{value:.3g}" + (" (auto)" if auto else "")
+    return texts
 
 
 def emitter_parameters(name: str, position_um: Sequence[float]) -> dict[str, object]:
@@ -327,6 +388,18 @@ class SurveyWindow(FindWindow):
 
     def make_tab(self) -> ResultsTab:
         return SurveyTab()
+
+    def new_curve(self, wdg, results, color=None, **kwargs):
+        """PyMeasure's "Results Graph" of a survey: points, not a line through the emitters
+        (one row per emitter, in list order, is not a curve)."""
+        curve = super().new_curve(wdg, results, color=color, **kwargs)
+        if wdg is self.plot_widget:
+            curve.setPen(None)
+            curve.setSymbol("o")
+            curve.setSymbolSize(6)
+            curve.setSymbolPen(None)
+            curve.setSymbolBrush(curve.color)
+        return curve
 
 
 WINDOWS: dict[str, type[FindWindow]] = {

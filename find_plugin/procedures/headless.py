@@ -274,7 +274,8 @@ def _wait(worker: Worker, procedure: Procedure, progress: bool, stream: TextIO,
         except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: stop cleanly, keep waiting
             name = exc.args[0] if isinstance(exc, Interrupted) else "SIGINT"
             if signal_name is None:
-                stream.write(f"\n{name}: stopping the run cleanly ...\n")
+                stream.write(("\n" if progress else "") + f"{name}: stopping the run cleanly"
+                             " ...\n")
                 stream.flush()
             signal_name = signal_name or name
             worker.stop()
