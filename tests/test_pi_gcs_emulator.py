@@ -503,6 +503,7 @@ def test_fault_disconnect(link):
 
 # -- pyvisa-py TCPIP SOCKET --------------------------------------------------------------------
 def test_visa_tcpip_socket_transport():
+    pytest.importorskip("pyvisa_py")  # the ``visa`` extra
     lk = Link("visa")
     try:
         ctrl = lk.ctrl
@@ -563,6 +564,7 @@ def test_serial_device_path_and_asrl_resource(pty_emulator, form):
         ctrl = open_gcs(path, timeout_s=TIMEOUT_S)
         assert ctrl.adapter.connection.baudrate == 115200
     else:
+        pytest.importorskip("pyvisa_py")  # the ``visa`` extra
         ctrl = open_gcs(f"ASRL{path}::INSTR", timeout_s=TIMEOUT_S, visa_library="@py")
         assert ctrl.adapter.connection.baud_rate == 115200
     try:

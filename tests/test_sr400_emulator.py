@@ -215,6 +215,7 @@ def test_counter_protocol_adapter(rig):
 
 
 def test_open_sr400_over_pyvisa_socket():
+    pytest.importorskip("pyvisa_py")  # the ``visa`` extra
     clock = SimClock()
     emulator = SR400Emulator(clock, PoissonSource(1e5))
     with EmulatorServer(emulator) as server:

@@ -4,6 +4,9 @@
   GCS 2.0 to the E-727 emulator exactly as it talks to a controller on port 50000.
 - pyvisa-py with a raw ``TCPIP::127.0.0.1::PORT::SOCKET`` resource sends the SR400 counting
   sequence of its manual by hand (no driver of ours involved).
+
+Both clients come with the optional ``interop`` extra; each test skips cleanly without its
+client (``pip install -e ".[test]"`` alone runs the rest of the suite).
 """
 
 import time
@@ -16,14 +19,19 @@ from find_plugin.sim.e727 import E727Emulator
 from find_plugin.sim.server import EmulatorServer
 from find_plugin.sim.sr400 import SR400Emulator
 
-pipython = pytest.importorskip("pipython")
-from pipython.pidevice.gcscommands import GCSCommands  # noqa: E402
-from pipython.pidevice.gcsmessages import GCSMessages  # noqa: E402
-from pipython.pidevice.interfaces.pisocket import PISocket  # noqa: E402
+
+@pytest.fixture
+def pipython():
+    """PI's PIPython (the optional ``interop`` extra: PI's licence); the test skips without."""
+    return pytest.importorskip("pipython")
 
 
 @pytest.fixture
-def pi_device():
+def pi_device(pipython):
+    from pipython.pidevice.gcscommands import GCSCommands
+    from pipython.pidevice.gcsmessages import GCSMessages
+    from pipython.pidevice.interfaces.pisocket import PISocket
+
     emulator = E727Emulator(SimClock(), seed=1)
     with EmulatorServer(emulator) as server:
         with PISocket(host="127.0.0.1", port=server.port) as gateway:
@@ -58,7 +66,7 @@ def test_pipython_moves_waits_and_reads_back(pi_device):
     assert dev.IsControllerReady() is True
 
 
-def test_pipython_sees_the_controller_errors(pi_device):
+def test_pipython_sees_the_controller_errors(pi_device, pipython):
     dev, emulator = pi_device
     with pytest.raises(pipython.GCSError) as err:
         dev.MOV("1", 150.0)  # outside TMX: all-or-nothing, nothing moves
@@ -77,6 +85,7 @@ def test_pipython_sees_the_controller_errors(pi_device):
 
 def test_pyvisa_raw_session_counts_on_the_sr400_emulator():
     pyvisa = pytest.importorskip("pyvisa")
+    pytest.importorskip("pyvisa_py")  # the ``visa`` / ``interop`` extra
     clock = SimClock()
     rng = np.random.default_rng(4)
     emulator = SR400Emulator(clock, lambda t0, dt: int(rng.poisson(50e3 * dt)))

@@ -11,7 +11,6 @@ import sys
 
 import numpy as np
 import pytest
-from pymeasure.experiment import Procedure
 
 from find_plugin.cli.commands import (
     add_focus_arguments,
@@ -24,7 +23,7 @@ from find_plugin.cli.commands import (
 from find_plugin.hardware import HardwareError
 from find_plugin.loops.emitters import EmitterListError, read_emitter_list
 from find_plugin.procedures.focus import FocusProcedure
-from find_plugin.procedures.headless import HeadlessRunError, run_headless
+from find_plugin.procedures.headless import run_headless
 from find_plugin.procedures.survey import SurveyProcedure
 from find_plugin.procedures.track import TrackProcedure
 from find_plugin.procedures.validation import ParameterError

@@ -140,7 +140,7 @@ def report(exc: BaseException, flags: Mapping[str, str] | None = None, resume_hi
     stream = stream if stream is not None else sys.stderr
     problem = explain(exc, flags, resume_hint)
     causes = [exc]
-    if getattr(exc, "cause", None) is not None:
+    if isinstance(getattr(exc, "cause", None), BaseException):  # a failed run's own error
         causes.append(exc.cause)
     if verbose and problem.code != EXIT_INTERRUPTED:
         for item in causes:
