@@ -180,7 +180,10 @@ def survey(
             break
         result.rows.append(row)
         done.add(target.name)
-        log.info("survey: %s -> %s (t_focus %s)", target.name, row[C.OUTCOME], row[C.T_FOCUS])
+        log.info("survey: emitter %s: %s, t_focus %s (the survey's verdict: %d fixed focus "
+                 "iterations, then the trace at the averaged position)%s", target.name,
+                 row[C.OUTCOME], row[C.T_FOCUS] if row[C.T_FOCUS] >= 0 else "-",
+                 max_iterations, "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
         if on_emitter is not None:
             on_emitter(row)
     log.info("%s", result.summary())
