@@ -310,3 +310,7 @@ def test_verbose_shows_the_traceback_and_a_log_file_keeps_it(tmp_path):
     assert loud.returncode == 2 and "Traceback" in loud.stderr
     assert loud.stderr.splitlines()[-1].startswith("error: --stage")
     assert not list(tmp_path.glob("*.csv"))
+    bad_log = find_plugin("focus", "--log-file", "/proc/find.log", "--output", str(tmp_path),
+                          "--quiet")
+    assert_one_line_error(bad_log, 2, "--log-file /proc/find.log")
+    assert not list(tmp_path.glob("*.csv"))

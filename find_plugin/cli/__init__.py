@@ -15,7 +15,7 @@ import threading
 from collections.abc import Sequence
 
 from . import commands
-from .errors import EXIT_INTERRUPTED, configure_logging, report
+from .errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, configure_logging, report
 
 # command -> (module, help); each module provides add_arguments(parser) and run(args) -> int
 COMMANDS = {
@@ -107,8 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         undo_logging = configure_logging(verbose, getattr(args, "log_file", None))
     except OSError as exc:
-        sys.stderr.write(f"error: --log-file {args.log_file}: {exc.strerror or exc}\n")
-        return 2
+        sys.stderr.write(f"error: --log-file {args.log_file}: {exc.strerror or exc}; "
+                         "choose a file in a directory you can write to\n")
+        return EXIT_BAD_INPUT
     saved = {}
     if threading.current_thread() is threading.main_thread():
         for name in ("SIGTERM", "SIGHUP"):

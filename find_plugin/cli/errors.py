@@ -182,7 +182,8 @@ def configure_logging(verbose: bool = False, log_file: str | Path | None = None,
     """Log find-plugin's warnings to ``stream`` (stderr) one line each, errors not (the command
     reports the error that ended it in one line; ``verbose``: INFO and
     up from every library, with tracebacks), and everything from INFO up with tracebacks to
-    ``log_file`` (made on the first record). Returns a function that undoes this."""
+    ``log_file`` (appended to; OSError when it cannot be opened). Returns a function that
+    undoes this."""
     root = logging.getLogger()
     console = logging.StreamHandler(stream if stream is not None else sys.stderr)
     console.addFilter(_console_filter(verbose))
@@ -194,7 +195,8 @@ def configure_logging(verbose: bool = False, log_file: str | Path | None = None,
         console.setFormatter(OneLineFormatter())
     handlers: list[logging.Handler] = [console]
     if log_file is not None:
-        file_handler = logging.FileHandler(log_file, encoding="utf-8", delay=True)
+        # opened now, so that a path it cannot be written to is refused at once (OSError)
+        file_handler = logging.FileHandler(log_file, encoding="utf-8")
         file_handler.setLevel(logging.INFO)
         file_handler.setFormatter(logging.Formatter(
             "%(asctime)s %(levelname)s %(threadName)s %(name)s: %(message)s"))
