@@ -253,7 +253,8 @@ def test_a_lost_link_is_one_line_with_the_cause_and_exit_3(servers, tmp_path):
     assert text.endswith("\n")
     data = [ln for ln in text.splitlines() if not ln.startswith("#")]
     assert all(len(ln.split(",")) == len(data[0].split(",")) for ln in data)
-    assert data[-1].split(",")[-1] == "error"
+    last = dict(zip(data[0].split(","), data[-1].split(","), strict=True))
+    assert last[C.STATUS] == "error" and "hardware fault" in last[C.REASON]
 
 
 # -- 7. SIGTERM, SIGHUP and Ctrl-C stop cleanly ---------------------------------------------------

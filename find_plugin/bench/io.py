@@ -82,15 +82,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, help="also write the table as JSON to this path")
     parser.add_argument("-n", "--measurements", type=int, default=2000,
                         help="measurements per transport (default 2000)")
+    parser.add_argument("--quick", action="store_true",
+                        help="200 measurements per transport (a few seconds)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--markdown", type=Path, help="also write the markdown to this path")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``bench io`` from parsed arguments."""
-    if args.measurements < 10:
+    n = 200 if args.quick else args.measurements
+    if n < 10:
         raise SystemExit("--measurements must be >= 10")
-    rows = [measure(t, args.measurements, args.seed) for t in ("in-process", "tcp")]
+    rows = [measure(t, n, args.seed) for t in ("in-process", "tcp")]
     text = "\n".join([
         "# `find-plugin bench io`", "",
         "Software overhead per measurement (move, wait on target, count one dwell), simulated "

@@ -288,7 +288,11 @@ class _FocusRun:
             fault=fault, method=params.method, measurements=self.loop.measurements,
             estimate_um=self.estimate[0], estimate_sd_um=self.estimate[1],
             p_in_zone=self.estimate[2])
-        log.info("focus: %s", outcome.summary())
+        if self.stop_when_focused:
+            log.info("focus: %s", outcome.summary())
+        else:  # a fixed number of iterations: the caller (e.g. a survey) judges the outcome
+            log.debug("focus: %d fixed iterations done (the caller judges the outcome): %s",
+                      self.iteration, outcome.summary())
         return outcome
 
 

@@ -114,7 +114,8 @@ class FocusOutcome:
         """Return a one-line human summary."""
         x, y, z = self.final_um
         why = "" if self.focused else f" ({self.reason})"
-        return (f"{self.status}{why} after {self.iterations} iterations, t_focus={self.t_focus}, "
+        t_focus = self.t_focus if self.t_focus >= 0 else "-"
+        return (f"{self.status}{why} after {self.iterations} iterations, t_focus {t_focus}, "
                 f"final position ({x:.4f}, {y:.4f}, {z:.4f}) µm, intensity "
                 f"{self.final_intensity:.3f}")
 

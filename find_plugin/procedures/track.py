@@ -46,7 +46,7 @@ class TrackProcedure(FindProcedure):
 
     planned_duration = Metadata("Planned duration (s)", default=0.0, fmt="%.6g")
 
-    DATA_COLUMNS = list(C.TRACK_COLUMNS)
+    DATA_COLUMNS = [*C.TRACK_COLUMNS, C.REASON]  # Reason: on the summary row
 
     auto_calibrate_first = BooleanParameter(
         "Auto-calibrate", default=False,
@@ -92,7 +92,8 @@ class TrackProcedure(FindProcedure):
             C.ITERATION: int(outcome.iterations), C.ELAPSED: float(outcome.duration_s),
             C.X: x, C.Y: y, C.Z: z, C.RATE: float(prev.get(C.RATE, float("nan"))),
             C.INTENSITY: float(outcome.mean_intensity), C.VX: vx, C.VY: vy, C.VZ: vz,
-            C.REFOCUS: int(outcome.refocus_count), C.STATUS: str(outcome.status)})
+            C.REFOCUS: int(outcome.refocus_count), C.STATUS: str(outcome.status),
+            C.REASON: " ".join(str(outcome.reason).replace(",", ";").split())[:300] or "-"})
         self._safe_um = np.asarray(outcome.final_um, dtype=float)
         self._completed = True
         log.info("TrackProcedure: %s", outcome.summary())
