@@ -22,12 +22,15 @@ COMMANDS = {
     **commands.COMMANDS,
     "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
+    "report": ("find_plugin.reports.survey_report:cli", "write the HTML report of a survey CSV"),
 }
 BENCHMARKS = {
     "paper": ("find_plugin.bench.paper:cli", "reproduce the paper's figures"),
     "compare": ("find_plugin.bench.compare:cli", "FiND variants against the baselines"),
     "io": ("find_plugin.bench.io:cli", "software overhead per measurement"),
     "soak": ("find_plugin.bench.soak:cli", "simulated overnight survey with faults"),
+    "hardware": ("find_plugin.bench.hardware:cli", "methods through the real drivers and "
+                 "emulators, told only what a user knows"),
 }
 
 
