@@ -17,9 +17,12 @@ def find_plugin(*args, timeout=120):
 def test_every_command_is_listed():
     parser, leaves = build_parser()
     text = parser.format_help()
-    for command in ("focus", "track", "survey", "gui", "sim-server", "bench"):
+    for command in ("focus", "track", "survey", "gui", "sim-server", "report", "bench"):
         assert command in text
-    assert len(leaves) == 9  # 5 commands + 4 benchmarks
+    from find_plugin.cli import BENCHMARKS, COMMANDS
+
+    assert len(leaves) == len(COMMANDS) + len(BENCHMARKS)
+    assert {"paper", "compare", "io", "soak", "hardware"} <= set(BENCHMARKS)
 
 
 def test_focus_on_the_simulator_prints_the_csv_and_where_it_ended(tmp_path):
