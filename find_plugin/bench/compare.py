@@ -37,10 +37,13 @@ FiND variants all run through :func:`find_plugin.bench.montecarlo.run_focus` on 
 grid search on an independent tuning batch (rasters: 1000 runs, the cheapest grid with >= 95 %
 final in-zone; iterative optimisers: 200 runs, the smallest fix95).
 
-The default method (:data:`find_plugin.core.methods.DEFAULT_METHOD`) is run twice: told what
-the single-emitter conditions give (:data:`DEFAULT_KNOWLEDGE`: the emitter's peak is the
-calibrated I_max, the start is at 60 % intensity known to about +- 9 % of I_max), and
-uninformed (amplitude fitted, no start shell).
+The headline rows (:data:`REALISTIC`) give each method only what a user has
+(:mod:`~find_plugin.bench.realistic`: I_max and sigma known to +-10 %, the SNR to +-30 %, the
+background measured, no start distance). The default method
+(:data:`find_plugin.core.methods.DEFAULT_METHOD`) is also run told the exact calibration, and
+told what the single-emitter conditions give (:data:`DEFAULT_KNOWLEDGE`: the emitter's peak is
+the calibrated I_max, the start is at 60 % intensity known to about +- 9 % of I_max): those
+rows are labelled with what they are told and are not the headline.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ from .baselines import MethodTrace
 from .metrics import metrics
 from .montecarlo import random_directions, random_starts, run_focus
 from .noise import GaussianNoise, PoissonNoise
+from .realistic import realistic_trace
 
 R0 = 1.01
 GAUSS_DWELL_S = 10e-3
@@ -118,6 +122,12 @@ def condition_knowledge(c: dict, **told) -> Knowledge:
     return Knowledge(photons=c["photons"], background=c["background"], **told)
 
 
+#: The realistic rows (registry name -> label): every run told only what a user knows
+#: (:mod:`~find_plugin.bench.realistic`).
+REALISTIC = {DEFAULT_METHOD: "default, realistic (I_max, sigma +-10 %, SNR +-30 %, no start)",
+             "paper": "FiND-6 (paper), realistic (same knowledge)"}
+
+
 #: Registered methods run in every condition (label -> registry name); "shot-noise" needs
 #: Poisson counts and runs in those conditions only.
 VARIANTS = {"FiND-6 (paper)": "paper", "FiND-4 tetrahedral": "tetrahedral",
@@ -130,16 +140,18 @@ def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
     told = condition_knowledge(c, **DEFAULT_KNOWLEDGE)
     methods: dict[str, Callable[[], Method]] = {
         label: (lambda name=name: make_method(name, plain)) for label, name in VARIANTS.items()}
-    methods["default, uninformed"] = lambda: _renamed(
-        make_method(DEFAULT_METHOD, plain), "FiND-ML placed (default, amplitude fitted, no shell)")
-    methods["default"] = lambda: _renamed(make_method(DEFAULT_METHOD, told), None)
+    methods["default, exact calibration"] = lambda: _renamed(
+        make_method(DEFAULT_METHOD, plain), "default, told the exact I_max, sigma and SNR")
+    methods["default"] = lambda: _renamed(
+        make_method(DEFAULT_METHOD, told), "default, told the exact I_max and the 60 % start "
+        "shell (informed)")
     if c["kind"] == "poisson":
         methods["FiND-6 shot-noise params"] = lambda: make_method("shot-noise", plain)
     return methods
 
 
-def _renamed(method: Method, name: str | None) -> Method:
-    method.name = name if name is not None else f"{method.name} (default)"
+def _renamed(method: Method, name: str) -> Method:
+    method.name = name
     return method
 
 
@@ -285,6 +297,11 @@ def run_condition(ci: int, c: dict, seed: int, n_runs: int, n_tune: int) -> dict
     n_c = _condition_runs(c, n_runs)
     starts = random_starts(n_c, R0, np.random.default_rng([seed, ci, 999]))
     rows = []
+    # the headline: what a user has (I_max and sigma +-10 %, SNR +-30 %, no start distance)
+    for mi, (name, label) in enumerate(REALISTIC.items(), start=40):
+        tr = realistic_trace(name, c, starts, c["budget"], np.random.default_rng([seed, ci, mi]),
+                             label)
+        rows.append(metrics(tr, c["dwell_s"]))
     for mi, factory in enumerate(find_methods(c).values()):
         tr = find_trace(factory(), starts, noise, c["budget"],
                         np.random.default_rng([seed, ci, mi]))

@@ -19,6 +19,9 @@ from .fitting import batched_levenberg_marquardt
 from .stencils import CyclingStencil, Stencil
 from .zone import TargetZone
 
+#: The range the measured noise dispersion phi is kept in.
+DISPERSION_BOUNDS = (0.2, 25.0)
+
 
 class MaximumLikelihoodStep:
     """Move to the maximum-likelihood emitter position given every sample measured so far.
@@ -40,6 +43,13 @@ class MaximumLikelihoodStep:
 
     ``window`` keeps only the most recent samples (None: all), for tracking a drifting emitter.
     After every step ``estimate`` (N, 3) and ``amplitude`` (N,) hold the current fit.
+
+    ``snr``, ``photons`` and ``background`` may be per run ((N,) arrays: a batch of runs each
+    with its own calibration). ``noise_prior_dof``: when given, the noise level is measured
+    from the data rather than assumed: a dispersion phi (the Pearson chi-square of the
+    residuals per degree of freedom, with a prior worth ``noise_prior_dof`` samples at phi = 1,
+    clipped to [0.2, 25]) scales the model's variance, so a given SNR only seeds the estimate
+    and extra (technical) noise on top of shot noise is found; ``phi`` holds it per run.
     """
 
     def __init__(self, snr: float | None = None, photons: float | None = None,
@@ -47,12 +57,15 @@ class MaximumLikelihoodStep:
                  amplitude_prior_sd: float = 1.0, max_step: float = 1.0, iterations: int = 4,
                  refine_iterations: int = 2, warmup_steps: int = 30,
                  window: int | None = None, start_distance: float | None = None,
-                 start_distance_sd: float = 0.15) -> None:
+                 start_distance_sd: float = 0.15, noise_prior_dof: float | None = None
+                 ) -> None:
         if (snr is None) == (photons is None):
             raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
-        self.snr = None if snr is None else float(_validate.positive("snr", snr, allow_inf=True))
-        self.photons = None if photons is None else float(_validate.positive("photons", photons))
-        self.background = float(_validate.non_negative("background", background))
+        self.snr = None if snr is None else _validate.positive("snr", snr, allow_inf=True)
+        self.photons = None if photons is None else _validate.positive("photons", photons)
+        self.background = _validate.non_negative("background", background)
+        self.noise_prior_dof = (None if noise_prior_dof is None else
+                                float(_validate.positive("noise_prior_dof", noise_prior_dof)))
         self.fit_amplitude = bool(fit_amplitude)
         self.prior_sigma = float(_validate.positive("prior_sigma", prior_sigma))
         self.amplitude_prior_sd = float(_validate.positive("amplitude_prior_sd",
@@ -85,6 +98,7 @@ class MaximumLikelihoodStep:
         self._steps = 0
         self.estimate: np.ndarray | None = None
         self.amplitude = np.ones(self.n_runs)
+        self.phi = np.ones(self.n_runs)
 
     # buffers grow by doubling so that appending stays O(total samples)
     def _append(self, samples: np.ndarray, values: np.ndarray) -> None:
@@ -100,11 +114,33 @@ class MaximumLikelihoodStep:
         self._s[:, self._m: self._m + k] = values
         self._m += k
 
-    def _noise_var(self, model: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _per_run(value: np.ndarray) -> np.ndarray:
+        """A scalar or (N,) noise parameter as a column against (N, M) samples."""
+        return value[:, None] if value.ndim == 1 else value
+
+    def _model_var(self, model: np.ndarray) -> np.ndarray:
+        """Return the variance of each sample under the assumed noise model (no dispersion)."""
         if self.photons is None:
-            return np.full_like(model, 1.0 / self.snr**2)
-        n = self.photons
-        return (np.maximum(n * model, 1.0) + self.background) / n**2
+            return np.broadcast_to(1.0 / self._per_run(self.snr) ** 2, model.shape)
+        n, b = self._per_run(self.photons), self._per_run(self.background)
+        return (np.maximum(n * model, 1.0) + b) / n**2
+
+    def _noise_var(self, model: np.ndarray) -> np.ndarray:
+        phi = self.phi if self.phi.shape[0] == model.shape[0] else 1.0
+        return self._model_var(model) * (phi[:, None] if np.ndim(phi) else phi)
+
+    def _update_dispersion(self, theta: np.ndarray, x: np.ndarray, s: np.ndarray) -> None:
+        """Measure the noise level from the residuals of the fit ``theta`` (see the class)."""
+        if self.noise_prior_dof is None:
+            return
+        u = x - theta[:, None, :3]
+        a = theta[:, 3:4] if self.fit_amplitude else self.amplitude[:, None]
+        model = a * np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
+        chi2 = np.einsum("nm,nm->n", (model - s) ** 2, 1.0 / self._model_var(model))
+        dof = np.maximum(x.shape[1] - theta.shape[1], 0.0)
+        phi = (self.noise_prior_dof + chi2) / (self.noise_prior_dof + dof)
+        self.phi = np.clip(phi, *DISPERSION_BOUNDS)
 
     def _fit(self, theta: np.ndarray, x: np.ndarray, s: np.ndarray, iterations: int
              ) -> np.ndarray:
@@ -168,6 +204,7 @@ class MaximumLikelihoodStep:
         iterations = self.iterations if self._steps < self.warmup_steps else self.refine_iterations
         self._steps += 1
         theta = self._fit(theta, x, s, iterations)
+        self._update_dispersion(theta, x, s)
         self.estimate = theta[:, :3].copy()
         if self.fit_amplitude:
             self.amplitude = theta[:, 3].copy()
@@ -200,8 +237,8 @@ class MaximumLikelihoodStep:
         return np.linalg.inv(self.fisher())
 
     def __repr__(self) -> str:
-        noise = f"snr={self.snr!r}" if self.photons is None else (
-            f"photons={self.photons!r}, background={self.background!r}")
+        noise = f"snr={self.snr.tolist()!r}" if self.photons is None else (
+            f"photons={self.photons.tolist()!r}, background={self.background.tolist()!r}")
         return f"MaximumLikelihoodStep({noise}, fit_amplitude={self.fit_amplitude})"
 
 
@@ -233,11 +270,19 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
     The Focuser asks :meth:`sample_positions` for the planned samples (absolute positions, so
     a capped step or a ``move_to`` does not shift them); use it with :class:`RulePlacedStencil`,
     which supplies the number of points and the first iteration's samples.
+
+    ``sigma_spread`` s: the PSF width behind the normalisation is known to +-s (a calibration),
+    so the in-zone probabilities average over a true width f times it, f in [1 - s, 1 + s]
+    (:meth:`~find_plugin.core.zone.TargetZone.probability_inside`). After every step ``p_focus``
+    is the posterior probability that the focus (kept, or at the estimate) is in the zone, and
+    ``focused_at`` the number of samples at which it first reached ``decide_probability``
+    (-1: not yet; None: no decision).
     """
 
     def __init__(self, *args, points: int = 1, placement: str = "cycle", cycle: str = "axes",
                  radii=(0.75, 1.0, 1.25), keep_probability: float | None = None,
-                 eps: float = 0.1, scales=(1.0,), **kwargs) -> None:
+                 eps: float = 0.1, scales=(1.0,), sigma_spread: float = 0.0,
+                 decide_probability: float | None = None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         if int(points) != points or points < 1:
             raise ValueError(f"points must be an integer >= 1, got {points!r}")
@@ -255,15 +300,25 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         self.scales = np.asarray(scales, dtype=float).ravel()
         _validate.positive("scales", self.scales)
         self.keep_probability = keep_probability
+        if not 0.0 <= sigma_spread < 1.0:
+            raise ValueError(f"sigma_spread must be in [0, 1), got {sigma_spread!r}")
+        self.sigma_spread = float(sigma_spread)
+        if decide_probability is not None and not 0.0 < decide_probability < 1.0:
+            raise ValueError(f"decide_probability must be in (0, 1) or None, got "
+                             f"{decide_probability!r}")
+        self.decide_probability = decide_probability
         self.zone = TargetZone(eps)
         self.next_samples: np.ndarray | None = None
         self.p_in_zone: np.ndarray | None = None
+        self.p_focus: np.ndarray | None = None
 
     def reset(self, n_runs: int) -> None:
         """Forget all samples, estimates and planned samples (batch of ``n_runs``)."""
         super().reset(n_runs)
         self.next_samples = None
         self.p_in_zone = None
+        self.p_focus = None
+        self.focused_at = np.full(self.n_runs, -1)
         if hasattr(self, "cycle"):
             self.cycle.reset()
             self.cycle.offsets(np.ones((1, 3)))  # the first iteration used the first directions
@@ -288,12 +343,22 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
     def step(self, position, samples, values, stencil, delta) -> np.ndarray:
         """Fit, move the focus to the estimate (unless kept) and plan the next samples."""
         move = super().step(position, samples, values, stencil, delta)
-        need_cov = self.keep_probability is not None or self.placement == "a-optimal"
+        need_cov = (self.keep_probability is not None or self.decide_probability is not None
+                    or self.placement == "a-optimal")
         cov = self.covariance() if need_cov else None
+        if need_cov:
+            self.p_in_zone = self.zone.probability_inside(self.estimate - position, cov,
+                                                          self.sigma_spread)
         if self.keep_probability is not None:
-            self.p_in_zone = self.zone.probability_inside(self.estimate - position, cov)
             keep = self.p_in_zone >= self.keep_probability
             move = np.where(keep[:, None], 0.0, move)
+        if self.decide_probability is not None:
+            # where the focus is after this step: kept, or at the estimate unless the move
+            # was capped (then it is still on its way)
+            self.p_focus = self.zone.probability_inside(self.estimate - position - move, cov,
+                                                        self.sigma_spread)
+            newly = (self.focused_at < 0) & (self.p_focus >= self.decide_probability)
+            self.focused_at = np.where(newly, self._m, self.focused_at)
         if self.placement == "cycle":
             scale = self.scales[min(self._steps, self.scales.size - 1)]
             plan = self.cycle.offsets(delta * scale)

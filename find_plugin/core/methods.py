@@ -36,21 +36,29 @@ class Knowledge:
     I_max) or as ``photons`` at the peak per measurement plus ``background`` photons per
     measurement (Poisson counts; the equivalent SNR is N / sqrt(N + B)).
 
-    - ``amplitude_known``: the emitter's peak is the calibrated I_max (the single-emitter
-      benchmark conditions); False: it is fitted with a prior N(1, ``amplitude_sd``^2).
-    - ``start_distance``: the normalised distance the start is believed to be from the emitter
-      (sets the width of the position prior); ``start_distance_sd``: when given, the emitter is
-      also known to lie on the shell |mu - start| = start_distance +- start_distance_sd (a
+    - ``amplitude_known``: the emitter's peak is exactly the calibrated I_max (an informed
+      benchmark condition); False: it is fitted with a prior N(1, ``amplitude_sd``^2) (0.2: an
+      I_max calibrated to about +-10 %; a survey of emitters of unknown brightness uses 1).
+    - ``sigma_spread``: the PSF sigma is known to +-sigma_spread (relative; 0.1 from an
+      auto-calibration or a datasheet); the in-zone decisions account for it.
+    - ``start_distance``: the normalised distance the start is known to be from the emitter
+      (sets the width of the position prior); None: not known, the generic prior "the emitter
+      is within 2 sigma of the start" applies. ``start_distance_sd``: when given, the emitter
+      is also known to lie on the shell |mu - start| = start_distance +- start_distance_sd (a
       start intensity measured beforehand). Only a caller that has such a prior gives one.
     - ``eps``: intensity tolerance of the target zone.
+
+    ``snr``, ``photons`` and ``background`` may be per-run (N,) arrays (a Monte-Carlo batch in
+    which every run has its own calibration).
     """
 
-    snr: float | None = None
-    photons: float | None = None
-    background: float = 0.0
+    snr: float | np.ndarray | None = None
+    photons: float | np.ndarray | None = None
+    background: float | np.ndarray = 0.0
     amplitude_known: bool = False
-    amplitude_sd: float = 1.0
-    start_distance: float = 1.0
+    amplitude_sd: float = 0.2
+    sigma_spread: float = 0.1
+    start_distance: float | None = None
     start_distance_sd: float | None = None
     eps: float = 0.1
 
@@ -63,23 +71,35 @@ class Knowledge:
             _validate.positive("photons", self.photons)
         _validate.non_negative("background", self.background)
         _validate.positive("amplitude_sd", self.amplitude_sd)
-        _validate.positive("start_distance", self.start_distance)
+        if not 0.0 <= self.sigma_spread < 1.0:
+            raise ValueError(f"sigma_spread must be in [0, 1), got {self.sigma_spread!r}")
+        if self.start_distance is not None:
+            _validate.positive("start_distance", self.start_distance)
         if self.start_distance_sd is not None:
+            if self.start_distance is None:
+                raise ValueError("start_distance_sd needs a start_distance")
             _validate.positive("start_distance_sd", self.start_distance_sd)
         _validate.epsilon(self.eps)
 
     @property
-    def equivalent_snr(self) -> float:
-        """Get the SNR at the peak per measurement (N / sqrt(N + B) for Poisson counts)."""
+    def snr_per_run(self) -> np.ndarray:
+        """Get the SNR at the peak per measurement (N / sqrt(N + B) for Poisson counts), per
+        run when the knowledge is per run."""
         if self.snr is not None:
-            return float(self.snr)
-        return float(self.photons / math.sqrt(self.photons + self.background))
+            return np.asarray(self.snr, dtype=float)
+        n, b = np.asarray(self.photons, dtype=float), np.asarray(self.background, dtype=float)
+        return n / np.sqrt(n + b)
+
+    @property
+    def equivalent_snr(self) -> float:
+        """Get the SNR at the peak per measurement (the lowest one of a per-run batch)."""
+        return float(np.min(self.snr_per_run))
 
     def noise_kw(self) -> dict:
         """Return the noise model as keyword arguments of the likelihood steps."""
         if self.snr is not None:
-            return {"snr": float(self.snr)}
-        return {"photons": float(self.photons), "background": float(self.background)}
+            return {"snr": self.snr}
+        return {"photons": self.photons, "background": self.background}
 
 
 @dataclass
@@ -130,16 +150,20 @@ class MethodInfo:
 
 
 # -- the built-in methods --------------------------------------------------------------------
-def _gradient_parameters(knowledge: Knowledge, delta, learning_rate, snr=None
-                         ) -> tuple[float, float]:
-    """Return (delta, lambda): the theory's optimum for the SNR unless given."""
+def _gradient_parameters(knowledge: Knowledge, delta, learning_rate, scale: float = 1.0):
+    """Return (delta, lambda): the theory's optimum for the SNR (times ``scale``) unless given;
+    per run (N,) arrays when the knowledge is per run."""
     if delta is None or learning_rate is None:
-        opt = optimal_parameters(knowledge.equivalent_snr if snr is None else snr,
-                                 knowledge.eps)
-        delta = opt.delta if delta is None else delta
-        learning_rate = opt.learning_rate if learning_rate is None else learning_rate
-    return float(_validate.positive("delta", delta)), float(
-        _validate.positive("learning_rate", learning_rate))
+        snr = knowledge.snr_per_run * scale
+        values, index = np.unique(np.atleast_1d(snr), return_inverse=True)
+        opts = [optimal_parameters(float(v), knowledge.eps) for v in values]
+        d_opt = np.array([o.delta for o in opts])[index].reshape(snr.shape)
+        l_opt = np.array([o.learning_rate for o in opts])[index].reshape(snr.shape)
+        delta = d_opt if delta is None else delta
+        learning_rate = l_opt if learning_rate is None else learning_rate
+    d = _validate.positive("delta", delta)
+    lam = _validate.positive("learning_rate", learning_rate)
+    return (float(d) if d.ndim == 0 else d), (float(lam) if lam.ndim == 0 else lam)
 
 
 def paper(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
@@ -150,8 +174,7 @@ def paper(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
 
 def tetrahedral(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
     """FiND-4: the tetrahedral stencil (its gradient noise is 1.5x the six-point one's)."""
-    d, lam = _gradient_parameters(knowledge, delta, learning_rate,
-                                  snr=knowledge.equivalent_snr / math.sqrt(1.5))
+    d, lam = _gradient_parameters(knowledge, delta, learning_rate, scale=1 / math.sqrt(1.5))
     return Method("FiND-4 tetrahedral", TetrahedralStencil(), GradientStep(lam), d, lam)
 
 
@@ -191,37 +214,66 @@ def ml_four(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
     return _ml("FiND-ML-4", TetrahedralStencil(), knowledge, delta)
 
 
-#: Equivalent SNR below which the placed ML step plans six samples per iteration instead of one
-#: (the granularity no longer matters there, and six per fit keeps the O(samples^2) fitting
-#: cost of budgets of several hundred measurements down).
-SINGLE_POINT_SNR = 1.5
-#: Posterior probability of the focus being in the zone above which the placed ML step keeps it.
+#: Equivalent SNR below which the placed ML step plans six samples per iteration (an opposite
+#: pair per axis around one estimate) instead of one: the granularity no longer matters there,
+#: and six per fit keep the O(samples^2) fitting cost of budgets of hundreds of measurements down.
+SINGLE_POINT_SNR = 2.5
+#: Posterior probability of the focus being in the zone above which the placed ML step keeps it
+#: (and, in the hardware loops, declares "in zone").
 KEEP_PROBABILITY = 0.97
+#: The generic position prior when the start distance is not known: the emitter is within
+#: 2 sigma of the start with 95 % probability (mu ~ N(start, (2 / chi_3(0.95))^2) per axis).
+GENERIC_PRIOR_SIGMA = 2.0 / 2.7954840
+#: Weight (pseudo-samples) of the prior of the measured noise dispersion (phi = 1).
+NOISE_PRIOR_DOF = 16.0
+
+
+def information_radius(knowledge: Knowledge) -> np.ndarray:
+    """Return the sample radius |u| where one sample carries the most position information:
+    1 for additive noise; for Poisson counts with N photons at the peak on B background
+    argmax rho^2 g^2 / (g + B / N), g = exp(-rho^2 / 2) (1.41 for B = 0, 1.30 for B = 0.1 N),
+    per run when the knowledge is."""
+    if knowledge.photons is None:
+        return np.asarray(1.0)
+    ratio = np.atleast_1d(np.asarray(knowledge.background, float)
+                          / np.asarray(knowledge.photons, float))
+    rho = np.linspace(0.5, 2.5, 2001)
+    g = np.exp(-0.5 * rho**2)
+    best = rho[np.argmax(rho**2 * g**2 / (g + ratio[:, None]), axis=1)]
+    return best.reshape(np.shape(np.asarray(knowledge.photons)))
 
 
 def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int | None = None
               ) -> Method:
-    """The placed maximum-likelihood step.
+    """The placed maximum-likelihood step (the default, chosen by ``bench compare`` and
+    ``bench hardware`` under a user's knowledge).
 
-    After every iteration it fits the Gaussian PSF (known width) to all samples so far by
-    maximum likelihood under the noise model, samples next at estimate +- delta e_j (delta = 1,
-    where a sample carries the most position information), and moves the focus to the estimate
-    unless the focus is already in the zone with posterior probability >= 97 %. ``points``
-    samples per iteration (default: 1 at equivalent SNR >= :data:`SINGLE_POINT_SNR`, else 6).
+    After every iteration it fits the Gaussian PSF (known width) and the emitter's amplitude
+    to all samples so far by maximum likelihood under the noise model (Poisson counts on the
+    measured background, or additive noise; the noise level itself measured from the
+    residuals), samples next at estimate +- delta e_j (delta: where a sample carries the most
+    position information, :func:`information_radius`), and moves the focus to the estimate
+    unless the focus is already in the zone with posterior probability >= 97 % (which also
+    declares it focused). ``points`` samples per iteration (default: 1 at equivalent SNR >=
+    :data:`SINGLE_POINT_SNR`, else 6).
     """
     if points is None:
         points = 1 if knowledge.equivalent_snr >= SINGLE_POINT_SNR else 6
     shell = ({} if knowledge.start_distance_sd is None else
              dict(start_distance=knowledge.start_distance,
                   start_distance_sd=knowledge.start_distance_sd))
+    prior = (GENERIC_PRIOR_SIGMA if knowledge.start_distance is None else
+             max(knowledge.start_distance, 0.5) / math.sqrt(3.0))
     rule = PlacedMaximumLikelihoodStep(
         **knowledge.noise_kw(), fit_amplitude=not knowledge.amplitude_known,
-        amplitude_prior_sd=knowledge.amplitude_sd,
-        prior_sigma=max(knowledge.start_distance, 0.5) / math.sqrt(3.0), points=points,
+        amplitude_prior_sd=knowledge.amplitude_sd, prior_sigma=prior, points=points,
         cycle="axes" if points % 2 else "pairs", keep_probability=KEEP_PROBABILITY,
-        eps=knowledge.eps, **shell)
+        decide_probability=KEEP_PROBABILITY, sigma_spread=knowledge.sigma_spread,
+        noise_prior_dof=NOISE_PRIOR_DOF, eps=knowledge.eps, **shell)
+    radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
+    delta_value = float(radius) if radius.ndim == 0 else radius
     return Method(f"FiND-ML placed, {points} pt/it", RulePlacedStencil(rule), rule,
-                  1.0 if delta is None else float(delta), None, False)
+                  delta_value, None, False)
 
 
 # -- the registry ----------------------------------------------------------------------------

@@ -59,11 +59,13 @@ class RunParameters:
 
 def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=None,
                        delta=None, learning_rate=None, eps: float = 0.1,
-                       max_step_um: float = 0.5) -> RunParameters:
+                       max_step_um: float = 0.5, **knowledge) -> RunParameters:
     """Return the :class:`RunParameters` of ``method`` for ``calibration``.
 
-    ``snr``, ``delta``, ``learning_rate``: values, or auto (None, 0, "auto"). Raises ValueError
-    naming the parameter for a value that is not finite and > 0, or an unknown method.
+    ``snr``, ``delta``, ``learning_rate``: values, or auto (None, 0, "auto"). ``knowledge``:
+    further :class:`~find_plugin.core.methods.Knowledge` fields (e.g. ``amplitude_sd=1.0`` for
+    emitters of unknown brightness). Raises ValueError naming the parameter for a value that
+    is not finite and > 0, or an unknown method.
     """
     method_info(method)  # ValueError listing the methods
     snr_value = calibration.shot_noise_snr if is_auto(snr) else _positive("snr", snr)
@@ -81,15 +83,16 @@ def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=N
                                                          "(normalised)")
     # auto SNR: the calibration's shot-noise model (Poisson counts at the calibrated I_max and
     # background); a given SNR: the paper's additive noise at that SNR
-    knowledge = (Knowledge(photons=calibration.photons_at_peak,
-                           background=calibration.background_cps * calibration.dwell_s, eps=eps)
-                 if is_auto(snr) else Knowledge(snr=snr_value, eps=eps))
-    built = make_method(method, knowledge, delta=d, learning_rate=lam)
+    knowledge_ = (Knowledge(photons=calibration.photons_at_peak,
+                           background=calibration.background_cps * calibration.dwell_s,
+                           eps=eps, **knowledge)
+                 if is_auto(snr) else Knowledge(snr=snr_value, eps=eps, **knowledge))
+    built = make_method(method, knowledge_, delta=d, learning_rate=lam)
     d_used = float(built.delta)
     cap = float(max_step_um + 2.0 * np.max(calibration.delta_um(d_used)))
     return RunParameters(method=method, delta=d_used, learning_rate=built.learning_rate,
                          snr=float(snr_value), eps=float(eps), max_step_um=float(max_step_um),
-                         move_cap_um=cap, knowledge=knowledge)
+                         move_cap_um=cap, knowledge=knowledge_)
 
 
 def _positive(name: str, value, unit: str = "") -> float:

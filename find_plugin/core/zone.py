@@ -16,6 +16,8 @@ from scipy import stats
 from . import _validate
 from .psf import gaussian_psf
 
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(5)
+
 
 @dataclass(frozen=True)
 class TargetZone:
@@ -62,14 +64,23 @@ class TargetZone:
         mean = np.divide(total, count, out=np.zeros_like(total), where=count > 0)
         return (t0 >= 0) & (mean >= 1.0 - self.eps)
 
-    def probability_inside(self, offset: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    def probability_inside(self, offset: np.ndarray, covariance: np.ndarray,
+                           sigma_spread: float = 0.0) -> np.ndarray:
         """Return, per run, the posterior probability that a point lies in the zone.
 
         ``offset`` (N, 3): estimated emitter position minus the point (normalised);
         ``covariance`` (N, 3, 3): the estimate's posterior covariance. The error is taken as
         isotropic with variance trace / 3, so |point - emitter|^2 / var is non-central
         chi-square with 3 degrees of freedom and non-centrality |offset|^2 / var.
+        ``sigma_spread`` s: the PSF width the normalisation used is itself uncertain, the true
+        one being f times it with f uniform in [1 - s, 1 + s] (a calibration known to +-s);
+        the zone radius in the calibrated units is then r_eps f and the probability is
+        averaged over f (5-point Gauss-Legendre).
         """
         var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)
         nc = np.einsum("ni,ni->n", offset, offset) / var
-        return stats.ncx2.cdf(self.radius**2 / var, 3, nc)
+        if sigma_spread <= 0:
+            return stats.ncx2.cdf(self.radius**2 / var, 3, nc)
+        f = 1.0 + float(sigma_spread) * _GL_NODES
+        p = stats.ncx2.cdf((self.radius * f[:, None]) ** 2 / var[None, :], 3, nc[None, :])
+        return 0.5 * np.einsum("k,kn->n", _GL_WEIGHTS, p)

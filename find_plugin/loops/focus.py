@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 
 #: Normalised intensity under which only background is seen (the emitter is not there).
 BACKGROUND_LEVEL = 0.1
-#: Posterior probability of the estimate being in the target zone that counts as "in zone".
+#: Posterior probability of the estimate being in the target zone that counts as "in zone"
+#: (a method may set its own, ``decide_probability``).
 ZONE_PROBABILITY = 0.95
 _NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
@@ -197,7 +198,8 @@ class _FocusRun:
         if post is not None:
             self.estimate = post
             self.best_um = post[0]
-            return post[2] >= ZONE_PROBABILITY
+            threshold = getattr(self.loop.method.rule, "decide_probability", None)
+            return post[2] >= (threshold or ZONE_PROBABILITY)
         smoothed = float(np.mean(self.window))
         full = len(self.window) == self.window.maxlen
         if full and smoothed > self.best_i:

@@ -127,13 +127,15 @@ class FindLoop:
 
     def posterior_um(self, zone) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Return the method's (estimate µm (3,), 1-sigma per axis µm (3,), posterior
-        probability that the focus is in ``zone``), or None without an estimate."""
+        probability that the estimate is in ``zone``, the PSF width known to the method's
+        ``sigma_spread``), or None without an estimate."""
         post = self.method.posterior()
         if post is None:
             return None
         estimate, cov = post
         cal = self.rig.calibration
-        p = float(zone.probability_inside(estimate - self.focuser.position, cov)[0])
+        spread = float(getattr(self.method.rule, "sigma_spread", 0.0))
+        p = float(zone.probability_inside(np.zeros_like(estimate), cov, spread)[0])
         sd = cal.to_um(np.sqrt(np.maximum(np.diagonal(cov[0]), 0.0)))
         return self.rig.start_um + cal.to_um(estimate[0]), sd, p
 
