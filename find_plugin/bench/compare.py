@@ -226,7 +226,8 @@ def survey(n: int, seed: int) -> list[dict]:
                                                  SixPointStencil(), GradientStep(l_iso), d_iso),
         "FiND-6 per-axis scaled": Method("FiND-6 per-axis scaled", SixPointStencil(),
                                          GradientStep(design.learning_rate), 1.0),
-        "default": make_method(DEFAULT_METHOD, Knowledge(snr=10.0, start_distance=2.0)),
+        # the survey: emitters of unknown brightness (amplitude prior N(1, 1)), no start distance
+        "default": make_method(DEFAULT_METHOD, Knowledge(snr=10.0, amplitude_sd=1.0)),
     }
     rows = []
     for i, method in enumerate(methods.values()):

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import _validate
 from .focuser import Focuser
+from .kalman import KalmanTracker
 from .likelihood import MaximumLikelihoodStep, PlacedMaximumLikelihoodStep, RulePlacedStencil
 from .rules import GradientStep, UpdateRule, lock_in_step
 from .stencils import SixPointStencil, Stencil, TetrahedralStencil
@@ -109,7 +110,9 @@ class Method:
 
     ``delta``: step size or sample radius (normalised); ``learning_rate``: the gradient methods'
     lambda (None for model-based ones); ``wants_centre``: the method's in-zone evidence is the
-    intensity at the focus, so a hardware loop measures there after each iteration.
+    intensity at the focus, so a hardware loop measures there after each iteration; ``tracks``:
+    the method follows a moving emitter and starts from a focus (a tracking loop acquires one
+    first).
     """
 
     name: str
@@ -118,6 +121,7 @@ class Method:
     delta: float
     learning_rate: float | None = None
     wants_centre: bool = True
+    tracks: bool = False  # follows a moving emitter from a focus (start it focused)
 
     def focuser(self, start, **kwargs) -> Focuser:
         """Return a Focuser running this method from ``start`` (``kwargs`` go to Focuser)."""
@@ -276,6 +280,16 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
                   delta_value, None, False)
 
 
+def kalman(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
+    """Tracking: an extended Kalman filter of position and drift velocity (and amplitude), one
+    sample per measurement at the prediction +- delta e_j, the focus re-centred on the
+    prediction every measurement (:mod:`~find_plugin.core.kalman`)."""
+    rule = KalmanTracker(**knowledge.noise_kw())
+    radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
+    return Method("Kalman tracker", RulePlacedStencil(rule), rule,
+                  float(radius) if radius.ndim == 0 else radius, None, False, tracks=True)
+
+
 # -- the registry ----------------------------------------------------------------------------
 _REGISTRY: dict[str, MethodInfo] = {}
 
@@ -304,9 +318,13 @@ register_method("ml-4", "maximum-likelihood PSF fit of all samples, tetrahedral 
                 ml_four)
 register_method("ml-placed", "maximum-likelihood PSF fit, each sample placed at the "
                 "estimate +- 1 sigma where it carries the most information", ml_placed)
+register_method("kalman", "tracking: a Kalman filter of position and drift velocity, one "
+                "sample per measurement around the prediction", kalman)
 
-#: The method the comparison benchmark (``find-plugin bench compare``) selects.
+#: The method the benchmarks (``find-plugin bench compare``, ``bench hardware``) select for
+#: focusing, and for tracking.
 DEFAULT_METHOD = "ml-placed"
+DEFAULT_TRACKING_METHOD = "kalman"
 
 
 def method_names() -> list[str]:

@@ -56,6 +56,17 @@ class RunParameters:
         return make_method(self.method, self.knowledge, delta=self.delta,
                            learning_rate=self.learning_rate)
 
+    def with_method(self, method: str, calibration: Calibration) -> RunParameters:
+        """Return the parameters of another method for the same knowledge and step cap (its
+        own delta and lambda from the theory), e.g. the focusing method a tracker acquires
+        with."""
+        built = make_method(method, self.knowledge)
+        d = float(built.delta)
+        cap = float(self.max_step_um + 2.0 * np.max(calibration.delta_um(d)))
+        return RunParameters(method=method, delta=d, learning_rate=built.learning_rate,
+                             snr=self.snr, eps=self.eps, max_step_um=self.max_step_um,
+                             move_cap_um=cap, knowledge=self.knowledge)
+
 
 def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=None,
                        delta=None, learning_rate=None, eps: float = 0.1,

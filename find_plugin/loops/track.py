@@ -4,6 +4,11 @@ Each iteration is the same :class:`~.rig.FindLoop` iteration :func:`~.focus.focu
 method's core Focuser ask/tell, never a copied rule). The drift velocity (µm/s) is a
 least-squares line through the centre positions of the last ``velocity_window_s`` seconds.
 
+A tracking method (one that follows a moving emitter from a focus, e.g. "kalman") first
+acquires the emitter with the default focusing method, then tracks from there. For a method
+that takes no centre measurement the row's intensity is the model's: the estimated amplitude
+times the PSF at the focus, and the lost-emitter evidence is that amplitude.
+
 Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
 ``lost_iterations`` iterations (every measurement of an iteration under it, see
 :func:`~.focus.iteration_signal`, so that blinking is not taken for a loss) is re-focused with
@@ -24,6 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..core import Calibration, TargetZone
+from ..core.methods import DEFAULT_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -127,6 +133,17 @@ def track(
     return run.finish(halt)
 
 
+def _model_intensity(loop) -> float:
+    """Return the method's modelled intensity at the focus (amplitude x PSF), NaN without."""
+    method = loop.method
+    estimate = method.estimate
+    if estimate is None:
+        return float("nan")
+    amplitude = float(np.asarray(getattr(method.rule, "amplitude", 1.0)).ravel()[0])
+    offset = loop.focuser.position[0] - estimate[0]
+    return amplitude * float(np.exp(-0.5 * offset @ offset))
+
+
 class _TrackRun:
     """The state of one :func:`track` run (its body runs inside :func:`~.rig.guarded`)."""
 
@@ -148,9 +165,18 @@ class _TrackRun:
         self.status, self.ending, self.reason = Status.FINISHED, Ending.FINISHED, ""
         self.velocity = np.zeros(3)
 
+    def _acquire(self) -> np.ndarray | None:
+        """A tracking method starts from a focus: acquire it; return where it ended (None
+        when the run must end)."""
+        return self.rig.safe.target_um() if self._focus_once() else None
+
     def body(self) -> None:
         rig, cal = self.rig, self.rig.calibration
-        loop = rig.loop()
+        tracker = rig.params.build().tracks
+        start = self._acquire() if tracker else None
+        if tracker and start is None:
+            return
+        loop = rig.loop(start)
         low_run, peak_seen = 0, -np.inf
         while rig.now() - self.t0 < self.duration_s:
             sample_rates, _, centre_rate = loop.iterate()
@@ -158,11 +184,14 @@ class _TrackRun:
             centre = loop.centre_um()
             t = rig.now()
             self.velocity = self.drift.add(t, centre)
-            intensity = float(cal.normalise_rate(centre_rate))
+            if loop.wants_centre:
+                intensity = float(cal.normalise_rate(centre_rate))
+                signal = iteration_signal(cal, sample_rates, centre_rate)
+            else:
+                intensity = signal = _model_intensity(loop)
             self.window.append(intensity)
             self.intensity_sum += intensity
             self.n_intensity += 1
-            signal = iteration_signal(cal, sample_rates, centre_rate)
             peak_seen = max(peak_seen, signal)
             low_run = low_run + 1 if signal < self.lost_threshold else 0
             label, why = Status.TRACKING, ""
@@ -189,14 +218,26 @@ class _TrackRun:
 
     def _refocus(self) -> bool:
         """Re-focus a lost emitter; False (with the run's status set) when the run must end."""
-        rig = self.rig
         self.refocus_count += 1
         log.info("tracking: emitter lost, re-focus %d of %d", self.refocus_count,
                  self.max_refocus)
-        outcome = focus(rig.safe, rig.counter, rig.calibration, parameters=rig.params,
+        return self._focus_once()
+
+    def _focus_once(self) -> bool:
+        """Focus (a tracking method with the default focusing method); return whether
+        tracking can go on."""
+        rig = self.rig
+        params = rig.params
+        if params.build().tracks:
+            params = params.with_method(DEFAULT_METHOD, rig.calibration)
+        outcome = focus(rig.safe, rig.counter, rig.calibration, parameters=params,
                         max_iterations=self.refocus_iterations, bounding_box_um=self.box_um,
                         max_rate_cps=self.max_rate_cps, should_stop=rig.should_stop,
                         settle_timeout_s=rig.settle_timeout_s, clock=self.clock)
+        return self._after_focus(outcome)
+
+    def _after_focus(self, outcome) -> bool:
+        """Return whether tracking can go on after a focus (else the run's status is set)."""
         if outcome.ending is Ending.STOPPED:
             raise Stopped
         if outcome.status == Status.ERROR or outcome.fault is not None:
