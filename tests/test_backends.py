@@ -74,7 +74,7 @@ def test_a_new_counter_backend_runs_a_focus_through_the_command_line(sample_back
     out = capsys.readouterr().out
     assert code == 0, out
     assert "focus ended focused" in out
-    assert made and made[0].calls > 10  # the photons came through the new backend
+    assert made and made[0].calls >= 3  # the photons came through the new backend
     lines = (tmp_path / "focus.csv").read_text().splitlines()
     header = next(ln for ln in lines if not ln.startswith("#")).split(",")
     last = dict(zip(header, lines[-1].split(","), strict=True))

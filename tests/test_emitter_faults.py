@@ -46,7 +46,7 @@ def test_blinking_emitter_is_focused_by_the_memoryless_update():
         hw = open_hardware(scenario="blinking", seed=seed)
         try:
             cal = calibration_for(hw)
-            out = focus(hw.stage, hw.counter, cal, snr=20, max_iterations=30,
+            out = focus(hw.stage, hw.counter, cal, method="paper", snr=20, max_iterations=30,
                         stop_when_focused=False, clock=hw.clock)
             emitter = hw.microscope.true_emitter_position_um(0)
         finally:
@@ -88,16 +88,17 @@ def test_bleaching_mid_focus_is_reported_and_the_run_stops():
     try:
         _bleach_at(hw, 300)  # after a few iterations, once the emitter has been seen
         t0 = hw.clock.now()
-        out = focus(hw.stage, hw.counter, calibration_for(hw), max_iterations=60,
+        out = focus(hw.stage, hw.counter, calibration_for(hw), max_iterations=300,
                     stop_when_focused=False, on_iteration=rows.append, clock=hw.clock)
         t_bleach = hw.microscope.sample.bleach_time_s(0)
         emitter = hw.microscope.true_emitter_position_um(0)
     finally:
         hw.close()
     assert out.status == "bleached" and "background" in out.reason
-    bleached_rows = [r for r in rows if r[C.ELAPSED] >= t_bleach - t0]
-    assert 1 <= len(bleached_rows) <= 6  # stopped after lost_iterations (5): measured 5
-    assert out.iterations < 30 and rows[-1][C.STATUS] == "bleached"
+    after = [r[C.MEASUREMENTS] for r in rows if r[C.ELAPSED] >= t_bleach - t0]
+    # stopped once lost_iterations (5) x 7 measurements in a row saw only background
+    assert after and 35 <= after[-1] - after[0] + 1 <= 35 + 7
+    assert rows[-1][C.STATUS] == "bleached"
     # it went back to the best position seen, which is at the (bleached) emitter
     cal = calibration_for(hw)
     assert np.linalg.norm(cal.to_normalised(out.final_um - emitter)) < 1.0

@@ -71,8 +71,8 @@ def test_should_stop_ends_the_run_within_one_sample_point():
 
     try:
         start = hw.stage.target_um()
-        out = focus(hw.stage, hw.counter, calibration_for(hw), should_stop=stop,
-                    clock=hw.clock)
+        out = focus(hw.stage, hw.counter, calibration_for(hw), method="paper",
+                    should_stop=stop, clock=hw.clock)
     finally:
         hw.close()
     assert out.status == "not focused" and out.reason == "stopped" and out.iterations == 0
@@ -88,7 +88,8 @@ def test_dark_position_reports_not_found_and_returns_to_the_best_position():
                     bounding_box_um=1.0)
     finally:
         hw.close()
-    assert out.status == "not found" and "never reached" in out.reason
+    assert out.status == "not found" and ("never reached" in out.reason
+                                          or "no emitter there" in out.reason)
     np.testing.assert_allclose(out.final_um, out.best_um)
 
 
@@ -97,7 +98,7 @@ def test_bleaching_emitter_is_reported():
     try:
         cal = calibration_for(hw)
         out = focus(hw.stage, hw.counter, cal, clock=hw.clock, stop_when_focused=False,
-                    max_iterations=1000)
+                    max_iterations=2000)
         bleach_t = hw.microscope.sample.bleach_time_s(0)
     finally:
         hw.close()

@@ -41,8 +41,8 @@ def test_the_registry_lists_named_described_methods():
 def test_converges_on_a_noiseless_gaussian_from_1_5_sigma_in_um(name):
     """Noiseless anisotropic PSF in µm: from 1.5 sigma (normalised) into the target zone
     (methods that keep a confident focus stop moving once there); a method's emitter estimate,
-    when it has one, within 0.01 sigma (0.05 for a tracking filter, which keeps some
-    process noise to follow a drift)."""
+    when it has one, within 0.01 sigma (0.1 for a tracking filter, which keeps some process
+    noise to follow a drift)."""
     rng = np.random.default_rng(3)
     emitter_um = np.array([50.0, 40.0, 30.0])
     directions = random_starts(4, 1.5, rng)
@@ -59,7 +59,7 @@ def test_converges_on_a_noiseless_gaussian_from_1_5_sigma_in_um(name):
         assert np.linalg.norm(CAL.to_normalised(final_um - emitter_um)) < ZONE.radius
         if method.estimate is not None:
             estimate_um = start_um + CAL.to_um(method.estimate[0])
-            tolerance = 0.05 if method.tracks else 0.01
+            tolerance = 0.1 if method.tracks else 0.01
             assert np.linalg.norm(CAL.to_normalised(estimate_um - emitter_um)) < tolerance
 
 

@@ -36,11 +36,18 @@ class KalmanTracker:
             measurement).
         amplitude_q: > 0 tracks the amplitude as a random walk of that variance per
             measurement (a bleaching or blinking emitter); 0 keeps A = 1.
+        gate, gate_dark: a measurement more than ``gate`` standard deviations of its
+            prediction above it (a glitch), or ``gate_dark`` below it (the emitter blinked
+            off), is not used: a short blink or a glitch must not pull the estimate away. A
+            bleached emitter then leaves the filter where it was, and the tracking loop's loss
+            rule ends the run. (An emitter that blinks off for long still loses the filter:
+            track blinking emitters with the memoryless "paper" step.)
     """
 
     def __init__(self, snr=None, photons=None, background=0.0, q: float = 1e-7,
                  q_pos: float = 1e-7, p0: float = 1.0, v0: float = 0.02,
-                 amplitude_q: float = 1e-4) -> None:
+                 amplitude_q: float = 1e-5, gate: float = 5.0, gate_dark: float = 5.0
+                 ) -> None:
         if (snr is None) == (photons is None):
             raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
         self.snr = None if snr is None else _validate.positive("snr", snr, allow_inf=True)
@@ -51,6 +58,8 @@ class KalmanTracker:
         self.p0 = float(_validate.positive("p0", p0))
         self.v0 = float(_validate.positive("v0", v0))
         self.amplitude_q = float(_validate.non_negative("amplitude_q", amplitude_q))
+        self.gate = float(_validate.positive("gate", gate))
+        self.gate_dark = float(_validate.positive("gate_dark", gate_dark))
         self.cycle = CyclingStencil(1, "axes")
         self.points = 1
         self.reset(1)
@@ -126,8 +135,13 @@ class KalmanTracker:
                 h[:, 6] = g
             ph = np.einsum("nij,nj->ni", self.P, h)
             s = np.einsum("ni,ni->n", h, ph) + self._variance(a * g)
-            gain = ph / s[:, None]
-            self.x = self.x + gain * (values[:, k] - a * g)[:, None]
+            innovation = values[:, k] - a * g
+            # a measurement far off the prediction is not believed: far below it, the emitter
+            # is probably dark for the moment (a blink), far above, a glitch
+            sd = np.sqrt(s)
+            use = (innovation >= -self.gate_dark * sd) & (innovation <= self.gate * sd)
+            gain = np.where(use[:, None], ph / s[:, None], 0.0)
+            self.x = self.x + gain * innovation[:, None]
             self.P = self.P - gain[:, :, None] * ph[:, None, :]
             self.x = self.x @ self._f.T
             self.P = self._f @ self.P @ self._f.T + self._q

@@ -322,9 +322,12 @@ register_method("kalman", "tracking: a Kalman filter of position and drift veloc
                 "sample per measurement around the prediction", kalman)
 
 #: The method the benchmarks (``find-plugin bench compare``, ``bench hardware``) select for
-#: focusing, and for tracking.
+#: focusing.
 DEFAULT_METHOD = "ml-placed"
-DEFAULT_TRACKING_METHOD = "kalman"
+#: The default for tracking: the paper's memoryless step, which also follows blinking emitters.
+#: "kalman" tracks a photostable emitter with 2-3x less jitter and follows ~6x faster drift
+#: (``bench hardware``), but loses an emitter that blinks off for long.
+DEFAULT_TRACKING_METHOD = "paper"
 
 
 def method_names() -> list[str]:

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..core import Calibration, TargetZone
+from ..core.methods import DEFAULT_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -43,11 +44,38 @@ ZONE_PROBABILITY = 0.95
 _NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
 
-def iteration_signal(calibration: Calibration, sample_rates, centre_rate: float) -> float:
-    """Return the highest normalised intensity of one iteration's measurements (the samples and
-    the centre, when measured): the evidence that the emitter is still there and on."""
-    rates = np.append(np.asarray(sample_rates, dtype=float), float(centre_rate))
-    return float(np.nanmax(calibration.normalise_rate(rates)))
+#: Measurements of one of the paper's FiND-6 iterations (six samples and the centre): the unit
+#: of ``lost_iterations``, so that the loss rule waits as long for every method.
+PAPER_ITERATION_MEASUREMENTS = 7
+
+
+class LossWatch:
+    """Declares an emitter gone when the evidence of ``lost_iterations`` x 7 consecutive
+    measurements (see :meth:`~.rig.FindLoop.evidence`) stays under ``threshold`` (normalised);
+    the status then follows from the highest evidence seen (:func:`classify_loss`). Using every
+    measurement keeps a blinking emitter (off for that long only rarely) from being taken for
+    a bleached one."""
+
+    def __init__(self, threshold: float, lost_iterations: int) -> None:
+        self.threshold = float(threshold)
+        self.limit = PAPER_ITERATION_MEASUREMENTS * int(lost_iterations)
+        self.low_run, self.peak_seen, self.signal = 0, -np.inf, float("nan")
+
+    def add(self, evidence: np.ndarray) -> bool:
+        """Add one iteration's evidence; return whether the emitter now counts as gone."""
+        for value in np.asarray(evidence, dtype=float):
+            self.low_run = self.low_run + 1 if value < self.threshold else 0
+        self.signal = float(np.nanmax(evidence))
+        self.peak_seen = max(self.peak_seen, self.signal)
+        return self.low_run >= self.limit
+
+    def reset(self) -> None:
+        """Start counting again (after a re-focus)."""
+        self.low_run = 0
+
+    def classify(self) -> tuple[Status, str]:
+        """Return (status, reason) of the loss."""
+        return classify_loss(self.peak_seen, self.signal, self.threshold)
 
 
 def classify_loss(peak_seen: float, signal: float, threshold: float) -> tuple[Status, str]:
@@ -93,7 +121,7 @@ def focus(
     counter: Counter,
     calibration: Calibration,
     *,
-    method: str = "paper",
+    method: str = DEFAULT_METHOD,
     delta=None,
     learning_rate=None,
     snr=None,
@@ -129,11 +157,10 @@ def focus(
         max_rate_cps: detector protection; above it the run stops (detector overload).
         zone_window: iterations averaged by the in-zone estimator.
         stop_when_focused: stop at the first iteration flagged in zone.
-        lost_threshold: normalised intensity under which the emitter counts as lost when ALL
-            measurements of an iteration (samples and centre) stay under it for
-            ``lost_iterations`` iterations in a row (None: never declare lost). Using every
-            measurement keeps a blinking emitter (off for a whole iteration only rarely) from
-            being taken for a bleached one.
+        lost_threshold: normalised intensity under which the emitter counts as lost when
+            the evidence of ``lost_iterations`` x 7 measurements in a row (the measurements of
+            that many of the paper's iterations) stays under it (:class:`LossWatch`; None:
+            never declare lost).
         should_stop: polled before every sample point; True ends the run ("stopped").
         on_iteration: called with one FOCUS_COLUMNS row (dict of floats) per iteration.
         settle_timeout_s: wait for on-target per move (s).
@@ -213,29 +240,27 @@ class _FocusRun:
         self.times.append(self.rig.now())
         self.window.append(float(cal.normalise_rate(rate0)))
         self._emit([], 0.0, False, Status.START)
-        low_run, peak_seen = 0, -np.inf
+        watch = (LossWatch(self.lost_threshold, self.lost_iterations)
+                 if self.lost_threshold is not None else None)
         while self.iteration < self.max_iterations:
             sample_rates, step_um, centre_rate = loop.iterate()
             self.iteration += 1
-            centre = loop.centre_um()
+            self.window.append(float(cal.normalise_rate(centre_rate)))
+            in_zone = self._judge(loop.centre_um())
+            # the centre of a model-based method is its estimate: where the run finishes
+            centre = self.best_um.copy() if self._has_estimate() else loop.centre_um()
             self.trajectory.append(centre)
             self.rates.append(centre_rate)
             self.times.append(self.rig.now())
-            self.window.append(float(cal.normalise_rate(centre_rate)))
-            in_zone = self._judge(centre)
-            signal = iteration_signal(cal, sample_rates, centre_rate)
-            peak_seen = max(peak_seen, signal)
             if in_zone and self.t_focus < 0:
                 self.t_focus = self.iteration
-                self.rig.safe.mark_safe(centre if self.loop.wants_centre else self.best_um)
+                if loop.wants_centre:  # measured there (an estimate is not, until the end)
+                    self.rig.safe.mark_safe(centre)
             label = Status.IN_ZONE if in_zone else Status.SEARCHING
-            if self.lost_threshold is not None:
-                low_run = low_run + 1 if signal < self.lost_threshold else 0
-                if low_run >= self.lost_iterations:
-                    self.status, self.reason = classify_loss(peak_seen, signal,
-                                                             self.lost_threshold)
-                    self.ending = Ending.EMITTER
-                    label = self.status
+            if watch is not None and watch.add(loop.evidence(sample_rates, centre_rate)):
+                self.status, self.reason = watch.classify()
+                self.ending = Ending.EMITTER
+                label = self.status
             self._emit(sample_rates, step_um, in_zone, label)
             if self.ending is Ending.EMITTER:
                 return
@@ -250,14 +275,16 @@ class _FocusRun:
     def _focused(self) -> None:
         self.status, self.ending, self.reason = Status.FOCUSED, Ending.FOCUSED, ""
 
+    def _has_estimate(self) -> bool:
+        return not self.loop.wants_centre and bool(np.all(np.isfinite(self.estimate[0])))
+
     def _go_to_estimate(self) -> None:
-        """A model-based method finishes at its estimate and measures there once."""
-        if self.loop.wants_centre or not np.all(np.isfinite(self.estimate[0])):
+        """A model-based method finishes at its estimate (the last row's centre) and measures
+        there once: the final rate and intensity."""
+        if not self._has_estimate():
             return
         rate = self.loop.measure_at(self.estimate[0])
-        self.trajectory.append(self.rig.safe.target_um())
-        self.rates.append(rate)
-        self.times.append(self.rig.now())
+        self.rates[-1] = rate
         self.window.clear()
         self.window.append(float(self.rig.calibration.normalise_rate(rate)))
 
@@ -266,8 +293,8 @@ class _FocusRun:
         fault = None
         if halt is not None:
             self.ending, fault = halt.ending, halt.fault
-            self.status = Status.ERROR if halt.ending is Ending.HARDWARE_FAULT else \
-                Status.NOT_FOCUSED
+            self.status = halt.status or (Status.ERROR if halt.ending is Ending.HARDWARE_FAULT
+                                          else Status.NOT_FOCUSED)
             self.reason = (f"motion refused: {halt.reason}" if halt.ending in (
                 Ending.MOTION_REFUSED, Ending.SERVO_OFF) else halt.reason)
         # a run that did not focus goes back to the best position seen (not after an overload,

@@ -94,7 +94,7 @@ class FocusOutcome:
     centre_rates_cps: np.ndarray = field(repr=False)
     times_s: np.ndarray = field(repr=False)
     fault: BaseException | None = field(default=None, repr=False)
-    method: str = "paper"
+    method: str = ""  # the registered method that ran
     measurements: int = 0  # dwells used (samples and centre measurements)
     # a model-based method's final emitter estimate (µm), its 1-sigma per axis (µm) and the
     # posterior probability that it is in the target zone (NaN without an estimate)

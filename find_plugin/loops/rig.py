@@ -28,7 +28,7 @@ from ..core import Calibration
 from ..core.methods import Method
 from ..core.parameters import RunParameters
 from ..instruments.interfaces import Counter, Stage
-from .outcome import Ending
+from .outcome import Ending, Status
 from .recovery import InstrumentFault
 from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage, ServoOff, halt_quietly
 
@@ -43,6 +43,11 @@ class Stopped(Exception):
     """should_stop() became true."""
 
 
+class EstimateOutside(Exception):
+    """A model-based method's estimate of the emitter left the bounding box or the travel: no
+    emitter in the region the run may search."""
+
+
 @dataclass(frozen=True)
 class Halt:
     """How a run was cut short: the typed ``ending``, a ``reason`` for people, and the
@@ -51,6 +56,7 @@ class Halt:
     ending: Ending
     reason: str
     fault: BaseException | None = None
+    status: Status | None = None  # the status this halt implies, when it implies one
 
 
 @dataclass
@@ -125,6 +131,18 @@ class FindLoop:
         self.measurements += 1
         return float(rig.counter.rate_cps(rig.calibration.dwell_s))
 
+    def evidence(self, sample_rates, centre_rate: float) -> np.ndarray:
+        """Return each measurement's evidence that the emitter is there, in units of its peak:
+        the normalised rates of the samples and the centre; for a method that places its
+        samples delta from its estimate (no centre measurement), the amplitude each sample
+        implies (its intensity over exp(-delta^2 / 2))."""
+        cal = self.rig.calibration
+        samples = cal.normalise_rate(np.asarray(sample_rates, dtype=float))
+        if self.wants_centre:
+            return np.append(samples, float(cal.normalise_rate(centre_rate)))
+        delta = float(np.max(np.asarray(self.rig.params.delta)))
+        return samples / np.exp(-0.5 * delta**2)
+
     def posterior_um(self, zone) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Return the method's (estimate µm (3,), 1-sigma per axis µm (3,), posterior
         probability that the estimate is in ``zone``, the PSF width known to the method's
@@ -148,6 +166,14 @@ class FindLoop:
         method takes no centre measurement)."""
         cal = self.rig.calibration
         samples = self.rig.start_um + cal.to_um(self.focuser.ask()[0])
+        estimate = self.method.estimate
+        if not self.wants_centre and estimate is not None:  # is the estimate still in reach?
+            try:
+                self.rig.safe.check_target_only(self.rig.start_um + cal.to_um(estimate[0]))
+            except MotionRefused as exc:
+                raise EstimateOutside(f"the emitter estimate left the region the run may "
+                                      f"search ({exc.reason}: axis {exc.axis} at "
+                                      f"{exc.value_um:.4g} µm): no emitter there") from exc
         rates = np.array([self.measure_at(p) for p in samples])
         step = self.focuser.tell(cal.normalise_rate(rates)[None, :])
         step_um = float(np.linalg.norm(cal.to_um(step[0])))
@@ -168,6 +194,9 @@ def guarded(rig: Rig, body: Callable[[], object]) -> Halt | None:
     except Stopped:
         halt_quietly(safe)
         return Halt(Ending.STOPPED, "stopped")
+    except EstimateOutside as exc:
+        halt_quietly(safe)
+        return Halt(Ending.EMITTER, str(exc), status=Status.NOT_FOUND)
     except DetectorOverload as exc:
         safe.retreat(rig.settle_timeout_s)
         return Halt(Ending.DETECTOR_OVERLOAD, str(exc))

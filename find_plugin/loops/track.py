@@ -6,12 +6,13 @@ least-squares line through the centre positions of the last ``velocity_window_s`
 
 A tracking method (one that follows a moving emitter from a focus, e.g. "kalman") first
 acquires the emitter with the default focusing method, then tracks from there. For a method
-that takes no centre measurement the row's intensity is the model's: the estimated amplitude
-times the PSF at the focus, and the lost-emitter evidence is that amplitude.
+that takes no centre measurement the row's intensity is the model's (the estimated amplitude
+times the PSF at the focus), and the lost-emitter evidence is the amplitude each sample implies
+(its intensity over the PSF at its planned distance delta from the estimate).
 
 Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
-``lost_iterations`` iterations (every measurement of an iteration under it, see
-:func:`~.focus.iteration_signal`, so that blinking is not taken for a loss) is re-focused with
+``lost_iterations`` x 7 measurements (:class:`~.focus.LossWatch`: every measurement's evidence
+under it, so that blinking is not taken for a loss) is re-focused with
 :func:`~.focus.focus`; after ``max_refocus`` re-focus attempts the run gives up with status
 "bleached" (the intensity fell to background after the emitter had been seen), "lost" (some
 signal left) or "not found" (never seen). Detector overload: stop counting, go back to the last
@@ -29,11 +30,11 @@ from collections.abc import Callable
 import numpy as np
 
 from ..core import Calibration, TargetZone
-from ..core.methods import DEFAULT_METHOD
+from ..core.methods import DEFAULT_METHOD, DEFAULT_TRACKING_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
-from .focus import classify_loss, focus, iteration_signal
+from .focus import LossWatch, focus
 from .outcome import EMITTER_GONE, Ending, Status, TrackOutcome
 from .rig import Halt, Rig, Stopped, guarded, make_rig
 
@@ -83,7 +84,7 @@ def track(
     calibration: Calibration,
     duration_s: float,
     *,
-    method: str = "paper",
+    method: str = DEFAULT_TRACKING_METHOD,
     delta=None,
     learning_rate=None,
     snr=None,
@@ -177,31 +178,27 @@ class _TrackRun:
         if tracker and start is None:
             return
         loop = rig.loop(start)
-        low_run, peak_seen = 0, -np.inf
+        watch = LossWatch(self.lost_threshold, self.lost_iterations)
         while rig.now() - self.t0 < self.duration_s:
             sample_rates, _, centre_rate = loop.iterate()
             self.iteration += 1
             centre = loop.centre_um()
             t = rig.now()
             self.velocity = self.drift.add(t, centre)
-            if loop.wants_centre:
-                intensity = float(cal.normalise_rate(centre_rate))
-                signal = iteration_signal(cal, sample_rates, centre_rate)
-            else:
-                intensity = signal = _model_intensity(loop)
+            intensity = (float(cal.normalise_rate(centre_rate)) if loop.wants_centre
+                         else _model_intensity(loop))
             self.window.append(intensity)
             self.intensity_sum += intensity
             self.n_intensity += 1
-            peak_seen = max(peak_seen, signal)
-            low_run = low_run + 1 if signal < self.lost_threshold else 0
+            gone = watch.add(loop.evidence(sample_rates, centre_rate))
             label, why = Status.TRACKING, ""
             if float(np.mean(self.window)) >= 1.0 - self.zone.eps:
                 rig.safe.mark_safe(centre)
-            if low_run >= self.lost_iterations:
+            if gone:
                 if self.refocus_count < self.max_refocus:
                     label = Status.REFOCUSING
                 else:
-                    label, why = classify_loss(peak_seen, signal, self.lost_threshold)
+                    label, why = watch.classify()
             self._emit(t, centre, centre_rate, intensity, label)
             if label in EMITTER_GONE:
                 self.status, self.ending = label, Ending.EMITTER
@@ -214,7 +211,7 @@ class _TrackRun:
                     return
                 loop = rig.loop(rig.safe.target_um())
                 self.window.clear()
-                low_run = 0
+                watch.reset()
 
     def _refocus(self) -> bool:
         """Re-focus a lost emitter; False (with the run's status set) when the run must end."""
@@ -265,7 +262,8 @@ class _TrackRun:
     def finish(self, halt: Halt | None) -> TrackOutcome:
         if halt is not None:
             self.ending, self.reason = halt.ending, halt.reason
-            self.status = _HALT_STATUS.get(halt.ending, Status.ERROR)
+            self.status = (Status.LOST if halt.status is Status.NOT_FOUND else
+                           _HALT_STATUS.get(halt.ending, Status.ERROR))
         outcome = TrackOutcome(
             status=self.status, ending=self.ending, reason=self.reason,
             iterations=self.iteration, refocus_count=self.refocus_count,

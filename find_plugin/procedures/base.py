@@ -24,7 +24,7 @@ from pymeasure.experiment import (
 )
 
 from ..core import PAPER_SIGMA_UM, Calibration
-from ..core.methods import method_names
+from ..core.methods import DEFAULT_METHOD, method_names
 from ..core.parameters import RunParameters, resolve_parameters
 from ..hardware import (
     SIMULATED,
@@ -74,7 +74,7 @@ class FindProcedure(Procedure):
     snr = FloatParameter("SNR", default=20.0, minimum=0.0, maximum=1e6,
                          description="SNR for 'auto' FiND parameters (0: shot-noise estimate)")
     # -- focusing ----------------------------------------------------------------------
-    method = ListParameter("Method", choices=method_names(), default="paper",
+    method = ListParameter("Method", choices=method_names(), default=DEFAULT_METHOD,
                            description="focusing method (find-plugin's registry)")
     delta = FloatParameter("Delta", default=0.0, minimum=0.0, maximum=5.0,
                            description="normalised step size; 0 = auto from the theory")

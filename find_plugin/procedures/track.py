@@ -18,6 +18,7 @@ from pymeasure.experiment import (
     Metadata,
 )
 
+from ..core.methods import DEFAULT_TRACKING_METHOD, method_names
 from ..loops import columns as C
 from ..loops.outcome import Status
 from ..loops.track import track
@@ -34,6 +35,8 @@ class TrackProcedure(FindProcedure):
     """
 
     scenario = ListParameter("Scenario", choices=SCENARIOS, default="drift")
+    method = ListParameter("Method", choices=method_names(), default=DEFAULT_TRACKING_METHOD,
+                           description="tracking method (find-plugin's registry)")
     box_half_size = FloatParameter("Bounding box half-size", units="um", default=10.0,
                                    minimum=0.01, maximum=100.0)
     duration = FloatParameter("Duration", units="s", default=60.0, minimum=1e-3, maximum=1e7)
