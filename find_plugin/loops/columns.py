@@ -36,12 +36,48 @@ TRACK_COLUMNS = [ITERATION, ELAPSED, X, Y, Z, RATE, INTENSITY, VX, VY, VZ, REFOC
 
 # -- SurveyProcedure: one summary row per emitter ------------------------------------------
 NAME = "Name"
-START_X, START_Y, START_Z = "Start x (um)", "Start y (um)", "Start z (um)"
+START_X, START_Y, START_Z = "Start x (um)", "Start y (um)", "Start z (um)"  # as listed
 FINAL_X, FINAL_Y, FINAL_Z = "Final x (um)", "Final y (um)", "Final z (um)"
 T_FOCUS = "t_focus"  # iterations to first reach the zone (-1: never)
 OUTCOME = "Outcome"  # focused / not focused / bleached / lost / not found / error
 I_MAX = "I_max (cps)"
 SNR = "SNR"
 REASON = "Reason"
+# issue 12: time, drift following and lost-start search (older CSVs lack them)
+TIME = "Time (s)"  # survey clock when the emitter's row was complete (s from the survey start)
+DURATION = "Duration (s)"  # time spent on the emitter: transit, search, focus, trace (s)
+FOCUS_TIME = "Focus time (s)"  # survey clock when the stage reached the final position (s)
+# the drift correction applied to the listed position (µm): start = listed + drift
+DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"
+DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)
+SEARCH_MEASUREMENTS = "Search measurements"  # dwells of the lost-start search (0: no search)
+SEARCH = "Search"  # why a search ran and how it ended ("-": none)
+# MEASUREMENTS ("Measurements", above): dwells at the emitter outside the search and the trace
+METHOD = "Method"  # the focusing method's registered name
+FALLBACK = "Fallback"  # why the method fell back to the six-point step ("-": it did not)
 SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z, T_FOCUS, OUTCOME,
-                  I_MAX, SNR, REASON]
+                  I_MAX, SNR, REASON, TIME, DURATION, FOCUS_TIME, DRIFT_X, DRIFT_Y, DRIFT_Z,
+                  SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
+#: survey columns holding text (the others are numbers)
+SURVEY_TEXT_COLUMNS = frozenset({NAME, OUTCOME, REASON, SEARCH, METHOD, FALLBACK})
+#: survey columns holding integers
+SURVEY_INT_COLUMNS = frozenset({T_FOCUS, SEARCH_MEASUREMENTS, MEASUREMENTS})
+
+# -- discovery: the candidate list (an emitter list with extra columns) and the coarse map --
+CAND_NAME, CAND_X, CAND_Y, CAND_Z = "name", "x_um", "y_um", "z_um"
+CAND_RATE = "rate_cps"  # fitted peak rate above background at the scan plane (counts/s)
+CAND_EDGE, CAND_CLOSE_PAIR = "edge", "close_pair"  # 0/1 flags
+CAND_SIGNIFICANCE = "significance"  # matched-filter signal in background standard deviations
+CAND_X_ERR, CAND_Y_ERR = "x_err_um", "y_err_um"  # Cramér-Rao position errors (µm)
+CAND_TIME = "t_s"  # when the scan passed the candidate's peak pixel (s from the scan start)
+CANDIDATE_COLUMNS = [CAND_NAME, CAND_X, CAND_Y, CAND_Z, CAND_RATE, CAND_EDGE, CAND_CLOSE_PAIR,
+                     CAND_SIGNIFICANCE, CAND_X_ERR, CAND_Y_ERR, CAND_TIME]
+# the coarse map (.npz): image (ny, nx) counts/s on x (nx,) and y (ny,) µm
+MAP_IMAGE, MAP_X, MAP_Y = "image_cps", "x_um", "y_um"
+MAP_SCAN_TIME = "scan_time_s"  # scalar: the coarse scan's duration (s)
+MAP_Z = "z_um"  # scalar: the scan plane (µm)
+MAP_DWELL = "dwell_s"  # scalar: dwell per pixel (s)
+MAP_TIMES = "times_s"  # (ny, nx): when each pixel was counted (s from the scan start)
+#: a '#' header line of the survey CSV giving the coarse scan's duration, e.g.
+#: "#\tCoarse scan time: 812.5 s" (the number is read, the unit must be s)
+META_SCAN_TIME = "Coarse scan time"

@@ -1,59 +1,77 @@
 """Surveys: focus on every emitter of a list, one summary row each; resumable.
 
-For each :class:`~.emitters.EmitterTarget`: travel there in checked steps, run
-:func:`~.focus.focus` for ``max_iterations`` with fixed FiND parameters (the paper's survey:
-one conservative delta/lambda for every emitter, the calibration's I_max being nominal), then
-take the emitter position as the mean of the last ``n_average`` centre positions, move there,
-and record an intensity trace (paper Methods): I_max = mean rate - background, SNR = mean / std
-of the raw trace. t_focus follows the paper's Methods too (:func:`~.focus.retrospective_t_focus`
-with the measured I_max). Outcomes: focused / not focused / not found (no signal in the trace) /
-bleached (signal seen while focusing, none in the trace) / error (with the reason). A failure
-of one emitter never stops the survey; a detector overload (a too bright emitter) ends that
-emitter ("not focused", reason "detector overload ...") after going back to its coarse position.
+For each :class:`~.emitters.EmitterTarget` (:mod:`.survey_emitter` does one emitter): travel to
+its listed position plus the drift correction, probe it, search around it when it shows no
+light or FiND cannot climb from it (:mod:`.lost_start`), focus with fixed FiND parameters (the
+paper's survey: one conservative delta/lambda for every emitter, the calibration's I_max being
+nominal), take the emitter position (a centre-measuring method: the mean of the last
+``n_average`` centre positions; a model-based method: its estimate), move there and record an
+intensity trace (paper Methods): I_max = mean rate - background, SNR = mean / std of the raw
+trace. Outcomes: focused / not focused / not found (no signal in the trace, nor in the search) /
+bleached (signal seen while focusing, none in the trace) / error (with the reason).
 
+Drift following (:mod:`.survey_state`): the offset between each focused and listed position
+measures the sample drift; a robust tracker (outliers such as a wrong emitter are gated out)
+predicts the correction added to the next emitter's start, and each row records the correction
+applied. Optionally a reference emitter is re-focused every ``reference_interval_s``.
+
+A failure of one emitter never stops the survey; a detector overload (a too bright emitter)
+ends that emitter ("not focused", reason "detector overload ...") after going back to its start.
 A hardware fault is not an emitter's failure: when the stage or counter link fails after its one
 recovery attempt (:class:`~.recovery.InstrumentFault`) or the servo is off, the survey halts the
 stage and re-raises at once, WITHOUT a row for the emitter in progress, so that a resume after
 the fix redoes it (and the emitters after it are not recorded as failures).
+
+Positions in µm, rates in counts/s, times in s.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterable
+import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..core import Calibration
+from ..core.drift import DriftTracker
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
-from .focus import focus, retrospective_t_focus
-from .outcome import Ending, Status
+from .lost_start import DEFAULT_SEARCH_RADIUS
+from .outcome import Status
 from .recovery import InstrumentFault
-from .safety import (
-    DetectorOverload,
-    MotionRefused,
-    SafeCounter,
-    SafeStage,
-    ServoOff,
-    halt_quietly,
-    travel_quietly,
-)
+from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
+from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
+from .survey_state import DriftFollower
+
+__all__ = ["DEFAULT_METHOD", "HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
+           "SurveyOutcome", "clean_text", "done_names_from_csv", "read_survey_rows", "survey"]
 
 #: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
 HARDWARE_FAULTS = (InstrumentFault, ServoOff)
 
+#: The survey loop's default focusing method (the paper's six-point FiND-6 survey); callers
+#: choose any registered method with ``method=``.
+DEFAULT_METHOD = "paper"
+
 log = logging.getLogger(__name__)
 
-#: Minimum significance of the trace's signal, (mean - background) / (standard error of the
-#: mean), to count as an emitter. The standard error, not the per-period std, is the right
-#: yardstick: a blinking emitter has a large per-period std but a clearly non-zero mean.
-MIN_TRACE_SIGNIFICANCE = 3.0
+
+@dataclass(frozen=True)
+class ReferenceCheck:
+    """One re-focus of the reference emitter: when (s from the survey start), where it was
+    focused (µm), its outcome and what the drift tracker made of it."""
+
+    time_s: float
+    name: str
+    final_um: np.ndarray
+    outcome: str
+    update: str
 
 
 @dataclass
@@ -64,6 +82,8 @@ class SurveyOutcome:
     skipped: int = 0
     stopped: bool = False
     error: str = ""  # the hardware fault that ended the survey ("" if none)
+    reference_checks: list[ReferenceCheck] = field(default_factory=list)
+    drift: DriftFollower | None = field(default=None, repr=False)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -77,6 +97,9 @@ class SurveyOutcome:
         """Return a one-line human summary."""
         parts = ", ".join(f"{n} {k}" for k, n in sorted(self.counts.items()))
         extra = f", {self.skipped} already done" if self.skipped else ""
+        searched = sum(1 for r in self.rows if r.get(C.SEARCH_MEASUREMENTS, 0) > 0)
+        if searched:
+            extra += f", {searched} needed a search"
         stop = " (stopped)" if self.stopped else ""
         if self.error:
             stop = f" (stopped by a hardware fault: {self.error})"
@@ -88,15 +111,22 @@ def clean_text(text: str, limit: int = 200) -> str:
     return " ".join(str(text).replace(",", ";").split())[:limit]
 
 
-def _row(target: EmitterTarget, final_um, t_focus: int, outcome: Status, i_max: float,
-         snr: float, reason: str) -> dict:
-    start = target.position_um
-    final = np.asarray(final_um, dtype=float)
+def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
+         focus_time_s: float, drift_um, method: str) -> dict:
+    start, final = target.position, np.asarray(res.final_um, dtype=float)
+    drift = np.asarray(drift_um, dtype=float)
+    t_focus = res.t_focus if res.status == Status.FOCUSED else -1
     return {C.NAME: target.name,
             C.START_X: float(start[0]), C.START_Y: float(start[1]), C.START_Z: float(start[2]),
             C.FINAL_X: float(final[0]), C.FINAL_Y: float(final[1]), C.FINAL_Z: float(final[2]),
-            C.T_FOCUS: int(t_focus), C.OUTCOME: str(outcome), C.I_MAX: float(i_max),
-            C.SNR: float(snr), C.REASON: clean_text(reason) or "-"}
+            C.T_FOCUS: int(t_focus), C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
+            C.SNR: float(res.snr), C.REASON: clean_text(res.reason) or "-",
+            C.TIME: float(time_s), C.DURATION: float(duration_s),
+            C.FOCUS_TIME: float(focus_time_s),
+            C.DRIFT_X: float(drift[0]), C.DRIFT_Y: float(drift[1]), C.DRIFT_Z: float(drift[2]),
+            C.SEARCH_MEASUREMENTS: int(res.search_measurements),
+            C.SEARCH: clean_text(res.search) or "-", C.MEASUREMENTS: int(res.measurements),
+            C.METHOD: clean_text(method) or "-", C.FALLBACK: clean_text(res.fallback) or "-"}
 
 
 def survey(
@@ -105,7 +135,7 @@ def survey(
     calibration: Calibration,
     targets: Iterable[EmitterTarget],
     *,
-    method: str = "paper",
+    method: str = DEFAULT_METHOD,
     delta=None,
     learning_rate=None,
     snr=10.0,
@@ -119,6 +149,14 @@ def survey(
     trace_periods: int = 100,
     trace_dwell_s: float | None = None,
     n_average: int = 10,
+    stop_when_focused: bool | None = None,
+    follow_drift: bool = True,
+    drift_tracker: DriftTracker | None = None,
+    listed_times_s: Mapping[str, float] | None = None,
+    reference_interval_s: float | None = None,
+    search: bool = True,
+    search_radius: float = DEFAULT_SEARCH_RADIUS,
+    search_budget: int | None = None,
     done_names: Iterable[str] = (),
     should_stop: Callable[[], bool] = lambda: False,
     on_emitter: Callable[[dict], object] | None = None,
@@ -127,12 +165,25 @@ def survey(
 ) -> SurveyOutcome:
     """Focus on each target not in ``done_names``; call ``on_emitter(row)`` (SURVEY_COLUMNS).
 
-    ``method`` is a registered focusing method; ``snr`` is the SNR its "auto" parameters are
-    chosen for (the paper: the low end of the expected range, 10), resolved once for every
-    emitter (or given as ``parameters``). ``trace_periods`` of ``trace_dwell_s`` (default: the
-    calibration's dwell) are recorded at focus (0: estimate I_max and SNR from the last centre
-    rates).
-    Transit moves between emitters go in checked steps of at most ``transit_step_um``.
+    Focusing: ``method`` is a registered focusing method; ``snr`` is the SNR its "auto"
+    parameters are chosen for (the paper: the low end of the expected range, 10), resolved once
+    for every emitter (or given as ``parameters``). ``stop_when_focused``: end a focus run once
+    in zone (default: no for centre-measuring methods, whose t_focus is the paper's
+    retrospective one over ``max_iterations``; yes for model-based ones). ``trace_periods`` of
+    ``trace_dwell_s`` (default: the calibration's dwell) are recorded at focus (0: estimate
+    I_max and SNR from the last centre rates). Transit moves between emitters go in checked
+    steps of at most ``transit_step_um``.
+
+    Drift following (``follow_drift``): ``drift_tracker`` (default :class:`DriftTracker()`),
+    ``listed_times_s`` (name -> the clock time, s, at which that position was listed, e.g. by a
+    coarse scan; default: all at the survey's start), ``reference_interval_s`` (re-focus the
+    first focused emitter every so many s; None: never).
+
+    Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at
+    most ``search_budget`` dwells (None: the search's default) inside the bounding box.
+
+    ``clock``: an object with ``now()`` in s (default: time.monotonic); rows' times are s from
+    the survey's start.
     """
     if int(trace_periods) < 0:
         raise ValueError(f"trace_periods must be >= 0, got {trace_periods!r}")
@@ -141,14 +192,33 @@ def survey(
     trace_dwell = calibration.dwell_s if trace_dwell_s is None else float(trace_dwell_s)
     if not trace_dwell > 0:
         raise ValueError(f"trace_dwell_s must be > 0 s, got {trace_dwell_s!r}")
+    if reference_interval_s is not None and not float(reference_interval_s) > 0:
+        raise ValueError(f"reference_interval_s must be > 0 s or None, got "
+                         f"{reference_interval_s!r}")
+    if not (math.isfinite(search_radius) and search_radius > 0):
+        raise ValueError(f"search_radius must be > 0 (normalised), got {search_radius!r}")
     if parameters is None:
         parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
                                         learning_rate=learning_rate, eps=eps,
                                         max_step_um=max_step_um)
+    wants_centre = parameters.build().wants_centre
+    now = clock.now if clock is not None else time.monotonic
+    settings = EmitterSettings(
+        parameters=parameters, wants_centre=wants_centre, max_iterations=int(max_iterations),
+        bounding_box_um=float(bounding_box_um), max_rate_cps=float(max_rate_cps),
+        trace_periods=int(trace_periods), trace_dwell_s=trace_dwell, n_average=int(n_average),
+        stop_when_focused=(not wants_centre) if stop_when_focused is None
+        else bool(stop_when_focused),
+        search=bool(search), search_radius=float(search_radius), search_budget=search_budget,
+        settle_timeout_s=float(settle_timeout_s), now=now)
+    t0 = now()
+    times = dict(listed_times_s or {})
+    t_ref = max(times.values()) if times else t0
+    follower = DriftFollower(drift_tracker, enabled=follow_drift, reference_time_s=t_ref)
     done = set(done_names)
     transit = SafeStage(stage, max_step_um=transit_step_um)
     safe_counter = SafeCounter(counter, max_rate_cps)
-    result = SurveyOutcome()
+    result = SurveyOutcome(drift=follower)
     for target in targets:
         if target.name in done:
             result.skipped += 1
@@ -156,13 +226,18 @@ def survey(
         if should_stop():
             result.stopped = True
             break
+        t_start = now()
+        listed_time = times.get(target.name)
+        correction = np.zeros(3)
         try:
-            row = _survey_one(transit, safe_counter, calibration, target,
-                              parameters=parameters, max_iterations=max_iterations,
-                              bounding_box_um=bounding_box_um, max_rate_cps=max_rate_cps,
-                              trace_periods=int(trace_periods), trace_dwell_s=trace_dwell,
-                              n_average=int(n_average), should_stop=should_stop,
-                              settle_timeout_s=settle_timeout_s, clock=clock)
+            if follower.reference_due(t_start, reference_interval_s):
+                if not _check_reference(transit, safe_counter, calibration, settings,
+                                        follower, result, should_stop, t0):
+                    result.stopped = True
+                    break
+            correction = follower.correction_um(now(), listed_time)
+            res = survey_emitter(transit, safe_counter, calibration,
+                                 target.position + correction, settings, should_stop)
         except HARDWARE_FAULTS as exc:
             log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
             halt_quietly(transit)
@@ -172,12 +247,22 @@ def survey(
         except Exception as exc:  # noqa: BLE001 - one emitter's failure never stops the survey
             log.exception("survey: emitter %s failed", target.name)
             halt_quietly(transit)
-            final = transit.target_um()
-            row = _row(target, final, -1, Status.ERROR, math.nan, math.nan,
-                       f"{type(exc).__name__}: {exc}")
-        if row is None:  # stopped mid-emitter: not recorded, a resume redoes it
+            res = EmitterResult(Status.ERROR, transit.target_um(),
+                                reason=f"{type(exc).__name__}: {exc}")
+        if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
             result.stopped = True
             break
+        t_end = now()
+        focus_time = res.focus_time_s
+        if res.focused:
+            update = follower.observe(focus_time, target.position, res.final_um, listed_time)
+            if update is not None and not update.accepted:
+                log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
+                         np.round(res.final_um - target.position, 3).tolist(), update.status)
+            if reference_interval_s is not None and follower.reference is None:
+                follower.set_reference(target.name, focus_time, res.final_um)
+        row = _row(target, res, time_s=t_end - t0, duration_s=t_end - t_start,
+                   focus_time_s=focus_time - t0, drift_um=correction, method=parameters.method)
         result.rows.append(row)
         done.add(target.name)
         log.info("survey: %s -> %s (t_focus %s)", target.name, row[C.OUTCOME], row[C.T_FOCUS])
@@ -187,64 +272,37 @@ def survey(
     return result
 
 
-def _survey_one(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
-                target: EmitterTarget, *, trace_periods: int, trace_dwell_s: float,
-                parameters, n_average: int, should_stop, settle_timeout_s: float, **focus_kw
-                ) -> dict | None:
-    """Survey one emitter; None when stopped before its row was complete."""
-    goal = target.position
-    if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
-        if should_stop():
-            return None
-        return _row(target, transit.target_um(), -1, Status.ERROR, math.nan, math.nan,
-                    "stage did not reach the emitter's coarse position")
-    outcome = focus(transit, counter, calibration, parameters=parameters,
-                    stop_when_focused=False, lost_threshold=None, should_stop=should_stop,
-                    settle_timeout_s=settle_timeout_s, **focus_kw)
-    if outcome.fault is not None:
-        raise outcome.fault
-    if outcome.ending is Ending.STOPPED:
-        return None
-    if outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS:
-        return _row(target, outcome.final_um, -1, Status.NOT_FOCUSED, math.nan, math.nan,
-                    outcome.reason)
-    traj, rates = outcome.trajectory_um, outcome.centre_rates_cps
-    final = traj[-n_average:].mean(axis=0)
-    bg = calibration.background_cps
+def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                     settings: EmitterSettings, follower: DriftFollower,
+                     result: SurveyOutcome, should_stop, t0: float) -> bool:
+    """Re-focus the reference emitter and feed its position to the drift tracker; False when
+    stopped. A reference that is no longer focused is dropped (the next focused emitter
+    becomes the reference)."""
+    ref = follower.reference
+    assert ref is not None
+    quick = EmitterSettings(**{**settings.__dict__, "trace_periods": 20, "search": False})
     try:
-        transit.travel_to_um(final, should_stop, settle_timeout_s)
-        if trace_periods > 0:
-            trace = counter.trace_cps(trace_periods, trace_dwell_s)
-        else:
-            trace = rates[-n_average:]
-    except ServoOff:
+        res = survey_emitter(transit, counter, calibration,
+                             follower.reference_start_um(settings.now()), quick, should_stop)
+    except HARDWARE_FAULTS:
         raise
-    except (MotionRefused, DetectorOverload) as exc:
-        if isinstance(exc, DetectorOverload):  # stop counting, back to the coarse position
-            travel_quietly(transit, goal, settle_timeout_s)
-        return _row(target, transit.target_um(), -1, Status.NOT_FOCUSED, math.nan, math.nan,
-                    str(exc))
-    if should_stop():
-        return None
-    mean = float(np.mean(trace))
-    std = float(np.std(trace, ddof=1)) if len(trace) > 1 else math.nan
-    i_max = mean - bg
-    snr = mean / std if std > 0 else math.inf
-    sem = std / math.sqrt(len(trace)) if len(trace) > 1 else math.nan
-    significance = i_max / sem if sem > 0 else (math.inf if i_max > 0 else 0.0)
-    if not significance >= MIN_TRACE_SIGNIFICANCE:
-        peak_seen = float(np.max(rates)) - bg
-        noise = std if std > 0 else math.sqrt(max(mean, 1.0) / trace_dwell_s)
-        seen = peak_seen > 5 * noise + MIN_TRACE_SIGNIFICANCE * noise
-        status = Status.BLEACHED if seen else Status.NOT_FOUND
-        return _row(target, transit.target_um(), -1, status, i_max, snr,
-                    f"no signal at focus (trace {mean:.4g} counts/s; background {bg:.4g})")
-    t_focus, _ = retrospective_t_focus(traj, rates, calibration, i_max, parameters.eps,
-                                       n_average)
-    if t_focus < 0:
-        return _row(target, transit.target_um(), -1, Status.NOT_FOCUSED, i_max, snr,
-                    f"intensity never reached 1 - eps in {outcome.iterations} iterations")
-    return _row(target, transit.target_um(), t_focus, Status.FOCUSED, i_max, snr, "")
+    except Exception:  # noqa: BLE001 - a failed reference check is no emitter's failure
+        log.exception("survey: re-focusing the reference %s failed; dropped", ref.name)
+        halt_quietly(transit)
+        follower.reference = None
+        return True
+    if res is None:
+        return False
+    if res.focused:
+        update = follower.observe_reference(res.focus_time_s, res.final_um)
+        verdict = update.status if update is not None else "-"
+    else:
+        follower.reference, verdict = None, "reference dropped"
+    check = ReferenceCheck(settings.now() - t0, ref.name, res.final_um, str(res.status),
+                           verdict)
+    result.reference_checks.append(check)
+    log.info("survey: reference %s re-focused (%s, %s)", ref.name, check.outcome, verdict)
+    return True
 
 
 # -- resume ---------------------------------------------------------------------------------
@@ -270,10 +328,12 @@ def read_survey_rows(path: str | Path) -> list[dict]:
             continue
         row: dict = dict(zip(header, cells, strict=True))
         for key in C.SURVEY_COLUMNS:
-            if key in (C.NAME, C.OUTCOME, C.REASON) or key not in row:
+            if key in C.SURVEY_TEXT_COLUMNS or key not in row:
                 continue
             try:
-                row[key] = int(row[key]) if key == C.T_FOCUS else float(row[key])
+                value = float(row[key])
+                row[key] = int(value) if key in C.SURVEY_INT_COLUMNS and math.isfinite(
+                    value) else value
             except ValueError:
                 row[key] = math.nan
         rows.append(row)

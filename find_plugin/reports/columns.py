@@ -1,49 +1,52 @@
 """Column names, outcome labels and outcome colours of the survey report.
 
-The survey columns mirror :data:`find_plugin.procedures.columns.SURVEY_COLUMNS` (spelled out
-here so that the report does not import the procedures, and PyMeasure with them); the planned
-columns (issue 12) may be absent from a CSV, older files lack them all. Units sit in
-parentheses as in the procedures' columns.
+The names are those the loops write (:mod:`find_plugin.loops.columns`, the one set of names;
+importing it loads no PyMeasure). Columns added over time (issue 12: time, drift, search,
+method) may be absent from a CSV: older files lack them. Units sit in parentheses as in the
+loops' columns.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-# -- survey columns (SURVEY_COLUMNS today) ------------------------------------------------
-NAME = "Name"
-START_X, START_Y, START_Z = "Start x (um)", "Start y (um)", "Start z (um)"
-FINAL_X, FINAL_Y, FINAL_Z = "Final x (um)", "Final y (um)", "Final z (um)"
-T_FOCUS = "t_focus"  # iterations to first reach the target zone (-1: never)
-OUTCOME = "Outcome"
-I_MAX = "I_max (cps)"  # counts/s
-SNR = "SNR"
-REASON = "Reason"
+from ..loops import columns as _L
+from ..loops.outcome import Status as _Status
 
-# -- planned columns (issue 12), each possibly absent ------------------------------------------
-TIME = "Time (s)"  # survey clock when the emitter finished (s)
-DURATION = "Duration (s)"  # time spent on the emitter (s)
-DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"  # estimate applied
-SEARCH_MEASUREMENTS = "Search measurements"  # 0: no search needed
-MEASUREMENTS = "Measurements"  # focus measurements
-METHOD = "Method"
-FALLBACK = "Fallback"
+# -- survey columns ------------------------------------------------------------------------
+NAME = _L.NAME
+START_X, START_Y, START_Z = _L.START_X, _L.START_Y, _L.START_Z
+FINAL_X, FINAL_Y, FINAL_Z = _L.FINAL_X, _L.FINAL_Y, _L.FINAL_Z
+T_FOCUS = _L.T_FOCUS  # iterations to first reach the target zone (-1: never)
+OUTCOME = _L.OUTCOME
+I_MAX = _L.I_MAX  # counts/s
+SNR = _L.SNR
+REASON = _L.REASON
 
-DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)
+# -- issue 12 columns, each possibly absent --------------------------------------------------
+TIME = _L.TIME  # survey clock when the emitter finished (s)
+DURATION = _L.DURATION  # time spent on the emitter (s)
+FOCUS_TIME = _L.FOCUS_TIME  # survey clock when the emitter was focused (s)
+DRIFT_X, DRIFT_Y, DRIFT_Z = _L.DRIFT_X, _L.DRIFT_Y, _L.DRIFT_Z  # drift correction applied (µm)
+SEARCH_MEASUREMENTS = _L.SEARCH_MEASUREMENTS  # 0: no search needed
+SEARCH = _L.SEARCH  # why a search ran and how it ended
+MEASUREMENTS = _L.MEASUREMENTS  # focus measurements
+METHOD = _L.METHOD
+FALLBACK = _L.FALLBACK
+
+DRIFT_COLUMNS = _L.DRIFT_COLUMNS
 
 #: columns read as numbers (empty cells and "nan" read as NaN); every other column is text
-NUMERIC_COLUMNS = frozenset({
-    START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z, T_FOCUS, I_MAX, SNR, TIME, DURATION,
-    DRIFT_X, DRIFT_Y, DRIFT_Z, SEARCH_MEASUREMENTS, MEASUREMENTS,
-})
+NUMERIC_COLUMNS = frozenset(set(_L.SURVEY_COLUMNS) - _L.SURVEY_TEXT_COLUMNS)
+TEXT_COLUMNS = _L.SURVEY_TEXT_COLUMNS
 
 # -- outcomes ----------------------------------------------------------------------------
-FOCUSED = "focused"
-NOT_FOCUSED = "not focused"
-BLEACHED = "bleached"
-LOST = "lost"
-NOT_FOUND = "not found"
-ERROR = "error"
+FOCUSED = _Status.FOCUSED.value
+NOT_FOCUSED = _Status.NOT_FOCUSED.value
+BLEACHED = _Status.BLEACHED.value
+LOST = _Status.LOST.value
+NOT_FOUND = _Status.NOT_FOUND.value
+ERROR = _Status.ERROR.value
 OUTCOMES = (FOCUSED, NOT_FOCUSED, BLEACHED, LOST, NOT_FOUND, ERROR)
 NOT_SURVEYED = "not surveyed"  # a candidate of the map without a survey row
 
@@ -72,12 +75,12 @@ def ordered_outcomes(labels: Sequence[str]) -> list[str]:
     return known + sorted(present.difference(known))
 
 # -- candidates (coarse-scan emitter list) ------------------------------------------------------
-CAND_NAME, CAND_X, CAND_Y, CAND_Z = "name", "x_um", "y_um", "z_um"
-CAND_RATE, CAND_EDGE, CAND_CLOSE_PAIR = "rate_cps", "edge", "close_pair"
+CAND_NAME, CAND_X, CAND_Y, CAND_Z = _L.CAND_NAME, _L.CAND_X, _L.CAND_Y, _L.CAND_Z
+CAND_RATE, CAND_EDGE, CAND_CLOSE_PAIR = _L.CAND_RATE, _L.CAND_EDGE, _L.CAND_CLOSE_PAIR
 
 # -- coarse map (.npz) ---------------------------------------------------------------------------
-MAP_IMAGE, MAP_X, MAP_Y = "image_cps", "x_um", "y_um"  # (ny, nx) counts/s, (nx,) µm, (ny,) µm
-MAP_SCAN_TIME = "scan_time_s"  # optional scalar: the coarse scan's duration (s)
+MAP_IMAGE, MAP_X, MAP_Y = _L.MAP_IMAGE, _L.MAP_X, _L.MAP_Y  # (ny, nx) counts/s, (nx,), (ny,) µm
+MAP_SCAN_TIME = _L.MAP_SCAN_TIME  # optional scalar: the coarse scan's duration (s)
 #: a '#' header line of the survey CSV giving the coarse scan's duration, e.g.
 #: "#	Coarse scan time: 812.5 s" (the number is read, the unit must be s)
-META_SCAN_TIME = "Coarse scan time"
+META_SCAN_TIME = _L.META_SCAN_TIME

@@ -118,7 +118,7 @@ def read_survey_csv(path: str | Path) -> SurveyTable:
             raise ValueError(f"{path}, line {header_line}: empty column name in the header")
         if header.count(name) > 1:
             raise ValueError(f"{path}, line {header_line}: duplicate column {name!r}")
-    known = C.NUMERIC_COLUMNS | {C.NAME, C.OUTCOME, C.REASON, C.METHOD, C.FALLBACK}
+    known = C.NUMERIC_COLUMNS | C.TEXT_COLUMNS
     if not known.intersection(header):
         raise ValueError(f"{path}, line {header_line}: not a survey CSV (none of the survey "
                          f"columns in the header {header!r})")

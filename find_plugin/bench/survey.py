@@ -1,0 +1,336 @@
+"""``find-plugin bench survey``: unattended surveys on the simulator (issue 12 acceptance).
+
+Everything runs through the real drivers (E-727 GCS stage, SR400 counter) and the emulators on
+the simulated clock, with the loops a user runs (:func:`~find_plugin.loops.discover.discover`,
+:func:`~find_plugin.loops.survey.survey`); the loops only know what the instrument knows. The
+simulator's truth is used afterwards, for scoring only:
+
+- **discovery**: the "field" scenario (150 emitters on 40 x 40 µm, 5 nm/s drift), no list
+  given: coarse scan, candidates, then a survey of the candidates with drift following. An
+  emitter is *discovered* when a candidate lies within 0.3 µm (laterally) of its true position
+  at the time the scan passed that candidate; a candidate is *false* when no emitter does; an
+  emitter is *focused* when some row's final position lies in the target zone of its true
+  position at that row's focus time. The share discovered is also given over the emitters still
+  inside the scanned region when the scan passed them (the drift carries a few out of it).
+- **drift**: 500 emitters listed (0.5-2 sigma off) on a 73 x 73 µm field, surveyed over about
+  2 simulated hours (an 8 s intensity trace per emitter, the paper's Methods took 30 s) with and
+  without drift following; the drift (5 nm/s along (1, 1, 1), 20.8 µm per axis in 2 h, plus a
+  1 nm/sqrt(s) random walk) keeps the field (x, y 2.5-75.5 µm at t = 0) inside the 0-100 µm
+  travel.
+- **recovery**: drift-free field, every start displaced by 3-5 sigma (normalised, random
+  direction): the share recovered by the lost-start search and its cost, against no search.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..core import Calibration, TargetZone
+from ..loops import columns as C
+from ..loops.discover import discover, survey_order
+from ..loops.emitters import EmitterTarget
+from ..loops.survey import DEFAULT_METHOD, survey
+from ..loops.survey_csv import SurveyCsv
+from .report import markdown_table, publish
+
+MATCH_UM = 0.3  # a candidate within this lateral distance of an emitter discovers it
+EPS = 0.1
+CALIBRATION = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+DRIFT_REGION_UM = ((2.5, 75.5), (2.5, 75.5))
+DRIFT_DIRECTION = (1.0, 1.0, 1.0)
+#: focus settings of every survey here: the paper's fixed FiND parameters, run longer than its
+#: 30 iterations (and averaged over the last 20) because with a nominal I_max of 200 kcps the
+#: dimmest emitters (25 kcps) see an eight times weaker gradient and converge in ~40 iterations
+FOCUS = {"max_iterations": 50, "n_average": 20}
+#: trace periods (10 ms) per emitter in the drift run: ~14 s per emitter, 500 in ~2 h
+DRIFT_TRACE_PERIODS = 800
+
+
+def _open(scenario, seed: int):
+    from ..hardware import open_hardware
+
+    return open_hardware(scenario=scenario, seed=seed)
+
+
+def _final(row: dict) -> np.ndarray:
+    return np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]], dtype=float)
+
+
+def _in_zone(scope, k: int, t_s: float, final_um: np.ndarray) -> bool:
+    """Whether ``final_um`` is in the target zone of emitter ``k``'s true position at ``t_s``."""
+    if not (math.isfinite(t_s) and np.all(np.isfinite(final_um))):
+        return False
+    e = scope.scenario.emitters[k]
+    u = (final_um - scope.true_emitter_position_um(k, t_s)) / np.asarray(e.sigma_um)
+    return bool(TargetZone(EPS).contains(u))
+
+
+def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw) -> tuple[list[dict], float]:
+    """Survey ``targets``; return the rows and the survey's start on the clock (s)."""
+    writer = SurveyCsv(csv_path, metadata=metadata)
+    t0 = hw.clock.now()  # the survey's own t0: the simulated clock moves only with I/O
+    out = survey(hw.stage, hw.counter, CALIBRATION, targets, clock=hw.clock,
+                 on_emitter=writer.write, **{**FOCUS, **kw})
+    return out.rows, t0
+
+
+def _pct(k: float, n: float) -> float:
+    return 100.0 * k / n if n else math.nan
+
+
+# -- discovery -------------------------------------------------------------------------------
+def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str = DEFAULT_METHOD,
+                  pixel_um=(0.30, 0.25), dwell_s: float = 3e-3) -> dict:
+    """Discover and survey the field; return the scores (see the module docstring)."""
+    from ..reports.survey_report import write_survey_report
+    from ..sim.scenarios import field_scenario
+
+    if quick:
+        scenario = field_scenario(seed, n_emitters=38, region_um=((40.0, 60.0), (40.0, 60.0)))
+    else:
+        scenario = field_scenario(seed)
+    (x0, x1), (y0, y1) = scenario.region_um[0], scenario.region_um[1]
+    region = (float(x0), float(y0), float(x1), float(y1))
+    hw = _open(scenario, seed)
+    wall = time.monotonic()
+    try:
+        scope = hw.microscope
+        found = discover(hw.stage, hw.counter, CALIBRATION, region, z_um=50.0,
+                         pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock,
+                         map_path=out_dir / "discovery_map.npz",
+                         candidates_path=out_dir / "discovery_candidates.csv")
+        scan = found.scan
+        rows, t0 = _run_survey(hw, found.targets, out_dir / "discovery_survey.csv",
+                               {"scan_time_s": scan.scan_time_s, "method": method,
+                                "seed": seed}, method=method,
+                               listed_times_s=found.listed_times_s, trace_periods=100)
+        n = len(scenario.emitters)
+        listed = [(t.position[:2], found.listed_times_s[t.name]) for t in found.targets]
+        truth_at = {}
+
+        def true_xy(t_s: float) -> np.ndarray:
+            if t_s not in truth_at:
+                truth_at[t_s] = np.array([scope.true_emitter_position_um(i, t_s)[:2]
+                                          for i in range(n)])
+            return truth_at[t_s]
+
+        discovered = np.zeros(n, dtype=bool)
+        false = 0
+        nearest_of: dict[str, int] = {}
+        for target, (xy, t_l) in zip(found.targets, listed, strict=True):
+            d = np.linalg.norm(true_xy(t_l) - xy, axis=1)
+            discovered |= d <= MATCH_UM
+            false += not bool(np.any(d <= MATCH_UM))
+            nearest_of[target.name] = int(np.argmin(d))
+        visible = _visible(scope, scan, n)
+        focused = np.zeros(n, dtype=bool)
+        for row in rows:
+            t_f = row[C.FOCUS_TIME] + t0
+            for k in np.flatnonzero(discovered):
+                if not focused[k] and _in_zone(scope, int(k), t_f, _final(row)):
+                    focused[k] = True
+        report = write_survey_report(out_dir / "discovery_survey.csv", map_path=found.map_path,
+                                     candidates_path=found.candidates_path)
+        survey_time = max((r[C.TIME] for r in rows), default=0.0)
+        n_disc = int(discovered.sum())
+        return {
+            "seed": seed, "method": method, "emitters": n,
+            "region_um": list(region), "pixel_um": list(pixel_um), "dwell_ms": dwell_s * 1e3,
+            "candidates": len(found.targets),
+            "discovered %": _pct(n_disc, n),
+            "visible emitters": int(visible.sum()),
+            "discovered % of visible": _pct(int((discovered & visible).sum()), visible.sum()),
+            "false candidates": false, "false %": _pct(false, len(found.targets)),
+            "focused % of discovered": _pct(int((focused & discovered).sum()), n_disc),
+            "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
+                                           len(rows)),
+            "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
+            "coarse scan (s)": scan.scan_time_s, "focusing (s)": survey_time,
+            "total (s)": scan.scan_time_s + survey_time,
+            "wall (s)": time.monotonic() - wall, "report": str(report),
+        }
+    finally:
+        hw.close()
+
+
+def _visible(scope, scan, n: int) -> np.ndarray:
+    """Emitters inside the scanned cells when the scan passed them (true positions)."""
+    px, py = scan.pixel_um
+    lo = np.array([scan.x_um[0] - px / 2, scan.y_um[0] - py / 2])
+    hi = np.array([scan.x_um[-1] + px / 2, scan.y_um[-1] + py / 2])
+    out = np.zeros(n, dtype=bool)
+    for i in range(n):
+        t = scan.start_time_s
+        for _ in range(3):  # the time the scan passed the emitter's row, iterated
+            xy = scope.true_emitter_position_um(i, t)[:2]
+            j = int(np.clip(np.rint((xy[1] - scan.y_um[0]) / py), 0, scan.y_um.size - 1))
+            col = int(np.clip(np.rint((xy[0] - scan.x_um[0]) / px), 0, scan.x_um.size - 1))
+            t = scan.start_time_s + float(scan.times_s[j, col])
+        out[i] = bool(np.all(xy >= lo) and np.all(xy <= hi))
+    return out
+
+
+# -- drift -----------------------------------------------------------------------------------
+def _listed_targets(scenario, positions_um: np.ndarray) -> list[EmitterTarget]:
+    """Targets in a snake route through ``positions_um`` (listed at one time)."""
+    order = survey_order(positions_um[:, :2], np.zeros(len(positions_um)))
+    return [EmitterTarget(scenario.emitters[k].name, tuple(positions_um[k]), int(k))
+            for k in order]
+
+
+def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
+              method: str = DEFAULT_METHOD) -> dict:
+    """Survey a listed 500-emitter field for ~2 h with or without drift following."""
+    from ..sim.scenarios import field_scenario
+
+    n, region = (60, ((20.0, 45.3), (20.0, 45.3))) if quick else (500, DRIFT_REGION_UM)
+    scenario = field_scenario(seed, n_emitters=n, region_um=region,
+                              drift_direction=DRIFT_DIRECTION)
+    hw = _open(scenario, seed)
+    wall = time.monotonic()
+    try:
+        scope = hw.microscope
+        targets = _listed_targets(scenario, scenario.coarse_positions_um)
+        index = {e.name: k for k, e in enumerate(scenario.emitters)}
+        rows, t0 = _run_survey(hw, targets, out_dir / f"drift_{'on' if follow else 'off'}.csv",
+                               {"method": method, "seed": seed, "follow drift": follow},
+                               method=method, follow_drift=follow,
+                               trace_periods=DRIFT_TRACE_PERIODS)
+        focused = [_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
+                   for r in rows]
+        sigma = np.asarray(scenario.emitters[0].sigma_um)
+        err = []
+        for r in rows:  # correction applied vs the true drift at the emitter's start
+            t_s = r[C.TIME] - r[C.DURATION] + t0
+            applied = np.array([r[c] for c in C.DRIFT_COLUMNS])
+            err.append((applied - scenario.sample.drift.offset_um(t_s)) / sigma)
+        err = np.array(err)
+        tail = err[len(err) // 10:]  # after the first tenth (the tracker learning)
+        duration = max((r[C.TIME] for r in rows), default=0.0)
+        return {
+            "seed": seed, "method": method, "follow drift": follow, "emitters": len(rows),
+            "focused %": _pct(sum(focused), len(rows)),
+            "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
+                                           len(rows)),
+            "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
+            "duration (h)": duration / 3600.0,
+            "true drift at end (um)": np.round(scenario.sample.drift.offset_um(
+                t0 + duration), 2).tolist(),
+            "start error RMS x/y/z (sigma)": np.round(np.sqrt(np.mean(tail**2, axis=0)),
+                                                      3).tolist(),
+            "wall (s)": time.monotonic() - wall,
+        }
+    finally:
+        hw.close()
+
+
+# -- recovery --------------------------------------------------------------------------------
+def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
+                 method: str = DEFAULT_METHOD) -> dict:
+    """Survey a drift-free field from starts displaced by 3-5 sigma."""
+    from ..sim.scenarios import field_scenario
+
+    kw = {"n_emitters": 40, "region_um": ((40.0, 60.0), (40.0, 60.0))} if quick else {}
+    scenario = field_scenario(seed, drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0, **kw)
+    rng = np.random.default_rng(seed + 1000)
+    starts = []
+    for e in scenario.emitters:
+        u = rng.standard_normal(3)
+        starts.append(e.position_um + np.asarray(e.sigma_um) * u / np.linalg.norm(u)
+                      * rng.uniform(3.0, 5.0))
+    hw = _open(scenario, seed)
+    wall = time.monotonic()
+    try:
+        scope = hw.microscope
+        targets = _listed_targets(scenario, np.array(starts))
+        index = {e.name: k for k, e in enumerate(scenario.emitters)}
+        rows, t0 = _run_survey(hw, targets,
+                               out_dir / f"recovery_{'search' if search else 'none'}.csv",
+                               {"method": method, "seed": seed, "search": search},
+                               method=method, follow_drift=False, search=search)
+        ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
+                       for r in rows])
+        cost = np.array([r[C.SEARCH_MEASUREMENTS] for r in rows])
+        searched = cost > 0
+        return {
+            "seed": seed, "method": method, "search": search, "emitters": len(rows),
+            "focused %": _pct(int(ok.sum()), len(rows)),
+            "searches": int(searched.sum()),
+            "recovered by the search %": _pct(int((ok & searched).sum()), searched.sum()),
+            "median search cost (measurements)": float(np.median(cost[searched]))
+            if searched.any() else math.nan,
+            "90 % search cost (measurements)": float(np.quantile(cost[searched], 0.9))
+            if searched.any() else math.nan,
+            "wall (s)": time.monotonic() - wall,
+        }
+    finally:
+        hw.close()
+
+
+# -- command line ----------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``bench survey`` options."""
+    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
+    parser.add_argument("--markdown", type=Path, help="also write the markdown to this path")
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
+    parser.add_argument("--quick", action="store_true",
+                        help="small fields and a short drift run (about a minute)")
+    parser.add_argument("--method", default=DEFAULT_METHOD,
+                        help=f"focusing method (default {DEFAULT_METHOD})")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="directory for the survey CSVs, map, candidates and report "
+                             "(default: a new temporary directory)")
+    parser.add_argument("--parts", default="discovery,drift,recovery",
+                        help="comma-separated parts to run (default: all)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``bench survey`` from parsed arguments."""
+    parts = [p.strip() for p in str(args.parts).split(",") if p.strip()]
+    unknown = set(parts) - {"discovery", "drift", "recovery"}
+    if unknown or not parts:
+        raise SystemExit(f"--parts must name discovery, drift and/or recovery, got {args.parts!r}")
+    out = args.output or Path(tempfile.mkdtemp(prefix="find_bench_survey_"))
+    out.mkdir(parents=True, exist_ok=True)
+    seed, quick, method = int(args.seed), bool(args.quick), str(args.method)
+    payload: dict = {"seed": seed, "quick": quick, "method": method, "output": str(out)}
+    text = ["# `find-plugin bench survey`", "",
+            f"Seed {seed}{' (quick)' if quick else ''}, method {method}; real drivers and "
+            "emulators on the simulated clock; scored against the simulator's truth "
+            "(see `find_plugin/bench/survey.py`). Files in " + f"`{out}`.", ""]
+    if "discovery" in parts:
+        d = run_discovery(seed, out, quick=quick, method=method)
+        payload["discovery"] = d
+        text += ["## Discovery (no list given)", "",
+                 markdown_table([{k: v for k, v in d.items() if k != "report"}]), ""]
+    if "drift" in parts:
+        rows = [run_drift(seed, out, follow=f, quick=quick, method=method) for f in (True, False)]
+        payload["drift"] = rows
+        text += ["## Drift (a given list, ~2 simulated hours)", "", markdown_table(rows), ""]
+    if "recovery" in parts:
+        rows = [run_recovery(seed, out, search=s, quick=quick, method=method)
+                for s in (True, False)]
+        payload["recovery"] = rows
+        text += ["## Recovery (starts 3-5 sigma off)", "", markdown_table(rows), ""]
+    publish("\n".join(text) + "\n", payload, args.json, args.markdown)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m find_plugin.bench.survey``."""
+    parser = argparse.ArgumentParser(prog="python -m find_plugin.bench.survey",
+                                     description="Unattended surveys on the simulator.")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,318 @@
+"""Discover emitters in a region: a coarse 2D confocal scan, then candidates from the map.
+
+:func:`coarse_scan` counts one dwell at every pixel centre of the region, in boustrophedon
+order (:func:`~find_plugin.core.scan.scan_path`), through the same Stage/Counter interfaces and
+safety layer as every other loop: a :class:`~.safety.SafeStage` whose bounding box is the
+scanned cells (at the scan plane) and whose step cap is the pixel pitch, so a scan never moves
+by more than one pixel at a time, and a :class:`~.safety.SafeCounter` (a detector overload
+stops the scan, halted). :func:`discover` runs the scan and
+:func:`~find_plugin.core.discovery.find_candidates` on the map (a matched filter with an exact
+shot-noise threshold on the background measured in the map itself; candidates closer than
+``min_separation_sigmas`` merged and flagged ``close_pair``; candidates cut by the region's edge
+kept and flagged ``edge``), and returns them as emitter targets in survey order, with the time
+the scan passed each one (for drift following, see :mod:`.survey_state`). It can write the map
+(``.npz``) and the candidate list (an emitter list CSV with the coarse rate and the flags) that
+:func:`~find_plugin.reports.write_survey_report` reads.
+
+Survey order: bands of ``band_um`` along y, from the last scanned band back to the first, each
+band snaked along x; so the survey starts where the scan ended, on the freshest positions.
+
+Positions in µm, rates in counts/s, times in s.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core import Calibration
+from ..core.discovery import Candidate, Discovery, find_candidates
+from ..core.scan import scan_path
+from ..instruments.interfaces import Counter, Stage
+from . import columns as C
+from .emitters import EmitterTarget
+from .safety import SafeCounter, SafeStage, halt_quietly
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PIXEL_UM = (0.30, 0.25)
+DEFAULT_DWELL_S = 1.5e-3
+
+
+@dataclass
+class CoarseScan:
+    """A coarse map: ``image_cps`` (ny, nx) counts/s at (``x_um[i]``, ``y_um[j]``) µm on the
+    plane ``z_um``, NaN where not scanned; ``times_s`` (ny, nx) when each pixel was counted
+    (s from ``start_time_s``, NaN where not scanned); ``start_time_s`` the clock time (s) the
+    first pixel was counted at; ``scan_time_s`` the scan's duration (s); ``complete`` False when
+    stopped early."""
+
+    image_cps: np.ndarray
+    x_um: np.ndarray
+    y_um: np.ndarray
+    z_um: float
+    dwell_s: float
+    times_s: np.ndarray
+    start_time_s: float
+    scan_time_s: float
+    complete: bool
+
+    @property
+    def pixel_um(self) -> tuple[float, float]:
+        """Get the pixel pitch (px, py) in µm."""
+        return (float(self.x_um[1] - self.x_um[0]) if self.x_um.size > 1 else math.nan,
+                float(self.y_um[1] - self.y_um[0]) if self.y_um.size > 1 else math.nan)
+
+
+@dataclass
+class DiscoveryResult:
+    """A discovery: the ``scan``, the core ``discovery`` (None when the scan was stopped), and
+    its candidates as ``targets`` in survey order (``candidates`` aligned with them),
+    ``listed_times_s`` (name -> clock time, s, the scan passed the candidate's peak pixel), and
+    the files written (None if not asked for)."""
+
+    scan: CoarseScan
+    discovery: Discovery | None
+    targets: list[EmitterTarget] = field(default_factory=list)
+    candidates: list[Candidate] = field(default_factory=list)
+    listed_times_s: dict[str, float] = field(default_factory=dict)
+    map_path: Path | None = None
+    candidates_path: Path | None = None
+
+    @property
+    def stopped(self) -> bool:
+        """Get whether the scan was stopped before it was complete."""
+        return not self.scan.complete
+
+    def summary(self) -> str:
+        """Return a one-line human summary."""
+        s = self.scan
+        ny, nx = s.image_cps.shape
+        head = f"coarse scan {nx} x {ny} pixels in {s.scan_time_s:.1f} s"
+        if self.discovery is None:
+            return head + " (stopped: no discovery)"
+        d = self.discovery
+        edge = sum(c.edge for c in self.candidates)
+        pairs = sum(c.close_pair for c in self.candidates)
+        return (f"{head}: {len(self.targets)} candidates ({edge} at the edge, {pairs} close "
+                f"pairs), background {d.background_cps:.4g} counts/s, threshold "
+                f"{d.threshold_snr:.2f} sd")
+
+
+def _region(region_um: Sequence[float]) -> tuple[float, float, float, float]:
+    try:
+        values = [float(v) for v in region_um]
+    except (TypeError, ValueError):
+        raise ValueError(f"region_um must be four numbers X0,Y0,X1,Y1 in µm, got "
+                         f"{region_um!r}") from None
+    if len(values) != 4 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"region_um must be four finite numbers X0,Y0,X1,Y1 in µm, got "
+                         f"{region_um!r}")
+    x0, y0, x1, y1 = values
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"region_um must have X0 < X1 and Y0 < Y1 (µm), got {region_um!r}")
+    return x0, y0, x1, y1
+
+
+def coarse_scan(
+    stage: Stage,
+    counter: Counter,
+    region_um: Sequence[float],
+    *,
+    z_um: float | None = None,
+    pixel_um=DEFAULT_PIXEL_UM,
+    dwell_s: float = DEFAULT_DWELL_S,
+    transit_step_um: float = 10.0,
+    max_rate_cps: float = 5e6,
+    settle_timeout_s: float = 0.5,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_line: Callable[[int, float, np.ndarray], object] | None = None,
+    clock=None,
+) -> CoarseScan:
+    """Scan ``region_um`` = (X0, Y0, X1, Y1) µm at the plane ``z_um`` (default: the stage's
+    current z target) with ``pixel_um`` pixels (µm, scalar or (px, py)), one ``dwell_s`` (s)
+    count each; see the module docstring. ``on_line(j, y_um, rates_cps)`` is called after each
+    row with its rates in increasing x. Raises ValueError naming the field for bad input or a
+    region outside the travel, before any motion; a detector overload halts and propagates.
+    """
+    x0, y0, x1, y1 = _region(region_um)
+    dwell = float(dwell_s)
+    if not (math.isfinite(dwell) and dwell > 0):
+        raise ValueError(f"dwell_s must be > 0 s, got {dwell_s!r}")
+    points, shape, x, y = scan_path(x0, y0, x1, y1, pixel_um)
+    pitch = np.array([x[1] - x[0] if x.size > 1 else 0.0, y[1] - y[0] if y.size > 1 else 0.0])
+    if shape[0] < 2 or shape[1] < 2:
+        raise ValueError(f"pixel_um {pixel_um!r} is too coarse for the region: at least 2 x 2 "
+                         f"pixels needed, got {shape[1]} x {shape[0]}")
+    transit = SafeStage(stage, max_step_um=transit_step_um)
+    z = float(transit.target_um()[2]) if z_um is None else float(z_um)
+    if not math.isfinite(z):
+        raise ValueError(f"z_um must be finite, got {z_um!r}")
+    lower, upper = transit.travel_lower_um, transit.travel_upper_um
+    for name, value, k in (("X0", x[0], 0), ("X1", x[-1], 0), ("Y0", y[0], 1),
+                           ("Y1", y[-1], 1), ("z", z, 2)):
+        if not lower[k] <= value <= upper[k]:
+            raise ValueError(f"region {name} = {value:.6g} µm is outside the travel "
+                             f"[{lower[k]:g}, {upper[k]:g}] µm")
+    cap = float(np.max(pitch)) * (1.0 + 1e-9)
+    safe_counter = SafeCounter(counter, max_rate_cps)
+    now = clock.now if clock is not None else time.monotonic
+    ny, nx = shape
+    image = np.full(shape, np.nan)
+    times = np.full(shape, np.nan)
+    first = np.array([points[0, 0], points[0, 1], z])
+    if not transit.travel_to_um(first, should_stop, settle_timeout_s):
+        halt_quietly(transit)
+        return CoarseScan(image, x, y, z, dwell, times, now(), 0.0, False)
+    box_lo = np.array([x[0], y[0], z])
+    box_hi = np.array([x[-1], y[-1], z])
+    scan = SafeStage(transit, box_lo, box_hi, cap, safe_position_um=first)
+    t_start = now()
+    complete = True
+    try:
+        for k, (px, py) in enumerate(points):
+            if should_stop():
+                complete = False
+                halt_quietly(scan)
+                break
+            if not scan.travel_to_um((px, py, z), should_stop, settle_timeout_s):
+                complete = False
+                halt_quietly(scan)
+                break
+            j, col = divmod(k, nx)
+            i = col if j % 2 == 0 else nx - 1 - col
+            t = now()
+            image[j, i] = safe_counter.rate_cps(dwell)
+            times[j, i] = 0.5 * (t + now()) - t_start
+            if col == nx - 1 and on_line is not None:
+                on_line(j, float(y[j]), image[j].copy())
+    except BaseException:
+        halt_quietly(scan)
+        raise
+    duration = now() - t_start
+    log.info("coarse scan of %s µm at z %.3f µm: %d x %d pixels in %.1f s%s",
+             [x0, y0, x1, y1], z, nx, ny, duration, "" if complete else " (stopped)")
+    return CoarseScan(image, x, y, z, dwell, times, t_start, duration, complete)
+
+
+def survey_order(positions_um: np.ndarray, times_s: np.ndarray, band_um: float = 2.0
+                 ) -> np.ndarray:
+    """Return the survey order of candidates at ``positions_um`` (n, 2) µm scanned at
+    ``times_s`` (n,): bands of ``band_um`` along y, the latest scanned band first, each band
+    snaked along x (see the module docstring)."""
+    pos = np.asarray(positions_um, dtype=float).reshape(-1, 2)
+    t = np.asarray(times_s, dtype=float).reshape(-1)
+    if not pos.shape[0]:
+        return np.zeros(0, dtype=int)
+    if not band_um > 0:
+        raise ValueError(f"band_um must be > 0 µm, got {band_um!r}")
+    band = np.floor((pos[:, 1] - pos[:, 1].min()) / band_um).astype(int)
+    # the band scanned last first: order bands by their latest time
+    latest = {b: float(np.nanmax(t[band == b])) for b in np.unique(band)}
+    bands = sorted(latest, key=lambda b: -latest[b])
+    order: list[int] = []
+    for rank, b in enumerate(bands):
+        members = np.flatnonzero(band == b)
+        xs = pos[members, 0]
+        members = members[np.argsort(-xs if rank % 2 == 0 else xs, kind="stable")]
+        order.extend(int(m) for m in members)
+    return np.asarray(order, dtype=int)
+
+
+def discover(
+    stage: Stage,
+    counter: Counter,
+    calibration: Calibration,
+    region_um: Sequence[float],
+    *,
+    z_um: float | None = None,
+    pixel_um=DEFAULT_PIXEL_UM,
+    dwell_s: float = DEFAULT_DWELL_S,
+    background_cps: float | None = None,
+    false_alarms_per_map: float = 0.01,
+    min_separation_sigmas: float = 2.0,
+    band_um: float = 2.0,
+    name_prefix: str = "C",
+    map_path: str | Path | None = None,
+    candidates_path: str | Path | None = None,
+    transit_step_um: float = 10.0,
+    max_rate_cps: float = 5e6,
+    settle_timeout_s: float = 0.5,
+    should_stop: Callable[[], bool] = lambda: False,
+    on_line: Callable[[int, float, np.ndarray], object] | None = None,
+    clock=None,
+) -> DiscoveryResult:
+    """Scan ``region_um`` (X0, Y0, X1, Y1 µm) and find the emitter candidates in it.
+
+    The scan is :func:`coarse_scan` (``z_um``, ``pixel_um``, ``dwell_s``, ...); the detection is
+    :func:`find_candidates` with the calibration's lateral PSF sigmas, ``background_cps`` (None:
+    measured in the map), ``false_alarms_per_map`` and ``min_separation_sigmas``. Candidates
+    are named ``<name_prefix><number>`` in survey order (:func:`survey_order` with
+    ``band_um``). The map and the candidate list are written to ``map_path`` / ``candidates_path``
+    when given (also for a stopped scan: the map, with NaN where not scanned).
+    """
+    scan = coarse_scan(stage, counter, region_um, z_um=z_um, pixel_um=pixel_um,
+                       dwell_s=dwell_s, transit_step_um=transit_step_um,
+                       max_rate_cps=max_rate_cps, settle_timeout_s=settle_timeout_s,
+                       should_stop=should_stop, on_line=on_line, clock=clock)
+    result = DiscoveryResult(scan, None)
+    if map_path is not None:
+        result.map_path = write_map(map_path, scan)
+    if not scan.complete:
+        log.info("discovery: %s", result.summary())
+        return result
+    found = find_candidates(scan.image_cps, scan.x_um, scan.y_um, dwell_s=scan.dwell_s,
+                            sigma_um=calibration.sigma[:2], background_cps=background_cps,
+                            false_alarms_per_map=false_alarms_per_map,
+                            min_separation_sigmas=min_separation_sigmas)
+    result.discovery = found
+    cands = list(found.candidates)
+    t_peak = np.array([scan.times_s[c.pixel] for c in cands]) if cands else np.zeros(0)
+    order = survey_order(np.array([[c.x_um, c.y_um] for c in cands]).reshape(-1, 2), t_peak,
+                         band_um)
+    width = max(3, len(str(len(cands))))
+    for rank, k in enumerate(order, start=1):
+        c = cands[k]
+        name = f"{name_prefix}{rank:0{width}d}"
+        result.targets.append(EmitterTarget(name, (c.x_um, c.y_um, scan.z_um), rank))
+        result.candidates.append(c)
+        result.listed_times_s[name] = scan.start_time_s + float(t_peak[k])
+    if candidates_path is not None:
+        result.candidates_path = write_candidates(candidates_path, result)
+    log.info("discovery: %s", result.summary())
+    return result
+
+
+def write_map(path: str | Path, scan: CoarseScan) -> Path:
+    """Write the coarse map as ``.npz`` (see :mod:`.columns`: image, axes, scan time, plane,
+    dwell, pixel times) and return its path."""
+    path = Path(path)
+    with path.open("wb") as fh:  # np.savez on a path would append ".npz"
+        np.savez(fh, **{C.MAP_IMAGE: scan.image_cps, C.MAP_X: scan.x_um, C.MAP_Y: scan.y_um,
+                        C.MAP_SCAN_TIME: np.float64(scan.scan_time_s),
+                        C.MAP_Z: np.float64(scan.z_um), C.MAP_DWELL: np.float64(scan.dwell_s),
+                        C.MAP_TIMES: scan.times_s})
+    return path
+
+
+def write_candidates(path: str | Path, result: DiscoveryResult) -> Path:
+    """Write the candidates as an emitter list (:data:`~.columns.CANDIDATE_COLUMNS`: name,
+    x/y/z µm, coarse rate counts/s, edge and close-pair flags 0/1, significance, position
+    errors µm, scan time s from the scan start) and return its path."""
+    path = Path(path)
+    start = result.scan.start_time_s
+    lines = [",".join(C.CANDIDATE_COLUMNS)]
+    for t, c in zip(result.targets, result.candidates, strict=True):
+        x, y, z = t.position_um
+        lines.append(
+            f"{t.name},{x:.6f},{y:.6f},{z:.6f},{c.rate_cps:.6g},{int(c.edge)},"
+            f"{int(c.close_pair)},{c.significance:.4g},{c.x_err_um:.4g},{c.y_err_um:.4g},"
+            f"{result.listed_times_s[t.name] - start:.6g}")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path

@@ -1,0 +1,270 @@
+"""One emitter of a survey: travel, probe, search a lost start, focus, record a trace, judge.
+
+Steps (positions in µm, rates in counts/s, times in s):
+
+1. travel to the start (the listed position plus the drift correction) in checked steps;
+2. probe: one dwell at the start; no light above background (exact Poisson test at
+   :data:`~.lost_start.PROBE_FALSE_ALARM`) starts a lost-start search before FiND runs;
+3. focus with the survey's fixed parameters (:func:`~.focus.focus`);
+4. the emitter position: for a method that measures at its centre (the paper's FiND-6), the
+   mean of the last ``n_average`` centre positions (the paper's Methods); for a model-based
+   method, its final estimate. Move there (the focus time) and record an intensity trace: I_max
+   = mean rate - background, SNR = mean / std of the raw trace;
+5. judge: no signal in the trace -> bleached or not found; a centre method's t_focus is the
+   paper's retrospective one (with the measured I_max), a model-based method's is the run's own
+   (its posterior reached the zone);
+6. when the emitter was not focused and no search ran yet (FiND could not climb from the start),
+   search around the start once and, on a hit, focus again from there.
+
+A hardware-state fault (servo off, a failed link recovery) propagates; a stop returns None.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import Calibration
+from ..core.parameters import RunParameters
+from .focus import focus, retrospective_t_focus
+from .lost_start import SearchResult, search_lost_start, start_has_signal
+from .outcome import Ending, FocusOutcome, Status
+from .safety import (
+    DetectorOverload,
+    MotionRefused,
+    SafeCounter,
+    SafeStage,
+    ServoOff,
+    travel_quietly,
+)
+
+#: Minimum significance of the trace's signal, (mean - background) / (standard error of the
+#: mean), to count as an emitter. The standard error, not the per-period std, is the right
+#: yardstick: a blinking emitter has a large per-period std but a clearly non-zero mean.
+MIN_TRACE_SIGNIFICANCE = 3.0
+
+
+@dataclass(frozen=True)
+class EmitterSettings:
+    """How each emitter of a survey is done (see :func:`~.survey.survey` for the meaning)."""
+
+    parameters: RunParameters
+    wants_centre: bool
+    max_iterations: int
+    bounding_box_um: float
+    max_rate_cps: float
+    trace_periods: int
+    trace_dwell_s: float
+    n_average: int
+    stop_when_focused: bool
+    search: bool
+    search_radius: float
+    search_budget: int | None
+    settle_timeout_s: float
+    now: Callable[[], float]
+
+
+@dataclass
+class EmitterResult:
+    """What one emitter gave: the row's values (the survey adds name, start, times, drift)."""
+
+    status: Status
+    final_um: np.ndarray
+    t_focus: int = -1
+    i_max: float = math.nan
+    snr: float = math.nan
+    reason: str = ""
+    measurements: int = 0  # probe and focus dwells
+    search_measurements: int = 0
+    search: str = "-"
+    focus_time_s: float = math.nan  # clock time (s) when the stage reached the final position
+    fallback: str = ""
+    #: an emitter-level failure that a search around the start may cure (not an overload, a
+    #: refused move or a stage that did not settle)
+    searchable: bool = False
+
+    @property
+    def focused(self) -> bool:
+        """Get whether the emitter was focused."""
+        return self.status == Status.FOCUSED
+
+
+class _Stopped(Exception):
+    """should_stop() became true mid-emitter."""
+
+
+def survey_emitter(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                   start_um, settings: EmitterSettings, should_stop: Callable[[], bool]
+                   ) -> EmitterResult | None:
+    """Do one emitter from ``start_um`` (µm, the corrected start); None when stopped before
+    its result was complete (a resume redoes it)."""
+    try:
+        return _Emitter(transit, counter, calibration, np.asarray(start_um, dtype=float),
+                        settings, should_stop).run()
+    except _Stopped:
+        return None
+
+
+class _Emitter:
+    def __init__(self, transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                 start: np.ndarray, settings: EmitterSettings, should_stop) -> None:
+        self.transit, self.counter, self.cal = transit, counter, calibration
+        self.start, self.s, self.should_stop = start, settings, should_stop
+        self.measurements = 0
+        self.searched: SearchResult | None = None
+        self.search_text = "-"
+
+    def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
+        sm = self.searched.measurements if self.searched is not None else 0
+        return EmitterResult(status, np.asarray(final_um, dtype=float).copy(), reason=reason,
+                             measurements=self.measurements, search_measurements=sm,
+                             search=self.search_text, **kw)
+
+    def _travel(self, goal) -> bool:
+        if self.transit.travel_to_um(goal, self.should_stop, self.s.settle_timeout_s):
+            return True
+        if self.should_stop():
+            raise _Stopped
+        return False
+
+    def run(self) -> EmitterResult:
+        try:
+            self.transit.check_target_only(self.start)
+        except MotionRefused as exc:
+            return self._result(Status.ERROR, self.transit.target_um(),
+                                f"start outside the travel: {exc}")
+        if not self._travel(self.start):
+            return self._result(Status.ERROR, self.transit.target_um(),
+                                "stage did not reach the emitter's start")
+        focus_from = self.start
+        if self.s.search:
+            try:
+                lit = self._probe()
+            except DetectorOverload as exc:
+                travel_quietly(self.transit, self.start, self.s.settle_timeout_s)
+                return self._result(Status.NOT_FOCUSED, self.transit.target_um(), str(exc))
+            if not lit:
+                found = self._search("no signal at the start")
+                if found is None:
+                    return self._result(Status.NOT_FOUND, self.transit.target_um(),
+                                        "no signal at the start nor in the search around it")
+                focus_from = found
+        result = self._attempt(focus_from)
+        if result.searchable and self.s.search and self.searched is None:
+            travel_quietly(self.transit, self.start, self.s.settle_timeout_s)
+            found = self._search(f"{result.status} from the start")
+            if found is not None:
+                result = self._attempt(found)
+        return result
+
+    def _probe(self) -> bool:
+        if self.should_stop():
+            raise _Stopped
+        dwell = self.cal.dwell_s
+        n = self.counter.counts(dwell)
+        self.measurements += 1
+        return start_has_signal(n, self.counter.achieved_dwell_s(dwell), self.cal.background_cps)
+
+    def _search(self, why: str) -> np.ndarray | None:
+        """Search around the start; return where to focus from (µm) or None."""
+        res = search_lost_start(
+            self.transit, self.counter, self.cal, self.start, max_radius=self.s.search_radius,
+            budget=self.s.search_budget, bounding_box_um=self.s.bounding_box_um,
+            max_step_um=self.s.parameters.move_cap_um, should_stop=self.should_stop,
+            settle_timeout_s=self.s.settle_timeout_s)
+        if res is None:
+            raise _Stopped
+        self.searched = res
+        self.search_text = f"{why}: {res.describe()}"
+        if not res.found or res.position_um is None:
+            return None
+        if not self._travel(res.position_um):
+            return None
+        return res.position_um
+
+    def _focus(self) -> FocusOutcome:
+        s = self.s
+        outcome = focus(self.transit, self.counter, self.cal, parameters=s.parameters,
+                        max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
+                        max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
+                        lost_threshold=None, should_stop=self.should_stop,
+                        settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now))
+        if outcome.fault is not None:
+            raise outcome.fault
+        if outcome.ending is Ending.STOPPED:
+            raise _Stopped
+        self.measurements += int(outcome.measurements)
+        return outcome
+
+    def _attempt(self, focus_from: np.ndarray) -> EmitterResult:
+        """Focus from ``focus_from`` (the stage is there), move to the position, trace, judge."""
+        outcome = self._focus()
+        extra = {"fallback": outcome.fallback}
+        if outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS:
+            return self._result(Status.NOT_FOCUSED, outcome.final_um, outcome.reason, **extra)
+        s, cal, bg = self.s, self.cal, self.cal.background_cps
+        traj, rates = outcome.trajectory_um, outcome.centre_rates_cps
+        estimate = np.asarray(outcome.estimate_um, dtype=float)
+        if s.wants_centre or not np.all(np.isfinite(estimate)):
+            final = traj[-s.n_average:].mean(axis=0)
+        else:
+            final = estimate
+        try:
+            self.transit.travel_to_um(final, self.should_stop, s.settle_timeout_s)
+            focus_time = s.now()
+            if self.should_stop():
+                raise _Stopped
+            if s.trace_periods > 0:
+                trace = self.counter.trace_cps(s.trace_periods, s.trace_dwell_s)
+            else:
+                finite = rates[np.isfinite(rates)]
+                trace = finite[-s.n_average:]
+        except ServoOff:
+            raise
+        except (MotionRefused, DetectorOverload) as exc:
+            if isinstance(exc, DetectorOverload):  # stop counting, back to the start
+                travel_quietly(self.transit, self.start, s.settle_timeout_s)
+            return self._result(Status.NOT_FOCUSED, self.transit.target_um(), str(exc),
+                                **extra)
+        if self.should_stop():
+            raise _Stopped
+        here = self.transit.target_um()
+        extra["focus_time_s"] = focus_time
+        mean = float(np.mean(trace)) if len(trace) else math.nan
+        std = float(np.std(trace, ddof=1)) if len(trace) > 1 else math.nan
+        i_max = mean - bg
+        snr = mean / std if std > 0 else math.inf
+        sem = std / math.sqrt(len(trace)) if len(trace) > 1 else math.nan
+        significance = i_max / sem if sem > 0 else (math.inf if i_max > 0 else 0.0)
+        if not significance >= MIN_TRACE_SIGNIFICANCE:
+            finite = rates[np.isfinite(rates)]
+            peak_seen = float(np.max(finite)) - bg if finite.size else -math.inf
+            noise = std if std > 0 else math.sqrt(max(mean, 1.0) / s.trace_dwell_s)
+            seen = peak_seen > 5 * noise + MIN_TRACE_SIGNIFICANCE * noise
+            status = Status.BLEACHED if seen else Status.NOT_FOUND
+            return self._result(status, here, f"no signal at focus (trace {mean:.4g} counts/s; "
+                                f"background {bg:.4g})", i_max=i_max, snr=snr,
+                                searchable=True, **extra)
+        if s.wants_centre:
+            t_focus, _ = retrospective_t_focus(traj, rates, cal, i_max, s.parameters.eps,
+                                               s.n_average)
+            why = f"intensity never reached 1 - eps in {outcome.iterations} iterations"
+        else:
+            t_focus = int(outcome.t_focus)
+            why = (f"the estimate never reached the target zone with probability >= 0.95 in "
+                   f"{outcome.iterations} iterations")
+        if t_focus < 0:
+            return self._result(Status.NOT_FOCUSED, here, why, i_max=i_max, snr=snr,
+                                searchable=True, **extra)
+        return self._result(Status.FOCUSED, here, "", t_focus=int(t_focus), i_max=i_max,
+                            snr=snr, **extra)
+
+
+class _Clock:
+    """A ``now()`` object over a time function (what :func:`~.focus.focus` takes)."""
+
+    def __init__(self, now: Callable[[], float]) -> None:
+        self.now = now
