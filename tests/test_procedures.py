@@ -183,8 +183,10 @@ def test_a_failing_emitter_never_stops_the_survey():
         from find_plugin.core import Calibration
 
         cal = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+        # search=False: FiND itself starts at EDGE (a search would find nothing there and
+        # record "not found" without moving out of the travel)
         result = survey(hw.stage, hw.counter, cal, [good[0], edge, good[1]],
-                        done_names={"nobody"}, trace_periods=20, clock=hw.clock)
+                        done_names={"nobody"}, trace_periods=20, clock=hw.clock, search=False)
     finally:
         hw.close()
     outcomes = {r[C.NAME]: (r[C.OUTCOME], r[C.REASON]) for r in result.rows}

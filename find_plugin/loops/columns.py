@@ -46,7 +46,9 @@ REASON = "Reason"
 # issue 12: time, drift following and lost-start search (older CSVs lack them)
 TIME = "Time (s)"  # survey clock when the emitter's row was complete (s from the survey start)
 DURATION = "Duration (s)"  # time spent on the emitter: transit, search, focus, trace (s)
-FOCUS_TIME = "Focus time (s)"  # survey clock when the stage reached the final position (s)
+# survey clock (s) the final position refers to: the mean time of the centre positions
+# averaged into it, or a model-based method's last measurement; the drift is measured then
+FOCUS_TIME = "Focus time (s)"
 # the drift correction applied to the listed position (µm): start = listed + drift
 DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"
 DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)

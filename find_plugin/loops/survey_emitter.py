@@ -80,7 +80,9 @@ class EmitterResult:
     measurements: int = 0  # probe and focus dwells
     search_measurements: int = 0
     search: str = "-"
-    focus_time_s: float = math.nan  # clock time (s) when the stage reached the final position
+    #: clock time (s) the final position refers to: the mean time of the averaged centre
+    #: positions, or a model-based method's last measurement
+    focus_time_s: float = math.nan
     fallback: str = ""
     #: an emitter-level failure that a search around the start may cure (not an overload, a
     #: refused move or a stage that did not settle)
@@ -201,6 +203,7 @@ class _Emitter:
 
     def _attempt(self, focus_from: np.ndarray) -> EmitterResult:
         """Focus from ``focus_from`` (the stage is there), move to the position, trace, judge."""
+        t_run = self.s.now()
         outcome = self._focus()
         extra = {"fallback": outcome.fallback}
         if outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS:
@@ -210,11 +213,12 @@ class _Emitter:
         estimate = np.asarray(outcome.estimate_um, dtype=float)
         if s.wants_centre or not np.all(np.isfinite(estimate)):
             final = traj[-s.n_average:].mean(axis=0)
+            focus_time = t_run + float(np.mean(outcome.times_s[-s.n_average:]))
         else:
             final = estimate
+            focus_time = t_run + float(outcome.times_s[-1])
         try:
             self.transit.travel_to_um(final, self.should_stop, s.settle_timeout_s)
-            focus_time = s.now()
             if self.should_stop():
                 raise _Stopped
             if s.trace_periods > 0:
