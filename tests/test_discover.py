@@ -172,3 +172,41 @@ def test_survey_order_starts_with_the_last_band_and_snakes():
     assert survey_order(pos, times, band_um=2.0).tolist() == [4, 2, 3, 1, 0]
     with pytest.raises(ValueError, match="band_um"):
         survey_order(pos, times, band_um=0.0)
+
+
+def test_the_report_of_a_real_discovery_and_survey_has_every_figure(tmp_path):
+    """Issue 12 item 4 on real output: discover, survey the candidates (rows written as they
+    come), write the report; its four figures are embedded and not empty, and its tables match
+    the CSV."""
+    from test_survey_report import assert_not_empty, decode_png, parse
+
+    from find_plugin.loops.survey import survey
+    from find_plugin.loops.survey_csv import SurveyCsv
+    from find_plugin.reports import write_survey_report
+
+    scenario = small_field(drift_nm_per_s=5.0)
+    hw = open_hardware(scenario=scenario, seed=4)
+    try:
+        res = discover(hw.stage, hw.counter, CAL, REGION, z_um=50.0, pixel_um=PIXEL,
+                       dwell_s=3e-3, clock=hw.clock, map_path=tmp_path / "map.npz",
+                       candidates_path=tmp_path / "cands.csv")
+        csv = SurveyCsv(tmp_path / "survey.csv", metadata={"scan_time_s": res.scan.scan_time_s})
+        out = survey(hw.stage, hw.counter, CAL, res.targets, listed_times_s=res.listed_times_s,
+                     trace_periods=20, clock=hw.clock, on_emitter=csv.write)
+    finally:
+        hw.close()
+    assert len(out.rows) == len(res.targets) == 8
+    html = write_survey_report(tmp_path / "survey.csv", map_path=res.map_path,
+                               candidates_path=res.candidates_path)
+    report = parse(html)
+    assert set(report.figures) == {"fig-scatter", "fig-tfocus", "fig-map", "fig-drift"}
+    for uri in report.figures.values():
+        assert_not_empty(decode_png(uri))
+    outcomes = report.table("outcomes")
+    n_focused = sum(r[C.OUTCOME] == "focused" for r in out.rows)
+    assert outcomes["focused"][1] == str(n_focused) and outcomes["total"][1] == "8"
+    times = report.table("times")
+    assert float(times["coarse scan time"][1]) == pytest.approx(res.scan.scan_time_s,
+                                                                rel=1e-5)
+    assert float(times["total survey time"][1]) == pytest.approx(out.rows[-1][C.TIME],
+                                                                 rel=1e-5)

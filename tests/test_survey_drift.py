@@ -159,3 +159,30 @@ def test_a_drifting_field_is_focused_with_drift_following_and_lost_without():
     _, lost_zone, lost_err = run(follow=False, search=False)
     assert lost_zone.sum() <= 8
     assert np.linalg.norm(lost_err[-1]) > 5  # nothing corrected: the whole drift is error
+
+
+def test_a_reference_emitter_is_refocused_every_interval_and_feeds_the_tracker():
+    scenario = drifting_field()
+    hw = open_hardware(scenario=scenario, seed=7)
+    try:
+        targets = [EmitterTarget(e.name, tuple(p)) for e, p in
+                   zip(scenario.emitters[:6], scenario.coarse_positions_um[:6], strict=True)]
+        t0 = hw.clock.now()
+        out = survey(hw.stage, hw.counter, CAL, targets, trace_periods=20,
+                     reference_interval_s=8.0, clock=hw.clock)
+        ref = out.rows[0][C.NAME]
+        k = [e.name for e in scenario.emitters].index(ref)
+        truth = [hw.microscope.true_emitter_position_um(k, c.time_s + t0)
+                 for c in out.reference_checks]
+    finally:
+        hw.close()
+    assert [r[C.NAME] for r in out.rows] == [t.name for t in targets]  # no extra rows
+    checks = out.reference_checks
+    # 6 emitters of ~4 s: a check before every second emitter after the first 8 s
+    assert len(checks) >= 2 and all(c.name == ref and c.outcome == "focused" for c in checks)
+    assert all(c.update in ("accepted", "readmitted") for c in checks)
+    times = [c.time_s for c in checks]
+    assert all(b - a >= 8.0 for a, b in zip(times, times[1:], strict=False))
+    # each re-focus found the reference where it had drifted to
+    for c, p in zip(checks, truth, strict=True):
+        assert np.linalg.norm((c.final_um - p) / SIGMA) < 1.0

@@ -13,7 +13,7 @@ simulator's truth is used afterwards, for scoring only:
   position at that row's focus time. The share discovered is also given over the emitters still
   inside the scanned region when the scan passed them (the drift carries a few out of it).
 - **drift**: 500 emitters listed (0.5-2 sigma off) on a 73 x 73 µm field, surveyed over about
-  2 simulated hours (an 8 s intensity trace per emitter, the paper's Methods took 30 s) with and
+  2 simulated hours (a 7 s intensity trace per emitter, the paper's Methods took 30 s) with and
   without drift following; the drift (5 nm/s along (1, 1, 1), 20.8 µm per axis in 2 h, plus a
   1 nm/sqrt(s) random walk) keeps the field (x, y 2.5-75.5 µm at t = 0) inside the 0-100 µm
   travel.
@@ -50,8 +50,8 @@ DRIFT_DIRECTION = (1.0, 1.0, 1.0)
 #: 30 iterations (and averaged over the last 20) because with a nominal I_max of 200 kcps the
 #: dimmest emitters (25 kcps) see an eight times weaker gradient and converge in ~40 iterations
 FOCUS = {"max_iterations": 50, "n_average": 20}
-#: trace periods (10 ms) per emitter in the drift run: ~14 s per emitter, 500 in ~2 h
-DRIFT_TRACE_PERIODS = 800
+#: trace periods (10 ms) per emitter in the drift run: ~14.5 s per emitter, 500 in ~2 h
+DRIFT_TRACE_PERIODS = 700
 
 
 def _open(scenario, seed: int):
@@ -73,13 +73,14 @@ def _in_zone(scope, k: int, t_s: float, final_um: np.ndarray) -> bool:
     return bool(TargetZone(EPS).contains(u))
 
 
-def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw) -> tuple[list[dict], float]:
-    """Survey ``targets``; return the rows and the survey's start on the clock (s)."""
+def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw):
+    """Survey ``targets``; return the SurveyOutcome and the survey's start on the clock (s)."""
+    csv_path.unlink(missing_ok=True)  # a fresh file: SurveyCsv appends to an existing one
     writer = SurveyCsv(csv_path, metadata=metadata)
     t0 = hw.clock.now()  # the survey's own t0: the simulated clock moves only with I/O
     out = survey(hw.stage, hw.counter, CALIBRATION, targets, clock=hw.clock,
                  on_emitter=writer.write, **{**FOCUS, **kw})
-    return out.rows, t0
+    return out, t0
 
 
 def _pct(k: float, n: float) -> float:
@@ -108,10 +109,11 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
                          map_path=out_dir / "discovery_map.npz",
                          candidates_path=out_dir / "discovery_candidates.csv")
         scan = found.scan
-        rows, t0 = _run_survey(hw, found.targets, out_dir / "discovery_survey.csv",
+        done, t0 = _run_survey(hw, found.targets, out_dir / "discovery_survey.csv",
                                {"scan_time_s": scan.scan_time_s, "method": method,
                                 "seed": seed}, method=method,
                                listed_times_s=found.listed_times_s, trace_periods=100)
+        rows = done.rows
         n = len(scenario.emitters)
         listed = [(t.position[:2], found.listed_times_s[t.name]) for t in found.targets]
         truth_at = {}
@@ -187,8 +189,9 @@ def _listed_targets(scenario, positions_um: np.ndarray) -> list[EmitterTarget]:
 
 
 def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
-              method: str = DEFAULT_METHOD) -> dict:
-    """Survey a listed 500-emitter field for ~2 h with or without drift following."""
+              method: str = DEFAULT_METHOD, reference_s: float | None = None) -> dict:
+    """Survey a listed 500-emitter field for ~2 h with or without drift following (and with a
+    reference emitter re-focused every ``reference_s`` s)."""
     from ..sim.scenarios import field_scenario
 
     n, region = (60, ((20.0, 45.3), (20.0, 45.3))) if quick else (500, DRIFT_REGION_UM)
@@ -200,10 +203,15 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
         scope = hw.microscope
         targets = _listed_targets(scenario, scenario.coarse_positions_um)
         index = {e.name: k for k, e in enumerate(scenario.emitters)}
-        rows, t0 = _run_survey(hw, targets, out_dir / f"drift_{'on' if follow else 'off'}.csv",
-                               {"method": method, "seed": seed, "follow drift": follow},
+        label = ("on" if follow else "off") + (f"_reference_{reference_s:g}s" if reference_s
+                                               else "")
+        writer_meta = {"method": method, "seed": seed, "follow drift": follow,
+                       "reference interval s": reference_s or "-"}
+        done, t0 = _run_survey(hw, targets, out_dir / f"drift_{label}.csv", writer_meta,
                                method=method, follow_drift=follow,
-                               trace_periods=DRIFT_TRACE_PERIODS)
+                               trace_periods=DRIFT_TRACE_PERIODS,
+                               reference_interval_s=reference_s)
+        rows = done.rows
         focused = [_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
                    for r in rows]
         sigma = np.asarray(scenario.emitters[0].sigma_um)
@@ -216,11 +224,13 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
         tail = err[len(err) // 10:]  # after the first tenth (the tracker learning)
         duration = max((r[C.TIME] for r in rows), default=0.0)
         return {
-            "seed": seed, "method": method, "follow drift": follow, "emitters": len(rows),
+            "seed": seed, "method": method, "follow drift": follow,
+            "reference every (s)": reference_s if reference_s else "-", "emitters": len(rows),
             "focused %": _pct(sum(focused), len(rows)),
             "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
                                            len(rows)),
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
+            "reference checks": len(done.reference_checks),
             "duration (h)": duration / 3600.0,
             "true drift at end (um)": np.round(scenario.sample.drift.offset_um(
                 t0 + duration), 2).tolist(),
@@ -252,12 +262,17 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
         scope = hw.microscope
         targets = _listed_targets(scenario, np.array(starts))
         index = {e.name: k for k, e in enumerate(scenario.emitters)}
-        rows, t0 = _run_survey(hw, targets,
+        done, t0 = _run_survey(hw, targets,
                                out_dir / f"recovery_{'search' if search else 'none'}.csv",
                                {"method": method, "seed": seed, "search": search},
                                method=method, follow_drift=False, search=search)
+        rows = done.rows
         ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
                        for r in rows])
+        n = len(scenario.emitters)
+        neighbour = np.array([not k and any(
+            _in_zone(scope, j, r[C.FOCUS_TIME] + t0, _final(r)) for j in range(n)
+            if j != index[r[C.NAME]]) for r, k in zip(rows, ok, strict=True)])
         cost = np.array([r[C.SEARCH_MEASUREMENTS] for r in rows])
         searched = cost > 0
         return {
@@ -265,6 +280,7 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
             "focused %": _pct(int(ok.sum()), len(rows)),
             "searches": int(searched.sum()),
             "recovered by the search %": _pct(int((ok & searched).sum()), searched.sum()),
+            "ended on a neighbour": int(neighbour.sum()),
             "median search cost (measurements)": float(np.median(cost[searched]))
             if searched.any() else math.nan,
             "90 % search cost (measurements)": float(np.quantile(cost[searched], 0.9))
@@ -312,7 +328,8 @@ def run(args: argparse.Namespace) -> int:
         text += ["## Discovery (no list given)", "",
                  markdown_table([{k: v for k, v in d.items() if k != "report"}]), ""]
     if "drift" in parts:
-        rows = [run_drift(seed, out, follow=f, quick=quick, method=method) for f in (True, False)]
+        rows = [run_drift(seed, out, follow=f, quick=quick, method=method, reference_s=r)
+                for f, r in ((True, None), (False, None), (True, 60.0 if quick else 300.0))]
         payload["drift"] = rows
         text += ["## Drift (a given list, ~2 simulated hours)", "", markdown_table(rows), ""]
     if "recovery" in parts:

@@ -64,8 +64,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ReferenceCheck:
-    """One re-focus of the reference emitter: when (s from the survey start), where it was
-    focused (µm), its outcome and what the drift tracker made of it."""
+    """One re-focus of the reference emitter: when (s from the survey start; the time its final
+    position refers to), where it was focused (µm), its outcome and what the drift tracker made
+    of it."""
 
     time_s: float
     name: str
@@ -298,8 +299,8 @@ def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Cali
         verdict = update.status if update is not None else "-"
     else:
         follower.reference, verdict = None, "reference dropped"
-    check = ReferenceCheck(settings.now() - t0, ref.name, res.final_um, str(res.status),
-                           verdict)
+    t_check = res.focus_time_s if np.isfinite(res.focus_time_s) else settings.now()
+    check = ReferenceCheck(t_check - t0, ref.name, res.final_um, str(res.status), verdict)
     result.reference_checks.append(check)
     log.info("survey: reference %s re-focused (%s, %s)", ref.name, check.outcome, verdict)
     return True

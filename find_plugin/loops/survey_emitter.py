@@ -103,11 +103,15 @@ def survey_emitter(transit: SafeStage, counter: SafeCounter, calibration: Calibr
                    ) -> EmitterResult | None:
     """Do one emitter from ``start_um`` (µm, the corrected start); None when stopped before
     its result was complete (a resume redoes it)."""
+    emitter = _Emitter(transit, counter, calibration, np.asarray(start_um, dtype=float),
+                       settings, should_stop)
     try:
-        return _Emitter(transit, counter, calibration, np.asarray(start_um, dtype=float),
-                        settings, should_stop).run()
+        return emitter.run()
     except _Stopped:
         return None
+    except DetectorOverload as exc:  # in the probe or the search: stop counting, back off
+        travel_quietly(transit, emitter.start, settings.settle_timeout_s)
+        return emitter._result(Status.NOT_FOCUSED, transit.target_um(), str(exc))
 
 
 class _Emitter:
@@ -143,12 +147,7 @@ class _Emitter:
                                 "stage did not reach the emitter's start")
         focus_from = self.start
         if self.s.search:
-            try:
-                lit = self._probe()
-            except DetectorOverload as exc:
-                travel_quietly(self.transit, self.start, self.s.settle_timeout_s)
-                return self._result(Status.NOT_FOCUSED, self.transit.target_um(), str(exc))
-            if not lit:
+            if not self._probe():
                 found = self._search("no signal at the start")
                 if found is None:
                     return self._result(Status.NOT_FOUND, self.transit.target_um(),
