@@ -10,8 +10,9 @@ simulator's truth is used afterwards, for scoring only:
   emitter is *discovered* when a candidate lies within 0.3 µm (laterally) of its true position
   at the time the scan passed that candidate; a candidate is *false* when no emitter does; an
   emitter is *focused* when some row's final position lies in the target zone of its true
-  position at that row's focus time. The share discovered is also given over the emitters still
-  inside the scanned region when the scan passed them (the drift carries a few out of it).
+  position at that row's focus time. The scan covers the field plus 1 µm on every side (the drift
+  during the scan is ~0.9 µm per axis); the share discovered is also given over the emitters
+  inside the scanned region when the scan passed them.
 - **drift**: 500 emitters listed (0.5-2 sigma off) on a 73 x 73 µm field, surveyed over about
   2 simulated hours (a 7 s intensity trace per emitter, the paper's Methods took 30 s) with and
   without drift following; the drift (5 nm/s along (1, 1, 1), 20.8 µm per axis in 2 h, plus a
@@ -19,6 +20,11 @@ simulator's truth is used afterwards, for scoring only:
   travel.
 - **recovery**: drift-free field, every start displaced by 3-5 sigma (normalised, random
   direction): the share recovered by the lost-start search and its cost, against no search.
+
+"Focused" is strict: within the target zone of the listed emitter itself. The fields hold close
+pairs (5 % of the emitters, < 1 sigma apart, by design) and chance neighbours, on whose combined
+maximum FiND ends; the scores are also given over the *isolated* emitters (no other within 2
+normalised sigma), which a confocal focus can single out.
 """
 
 from __future__ import annotations
@@ -46,6 +52,9 @@ EPS = 0.1
 CALIBRATION = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
 DRIFT_REGION_UM = ((2.5, 75.5), (2.5, 75.5))
 DRIFT_DIRECTION = (1.0, 1.0, 1.0)
+#: the discovery scan covers the field plus this margin (µm) on every side: the sample drifts
+#: ~0.9 µm per axis during a 40 x 40 µm scan, carrying emitters near the edges out of it
+SCAN_MARGIN_UM = 1.0
 #: focus settings of every survey here: the paper's fixed FiND parameters, run longer than its
 #: 30 iterations (and averaged over the last 20) because with a nominal I_max of 200 kcps the
 #: dimmest emitters (25 kcps) see an eight times weaker gradient and converge in ~40 iterations
@@ -83,6 +92,21 @@ def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw):
     return out, t0
 
 
+def isolated(scenario, min_sigmas: float = 2.0) -> np.ndarray:
+    """Emitters with no other within ``min_sigmas`` (normalised 3D distance): those a confocal
+    focus can single out. The field's close pairs (< 1 sigma, the aggregates drop-casting
+    leaves) and chance neighbours are not: FiND ends on their combined maximum, which can lie
+    outside either member's target zone."""
+    pos = np.array([e.position_um for e in scenario.emitters])
+    sigma = np.array([e.sigma_um for e in scenario.emitters])
+    out = np.ones(len(pos), dtype=bool)
+    for k in range(len(pos)):
+        d = np.linalg.norm((pos - pos[k]) / sigma[k], axis=1)
+        d[k] = np.inf
+        out[k] = bool(d.min() >= min_sigmas)
+    return out
+
+
 def _pct(k: float, n: float) -> float:
     return 100.0 * k / n if n else math.nan
 
@@ -99,7 +123,8 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
     else:
         scenario = field_scenario(seed)
     (x0, x1), (y0, y1) = scenario.region_um[0], scenario.region_um[1]
-    region = (float(x0), float(y0), float(x1), float(y1))
+    m = SCAN_MARGIN_UM
+    region = (float(x0) - m, float(y0) - m, float(x1) + m, float(y1) + m)
     hw = _open(scenario, seed)
     wall = time.monotonic()
     try:
@@ -139,6 +164,7 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             for k in np.flatnonzero(discovered):
                 if not focused[k] and _in_zone(scope, int(k), t_f, _final(row)):
                     focused[k] = True
+        alone = isolated(scenario)
         report = write_survey_report(out_dir / "discovery_survey.csv", map_path=found.map_path,
                                      candidates_path=found.candidates_path)
         survey_time = max((r[C.TIME] for r in rows), default=0.0)
@@ -152,6 +178,9 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             "discovered % of visible": _pct(int((discovered & visible).sum()), visible.sum()),
             "false candidates": false, "false %": _pct(false, len(found.targets)),
             "focused % of discovered": _pct(int((focused & discovered).sum()), n_disc),
+            "isolated discovered": int((discovered & alone).sum()),
+            "focused % of isolated discovered": _pct(int((focused & discovered & alone).sum()),
+                                                     int((discovered & alone).sum())),
             "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
                                            len(rows)),
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
@@ -212,8 +241,9 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
                                trace_periods=DRIFT_TRACE_PERIODS,
                                reference_interval_s=reference_s)
         rows = done.rows
-        focused = [_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
-                   for r in rows]
+        focused = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
+                            for r in rows])
+        alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
         sigma = np.asarray(scenario.emitters[0].sigma_um)
         err = []
         for r in rows:  # correction applied vs the true drift at the emitter's start
@@ -226,7 +256,9 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
         return {
             "seed": seed, "method": method, "follow drift": follow,
             "reference every (s)": reference_s if reference_s else "-", "emitters": len(rows),
-            "focused %": _pct(sum(focused), len(rows)),
+            "focused %": _pct(int(focused.sum()), len(rows)),
+            "isolated": int(alone.sum()),
+            "focused % of isolated": _pct(int((focused & alone).sum()), int(alone.sum())),
             "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
                                            len(rows)),
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
@@ -274,12 +306,15 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
             _in_zone(scope, j, r[C.FOCUS_TIME] + t0, _final(r)) for j in range(n)
             if j != index[r[C.NAME]]) for r, k in zip(rows, ok, strict=True)])
         cost = np.array([r[C.SEARCH_MEASUREMENTS] for r in rows])
+        alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
         searched = cost > 0
         return {
             "seed": seed, "method": method, "search": search, "emitters": len(rows),
             "focused %": _pct(int(ok.sum()), len(rows)),
             "searches": int(searched.sum()),
             "recovered by the search %": _pct(int((ok & searched).sum()), searched.sum()),
+            "recovered % of isolated searched": _pct(int((ok & searched & alone).sum()),
+                                                     int((searched & alone).sum())),
             "ended on a neighbour": int(neighbour.sum()),
             "median search cost (measurements)": float(np.median(cost[searched]))
             if searched.any() else math.nan,
@@ -317,11 +352,18 @@ def run(args: argparse.Namespace) -> int:
     out = args.output or Path(tempfile.mkdtemp(prefix="find_bench_survey_"))
     out.mkdir(parents=True, exist_ok=True)
     seed, quick, method = int(args.seed), bool(args.quick), str(args.method)
-    payload: dict = {"seed": seed, "quick": quick, "method": method, "output": str(out)}
+    payload: dict = {"seed": seed, "quick": quick, "method": method, "output": str(out),
+                     "focus": dict(FOCUS), "drift trace periods": DRIFT_TRACE_PERIODS,
+                     "calibration": {"peak_rate_cps": CALIBRATION.peak_rate_cps,
+                                     "background_cps": CALIBRATION.background_cps,
+                                     "dwell_s": CALIBRATION.dwell_s}}
     text = ["# `find-plugin bench survey`", "",
-            f"Seed {seed}{' (quick)' if quick else ''}, method {method}; real drivers and "
-            "emulators on the simulated clock; scored against the simulator's truth "
-            "(see `find_plugin/bench/survey.py`). Files in " + f"`{out}`.", ""]
+            f"Seed {seed}{' (quick)' if quick else ''}, method {method} "
+            f"({FOCUS['max_iterations']} iterations, position = mean of the last "
+            f"{FOCUS['n_average']}), nominal I_max {CALIBRATION.peak_rate_cps / 1e3:g} kcps, "
+            f"dwell {CALIBRATION.dwell_s * 1e3:g} ms; real drivers and emulators on the "
+            "simulated clock; scored against the simulator's truth (definitions in "
+            "`find_plugin/bench/survey.py`). Files in " + f"`{out}`.", ""]
     if "discovery" in parts:
         d = run_discovery(seed, out, quick=quick, method=method)
         payload["discovery"] = d
