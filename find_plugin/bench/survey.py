@@ -82,6 +82,16 @@ def _in_zone(scope, k: int, t_s: float, final_um: np.ndarray) -> bool:
     return bool(TargetZone(EPS).contains(u))
 
 
+def _zones_of(scope, t_s: float, final_um: np.ndarray) -> list[int]:
+    """Return the emitters in whose target zone ``final_um`` lies at ``t_s``."""
+    if not (math.isfinite(t_s) and np.all(np.isfinite(final_um))):
+        return []
+    emitters = scope.scenario.emitters
+    pos = np.array([scope.true_emitter_position_um(i, t_s) for i in range(len(emitters))])
+    sigma = np.array([e.sigma_um for e in emitters])
+    return [int(k) for k in np.flatnonzero(TargetZone(EPS).contains((final_um - pos) / sigma))]
+
+
 def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw):
     """Survey ``targets``; return the SurveyOutcome and the survey's start on the clock (s)."""
     csv_path.unlink(missing_ok=True)  # a fresh file: SurveyCsv appends to an existing one
@@ -159,11 +169,12 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             nearest_of[target.name] = int(np.argmin(d))
         visible = _visible(scope, scan, n)
         focused = np.zeros(n, dtype=bool)
+        on_some = 0
         for row in rows:
-            t_f = row[C.FOCUS_TIME] + t0
-            for k in np.flatnonzero(discovered):
-                if not focused[k] and _in_zone(scope, int(k), t_f, _final(row)):
-                    focused[k] = True
+            hit = _zones_of(scope, row[C.FOCUS_TIME] + t0, _final(row))
+            focused[hit] = True
+            on_some += bool(hit)
+        pairs = {k for pair in scenario.close_pairs for k in pair}
         alone = isolated(scenario)
         report = write_survey_report(out_dir / "discovery_survey.csv", map_path=found.map_path,
                                      candidates_path=found.candidates_path)
@@ -181,9 +192,14 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             "isolated discovered": int((discovered & alone).sum()),
             "focused % of isolated discovered": _pct(int((focused & discovered & alone).sum()),
                                                      int((discovered & alone).sum())),
+            "candidates focused on an emitter %": _pct(on_some, len(found.targets) - false),
             "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
                                            len(rows)),
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
+            "discovered, not focused": [
+                f"{scenario.emitters[k].name}"
+                f"{' (close pair)' if k in pairs else '' if alone[k] else ' (neighbour)'}"
+                for k in np.flatnonzero(discovered & ~focused)],
             "coarse scan (s)": scan.scan_time_s, "focusing (s)": survey_time,
             "total (s)": scan.scan_time_s + survey_time,
             "wall (s)": time.monotonic() - wall, "report": str(report),
@@ -244,6 +260,8 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
         focused = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
                             for r in rows])
         alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
+        other = sum(1 for r, ok in zip(rows, focused, strict=True) if not ok and _zones_of(
+            scope, r[C.FOCUS_TIME] + t0, _final(r)))
         sigma = np.asarray(scenario.emitters[0].sigma_um)
         err = []
         for r in rows:  # correction applied vs the true drift at the emitter's start
@@ -259,6 +277,7 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
             "focused %": _pct(int(focused.sum()), len(rows)),
             "isolated": int(alone.sum()),
             "focused % of isolated": _pct(int((focused & alone).sum()), int(alone.sum())),
+            "ended on another emitter": other,
             "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
                                            len(rows)),
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
@@ -301,10 +320,8 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
         rows = done.rows
         ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
                        for r in rows])
-        n = len(scenario.emitters)
-        neighbour = np.array([not k and any(
-            _in_zone(scope, j, r[C.FOCUS_TIME] + t0, _final(r)) for j in range(n)
-            if j != index[r[C.NAME]]) for r, k in zip(rows, ok, strict=True)])
+        neighbour = np.array([not k and bool(_zones_of(scope, r[C.FOCUS_TIME] + t0, _final(r)))
+                              for r, k in zip(rows, ok, strict=True)])
         cost = np.array([r[C.SEARCH_MEASUREMENTS] for r in rows])
         alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
         searched = cost > 0
@@ -367,8 +384,11 @@ def run(args: argparse.Namespace) -> int:
     if "discovery" in parts:
         d = run_discovery(seed, out, quick=quick, method=method)
         payload["discovery"] = d
+        hidden = ("report", "discovered, not focused")
         text += ["## Discovery (no list given)", "",
-                 markdown_table([{k: v for k, v in d.items() if k != "report"}]), ""]
+                 markdown_table([{k: v for k, v in d.items() if k not in hidden}]), "",
+                 "Discovered but not focused: " + (", ".join(d["discovered, not focused"])
+                                                   or "none") + ".", ""]
     if "drift" in parts:
         rows = [run_drift(seed, out, follow=f, quick=quick, method=method, reference_s=r)
                 for f, r in ((True, None), (False, None), (True, 60.0 if quick else 300.0))]
