@@ -182,3 +182,21 @@ def test_a_stopped_survey_resumes_from_its_csv_with_one_row_per_emitter(tmp_path
 
 def out_rows(path):
     return read_survey_rows(path) if path.exists() else []
+
+
+@pytest.mark.parametrize("kw, name", [
+    ({"search_budget": 0}, "search_budget"), ({"search_budget": 2.5}, "search_budget"),
+    ({"search_radius": -1.0}, "search_radius"), ({"reference_interval_s": 0.0},
+                                                   "reference_interval_s"),
+    ({"listed_times_s": {"A": float("nan")}}, "listed_times_s"),
+    ({"trace_periods": -1}, "trace_periods"), ({"method": "nope"}, "nope"),
+])
+def test_bad_survey_options_are_refused_before_any_motion(kw, name):
+    hw = open_hardware(scenario="default", seed=2)
+    try:
+        with pytest.raises(ValueError, match=name):
+            survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(EMITTER))],
+                   clock=hw.clock, **kw)
+        assert hw.microscope.stage_emulator.moves_log == []
+    finally:
+        hw.close()

@@ -178,7 +178,8 @@ def survey(
     Drift following (``follow_drift``): ``drift_tracker`` (default :class:`DriftTracker()`),
     ``listed_times_s`` (name -> the clock time, s, at which that position was listed, e.g. by a
     coarse scan; default: all at the survey's start), ``reference_interval_s`` (re-focus the
-    first focused emitter every so many s; None: never).
+    first focused emitter every so many s; None: never; a re-focus counts in the Duration of
+    the emitter it precedes).
 
     Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at
     most ``search_budget`` dwells (None: the search's default) inside the bounding box.
@@ -198,6 +199,15 @@ def survey(
                          f"{reference_interval_s!r}")
     if not (math.isfinite(search_radius) and search_radius > 0):
         raise ValueError(f"search_radius must be > 0 (normalised), got {search_radius!r}")
+    if search_budget is not None and (int(search_budget) != search_budget
+                                      or search_budget < 1):
+        raise ValueError(f"search_budget must be an integer >= 1 or None, got "
+                         f"{search_budget!r}")
+    times = dict(listed_times_s or {})
+    bad = [name for name, t in times.items() if not math.isfinite(float(t))]
+    if bad:
+        raise ValueError(f"listed_times_s must be finite s, got {times[bad[0]]!r} for "
+                         f"{bad[0]!r}")
     if parameters is None:
         parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
                                         learning_rate=learning_rate, eps=eps,
@@ -213,7 +223,6 @@ def survey(
         search=bool(search), search_radius=float(search_radius), search_budget=search_budget,
         settle_timeout_s=float(settle_timeout_s), now=now)
     t0 = now()
-    times = dict(listed_times_s or {})
     t_ref = max(times.values()) if times else t0
     follower = DriftFollower(drift_tracker, enabled=follow_drift, reference_time_s=t_ref)
     done = set(done_names)
