@@ -253,12 +253,22 @@ def check_stage(proc, kind: str, link_alive: bool = True) -> None:
         lo = np.maximum(coarse.min(axis=0) - SURVEY_BOX_UM, TRAVEL[0])
         hi = np.minimum(coarse.max(axis=0) + SURVEY_BOX_UM, TRAVEL[1])
         start = np.asarray(proc.opened_hardware.microscope.scenario.start_um)
-        previous = start
-        for p in targets:  # transit steps are capped too; after a halt the controller's
-            # target is where the stage stopped (its settle error from the last MOV, < 1 nm
-            # here), and the next capped step is measured from there
-            assert np.linalg.norm(p - previous) <= TRANSIT_STEP_UM + 1e-3
-            previous = p
+        # transit steps are capped too; after a halt the controller's target is where the
+        # stage stopped (somewhere along its last move), and the next capped step is measured
+        # from there: the log does not hold that point, so the first move after a halt is
+        # only checked against the cap plus the last step
+        after_halt, n_mov = set(), 0
+        for c in mnemonics:
+            if c == b"MOV":
+                n_mov += 1
+            elif c in (b"HLT", b"STP", b"\x18"):
+                after_halt.add(n_mov)
+        previous, last_step = start, 0.0
+        for k, p in enumerate(targets):
+            step = float(np.linalg.norm(p - previous))
+            slack = last_step if k in after_halt else 1e-6  # MOV: 10 digits
+            assert step <= TRANSIT_STEP_UM + slack
+            previous, last_step = p, step
         lo, hi = np.minimum(lo, start), np.maximum(hi, start)
     else:
         start = np.asarray(m.scenario.start_um)
@@ -323,8 +333,9 @@ def test_fault_matrix(fault, kind, tmp_path, baseline):
                 assert min(np.abs(r[[C.X, C.Y, C.Z]].to_numpy(float) - here).max()
                            for r in safe[:2]) < 1e-6
             if kind == "focus" and fault in ("bleaching", "emitter lost"):
-                # stopped soon after the fault, did not wander on to max iterations
-                assert final[C.ITERATION] < FOCUS_ITERATIONS
+                # stopped soon after the fault, did not wander on to the end of the budget
+                # (FOCUS_ITERATIONS of the paper's iterations: 7 measurements each)
+                assert frame.iloc[-2][C.MEASUREMENTS] < 7 * FOCUS_ITERATIONS
     if expected is SURVIVED[kind]:  # the recovery really happened, and only once per fault
         stage, counter = proc.closed_hardware.stage, proc.closed_hardware.counter
         if fault != "latched GCS error":

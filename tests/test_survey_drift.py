@@ -127,7 +127,8 @@ def run(follow: bool, search: bool):
         targets = [EmitterTarget(e.name, tuple(p)) for e, p in
                    zip(scenario.emitters, scenario.coarse_positions_um, strict=True)]
         t0 = hw.clock.now()
-        out = survey(hw.stage, hw.counter, CAL, targets, follow_drift=follow, search=search,
+        out = survey(hw.stage, hw.counter, CAL, targets, method="paper", snr=10.0,
+                     follow_drift=follow, search=search,
                      trace_periods=20, max_iterations=50, n_average=20, clock=hw.clock)
         index = {e.name: k for k, e in enumerate(scenario.emitters)}
         zone = TargetZone(0.1)

@@ -150,11 +150,8 @@ def focus_run(method: str, condition: Condition, r0: float, seed: int, *,
     try:
         params = resolve_parameters(know.calibration, method, snr=know.snr,
                                     max_step_um=MAX_STEP_UM)
-        probe = params.build()
-        per_iteration = probe.stencil.n_points + (1 if probe.wants_centre else 0)
-        iterations = max(1, condition.budget // per_iteration)
         out = focus(hw.stage, hw.counter, know.calibration, parameters=params,
-                    max_iterations=iterations, bounding_box_um=BOX_UM,
+                    max_measurements=condition.budget, bounding_box_um=BOX_UM,
                     stop_when_focused=stop_when_focused, lost_threshold=None,
                     on_iteration=rows.append, clock=hw.clock)
     finally:
@@ -227,7 +224,7 @@ def survey_emitter_run(method: str, seed: int, k: int, settle_tau_s: float = 5e-
         probe = params.build()
         per_iteration = probe.stencil.n_points + (1 if probe.wants_centre else 0)
         out = focus(hw.stage, hw.counter, cal, parameters=params,
-                    max_iterations=max(26, 156 // per_iteration), bounding_box_um=BOX_UM,
+                    max_measurements=max(26 * per_iteration, 156), bounding_box_um=BOX_UM,
                     lost_threshold=None, on_iteration=rows.append, clock=hw.clock)
     finally:
         hw.close()

@@ -30,7 +30,8 @@ COMMANDS = {
 }
 
 #: argument -> procedure parameter, for the options every job command has.
-_COMMON_MAP = {"dwell": "dwell", "max_iterations": "max_iterations", "eps": "eps",
+_COMMON_MAP = {"method": "method", "dwell": "dwell", "max_iterations": "max_iterations",
+               "eps": "eps",
                "snr": "snr", "peak_rate": "peak_rate", "background": "background",
                "delta": "delta", "learning_rate": "learning_rate", "box": "box_half_size",
                "max_step": "max_step"}
@@ -74,6 +75,11 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
     parser.add_argument("--dwell", type=float, default=None, help="dwell per sample in s")
     parser.add_argument("--max-iterations", type=int, default=None)
     parser.add_argument("--eps", type=float, default=None, help="target-zone tolerance")
+    from ..core.methods import method_names
+
+    parser.add_argument("--method", default=None, choices=method_names(), metavar="NAME",
+                        help="focusing method: " + ", ".join(method_names())
+                             + " (default: ml-placed; tracking: paper)")
     parser.add_argument("--snr", type=float, default=None,
                         help="SNR for the auto FiND parameters")
     parser.add_argument("--peak-rate", type=float, default=None, help="I_max in counts/s")

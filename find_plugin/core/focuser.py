@@ -96,15 +96,22 @@ class Focuser:
         self._samples = planned
         return self._samples
 
-    def tell(self, values) -> np.ndarray:
+    def tell(self, values, measured_at=None) -> np.ndarray:
         """Apply one iteration from the (N, K) normalised intensities measured at ``ask()``.
 
-        Returns the (N, 3) displacement applied (after the step cap).
+        ``measured_at``: the (N, K, 3) positions really measured when they differ from the
+        asked ones (e.g. a sample a safety box moved inside it); rules that fit the sample
+        positions (the model-based ones) use them. Returns the (N, 3) displacement applied
+        (after the step cap).
         """
         if self._samples is None:
             raise RuntimeError("tell() needs a preceding ask()")
         values = _validate.finite_array("values", values, (self.n_runs, self.stencil.n_points))
-        step = self.rule.step(self.position, self._samples, values, self.stencil, self.delta)
+        samples = self._samples
+        if measured_at is not None:
+            samples = _validate.finite_array("measured_at", measured_at,
+                                             (self.n_runs, self.stencil.n_points, 3))
+        step = self.rule.step(self.position, samples, values, self.stencil, self.delta)
         if self.max_step is not None:
             length = np.linalg.norm(step * self.step_scale, axis=1)
             factor = np.minimum(1.0, self.max_step / np.maximum(length, 1e-300))

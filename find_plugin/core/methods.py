@@ -47,6 +47,9 @@ class Knowledge:
       is within 2 sigma of the start" applies. ``start_distance_sd``: when given, the emitter
       is also known to lie on the shell |mu - start| = start_distance +- start_distance_sd (a
       start intensity measured beforehand). Only a caller that has such a prior gives one.
+    - ``zone_probability``: the posterior probability of being in the target zone at which a
+      model-based method declares "in zone" (0.97: right ~95-97 % of the time under a +-10 %
+      calibration; a survey that must not move on too early asks for more).
     - ``eps``: intensity tolerance of the target zone.
 
     ``snr``, ``photons`` and ``background`` may be per-run (N,) arrays (a Monte-Carlo batch in
@@ -61,6 +64,7 @@ class Knowledge:
     sigma_spread: float = 0.1
     start_distance: float | None = None
     start_distance_sd: float | None = None
+    zone_probability: float = 0.97
     eps: float = 0.1
 
     def __post_init__(self) -> None:
@@ -81,6 +85,9 @@ class Knowledge:
                 raise ValueError("start_distance_sd needs a start_distance")
             _validate.positive("start_distance_sd", self.start_distance_sd)
         _validate.epsilon(self.eps)
+        if not 0.5 <= self.zone_probability < 1.0:
+            raise ValueError(f"zone_probability must be in [0.5, 1), got "
+                             f"{self.zone_probability!r}")
 
     @property
     def snr_per_run(self) -> np.ndarray:
@@ -272,7 +279,7 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
         **knowledge.noise_kw(), fit_amplitude=not knowledge.amplitude_known,
         amplitude_prior_sd=knowledge.amplitude_sd, prior_sigma=prior, points=points,
         cycle="axes" if points % 2 else "pairs", keep_probability=KEEP_PROBABILITY,
-        decide_probability=KEEP_PROBABILITY, sigma_spread=knowledge.sigma_spread,
+        decide_probability=knowledge.zone_probability, sigma_spread=knowledge.sigma_spread,
         noise_prior_dof=NOISE_PRIOR_DOF, eps=knowledge.eps, **shell)
     radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
     delta_value = float(radius) if radius.ndim == 0 else radius

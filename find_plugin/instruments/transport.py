@@ -157,9 +157,10 @@ class Link:
     """
 
     def __init__(self, adapter: Any, drain_s: float = 0.05, connect_timeout_s: float = 0.5,
-                 flush_hook: Callable[[], object] | None = None) -> None:
+                 flush_hook: Callable[[], object] | None = None, late_s: float = 0.4) -> None:
         self.adapter = adapter
         self.drain_s = float(drain_s)
+        self.late_s = float(late_s)  # how long a reply that timed out may still come
         self.connect_timeout_s = float(connect_timeout_s)
         self.flush_hook = flush_hook
         self.reconnects = 0
@@ -182,12 +183,16 @@ class Link:
         if link_lost(exc) and self.reconnectable:
             self.reconnect()
             seen.append(f"re-opened {self.url}")
-        self.flush()
+        # after a timeout the missing reply may still be on its way: wait for it to drop it
+        late = isinstance(exc, TimeoutError) or isinstance(exc.__cause__, TimeoutError)
+        self.flush(self.late_s if late else self.drain_s)
         seen.append("flushed")
         return seen
 
-    def flush(self) -> None:
-        """Drop pending input now, wait ``drain_s`` for late bytes, and drop them too."""
+    def flush(self, drain_s: float | None = None) -> None:
+        """Drop pending input now, wait ``drain_s`` (default: the link's) for late bytes, and
+        drop them too."""
+        drain = self.drain_s if drain_s is None else float(drain_s)
         for k in range(2):
             if self.flush_hook is not None:
                 self.flush_hook()
@@ -195,8 +200,8 @@ class Link:
                 self.adapter.flush_read_buffer()
             except Exception as exc:  # noqa: BLE001 - reported by the next exchange
                 log.debug("flush_read_buffer failed: %s", exc)
-            if k == 0 and self.drain_s > 0:
-                time.sleep(self.drain_s)
+            if k == 0 and drain > 0:
+                time.sleep(drain)
 
     def reconnect(self) -> None:
         """Close the TCP connection and open a new one to the same address (at most

@@ -127,6 +127,7 @@ def focus(
     snr=None,
     parameters: RunParameters | None = None,
     max_iterations: int = 60,
+    max_measurements: int | None = None,
     eps: float = 0.1,
     bounding_box_um: float = 2.0,
     max_step_um: float = 0.5,
@@ -150,7 +151,10 @@ def focus(
         snr: SNR used for "auto" (default: the calibration's shot-noise SNR).
         parameters: already resolved parameters (then method/delta/learning_rate/snr/eps/
             max_step_um are taken from them).
-        max_iterations: iterations before giving up (>= 1).
+        max_iterations: the budget, in iterations of the paper's six-point step (7 measurements
+            each, >= 1); a method that takes fewer measurements per iteration gets as many
+            measurements (e.g. 60 -> 420 one-sample iterations).
+        max_measurements: the budget in measurements instead (the benchmarks).
         eps: intensity tolerance of the target zone (0 < eps < 1).
         bounding_box_um: half-size (µm) of the box around the start no move may leave.
         max_step_um: cap (µm) on the centre's displacement per iteration.
@@ -182,7 +186,13 @@ def focus(
     rig = make_rig(stage, counter, calibration, parameters, bounding_box_um=bounding_box_um,
                    max_rate_cps=max_rate_cps, should_stop=should_stop,
                    settle_timeout_s=settle_timeout_s, clock=clock)
-    run = _FocusRun(rig, rig.loop(), TargetZone(parameters.eps), max_iterations,
+    loop = rig.loop()
+    per_iteration = loop.focuser.measurements_per_iteration + (1 if loop.wants_centre else 0)
+    if max_measurements is not None:
+        max_iterations = max(1, int(max_measurements) // per_iteration)
+    else:
+        max_iterations *= max(1, PAPER_ITERATION_MEASUREMENTS // per_iteration)
+    run = _FocusRun(rig, loop, TargetZone(parameters.eps), max_iterations,
                     int(zone_window), stop_when_focused, lost_threshold, int(lost_iterations),
                     on_iteration)
     halt = guarded(rig, run.body)

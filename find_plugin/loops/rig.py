@@ -174,8 +174,13 @@ class FindLoop:
                 raise EstimateOutside(f"the emitter estimate left the region the run may "
                                       f"search ({exc.reason}: axis {exc.axis} at "
                                       f"{exc.value_um:.4g} µm): no emitter there") from exc
-        rates = np.array([self.measure_at(p) for p in samples])
-        step = self.focuser.tell(cal.normalise_rate(rates)[None, :])
+        measured = samples
+        if not self.wants_centre:  # a model-based method fits where the samples really were:
+            lower, upper = self.rig.safe.limits_um()  # one outside the box is measured at its edge
+            measured = np.clip(samples, lower, upper)
+        rates = np.array([self.measure_at(p) for p in measured])
+        step = self.focuser.tell(cal.normalise_rate(rates)[None, :],
+                                 measured_at=cal.to_normalised(measured - self.rig.start_um)[None])
         step_um = float(np.linalg.norm(cal.to_um(step[0])))
         centre_rate = self.measure_centre() if self.wants_centre else float("nan")
         return rates, step_um, centre_rate

@@ -38,6 +38,7 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.drift import DriftTracker
+from ..core.methods import DEFAULT_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -49,15 +50,16 @@ from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
 from .survey_state import DriftFollower
 
-__all__ = ["DEFAULT_METHOD", "HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
+__all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
            "SurveyOutcome", "clean_text", "done_names_from_csv", "read_survey_rows", "survey"]
+
+#: The posterior in-zone probability at which a model-based method's focus of a survey emitter
+#: ends: a survey moves on and does not come back, so it asks for more than a single focus.
+SURVEY_ZONE_PROBABILITY = 0.995
 
 #: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
 HARDWARE_FAULTS = (InstrumentFault, ServoOff)
 
-#: The survey loop's default focusing method (the paper's six-point FiND-6 survey); callers
-#: choose any registered method with ``method=``.
-DEFAULT_METHOD = "paper"
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +141,7 @@ def survey(
     method: str = DEFAULT_METHOD,
     delta=None,
     learning_rate=None,
-    snr=10.0,
+    snr=None,
     parameters: RunParameters | None = None,
     eps: float = 0.1,
     max_iterations: int = 30,
@@ -166,10 +168,13 @@ def survey(
 ) -> SurveyOutcome:
     """Focus on each target not in ``done_names``; call ``on_emitter(row)`` (SURVEY_COLUMNS).
 
-    Focusing: ``method`` is a registered focusing method; ``snr`` is the SNR its "auto"
-    parameters are chosen for (the paper: the low end of the expected range, 10), resolved once
-    for every emitter (or given as ``parameters``). ``stop_when_focused``: end a focus run once
-    in zone (default: no for centre-measuring methods, whose t_focus is the paper's
+    Focusing: ``method`` is a registered focusing method (default: the default method); ``snr``
+    the SNR its parameters are chosen for (None: from the counts the calibration implies; the
+    paper chose FiND-6's for the low end of the expected range, 10), resolved once for every
+    emitter (or given as ``parameters``), the emitters' brightness unknown (the amplitude prior
+    N(1, 1)). ``max_iterations`` counts the paper's iterations of 7 measurements; a method that
+    takes fewer per iteration gets as many measurements. ``stop_when_focused``: end a focus run
+    once in zone (default: no for centre-measuring methods, whose t_focus is the paper's
     retrospective one over ``max_iterations``; yes for model-based ones). ``trace_periods`` of
     ``trace_dwell_s`` (default: the calibration's dwell) are recorded at focus (0: estimate
     I_max and SNR from the last centre rates). Transit moves between emitters go in checked
@@ -209,9 +214,11 @@ def survey(
         raise ValueError(f"listed_times_s must be finite s, got {times[bad[0]]!r} for "
                          f"{bad[0]!r}")
     if parameters is None:
+        # the survey's emitters are of unknown brightness: the amplitude prior N(1, 1)
         parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
                                         learning_rate=learning_rate, eps=eps,
-                                        max_step_um=max_step_um)
+                                        max_step_um=max_step_um, amplitude_sd=1.0,
+                                        zone_probability=SURVEY_ZONE_PROBABILITY)
     wants_centre = parameters.build().wants_centre
     now = clock.now if clock is not None else time.monotonic
     settings = EmitterSettings(

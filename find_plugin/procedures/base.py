@@ -71,8 +71,9 @@ class FindProcedure(Procedure):
     peak_rate = FloatParameter("I_max", units="cps", default=200e3, minimum=1.0, maximum=1e8)
     background = FloatParameter("Background", units="cps", default=1100.0, minimum=0.0,
                                 maximum=1e8)
-    snr = FloatParameter("SNR", default=20.0, minimum=0.0, maximum=1e6,
-                         description="SNR for 'auto' FiND parameters (0: shot-noise estimate)")
+    snr = FloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6,
+                         description="assumed SNR per dwell (0: from the calibration's counts, "
+                                     "shot noise on the background)")
     # -- focusing ----------------------------------------------------------------------
     method = ListParameter("Method", choices=method_names(), default=DEFAULT_METHOD,
                            description="focusing method (find-plugin's registry)")

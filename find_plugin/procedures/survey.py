@@ -80,8 +80,9 @@ class SurveyProcedure(FindProcedure):
                              description="CSV name,x_um,y_um,z_um; empty = simulated field")
     resume_from = Parameter("Resume from", default="",
                             description="an interrupted survey CSV to complete")
-    snr = FloatParameter("SNR", default=10.0, minimum=0.0, maximum=1e6,
-                         description="SNR the auto FiND parameters are chosen for (low end)")
+    snr = FloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6,
+                         description="assumed SNR per dwell (0: from the counts; the paper's "
+                                     "FiND-6 survey chose the low end, 10)")
     dwell = FloatParameter("Dwell", units="s", default=10e-3, minimum=1e-5, maximum=10.0)
     max_iterations = IntegerParameter("Max iterations", default=30, minimum=1, maximum=100000)
     trace_periods = IntegerParameter("Trace periods", default=100, minimum=0, maximum=1000000)
