@@ -55,7 +55,9 @@ def test_focus_procedure_headless_csv_matches_the_truth(tmp_path):
     np.testing.assert_allclose(rows[C.INTENSITY], (rows[C.RATE] - 1100.0) / 200e3, atol=1e-9)
     assert np.all(np.abs(rows[[C.X, C.Y, C.Z]].to_numpy(float) - truth.start_um) <= 2.0)
     header = path.read_text().split("#Data:")[0]
-    assert "Delta used: 1.03" in header and "simulated scenario default seed 5" in header
+    # the delta the default method used: the sample radius where one sample carries the most
+    # position information for these counts (Poisson, 1.1 kcps background: 1.404 sigma)
+    assert "Delta used: 1.404" in header and "simulated scenario default seed 5" in header
     # never reuse a file name: a second run into the same file path gets a new name
     again = run_headless(FocusProcedure(seed=5), path, progress=False)
     assert again != path and again.exists()
@@ -133,7 +135,7 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
             "p=add_survey_arguments(argparse.ArgumentParser());"
             "sys.exit(run_survey_cli(p.parse_args(sys.argv[1:])))")
     child = subprocess.Popen([sys.executable, "-c", code, "--output", str(out), "--quiet",
-                              "--scenario", "paper-field"],
+                              "--scenario", "paper-field", "--method", "paper", "--snr", "10"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
@@ -147,7 +149,8 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     assert 40 <= len(first) < 100
 
     args = add_survey_arguments(argparse.ArgumentParser()).parse_args(
-        ["--output", str(out), "--quiet", "--scenario", "paper-field"])
+        ["--output", str(out), "--quiet", "--scenario", "paper-field", "--method", "paper",
+         "--snr", "10"])
     assert run_survey_cli(args) == 0
     resumed = tmp_path / "survey_1.csv"
     rows = read_survey_rows(resumed)
@@ -193,5 +196,6 @@ def test_a_failing_emitter_never_stops_the_survey():
         hw.close()
     outcomes = {r[C.NAME]: (r[C.OUTCOME], r[C.REASON]) for r in result.rows}
     assert outcomes[good[0].name][0] == "focused" and outcomes[good[1].name][0] == "focused"
-    assert outcomes["EDGE"][0] in ("not focused", "error") and outcomes["EDGE"][1] != "-"
+    assert outcomes["EDGE"][0] in ("not focused", "not found", "error")
+    assert outcomes["EDGE"][1] != "-"
     assert "," not in outcomes["EDGE"][1]

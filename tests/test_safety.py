@@ -176,7 +176,10 @@ def test_no_move_outside_the_box_reaches_the_emulator():
         start = hw.stage.target_um()
         cal = Calibration(peak_rate_cps=200e3, background_cps=1100, dwell_s=2e-3)
         out = focus(hw.stage, hw.counter, cal, bounding_box_um=0.05, clock=hw.clock)
-        assert out.status == "not focused" and "motion refused" in out.reason
+        # refused (FiND-6), or, for a method that measures a sample outside the box at the
+        # box's edge, ended without an emitter in reach
+        assert (out.status == "not focused" and "motion refused" in out.reason) or (
+            out.status == "not found" and "no emitter there" in out.reason)
         logged = hw.microscope.stage_emulator.moves_log
         axes = hw.microscope.axis_map
         for _, targets in logged:

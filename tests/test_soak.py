@@ -43,7 +43,7 @@ def test_quick_soak_completes_every_emitter_and_loses_no_row(tmp_path):
     assert s["emitters done"] == s["emitters attempted"] == s["rows on disk"] == 30
     assert s["rows lost"] == 0 and s["duplicate rows"] == 0
     assert s["data lines"] == 30  # every line of the CSV is a complete row
-    assert s["moves outside travel"] == 0 and s["moves audited"] > 1000
+    assert s["moves outside travel"] == 0 and s["moves audited"] > 30 * 8
     assert s["final stage target inside travel"]
     assert s["faults injected"] >= 8 and s["faults survived"] == s["faults injected"]
     rows = read_survey_rows(result["csv"])

@@ -169,8 +169,8 @@ def test_a_reference_emitter_is_refocused_every_interval_and_feeds_the_tracker()
         targets = [EmitterTarget(e.name, tuple(p)) for e, p in
                    zip(scenario.emitters[:6], scenario.coarse_positions_um[:6], strict=True)]
         t0 = hw.clock.now()
-        out = survey(hw.stage, hw.counter, CAL, targets, trace_periods=20,
-                     reference_interval_s=8.0, clock=hw.clock)
+        out = survey(hw.stage, hw.counter, CAL, targets, method="paper", snr=10.0,
+                     trace_periods=20, reference_interval_s=8.0, clock=hw.clock)
         ref = out.rows[0][C.NAME]
         k = [e.name for e in scenario.emitters].index(ref)
         truth = [hw.microscope.true_emitter_position_um(k, c.time_s + t0)

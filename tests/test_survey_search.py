@@ -8,6 +8,7 @@ import pytest
 
 import find_plugin.loops.survey_emitter as survey_emitter
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.methods import DEFAULT_METHOD
 from find_plugin.core.search import ShellSearch
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
@@ -100,9 +101,11 @@ def test_a_lost_start_is_found_by_the_search_within_the_box():
 def test_without_the_search_the_same_start_is_not_found():
     hw = open_hardware(scenario="default", seed=2)
     try:
+        # the paper's FiND-6 cannot climb from 4 sigma (the default method may)
         out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", displaced([3.0, -2.5,
                                                                                 2.0]))],
-                     trace_periods=20, follow_drift=False, search=False, clock=hw.clock)
+                     method="paper", snr=10.0, trace_periods=20, follow_drift=False,
+                     search=False, clock=hw.clock)
     finally:
         hw.close()
     (row,) = out.rows
@@ -174,7 +177,8 @@ def test_a_stopped_survey_resumes_from_its_csv_with_one_row_per_emitter(tmp_path
     table = read_survey_csv(path)  # the report's reader: every column, the scan time line
     assert table.columns == C.SURVEY_COLUMNS and len(table) == 5 and not table.notes
     assert table.scan_time_s() == 12.5
-    assert all(isinstance(r[C.MEASUREMENTS], int) and r[C.METHOD] == "paper" for r in rows)
+    assert all(isinstance(r[C.MEASUREMENTS], int) and r[C.METHOD] == DEFAULT_METHOD
+               for r in rows)
     with pytest.raises(ValueError, match="not a survey CSV"):
         (tmp_path / "other.csv").write_text("a,b\n1,2\n")
         SurveyCsv(tmp_path / "other.csv")

@@ -22,6 +22,9 @@ from .pi_gcs import GCSError, PIGCSController, open_gcs
 from .transport import Link, LinkWrapper
 
 AXIS_NAMES = ("x", "y", "z")
+#: How long :meth:`GCSStage.recover` waits for a late reply after a set command's error check
+#: timed out (s): with the drivers' 0.2 s timeouts the whole recovery stays under ~1 s.
+LATE_REPLY_S = 0.35
 
 
 class GCSStage:
@@ -131,8 +134,12 @@ class GCSStage:
         """Recover from a communication fault ``error``: re-open a lost TCP link, flush the
         input (and late bytes), read and clear the latched error (``ERR?``) and re-read the
         position (``POS?``). Returns what was done and seen; raises if that fails too."""
+        # a set command's error check that timed out came after one timeout only: its reply
+        # may still be on its way, so wait for it before talking again (a query already
+        # waited for its reply and for ERR?)
+        late = isinstance(error, GCSError) and error.code == -1 and not error.command.endswith("?")
         with self.controller.lock:
-            seen = self.link.restore(error)
+            seen = self.link.restore(error, LATE_REPLY_S if late else None)
             seen.append(f"ERR? {int(self.controller.error)}")
             p = self.position_um()
         return ", ".join(seen + ["POS? (" + ", ".join(f"{v:.4f}" for v in p) + ") µm"])

@@ -157,10 +157,9 @@ class Link:
     """
 
     def __init__(self, adapter: Any, drain_s: float = 0.05, connect_timeout_s: float = 0.5,
-                 flush_hook: Callable[[], object] | None = None, late_s: float = 0.4) -> None:
+                 flush_hook: Callable[[], object] | None = None) -> None:
         self.adapter = adapter
         self.drain_s = float(drain_s)
-        self.late_s = float(late_s)  # how long a reply that timed out may still come
         self.connect_timeout_s = float(connect_timeout_s)
         self.flush_hook = flush_hook
         self.reconnects = 0
@@ -176,16 +175,15 @@ class Link:
         """Get whether :meth:`reconnect` can re-open this link."""
         return self.url is not None
 
-    def restore(self, exc: BaseException) -> list[str]:
-        """Re-open the link if ``exc`` says it was lost (and it can be), then flush; return
-        what was done, for the recovery report."""
+    def restore(self, exc: BaseException, drain_s: float | None = None) -> list[str]:
+        """Re-open the link if ``exc`` says it was lost (and it can be), then flush (waiting
+        ``drain_s`` for late bytes; default the link's); return what was done, for the
+        recovery report."""
         seen = []
         if link_lost(exc) and self.reconnectable:
             self.reconnect()
             seen.append(f"re-opened {self.url}")
-        # after a timeout the missing reply may still be on its way: wait for it to drop it
-        late = isinstance(exc, TimeoutError) or isinstance(exc.__cause__, TimeoutError)
-        self.flush(self.late_s if late else self.drain_s)
+        self.flush(drain_s)
         seen.append("flushed")
         return seen
 
