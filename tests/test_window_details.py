@@ -9,6 +9,7 @@ import pytest
 from pymeasure.display.Qt import QtCore
 
 from find_plugin.core import optimal_parameters
+from find_plugin.core.parameters import resolve_parameters
 from find_plugin.gui.windows import FocusWindow, SurveyWindow
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterListError
@@ -52,13 +53,19 @@ def test_an_emitter_outside_the_stage_travel_is_refused_before_anything_is_queue
 def test_the_browser_shows_the_delta_and_learning_rate_used(qtbot, tmp_path):
     window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
     experiment = _run(qtbot, window)
-    used = experiment.procedure.run_parameters()
-    best = optimal_parameters(used.snr, eps=experiment.procedure.eps)
-    assert used.delta == pytest.approx(best.delta)  # "auto": the theory's optimum
+    procedure = experiment.procedure
+    used = procedure.run_parameters()
+    auto = resolve_parameters(procedure.calibration(), str(procedure.method), snr=procedure.snr,
+                              eps=procedure.eps)
+    assert used.delta == pytest.approx(auto.delta)  # "auto": the method's own choice
     assert _browser_text(window, experiment, "delta") == f"{used.delta:.3g} (auto)"
-    assert _browser_text(window, experiment, "learning_rate") == \
-        f"{used.learning_rate:.3g} (auto)"
+    rate = "-" if used.learning_rate is None else f"{used.learning_rate:.3g} (auto)"
+    assert _browser_text(window, experiment, "learning_rate") == rate
     assert not _browser_text(window, experiment, "delta").startswith("0 ")
+    window.inputs.method.setValue("paper")
+    paper = _run(qtbot, window).procedure.run_parameters()
+    best = optimal_parameters(paper.snr, eps=procedure.eps)
+    assert paper.delta == pytest.approx(best.delta)  # FiND-6: the force model's optimum
     window.inputs.delta.setValue(0.5)
     window.inputs.learning_rate.setValue(2.5)
     manual = _run(qtbot, window)

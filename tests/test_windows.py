@@ -71,27 +71,8 @@ def _field_list(tmp_path, n, seed=0):
 
 # -- Focus -----------------------------------------------------------------------------------
 
-def test_focus_window_runs_and_draws_zone_and_force_map(qtbot, tmp_path):
-    window = _open(qtbot, FocusWindow, tmp_path)
-    assert window.procedure_class is FocusProcedure
-    experiment = _click_queue_and_wait(qtbot, window)
-    procedure = experiment.procedure
-    assert procedure.status == Procedure.FINISHED
-    assert Path(experiment.data_filename).parent == tmp_path
-    data = experiment.results.data
-    summary = data[C.T_FOCUS].notna()
-    assert summary.sum() == 1 and summary.iloc[-1]
-    assert data[C.STATUS].iloc[-1] == "focused"
-    steps = data[~summary]
-
-    tab = window.tab
-    view = tab.views[0]
-    x, y = view.items["intensity"].getData()
-    np.testing.assert_allclose(x, steps[C.ITERATION])
-    np.testing.assert_allclose(y, steps[C.INTENSITY])
-    assert view.state["outcome"] == "focused"
-    assert view.items["eps_line"].value() == pytest.approx(1 - procedure.eps)
-    # Zone: ellipse of radius r_eps * sigma (µm) around where the stage was left.
+def _check_zone(view, data, procedure):
+    """The zone: an ellipse of radius r_eps * sigma (µm) around where the stage was left."""
     sigma = np.array([procedure.sigma_x, procedure.sigma_y, procedure.sigma_z])
     r_eps = TargetZone(procedure.eps).radius
     final = data[[C.X, C.Y, C.Z]].to_numpy()[-1]
@@ -103,6 +84,72 @@ def test_focus_window_runs_and_draws_zone_and_force_map(qtbot, tmp_path):
     _, zz = view.items["xz_zone"].getData()
     assert zz.max() - zz.min() == pytest.approx(2 * r_eps * sigma[2], rel=1e-3)
     np.testing.assert_allclose(view.items["xz_path"].getData()[1], data[C.Z])
+
+
+def test_focus_window_draws_the_samples_and_the_estimate_of_the_default_method(qtbot,
+                                                                               tmp_path):
+    window = _open(qtbot, FocusWindow, tmp_path)
+    assert window.procedure_class is FocusProcedure
+    assert window.inputs.method.value() == "ml-placed"
+    experiment = _click_queue_and_wait(qtbot, window)
+    procedure = experiment.procedure
+    assert procedure.status == Procedure.FINISHED
+    assert Path(experiment.data_filename).parent == tmp_path
+    data = experiment.results.data
+    summary = data[C.T_FOCUS].notna()
+    assert summary.sum() == 1 and summary.iloc[-1]
+    assert data[C.STATUS].iloc[-1] == "focused"
+    steps = data[~summary].iloc[1:]  # the start row has no sample
+    view = window.tab.views[0]
+    # one placed sample per iteration: its position and intensity are drawn
+    cal = procedure.calibration()
+    sx, sy = view.items["xy_samples"].getData()
+    np.testing.assert_allclose(sx, steps[C.SAMPLE_X])
+    np.testing.assert_allclose(sy, steps[C.SAMPLE_Y])
+    np.testing.assert_allclose(view.items["xz_samples"].getData()[1], steps[C.SAMPLE_Z])
+    _, intensity = view.items["sample_intensity"].getData()
+    np.testing.assert_allclose(
+        intensity, (steps[C.SAMPLE_RATE] - cal.background_cps) / cal.peak_rate_cps)
+    assert steps[list(C.SAMPLE_RATES)].isna().all().all()  # not a ±delta stencil
+    # the latest estimate with its 1-sigma ellipse
+    last = steps.iloc[-1]
+    centre = last[[C.EST_X, C.EST_Y, C.EST_Z]].to_numpy(float)
+    sd = last[[C.EST_SD_X, C.EST_SD_Y, C.EST_SD_Z]].to_numpy(float)
+    assert np.all(sd > 0) and last[C.P_ZONE] >= 0.97
+    ex, ey = view.items["xy_estimate"].getData()
+    np.testing.assert_allclose([ex[0], ey[0]], centre[:2])
+    ux, uz = view.items["xz_estimate_sd"].getData()
+    assert ux.max() - ux.min() == pytest.approx(2 * sd[0], rel=1e-3)
+    assert uz.max() - uz.min() == pytest.approx(2 * sd[2], rel=1e-3)
+    _check_zone(view, data, procedure)
+    # no learning rate: no operating point on the force map
+    assert view.items["operating_point"].getData()[0].size == 0
+    labels = [label.text for _, label in window.tab.xy_legend.items]
+    assert any("estimate" in t for t in labels) and any("samples" in t for t in labels)
+    _screenshot(qtbot, window, "focus.png")
+
+
+def test_focus_window_runs_the_paper_step_and_draws_zone_and_force_map(qtbot, tmp_path):
+    window = _open(qtbot, FocusWindow, tmp_path)
+    window.inputs.method.setValue("paper")
+    experiment = _click_queue_and_wait(qtbot, window)
+    procedure = experiment.procedure
+    assert procedure.status == Procedure.FINISHED
+    data = experiment.results.data
+    summary = data[C.T_FOCUS].notna()
+    assert data[C.STATUS].iloc[-1] == "focused"
+    steps = data[~summary]
+
+    tab = window.tab
+    view = tab.views[0]
+    x, y = view.items["intensity"].getData()
+    np.testing.assert_allclose(x, steps[C.ITERATION])
+    np.testing.assert_allclose(y, steps[C.INTENSITY])
+    assert view.state["outcome"] == "focused"
+    assert view.items["eps_line"].value() == pytest.approx(1 - procedure.eps)
+    assert view.items["xy_samples"].getData()[0].size == 0  # samples: the Rate ±x/y/z
+    assert view.state["estimate"] is None
+    _check_zone(view, data, procedure)
     # Force map for the run's SNR with its (auto: optimal) operating point marked.
     params = procedure.run_parameters()
     delta, lam, snr = params.delta, params.learning_rate, params.snr
@@ -116,11 +163,12 @@ def test_focus_window_runs_and_draws_zone_and_force_map(qtbot, tmp_path):
     best = optimal_parameters(snr, eps=procedure.eps)
     bx, by = tab.optimum.getData()
     assert (bx[0], by[0]) == (pytest.approx(best.learning_rate), pytest.approx(best.delta))
-    _screenshot(qtbot, window, "focus.png")
+    _screenshot(qtbot, window, "focus_paper.png")
 
 
 def test_manual_operating_point_is_marked_off_the_optimum(qtbot, tmp_path):
     window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
+    window.inputs.method.setValue("paper")  # the force map is FiND-6's
     window.inputs.delta.setValue(0.5)
     window.inputs.learning_rate.setValue(2.5)
     experiment = _click_queue_and_wait(qtbot, window)
@@ -205,9 +253,11 @@ def test_abort_mid_run_leaves_aborted_run_and_valid_csv(qtbot, tmp_path):
     steps = reloaded[reloaded[C.T_FOCUS].isna()]
     assert 5 <= len(steps) < 5000
     np.testing.assert_array_equal(steps[C.ITERATION], np.arange(len(steps)))
-    assert np.isfinite(reloaded[[C.X, C.Y, C.Z, C.INTENSITY]].to_numpy()).all()
+    assert np.isfinite(reloaded[[C.X, C.Y, C.Z]].to_numpy()).all()
+    # the default method places one sample per iteration (after the start row)
+    assert np.isfinite(steps[C.SAMPLE_RATE].to_numpy()[1:]).all()
     qtbot.wait(3 * int(window.tab.refresh_time * 1e3))  # the tab draws the last rows once more
-    assert window.tab.views[0].items["intensity"].getData()[0].size == len(steps)
+    assert window.tab.views[0].items["sample_intensity"].getData()[0].size == len(steps) - 1
 
 
 # -- Track -----------------------------------------------------------------------------------
@@ -341,6 +391,8 @@ def test_focus_run_goes_to_its_start_and_records_the_snr_used(qtbot, tmp_path):
     snr = experiment.procedure.run_parameters().snr  # snr 0: the shot-noise estimate
     assert float(loaded.procedure.snr_used) == pytest.approx(snr, rel=1e-5) and snr > 0
     emulator = experiment.procedure.closed_hardware.microscope.stage_emulator
-    moves = [t for _, t in emulator.moves_log]
-    steps = np.diff([[m["1"], m["2"], m["3"]] for m in moves if len(m) == 3], axis=0)
+    moves = np.array([[m["1"], m["2"], m["3"]] for _, m in emulator.moves_log if len(m) == 3])
+    arrived = int(np.flatnonzero(np.linalg.norm(moves - start, axis=1) < 1e-6)[0])
+    steps = np.diff(moves[:arrived + 1], axis=0)
+    assert len(steps) >= 3  # 3.7 µm away (the log starts with the first step)
     assert np.linalg.norm(steps, axis=1).max() <= 1.0 + 1e-6  # transit in 1 µm steps

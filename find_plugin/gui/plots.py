@@ -4,7 +4,9 @@
 - :class:`FocusTab`: intensity vs iteration with the 1 - eps line; XY and XZ trajectory with the
   target zone (ellipse of normalised radius r_eps = sqrt(2 eps), i.e. r_eps * sigma in µm, around
   the current estimate of the focus: the latest position), the start (triangle) and end (square)
-  marked, with a legend; the force map -F_res(lambda, delta) at
+  marked, with a legend; for a model-based method (one placed sample per iteration, no
+  centre measurement) also the samples (small open circles, their intensity in the intensity
+  plot) and the estimate with its 1-sigma ellipse; the force map -F_res(lambda, delta) at
   r_eps for the run's SNR, transparent where the force is repulsive, with the run's operating point
   and the theoretical optimum marked (the paper's Fig. 3c).
 - :class:`TrackTab`: intensity and x, y, z vs time, rolling and decimated (see its docstring).
@@ -33,6 +35,7 @@ from .results_tab import (
     ellipse_xy,
     find_parameters,
     procedure_eps,
+    procedure_rate_scale,
     procedure_sigma_um,
     rolling_decimate,
 )
@@ -49,6 +52,8 @@ class FocusTab(ResultsTab):
 
     #: Marks of a run's first and last position in the trajectory plots.
     START_SYMBOL, END_SYMBOL, MARK_SIZE = "t1", "s", 12
+    #: Marks of a model-based method's samples and its estimate.
+    SAMPLE_SIZE, ESTIMATE_SYMBOL = 6, "x"
 
     #: Grid of the force map, normalised units.
     LEARNING_RATES = np.linspace(0.02, 3.0, 150)
@@ -76,6 +81,11 @@ class FocusTab(ResultsTab):
             self.xy_legend.addItem(pg.ScatterPlotItem(symbol=symbol, size=self.MARK_SIZE,
                                                       brush=pg.mkBrush("#555555"),
                                                       pen=pg.mkPen("#000000")), label)
+        self.xy_legend.addItem(pg.PlotDataItem(pen=pg.mkPen("#555555", width=1)),
+                               "estimate ± 1 sd (model-based methods)")
+        self.xy_legend.addItem(pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE,
+                                                  brush=None, pen=pg.mkPen("#555555")),
+                               "samples (model-based methods)")
         self.force_image = pg.ImageItem()
         self.force_plot.addItem(self.force_image)
         self.force_zero = pg.IsocurveItem(level=0.0, pen=pg.mkPen("#444444", width=1,
@@ -100,9 +110,19 @@ class FocusTab(ResultsTab):
         eps = procedure_eps(procedure)
         lam, delta, snr, auto = find_parameters(procedure)
         view.state.update(eps=eps, snr=snr, sigma_um=procedure_sigma_um(procedure),
-                          radius=TargetZone(eps).radius, learning_rate=lam, delta=delta)
+                          radius=TargetZone(eps).radius, learning_rate=lam, delta=delta,
+                          rate_scale=procedure_rate_scale(procedure))
         view.add("intensity", self.intensity_plot,
                  pg.PlotDataItem(symbol="o", symbolSize=5))
+        view.add("sample_intensity", self.intensity_plot,
+                 pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE, brush=None))
+        for plane, plot in (("xy", self.xy_plot), ("xz", self.xz_plot)):
+            view.add(f"{plane}_samples", plot,
+                     pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE, brush=None))
+            view.add(f"{plane}_estimate_sd", plot, pg.PlotDataItem())
+            estimate = pg.ScatterPlotItem(symbol=self.ESTIMATE_SYMBOL, size=self.MARK_SIZE)
+            estimate.setZValue(6)
+            view.add(f"{plane}_estimate", plot, estimate)
         view.add("eps_line", self.intensity_plot,
                  pg.InfiniteLine(pos=1.0 - eps, angle=0, movable=False,
                                  label=f"1 - eps = {1 - eps:g}",
@@ -132,6 +152,12 @@ class FocusTab(ResultsTab):
             item.setSymbolBrush(view.color)
         for role in ("xy_zone", "xz_zone"):
             view.items[role].setPen(self._pen(view, 1.5, QtCore.Qt.DashLine))
+        for role in ("sample_intensity", "xy_samples", "xz_samples"):
+            view.items[role].setPen(pen)
+        for plane in ("xy", "xz"):
+            view.items[f"{plane}_estimate_sd"].setPen(self._pen(view, 1.0))
+            view.items[f"{plane}_estimate"].setPen(pg.mkPen(view.color, width=2))
+            view.items[f"{plane}_estimate"].setBrush(view.color)
         view.items["eps_line"].setPen(pg.mkPen("#555555", width=1, style=QtCore.Qt.DashLine))
         for plane in ("xy", "xz"):
             for mark in ("start", "end"):
@@ -175,6 +201,7 @@ class FocusTab(ResultsTab):
         iteration = _column(data, col.ITERATION)
         x, y, z = (_column(data, c) for c in (col.X, col.Y, col.Z))
         view.items["intensity"].setData(*_finite(iteration, intensity))
+        self._draw_model(view, data, iteration)
         if summary.any() and col.STATUS in data:
             k = int(np.flatnonzero(summary)[-1])
             view.state["outcome"] = str(data[col.STATUS].iloc[k])
@@ -200,6 +227,32 @@ class FocusTab(ResultsTab):
         view.state["zone_center_um"] = center
         view.items["xy_zone"].setData(*ellipse_xy(center[[0, 1]], radii[[0, 1]]))
         view.items["xz_zone"].setData(*ellipse_xy(center[[0, 2]], radii[[0, 2]]))
+
+    def _draw_model(self, view: RunView, data, iteration: np.ndarray) -> None:
+        """Draw a model-based method's samples (positions and intensities) and its latest
+        estimate with the 1-sigma ellipse; nothing for the six-point methods (NaN columns)."""
+        peak, background = view.state["rate_scale"]
+        sample_rate = _column(data, col.SAMPLE_RATE)
+        view.items["sample_intensity"].setData(
+            *_finite(iteration, (sample_rate - background) / peak))
+        sx, sy, sz = (_column(data, c) for c in col.SAMPLE_COLUMNS[:3])
+        view.items["xy_samples"].setData(*_finite(sx, sy))
+        view.items["xz_samples"].setData(*_finite(sx, sz))
+        estimate = np.column_stack([_column(data, c) for c in col.ESTIMATE_COLUMNS[:6]])
+        rows = np.flatnonzero(np.all(np.isfinite(estimate), axis=1))
+        if rows.size == 0:
+            view.state["estimate"] = None
+            for plane in ("xy", "xz"):
+                view.items[f"{plane}_estimate"].setData([], [])
+                view.items[f"{plane}_estimate_sd"].setData([], [])
+            return
+        k = int(rows[-1])
+        centre, sd = estimate[k, :3], estimate[k, 3:]
+        view.state["estimate"] = (centre, sd, float(_column(data, col.P_ZONE)[k]))
+        for plane, other in (("xy", 1), ("xz", 2)):
+            view.items[f"{plane}_estimate"].setData([centre[0]], [centre[other]])
+            view.items[f"{plane}_estimate_sd"].setData(
+                *ellipse_xy(centre[[0, other]], sd[[0, other]]))
 
 
 # -- Track ------------------------------------------------------------------------------------

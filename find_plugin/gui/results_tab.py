@@ -81,6 +81,20 @@ def procedure_sigma_um(procedure: Procedure) -> np.ndarray:
                      for axis, default in zip(col.AXES, PAPER_SIGMA_UM, strict=True)], dtype=float)
 
 
+def procedure_rate_scale(procedure: Procedure) -> tuple[float, float]:
+    """Return (I_max, background) in counts/s the procedure normalises rates with: its
+    calibration (an auto-calibration when it ran one), else its peak_rate and background."""
+    calibration = getattr(procedure, "calibration", None)
+    if callable(calibration):
+        try:
+            cal = calibration()
+            return float(cal.peak_rate_cps), float(cal.background_cps)
+        except (TypeError, ValueError, AttributeError):
+            pass
+    return (procedure_number(procedure, ("peak_rate",), 200e3) or 200e3,
+            procedure_number(procedure, ("background",), 0.0) or 0.0)
+
+
 def procedure_eps(procedure: Procedure) -> float:
     """Return the procedure's intensity tolerance eps (0.1 if it has none)."""
     eps = procedure_number(procedure, ("eps", "epsilon"), 0.1)

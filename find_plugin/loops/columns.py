@@ -25,9 +25,15 @@ EST_X, EST_Y, EST_Z = "Estimate x (um)", "Estimate y (um)", "Estimate z (um)"
 EST_SD_X, EST_SD_Y, EST_SD_Z = "Estimate sd x (um)", "Estimate sd y (um)", "Estimate sd z (um)"
 P_ZONE = "P in zone"
 ESTIMATE_COLUMNS = [EST_X, EST_Y, EST_Z, EST_SD_X, EST_SD_Y, EST_SD_Z, P_ZONE]
+# a method that places one sample per iteration (no centre, no ±delta stencil): where that
+# sample was measured and its rate (NaN for the six-point methods, whose samples are the
+# Rate ±x/y/z columns around X, Y, Z)
+SAMPLE_X, SAMPLE_Y, SAMPLE_Z = "Sample x (um)", "Sample y (um)", "Sample z (um)"
+SAMPLE_RATE = "Sample rate (cps)"
+SAMPLE_COLUMNS = [SAMPLE_X, SAMPLE_Y, SAMPLE_Z, SAMPLE_RATE]
 
 FOCUS_COLUMNS = [ITERATION, ELAPSED, X, Y, Z, RATE, INTENSITY, *SAMPLE_RATES, STEP, IN_ZONE,
-                 STATUS, MEASUREMENTS, *ESTIMATE_COLUMNS]
+                 STATUS, MEASUREMENTS, *ESTIMATE_COLUMNS, *SAMPLE_COLUMNS]
 
 # -- TrackProcedure: one row per iteration ------------------------------------------------
 VX, VY, VZ = "Drift x (um/s)", "Drift y (um/s)", "Drift z (um/s)"

@@ -32,7 +32,7 @@ from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .outcome import Ending, FocusOutcome, Status
 from .rig import FindLoop, Halt, guarded, make_rig
-from .safety import travel_quietly
+from .safety import MotionRefused, travel_quietly
 
 log = logging.getLogger(__name__)
 
@@ -97,9 +97,10 @@ def classify_loss(peak_seen: float, signal: float, threshold: float) -> tuple[St
 
 def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
         sample_rates, step_um: float, in_zone: bool, status: Status, measurements: int = 0,
-        estimate=_NO_ESTIMATE) -> dict:
+        estimate=_NO_ESTIMATE, sample_um=None) -> dict:
     """Return one FOCUS_COLUMNS row (floats, except the status text); ``estimate`` is
-    (estimate µm, 1-sigma µm, P in zone) of a model-based method."""
+    (estimate µm, 1-sigma µm, P in zone) of a model-based method; ``sample_um`` the position
+    (µm) of a single placed sample, whose rate is then the Sample rate (not a ±delta rate)."""
     out = {C.ITERATION: int(iteration), C.ELAPSED: float(elapsed_s),
            C.X: float(centre_um[0]), C.Y: float(centre_um[1]), C.Z: float(centre_um[2]),
            C.RATE: float(rate_cps), C.INTENSITY: float(intensity),
@@ -109,10 +110,15 @@ def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity:
                           (C.ESTIMATE_COLUMNS[3:6], estimate[1])):
         for name, value in zip(names, values, strict=True):
             out[name] = float(value)
-    rates = list(sample_rates)[:len(C.SAMPLE_RATES)]
+    placed = sample_um is not None and len(sample_rates) == 1
+    rates = [] if placed else list(sample_rates)[:len(C.SAMPLE_RATES)]
     rates += [float("nan")] * (len(C.SAMPLE_RATES) - len(rates))
     for name, value in zip(C.SAMPLE_RATES, rates, strict=True):
         out[name] = float(value)
+    where = np.asarray(sample_um, dtype=float).reshape(-1)[:3] if placed else np.full(3, np.nan)
+    for name, value in zip(C.SAMPLE_COLUMNS[:3], where, strict=True):
+        out[name] = float(value)
+    out[C.SAMPLE_RATE] = float(sample_rates[0]) if placed else float("nan")
     return out
 
 
@@ -227,7 +233,8 @@ class _FocusRun:
             self.on_iteration(row(self.iteration, self.times[-1] - self.t0, self.trajectory[-1],
                                   rate, float(self.rig.calibration.normalise_rate(rate)),
                                   sample_rates, step_um, in_zone, label,
-                                  self.loop.measurements, self.estimate))
+                                  self.loop.measurements, self.estimate,
+                                  self.loop.measured_um if len(sample_rates) == 1 else None))
 
     def _judge(self, centre: np.ndarray) -> bool:
         """Return whether the run is in the zone now (see the module docstring)."""
@@ -312,6 +319,10 @@ class _FocusRun:
         if (self.status != Status.FOCUSED and fault is None
                 and self.ending is not Ending.DETECTOR_OVERLOAD):
             if self.best_i == -np.inf and self.rates and self.loop.wants_centre:
+                self.best_um = rig.start_um.copy()
+            try:  # an estimate outside the box is no place to go: back to the start then
+                rig.safe.check_target_only(self.best_um)
+            except MotionRefused:
                 self.best_um = rig.start_um.copy()
             travel_quietly(rig.safe, self.best_um, rig.settle_timeout_s)
         params = rig.params

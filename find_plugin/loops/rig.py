@@ -104,6 +104,7 @@ class FindLoop:
         self.wants_centre = method.wants_centre
         self.focuser = focuser
         self.measurements = 0  # dwells counted so far (samples and centre measurements)
+        self.measured_um = np.full(3, np.nan)  # where the last sample was measured, µm
 
     def centre_um(self) -> np.ndarray:
         """Get the focuser's current centre in µm."""
@@ -179,6 +180,7 @@ class FindLoop:
             lower, upper = self.rig.safe.limits_um()  # one outside the box is measured at its edge
             measured = np.clip(samples, lower, upper)
         rates = np.array([self.measure_at(p) for p in measured])
+        self.measured_um = measured[-1].copy()  # where the (last) sample was measured, µm
         step = self.focuser.tell(cal.normalise_rate(rates)[None, :],
                                  measured_at=cal.to_normalised(measured - self.rig.start_um)[None])
         step_um = float(np.linalg.norm(cal.to_um(step[0])))
