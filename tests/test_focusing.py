@@ -57,7 +57,9 @@ def test_focus_rows_are_floats_and_match_the_outcome():
     assert out.focused and rows[0][C.STATUS] == "start"
     assert len(rows) == out.iterations + 1
     assert set(C.FOCUS_COLUMNS) == set(rows[-1])
-    assert all(type(v) in (float, int) for k, v in rows[-1].items() if k != C.STATUS)
+    assert all(type(v) in (float, int) for k, v in rows[-1].items()
+               if k not in (C.STATUS, C.FALLBACK))
+    assert rows[-1][C.FALLBACK] == "-"
     assert rows[-1][C.IN_ZONE] == 1.0 and out.t_focus == rows[-1][C.ITERATION]
     np.testing.assert_allclose([rows[-1][C.X], rows[-1][C.Y], rows[-1][C.Z]], out.final_um)
 

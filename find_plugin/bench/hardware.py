@@ -57,6 +57,12 @@ SETTLE_TAUS_S = (1e-3, 5e-3, 10e-3)
 START_SETS = {"60 %": None, "U[0.5, 2]": (0.5, 2.0)}
 
 
+#: The default method's own settings for the refocus that is compared with Qudi's (which is
+#: right ~100 % of the time at SNR 20): decide only after a full cycle of samples and three
+#: sure fits in a row (``careful``), so that >= 99 % of refocuses end in the zone.
+REFOCUS_SETTINGS = {"careful": True}
+
+
 def conditions() -> list[Condition]:
     """Return the benchmark's conditions (budgets in measurements)."""
     return [snr_condition(1, 600), snr_condition(2, 240), snr_condition(5, 72),
@@ -87,10 +93,12 @@ def tuned_raster(condition: Condition, seed: int, n_tune: int) -> RasterConfig:
 def _task(job: tuple) -> tuple:
     kind, key, args = job
     if kind == "focus":
-        method, condition, start_set, seeds, tau, stop = args
+        method, condition, start_set, seeds, tau, stop = args[:6]
+        method_kw = args[6] if len(args) > 6 else None
         return key, [focus_run(method, condition, _r0(start_set, s), s, settle_tau_s=tau,
                                stop_when_focused=stop,
-                               knowledge_kw=dict(give_snr=method == "paper"))
+                               knowledge_kw=dict(give_snr=method == "paper"),
+                               method_kw=method_kw)
                      for s in seeds]
     config, condition, start_set, seeds, tau = args
     return key, [raster_run(config, condition, _r0(start_set, s), s, settle_tau_s=tau)
@@ -162,7 +170,7 @@ def survey_runs(n: int, seed: int, method: str, tau_s: float = TYPICAL_TAU_S) ->
     meas = np.array([r["measurements_to_focus"] for r in rows], dtype=float)
     ok = np.array([r["focused"] for r in rows])
     return {"method": method, "n": n,
-            "within 26 iterations": float(np.mean(ok & (it <= 26))),
+            "within 26 iterations (of 7 measurements)": float(np.mean(ok & (it <= 26))),
             "within 156 measurements": float(np.mean(ok & (meas <= 156))),
             "s per emitter": round(float(np.mean([r["seconds"] for r in rows])), 4)}
 
@@ -205,8 +213,10 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
         c = photon_condition(100e3 * dwell, 200, dwell)
         seeds = [seed * 6151 + j for j in range(300 // div)]
         for chunk in _chunks(seeds, 2):
+            # a refocus that must be right: the method's careful decision (REFOCUS_SETTINGS)
             jobs.append(("focus", ("qudi", dwell, DEFAULT_METHOD),
-                         (DEFAULT_METHOD, c, "U[0.5, 2]", chunk, TYPICAL_TAU_S, True)))
+                         (DEFAULT_METHOD, c, "U[0.5, 2]", chunk, TYPICAL_TAU_S, True,
+                          REFOCUS_SETTINGS)))
     c = photon_condition(100e3 * 20e-3, 272, 20e-3)
     jobs.append(("raster", ("qudi", 20e-3, "Qudi defaults"),
                  (QUDI_DEFAULTS, c, "U[0.5, 2]", [seed * 6151 + j for j in range(100 // div)],
@@ -322,7 +332,9 @@ def report_markdown(out: dict, command: str) -> str:
                                "method": r["method"], "fix95 [95 % CI]": _fix(r),
                                "s to fix95": _fmt(r["seconds"])} for r in out["settle"]])]
     lines += ["## One refocus of the same emitter (I_max 100 kcps, 1.1 kcps background, start "
-              "U[0.5, 2] sigma): each method at its own dwell", "",
+              "U[0.5, 2] sigma): each method at its own dwell; the default with its careful "
+              "decision (`careful=True`: after a full cycle of samples and three sure fits in a "
+              "row)", "",
               markdown_table([{"method": r["method"], "dwell (ms)": r["dwell_ms"], "n": r["n"],
                                "success [95 % CI]": f"{r['success']:.3f} [{r['success_ci'][0]}, "
                                                     f"{r['success_ci'][1]}]",

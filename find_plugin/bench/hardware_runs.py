@@ -18,10 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
+from ..core.methods import Knowledge, make_method
 from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
 from ..loops import columns as C
-from ..loops.focus import focus
+from ..loops.focus import PAPER_ITERATION_MEASUREMENTS, focus
 from ..loops.safety import SafeStage
 from ..sim.microscope import SimulatedMicroscope
 from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
@@ -140,16 +141,18 @@ def _microscope(sc: Scenario, seed: int, settle_tau_s: float) -> SimulatedMicros
 
 def focus_run(method: str, condition: Condition, r0: float, seed: int, *,
               settle_tau_s: float = 5e-3, stop_when_focused: bool = False,
-              knowledge_kw: dict | None = None) -> Run:
+              knowledge_kw: dict | None = None, method_kw: dict | None = None) -> Run:
     """Run ``method`` for ``condition.budget`` measurements (or until its own "focused" when
-    ``stop_when_focused``) from r0 true sigmas; return its trace."""
+    ``stop_when_focused``) from r0 true sigmas; return its trace. ``knowledge_kw``: how wrong
+    the user's calibration is (:func:`user_knowledge`); ``method_kw``: the method's own
+    settings (:class:`~find_plugin.core.methods.Knowledge` fields, e.g. ``zone_probability``)."""
     sc = scenario(condition, r0, seed)
     know = user_knowledge(condition, np.random.default_rng([seed, 12]), **(knowledge_kw or {}))
     hw = open_hardware(microscope=_microscope(sc, seed, settle_tau_s))
     rows: list[dict] = []
     try:
         params = resolve_parameters(know.calibration, method, snr=know.snr,
-                                    max_step_um=MAX_STEP_UM)
+                                    max_step_um=MAX_STEP_UM, **(method_kw or {}))
         out = focus(hw.stage, hw.counter, know.calibration, parameters=params,
                     max_measurements=condition.budget, bounding_box_um=BOX_UM,
                     stop_when_focused=stop_when_focused, lost_threshold=None,
@@ -201,8 +204,12 @@ def survey_emitter_run(method: str, seed: int, k: int, settle_tau_s: float = 5e-
     """Focus on emitter ``k`` of the paper's survey (I_max 25-250 kcps and SNR 5-50 at 10 ms,
     drawn as :func:`~find_plugin.sim.field.random_field` does), starting U[0.5, 2] true sigmas
     from it, told only the nominal calibration: I_max 200 kcps, the paper's sigma +-10 %, the
-    measured background and (FiND-6) the design SNR 10, the paper's own choice. Runs until the
-    loop declares "focused" or max(26 iterations, 156 measurements)."""
+    measured background and (FiND-6) the design SNR 10, the paper's own choice. As in
+    :func:`~find_plugin.loops.survey.survey`: a model-based method fits each emitter's
+    amplitude with the wide prior of unknown brightness (``amplitude_sd`` 1) and runs until it
+    declares "focused" or max(26 iterations, 156 measurements); FiND-6, whose in-zone test
+    needs the emitter's own I_max, runs its 26 iterations (182 measurements) and is graded
+    where it ends."""
     from ..sim.field import random_field
 
     rng = np.random.default_rng([seed, 31, k])
@@ -219,20 +226,29 @@ def survey_emitter_run(method: str, seed: int, k: int, settle_tau_s: float = 5e-
     hw = open_hardware(microscope=_microscope(sc, seed * 7 + k, settle_tau_s))
     rows: list[dict] = []
     try:
-        params = resolve_parameters(cal, method, snr=10.0 if method == "paper" else None,
-                                    max_step_um=MAX_STEP_UM)
-        probe = params.build()
-        per_iteration = probe.stencil.n_points + (1 if probe.wants_centre else 0)
+        probe = make_method(method, Knowledge(snr=10.0))
+        model_based = not probe.wants_centre
+        params = resolve_parameters(cal, method, snr=None if model_based else 10.0,
+                                    max_step_um=MAX_STEP_UM,
+                                    **({"amplitude_sd": 1.0} if model_based else {}))
         out = focus(hw.stage, hw.counter, cal, parameters=params,
-                    max_measurements=max(26 * per_iteration, 156), bounding_box_um=BOX_UM,
+                    max_measurements=max(26 * PAPER_ITERATION_MEASUREMENTS, 156)
+                    if model_based else 26 * PAPER_ITERATION_MEASUREMENTS,
+                    stop_when_focused=model_based, bounding_box_um=BOX_UM,
                     lost_threshold=None, on_iteration=rows.append, clock=hw.clock)
     finally:
         hw.close()
     truth = emitter.position_um
     in_zone = bool(np.linalg.norm((out.final_um - truth) / sigma) <= math.sqrt(0.2))
+    if not model_based:  # graded where its 26 iterations end
+        return {"focused": in_zone, "iterations_to_focus": 26 if in_zone else math.inf,
+                "measurements_to_focus": out.measurements if in_zone else math.inf,
+                "seconds": out.elapsed_s}
     focused = bool(out.focused and in_zone)
     at = [r[C.MEASUREMENTS] for r in rows if r[C.ITERATION] == out.t_focus]
-    return {"focused": focused,
-            "iterations_to_focus": out.t_focus if focused else math.inf,
-            "measurements_to_focus": at[0] if focused and at else math.inf,
+    spent = at[0] if focused and at else math.inf
+    return {"focused": focused,  # iterations: of the paper's, 7 measurements each
+            "iterations_to_focus": math.ceil(spent / PAPER_ITERATION_MEASUREMENTS)
+            if focused and at else math.inf,
+            "measurements_to_focus": spent,
             "seconds": out.elapsed_s}

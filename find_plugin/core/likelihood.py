@@ -21,6 +21,10 @@ from .zone import TargetZone
 
 #: The range the measured noise dispersion phi is kept in.
 DISPERSION_BOUNDS = (0.2, 25.0)
+#: :meth:`MaximumLikelihoodStep.fit_conflict`: samples before the fit is judged (three of the
+#: paper's iterations) and the amplitude z-score that counts as a conflict.
+CONFLICT_MIN_SAMPLES = 21
+CONFLICT_AMPLITUDE_Z = 3.0
 
 
 class MaximumLikelihoodStep:
@@ -99,6 +103,7 @@ class MaximumLikelihoodStep:
         self.estimate: np.ndarray | None = None
         self.amplitude = np.ones(self.n_runs)
         self.phi = np.ones(self.n_runs)
+        self.phi_raw = np.ones(self.n_runs)  # chi^2 / dof of the last fit, without the prior
 
     # buffers grow by doubling so that appending stays O(total samples)
     def _append(self, samples: np.ndarray, values: np.ndarray) -> None:
@@ -141,6 +146,7 @@ class MaximumLikelihoodStep:
         dof = np.maximum(x.shape[1] - theta.shape[1], 0.0)
         phi = (self.noise_prior_dof + chi2) / (self.noise_prior_dof + dof)
         self.phi = np.clip(phi, *DISPERSION_BOUNDS)
+        self.phi_raw = np.clip(chi2 / np.maximum(dof, 1.0), *DISPERSION_BOUNDS)
 
     def _fit(self, theta: np.ndarray, x: np.ndarray, s: np.ndarray, iterations: int
              ) -> np.ndarray:
@@ -213,12 +219,16 @@ class MaximumLikelihoodStep:
         return move * np.minimum(1.0, self.max_step / np.maximum(length, 1e-300))
 
     def fisher(self) -> np.ndarray:
-        """Return the (N, 3, 3) position information of all samples so far at the estimate."""
+        """Return the (N, 3, 3) position information of all samples so far at the estimate
+        (with ``conservative_noise``, at the larger of the measured dispersion and the last
+        fit's chi^2 / dof)."""
         x = self._x[:, : self._m]
         u = x - self.estimate[:, None, :]
         g = np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
         a = self.amplitude[:, None]
         w2 = 1.0 / self._noise_var(a * g)
+        if getattr(self, "conservative_noise", False) and self.noise_prior_dof is not None:
+            w2 = w2 * np.minimum(1.0, self.phi / np.maximum(self.phi_raw, self.phi))[:, None]
         h = (np.sqrt(w2) * a * g)[..., None] * u  # d model / d mu, weighted
         f = np.einsum("nmi,nmj->nij", h, h) + np.eye(3) / self.prior_sigma**2
         if self.start_distance is not None:  # the start shell informs the radial direction
@@ -235,6 +245,28 @@ class MaximumLikelihoodStep:
     def covariance(self) -> np.ndarray:
         """Return the (N, 3, 3) posterior covariance of the estimate (Laplace: F^-1)."""
         return np.linalg.inv(self.fisher())
+
+    def fit_conflict(self, min_samples: int = CONFLICT_MIN_SAMPLES) -> list[str]:
+        """Return, per run, why the fit no longer describes the counts ("" while it does).
+
+        After ``min_samples`` samples: an estimate or amplitude that is not finite, or a
+        fitted amplitude more than :data:`CONFLICT_AMPLITUDE_Z` prior standard deviations from
+        1 (the samples contradict the calibrated I_max or sigma: a sigma 2.5x too large reads
+        as a bright emitter). The noise dispersion is no such sign: an emitter's intensity
+        flicker raises it as much as a wrong PSF width does. Empty strings before the first fit.
+        """
+        out = [""] * self.n_runs
+        if self.estimate is None or self._m < int(min_samples):
+            return out
+        finite = np.all(np.isfinite(self.estimate), axis=1) & np.isfinite(self.amplitude)
+        z = np.abs(self.amplitude - 1.0) / self.amplitude_prior_sd
+        for n in range(self.n_runs):
+            if not finite[n]:
+                out[n] = "the fit diverged"
+            elif self.fit_amplitude and z[n] > CONFLICT_AMPLITUDE_Z:
+                out[n] = (f"fitted amplitude {self.amplitude[n]:.2f} x I_max contradicts the "
+                          f"calibration (1 +- {self.amplitude_prior_sd:g})")
+        return out
 
     def __repr__(self) -> str:
         noise = f"snr={self.snr.tolist()!r}" if self.photons is None else (
@@ -276,14 +308,22 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
     (:meth:`~find_plugin.core.zone.TargetZone.probability_inside`). After every step ``p_focus``
     is the posterior probability that the focus (kept, or at the estimate) is in the zone, and
     ``focused_at`` the number of samples at which it first reached ``decide_probability``
-    (-1: not yet; None: no decision).
+    (-1: not yet; None: no decision), never before ``min_decision_samples`` nor before
+    ``confirm_fits`` consecutive fits reached it.
+    ``conservative_noise``: the posterior uses the larger of the measured dispersion and the
+    last fit's chi^2 / dof, so that noise beyond the model (an emitter's intensity flicker)
+    widens it at once instead of over the prior's pseudo-samples.
     """
 
     def __init__(self, *args, points: int = 1, placement: str = "cycle", cycle: str = "axes",
                  radii=(0.75, 1.0, 1.25), keep_probability: float | None = None,
                  eps: float = 0.1, scales=(1.0,), sigma_spread: float = 0.0,
-                 decide_probability: float | None = None, **kwargs) -> None:
+                 decide_probability: float | None = None, min_decision_samples: int = 0,
+                 conservative_noise: bool = False, confirm_fits: int = 1, **kwargs) -> None:
         super().__init__(*args, **kwargs)
+        self.confirm_fits = max(1, int(confirm_fits))
+        self.min_decision_samples = int(min_decision_samples)
+        self.conservative_noise = bool(conservative_noise)
         if int(points) != points or points < 1:
             raise ValueError(f"points must be an integer >= 1, got {points!r}")
         if placement not in ("cycle", "a-optimal"):
@@ -319,6 +359,7 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
         self.p_in_zone = None
         self.p_focus = None
         self.focused_at = np.full(self.n_runs, -1)
+        self._streak = np.zeros(self.n_runs, dtype=int)  # consecutive fits at >= decide
         if hasattr(self, "cycle"):
             self.cycle.reset()
             self.cycle.offsets(np.ones((1, 3)))  # the first iteration used the first directions
@@ -357,7 +398,9 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
             # was capped (then it is still on its way)
             self.p_focus = self.zone.probability_inside(self.estimate - position - move, cov,
                                                         self.sigma_spread)
-            newly = (self.focused_at < 0) & (self.p_focus >= self.decide_probability)
+            sure = self.p_focus >= self.decide_probability
+            self._streak = np.where(sure, self._streak + 1, 0)
+            newly = (self.focused_at < 0) & sure & self.can_decide
             self.focused_at = np.where(newly, self._m, self.focused_at)
         if self.placement == "cycle":
             scale = self.scales[min(self._steps, self.scales.size - 1)]
@@ -366,6 +409,17 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
             plan = self._plan_a_optimal(cov, delta)
         self.next_samples = self.estimate[:, None, :] + plan
         return move
+
+    @property
+    def can_decide(self) -> np.ndarray:
+        """Get, per run, whether an in-zone decision may be taken now: at least
+        ``min_decision_samples`` samples, and the last ``confirm_fits`` fits all at
+        ``decide_probability`` (with the amplitude practically unknown, the first fits are
+        overconfident until every axis has been sampled around the latest estimate)."""
+        enough = self._m >= self.min_decision_samples
+        if self.decide_probability is None or self.confirm_fits <= 1:
+            return np.full(self.n_runs, enough)
+        return enough & (self._streak >= self.confirm_fits)
 
     def sample_positions(self, position: np.ndarray, delta: np.ndarray) -> np.ndarray | None:
         """Return the (N, K, 3) samples planned around the estimate (None before the first)."""

@@ -51,6 +51,10 @@ class Knowledge:
       model-based method declares "in zone" (0.97: right ~95-97 % of the time under a +-10 %
       calibration; a survey that must not move on too early asks for more).
     - ``eps``: intensity tolerance of the target zone.
+    - ``careful``: a model-based method decides "in zone" only after a full cycle of samples,
+      with several fits in a row sure of it and its posterior widened by the residuals (a
+      refocus that must be right >= 99 % of the time; implied by an amplitude prior as wide as
+      a survey's, :data:`UNKNOWN_AMPLITUDE_SD`).
 
     ``snr``, ``photons`` and ``background`` may be per-run (N,) arrays (a Monte-Carlo batch in
     which every run has its own calibration).
@@ -66,6 +70,7 @@ class Knowledge:
     start_distance_sd: float | None = None
     zone_probability: float = 0.97
     eps: float = 0.1
+    careful: bool = False
 
     def __post_init__(self) -> None:
         if (self.snr is None) == (self.photons is None):
@@ -146,6 +151,13 @@ class Method:
         if self.estimate is None or covariance is None:
             return None
         return self.estimate, covariance()
+
+    def fit_conflict(self) -> list[str] | None:
+        """Return, per run, why a model-based method's fit no longer describes the counts (""
+        while it does; see :meth:`~find_plugin.core.likelihood.MaximumLikelihoodStep.fit_conflict`),
+        or None for a method without such a check."""
+        check = getattr(self.rule, "fit_conflict", None)
+        return None if check is None else check()
 
 
 Factory = Callable[..., Method]
@@ -237,6 +249,15 @@ KEEP_PROBABILITY = 0.97
 GENERIC_PRIOR_SIGMA = 2.0 / 2.7954840
 #: Weight (pseudo-samples) of the prior of the measured noise dispersion (phi = 1).
 NOISE_PRIOR_DOF = 16.0
+#: An amplitude prior this wide means the emitter's brightness (and its intensity noise) is
+#: practically unknown (a survey): the placed ML step then decides "in zone" only after a
+#: full cycle of samples and one more, and three fits in a row sure of it, with a posterior
+#: widened by the last fit's residuals
+#: (``bench hardware``'s survey of flickering emitters: 5 of 60, then 4 of 200 declared
+#: focused wrongly after 5-8 samples without them).
+UNKNOWN_AMPLITUDE_SD = 0.5
+UNKNOWN_AMPLITUDE_DECISION_SAMPLES = 7
+UNKNOWN_AMPLITUDE_CONFIRM_FITS = 3  # consecutive fits (one per axis) at the decision level
 
 
 def information_radius(knowledge: Knowledge) -> np.ndarray:
@@ -270,6 +291,8 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
     """
     if points is None:
         points = 1 if knowledge.equivalent_snr >= SINGLE_POINT_SNR else 6
+    # brightness unknown (a survey), or asked to be careful: no early, overconfident decision
+    unknown = knowledge.careful or knowledge.amplitude_sd >= UNKNOWN_AMPLITUDE_SD
     shell = ({} if knowledge.start_distance_sd is None else
              dict(start_distance=knowledge.start_distance,
                   start_distance_sd=knowledge.start_distance_sd))
@@ -280,7 +303,10 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
         amplitude_prior_sd=knowledge.amplitude_sd, prior_sigma=prior, points=points,
         cycle="axes" if points % 2 else "pairs", keep_probability=KEEP_PROBABILITY,
         decide_probability=knowledge.zone_probability, sigma_spread=knowledge.sigma_spread,
-        noise_prior_dof=NOISE_PRIOR_DOF, eps=knowledge.eps, **shell)
+        noise_prior_dof=NOISE_PRIOR_DOF, eps=knowledge.eps,
+        min_decision_samples=UNKNOWN_AMPLITUDE_DECISION_SAMPLES if unknown else 0,
+        conservative_noise=unknown, confirm_fits=UNKNOWN_AMPLITUDE_CONFIRM_FITS if unknown else 1,
+        **shell)
     radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
     delta_value = float(radius) if radius.ndim == 0 else radius
     return Method(f"FiND-ML placed, {points} pt/it", RulePlacedStencil(rule), rule,

@@ -32,8 +32,10 @@ SAMPLE_X, SAMPLE_Y, SAMPLE_Z = "Sample x (um)", "Sample y (um)", "Sample z (um)"
 SAMPLE_RATE = "Sample rate (cps)"
 SAMPLE_COLUMNS = [SAMPLE_X, SAMPLE_Y, SAMPLE_Z, SAMPLE_RATE]
 
+FALLBACK = "Fallback"  # why a model-based method fell back to the six-point step ("-": it did not)
+
 FOCUS_COLUMNS = [ITERATION, ELAPSED, X, Y, Z, RATE, INTENSITY, *SAMPLE_RATES, STEP, IN_ZONE,
-                 STATUS, MEASUREMENTS, *ESTIMATE_COLUMNS, *SAMPLE_COLUMNS]
+                 STATUS, MEASUREMENTS, *ESTIMATE_COLUMNS, *SAMPLE_COLUMNS, FALLBACK]
 
 # -- TrackProcedure: one row per iteration ------------------------------------------------
 VX, VY, VZ = "Drift x (um/s)", "Drift y (um/s)", "Drift z (um/s)"
@@ -62,7 +64,7 @@ SEARCH_MEASUREMENTS = "Search measurements"  # dwells of the lost-start search (
 SEARCH = "Search"  # why a search ran and how it ended ("-": none)
 # MEASUREMENTS ("Measurements", above): dwells at the emitter outside the search and the trace
 METHOD = "Method"  # the focusing method's registered name
-FALLBACK = "Fallback"  # why the method fell back to the six-point step ("-": it did not)
+# FALLBACK ("Fallback", above): why the method fell back to the six-point step
 SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z, T_FOCUS, OUTCOME,
                   I_MAX, SNR, REASON, TIME, DURATION, FOCUS_TIME, DRIFT_X, DRIFT_Y, DRIFT_Z,
                   SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]

@@ -97,10 +97,11 @@ def classify_loss(peak_seen: float, signal: float, threshold: float) -> tuple[St
 
 def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
         sample_rates, step_um: float, in_zone: bool, status: Status, measurements: int = 0,
-        estimate=_NO_ESTIMATE, sample_um=None) -> dict:
+        estimate=_NO_ESTIMATE, sample_um=None, fallback: str = "") -> dict:
     """Return one FOCUS_COLUMNS row (floats, except the status text); ``estimate`` is
     (estimate µm, 1-sigma µm, P in zone) of a model-based method; ``sample_um`` the position
-    (µm) of a single placed sample, whose rate is then the Sample rate (not a ±delta rate)."""
+    (µm) of a single placed sample, whose rate is then the Sample rate (not a ±delta rate);
+    ``fallback`` why the run fell back to the six-point step ("-" in the row while it has not)."""
     out = {C.ITERATION: int(iteration), C.ELAPSED: float(elapsed_s),
            C.X: float(centre_um[0]), C.Y: float(centre_um[1]), C.Z: float(centre_um[2]),
            C.RATE: float(rate_cps), C.INTENSITY: float(intensity),
@@ -119,6 +120,7 @@ def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity:
     for name, value in zip(C.SAMPLE_COLUMNS[:3], where, strict=True):
         out[name] = float(value)
     out[C.SAMPLE_RATE] = float(sample_rates[0]) if placed else float("nan")
+    out[C.FALLBACK] = fallback or "-"
     return out
 
 
@@ -224,6 +226,7 @@ class _FocusRun:
         self.best_um, self.best_i = rig.start_um.copy(), -np.inf
         self.estimate = _NO_ESTIMATE
         self.t_focus, self.iteration = -1, 0
+        self.fallback = ""  # why the run fell back to the six-point step ("": it did not)
         self.status, self.ending, self.reason = Status.NOT_FOCUSED, Ending.MAX_ITERATIONS, \
             "max iterations"
 
@@ -234,7 +237,8 @@ class _FocusRun:
                                   rate, float(self.rig.calibration.normalise_rate(rate)),
                                   sample_rates, step_um, in_zone, label,
                                   self.loop.measurements, self.estimate,
-                                  self.loop.measured_um if len(sample_rates) == 1 else None))
+                                  self.loop.measured_um if len(sample_rates) == 1 else None,
+                                  self.fallback))
 
     def _judge(self, centre: np.ndarray) -> bool:
         """Return whether the run is in the zone now (see the module docstring)."""
@@ -242,8 +246,10 @@ class _FocusRun:
         if post is not None:
             self.estimate = post
             self.best_um = post[0]
-            threshold = getattr(self.loop.method.rule, "decide_probability", None)
-            return post[2] >= (threshold or ZONE_PROBABILITY)
+            rule = self.loop.method.rule
+            threshold = getattr(rule, "decide_probability", None)
+            allowed = np.all(getattr(rule, "can_decide", True))
+            return bool(post[2] >= (threshold or ZONE_PROBABILITY) and allowed)
         smoothed = float(np.mean(self.window))
         full = len(self.window) == self.window.maxlen
         if full and smoothed > self.best_i:
@@ -262,6 +268,8 @@ class _FocusRun:
         while self.iteration < self.max_iterations:
             sample_rates, step_um, centre_rate = loop.iterate()
             self.iteration += 1
+            if not self.fallback:
+                loop = self._check_fit(loop)
             self.window.append(float(cal.normalise_rate(centre_rate)))
             in_zone = self._judge(loop.centre_um())
             # the centre of a model-based method is its estimate: where the run finishes
@@ -288,6 +296,32 @@ class _FocusRun:
         if self.t_focus >= 0 and not self.stop_when_focused:
             self._focused()
         self._go_to_estimate()
+
+    def _check_fit(self, loop: FindLoop) -> FindLoop:
+        """Return the loop to go on with: after a model-based method's fit stopped describing
+        the counts (:meth:`~find_plugin.core.methods.Method.fit_conflict`, e.g. a wrong
+        calibration), FiND-6 ("paper") from the focus position with the rest of the budget
+        in measurements, recorded as ``fallback``."""
+        conflict = loop.method.fit_conflict()
+        if not conflict or not conflict[0]:
+            return loop
+        rig = self.rig
+        self.fallback = conflict[0]
+        centre = loop.centre_um()
+        per_iteration = loop.focuser.measurements_per_iteration
+        left = max(0, (self.max_iterations - self.iteration) * per_iteration)
+        new = rig.loop(centre, rig.params.with_method("paper", rig.calibration))
+        new.measurements = loop.measurements
+        new.measured_um = loop.measured_um
+        self.max_iterations = self.iteration + max(1, left // PAPER_ITERATION_MEASUREMENTS)
+        self.estimate = _NO_ESTIMATE
+        self.best_um, self.best_i = centre.copy(), -np.inf
+        self.window.clear()
+        log.warning("focus: %s; falling back to the six-point step (FiND-6) from %s µm",
+                    self.fallback, np.round(centre, 4).tolist())
+        self.loop = new
+        self.window.append(float(rig.calibration.normalise_rate(new.measure_centre())))
+        return new
 
     def _focused(self) -> None:
         self.status, self.ending, self.reason = Status.FOCUSED, Ending.FOCUSED, ""
@@ -337,7 +371,7 @@ class _FocusRun:
             centre_rates_cps=np.array(self.rates), times_s=np.array(self.times) - self.t0,
             fault=fault, method=params.method, measurements=self.loop.measurements,
             estimate_um=self.estimate[0], estimate_sd_um=self.estimate[1],
-            p_in_zone=self.estimate[2])
+            p_in_zone=self.estimate[2], fallback=self.fallback)
         if self.stop_when_focused:
             log.info("focus: %s", outcome.summary())
         else:  # a fixed number of iterations: the caller (e.g. a survey) judges the outcome

@@ -117,7 +117,8 @@ class FocusOutcome:
         t_focus = self.t_focus if self.t_focus >= 0 else "-"
         return (f"{self.status}{why} after {self.iterations} iterations, t_focus {t_focus}, "
                 f"final position ({x:.4f}, {y:.4f}, {z:.4f}) µm, intensity "
-                f"{self.final_intensity:.3f}")
+                f"{self.final_intensity:.3f}" + (f"; fell back to FiND-6: {self.fallback}"
+                                                  if self.fallback else ""))
 
 
 @dataclass

@@ -72,15 +72,16 @@ class Rig:
     settle_timeout_s: float
     now: Callable[[], float]
 
-    def loop(self, centre_um=None) -> FindLoop:
-        """Return a new :class:`FindLoop` (a fresh method) centred at ``centre_um`` (default:
-        the start)."""
+    def loop(self, centre_um=None, params: RunParameters | None = None) -> FindLoop:
+        """Return a new :class:`FindLoop` (a fresh method: the run's, or that of ``params``)
+        centred at ``centre_um`` (default: the start)."""
         centre = self.start_um if centre_um is None else np.asarray(centre_um, dtype=float)
-        method = self.params.build()
+        params = self.params if params is None else params
+        method = params.build()
         focuser = method.focuser(self.calibration.to_normalised(centre - self.start_um),
-                                 max_step=self.params.max_step_um,
+                                 max_step=params.max_step_um,
                                  step_scale=self.calibration.sigma, keep_trajectory=False)
-        return FindLoop(self, method, focuser)
+        return FindLoop(self, method, focuser, params)
 
 
 def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: RunParameters, *,
@@ -98,8 +99,10 @@ def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: R
 class FindLoop:
     """One method iteration on hardware (see the module docstring)."""
 
-    def __init__(self, rig: Rig, method: Method, focuser) -> None:
+    def __init__(self, rig: Rig, method: Method, focuser,
+                 params: RunParameters | None = None) -> None:
         self.rig = rig
+        self.params = rig.params if params is None else params
         self.method = method
         self.wants_centre = method.wants_centre
         self.focuser = focuser
@@ -141,7 +144,7 @@ class FindLoop:
         samples = cal.normalise_rate(np.asarray(sample_rates, dtype=float))
         if self.wants_centre:
             return np.append(samples, float(cal.normalise_rate(centre_rate)))
-        delta = float(np.max(np.asarray(self.rig.params.delta)))
+        delta = float(np.max(np.asarray(self.params.delta)))
         return samples / np.exp(-0.5 * delta**2)
 
     def posterior_um(self, zone) -> tuple[np.ndarray, np.ndarray, float] | None:
