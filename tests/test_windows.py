@@ -323,6 +323,44 @@ def test_survey_window_scatter_by_outcome_and_histogram(qtbot, tmp_path):
     _screenshot(qtbot, window, "survey.png")
 
 
+def test_survey_window_scans_a_region_and_draws_map_candidates_drift(qtbot, tmp_path):
+    """A region survey from the window: the coarse map (µm axes, colour bar levels from the
+    counts), the candidates it found as circles, every emitter's final position, and the
+    drift applied to each start against the survey clock."""
+    from find_plugin.reports.reader import read_candidates, read_map
+
+    window = _open(qtbot, SurveyWindow, tmp_path)
+    window.inputs.region.setValue("45,45,50,50")
+    window.inputs.scan_z.setValue(50.0)
+    experiment = _click_queue_and_wait(qtbot, window)
+    assert experiment.procedure.status == Procedure.FINISHED
+    csv = Path(experiment.results.data_filename)
+    cmap = read_map(csv.with_name(f"{csv.stem}_map.npz"))
+    found = read_candidates(csv.with_name(f"{csv.stem}_candidates.csv"))
+    data = experiment.results.data
+    assert list(data[C.NAME]) == found.names and len(found.names) >= 2
+    tab = window.tab
+    tab.refresh(tab.views[0])
+    image = tab.map_image.image
+    assert image.shape == cmap.image_cps.shape
+    rect = tab.map_image.mapRectToParent(tab.map_image.boundingRect())
+    assert rect.left() < cmap.x_um[0] < cmap.x_um[-1] < rect.right()
+    assert rect.top() < cmap.y_um[0] < cmap.y_um[-1] < rect.bottom()
+    low, high = tab.colorbar.levels()
+    assert np.nanmin(cmap.image_cps) <= low < high <= np.nanmax(cmap.image_cps)
+    x, y = tab.candidates.getData()
+    np.testing.assert_allclose(x, found.x_um)
+    np.testing.assert_allclose(y, found.y_um)
+    view = tab.views[0]
+    fx, fy = view.items["final"].getData()
+    np.testing.assert_allclose(fx, data[C.FINAL_X])
+    np.testing.assert_allclose(fy, data[C.FINAL_Y])
+    t, dz = view.items[C.DRIFT_Z].getData()
+    np.testing.assert_allclose(t, data[C.TIME])
+    np.testing.assert_allclose(dz, data[C.DRIFT_Z])
+    _screenshot(qtbot, window, "survey_region.png")
+
+
 # -- teardown --------------------------------------------------------------------------------
 
 class _WithEstimator(Procedure):

@@ -380,7 +380,10 @@ def run(args: argparse.Namespace) -> int:
             f"{FOCUS['n_average']}), nominal I_max {CALIBRATION.peak_rate_cps / 1e3:g} kcps, "
             f"dwell {CALIBRATION.dwell_s * 1e3:g} ms; real drivers and emulators on the "
             "simulated clock; scored against the simulator's truth (definitions in "
-            "`find_plugin/bench/survey.py`). Files in " + f"`{out}`.", ""]
+            "`find_plugin/bench/survey.py`). "
+            + (f"Files in `{out}`." if args.output is not None else
+               "CSVs, map, candidates and report in a temporary directory (--output DIR keeps "
+               "them)."), ""]
     if "discovery" in parts:
         d = run_discovery(seed, out, quick=quick, method=method)
         payload["discovery"] = d

@@ -31,6 +31,8 @@ BENCHMARKS = {
     "soak": ("find_plugin.bench.soak:cli", "simulated overnight survey with faults"),
     "hardware": ("find_plugin.bench.hardware:cli", "methods through the real drivers and "
                  "emulators, told only what a user knows"),
+    "survey": ("find_plugin.bench.survey:cli", "discovery, drift following and lost-start "
+               "recovery of an unattended survey"),
 }
 
 

@@ -26,7 +26,8 @@ if TYPE_CHECKING:  # PyMeasure is imported only when a command runs
 COMMANDS = {
     "focus": ("find_plugin.cli.commands:focus", "focus on one emitter, headless"),
     "track": ("find_plugin.cli.commands:track", "track one emitter for a duration"),
-    "survey": ("find_plugin.cli.commands:survey", "focus on a list of emitters"),
+    "survey": ("find_plugin.cli.commands:survey",
+               "focus on a list of emitters, or on those a scan of a region finds"),
 }
 
 #: argument -> procedure parameter, for the options every job command has.
@@ -42,7 +43,9 @@ FLAGS = {param: "--" + arg.replace("_", "-") for arg, param in _COMMON_MAP.items
     "counter_address": "--counter", "duration": "--duration", "decimate": "--decimate",
     "emitter_file": "--emitters", "trace_periods": "--trace-periods", "output": "--output",
     "sigma_x": "--sigma (x)", "sigma_y": "--sigma (y)", "sigma_z": "--sigma (z)",
-    "resume_from": "--output (the survey to resume)"}
+    "resume_from": "--output (the survey to resume)", "region": "--region", "scan_z": "--z",
+    "scan_pixel_x": "--pixel (x)", "scan_pixel_y": "--pixel (y)", "scan_dwell": "--scan-dwell",
+    "reference_interval": "--reference-every", "search_budget": "--search-budget"}
 
 
 # -- command line -----------------------------------------------------------------------------
@@ -73,7 +76,9 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
     parser.add_argument("--counter", default="simulated", metavar="ADDRESS",
                         help="photon counter address, e.g. /dev/ttyUSB1 (default: simulated)")
     parser.add_argument("--dwell", type=float, default=None, help="dwell per sample in s")
-    parser.add_argument("--max-iterations", type=int, default=None)
+    parser.add_argument("--max-iterations", type=int, default=None,
+                        help="budget in the paper's iterations of 7 measurements (a method "
+                             "with fewer measurements per iteration gets as many measurements)")
     parser.add_argument("--eps", type=float, default=None, help="target-zone tolerance")
     from ..core.methods import method_names
 
@@ -184,13 +189,17 @@ def _verbose(args: argparse.Namespace) -> bool:
 def _run_job(procedure_cls, kw: dict, args: argparse.Namespace, out: TextIO,
              describe: Callable[[Procedure, dict | None], str | None],
              check: Callable[[], object] | None = None, resume_hint: str = "",
-             on_start: Callable[[Procedure, Path], object] | None = None) -> int:
-    """Validate, run and report one job; every failure is one line (see :mod:`.errors`)."""
+             on_start: Callable[[Procedure, Path], object] | None = None,
+             made: Callable[[Procedure], object] | None = None) -> int:
+    """Validate, run and report one job; every failure is one line (see :mod:`.errors`).
+    ``made`` is called with the validated procedure before it runs."""
     from ..procedures.headless import HeadlessRunError, run_headless
 
     flags = FLAGS
     try:
         procedure = _make_procedure(procedure_cls, kw, args, check)
+        if made is not None:
+            made(procedure)
         path = run_headless(procedure, args.output, progress=not args.quiet,
                             on_start=(lambda p: on_start(procedure, p)) if on_start else None)
     except HeadlessRunError as exc:  # the run started: its CSV holds the rows so far
@@ -294,13 +303,36 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
 
 
 def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``find-plugin survey`` options (``--emitters FILE``, ``--travel``)."""
+    """Add the ``find-plugin survey`` options (``--emitters FILE`` or ``--region``, the drift,
+    search and report options, ``--travel``)."""
     _add_common(parser, "field")
     parser.add_argument("--emitters", default="", metavar="FILE",
                         help="emitter list CSV name,x_um,y_um,z_um (default: generate a "
                              "simulated field and write its list next to the output)")
     parser.add_argument("--trace-periods", type=int, default=None,
                         help="intensity-trace periods recorded at focus (0: none)")
+    parser.add_argument("--region", type=_floats((4,), "X0,Y0,X1,Y1 (µm)"), default=None,
+                        metavar="X0,Y0,X1,Y1",
+                        help="scan this region (µm) for the emitters instead of reading a list: "
+                             "the candidates and the coarse map are written next to the output "
+                             "(negative values: --region=-5,0,5,10)")
+    parser.add_argument("--z", type=float, default=None, metavar="Z",
+                        help="focal plane of the region scan in µm (default: the stage's z)")
+    parser.add_argument("--pixel", type=_floats((1, 2), "one or two numbers (µm)"),
+                        default=None, metavar="PX[,PY]",
+                        help="pixel of the region scan in µm (default 0.30,0.25)")
+    parser.add_argument("--scan-dwell", type=float, default=None, metavar="S",
+                        help="dwell per pixel of the region scan in s (default 0.0015)")
+    parser.add_argument("--no-follow-drift", action="store_true",
+                        help="do not correct the starts for the drift the survey measures")
+    parser.add_argument("--reference-every", type=float, default=None, metavar="S",
+                        help="re-focus a reference emitter every S seconds (default: never)")
+    parser.add_argument("--no-search", action="store_true",
+                        help="no search around a start without signal")
+    parser.add_argument("--search-budget", type=int, default=None, metavar="N",
+                        help="measurements per search (default: automatic)")
+    parser.add_argument("--no-report", action="store_true",
+                        help="do not write the HTML report next to the CSV")
     parser.add_argument("--travel", type=_floats((2, 6), "LO,HI or X0,X1,Y0,Y1,Z0,Z1 (µm)"),
                         default=None, metavar="LO,HI",
                         help="stage travel in µm (LO,HI for every axis, or X0,X1,Y0,Y1,Z0,Z1) "
@@ -334,6 +366,20 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     kw["emitter_file"] = args.emitters
     if args.trace_periods is not None:
         kw["trace_periods"] = args.trace_periods
+    if args.region is not None:
+        kw["region"] = ",".join(f"{v:g}" for v in args.region)
+    if args.z is not None:
+        kw["scan_z"] = args.z
+    if args.pixel is not None:
+        kw["scan_pixel_x"], kw["scan_pixel_y"] = (args.pixel * 2)[:2]
+    if args.scan_dwell is not None:
+        kw["scan_dwell"] = args.scan_dwell
+    if args.reference_every is not None:
+        kw["reference_interval"] = args.reference_every
+    if args.search_budget is not None:
+        kw["search_budget"] = args.search_budget
+    kw["follow_drift"] = not args.no_follow_drift
+    kw["search"] = not args.no_search
     output = Path(args.output)
     if output.is_file():
         kw["resume_from"] = str(output)
@@ -351,7 +397,22 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
                   f"{procedure.emitters_total} emitters done; writing {path}\n")
         out.flush()
 
+    procedures: list[Procedure] = []
     code = _run_job(SurveyProcedure, kw, args, out, _describe_survey, check=check,
                     resume_hint=f"rerun the same command (--output {output}) to resume",
-                    on_start=on_start)
+                    on_start=on_start, made=procedures.append)
+    if procedures and code == EXIT_OK:
+        procedure = procedures[0]
+        for path in (procedure.candidates_path, procedure.map_path):
+            if path is not None and Path(path).is_file():
+                out.write(f"wrote {path}\n")
+        if not args.no_report:
+            try:
+                report_path = procedure.write_report()
+            except (OSError, ValueError) as exc:
+                sys.stderr.write(f"warning: no report written: {exc}; try find-plugin report "
+                                 "CSV\n")
+            else:
+                if report_path is not None:
+                    out.write(f"wrote {report_path}\n")
     return code

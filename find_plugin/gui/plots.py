@@ -10,15 +10,15 @@
   r_eps for the run's SNR, transparent where the force is repulsive, with the run's operating point
   and the theoretical optimum marked (the paper's Fig. 3c).
 - :class:`TrackTab`: intensity and x, y, z vs time, rolling and decimated (see its docstring).
-- :class:`SurveyTab`: SNR vs I_max scatter coloured by outcome (the paper's Fig. 4) and a
-  histogram of t_focus.
+- :class:`~.survey_tab.SurveyTab` (in :mod:`.survey_tab`): the survey's outcomes, drift and
+  coarse map.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
-from pymeasure.display.Qt import QtCore, QtGui
+from pymeasure.display.Qt import QtCore
 
 from ..core.calibration import Calibration
 from ..core.theory import force_map, optimal_parameters
@@ -26,8 +26,6 @@ from ..core.zone import TargetZone
 from ..loops import columns as col
 from .results_tab import (
     _FOREGROUND,
-    OTHER_OUTCOME_COLOR,
-    OUTCOME_COLORS,
     ResultsTab,
     RunView,
     _column,
@@ -307,59 +305,3 @@ class TrackTab(ResultsTab):
             view.items[role].setData(*_finite(time_s, _column(part, name)))
         view.state["rows_total"] = len(data)
         view.state["rows_drawn"] = len(part)
-
-
-# -- Survey -----------------------------------------------------------------------------------
-
-class SurveyTab(ResultsTab):
-    """Survey run: SNR vs I_max (kcps) coloured by outcome, and the histogram of t_focus."""
-
-    def __init__(self, name: str = "FiND survey", refresh_time: float = 1.0, parent=None):
-        super().__init__(name, refresh_time=refresh_time, parent=parent)
-
-    def _build_plots(self) -> None:
-        self.scatter_plot = self._plot(0, 0, "SNR vs I_max by outcome", "I_max (kcps)", "SNR")
-        self.histogram_plot = self._plot(0, 1, "t_focus of focused emitters",
-                                         "t_focus (iterations)", "Emitters")
-        legend = self.scatter_plot.addLegend(offset=(10, 10), labelTextColor=_FOREGROUND,
-                                             brush=pg.mkBrush(255, 255, 255, 210),
-                                             pen=pg.mkPen("#999999"))
-        for outcome, color in OUTCOME_COLORS.items():
-            legend.addItem(pg.ScatterPlotItem(symbol="o", size=8, brush=color, pen=None), outcome)
-        self.legend = legend
-
-    def _build_view(self, view: RunView) -> None:
-        view.add("scatter", self.scatter_plot, pg.ScatterPlotItem(size=9, symbol="o"))
-        view.add("histogram", self.histogram_plot,
-                 pg.PlotDataItem(stepMode="center", fillLevel=0))
-
-    def restyle(self, view: RunView) -> None:
-        fill = QtGui.QColor(view.color)
-        fill.setAlpha(110)
-        histogram = view.items["histogram"]
-        histogram.setPen(self._pen(view))
-        histogram.setBrush(fill)
-        view.items["scatter"].setPen(pg.mkPen("#333333", width=0.8))
-
-    def _draw(self, view: RunView, data) -> None:
-        i_max_kcps = _column(data, col.I_MAX) / 1e3
-        snr = _column(data, col.SNR)
-        if col.OUTCOME in data:
-            outcomes = [str(o).strip() for o in data[col.OUTCOME].tolist()]
-        else:
-            outcomes = [""] * len(data)
-        keep = np.isfinite(i_max_kcps) & np.isfinite(snr)
-        brushes = [pg.mkBrush(OUTCOME_COLORS.get(o, OTHER_OUTCOME_COLOR))
-                   for o, k in zip(outcomes, keep, strict=True) if k]
-        view.items["scatter"].setData(i_max_kcps[keep], snr[keep], brush=brushes)
-        view.state["outcomes"] = outcomes
-        t_focus = _column(data, col.T_FOCUS)
-        focused = np.array([o == "focused" for o in outcomes], dtype=bool)
-        values = t_focus[focused & np.isfinite(t_focus) & (t_focus >= 0)]
-        if len(values):
-            edges = np.arange(-0.5, values.max() + 1.5, 1.0)
-            counts, edges = np.histogram(values, bins=edges)
-            view.items["histogram"].setData(edges, counts)
-        else:
-            view.items["histogram"].clear()
-        view.state["t_focus"] = values

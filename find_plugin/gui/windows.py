@@ -42,8 +42,9 @@ from pymeasure.experiment.parameters import Parameter
 
 from ..loops import columns as col
 from ..procedures.focus import FocusProcedure
-from .plots import FocusTab, SurveyTab, TrackTab
+from .plots import FocusTab, TrackTab
 from .results_tab import ResultsTab
+from .survey_tab import SurveyTab
 
 log = logging.getLogger(__name__)
 
@@ -377,14 +378,15 @@ class TrackWindow(FindWindow):
 
 
 class SurveyWindow(FindWindow):
-    """Survey a list of emitters: SNR vs I_max by outcome, and the t_focus histogram."""
+    """Survey a list of emitters, or the candidates a coarse scan of a region finds: SNR vs
+    I_max by outcome, the t_focus histogram, the drift against time and the coarse map."""
 
     kind = "survey"
     title = "FiND survey"
     file_prefix = "survey_"
     x_axis_default = col.I_MAX
     y_axis_default = col.SNR
-    display_candidates = ("scenario", "seed", "emitter_file", "resume_from")
+    display_candidates = ("scenario", "seed", "emitter_file", "region", "resume_from")
 
     def make_tab(self) -> ResultsTab:
         return SurveyTab()

@@ -1,5 +1,13 @@
-"""SurveyProcedure: focus on every emitter of a list, one summary row each, resumable.
+"""SurveyProcedure: focus on every emitter of a list (or of a region it scans first), one
+summary row each, resumable.
 
+``Region`` X0,Y0,X1,Y1 (µm) replaces the list: a coarse scan of that region at ``Scan z``
+finds the candidates (:func:`~find_plugin.loops.discover.discover`), written beside the
+output CSV as ``<stem>_candidates.csv`` (an emitter list) and ``<stem>_map.npz`` (the coarse
+map), and the survey runs on them; a resumed region survey re-reads the earlier run's
+candidates instead of scanning again. The survey follows the sample drift (``Follow drift``,
+optionally re-focusing a reference emitter every ``Reference interval``) and searches around a
+start without signal (``Search``). :meth:`SurveyProcedure.write_report` writes the HTML report.
 ``Emitter list`` "" on the simulator generates the "field" scenario's coarse list and writes it
 next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names an earlier
 (interrupted) survey CSV: its complete rows, and those of its numbered siblings
@@ -16,7 +24,9 @@ import re
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from pymeasure.experiment import (
+    BooleanParameter,
     FloatParameter,
     IntegerParameter,
     ListParameter,
@@ -25,6 +35,7 @@ from pymeasure.experiment import (
 )
 
 from ..loops import columns as C
+from ..loops.discover import DEFAULT_DWELL_S, DEFAULT_PIXEL_UM, discover
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
 from ..loops.survey import HARDWARE_FAULTS, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
@@ -72,8 +83,27 @@ def read_resume_rows(paths: list[Path]) -> list[dict]:
     return rows
 
 
+def parse_region(text: str) -> tuple[float, float, float, float] | None:
+    """Return the region X0,Y0,X1,Y1 (µm, X0 < X1, Y0 < Y1) of ``text`` ("" -> None); raises
+    ParameterError naming the field."""
+    text = str(text).strip()
+    if not text:
+        return None
+    try:
+        values = tuple(float(v) for v in text.replace(";", ",").split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(np.isfinite(values)):
+        raise ParameterError("region", "Region", text, "four numbers X0,Y0,X1,Y1 in µm")
+    x0, y0, x1, y1 = values
+    if not (x0 < x1 and y0 < y1):
+        raise ParameterError("region", "Region", text, "X0 < X1 and Y0 < Y1 (µm)")
+    return values
+
+
 class SurveyProcedure(FindProcedure):
-    """Survey a list of emitters with fixed FiND parameters (paper Fig. 4)."""
+    """Survey a list of emitters (or the candidates a coarse scan of a region finds) with fixed
+    FiND parameters (paper Fig. 4), following the drift and searching around lost starts."""
 
     scenario = ListParameter("Scenario", choices=SCENARIOS, default="field")
     emitter_file = Parameter("Emitter list", default="",
@@ -88,10 +118,31 @@ class SurveyProcedure(FindProcedure):
     trace_periods = IntegerParameter("Trace periods", default=100, minimum=0, maximum=1000000)
     transit_step = FloatParameter("Transit step", units="um", default=10.0, minimum=0.01,
                                   maximum=100.0)
+    region = Parameter("Region", default="",
+                       description="X0,Y0,X1,Y1 in um: scan this region for the emitters "
+                                   "instead of reading a list (empty: use the list)")
+    scan_z = FloatParameter("Scan z", units="um", default=-1.0, minimum=-1.0, maximum=1e4,
+                            description="focal plane of the coarse scan (-1: the stage's z)")
+    scan_pixel_x = FloatParameter("Scan pixel x", units="um", default=DEFAULT_PIXEL_UM[0],
+                                  minimum=0.01, maximum=10.0)
+    scan_pixel_y = FloatParameter("Scan pixel y", units="um", default=DEFAULT_PIXEL_UM[1],
+                                  minimum=0.01, maximum=10.0)
+    scan_dwell = FloatParameter("Scan dwell", units="s", default=DEFAULT_DWELL_S, minimum=1e-5,
+                                maximum=10.0)
+    follow_drift = BooleanParameter("Follow drift", default=True)
+    reference_interval = FloatParameter("Reference interval", units="s", default=0.0,
+                                        minimum=0.0, maximum=1e6,
+                                        description="re-focus a reference emitter this often "
+                                                    "(0: never)")
+    search = BooleanParameter("Search", default=True,
+                              description="search around a start without signal")
+    search_budget = IntegerParameter("Search budget", default=0, minimum=0, maximum=100000,
+                                     description="measurements per search (0: automatic)")
 
     emitter_list_used = Metadata("Emitter list used", default="unknown")
     emitters_total = Metadata("Emitters", default=0)
     emitters_done_before = Metadata("Emitters already done", default=0)
+    coarse_scan = Metadata("Coarse scan", default="-")
 
     DATA_COLUMNS = list(C.SURVEY_COLUMNS)
 
@@ -103,17 +154,28 @@ class SurveyProcedure(FindProcedure):
         self.resumed_files: list[Path] = []
         self._generated_text: str | None = None
         self.summary_text = "survey not run"
+        self.region_um: tuple[float, float, float, float] | None = None
+        self.listed_times_s: dict[str, float] | None = None
+        self.map_path: Path | None = None
+        self.candidates_path: Path | None = None
+        self.discovery = None
 
     def _validate_more(self) -> None:
         """The emitter list (when given) reads cleanly; "Resume from" is a survey CSV."""
         listed = str(self.emitter_file).strip()
-        if listed:
+        region = parse_region(self.region)
+        if region is not None and listed:
+            raise ParameterError("region", "Region", str(self.region),
+                                 "empty when an emitter list is given (give one of the two)")
+        if region is not None:
+            self.region_um = region
+        elif listed:
             parse_check = read_emitter_list(listed)  # EmitterListError: line and field
             if not parse_check:  # pragma: no cover - read_emitter_list refuses empty lists
                 raise ParameterError("emitter_file", "Emitter list", listed, "a non-empty list")
         elif str(self.stage_address).strip().lower() != "simulated":
             raise ParameterError("emitter_file", "Emitter list", listed,
-                                 "an emitter list CSV (required on real hardware)")
+                                 "an emitter list CSV or a region (required on real hardware)")
         previous = str(self.resume_from).strip()
         if previous:
             path = Path(previous)
@@ -135,7 +197,19 @@ class SurveyProcedure(FindProcedure):
         self.resumed_files = resume_family(previous) if previous else []
         self.previous_rows = read_resume_rows(self.resumed_files)
         listed = str(self.emitter_file).strip()
-        if listed:
+        if self.region_um is not None:
+            self._check_region()
+            earlier = self._earlier_candidates()
+            if earlier is not None:  # a resumed region survey: the earlier run's candidates
+                self.targets = read_emitter_list(earlier, self.travel_um)
+                self.emitter_list_used = str(earlier)
+                self.candidates_path = earlier
+                earlier_map = earlier.with_name(earlier.name.replace("_candidates.csv",
+                                                                     "_map.npz"))
+                self.map_path = earlier_map if earlier_map.is_file() else None
+            else:
+                self.targets = []  # found by the coarse scan in execute()
+        elif listed:
             self.targets = read_emitter_list(listed, self.travel_um)
             self.emitter_list_used = listed
         else:
@@ -150,6 +224,41 @@ class SurveyProcedure(FindProcedure):
         self.emitters_total = len(self.targets)
         self.emitters_done_before = len(self.previous_rows)
 
+    def _check_region(self) -> None:
+        """The region's corners (and the scan plane) lie inside the opened stage's travel."""
+        assert self.region_um is not None
+        if self.travel_um is None:
+            return
+        lower, upper = self.travel_um
+        x0, y0, x1, y1 = self.region_um
+        for axis, lo, hi in (("x", x0, x1), ("y", y0, y1)):
+            k = "xyz".index(axis)
+            if lo < lower[k] or hi > upper[k]:
+                raise ParameterError("region", "Region", str(self.region),
+                                     f"inside the stage travel ({axis} from {lower[k]:g} to "
+                                     f"{upper[k]:g} µm)")
+        z = float(self.scan_z)
+        if z >= 0 and not lower[2] <= z <= upper[2]:
+            raise ParameterError("scan_z", "Scan z", f"{z:g}",
+                                 f"inside the stage travel (z from {lower[2]:g} to "
+                                 f"{upper[2]:g} µm), or -1 for the stage's z")
+
+    def _earlier_candidates(self) -> Path | None:
+        """Return the candidate list an earlier run of this (resumed) survey wrote, if any."""
+        for path in self.resumed_files:
+            found = path.with_name(f"{path.stem}_candidates.csv")
+            if found.is_file():
+                return found
+        return None
+
+    def _beside_output(self, suffix: str) -> Path:
+        """Return ``<output stem><suffix>`` beside the output (a temporary directory when the
+        output is not known)."""
+        if self.output_path is not None:
+            out = Path(self.output_path)
+            return out.with_name(f"{out.stem}{suffix}")
+        return Path(tempfile.mkdtemp(prefix="find_survey_")) / suffix.lstrip("_")
+
     def startup(self) -> None:
         """Prepare (validate, open, read the lists) unless done; write a generated list next
         to the output CSV."""
@@ -162,14 +271,56 @@ class SurveyProcedure(FindProcedure):
     def _generated_list_path(self) -> Path:
         """Return ``<output stem>_emitters.csv`` beside the output (a temporary directory
         when the output is not known)."""
-        if self.output_path is not None:
-            out = Path(self.output_path)
-            return out.with_name(f"{out.stem}_emitters.csv")
-        return Path(tempfile.mkdtemp(prefix="find_survey_")) / "emitters.csv"
+        return self._beside_output("_emitters.csv")
+
+    def _discover(self) -> bool:
+        """Scan the region and take its candidates as the targets; return False when the scan
+        was stopped."""
+        assert self.hardware is not None and self.region_um is not None
+        self.map_path = self._beside_output("_map.npz")
+        self.candidates_path = self.map_path.with_name(
+            self.map_path.name.replace("_map.npz", "_candidates.csv"))
+        z = float(self.scan_z)
+        found = discover(self.hardware.stage, self.hardware.counter, self.calibration(),
+                         self.region_um, z_um=None if z < 0 else z,
+                         pixel_um=(float(self.scan_pixel_x), float(self.scan_pixel_y)),
+                         dwell_s=float(self.scan_dwell), map_path=self.map_path,
+                         candidates_path=self.candidates_path,
+                         transit_step_um=float(self.transit_step),
+                         max_rate_cps=float(self.max_rate), should_stop=self.should_stop,
+                         clock=self.clock())
+        self.discovery = found
+        self.coarse_scan = found.summary()
+        log.info("SurveyProcedure: %s", found.summary())
+        if found.stopped:
+            return False
+        self.targets = list(found.targets)
+        self.listed_times_s = dict(found.listed_times_s)
+        self.emitters_total = len(self.targets)
+        self.emitter_list_used = str(self.candidates_path)
+        return True
+
+    def write_report(self) -> Path | None:
+        """Write the HTML report next to the output CSV (with the coarse map and candidates of
+        a region survey) and return its path; None without an output CSV."""
+        from ..reports.survey_report import write_survey_report
+
+        if self.output_path is None or not Path(self.output_path).is_file():
+            return None
+        has_map = self.map_path is not None and Path(self.map_path).is_file()
+        has_list = self.candidates_path is not None and Path(self.candidates_path).is_file()
+        return write_survey_report(self.output_path,
+                                   map_path=self.map_path if has_map else None,
+                                   candidates_path=self.candidates_path if has_list else None)
 
     def execute(self) -> None:
         """Copy the resumed rows, then run survey.survey() on the remaining emitters."""
         assert self.hardware is not None
+        if self.region_um is not None and not self.targets:
+            if not self._discover():
+                self.summary_text = f"survey stopped during the coarse scan ({self.coarse_scan})"
+                self._safe_um = self.hardware.stage.target_um()
+                return
         total = max(len(self.targets), 1)
         done = 0
         seen: set[str] = set()
@@ -195,6 +346,13 @@ class SurveyProcedure(FindProcedure):
                              transit_step_um=float(self.transit_step),
                              max_rate_cps=float(self.max_rate),
                              trace_periods=int(self.trace_periods), done_names=seen,
+                             follow_drift=bool(self.follow_drift),
+                             listed_times_s=self.listed_times_s,
+                             reference_interval_s=(float(self.reference_interval)
+                                                   if self.reference_interval > 0 else None),
+                             search=bool(self.search),
+                             search_budget=(int(self.search_budget)
+                                            if self.search_budget > 0 else None),
                              should_stop=self.should_stop, on_emitter=on_emitter,
                              clock=self.clock())
         except HARDWARE_FAULTS:
