@@ -22,7 +22,7 @@ def test_every_command_is_listed():
     from find_plugin.cli import BENCHMARKS, COMMANDS
 
     assert len(leaves) == len(COMMANDS) + len(BENCHMARKS)
-    assert {"paper", "compare", "io", "soak", "hardware", "survey"} <= set(BENCHMARKS)
+    assert {"paper", "compare", "io", "soak", "hardware", "survey", "tracking"} <= set(BENCHMARKS)
 
 
 def test_focus_on_the_simulator_prints_the_csv_and_where_it_ended(tmp_path):

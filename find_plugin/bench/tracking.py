@@ -1,0 +1,217 @@
+"""``find-plugin bench tracking``: following a drifting emitter through the real drivers.
+
+Every run is the product's own :func:`~find_plugin.loops.track.track` loop on the E-727 and
+SR400 emulators (in-process adapter, simulated clock, closed-loop settle time constant 5 ms):
+one photostable emitter of I_max 200 kcps on a 1.1 kcps background, the dwell chosen for an
+in-focus SNR of 25 (the paper's Fig. 5), the sample drifting at a constant speed v along a
+random 3D direction (per run) plus a 1 nm/sqrt(s) random walk per axis. Tracking starts at the
+emitter (a tracking method first acquires it with the default focusing method) and lasts
+``duration`` simulated seconds (shorter at high speeds: at most 8 µm of drift, inside the
+10 µm bounding box). Each method is told a user's calibration: I_max and each
+sigma off by up to +-10 %, the background measured in 100 dwells, no SNR (FiND-6 and its
+lock-in variant: the SNR off by up to +-30 %, since their learning rate needs one).
+
+Per row the stage's centre is compared with the emitter's true position at that moment:
+
+- ``RMS x/y/z``: root-mean-square tracking error per axis (nm) after the first 10 % of the run;
+- ``mean intensity``: the mean true normalised intensity at the centre, exp(-|u|^2 / 2) with u
+  the error in TRUE sigmas (what the user's signal loses to the tracking error);
+- per method, the drift speed at which the mean intensity falls below 0.9 (linear
+  interpolation on the speed grid in log v; "> v_max" if it never does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from ..core import Calibration
+from ..hardware import open_hardware
+from ..loops import columns as C
+from ..loops.track import track
+from ..sim.drift import Drift
+from ..sim.microscope import SimulatedMicroscope
+from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
+from ..sim.scenarios import CENTRE_UM, Scenario
+from .report import markdown_table, publish
+
+METHODS = ("paper", "lock-in", "kalman")
+SPEEDS_NM_PER_S = (2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0)
+#: The drift a run may cover (µm): it stays inside the 10 µm bounding box around the start.
+MAX_TRAVEL_UM = 8.0
+HEADLINE_NM_PER_S = 5.0
+PEAK_CPS, BACKGROUND_CPS, DARK_CPS = 200e3, 1000.0, 100.0
+TARGET_SNR = 25.0
+SETTLE_TAU_S = 5e-3
+WALK_NM_PER_SQRT_S = 1.0
+INTENSITY_LIMIT = 0.9
+
+
+def dwell_for_snr(snr: float = TARGET_SNR) -> float:
+    """Return the dwell (s) at which the in-focus shot-noise SNR N / sqrt(N + B) is ``snr``."""
+    b_rate = BACKGROUND_CPS + DARK_CPS
+    # N = I t, B = b t: SNR^2 (I + b) t = I^2 t^2  ->  t = SNR^2 (I + b) / I^2
+    return snr**2 * (PEAK_CPS + b_rate) / PEAK_CPS**2
+
+
+def _scenario(speed_nm_per_s: float, seed: int) -> Scenario:
+    rng = np.random.default_rng([seed, 71])
+    direction = rng.standard_normal(3)
+    direction /= np.linalg.norm(direction)
+    drift = Drift(velocity_um_per_s=tuple(direction * speed_nm_per_s * 1e-3),
+                  diffusion_um_per_sqrt_s=(WALK_NM_PER_SQRT_S * 1e-3,) * 3, seed=seed)
+    emitter = Emitter(np.array(CENTRE_UM), PEAK_CPS, PAPER_SIGMA_UM, name="E")
+    sample = Sample([emitter], BACKGROUND_CPS, Detector(dark_cps=DARK_CPS), drift, seed=seed)
+    dwell = dwell_for_snr()
+    start = np.array(CENTRE_UM, dtype=float)
+    return Scenario("bench-tracking", seed, sample, [emitter], start, dwell,
+                    f"tracking at {speed_nm_per_s:g} nm/s", target_snr=TARGET_SNR,
+                    coarse_positions_um=start[None, :].copy())
+
+
+def _calibration(seed: int) -> tuple[Calibration, float]:
+    """A user's calibration (+-10 % I_max and sigma, background from 100 dwells) and SNR."""
+    rng = np.random.default_rng([seed, 72])
+    dwell = dwell_for_snr()
+    bg_counts = rng.poisson((BACKGROUND_CPS + DARK_CPS) * dwell * 100)
+    cal = Calibration(sigma_um=tuple(np.array(PAPER_SIGMA_UM) * rng.uniform(0.9, 1.1, 3)),
+                      peak_rate_cps=PEAK_CPS * rng.uniform(0.9, 1.1),
+                      background_cps=bg_counts / 100 / dwell, dwell_s=dwell)
+    return cal, TARGET_SNR * rng.uniform(0.7, 1.3)
+
+
+def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float) -> dict:
+    """Track for ``duration_s`` simulated seconds; return the errors (nm) and intensities."""
+    sc = _scenario(speed_nm_per_s, seed)
+    cal, snr = _calibration(seed)
+    microscope = SimulatedMicroscope(sc, seed=seed, stage_settle_tau_s=SETTLE_TAU_S)
+    hw = open_hardware(microscope=microscope)
+    errors: list[np.ndarray] = []
+
+    def on_row(row: dict) -> None:
+        centre = np.array([row[C.X], row[C.Y], row[C.Z]], dtype=float)
+        if np.all(np.isfinite(centre)):
+            errors.append(centre - microscope.true_emitter_position_um(0))
+
+    try:
+        out = track(hw.stage, hw.counter, cal, duration_s, method=method,
+                    snr=snr if method in ("paper", "lock-in") else None,
+                    on_iteration=on_row, clock=hw.clock, bounding_box_um=10.0)
+    finally:
+        hw.close()
+    err = np.array(errors) if errors else np.full((1, 3), np.nan)
+    steady = err[len(err) // 10:]
+    u = steady / np.array(PAPER_SIGMA_UM)
+    return {"rms_nm": (np.sqrt(np.mean(steady**2, axis=0)) * 1e3).tolist(),
+            "mean_intensity": float(np.mean(np.exp(-0.5 * np.sum(u**2, axis=1)))),
+            "rows": len(err), "status": str(out.status), "refocus": int(out.refocus_count)}
+
+
+def _task(args: tuple) -> tuple:
+    method, speed, seed, duration = args
+    return (method, speed), track_run(method, speed, seed, duration)
+
+
+def speed_at_limit(speeds: Sequence[float], intensities: Sequence[float],
+                   limit: float = INTENSITY_LIMIT) -> float:
+    """Return the drift speed where the mean intensity first falls below ``limit``
+    (interpolated in log speed); inf if it never does, the first speed if it starts below."""
+    v, i = np.asarray(speeds, float), np.asarray(intensities, float)
+    below = np.flatnonzero(i < limit)
+    if below.size == 0:
+        return math.inf
+    k = int(below[0])
+    if k == 0:
+        return float(v[0])
+    lv = np.log(v[k - 1]) + (np.log(v[k]) - np.log(v[k - 1])) * (i[k - 1] - limit) / (
+        i[k - 1] - i[k])
+    return float(np.exp(lv))
+
+
+def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
+    """Run every (method, speed) for a few seeds; return the tables as a dict."""
+    t0 = time.perf_counter()
+    n_seeds = 2 if quick else 6
+    duration = 20.0 if quick else 60.0
+    speeds = SPEEDS_NM_PER_S[::2] if quick else SPEEDS_NM_PER_S
+    tasks = [(m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)))
+             for m in METHODS for v in speeds for k in range(n_seeds)]
+    results: dict[tuple, list[dict]] = {}
+    with ProcessPoolExecutor(max_workers=max(1, int(jobs))) as pool:
+        for key, res in pool.map(_task, tasks):
+            results.setdefault(key, []).append(res)
+    rows, limits = [], []
+    for method in METHODS:
+        means = []
+        for v in speeds:
+            runs = results[(method, v)]
+            rms = np.sqrt(np.mean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
+            mean_i = float(np.mean([r["mean_intensity"] for r in runs]))
+            means.append(mean_i)
+            rows.append({"method": method, "drift (nm/s)": v, "runs": len(runs),
+                         "RMS x (nm)": round(float(rms[0]), 1),
+                         "RMS y (nm)": round(float(rms[1]), 1),
+                         "RMS z (nm)": round(float(rms[2]), 1),
+                         "mean intensity": round(mean_i, 3),
+                         "re-focus": sum(r["refocus"] for r in runs),
+                         "ended": ", ".join(sorted({r["status"] for r in runs}))})
+        limit = speed_at_limit(speeds, means)
+        limits.append({"method": method,
+                       "drift at mean intensity 0.9 (nm/s)":
+                           (f"> {speeds[-1]:g}" if math.isinf(limit) else round(limit, 1))})
+    return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
+            "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR, "speeds": list(speeds),
+            "rows": rows, "limits": limits, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def report_markdown(out: dict, command: str) -> str:
+    """Return the markdown report of :func:`run_benchmark`'s result."""
+    head = ["# `find-plugin bench tracking`", "",
+            f"Command: `{command}`. The track loop through the real drivers and the E-727 / SR400 "
+            f"emulators on the simulated clock (settle 5 ms); one emitter at SNR {out['snr']:g} "
+            f"(dwell {out['dwell_s'] * 1e3:.2f} ms), drifting at the given speed along a random "
+            f"direction plus a 1 nm/sqrt(s) walk; {out['seeds']} runs of "
+            f"{out['duration_s']:g} simulated s per cell (at most 8 µm of drift); each method "
+            "told a user's "
+            "calibration (see `find_plugin/bench/tracking.py`). Errors against the true emitter "
+            "position, after the first 10 % of each run.", "",
+            "## Tracking error and signal by drift speed", "", markdown_table(out["rows"]), "",
+            "## Drift speed at which the mean normalised intensity falls below 0.9", "",
+            markdown_table(out["limits"]), "", f"wall time {out['wall_s']} s", ""]
+    return "\n".join(head)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``bench tracking`` options."""
+    parser.add_argument("--json", type=Path, help="also write the results as JSON here")
+    parser.add_argument("--markdown", type=Path, help="also write the markdown here")
+    parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
+    parser.add_argument("--quick", action="store_true",
+                        help="2 runs of 20 s at every other speed (smoke run)")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``bench tracking`` from parsed arguments."""
+    out = run_benchmark(args.quick, args.seed, args.jobs)
+    command = f"find-plugin bench tracking --seed {args.seed}" + (" --quick" if args.quick
+                                                                  else "")
+    publish(report_markdown(out, command), out, args.json, args.markdown)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m find_plugin.bench.tracking``."""
+    parser = argparse.ArgumentParser(prog="find-plugin bench tracking")
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
