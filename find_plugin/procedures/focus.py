@@ -130,7 +130,15 @@ def summary_row(outcome) -> dict:
            C.INTENSITY: float(outcome.final_intensity), C.STEP: 0.0,
            C.IN_ZONE: float(outcome.focused), C.STATUS: str(outcome.status),
            C.T_FOCUS: int(outcome.t_focus),
-           C.REASON: " ".join(str(outcome.reason).replace(",", ";").split()) or "-"}
+           C.REASON: " ".join(str(outcome.reason).replace(",", ";").split()) or "-",
+           C.MEASUREMENTS: int(outcome.measurements),
+           C.FALLBACK: " ".join(str(outcome.fallback).replace(",", ";").split()) or "-"}
     for name in C.SAMPLE_RATES:
         row[name] = float("nan")
+    estimate = (outcome.estimate_um, outcome.estimate_sd_um)
+    for names, values in zip((C.ESTIMATE_COLUMNS[:3], C.ESTIMATE_COLUMNS[3:6]), estimate,
+                             strict=True):
+        for name, value in zip(names, np.asarray(values, dtype=float), strict=True):
+            row[name] = float(value)
+    row[C.P_ZONE] = float(outcome.p_in_zone)
     return row
