@@ -269,6 +269,7 @@ def _survey_row(tr: MethodTrace, k: int | None, zone: TargetZone) -> dict:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench compare`` options to ``parser``."""
     parser.add_argument("--json", metavar="PATH", help="also write the tables as JSON")
+    parser.add_argument("--markdown", metavar="PATH", help="also write the markdown here")
     parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
     parser.add_argument("--quick", action="store_true", help="N / 10 everywhere (smoke run)")
     parser.add_argument("--jobs", type=int, default=2,
@@ -390,6 +391,9 @@ def run(args: argparse.Namespace) -> dict:
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1)
+    if getattr(args, "markdown", None):
+        with open(args.markdown, "w", encoding="utf-8") as fh:
+            fh.write(out["markdown"] + "\n")
     return out
 
 
