@@ -22,6 +22,10 @@ import numpy as np
 from . import _validate
 from .stencils import CyclingStencil
 
+#: A measurement under this fraction of its prediction (and ``gate_dark`` sd under it) counts
+#: as dark (a blink); over its inverse (and ``gate`` sd over it), as a glitch.
+DARK_RATIO = 0.35
+
 
 class KalmanTracker:
     """The tracking rule (see the module docstring); use it with
@@ -37,7 +41,8 @@ class KalmanTracker:
         amplitude_q: > 0 tracks the amplitude as a random walk of that variance per
             measurement (a bleaching or blinking emitter); 0 keeps A = 1.
         gate, gate_dark: a measurement more than ``gate`` standard deviations of its
-            prediction above it (a glitch), or ``gate_dark`` below it (the emitter blinked
+            prediction above it and over 1 / :data:`DARK_RATIO` times it (a glitch), or
+            ``gate_dark`` below it and under :data:`DARK_RATIO` times it (the emitter blinked
             off), is not used: a short blink or a glitch must not pull the estimate away. A
             bleached emitter then leaves the filter where it was, and the tracking loop's loss
             rule ends the run. (An emitter that blinks off for long still loses the filter:
@@ -136,10 +141,16 @@ class KalmanTracker:
             ph = np.einsum("nij,nj->ni", self.P, h)
             s = np.einsum("ni,ni->n", h, ph) + self._variance(a * g)
             innovation = values[:, k] - a * g
-            # a measurement far off the prediction is not believed: far below it, the emitter
-            # is probably dark for the moment (a blink), far above, a glitch
+            # a measurement far off the prediction is not believed: far below it and darker
+            # than a fraction of it, the emitter is probably dark for the moment (a blink); far
+            # above it and a multiple of it, a glitch. The ratios keep a measurement that a
+            # slightly wrong PSF width puts many noise sd off (at high SNR) in use: rejecting
+            # those on one side only would bias the estimate
             sd = np.sqrt(s)
-            use = (innovation >= -self.gate_dark * sd) & (innovation <= self.gate * sd)
+            model = a * g
+            dark = (innovation < -self.gate_dark * sd) & (values[:, k] < DARK_RATIO * model)
+            glitch = (innovation > self.gate * sd) & (values[:, k] > model / DARK_RATIO)
+            use = ~(dark | glitch)
             gain = np.where(use[:, None], ph / s[:, None], 0.0)
             self.x = self.x + gain * innovation[:, None]
             self.P = self.P - gain[:, :, None] * ph[:, None, :]
