@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration, TargetZone
+from ..core.methods import Knowledge, make_method
 from ..loops import columns as C
 from ..loops.discover import discover, survey_order
 from ..loops.emitters import EmitterTarget
@@ -376,8 +377,10 @@ def run(args: argparse.Namespace) -> int:
                                      "dwell_s": CALIBRATION.dwell_s}}
     text = ["# `find-plugin bench survey`", "",
             f"Seed {seed}{' (quick)' if quick else ''}, method {method} "
-            f"({FOCUS['max_iterations']} iterations, position = mean of the last "
-            f"{FOCUS['n_average']}), nominal I_max {CALIBRATION.peak_rate_cps / 1e3:g} kcps, "
+            f"(budget {FOCUS['max_iterations']} of the paper's iterations; position: "
+            + ("its estimate" if not make_method(method, Knowledge(snr=10.0)).wants_centre
+               else f"the mean of the last {FOCUS['n_average']} centres")
+            + f"), nominal I_max {CALIBRATION.peak_rate_cps / 1e3:g} kcps, "
             f"dwell {CALIBRATION.dwell_s * 1e3:g} ms; real drivers and emulators on the "
             "simulated clock; scored against the simulator's truth (definitions in "
             "`find_plugin/bench/survey.py`). "
