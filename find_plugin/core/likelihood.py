@@ -251,9 +251,12 @@ class MaximumLikelihoodStep:
 
         After ``min_samples`` samples: an estimate or amplitude that is not finite, or a
         fitted amplitude more than :data:`CONFLICT_AMPLITUDE_Z` prior standard deviations from
-        1 (the samples contradict the calibrated I_max or sigma: a sigma 2.5x too large reads
-        as a bright emitter). The noise dispersion is no such sign: an emitter's intensity
-        flicker raises it as much as a wrong PSF width does. Empty strings before the first fit.
+        1: the samples contradict the calibrated I_max or sigma (a sigma 2.5x too large puts
+        the samples where there is almost no signal: A ~ 0.02-0.1), or the emitter is not
+        where the samples are (then the memoryless FiND-6 climbs whatever gradient there is,
+        and the loss rule judges). The noise dispersion is no such sign: an emitter's
+        intensity flicker raises it as much as a wrong PSF width does. Empty strings before
+        the first fit.
         """
         out = [""] * self.n_runs
         if self.estimate is None or self._m < int(min_samples):
@@ -264,8 +267,9 @@ class MaximumLikelihoodStep:
             if not finite[n]:
                 out[n] = "the fit diverged"
             elif self.fit_amplitude and z[n] > CONFLICT_AMPLITUDE_Z:
-                out[n] = (f"fitted amplitude {self.amplitude[n]:.2f} x I_max contradicts the "
-                          f"calibration (1 +- {self.amplitude_prior_sd:g})")
+                out[n] = (f"fitted amplitude {self.amplitude[n]:.2f} x I_max is far from the "
+                          f"calibrated 1 +- {self.amplitude_prior_sd:g} (sigma or I_max off; or "
+                          f"no emitter where the samples are)")
         return out
 
     def __repr__(self) -> str:
