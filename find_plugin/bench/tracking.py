@@ -8,8 +8,11 @@ random 3D direction (per run) plus a 1 nm/sqrt(s) random walk per axis. Tracking
 emitter (a tracking method first acquires it with the default focusing method) and lasts
 ``duration`` simulated seconds (shorter at high speeds: at most 8 µm of drift, inside the
 10 µm bounding box). Each method is told a user's calibration: I_max and each
-sigma off by up to +-10 %, the background measured in 100 dwells, no SNR (FiND-6 and its
-lock-in variant: the SNR off by up to +-30 %, since their learning rate needs one).
+sigma off by up to +-10 %, the background measured in 100 dwells, no SNR (the gradient methods
+that need one for their learning rate: the SNR off by up to +-30 %). Every registered method
+runs; the model-based focusing methods (``ml-*``) assume a static emitter and keep a focus they
+are sure of, the lock-in variant anneals its learning rate: both fall behind a drift early,
+which is what the table shows.
 
 Per row the stage's centre is compared with the emitter's true position at that moment:
 
@@ -32,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
+from ..core.methods import method_names
 from ..hardware import open_hardware
 from ..loops import columns as C
 from ..loops.track import track
@@ -41,11 +45,16 @@ from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
 from ..sim.scenarios import CENTRE_UM, Scenario
 from .report import markdown_table, publish
 
-METHODS = ("paper", "lock-in", "kalman")
+#: Every registered method runs in the track loop (the focusing-only ones show how soon a method
+#: that assumes a static emitter, or anneals its step, falls behind).
+METHODS = tuple(method_names())
 SPEEDS_NM_PER_S = (2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0)
 #: The drift a run may cover (µm): it stays inside the 10 µm bounding box around the start.
 MAX_TRAVEL_UM = 8.0
 HEADLINE_NM_PER_S = 5.0
+#: the methods whose learning rate needs an SNR (told one off by up to +-30 %); the others
+#: model the counts
+GIVEN_SNR = ("paper", "lock-in", "tetrahedral")
 PEAK_CPS, BACKGROUND_CPS, DARK_CPS = 200e3, 1000.0, 100.0
 TARGET_SNR = 25.0
 SETTLE_TAU_S = 5e-3
@@ -101,7 +110,7 @@ def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float) 
 
     try:
         out = track(hw.stage, hw.counter, cal, duration_s, method=method,
-                    snr=snr if method in ("paper", "lock-in") else None,
+                    snr=snr if method in GIVEN_SNR else None,
                     on_iteration=on_row, clock=hw.clock, bounding_box_um=10.0)
     finally:
         hw.close()
@@ -137,7 +146,7 @@ def speed_at_limit(speeds: Sequence[float], intensities: Sequence[float],
 def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
     """Run every (method, speed) for a few seeds; return the tables as a dict."""
     t0 = time.perf_counter()
-    n_seeds = 2 if quick else 6
+    n_seeds = 2 if quick else 4
     duration = 20.0 if quick else 60.0
     speeds = SPEEDS_NM_PER_S[::2] if quick else SPEEDS_NM_PER_S
     tasks = [(m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)))
