@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import read_emitter_list
@@ -110,3 +111,29 @@ def test_parse_region_names_the_field():
     proc = SurveyProcedure(region="45,45,55,55")
     proc.validate()
     assert proc.region_um == (45.0, 45.0, 55.0, 55.0)
+
+
+def test_the_survey_procedure_tells_its_method_what_the_survey_loop_does(tmp_path):
+    """The Procedure's method gets the survey's knowledge (unknown brightness per emitter),
+    exactly as survey() resolves it, and a region survey focuses with the background its coarse
+    map measured, not the assumed one (here 5x too high)."""
+    from find_plugin.core.parameters import resolve_parameters
+    from find_plugin.loops.survey import SURVEY_KNOWLEDGE
+    from find_plugin.procedures.headless import run_headless
+
+    proc = SurveyProcedure(region="45,45,50,50", scan_z=50.0, background=5500.0,
+                           trace_periods=10)
+    proc.validate()
+    before = proc.run_parameters()
+    assert before.knowledge.amplitude_sd == SURVEY_KNOWLEDGE["amplitude_sd"] == 1.0
+    expected = resolve_parameters(proc.calibration(), str(proc.method), eps=float(proc.eps),
+                                  max_step_um=float(proc.max_step), **SURVEY_KNOWLEDGE)
+    assert before == expected
+    path = run_headless(proc, tmp_path, progress=False)
+    assert read_survey_rows(path)
+    sample = make_scenario("field", 0).sample
+    truth = sample.background_cps + sample.detector.dark_cps
+    assert proc.measured_background_cps == pytest.approx(truth, rel=0.15)
+    assert proc.calibration().background_cps == proc.measured_background_cps
+    after = proc.run_parameters().knowledge
+    assert after.background == pytest.approx(proc.measured_background_cps * proc.dwell)

@@ -56,6 +56,10 @@ __all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
 #: The posterior in-zone probability at which a model-based method's focus of a survey emitter
 #: ends: a survey moves on and does not come back, so it asks for more than a single focus.
 SURVEY_ZONE_PROBABILITY = 0.995
+#: What a survey's method is told beyond the calibration (``resolve_parameters`` knowledge):
+#: its emitters are of unknown brightness (the amplitude prior N(1, 1), fitted per emitter)
+#: and it must not move on too early.
+SURVEY_KNOWLEDGE = {"amplitude_sd": 1.0, "zone_probability": SURVEY_ZONE_PROBABILITY}
 
 #: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
 HARDWARE_FAULTS = (InstrumentFault, ServoOff)
@@ -214,11 +218,9 @@ def survey(
         raise ValueError(f"listed_times_s must be finite s, got {times[bad[0]]!r} for "
                          f"{bad[0]!r}")
     if parameters is None:
-        # the survey's emitters are of unknown brightness: the amplitude prior N(1, 1)
         parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
                                         learning_rate=learning_rate, eps=eps,
-                                        max_step_um=max_step_um, amplitude_sd=1.0,
-                                        zone_probability=SURVEY_ZONE_PROBABILITY)
+                                        max_step_um=max_step_um, **SURVEY_KNOWLEDGE)
     wants_centre = parameters.build().wants_centre
     now = clock.now if clock is not None else time.monotonic
     settings = EmitterSettings(

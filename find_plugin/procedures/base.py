@@ -145,6 +145,10 @@ class FindProcedure(Procedure):
     auto_calibration: Calibration | None = None
     auto_snr: float | None = None
 
+    #: What the procedure's method is told beyond the calibration (``resolve_parameters``
+    #: knowledge fields; a survey's emitters are of unknown brightness).
+    KNOWLEDGE: dict = {}
+
     def calibration(self) -> Calibration:
         """Return the Calibration: auto-calibrated when that ran, else from the parameters."""
         if self.auto_calibration is not None:
@@ -162,7 +166,7 @@ class FindProcedure(Procedure):
             self._run_parameters = resolve_parameters(
                 self.calibration(), str(self.method), snr=snr, delta=self.delta,
                 learning_rate=self.learning_rate, eps=float(self.eps),
-                max_step_um=float(self.max_step))
+                max_step_um=float(self.max_step), **self.KNOWLEDGE)
         return self._run_parameters
 
     def auto_calibrate(self) -> None:

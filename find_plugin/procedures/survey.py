@@ -19,6 +19,7 @@ before the CSV is made.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import tempfile
@@ -34,10 +35,11 @@ from pymeasure.experiment import (
     Parameter,
 )
 
+from ..core import Calibration
 from ..loops import columns as C
 from ..loops.discover import DEFAULT_DWELL_S, DEFAULT_PIXEL_UM, discover
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
-from ..loops.survey import HARDWARE_FAULTS, read_survey_rows, survey
+from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
 from .validation import ParameterError
 
@@ -145,6 +147,7 @@ class SurveyProcedure(FindProcedure):
     coarse_scan = Metadata("Coarse scan", default="-")
 
     DATA_COLUMNS = list(C.SURVEY_COLUMNS)
+    KNOWLEDGE = SURVEY_KNOWLEDGE
 
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
@@ -159,6 +162,7 @@ class SurveyProcedure(FindProcedure):
         self.map_path: Path | None = None
         self.candidates_path: Path | None = None
         self.discovery = None
+        self.measured_background_cps: float | None = None  # from a region's coarse map
 
     def _validate_more(self) -> None:
         """The emitter list (when given) reads cleanly; "Resume from" is a survey CSV."""
@@ -223,6 +227,14 @@ class SurveyProcedure(FindProcedure):
         self.previous_rows = [r for r in self.previous_rows if r[C.NAME] in names]
         self.emitters_total = len(self.targets)
         self.emitters_done_before = len(self.previous_rows)
+
+    def calibration(self) -> Calibration:
+        """Return the calibration (FindProcedure.calibration), with the background measured on
+        the coarse map once a region has been scanned."""
+        cal = super().calibration()
+        if self.measured_background_cps is None:
+            return cal
+        return dataclasses.replace(cal, background_cps=self.measured_background_cps)
 
     def _check_region(self) -> None:
         """The region's corners (and the scan plane) lie inside the opened stage's travel."""
@@ -296,6 +308,12 @@ class SurveyProcedure(FindProcedure):
             return False
         self.targets = list(found.targets)
         self.listed_times_s = dict(found.listed_times_s)
+        if found.discovery is not None and found.discovery.background_estimated:
+            # the background measured on the map replaces the assumed one for the focusing
+            self.measured_background_cps = float(found.discovery.background_cps)
+            self._run_parameters = None
+            log.info("SurveyProcedure: background %.4g cps measured on the coarse map (was "
+                     "%.4g cps)", self.measured_background_cps, float(self.background))
         self.emitters_total = len(self.targets)
         self.emitter_list_used = str(self.candidates_path)
         return True
