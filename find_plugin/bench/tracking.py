@@ -20,7 +20,8 @@ Per row the stage's centre is compared with the emitter's true position at that 
 - ``mean intensity``: the mean true normalised intensity at the centre, exp(-|u|^2 / 2) with u
   the error in TRUE sigmas (what the user's signal loses to the tracking error);
 - per method, the drift speed at which the mean intensity falls below 0.9 (linear
-  interpolation on the speed grid in log v; "> v_max" if it never does).
+  interpolation on the speed grid in log v; "> v_max" if it never does);
+- a blinking emitter (the "blinking" scenario's rates) at 5 nm/s: how many runs keep it.
 """
 
 from __future__ import annotations
@@ -60,6 +61,9 @@ TARGET_SNR = 25.0
 SETTLE_TAU_S = 5e-3
 WALK_NM_PER_SQRT_S = 1.0
 INTENSITY_LIMIT = 0.9
+#: The blinking emitter of the simulator's "blinking" scenario: on -> off 20 /s, off -> on 30 /s
+#: (dark 40 % of the time, mean dark period 33 ms).
+BLINK_OFF_PER_S, BLINK_ON_PER_S = 20.0, 30.0
 
 
 def dwell_for_snr(snr: float = TARGET_SNR) -> float:
@@ -69,13 +73,15 @@ def dwell_for_snr(snr: float = TARGET_SNR) -> float:
     return snr**2 * (PEAK_CPS + b_rate) / PEAK_CPS**2
 
 
-def _scenario(speed_nm_per_s: float, seed: int) -> Scenario:
+def _scenario(speed_nm_per_s: float, seed: int, blinking: bool = False) -> Scenario:
     rng = np.random.default_rng([seed, 71])
     direction = rng.standard_normal(3)
     direction /= np.linalg.norm(direction)
     drift = Drift(velocity_um_per_s=tuple(direction * speed_nm_per_s * 1e-3),
                   diffusion_um_per_sqrt_s=(WALK_NM_PER_SQRT_S * 1e-3,) * 3, seed=seed)
-    emitter = Emitter(np.array(CENTRE_UM), PEAK_CPS, PAPER_SIGMA_UM, name="E")
+    blinks = {"blink_off_rate_per_s": BLINK_OFF_PER_S, "blink_on_rate_per_s": BLINK_ON_PER_S}
+    emitter = Emitter(np.array(CENTRE_UM), PEAK_CPS, PAPER_SIGMA_UM, name="E",
+                      **(blinks if blinking else {}))
     sample = Sample([emitter], BACKGROUND_CPS, Detector(dark_cps=DARK_CPS), drift, seed=seed)
     dwell = dwell_for_snr()
     start = np.array(CENTRE_UM, dtype=float)
@@ -95,9 +101,11 @@ def _calibration(seed: int) -> tuple[Calibration, float]:
     return cal, TARGET_SNR * rng.uniform(0.7, 1.3)
 
 
-def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float) -> dict:
-    """Track for ``duration_s`` simulated seconds; return the errors (nm) and intensities."""
-    sc = _scenario(speed_nm_per_s, seed)
+def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
+              blinking: bool = False) -> dict:
+    """Track for ``duration_s`` simulated seconds (a blinking emitter when ``blinking``);
+    return the errors (nm) and the mean true intensity at the focus (blinks aside)."""
+    sc = _scenario(speed_nm_per_s, seed, blinking)
     cal, snr = _calibration(seed)
     microscope = SimulatedMicroscope(sc, seed=seed, stage_settle_tau_s=SETTLE_TAU_S)
     hw = open_hardware(microscope=microscope)
@@ -123,8 +131,8 @@ def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float) 
 
 
 def _task(args: tuple) -> tuple:
-    method, speed, seed, duration = args
-    return (method, speed), track_run(method, speed, seed, duration)
+    method, speed, seed, duration, blinking = args
+    return (method, speed, blinking), track_run(method, speed, seed, duration, blinking)
 
 
 def speed_at_limit(speeds: Sequence[float], intensities: Sequence[float],
@@ -149,8 +157,10 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
     n_seeds = 2 if quick else 4
     duration = 20.0 if quick else 60.0
     speeds = SPEEDS_NM_PER_S[::2] if quick else SPEEDS_NM_PER_S
-    tasks = [(m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)))
+    tasks = [(m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)), False)
              for m in METHODS for v in speeds for k in range(n_seeds)]
+    tasks += [(m, HEADLINE_NM_PER_S, seed * 1013 + k, duration, True) for m in METHODS
+              for k in range(n_seeds)]
     results: dict[tuple, list[dict]] = {}
     with ProcessPoolExecutor(max_workers=max(1, int(jobs))) as pool:
         for key, res in pool.map(_task, tasks):
@@ -159,7 +169,7 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
     for method in METHODS:
         means = []
         for v in speeds:
-            runs = results[(method, v)]
+            runs = results[(method, v, False)]
             rms = np.sqrt(np.mean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
             mean_i = float(np.mean([r["mean_intensity"] for r in runs]))
             means.append(mean_i)
@@ -171,10 +181,24 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
                          "re-focus": sum(r["refocus"] for r in runs),
                          "ended": ", ".join(sorted({r["status"] for r in runs}))})
         limit = speed_at_limit(speeds, means)
-        limits.append({"method": method,
-                       "drift at mean intensity 0.9 (nm/s)":
-                           (f"> {speeds[-1]:g}" if math.isinf(limit) else round(limit, 1))})
+        text = (f"> {speeds[-1]:g}" if math.isinf(limit) else
+                f"< {speeds[0]:g}" if means[0] < INTENSITY_LIMIT else round(limit, 1))
+        limits.append({"method": method, "drift at mean intensity 0.9 (nm/s)": text})
+    blinking = []
+    for method in METHODS:
+        runs = results[(method, HEADLINE_NM_PER_S, True)]
+        rms = np.sqrt(np.mean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
+        blinking.append({"method": method, "runs": len(runs),
+                         "finished (emitter kept)": sum(r["status"] == "finished" for r in runs),
+                         "RMS x (nm)": round(float(rms[0]), 1),
+                         "RMS y (nm)": round(float(rms[1]), 1),
+                         "RMS z (nm)": round(float(rms[2]), 1),
+                         "mean intensity": round(float(np.mean([r["mean_intensity"]
+                                                                for r in runs])), 3),
+                         "re-focus": sum(r["refocus"] for r in runs),
+                         "ended": ", ".join(sorted({r["status"] for r in runs}))})
     return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
+            "blinking": blinking,
             "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR, "speeds": list(speeds),
             "rows": rows, "limits": limits, "wall_s": round(time.perf_counter() - t0, 1)}
 
@@ -192,7 +216,12 @@ def report_markdown(out: dict, command: str) -> str:
             "position, after the first 10 % of each run.", "",
             "## Tracking error and signal by drift speed", "", markdown_table(out["rows"]), "",
             "## Drift speed at which the mean normalised intensity falls below 0.9", "",
-            markdown_table(out["limits"]), "", f"wall time {out['wall_s']} s", ""]
+            markdown_table(out["limits"]), "",
+            f"## A blinking emitter at {HEADLINE_NM_PER_S:g} nm/s (on -> off "
+            f"{BLINK_OFF_PER_S:g} /s, off -> on {BLINK_ON_PER_S:g} /s)", "",
+            "Mean intensity: of the PSF at the focus error (the blinks themselves aside). "
+            "'finished': the run kept the emitter for its whole duration.", "",
+            markdown_table(out["blinking"]), "", f"wall time {out['wall_s']} s", ""]
     return "\n".join(head)
 
 
