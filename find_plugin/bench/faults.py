@@ -41,6 +41,7 @@ class FaultyLink:
         self._held = b""
         self._release_at = 0.0
         self.fired = False
+        self.commands = 0  # commands fed so far (all of them, armed or not)
 
     @property
     def disconnected(self) -> bool:
@@ -64,6 +65,7 @@ class FaultyLink:
         """Pass host bytes to the emulator; count commands towards the armed fault."""
         self.emulator.feed(data)
         with self._lock:
+            self.commands += 1
             if self._kind is None or self._reply_fault_due:
                 return
             self._countdown -= 1
