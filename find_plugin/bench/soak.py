@@ -6,10 +6,9 @@ in a PyMeasure Worker writing a Results CSV, through the real drivers (PIGCSCont
 SR400 + SR400Counter) and the emulators over the in-process adapter. Between the adapter and each
 emulator sits a :class:`FaultyLink` (it only calls the emulator's ``feed``/``take``, like every
 transport) that drops, garbles or delays one reply, or at a random command injects a spurious GCS
-error, switches a servo off, makes the SR400 overflow or reject a command (the command drawn
-within the mean number an emitter uses on that link, so that the faults happen whatever the
-method). Bleaching emitters
-bleach a random 0.3-3 s after the survey reaches them. At most one fault per emitter (a fault
+error, switches a servo off, makes the SR400 overflow or reject a command (at a command drawn
+within what an emitter uses on that link, whatever the method). Bleaching emitters bleach a
+random 0.3-3 s after the survey reaches them. At most one fault per emitter (a fault
 "episode", probability ``--fault-rate``).
 
 After each emitter the harness (as an operator would) switches a servo that the fault turned off
@@ -139,8 +138,7 @@ class SoakHarness:
         self.warnings = _WarningCounter()
         self.current: Episode | None = None
         self.t0 = time.monotonic()
-        # commands per emitter on each link (running means): a fault is armed at a command
-        # count drawn within what an emitter uses, so that it happens whatever the method
+        # commands used per emitter on each link (total, emitters), see arm()
         self._per_emitter = {"stage": [0.0, 0], "counter": [0.0, 0]}
         self._at_arm = (0, 0)
         kinds = list(FAULT_WEIGHTS)
@@ -184,8 +182,10 @@ class SoakHarness:
         self._at_arm = (self.stage_link.commands, self.counter_link.commands)
         if kind is None:
             return
-        stage_n = int(self.rng.integers(1, max(2, int(self._typical("stage", 150)))))
-        counter_n = int(self.rng.integers(1, max(2, int(self._typical("counter", 50)))))
+        # within the mean commands an emitter used on the link (a guess for the first five)
+        (st, sn), (ct, cn) = self._per_emitter["stage"], self._per_emitter["counter"]
+        stage_n = int(self.rng.integers(1, max(2, int(st / sn if sn >= 5 else 150))))
+        counter_n = int(self.rng.integers(1, max(2, int(ct / cn if cn >= 5 else 50))))
         emu_stage, emu_counter = self.scope.stage_emulator, self.scope.counter_emulator
         link_kind = {"dropped": "drop", "garbled": "garble"}
         if kind.startswith("gcs reply") or kind.startswith("sr400 reply"):
@@ -207,12 +207,6 @@ class SoakHarness:
             self.scope.sample.bleach(k, self.hw.clock.now() + float(self.rng.uniform(0.3, 3)))
             self.current.fired = True
 
-    def _typical(self, link: str, guess: float) -> float:
-        """Return the mean number of commands an emitter has used on ``link`` (``guess``
-        until five emitters are done)."""
-        total, n = self._per_emitter[link]
-        return total / n if n >= 5 else guess
-
     def finish(self, row: dict) -> bool:
         """End the episode of the emitter whose summary row this is; restore and audit.
         Returns False for a row that is not the current emitter's (a resumed, copied row)."""
@@ -226,9 +220,8 @@ class SoakHarness:
         self.counter_link.disarm()
         for link, used in (("stage", self.stage_link.commands - self._at_arm[0]),
                            ("counter", self.counter_link.commands - self._at_arm[1])):
-            if used > 0:
-                self._per_emitter[link][0] += used
-                self._per_emitter[link][1] += 1
+            self._per_emitter[link] = [self._per_emitter[link][0] + max(used, 0),
+                                       self._per_emitter[link][1] + (used > 0)]
         ep.outcome, ep.reason = str(row[C.OUTCOME]), str(row[C.REASON])
         ep.warnings = self.warnings.count
         emu = self.scope.stage_emulator
