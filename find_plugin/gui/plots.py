@@ -166,10 +166,12 @@ class FocusTab(ResultsTab):
         view.items["operating_point"].setBrush(view.color)
 
     def _on_load(self, view: RunView) -> None:
-        self.set_force_map(view.state["snr"], view.state["eps"])
+        self.set_force_map(view.state["snr"], view.state["eps"],
+                           gradient_method=view.state["learning_rate"] is not None)
 
-    def set_force_map(self, snr: float, eps: float) -> None:
-        """Draw -F_res(lambda, delta) at r_eps for ``snr``; transparent where repulsive."""
+    def set_force_map(self, snr: float, eps: float, gradient_method: bool = True) -> None:
+        """Draw -F_res(lambda, delta) at r_eps for ``snr``; transparent where repulsive
+        (``gradient_method`` False: the run's method has no lambda, the title says so)."""
         attraction = force_map(self.LEARNING_RATES, self.DELTAS, snr, eps=eps)  # (delta, lam)
         self.force_values = attraction
         peak = float(np.max(attraction))
@@ -187,9 +189,9 @@ class FocusTab(ResultsTab):
         best = optimal_parameters(snr, eps=eps)
         self.optimum.setData([best.learning_rate], [best.delta])
         self.force_snr = float(snr)
-        self.force_plot.titleLabel.setText(
-            f"Force map -F_res(r_eps), SNR {snr:.3g} (blank: repulsive)",
-            color=_FOREGROUND)
+        title = (f"Force map -F_res(r_eps), SNR {snr:.3g} (blank: repulsive)" if gradient_method
+                 else f"FiND-6's force map -F_res(r_eps), SNR {snr:.3g}")
+        self.force_plot.titleLabel.setText(title, color=_FOREGROUND)
 
     def _draw(self, view: RunView, data) -> None:
         # A FocusProcedure ends with a summary row (t_focus filled, X/Y/Z = where the stage was
