@@ -46,11 +46,21 @@ from ..loops.discover import discover, survey_order
 from ..loops.emitters import EmitterTarget
 from ..loops.survey import DEFAULT_METHOD, survey
 from ..loops.survey_csv import SurveyCsv
+from .hardware_runs import Condition, user_knowledge
 from .report import markdown_table, publish
 
 MATCH_UM = 0.3  # a candidate within this lateral distance of an emitter discovers it
 EPS = 0.1
-CALIBRATION = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+#: The user's nominal emitter (I_max 200 kcps at a 10 ms dwell on the 1.1 kcps background)
+#: from which each run draws the calibration a user would have (:func:`user_calibration`).
+NOMINAL = Condition("survey nominal", 2000.0, 11.0, 10e-3, 0)
+
+
+def user_calibration(seed: int) -> Calibration:
+    """Return a user's calibration for the runs of ``seed``: each sigma off by up to +-10 %,
+    I_max the nominal one +-10 % (every emitter's own is fitted), the background measured in
+    100 dwells (:func:`~find_plugin.bench.hardware_runs.user_knowledge`)."""
+    return user_knowledge(NOMINAL, np.random.default_rng([seed, 41])).calibration
 DRIFT_REGION_UM = ((2.5, 75.5), (2.5, 75.5))
 DRIFT_DIRECTION = (1.0, 1.0, 1.0)
 #: the discovery scan covers the field plus this margin (µm) on every side: the sample drifts
@@ -93,12 +103,13 @@ def _zones_of(scope, t_s: float, final_um: np.ndarray) -> list[int]:
     return [int(k) for k in np.flatnonzero(TargetZone(EPS).contains((final_um - pos) / sigma))]
 
 
-def _run_survey(hw, targets, csv_path: Path, metadata: dict, **kw):
-    """Survey ``targets``; return the SurveyOutcome and the survey's start on the clock (s)."""
+def _run_survey(hw, targets, csv_path: Path, metadata: dict, calibration: Calibration, **kw):
+    """Survey ``targets`` with ``calibration``; return the SurveyOutcome and the survey's start
+    on the clock (s)."""
     csv_path.unlink(missing_ok=True)  # a fresh file: SurveyCsv appends to an existing one
     writer = SurveyCsv(csv_path, metadata=metadata)
     t0 = hw.clock.now()  # the survey's own t0: the simulated clock moves only with I/O
-    out = survey(hw.stage, hw.counter, CALIBRATION, targets, clock=hw.clock,
+    out = survey(hw.stage, hw.counter, calibration, targets, clock=hw.clock,
                  on_emitter=writer.write, **{**FOCUS, **kw})
     return out, t0
 
@@ -140,14 +151,15 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
     wall = time.monotonic()
     try:
         scope = hw.microscope
-        found = discover(hw.stage, hw.counter, CALIBRATION, region, z_um=50.0,
+        calibration = user_calibration(seed)
+        found = discover(hw.stage, hw.counter, calibration, region, z_um=50.0,
                          pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock,
                          map_path=out_dir / "discovery_map.npz",
                          candidates_path=out_dir / "discovery_candidates.csv")
         scan = found.scan
         done, t0 = _run_survey(hw, found.targets, out_dir / "discovery_survey.csv",
                                {"scan_time_s": scan.scan_time_s, "method": method,
-                                "seed": seed}, method=method,
+                                "seed": seed}, calibration, method=method,
                                listed_times_s=found.listed_times_s, trace_periods=100)
         rows = done.rows
         n = len(scenario.emitters)
@@ -254,7 +266,7 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
         writer_meta = {"method": method, "seed": seed, "follow drift": follow,
                        "reference interval s": reference_s or "-"}
         done, t0 = _run_survey(hw, targets, out_dir / f"drift_{label}.csv", writer_meta,
-                               method=method, follow_drift=follow,
+                               user_calibration(seed), method=method, follow_drift=follow,
                                trace_periods=DRIFT_TRACE_PERIODS,
                                reference_interval_s=reference_s)
         rows = done.rows
@@ -317,7 +329,8 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
         done, t0 = _run_survey(hw, targets,
                                out_dir / f"recovery_{'search' if search else 'none'}.csv",
                                {"method": method, "seed": seed, "search": search},
-                               method=method, follow_drift=False, search=search)
+                               user_calibration(seed), method=method, follow_drift=False,
+                               search=search)
         rows = done.rows
         ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
                        for r in rows])
@@ -370,18 +383,23 @@ def run(args: argparse.Namespace) -> int:
     out = args.output or Path(tempfile.mkdtemp(prefix="find_bench_survey_"))
     out.mkdir(parents=True, exist_ok=True)
     seed, quick, method = int(args.seed), bool(args.quick), str(args.method)
+    cal = user_calibration(seed)
     payload: dict = {"seed": seed, "quick": quick, "method": method, "output": str(out),
                      "focus": dict(FOCUS), "drift trace periods": DRIFT_TRACE_PERIODS,
-                     "calibration": {"peak_rate_cps": CALIBRATION.peak_rate_cps,
-                                     "background_cps": CALIBRATION.background_cps,
-                                     "dwell_s": CALIBRATION.dwell_s}}
+                     "calibration": {"sigma_um": list(cal.sigma_um),
+                                     "peak_rate_cps": cal.peak_rate_cps,
+                                     "background_cps": cal.background_cps,
+                                     "dwell_s": cal.dwell_s}}
     text = ["# `find-plugin bench survey`", "",
             f"Seed {seed}{' (quick)' if quick else ''}, method {method} "
             f"(budget {FOCUS['max_iterations']} of the paper's iterations; position: "
             + ("its estimate" if not make_method(method, Knowledge(snr=10.0)).wants_centre
                else f"the mean of the last {FOCUS['n_average']} centres")
-            + f"), nominal I_max {CALIBRATION.peak_rate_cps / 1e3:g} kcps, "
-            f"dwell {CALIBRATION.dwell_s * 1e3:g} ms; real drivers and emulators on the "
+            + f"), a user's calibration: sigma {', '.join(f'{v:.4g}' for v in cal.sigma_um)} "
+            f"µm (the truth 0.12/0.10/0.37; up to +-10 % off), I_max "
+            f"{cal.peak_rate_cps / 1e3:.4g} kcps (nominal; each emitter's is fitted), background "
+            f"{cal.background_cps:.4g} cps (measured in 100 dwells), dwell "
+            f"{cal.dwell_s * 1e3:g} ms; real drivers and emulators on the "
             "simulated clock; scored against the simulator's truth (definitions in "
             "`find_plugin/bench/survey.py`). "
             + (f"Files in `{out}`." if args.output is not None else

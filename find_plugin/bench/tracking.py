@@ -44,6 +44,7 @@ from ..sim.drift import Drift
 from ..sim.microscope import SimulatedMicroscope
 from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
 from ..sim.scenarios import CENTRE_UM, Scenario
+from .hardware_runs import Condition, user_knowledge
 from .report import markdown_table, publish
 
 #: Every registered method runs in the track loop (the focusing-only ones show how soon a method
@@ -91,14 +92,13 @@ def _scenario(speed_nm_per_s: float, seed: int, blinking: bool = False) -> Scena
 
 
 def _calibration(seed: int) -> tuple[Calibration, float]:
-    """A user's calibration (+-10 % I_max and sigma, background from 100 dwells) and SNR."""
-    rng = np.random.default_rng([seed, 72])
+    """A user's calibration and SNR (:func:`~find_plugin.bench.hardware_runs.user_knowledge`:
+    I_max and each sigma +-10 %, background from 100 dwells, SNR +-30 %)."""
     dwell = dwell_for_snr()
-    bg_counts = rng.poisson((BACKGROUND_CPS + DARK_CPS) * dwell * 100)
-    cal = Calibration(sigma_um=tuple(np.array(PAPER_SIGMA_UM) * rng.uniform(0.9, 1.1, 3)),
-                      peak_rate_cps=PEAK_CPS * rng.uniform(0.9, 1.1),
-                      background_cps=bg_counts / 100 / dwell, dwell_s=dwell)
-    return cal, TARGET_SNR * rng.uniform(0.7, 1.3)
+    condition = Condition("tracking", PEAK_CPS * dwell, (BACKGROUND_CPS + DARK_CPS) * dwell,
+                          dwell, 0)
+    know = user_knowledge(condition, np.random.default_rng([seed, 72]), give_snr=True)
+    return know.calibration, float(know.snr)
 
 
 def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
