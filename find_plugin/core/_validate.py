@@ -62,3 +62,14 @@ def per_axis(name: str, value, n_runs: int) -> np.ndarray:
             f"got shape {arr.shape}"
         ) from None
     return out
+
+
+def noise_model(snr, photons, background):
+    """Return the validated (snr, photons, background) of a noise model: exactly one of the SNR
+    (additive noise) or the photons at the peak (Poisson counts, on ``background`` photons),
+    each a number or a per-run array; the other is None."""
+    if (snr is None) == (photons is None):
+        raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
+    return (None if snr is None else positive("snr", snr, allow_inf=True),
+            None if photons is None else positive("photons", photons),
+            non_negative("background", background))

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _validate
+from .likelihood import measurement_variance
 from .stencils import CyclingStencil
 
 #: A measurement under this fraction of its prediction (and ``gate_dark`` sd under it) counts
@@ -53,11 +54,8 @@ class KalmanTracker:
                  q_pos: float = 1e-7, p0: float = 1.0, v0: float = 0.02,
                  amplitude_q: float = 1e-5, gate: float = 5.0, gate_dark: float = 5.0
                  ) -> None:
-        if (snr is None) == (photons is None):
-            raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
-        self.snr = None if snr is None else _validate.positive("snr", snr, allow_inf=True)
-        self.photons = None if photons is None else _validate.positive("photons", photons)
-        self.background = _validate.non_negative("background", background)
+        self.snr, self.photons, self.background = _validate.noise_model(snr, photons,
+                                                                         background)
         self.q = float(_validate.non_negative("q", q))
         self.q_pos = float(_validate.non_negative("q_pos", q_pos))
         self.p0 = float(_validate.positive("p0", p0))
@@ -100,9 +98,7 @@ class KalmanTracker:
         return self.P[:, :3, :3].copy()
 
     def _variance(self, model: np.ndarray) -> np.ndarray:
-        if self.photons is None:
-            return np.broadcast_to(1.0 / self.snr**2, model.shape)
-        return (np.maximum(self.photons * model, 1.0) + self.background) / self.photons**2
+        return measurement_variance(model, self.snr, self.photons, self.background)
 
     def _init(self, position: np.ndarray) -> None:
         n = position.shape[0]

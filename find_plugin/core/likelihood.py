@@ -27,6 +27,16 @@ CONFLICT_MIN_SAMPLES = 21
 CONFLICT_AMPLITUDE_Z = 3.0
 
 
+def measurement_variance(model: np.ndarray, snr=None, photons=None, background=0.0
+                         ) -> np.ndarray:
+    """Return the variance of a normalised measurement whose noiseless value is ``model``:
+    1 / SNR^2 (additive noise) or (max(N model, 1) + B) / N^2 (Poisson counts of N photons at
+    the peak on B background photons); the noise parameters broadcast against ``model``."""
+    if photons is None:
+        return np.broadcast_to(1.0 / np.asarray(snr) ** 2, np.shape(model))
+    return (np.maximum(photons * model, 1.0) + background) / photons**2
+
+
 class MaximumLikelihoodStep:
     """Move to the maximum-likelihood emitter position given every sample measured so far.
 
@@ -63,11 +73,8 @@ class MaximumLikelihoodStep:
                  window: int | None = None, start_distance: float | None = None,
                  start_distance_sd: float = 0.15, noise_prior_dof: float | None = None
                  ) -> None:
-        if (snr is None) == (photons is None):
-            raise ValueError("give exactly one of snr (Gaussian noise) or photons (Poisson)")
-        self.snr = None if snr is None else _validate.positive("snr", snr, allow_inf=True)
-        self.photons = None if photons is None else _validate.positive("photons", photons)
-        self.background = _validate.non_negative("background", background)
+        self.snr, self.photons, self.background = _validate.noise_model(snr, photons,
+                                                                         background)
         self.noise_prior_dof = (None if noise_prior_dof is None else
                                 float(_validate.positive("noise_prior_dof", noise_prior_dof)))
         self.fit_amplitude = bool(fit_amplitude)
@@ -127,9 +134,9 @@ class MaximumLikelihoodStep:
     def _model_var(self, model: np.ndarray) -> np.ndarray:
         """Return the variance of each sample under the assumed noise model (no dispersion)."""
         if self.photons is None:
-            return np.broadcast_to(1.0 / self._per_run(self.snr) ** 2, model.shape)
-        n, b = self._per_run(self.photons), self._per_run(self.background)
-        return (np.maximum(n * model, 1.0) + b) / n**2
+            return measurement_variance(model, snr=self._per_run(self.snr))
+        return measurement_variance(model, photons=self._per_run(self.photons),
+                                    background=self._per_run(self.background))
 
     def _noise_var(self, model: np.ndarray) -> np.ndarray:
         phi = self.phi if self.phi.shape[0] == model.shape[0] else 1.0

@@ -105,18 +105,27 @@ class DiscoveryResult:
                 f"{d.threshold_snr:.2f} sd")
 
 
-def _region(region_um: Sequence[float]) -> tuple[float, float, float, float]:
+class RegionError(ValueError):
+    """A region that is not X0,Y0,X1,Y1 with X0 < X1 and Y0 < Y1; ``expected`` says what it
+    must be."""
+
+    def __init__(self, region, expected: str) -> None:
+        super().__init__(f"region_um must be {expected}, got {region!r}")
+        self.expected = expected
+
+
+def check_region(region_um: Sequence[float]) -> tuple[float, float, float, float]:
+    """Return ``region_um`` as (X0, Y0, X1, Y1) µm; RegionError unless it is four finite
+    numbers with X0 < X1 and Y0 < Y1."""
     try:
         values = [float(v) for v in region_um]
     except (TypeError, ValueError):
-        raise ValueError(f"region_um must be four numbers X0,Y0,X1,Y1 in µm, got "
-                         f"{region_um!r}") from None
+        raise RegionError(region_um, "four numbers X0,Y0,X1,Y1 in µm") from None
     if len(values) != 4 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"region_um must be four finite numbers X0,Y0,X1,Y1 in µm, got "
-                         f"{region_um!r}")
+        raise RegionError(region_um, "four finite numbers X0,Y0,X1,Y1 in µm")
     x0, y0, x1, y1 = values
     if not (x1 > x0 and y1 > y0):
-        raise ValueError(f"region_um must have X0 < X1 and Y0 < Y1 (µm), got {region_um!r}")
+        raise RegionError(region_um, "X0 < X1 and Y0 < Y1 (µm)")
     return x0, y0, x1, y1
 
 
@@ -141,7 +150,7 @@ def coarse_scan(
     row with its rates in increasing x. Raises ValueError naming the field for bad input or a
     region outside the travel, before any motion; a detector overload halts and propagates.
     """
-    x0, y0, x1, y1 = _region(region_um)
+    x0, y0, x1, y1 = check_region(region_um)
     dwell = float(dwell_s)
     if not (math.isfinite(dwell) and dwell > 0):
         raise ValueError(f"dwell_s must be > 0 s, got {dwell_s!r}")

@@ -25,7 +25,6 @@ import re
 import tempfile
 from pathlib import Path
 
-import numpy as np
 from pymeasure.experiment import (
     BooleanParameter,
     FloatParameter,
@@ -37,7 +36,13 @@ from pymeasure.experiment import (
 
 from ..core import Calibration
 from ..loops import columns as C
-from ..loops.discover import DEFAULT_DWELL_S, DEFAULT_PIXEL_UM, discover
+from ..loops.discover import (
+    DEFAULT_DWELL_S,
+    DEFAULT_PIXEL_UM,
+    RegionError,
+    check_region,
+    discover,
+)
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
 from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
@@ -86,21 +91,15 @@ def read_resume_rows(paths: list[Path]) -> list[dict]:
 
 
 def parse_region(text: str) -> tuple[float, float, float, float] | None:
-    """Return the region X0,Y0,X1,Y1 (µm, X0 < X1, Y0 < Y1) of ``text`` ("" -> None); raises
-    ParameterError naming the field."""
+    """Return the region X0,Y0,X1,Y1 (µm) of ``text`` ("" -> None), checked by
+    :func:`~find_plugin.loops.discover.check_region`; raises ParameterError naming the field."""
     text = str(text).strip()
     if not text:
         return None
     try:
-        values = tuple(float(v) for v in text.replace(";", ",").split(","))
-    except ValueError:
-        values = ()
-    if len(values) != 4 or not all(np.isfinite(values)):
-        raise ParameterError("region", "Region", text, "four numbers X0,Y0,X1,Y1 in µm")
-    x0, y0, x1, y1 = values
-    if not (x0 < x1 and y0 < y1):
-        raise ParameterError("region", "Region", text, "X0 < X1 and Y0 < Y1 (µm)")
-    return values
+        return check_region(text.replace(";", ",").split(","))
+    except RegionError as exc:
+        raise ParameterError("region", "Region", text, exc.expected) from None
 
 
 class SurveyProcedure(FindProcedure):
