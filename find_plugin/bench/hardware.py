@@ -93,8 +93,7 @@ def tuned_raster(condition: Condition, seed: int, n_tune: int) -> RasterConfig:
 def _task(job: tuple) -> tuple:
     kind, key, args = job
     if kind == "focus":
-        method, condition, start_set, seeds, tau, stop = args[:6]
-        method_kw = args[6] if len(args) > 6 else None
+        method, condition, start_set, seeds, tau, stop, method_kw = args
         return key, [focus_run(method, condition, _r0(start_set, s), s, settle_tau_s=tau,
                                stop_when_focused=stop,
                                knowledge_kw=dict(give_snr=method == "paper"),
@@ -196,7 +195,7 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
                 key = ("main", ci, start_set, method)
                 for chunk in _chunks(seeds, 2):
                     jobs.append(("focus", key, (method, c, start_set, chunk, TYPICAL_TAU_S,
-                                                False)))
+                                                False, None)))
             for name, cfg in (("raster + fit (tuned)", raster),
                               ("raster + fit (Qudi defaults)", QUDI_DEFAULTS)):
                 key = ("main", ci, start_set, name)
@@ -208,7 +207,7 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
         for tau in SETTLE_TAUS_S:
             for method in (DEFAULT_METHOD, "paper"):
                 jobs.append(("focus", ("settle", ci, tau, method),
-                             (method, c, "60 %", seeds, tau, False)))
+                             (method, c, "60 %", seeds, tau, False, None)))
     for dwell in (0.5e-3, 1e-3, 2e-3):
         c = photon_condition(100e3 * dwell, 200, dwell)
         seeds = [seed * 6151 + j for j in range(300 // div)]
