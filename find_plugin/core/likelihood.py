@@ -25,6 +25,10 @@ DISPERSION_BOUNDS = (0.2, 25.0)
 #: paper's iterations) and the amplitude z-score that counts as a conflict.
 CONFLICT_MIN_SAMPLES = 21
 CONFLICT_AMPLITUDE_Z = 3.0
+#: :class:`PlacedMaximumLikelihoodStep` ``careful``: the samples before a decision (a full
+#: cycle +-x, +-y, +-z and one more) and the consecutive fits (one per axis) sure of it.
+CAREFUL_DECISION_SAMPLES = 7
+CAREFUL_CONFIRM_FITS = 3
 
 
 def measurement_variance(model: np.ndarray, snr=None, photons=None, background=0.0
@@ -65,6 +69,9 @@ class MaximumLikelihoodStep:
     clipped to [0.2, 25]) scales the model's variance, so a given SNR only seeds the estimate
     and extra (technical) noise on top of shot noise is found; ``phi`` holds it per run.
     """
+
+    #: widen the posterior by the last fit's residuals (PlacedMaximumLikelihoodStep's option)
+    careful = False
 
     def __init__(self, snr: float | None = None, photons: float | None = None,
                  background: float = 0.0, fit_amplitude: bool = True, prior_sigma: float = 2.0,
@@ -227,14 +234,14 @@ class MaximumLikelihoodStep:
 
     def fisher(self) -> np.ndarray:
         """Return the (N, 3, 3) position information of all samples so far at the estimate
-        (with ``conservative_noise``, at the larger of the measured dispersion and the last
-        fit's chi^2 / dof)."""
+        (when ``careful``, at the larger of the measured dispersion and the last fit's
+        chi^2 / dof)."""
         x = self._x[:, : self._m]
         u = x - self.estimate[:, None, :]
         g = np.exp(-0.5 * np.einsum("nmi,nmi->nm", u, u))
         a = self.amplitude[:, None]
         w2 = 1.0 / self._noise_var(a * g)
-        if getattr(self, "conservative_noise", False) and self.noise_prior_dof is not None:
+        if self.careful and self.noise_prior_dof is not None:
             w2 = w2 * np.minimum(1.0, self.phi / np.maximum(self.phi_raw, self.phi))[:, None]
         h = (np.sqrt(w2) * a * g)[..., None] * u  # d model / d mu, weighted
         f = np.einsum("nmi,nmj->nij", h, h) + np.eye(3) / self.prior_sigma**2
@@ -319,22 +326,23 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
     (:meth:`~find_plugin.core.zone.TargetZone.probability_inside`). After every step ``p_focus``
     is the posterior probability that the focus (kept, or at the estimate) is in the zone, and
     ``focused_at`` the number of samples at which it first reached ``decide_probability``
-    (-1: not yet; None: no decision), never before ``min_decision_samples`` nor before
-    ``confirm_fits`` consecutive fits reached it.
-    ``conservative_noise``: the posterior uses the larger of the measured dispersion and the
-    last fit's chi^2 / dof, so that noise beyond the model (an emitter's intensity flicker)
-    widens it at once instead of over the prior's pseudo-samples.
+    (-1: not yet; None: no decision).
+
+    ``careful``: no decision before :data:`CAREFUL_DECISION_SAMPLES` samples and
+    :data:`CAREFUL_CONFIRM_FITS` consecutive fits at ``decide_probability``, and the posterior
+    uses the larger of the measured dispersion and the last fit's chi^2 / dof, so that noise
+    beyond the model (an emitter's intensity flicker) widens it at once instead of over the
+    prior's pseudo-samples (with the amplitude practically unknown, the first fits are
+    overconfident until every axis has been sampled around the latest estimate).
     """
 
     def __init__(self, *args, points: int = 1, placement: str = "cycle", cycle: str = "axes",
                  radii=(0.75, 1.0, 1.25), keep_probability: float | None = None,
                  eps: float = 0.1, scales=(1.0,), sigma_spread: float = 0.0,
-                 decide_probability: float | None = None, min_decision_samples: int = 0,
-                 conservative_noise: bool = False, confirm_fits: int = 1, **kwargs) -> None:
+                 decide_probability: float | None = None, careful: bool = False,
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.confirm_fits = max(1, int(confirm_fits))
-        self.min_decision_samples = int(min_decision_samples)
-        self.conservative_noise = bool(conservative_noise)
+        self.careful = bool(careful)
         if int(points) != points or points < 1:
             raise ValueError(f"points must be an integer >= 1, got {points!r}")
         if placement not in ("cycle", "a-optimal"):
@@ -423,14 +431,11 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
 
     @property
     def can_decide(self) -> np.ndarray:
-        """Get, per run, whether an in-zone decision may be taken now: at least
-        ``min_decision_samples`` samples, and the last ``confirm_fits`` fits all at
-        ``decide_probability`` (with the amplitude practically unknown, the first fits are
-        overconfident until every axis has been sampled around the latest estimate)."""
-        enough = self._m >= self.min_decision_samples
-        if self.decide_probability is None or self.confirm_fits <= 1:
-            return np.full(self.n_runs, enough)
-        return enough & (self._streak >= self.confirm_fits)
+        """Get, per run, whether an in-zone decision may be taken now (always, unless
+        ``careful``: see the class)."""
+        if not self.careful or self.decide_probability is None:
+            return np.full(self.n_runs, True)
+        return (self._m >= CAREFUL_DECISION_SAMPLES) & (self._streak >= CAREFUL_CONFIRM_FITS)
 
     def sample_positions(self, position: np.ndarray, delta: np.ndarray) -> np.ndarray | None:
         """Return the (N, K, 3) samples planned around the estimate (None before the first)."""

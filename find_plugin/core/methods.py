@@ -256,8 +256,6 @@ NOISE_PRIOR_DOF = 16.0
 #: (``bench hardware``'s survey of flickering emitters: 5 of 60, then 4 of 200 declared
 #: focused wrongly after 5-8 samples without them).
 UNKNOWN_AMPLITUDE_SD = 0.5
-UNKNOWN_AMPLITUDE_DECISION_SAMPLES = 7
-UNKNOWN_AMPLITUDE_CONFIRM_FITS = 3  # consecutive fits (one per axis) at the decision level
 
 
 def information_radius(knowledge: Knowledge) -> np.ndarray:
@@ -304,9 +302,7 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
         cycle="axes" if points % 2 else "pairs", keep_probability=KEEP_PROBABILITY,
         decide_probability=knowledge.zone_probability, sigma_spread=knowledge.sigma_spread,
         noise_prior_dof=NOISE_PRIOR_DOF, eps=knowledge.eps,
-        min_decision_samples=UNKNOWN_AMPLITUDE_DECISION_SAMPLES if unknown else 0,
-        conservative_noise=unknown, confirm_fits=UNKNOWN_AMPLITUDE_CONFIRM_FITS if unknown else 1,
-        **shell)
+        careful=unknown, **shell)
     radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
     delta_value = float(radius) if radius.ndim == 0 else radius
     return Method(f"FiND-ML placed, {points} pt/it", RulePlacedStencil(rule), rule,
