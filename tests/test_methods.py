@@ -129,3 +129,10 @@ def test_resolve_parameters_refuses_bad_values_by_name():
     auto = resolve_parameters(CAL, "paper", delta="auto", learning_rate=0)
     assert auto.delta == pytest.approx(1.035, abs=0.01)
     assert TargetZone(auto.eps).radius == pytest.approx(np.sqrt(0.2))
+
+
+def test_is_model_based_names_the_methods_without_a_centre_measurement():
+    from find_plugin.core.methods import is_model_based
+
+    assert {n for n in method_names() if is_model_based(n)} == {"ml-6", "ml-4", "ml-placed",
+                                                                "kalman"}

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
-from ..core.methods import Knowledge, make_method
+from ..core.methods import is_model_based
 from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
 from ..loops import columns as C
@@ -226,8 +226,7 @@ def survey_emitter_run(method: str, seed: int, k: int, settle_tau_s: float = 5e-
     hw = open_hardware(microscope=_microscope(sc, seed * 7 + k, settle_tau_s))
     rows: list[dict] = []
     try:
-        probe = make_method(method, Knowledge(snr=10.0))
-        model_based = not probe.wants_centre
+        model_based = is_model_based(method)
         params = resolve_parameters(cal, method, snr=None if model_based else 10.0,
                                     max_step_um=MAX_STEP_UM,
                                     **({"amplitude_sd": 1.0} if model_based else {}))

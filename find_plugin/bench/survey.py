@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration, TargetZone
-from ..core.methods import Knowledge, make_method
+from ..core.methods import is_model_based
 from ..loops import columns as C
 from ..loops.discover import discover, survey_order
 from ..loops.emitters import EmitterTarget
@@ -393,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
     text = ["# `find-plugin bench survey`", "",
             f"Seed {seed}{' (quick)' if quick else ''}, method {method} "
             f"(budget {FOCUS['max_iterations']} of the paper's iterations; position: "
-            + ("its estimate" if not make_method(method, Knowledge(snr=10.0)).wants_centre
+            + ("its estimate" if is_model_based(method)
                else f"the mean of the last {FOCUS['n_average']} centres")
             + f"), a user's calibration: sigma {', '.join(f'{v:.4g}' for v in cal.sigma_um)} "
             f"µm (the truth 0.12/0.10/0.37; up to +-10 % off), I_max "

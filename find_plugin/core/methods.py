@@ -373,6 +373,12 @@ def method_info(name: str) -> MethodInfo:
                          f"{', '.join(_REGISTRY)}") from None
 
 
+def is_model_based(name: str) -> bool:
+    """Return whether the registered method ``name`` keeps an estimate of the emitter and
+    takes no centre measurement (the ML steps, the Kalman tracker)."""
+    return not make_method(name, Knowledge(photons=100.0, background=1.0)).wants_centre
+
+
 def make_method(name: str, knowledge: Knowledge, **options) -> Method:
     """Build the registered method ``name`` for ``knowledge`` (``options``: e.g. ``delta``,
     ``learning_rate``; None means "from the theory")."""
