@@ -221,8 +221,8 @@ def test_a_survey_killed_twice_continues_from_all_the_work_done(tmp_path):
     assert f"{len(second)} of 40 emitters done" in proc.stdout
     final = read_survey_rows(tmp_path / "k_2.csv")
     assert sorted(r[C.NAME] for r in final) == sorted(names)  # every emitter exactly once
-    kept = {r[C.NAME]: r[C.T_FOCUS] for r in second}
-    assert all(kept[r[C.NAME]] == r[C.T_FOCUS] for r in final if r[C.NAME] in kept)
+    kept = {r[C.NAME]: r[C.T_FOCUS_MEASUREMENTS] for r in second}
+    assert all(kept[r[C.NAME]] == r[C.T_FOCUS_MEASUREMENTS] for r in final if r[C.NAME] in kept)
 
 
 # -- 6. a lost link --------------------------------------------------------------------------

@@ -44,7 +44,10 @@ def test_focus_procedure_headless_csv_matches_the_truth(tmp_path):
     data = load(path)
     assert list(data.columns) == FocusProcedure.DATA_COLUMNS
     final = data.iloc[-1]
-    assert final[C.STATUS] == "focused" and final[C.T_FOCUS] == data.iloc[-2][C.ITERATION]
+    assert final[C.STATUS] == "focused"
+    # t_focus in measurements and s (needs loops/focus.py to fill the FocusOutcome fields)
+    assert 0 < final[C.T_FOCUS_MEASUREMENTS] <= final[C.MEASUREMENTS]
+    assert 0 < final[C.T_FOCUS_S] <= final[C.ELAPSED]
     truth = make_scenario("default", 5)
     emitter = truth.emitters[0].position_um
     offset = (np.array([final[C.X], final[C.Y], final[C.Z]]) - emitter) / SIGMA
@@ -159,10 +162,11 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     old = {r[C.NAME]: r for r in first}
     for r in rows:  # the rows done before the kill are carried over unchanged
         if r[C.NAME] in old:
-            assert r[C.T_FOCUS] == old[r[C.NAME]][C.T_FOCUS]
-    t_focus = np.array([r[C.T_FOCUS] for r in rows])
+            assert r[C.T_FOCUS_MEASUREMENTS] == old[r[C.NAME]][C.T_FOCUS_MEASUREMENTS]
+    t_focus = np.array([r[C.T_FOCUS_MEASUREMENTS] for r in rows])
     focused = np.array([r[C.OUTCOME] == "focused" for r in rows])
-    assert np.mean(focused & (t_focus >= 0) & (t_focus <= 26)) >= 0.90
+    # 26 of FiND-6's iterations: the first centre measurement, then 7 measurements each
+    assert np.mean(focused & (t_focus >= 0) & (t_focus <= 1 + 26 * 7)) >= 0.90
     truth = make_scenario("paper-field", 0)
     by_name = {e.name: e for e in truth.emitters}
     inside = [TargetZone(0.1).contains(

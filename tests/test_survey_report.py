@@ -19,10 +19,12 @@ from find_plugin.reports import columns as C
 from find_plugin.reports.reader import read_candidates, read_map, read_survey_csv
 from find_plugin.reports.survey_report import main, write_survey_report
 
+#: the first survey files: t_focus in iterations (not comparable across methods)
 OLD_COLUMNS = [C.NAME, C.START_X, C.START_Y, C.START_Z, C.FINAL_X, C.FINAL_Y, C.FINAL_Z,
-               C.T_FOCUS, C.OUTCOME, C.I_MAX, C.SNR, C.REASON]
-NEW_COLUMNS = OLD_COLUMNS + [C.TIME, C.DURATION, C.DRIFT_X, C.DRIFT_Y, C.DRIFT_Z,
-                             C.SEARCH_MEASUREMENTS, C.MEASUREMENTS, C.METHOD, C.FALLBACK]
+               C.LEGACY_T_FOCUS_ITERATIONS, C.OUTCOME, C.I_MAX, C.SNR, C.REASON]
+NEW_COLUMNS = [c for c in OLD_COLUMNS if c != C.LEGACY_T_FOCUS_ITERATIONS] + [
+    C.T_FOCUS_MEASUREMENTS, C.T_FOCUS_S, C.TIME, C.DURATION, C.DRIFT_X, C.DRIFT_Y, C.DRIFT_Z,
+    C.SEARCH_MEASUREMENTS, C.MEASUREMENTS, C.METHOD, C.FALLBACK]
 #: outcome of each synthetic row, in order (40 rows)
 OUTCOMES = ([C.FOCUSED] * 30 + [C.NOT_FOCUSED] * 3 + [C.BLEACHED] * 2 + [C.LOST] * 1
             + [C.NOT_FOUND] * 3 + [C.ERROR] * 1)
@@ -41,7 +43,10 @@ def synthetic_rows(n_rows: int = 40, seed: int = 0) -> list[dict]:
         rows.append({
             C.NAME: f"E{k:03d}", C.START_X: x, C.START_Y: y, C.START_Z: 50.0,
             C.FINAL_X: x + 0.05, C.FINAL_Y: y - 0.05, C.FINAL_Z: 50.1,
-            C.T_FOCUS: (k % 30) + 1 if outcome == C.FOCUSED else -1, C.OUTCOME: outcome,
+            C.LEGACY_T_FOCUS_ITERATIONS: (k % 30) + 1 if outcome == C.FOCUSED else -1,
+            C.T_FOCUS_MEASUREMENTS: 1 + 7 * (k % 30) if outcome == C.FOCUSED else -1,
+            C.T_FOCUS_S: 0.03 * (1 + 7 * (k % 30)) if outcome == C.FOCUSED else "nan",
+            C.OUTCOME: outcome,
             C.I_MAX: float(np.exp(rng.uniform(np.log(25e3), np.log(250e3)))) if found else "nan",
             C.SNR: float(np.exp(rng.uniform(np.log(5), np.log(50)))) if found else "nan",
             C.REASON: "-" if outcome == C.FOCUSED else "some reason",
@@ -191,11 +196,22 @@ def test_full_report_has_every_figure_and_matching_tables(full_survey):
     pct = float(report.tables["outcomes"][1][2][1])
     assert pct == pytest.approx(100 * 30 / 40)
 
-    focused_t = sorted(r[C.T_FOCUS] for r in rows if r[C.OUTCOME] == C.FOCUSED)
+    focused_t = sorted(r[C.T_FOCUS_MEASUREMENTS] for r in rows if r[C.OUTCOME] == C.FOCUSED)
+    focused_s = sorted(r[C.T_FOCUS_S] for r in rows if r[C.OUTCOME] == C.FOCUSED)
     focus = report.table("focus")
     q90 = focused_t[math.ceil(0.9 * len(focused_t)) - 1]
-    assert float(focus["90 % of the focused emitters within (iterations)"][1]) == q90
-    assert focus["90 % of all emitters focused within (iterations)"][0] == "not reached"
+    assert float(focus["90 % of the focused emitters within (measurements)"][1]) == q90
+    q90_s = focused_s[math.ceil(0.9 * len(focused_s)) - 1]
+    assert float(focus["90 % of the focused emitters within (s)"][1]) == pytest.approx(q90_s)
+    assert float(focus["median t_focus of the focused emitters (measurements)"][1]) == \
+        np.median(focused_t)
+    assert float(focus["median t_focus of the focused emitters (s)"][1]) == pytest.approx(
+        np.median(focused_s), rel=1e-5)
+    assert focus["90 % of all emitters focused within (measurements)"][0] == "not reached"
+    assert focus["90 % of all emitters focused within (s)"][0] == "not reached"
+    assert not any("iteration" in label for label in focus)
+    caption = out.read_text(encoding="utf-8").split('id="fig-tfocus"')[1]
+    assert f"within {q90} measurements ({q90_s:.3g} s)" in caption
 
     times = report.table("times")
     assert float(times["total survey time"][1]) == pytest.approx(rows[-1][C.TIME])
@@ -222,11 +238,14 @@ def test_old_csv_without_the_planned_columns_degrades_with_notes(tmp_path):
     text = out.read_text(encoding="utf-8")
     assert "<title>Old &lt;survey&gt;</title>" in text
     report = parse(out)
-    assert set(report.figures) == {"fig-scatter", "fig-tfocus"}
+    # t_focus in iterations cannot be shown as measurements: no histogram, said in a note
+    assert set(report.figures) == {"fig-scatter"}
     for uri in report.figures.values():
         assert_not_empty(decode_png(uri))
     notes = " | ".join(report.notes)
     assert "drift columns" in notes and "Search measurements" in notes
+    assert "'t_focus' column counts iterations" in notes and "histogram" in notes
+    assert "focus" not in report.tables
     times = report.table("times")
     assert times["total survey time"][0] == "unknown"
     assert times["coarse scan time"][0] == "unknown"
@@ -255,20 +274,21 @@ def test_time_and_map_fallbacks(tmp_path):
 
 def test_partial_last_line_and_nan_cells_are_ignored(tmp_path):
     rows = synthetic_rows(12)
-    rows[3][C.T_FOCUS] = "nan"  # a focused row without t_focus
+    rows[3][C.T_FOCUS_MEASUREMENTS] = "nan"  # a focused row without t_focus
     rows[4][C.SNR] = ""
     csv_path = write_csv(tmp_path / "cut.csv", rows, NEW_COLUMNS, partial="E999,41.0,3")
     table = read_survey_csv(csv_path)
     assert len(table) == 12 and any("partial last line 18" in n for n in table.notes)
     out = write_survey_report(csv_path)
     report = parse(out)
-    focused = [r for r in rows if r[C.OUTCOME] == C.FOCUSED and r[C.T_FOCUS] != "nan"]
+    focused = [r for r in rows if r[C.OUTCOME] == C.FOCUSED
+               and r[C.T_FOCUS_MEASUREMENTS] != "nan"]
     assert f"t_focus of the {len(focused)} focused" in out.read_text(encoding="utf-8")
     assert int(report.table("outcomes")["total"][1]) == 12
 
 
 @pytest.mark.parametrize(("edit", "line", "words"), [
-    (lambda ls: ls.__setitem__(7, ls[7] + ",extra"), 8, "expected 21 fields, got 22"),
+    (lambda ls: ls.__setitem__(7, ls[7] + ",extra"), 8, "expected 22 fields, got 23"),
     (lambda ls: ls.__setitem__(9, ls[9].replace(",50.0,", ",fifty,", 1)), 10,
      r"'Start z \(um\)': 'fifty' is not a number"),
     (lambda ls: ls.__setitem__(4, ls[4].replace("SNR", "Name")), 5, "duplicate column"),

@@ -63,12 +63,18 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     assert row[C.MEASUREMENTS] == outcome.measurements + 1  # the focus and the start probe
     if method == "paper":
         assert np.allclose(final(row), outcome.trajectory_um[-10:].mean(axis=0), atol=1e-9)
-        assert outcome.iterations == 30 and 0 <= row[C.T_FOCUS] <= 30
+        assert outcome.iterations == 30
+        # the retrospective t_focus (an iteration k) in measurements: the first centre, then
+        # six samples and a centre per iteration; in s: the run's clock at iteration k
+        k = (row[C.T_FOCUS_MEASUREMENTS] - 1) // 7
+        assert row[C.T_FOCUS_MEASUREMENTS] == 1 + 7 * k and 0 <= k <= 30
+        assert row[C.T_FOCUS_S] == pytest.approx(outcome.times_s[k])
         assert np.all(np.isnan(outcome.estimate_um))
-    else:
+    else:  # needs loops/focus.py to fill FocusOutcome.t_focus_measurements / t_focus_s
         assert np.allclose(final(row), outcome.estimate_um, atol=1e-9)
-        assert row[C.T_FOCUS] == outcome.t_focus >= 0
-        assert outcome.iterations == outcome.t_focus  # stopped once in zone
+        assert outcome.t_focus >= 0
+        assert row[C.T_FOCUS_MEASUREMENTS] == outcome.t_focus_measurements > 0
+        assert row[C.T_FOCUS_S] == outcome.t_focus_s > 0
         assert row[C.MEASUREMENTS] < 7 * outcome.iterations  # no centre measurements
 
 

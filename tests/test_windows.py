@@ -53,6 +53,16 @@ def _click_queue_and_wait(qtbot, window):
     return blocker.args[0]
 
 
+def _check_t_focus_title(window, data):
+    """The intensity plot's title gives t_focus in measurements and in s, as the summary row
+    (needs loops/focus.py to fill FocusOutcome.t_focus_measurements / t_focus_s)."""
+    final = data.iloc[-1]
+    title = window.tab.intensity_plot.titleLabel.text
+    expected = (f"t_focus {int(final[C.T_FOCUS_MEASUREMENTS])} measurements "
+                f"({final[C.T_FOCUS_S]:.3g} s)")
+    assert final[C.T_FOCUS_MEASUREMENTS] > 0 and expected in title, title
+
+
 def _screenshot(qtbot, window, name):
     qtbot.wait(300)  # let the tab timers and the layout settle
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
@@ -96,11 +106,12 @@ def test_focus_window_draws_the_samples_and_the_estimate_of_the_default_method(q
     assert procedure.status == Procedure.FINISHED
     assert Path(experiment.data_filename).parent == tmp_path
     data = experiment.results.data
-    summary = data[C.T_FOCUS].notna()
+    summary = data[C.T_FOCUS_MEASUREMENTS].notna()
     assert summary.sum() == 1 and summary.iloc[-1]
     assert data[C.STATUS].iloc[-1] == "focused"
     steps = data[~summary].iloc[1:]  # the start row has no sample
     view = window.tab.views[0]
+    _check_t_focus_title(window, data)
     # one placed sample per iteration: its position and intensity are drawn
     cal = procedure.calibration()
     sx, sy = view.items["xy_samples"].getData()
@@ -136,7 +147,7 @@ def test_focus_window_runs_the_paper_step_and_draws_zone_and_force_map(qtbot, tm
     procedure = experiment.procedure
     assert procedure.status == Procedure.FINISHED
     data = experiment.results.data
-    summary = data[C.T_FOCUS].notna()
+    summary = data[C.T_FOCUS_MEASUREMENTS].notna()
     assert data[C.STATUS].iloc[-1] == "focused"
     steps = data[~summary]
 
@@ -146,6 +157,7 @@ def test_focus_window_runs_the_paper_step_and_draws_zone_and_force_map(qtbot, tm
     np.testing.assert_allclose(x, steps[C.ITERATION])
     np.testing.assert_allclose(y, steps[C.INTENSITY])
     assert view.state["outcome"] == "focused"
+    _check_t_focus_title(window, data)
     assert view.items["eps_line"].value() == pytest.approx(1 - procedure.eps)
     assert view.items["xy_samples"].getData()[0].size == 0  # samples: the Rate ±x/y/z
     assert view.state["estimate"] is None
@@ -250,7 +262,7 @@ def test_abort_mid_run_leaves_aborted_run_and_valid_csv(qtbot, tmp_path):
     assert experiment.procedure.status == Procedure.ABORTED
     assert window.abort_button.text() == "Resume"
     reloaded = Results.load(experiment.data_filename).data
-    steps = reloaded[reloaded[C.T_FOCUS].isna()]
+    steps = reloaded[reloaded[C.T_FOCUS_MEASUREMENTS].isna()]
     assert 5 <= len(steps) < 5000
     np.testing.assert_array_equal(steps[C.ITERATION], np.arange(len(steps)))
     assert np.isfinite(reloaded[[C.X, C.Y, C.Z]].to_numpy()).all()
@@ -317,9 +329,15 @@ def test_survey_window_scatter_by_outcome_and_histogram(qtbot, tmp_path):
     np.testing.assert_allclose(y, data.loc[finite, C.SNR])
     expected = {OUTCOME_COLORS.get(o, OTHER_OUTCOME_COLOR) for o in data.loc[finite, C.OUTCOME]}
     assert {p.brush().color().name() for p in points} == expected
-    focused = data[(data[C.OUTCOME] == "focused") & (data[C.T_FOCUS] >= 0)]
-    _, counts = view.items["histogram"].getData()
+    focused = data[(data[C.OUTCOME] == "focused") & (data[C.T_FOCUS_MEASUREMENTS] >= 0)]
+    edges, counts = view.items["histogram"].getData()
     assert counts.sum() == len(focused) > 0
+    # t_focus in measurements (the axis) and the median in measurements and s (the title)
+    assert window.tab.histogram_plot.getAxis("bottom").labelText == "t_focus (measurements)"
+    assert edges[-1] >= focused[C.T_FOCUS_MEASUREMENTS].max()
+    title = window.tab.histogram_plot.titleLabel.text
+    median_s = f"{focused[C.T_FOCUS_S].median():.3g} s"
+    assert "measurements (" in title and median_s in title, title
     _screenshot(qtbot, window, "survey.png")
 
 

@@ -254,11 +254,18 @@ def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
 
 def _describe_focus(procedure: Procedure, row: dict | None) -> str | None:
+    from ..loops.outcome import describe_t_focus
+
     if row is None:
         return None
-    return (f"focus ended {row.get(C.STATUS, '?')} (t_focus {row.get(C.T_FOCUS, '?')}, "
-            f"{row.get(C.REASON, '-')}) at x={_f(row.get(C.X))} y={_f(row.get(C.Y))} "
-            f"z={_f(row.get(C.Z))} µm, intensity {_f(row.get(C.INTENSITY), 3)}")
+    reason = str(row.get(C.REASON, "-") or "-")
+    why = f" ({reason})" if reason != "-" else ""
+    spent = describe_t_focus(row.get(C.MEASUREMENTS), row.get(C.ELAPSED))
+    spent = f" after {spent}" if spent != "-" else ""
+    t_focus = describe_t_focus(row.get(C.T_FOCUS_MEASUREMENTS), row.get(C.T_FOCUS_S))
+    return (f"focus ended {row.get(C.STATUS, '?')}{why}{spent}, t_focus {t_focus}, at "
+            f"x={_f(row.get(C.X))} y={_f(row.get(C.Y))} z={_f(row.get(C.Z))} µm, intensity "
+            f"{_f(row.get(C.INTENSITY), 3)}")
 
 
 def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:

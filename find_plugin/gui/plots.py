@@ -24,6 +24,7 @@ from ..core.calibration import Calibration
 from ..core.theory import force_map, optimal_parameters
 from ..core.zone import TargetZone
 from ..loops import columns as col
+from ..loops.outcome import describe_t_focus
 from .results_tab import (
     _FOREGROUND,
     ResultsTab,
@@ -196,7 +197,9 @@ class FocusTab(ResultsTab):
     def _draw(self, view: RunView, data) -> None:
         # A FocusProcedure ends with a summary row (t_focus filled, X/Y/Z = where the stage was
         # left): it is the zone centre and the trajectory's last point, not an intensity sample.
-        summary = np.isfinite(_column(data, col.T_FOCUS))
+        # (A file written before t_focus was counted in measurements has the iterations one.)
+        summary = (np.isfinite(_column(data, col.T_FOCUS_MEASUREMENTS))
+                   | np.isfinite(_column(data, col.LEGACY_T_FOCUS_ITERATIONS)))
         intensity = np.where(summary, np.nan, _column(data, col.INTENSITY))
         iteration = _column(data, col.ITERATION)
         x, y, z = (_column(data, c) for c in (col.X, col.Y, col.Z))
@@ -205,7 +208,9 @@ class FocusTab(ResultsTab):
         if summary.any() and col.STATUS in data:
             k = int(np.flatnonzero(summary)[-1])
             view.state["outcome"] = str(data[col.STATUS].iloc[k])
-            view.state["t_focus"] = int(_column(data, col.T_FOCUS)[k])
+            m = _column(data, col.T_FOCUS_MEASUREMENTS)[k]
+            view.state["t_focus"] = describe_t_focus(m, _column(data, col.T_FOCUS_S)[k])
+            view.state["t_focus_measurements"] = int(m) if np.isfinite(m) else -1
             self.intensity_plot.titleLabel.setText(
                 f"Intensity: {view.state['outcome']}, t_focus {view.state['t_focus']}",
                 color=_FOREGROUND)

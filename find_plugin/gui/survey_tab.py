@@ -3,7 +3,8 @@
 Four plots, redrawn from each run's CSV while it runs:
 
 - SNR vs I_max (kcps), one point per emitter coloured by outcome (the paper's Fig. 4);
-- the histogram of t_focus of the focused emitters;
+- the histogram of t_focus of the focused emitters, in measurements (the title gives the median
+  in measurements and in seconds);
 - the drift the survey measured and applied to each start (µm, x solid, y dashed, z dotted)
   against the survey clock (s);
 - the coarse map of a region survey (counts/s, µm axes, colour bar) read from the
@@ -21,6 +22,7 @@ import pyqtgraph as pg
 from pymeasure.display.Qt import QtCore, QtGui
 
 from ..loops import columns as col
+from ..loops.outcome import describe_t_focus
 from ..reports.reader import read_candidates, read_map
 from .results_tab import (
     _FOREGROUND,
@@ -56,13 +58,15 @@ def sibling_files(csv_path: str | Path) -> tuple[Path, Path]:
 class SurveyTab(ResultsTab):
     """Survey run: outcomes (SNR vs I_max), t_focus histogram, drift vs time, coarse map."""
 
+    HISTOGRAM_TITLE = "t_focus of focused emitters"
+
     def __init__(self, name: str = "FiND survey", refresh_time: float = 1.0, parent=None):
         super().__init__(name, refresh_time=refresh_time, parent=parent)
 
     def _build_plots(self) -> None:
         self.scatter_plot = self._plot(0, 0, "SNR vs I_max by outcome", "I_max (kcps)", "SNR")
-        self.histogram_plot = self._plot(0, 1, "t_focus of focused emitters",
-                                         "t_focus (iterations)", "Emitters")
+        self.histogram_plot = self._plot(0, 1, self.HISTOGRAM_TITLE,
+                                         "t_focus (measurements)", "Emitters")
         self.drift_plot = self._plot(1, 0, "Drift applied to the starts", "Time (s)",
                                      "Drift (µm)")
         self.map_plot = self._plot(1, 1, "Coarse map", "x (µm)", "y (µm)")
@@ -125,16 +129,7 @@ class SurveyTab(ResultsTab):
         brushes = [pg.mkBrush(c) for c, k in zip(colors, keep, strict=True) if k]
         view.items["scatter"].setData(i_max_kcps[keep], snr[keep], brush=brushes)
         view.state["outcomes"] = outcomes
-        t_focus = _column(data, col.T_FOCUS)
-        focused = np.array([o == "focused" for o in outcomes], dtype=bool)
-        values = t_focus[focused & np.isfinite(t_focus) & (t_focus >= 0)]
-        if len(values):
-            edges = np.arange(-0.5, values.max() + 1.5, 1.0)
-            counts, edges = np.histogram(values, bins=edges)
-            view.items["histogram"].setData(edges, counts)
-        else:
-            view.items["histogram"].clear()
-        view.state["t_focus"] = values
+        self._draw_histogram(view, data, outcomes)
         time_s = _column(data, col.TIME)
         for name, _ in _DRIFT_STYLES:
             view.items[name].setData(*_finite(time_s, _column(data, name)))
@@ -143,6 +138,30 @@ class SurveyTab(ResultsTab):
         view.items["final"].setData(x[shown], y[shown], pen=[
             pg.mkPen(c, width=2) for c, k in zip(colors, shown, strict=True) if k])
         self._draw_map(view)
+
+    def _draw_histogram(self, view: RunView, data, outcomes: list[str]) -> None:
+        """The t_focus (measurements) of the focused emitters; the title gives the median in
+        measurements and seconds (of the latest run drawn)."""
+        t_focus = _column(data, col.T_FOCUS_MEASUREMENTS)
+        seconds = _column(data, col.T_FOCUS_S)
+        focused = np.array([o == "focused" for o in outcomes], dtype=bool)
+        keep = focused & np.isfinite(t_focus) & (t_focus >= 0)
+        values = t_focus[keep]
+        if len(values):
+            width = max(1.0, float(np.ceil((values.max() + 1) / 40)))  # <= ~40 integer bins
+            edges = np.arange(-0.5, values.max() + width + 0.5, width)
+            counts, edges = np.histogram(values, bins=edges)
+            view.items["histogram"].setData(edges, counts)
+            finite_s = seconds[keep][np.isfinite(seconds[keep])]
+            median_s = float(np.median(finite_s)) if finite_s.size else np.nan
+            title = (f"{self.HISTOGRAM_TITLE}: median "
+                     f"{describe_t_focus(np.median(values), median_s)}")
+        else:
+            view.items["histogram"].clear()
+            title = self.HISTOGRAM_TITLE
+        self.histogram_plot.titleLabel.setText(title, color=_FOREGROUND)
+        view.state["t_focus"] = values
+        view.state["t_focus_s"] = seconds[keep]
 
     def _draw_map(self, view: RunView) -> None:
         """Show the coarse map beside the run's CSV (re-read only when the file changed)."""

@@ -46,7 +46,16 @@ TRACK_COLUMNS = [ITERATION, ELAPSED, X, Y, Z, RATE, INTENSITY, VX, VY, VZ, REFOC
 NAME = "Name"
 START_X, START_Y, START_Z = "Start x (um)", "Start y (um)", "Start z (um)"  # as listed
 FINAL_X, FINAL_Y, FINAL_Z = "Final x (um)", "Final y (um)", "Final z (um)"
-T_FOCUS = "t_focus"  # iterations to first reach the zone (-1: never)
+# t_focus, the cost of reaching the target zone, in the units a user can compare across
+# methods (an iteration is one measurement for ml-placed, seven for FiND-6): the dwells counted
+# up to and including the iteration first in zone (-1: never), and the seconds from the start
+# of the focus run to then (NaN: never). A survey counts from the start of the emitter's
+# (last) focus run: its probe, search, transit and trace are in Measurements / Duration.
+T_FOCUS_MEASUREMENTS = "t_focus measurements"  # no "(unit)": Pint has no unit "measurements"
+T_FOCUS_S = "t_focus (s)"
+#: the column files written before these two had: t_focus in ITERATIONS (never written now;
+#: readers take a file that has only this one as one without t_focus)
+LEGACY_T_FOCUS_ITERATIONS = "t_focus"
 OUTCOME = "Outcome"  # focused / not focused / bleached / lost / not found / error
 I_MAX = "I_max (cps)"
 SNR = "SNR"
@@ -65,13 +74,14 @@ SEARCH = "Search"  # why a search ran and how it ended ("-": none)
 # MEASUREMENTS ("Measurements", above): dwells at the emitter outside the search and the trace
 METHOD = "Method"  # the focusing method's registered name
 # FALLBACK ("Fallback", above): why the method fell back to the six-point step
-SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z, T_FOCUS, OUTCOME,
-                  I_MAX, SNR, REASON, TIME, DURATION, FOCUS_TIME, DRIFT_X, DRIFT_Y, DRIFT_Z,
-                  SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
+SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z,
+                  T_FOCUS_MEASUREMENTS, T_FOCUS_S, OUTCOME, I_MAX, SNR, REASON, TIME, DURATION,
+                  FOCUS_TIME, DRIFT_X, DRIFT_Y, DRIFT_Z, SEARCH_MEASUREMENTS, SEARCH,
+                  MEASUREMENTS, METHOD, FALLBACK]
 #: survey columns holding text (the others are numbers)
 SURVEY_TEXT_COLUMNS = frozenset({NAME, OUTCOME, REASON, SEARCH, METHOD, FALLBACK})
 #: survey columns holding integers
-SURVEY_INT_COLUMNS = frozenset({T_FOCUS, SEARCH_MEASUREMENTS, MEASUREMENTS})
+SURVEY_INT_COLUMNS = frozenset({T_FOCUS_MEASUREMENTS, SEARCH_MEASUREMENTS, MEASUREMENTS})
 
 # -- discovery: the candidate list (an emitter list with extra columns) and the coarse map --
 CAND_NAME, CAND_X, CAND_Y, CAND_Z = "name", "x_um", "y_um", "z_um"

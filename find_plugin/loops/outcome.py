@@ -8,6 +8,7 @@ counts/s, times in s.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -28,6 +29,7 @@ class Status(str, Enum):
     START = "start"
     SEARCHING = "searching"
     IN_ZONE = "in zone"
+    CONFIRMING = "confirming"  # the final check's rounds (centre and probes at +-1 sigma)
     TRACKING = "tracking"
     REFOCUSING = "refocusing"
     # outcomes of a tracking run
@@ -57,11 +59,51 @@ class Ending(Enum):
     SERVO_OFF = "servo off"
     NOT_SETTLED = "not settled"  # the stage did not reach a target in time
     HARDWARE_FAULT = "hardware fault"  # a link the recovery could not mend
+    NOT_CONFIRMED = "not confirmed"  # the final check did not confirm the focus
+    CALIBRATION = "calibration contradicted"  # the counts contradict the calibration
 
     @property
     def hardware_state(self) -> bool:
         """Get whether the hardware, not the emitter, ended the run (a survey must stop)."""
         return self in (Ending.SERVO_OFF, Ending.HARDWARE_FAULT)
+
+
+def format_seconds(seconds) -> str:
+    """Return a duration for people: "0.52 s", "12.3 s", "1234 s" ("? s" when unknown)."""
+    try:
+        value = float(seconds)
+    except (TypeError, ValueError):
+        return "? s"
+    if not math.isfinite(value):
+        return "? s"
+    return f"{value:.3g} s" if abs(value) < 1000 else f"{value:.0f} s"
+
+
+def count_measurements(n) -> str:
+    """Return "1 measurement" / "17 measurements"."""
+    n = int(n)
+    return f"{n} measurement" + ("" if n == 1 else "s")
+
+
+def describe_t_focus(measurements, seconds) -> str:
+    """Return t_focus for people: "17 measurements (0.52 s)", or "-" when never in zone.
+
+    ``measurements``: dwells up to the iteration first in zone (-1, NaN, None or "" when never);
+    ``seconds``: the time it took (NaN when unknown). Every summary line, window and report
+    says t_focus this way, whatever the method (an iteration of FiND-6 is seven measurements,
+    one of ``ml-placed`` one)."""
+    try:
+        m = float(measurements)
+    except (TypeError, ValueError):
+        return "-"
+    if not (math.isfinite(m) and m >= 0):
+        return "-"
+    try:
+        s = float(seconds)
+    except (TypeError, ValueError):
+        s = math.nan
+    text = count_measurements(round(m))
+    return f"{text} ({format_seconds(s)})" if math.isfinite(s) else text
 
 
 @dataclass
@@ -73,8 +115,10 @@ class FocusOutcome:
     motion refused, hardware fault, ...). ``fault``: the hardware-state exception that ended
     the run (an :class:`~.recovery.InstrumentFault` after a failed recovery, or servo off),
     else None: a caller running many emitters should stop, not go on to the next one.
-    ``t_focus``: first iteration flagged in zone (-1: never). ``trajectory_um`` (T+1, 3) and
-    ``centre_rates_cps`` (T+1,) are the centre position and rate at iterations 0..T.
+    ``t_focus``: first iteration flagged in zone (-1: never): an iteration is one measurement for
+    ``ml-placed`` and seven for FiND-6, so what a user reads is ``t_focus_measurements`` and
+    ``t_focus_s``. ``trajectory_um`` (T+1, 3) and ``centre_rates_cps`` (T+1,) are the centre
+    position and rate at iterations 0..T.
     """
 
     status: Status
@@ -104,6 +148,11 @@ class FocusOutcome:
     #: why the run fell back from its model-based method to the paper's six-point step ("" if
     #: it did not)
     fallback: str = ""
+    #: t_focus in measurements: the dwells (samples and centre measurements) counted up to and
+    #: including the iteration first flagged in zone (-1: never)
+    t_focus_measurements: int = -1
+    #: t_focus in seconds: from the run's start to the end of that iteration (NaN: never)
+    t_focus_s: float = float("nan")
 
     @property
     def focused(self) -> bool:
@@ -114,9 +163,10 @@ class FocusOutcome:
         """Return a one-line human summary."""
         x, y, z = self.final_um
         why = "" if self.focused else f" ({self.reason})"
-        t_focus = self.t_focus if self.t_focus >= 0 else "-"
-        return (f"{self.status}{why} after {self.iterations} iterations, t_focus {t_focus}, "
-                f"final position ({x:.4f}, {y:.4f}, {z:.4f}) µm, intensity "
+        t_focus = describe_t_focus(self.t_focus_measurements, self.t_focus_s)
+        return (f"{self.status}{why} after {count_measurements(self.measurements)} in "
+                f"{format_seconds(self.elapsed_s)} ({self.iterations} iterations), t_focus "
+                f"{t_focus}, final position ({x:.4f}, {y:.4f}, {z:.4f}) µm, intensity "
                 f"{self.final_intensity:.3f}" + (f"; fell back to FiND-6: {self.fallback}"
                                                   if self.fallback else ""))
 

@@ -44,7 +44,7 @@ from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
 from .lost_start import DEFAULT_SEARCH_RADIUS
-from .outcome import Status
+from .outcome import Status, count_measurements, describe_t_focus, format_seconds
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
@@ -110,6 +110,12 @@ class SurveyOutcome:
         stop = " (stopped)" if self.stopped else ""
         if self.error:
             stop = f" (stopped by a hardware fault: {self.error})"
+        focused = [r for r in self.rows if r[C.OUTCOME] == Status.FOCUSED
+                   and r.get(C.T_FOCUS_MEASUREMENTS, -1) >= 0]
+        if focused:
+            extra += "; median t_focus " + describe_t_focus(
+                np.median([r[C.T_FOCUS_MEASUREMENTS] for r in focused]),
+                np.median([r.get(C.T_FOCUS_S, math.nan) for r in focused]))
         return f"survey of {len(self.rows)} emitters{stop}: {parts or 'none'}{extra}"
 
 
@@ -122,11 +128,13 @@ def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s
          focus_time_s: float, drift_um, method: str) -> dict:
     start, final = target.position, np.asarray(res.final_um, dtype=float)
     drift = np.asarray(drift_um, dtype=float)
-    t_focus = res.t_focus if res.status == Status.FOCUSED else -1
+    focused = res.status == Status.FOCUSED
     return {C.NAME: target.name,
             C.START_X: float(start[0]), C.START_Y: float(start[1]), C.START_Z: float(start[2]),
             C.FINAL_X: float(final[0]), C.FINAL_Y: float(final[1]), C.FINAL_Z: float(final[2]),
-            C.T_FOCUS: int(t_focus), C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
+            C.T_FOCUS_MEASUREMENTS: int(res.t_focus_measurements) if focused else -1,
+            C.T_FOCUS_S: float(res.t_focus_s) if focused else math.nan,
+            C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
             C.SNR: float(res.snr), C.REASON: clean_text(res.reason) or "-",
             C.TIME: float(time_s), C.DURATION: float(duration_s),
             C.FOCUS_TIME: float(focus_time_s),
@@ -284,10 +292,12 @@ def survey(
                    focus_time_s=focus_time - t0, drift_um=correction, method=parameters.method)
         result.rows.append(row)
         done.add(target.name)
-        log.info("survey: emitter %s: %s, t_focus %s (the survey's verdict: %d fixed focus "
-                 "iterations, then the trace at the averaged position)%s", target.name,
-                 row[C.OUTCOME], row[C.T_FOCUS] if row[C.T_FOCUS] >= 0 else "-",
-                 max_iterations, "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
+        log.info("survey: emitter %s: %s, t_focus %s; the emitter took %s (probe, search, "
+                 "focus) and %s%s", target.name, row[C.OUTCOME],
+                 describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
+                 count_measurements(row[C.MEASUREMENTS] + row[C.SEARCH_MEASUREMENTS]),
+                 format_seconds(row[C.DURATION]),
+                 "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
         if on_emitter is not None:
             on_emitter(row)
     log.info("%s", result.summary())

@@ -12,7 +12,9 @@ Steps (positions in µm, rates in counts/s, times in s):
    = mean rate - background, SNR = mean / std of the raw trace;
 5. judge: no signal in the trace -> bleached or not found; a centre method's t_focus is the
    paper's retrospective one (with the measured I_max), a model-based method's is the run's own
-   (its posterior reached the zone);
+   (its posterior reached the zone); either iteration is given as the focus run's measurements
+   up to and including it and the seconds from the run's start (what a user compares across
+   methods: an iteration is seven measurements of FiND-6 and one of ``ml-placed``);
 6. when the emitter was not focused and no search ran yet (FiND could not climb from the start),
    search around the start once and, on a hit, focus again from there.
 
@@ -29,6 +31,7 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.parameters import RunParameters
+from . import columns as C
 from .focus import focus, retrospective_t_focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal
 from .outcome import Ending, FocusOutcome, Status
@@ -73,7 +76,11 @@ class EmitterResult:
 
     status: Status
     final_um: np.ndarray
-    t_focus: int = -1
+    t_focus: int = -1  # the iteration of the (last) focus run first in zone (-1: never)
+    #: t_focus as the focus run's measurements up to and including that iteration (-1: never)
+    t_focus_measurements: int = -1
+    #: t_focus as the seconds from the focus run's start to the end of that iteration
+    t_focus_s: float = math.nan
     i_max: float = math.nan
     snr: float = math.nan
     reason: str = ""
@@ -122,6 +129,7 @@ class _Emitter:
         self.measurements = 0
         self.searched: SearchResult | None = None
         self.search_text = "-"
+        self.run_measurements: dict[int, int] = {}  # iteration -> the focus run's dwells
 
     def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
         sm = self.searched.measurements if self.searched is not None else 0
@@ -188,17 +196,35 @@ class _Emitter:
 
     def _focus(self) -> FocusOutcome:
         s = self.s
+        self.run_measurements = {}
         outcome = focus(self.transit, self.counter, self.cal, parameters=s.parameters,
                         max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
                         max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
                         lost_threshold=None, should_stop=self.should_stop,
-                        settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now))
+                        settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now),
+                        on_iteration=self._count)
         if outcome.fault is not None:
             raise outcome.fault
         if outcome.ending is Ending.STOPPED:
             raise _Stopped
         self.measurements += int(outcome.measurements)
         return outcome
+
+    def _count(self, row: dict) -> None:
+        """Record the focus run's measurements after iteration ``row[Iteration]``."""
+        self.run_measurements[int(row[C.ITERATION])] = int(row[C.MEASUREMENTS])
+
+    def _retrospective_cost(self, outcome: FocusOutcome, t_focus: int) -> dict:
+        """Return the retrospective t_focus, iteration ``t_focus`` of ``outcome``, as the
+        t_focus fields of a result: the run's measurements up to and including that iteration
+        (counted by the run's rows) and the seconds from the run's start (its ``times_s``)."""
+        if t_focus not in self.run_measurements:
+            return {"t_focus": int(t_focus)}
+        times = np.asarray(outcome.times_s, dtype=float)
+        seconds = float(times[t_focus]) if t_focus < times.size else math.nan
+        return {"t_focus": int(t_focus),
+                "t_focus_measurements": int(self.run_measurements[t_focus]),
+                "t_focus_s": seconds}
 
     def _attempt(self, focus_from: np.ndarray) -> EmitterResult:
         """Focus from ``focus_from`` (the stage is there), move to the position, trace, judge."""
@@ -251,19 +277,22 @@ class _Emitter:
             return self._result(status, here, f"no signal at focus (trace {mean:.4g} counts/s; "
                                 f"background {bg:.4g})", i_max=i_max, snr=snr,
                                 searchable=True, **extra)
+        spent = f"{outcome.iterations} iterations ({outcome.measurements} measurements)"
         if s.wants_centre:
             t_focus, _ = retrospective_t_focus(traj, rates, cal, i_max, s.parameters.eps,
                                                s.n_average)
-            why = f"intensity never reached 1 - eps in {outcome.iterations} iterations"
-        else:
+            cost = self._retrospective_cost(outcome, int(t_focus))
+            why = f"intensity never reached 1 - eps in {spent}"
+        else:  # the run's own t_focus, in its own measurements and seconds
             t_focus = int(outcome.t_focus)
+            cost = {"t_focus": t_focus, "t_focus_measurements": outcome.t_focus_measurements,
+                    "t_focus_s": outcome.t_focus_s}
             why = (f"the estimate never reached the target zone with probability >= 0.95 in "
-                   f"{outcome.iterations} iterations")
+                   f"{spent}")
         if t_focus < 0:
             return self._result(Status.NOT_FOCUSED, here, why, i_max=i_max, snr=snr,
                                 searchable=True, **extra)
-        return self._result(Status.FOCUSED, here, "", t_focus=int(t_focus), i_max=i_max,
-                            snr=snr, **extra)
+        return self._result(Status.FOCUSED, here, "", i_max=i_max, snr=snr, **cost, **extra)
 
 
 class _Clock:

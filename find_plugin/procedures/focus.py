@@ -26,7 +26,8 @@ class FocusProcedure(FindProcedure):
     ``FocusWindow.queue_emitters``).
 
     The last row is a summary: Status is the outcome (focused / not focused / bleached / lost /
-    not found), t_focus and Reason are filled, X/Y/Z is where the stage was left.
+    not found), t_focus (in measurements and in s) and Reason are filled, X/Y/Z is where the
+    stage was left.
     """
 
     max_iterations = IntegerParameter("Max iterations", default=60, minimum=1, maximum=100000)
@@ -44,7 +45,7 @@ class FocusProcedure(FindProcedure):
     transit_step = FloatParameter("Transit step", units="um", default=10.0, minimum=0.01,
                                   maximum=100.0)
 
-    DATA_COLUMNS = [*C.FOCUS_COLUMNS, C.T_FOCUS, C.REASON]
+    DATA_COLUMNS = [*C.FOCUS_COLUMNS, C.T_FOCUS_MEASUREMENTS, C.T_FOCUS_S, C.REASON]
 
     def _validate_more(self) -> None:
         """The emitter name is a CSV-safe label (as in an emitter list)."""
@@ -129,7 +130,8 @@ def summary_row(outcome) -> dict:
            C.X: x, C.Y: y, C.Z: z, C.RATE: float(rate),
            C.INTENSITY: float(outcome.final_intensity), C.STEP: 0.0,
            C.IN_ZONE: float(outcome.focused), C.STATUS: str(outcome.status),
-           C.T_FOCUS: int(outcome.t_focus),
+           C.T_FOCUS_MEASUREMENTS: int(outcome.t_focus_measurements),
+           C.T_FOCUS_S: float(outcome.t_focus_s),
            C.REASON: " ".join(str(outcome.reason).replace(",", ";").split()) or "-",
            C.MEASUREMENTS: int(outcome.measurements),
            C.FALLBACK: " ".join(str(outcome.fallback).replace(",", ";").split()) or "-"}

@@ -17,7 +17,13 @@ from ..loops.outcome import Status as _Status
 NAME = _L.NAME
 START_X, START_Y, START_Z = _L.START_X, _L.START_Y, _L.START_Z
 FINAL_X, FINAL_Y, FINAL_Z = _L.FINAL_X, _L.FINAL_Y, _L.FINAL_Z
-T_FOCUS = _L.T_FOCUS  # iterations to first reach the target zone (-1: never)
+# t_focus: the focus run's measurements up to and including the iteration first in the target
+# zone (-1: never) and the seconds from its start to then (absent from files written before)
+T_FOCUS_MEASUREMENTS = _L.T_FOCUS_MEASUREMENTS
+T_FOCUS_S = _L.T_FOCUS_S
+#: what older files have instead: t_focus in iterations (not comparable across methods: one
+#: measurement for ml-placed, seven for FiND-6), read as text and not shown
+LEGACY_T_FOCUS_ITERATIONS = _L.LEGACY_T_FOCUS_ITERATIONS
 OUTCOME = _L.OUTCOME
 I_MAX = _L.I_MAX  # counts/s
 SNR = _L.SNR

@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
 
+from ..loops.outcome import describe_t_focus
 from . import columns as C
 from .reader import Candidates, CoarseMap
 
@@ -72,9 +73,12 @@ def snr_scatter(i_max_kcps: np.ndarray, snr: np.ndarray, outcomes: Sequence[str]
     return fig
 
 
-def t_focus_histogram(t_focus: np.ndarray, quantile_90: float) -> Figure:
-    """Return the histogram of t_focus (iterations, focused emitters) with the 90 % quantile
-    ``quantile_90`` (iterations) as a dashed line."""
+def t_focus_histogram(t_focus: np.ndarray, quantile_90: float,
+                      t_focus_s: np.ndarray | None = None,
+                      quantile_90_s: float | None = None) -> Figure:
+    """Return the histogram of t_focus in measurements (focused emitters) with the 90 % quantile
+    ``quantile_90`` (measurements) as a dashed line; ``t_focus_s`` (s, the same emitters) and
+    ``quantile_90_s`` (s) give the seconds in the title and the legend."""
     fig = new_figure()
     ax = fig.add_subplot()
     top = int(np.ceil(t_focus.max())) if t_focus.size else 1
@@ -82,10 +86,14 @@ def t_focus_histogram(t_focus: np.ndarray, quantile_90: float) -> Figure:
     ax.hist(t_focus, bins=bins, color=C.OUTCOME_COLOURS[C.FOCUSED], edgecolor="black",
             linewidth=0.4)
     ax.axvline(quantile_90, color="#1f4e9c", linestyle="--", linewidth=1.5,
-               label=f"90 % within {quantile_90:g} iterations")
-    ax.set_xlabel("t_focus (iterations)")
+               label="90 % within " + describe_t_focus(quantile_90, quantile_90_s))
+    ax.set_xlabel("t_focus (measurements)")
     ax.set_ylabel("emitters")
-    ax.set_title(f"Iterations to focus ({t_focus.size} focused emitters)")
+    seconds = np.asarray(t_focus_s if t_focus_s is not None else [], dtype=float)
+    seconds = seconds[np.isfinite(seconds)]
+    median = describe_t_focus(float(np.median(t_focus)) if t_focus.size else -1,
+                              float(np.median(seconds)) if seconds.size else float("nan"))
+    ax.set_title(f"Measurements to focus ({t_focus.size} focused emitters; median {median})")
     ax.legend(fontsize=8)
     return fig
 

@@ -1,9 +1,10 @@
 """A self-contained HTML report of a survey: one file, figures embedded as PNG data URIs.
 
-Contents: the paper's Fig. 4 scatter (SNR vs I_max by outcome), the t_focus histogram with its
-90 % quantile, the coarse map with the candidates coloured by outcome (when a map is given),
-the drift estimate against time (when the CSV has drift columns), and tables of outcomes and
-time spent. A column an older CSV lacks skips its figure or table line with a note.
+Contents: the paper's Fig. 4 scatter (SNR vs I_max by outcome), the t_focus histogram (in
+measurements, with seconds: units that mean the same for every method) with its 90 % quantile,
+the coarse map with the candidates coloured by outcome (when a map is given), the drift
+estimate against time (when the CSV has drift columns), and tables of outcomes and time spent.
+A column an older CSV lacks skips its figure or table line with a note.
 
 Command line: ``python -m find_plugin.reports.survey_report CSV [--map M] [--candidates C]
 [--output HTML] [--title T]`` (exit 2 with a one-line error on bad input).
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..loops.outcome import describe_t_focus
 from . import columns as C
 from .reader import Candidates, CoarseMap, SurveyTable, read_candidates, read_map, read_survey_csv
 
@@ -39,19 +41,26 @@ class TimeLine:
 
 @dataclass
 class SurveySummary:
-    """What the report's tables show (times in s, t_focus in iterations)."""
+    """What the report's tables show (times in s, t_focus in measurements and in s).
+
+    ``focused_t_focus`` (measurements) and ``focused_t_focus_s`` (s, NaN where unknown) are
+    those of the same focused emitters; the quantiles are in measurements and, ``..._s``, in s
+    (each over its own values)."""
 
     n_rows: int
     outcome_counts: dict[str, int]
-    has_t_focus: bool
+    has_t_focus: bool  # the file has the t_focus measurements column
     focused_t_focus: np.ndarray
     t_focus_q90_focused: float | None  # 90 % quantile over the focused emitters
-    t_focus_q90_all: float | None  # iterations within which 90 % of ALL rows were focused
+    t_focus_q90_all: float | None  # measurements within which 90 % of ALL rows were focused
     times: list[TimeLine] = field(default_factory=list)
     search: list[tuple[str, str]] = field(default_factory=list)  # (label, value) lines
     methods: dict[str, int] = field(default_factory=dict)
     fallbacks: int | None = None
     notes: list[str] = field(default_factory=list)
+    focused_t_focus_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    t_focus_q90_focused_s: float | None = None
+    t_focus_q90_all_s: float | None = None
 
 
 def outcome_labels(table: SurveyTable) -> list[str]:
@@ -99,20 +108,32 @@ def survey_summary(table: SurveyTable, cmap: CoarseMap | None = None) -> SurveyS
         notes.append(f"no {C.OUTCOME!r} column: every row counts as 'unknown'")
     counts = {o: labels.count(o) for o in C.ordered_outcomes(labels)}
 
-    focused_t = np.zeros(0)
-    q90_focused = q90_all = None
-    if table.has(C.T_FOCUS):
-        t = table.numbers[C.T_FOCUS]
+    focused_t = focused_s = np.zeros(0)
+    q90_focused = q90_all = q90_focused_s = q90_all_s = None
+    if table.has(C.T_FOCUS_MEASUREMENTS):
+        t = table.numbers[C.T_FOCUS_MEASUREMENTS]
         ok = np.isfinite(t) & (t >= 0)
         if table.has(C.OUTCOME):
             ok &= np.asarray(labels, dtype=object) == C.FOCUSED
         focused_t = t[ok]
+        focused_s = (table.numbers[C.T_FOCUS_S][ok] if table.has(C.T_FOCUS_S)
+                     else np.full(focused_t.size, np.nan))
+        known_s = focused_s[np.isfinite(focused_s)]
         q90_focused = inverted_cdf_quantile(focused_t, QUANTILE)
+        q90_focused_s = inverted_cdf_quantile(known_s, QUANTILE)
         need = math.ceil(QUANTILE * n - 1e-9)
         if n and focused_t.size >= need:
             q90_all = float(np.sort(focused_t)[need - 1]) if need > 0 else 0.0
+        if n and known_s.size >= need:
+            q90_all_s = float(np.sort(known_s)[need - 1]) if need > 0 else 0.0
+    elif table.has(C.LEGACY_T_FOCUS_ITERATIONS):
+        notes.append(f"no {C.T_FOCUS_MEASUREMENTS!r} column (a file written before t_focus "
+                     f"was counted in measurements; its {C.LEGACY_T_FOCUS_ITERATIONS!r} column "
+                     "counts iterations, seven measurements of FiND-6 but one of ml-placed): "
+                     "t_focus histogram and quantiles skipped")
     else:
-        notes.append(f"no {C.T_FOCUS!r} column: t_focus histogram and quantiles skipped")
+        notes.append(f"no {C.T_FOCUS_MEASUREMENTS!r} column: t_focus histogram and quantiles "
+                     "skipped")
 
     times: list[TimeLine] = []
     total: float | None = None
@@ -173,8 +194,9 @@ def survey_summary(table: SurveyTable, cmap: CoarseMap | None = None) -> SurveyS
     if table.has(C.FALLBACK):
         fallbacks = sum(1 for f in table.text[C.FALLBACK]
                         if f.strip().lower() not in ("", "0", "false", "no", "-", "none", "nan"))
-    return SurveySummary(n, counts, table.has(C.T_FOCUS), focused_t, q90_focused, q90_all,
-                         times, search, methods, fallbacks, notes)
+    return SurveySummary(n, counts, table.has(C.T_FOCUS_MEASUREMENTS), focused_t, q90_focused,
+                         q90_all, times, search, methods, fallbacks, notes, focused_s,
+                         q90_focused_s, q90_all_s)
 
 
 # -- figures ---------------------------------------------------------------------------------
@@ -215,10 +237,13 @@ def _histogram(summary: SurveySummary, notes: list[str]) -> ReportFigure | None:
     if summary.t_focus_q90_focused is None:
         notes.append("no focused emitter with a t_focus: histogram skipped")
         return None
-    fig = figures.t_focus_histogram(summary.focused_t_focus, summary.t_focus_q90_focused)
+    fig = figures.t_focus_histogram(summary.focused_t_focus, summary.t_focus_q90_focused,
+                                    summary.focused_t_focus_s, summary.t_focus_q90_focused_s)
+    within = describe_t_focus(summary.t_focus_q90_focused, summary.t_focus_q90_focused_s)
     return ReportFigure("fig-tfocus", f"t_focus of the {summary.focused_t_focus.size} focused "
-                        f"emitters; dashed: 90 % of them within "
-                        f"{summary.t_focus_q90_focused:g} iterations.", figures.png_data_uri(fig))
+                        f"emitters in measurements (dwells of the focus run until it was first "
+                        f"in the target zone); dashed: 90 % of them within {within}.",
+                        figures.png_data_uri(fig))
 
 
 def _map(table: SurveyTable, labels: list[str], cmap: CoarseMap | None,
@@ -313,15 +338,22 @@ def _outcome_table(summary: SurveySummary) -> str:
 
 
 def _focus_table(summary: SurveySummary) -> str:
-    lines = []
+    """t_focus in measurements and, where the file has them, in s (every method alike)."""
+    seconds = summary.focused_t_focus_s[np.isfinite(summary.focused_t_focus_s)]
+    lines: list[tuple[str, float | None]] = []
     if summary.t_focus_q90_focused is not None:
-        lines.append(("90 % of the focused emitters within (iterations)",
-                      summary.t_focus_q90_focused))
-        lines.append(("median t_focus of the focused emitters (iterations)",
-                      float(np.median(summary.focused_t_focus))))
+        lines += [("90 % of the focused emitters within (measurements)",
+                   summary.t_focus_q90_focused),
+                  ("90 % of the focused emitters within (s)", summary.t_focus_q90_focused_s),
+                  ("median t_focus of the focused emitters (measurements)",
+                   float(np.median(summary.focused_t_focus))),
+                  ("median t_focus of the focused emitters (s)",
+                   float(np.median(seconds)) if seconds.size else None)]
     if summary.has_t_focus and summary.n_rows:
-        lines.append(("90 % of all emitters focused within (iterations)",
-                      summary.t_focus_q90_all))
+        lines += [("90 % of all emitters focused within (measurements)", summary.t_focus_q90_all),
+                  ("90 % of all emitters focused within (s)", summary.t_focus_q90_all_s)]
+    if not seconds.size:  # no seconds recorded: no (s) lines rather than "not reached"
+        lines = [line for line in lines if not line[0].endswith("(s)")]
     if not lines:
         return ""
     body = "".join(
