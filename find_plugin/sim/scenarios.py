@@ -15,6 +15,10 @@ dwell gives N = 400 and SNR = 20. This is the paper's noise model (intensity nor
 I_max, noise std 1/SNR); it equals mean/std of the raw in-focus trace when B << N (all scenarios
 except "dim", whose noise comes mostly from a strong background, and "blinking", whose raw trace
 also contains the off periods: there ``target_snr`` is the SNR while on).
+
+:func:`scenario_calibration` is the one place that derives a scenario's own calibration (what a
+user who calibrated that sample would have): the command line and the Procedures use it on the
+simulator for every calibration value the user did not give.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..core.calibration import Calibration
 from .field import FieldSpec, coarse_positions_um, emitter_list_csv, field_emitters, random_field
 from .sample import PAPER_SIGMA_UM, Detector, Drift, Emitter, Sample, background_for_snr
 
@@ -302,6 +307,32 @@ _SCENARIOS: dict[str, Callable[[int], Scenario]] = {
     "field": _field,
     "paper-field": _paper_field,
 }
+
+
+def scenario_calibration(scenario: Scenario, dwell_s: float | None = None) -> Calibration:
+    """Return the calibration a user who calibrated ``scenario``'s sample would have.
+
+    The emitter's PSF sigma per axis (µm), its peak rate I_max above background and the
+    background (laser background plus dark counts), both as the detector measures them (dead
+    time included), in counts/s, for ``dwell_s`` (s; default the scenario's own). I_max is
+    that of the emitter while on (a blinking emitter's "on" brightness). A field of several
+    emitters (emitters of unknown brightness, surveyed with a brightness prior N(1, 1) in units
+    of I_max) gives the 90th percentile of their I_max, so that the prior covers the dim end
+    within 1 sd and the brightest within about 0.3 sd (for the default field, 25-250 kcps
+    log-uniform, about 200 kcps: the survey benchmark's nominal emitter), and the median sigma
+    per axis.
+    """
+    sample = scenario.sample
+    detector = sample.detector
+    emitters = scenario.emitters or sample.emitters
+    base = detector.saturate(sample.background_cps + detector.dark_cps)
+    peaks = [detector.saturate(e.peak_rate_cps + sample.background_cps + detector.dark_cps)
+             - base for e in emitters]
+    sigma = np.median(np.array([np.asarray(e.sigma_um, dtype=float) for e in emitters]), axis=0)
+    return Calibration(sigma_um=tuple(float(v) for v in sigma),
+                       peak_rate_cps=float(np.percentile(peaks, 90)) if len(peaks) > 1
+                       else float(peaks[0]), background_cps=float(base),
+                       dwell_s=float(scenario.dwell_s if dwell_s is None else dwell_s))
 
 
 def scenario_names() -> list[str]:
