@@ -21,6 +21,10 @@ def test_focus_procedure_auto_calibrates_then_focuses(tmp_path):
     np.testing.assert_allclose(cal.sigma_um, PAPER_SIGMA_UM, rtol=0.10)
     assert cal.peak_rate_cps == pytest.approx(emitter.peak_rate_cps, rel=0.10)
     assert proc.auto_snr == pytest.approx(truth.target_snr, rel=0.15)
-    assert proc.snr_used == pytest.approx(proc.auto_snr)
+    # the default keeps its photon-count model: the measured calibration's counts, not the SNR
+    params = proc.run_parameters()
+    assert params.knowledge.snr is None
+    assert params.knowledge.photons == pytest.approx(cal.photons_at_peak)
+    assert proc.snr_used == pytest.approx(cal.shot_noise_snr)
     assert proc.outcome.focused
     assert "SNR used" in path.read_text()

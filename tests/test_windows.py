@@ -83,7 +83,7 @@ def _field_list(tmp_path, n, seed=0):
 
 def _check_zone(view, data, procedure):
     """The zone: an ellipse of radius r_eps * sigma (µm) around where the stage was left."""
-    sigma = np.array([procedure.sigma_x, procedure.sigma_y, procedure.sigma_z])
+    sigma = procedure.calibration().sigma  # the sigma it ran with (auto: the scenario's)
     r_eps = TargetZone(procedure.eps).radius
     final = data[[C.X, C.Y, C.Z]].to_numpy()[-1]
     np.testing.assert_allclose(view.state["zone_center_um"], final)

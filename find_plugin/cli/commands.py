@@ -87,12 +87,17 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
                              + " (default: ml-placed; tracking: paper)")
     parser.add_argument("--snr", type=float, default=None,
                         help="SNR for the auto FiND parameters")
-    parser.add_argument("--peak-rate", type=float, default=None, help="I_max in counts/s")
-    parser.add_argument("--background", type=float, default=None, help="background counts/s")
+    parser.add_argument("--peak-rate", type=float, default=None,
+                        help="I_max in counts/s (default: the scenario's on the simulator, "
+                             "200000 on real hardware)")
+    parser.add_argument("--background", type=float, default=None,
+                        help="background counts/s (default: the scenario's on the simulator, "
+                             "1100 on real hardware)")
     parser.add_argument("--sigma", type=_floats((1, 3), "one or three numbers (µm)"),
                         default=None, metavar="S[,SY,SZ]",
                         help="PSF sigma in µm: one value for x, y, z or three (default: the "
-                             "paper's 0.107,0.107,0.357)")
+                             "scenario's on the simulator, the paper's 0.12,0.10,0.37 on real "
+                             "hardware)")
     parser.add_argument("--delta", type=float, default=None, help="normalised step (0 auto)")
     parser.add_argument("--learning-rate", type=float, default=None,
                         help="normalised learning rate (0 auto)")
@@ -148,6 +153,27 @@ def _check_hardware_args(args: argparse.Namespace) -> None:
                             "counter has its own port or device (e.g. the next TCP port)")
 
 
+#: calibration parameter -> (label, lowest, highest, units) a value typed on the command line
+#: must have (the Procedures' "auto" values 0 and -1 are what an option left out means).
+_CALIBRATION_RANGES = {"sigma_x": ("Sigma x", 1e-3, 10.0, "um"),
+                       "sigma_y": ("Sigma y", 1e-3, 10.0, "um"),
+                       "sigma_z": ("Sigma z", 1e-3, 10.0, "um"),
+                       "peak_rate": ("I_max", 1.0, 1e8, "cps"),
+                       "background": ("Background", 0.0, 1e8, "cps")}
+
+
+def _check_calibration_args(kw: dict) -> None:
+    """Refuse a typed --sigma / --peak-rate / --background outside its range (ParameterError
+    naming the parameter; a value left out means the scenario's or the default)."""
+    from ..procedures.validation import ParameterError
+
+    for name, (label, lo, hi, units) in _CALIBRATION_RANGES.items():
+        value = kw.get(name)
+        if value is not None and not lo <= float(value) <= hi:
+            raise ParameterError(name, label, float(value),
+                                 f"a finite number in [{lo:g}, {hi:g}] {units}")
+
+
 def _f(value, digits: int = 4) -> str:
     try:
         return f"{float(value):.{digits}f}"
@@ -175,6 +201,7 @@ def _make_procedure(cls, kw: dict, args: argparse.Namespace,
                     check: Callable[[], object] | None = None) -> Procedure:
     """Build and validate a procedure: raises ValueError before any hardware is opened."""
     _check_hardware_args(args)
+    _check_calibration_args(kw)
     if check is not None:
         check()
     procedure = cls(**kw)

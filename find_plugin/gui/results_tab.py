@@ -68,7 +68,15 @@ def procedure_number(procedure: Procedure, names: Iterable[str],
 
 
 def procedure_sigma_um(procedure: Procedure) -> np.ndarray:
-    """Return the (3,) PSF sigma in µm the procedure was configured with (paper's by default)."""
+    """Return the (3,) PSF sigma in µm the procedure runs with: its calibration (an
+    auto-calibration's, or the scenario's where the parameters say "auto"), else its sigma
+    parameters (the paper's by default)."""
+    calibration = getattr(procedure, "calibration", None)
+    if callable(calibration):
+        try:
+            return np.asarray(calibration().sigma_um, dtype=float)
+        except (TypeError, ValueError, AttributeError):
+            pass
     vector = getattr(procedure, "sigma_um", None)
     if vector is not None and not isinstance(vector, str):
         try:

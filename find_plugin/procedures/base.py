@@ -5,6 +5,13 @@
 seconds), calibration and focusing parameters (the method by name, delta and lambda "auto"
 from the theory), and a ``shutdown()`` that always halts and leaves the stage at a known safe
 position before closing both instruments.
+
+Calibration rule (:meth:`FindProcedure.calibration`): a value given wins; "auto" (Sigma and
+I_max 0, Background -1, the defaults) means on the simulator the scenario's own value (what a
+user who calibrated that sample would have, :func:`~find_plugin.sim.scenarios.
+scenario_calibration`), on real hardware the built-in defaults (the paper's sigma 0.12, 0.10,
+0.37 µm, I_max 200 kcps, background 1100 cps); an auto-calibration replaces all of them. The
+CSV's "Calibration" metadata says which values were used and where each came from.
 """
 
 from __future__ import annotations
@@ -35,13 +42,21 @@ from ..hardware import (
     open_hardware,
 )
 from ..loops.safety import SafeStage
-from ..sim.scenarios import scenario_names
-from .validation import validate_parameter
+from ..sim.scenarios import make_scenario, scenario_calibration, scenario_names
+from .validation import ParameterError, validate_parameter
 
 log = logging.getLogger(__name__)
 
 #: Scenario names offered by the procedures (those of the simulator).
 SCENARIOS = scenario_names()
+#: The calibration "auto" means on real hardware (the paper's sigma; counts/s; dwell: the run's).
+HARDWARE_DEFAULTS = Calibration(sigma_um=PAPER_SIGMA_UM, peak_rate_cps=200e3,
+                                background_cps=1100.0)
+#: The parameter values that mean "auto" (see the module docstring).
+AUTO_VALUES = {"sigma_x": 0.0, "sigma_y": 0.0, "sigma_z": 0.0, "peak_rate": 0.0,
+               "background": -1.0}
+_AUTO_TEXT = ("auto: the scenario's on the simulator, {hw} on real hardware; or a value in "
+              "{lo:g}..{hi:g} {unit}")
 
 
 def fmt_um(p) -> str:
@@ -62,15 +77,21 @@ class FindProcedure(Procedure):
     seed = IntegerParameter("Seed", default=0, minimum=0, maximum=2**31 - 1)
     realtime = BooleanParameter("Real-time simulation", default=False)
     # -- calibration --------------------------------------------------------------------
-    sigma_x = FloatParameter("Sigma x", units="um", default=PAPER_SIGMA_UM[0], minimum=1e-3,
-                             maximum=10.0)
-    sigma_y = FloatParameter("Sigma y", units="um", default=PAPER_SIGMA_UM[1], minimum=1e-3,
-                             maximum=10.0)
-    sigma_z = FloatParameter("Sigma z", units="um", default=PAPER_SIGMA_UM[2], minimum=1e-3,
-                             maximum=10.0)
-    peak_rate = FloatParameter("I_max", units="cps", default=200e3, minimum=1.0, maximum=1e8)
-    background = FloatParameter("Background", units="cps", default=1100.0, minimum=0.0,
-                                maximum=1e8)
+    sigma_x = FloatParameter("Sigma x", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                 hw="0.12 um", lo=1e-3, hi=10, unit="um"))
+    sigma_y = FloatParameter("Sigma y", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                 hw="0.10 um", lo=1e-3, hi=10, unit="um"))
+    sigma_z = FloatParameter("Sigma z", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                 hw="0.37 um", lo=1e-3, hi=10, unit="um"))
+    peak_rate = FloatParameter("I_max", units="cps", default=0.0, minimum=0.0, maximum=1e8,
+                               description="peak rate above background; 0 = " + _AUTO_TEXT
+                               .format(hw="200000 cps", lo=1, hi=1e8, unit="cps"))
+    background = FloatParameter("Background", units="cps", default=-1.0, minimum=-1.0,
+                                maximum=1e8, description="-1 = " + _AUTO_TEXT.format(
+                                    hw="1100 cps", lo=0, hi=1e8, unit="cps"))
     snr = FloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6,
                          description="assumed SNR per dwell (0: from the calibration's counts, "
                                      "shot noise on the background)")
@@ -96,6 +117,11 @@ class FindProcedure(Procedure):
     delta_used = Metadata("Delta used", default=0.0, fmt="%.6g")
     learning_rate_used = Metadata("Learning rate used", default=0.0, fmt="%.6g")
     snr_used = Metadata("SNR used", default=0.0, fmt="%.6g")
+    calibration_used = Metadata("Calibration", default="unknown")
+    sigma_used = Metadata("Sigma used (um)", default="unknown")
+    peak_rate_used = Metadata("I_max used (cps)", default=0.0, fmt="%.6g")
+    background_used = Metadata("Background used (cps)", default=0.0, fmt="%.6g")
+    psf_profile = Metadata("PSF profile", default="-")
 
     #: Set by run_headless() / a window before the run: where the CSV goes (optional).
     output_path: Path | None = None
@@ -110,6 +136,8 @@ class FindProcedure(Procedure):
         self._safe_um: np.ndarray | None = None
         self._completed = False
         self._run_parameters: RunParameters | None = None
+        self._scenario_cache: tuple[tuple[str, int], object] | None = None
+        self.auto_result = None  # the AutoCalibrationResult of auto_calibrate()
 
     # -- validation ---------------------------------------------------------------------
     def validate(self) -> None:
@@ -132,6 +160,7 @@ class FindProcedure(Procedure):
                 "Stage address (stage_address) and Counter address (counter_address) must both "
                 f"be 'simulated' or both real addresses (got {self.stage_address!r} and "
                 f"{self.counter_address!r})")
+        self._check_calibration_values()
         self.calibration()  # ValueError naming sigma/I_max/background/dwell
         self._run_parameters = None
         self.run_parameters()  # ValueError naming snr/delta/learning_rate
@@ -149,31 +178,98 @@ class FindProcedure(Procedure):
     #: knowledge fields; a survey's emitters are of unknown brightness).
     KNOWLEDGE: dict = {}
 
-    def calibration(self) -> Calibration:
-        """Return the Calibration: auto-calibrated when that ran, else from the parameters."""
+    def _check_calibration_values(self) -> None:
+        """A calibration value is "auto" or inside its range (ParameterError naming it)."""
+        ranges = {"sigma_x": (1e-3, 10.0), "sigma_y": (1e-3, 10.0), "sigma_z": (1e-3, 10.0),
+                  "peak_rate": (1.0, 1e8), "background": (0.0, 1e8)}
+        for name, (lo, hi) in ranges.items():
+            value = float(getattr(self, name))
+            if value != AUTO_VALUES[name] and not lo <= value <= hi:
+                parameter = self._parameters[name]
+                raise ParameterError(name, parameter.name, value,
+                                     f"{AUTO_VALUES[name]:g} ({parameter.description})")
+
+    def is_simulated(self) -> bool:
+        """Return whether the run's addresses are the simulator's."""
+        return str(self.stage_address).strip().lower() == SIMULATED
+
+    def simulated_scenario(self):
+        """Return the simulator's Scenario of this run (the opened microscope's, else built
+        from the Scenario and Seed parameters, cached); None on real hardware."""
+        if not self.is_simulated():
+            return None
+        hw = self.hardware
+        if hw is not None and hw.microscope is not None:
+            return hw.microscope.scenario
+        key = (str(self.scenario), int(self.seed))
+        if self._scenario_cache is None or self._scenario_cache[0] != key:
+            self._scenario_cache = (key, make_scenario(*key))
+        return self._scenario_cache[1]
+
+    def calibration_sources(self) -> tuple[Calibration, dict[str, str]]:
+        """Return the calibration of the run and, per value (sigma, I_max, background), where
+        it came from: "auto-calibration", "given", "scenario <name>" or "default" (module
+        docstring)."""
+        dwell = float(self.dwell)
         if self.auto_calibration is not None:
-            return self.auto_calibration
-        return Calibration(sigma_um=(float(self.sigma_x), float(self.sigma_y),
-                                     float(self.sigma_z)),
-                           peak_rate_cps=float(self.peak_rate),
-                           background_cps=float(self.background), dwell_s=float(self.dwell))
+            return self.auto_calibration, dict.fromkeys(("sigma", "I_max", "background"),
+                                                        "auto-calibration")
+        scenario = self.simulated_scenario()
+        if scenario is not None:
+            base, origin = scenario_calibration(scenario, dwell), f"scenario {scenario.name}"
+        else:
+            base, origin = HARDWARE_DEFAULTS, "default"
+        sigma_given = [float(getattr(self, f"sigma_{a}")) for a in "xyz"]
+        sigma = tuple(v if v != AUTO_VALUES["sigma_x"] else d
+                      for v, d in zip(sigma_given, base.sigma_um, strict=True))
+        peak, background = float(self.peak_rate), float(self.background)
+        given = {"sigma": sigma_given != [AUTO_VALUES["sigma_x"]] * 3,
+                 "I_max": peak != AUTO_VALUES["peak_rate"],
+                 "background": background != AUTO_VALUES["background"]}
+        sources = {k: ("given" if v else origin) for k, v in given.items()}
+        if given["sigma"] and AUTO_VALUES["sigma_x"] in sigma_given:
+            sources["sigma"] = f"given, else {origin}"
+        cal = Calibration(sigma_um=sigma,
+                          peak_rate_cps=peak if given["I_max"] else base.peak_rate_cps,
+                          background_cps=background if given["background"]
+                          else base.background_cps, dwell_s=dwell)
+        return cal, sources
+
+    def calibration(self) -> Calibration:
+        """Return the Calibration: auto-calibrated when that ran, else the values given, the
+        rest "auto" (the scenario's on the simulator, the defaults on hardware)."""
+        return self.calibration_sources()[0]
+
+    def calibration_text(self) -> str:
+        """Return the calibration used and where each value came from, in one line."""
+        cal, src = self.calibration_sources()
+        sigma = ", ".join(f"{v:.4g}" for v in cal.sigma_um)
+        return (f"sigma ({sigma}) um [{src['sigma']}], I_max {cal.peak_rate_cps:.6g} cps "
+                f"[{src['I_max']}], background {cal.background_cps:.6g} cps "
+                f"[{src['background']}], dwell {cal.dwell_s:.6g} s")
 
     def run_parameters(self) -> RunParameters:
         """Return the resolved focusing parameters ("auto" (0) from the theory), once per run
         (again after an auto-calibration)."""
         if self._run_parameters is None:
-            snr = self.auto_snr if self.auto_snr is not None else self.snr
+            # after an auto-calibration its measured SNR replaces the SNR parameter; it reaches
+            # only the methods that choose their parameters from an SNR (the model-based ones
+            # keep the photon counts of the measured calibration): resolve_parameters
+            snr = 0.0 if self.auto_snr is not None else self.snr
             self._run_parameters = resolve_parameters(
                 self.calibration(), str(self.method), snr=snr, delta=self.delta,
                 learning_rate=self.learning_rate, eps=float(self.eps),
-                max_step_um=float(self.max_step), **self.KNOWLEDGE)
+                max_step_um=float(self.max_step), measured_snr=self.auto_snr, **self.KNOWLEDGE)
         return self._run_parameters
 
     def auto_calibrate(self) -> None:
         """Measure I_max, background, SNR and the PSF sigma per axis at the current position
         (:func:`~find_plugin.procedures.autocalibrate.autocalibrate_detailed`: a background
         trace beside the emitter, three line scans, an in-focus trace), inside the bounding box;
-        the sigma parameters are the first guess. Later calibration()/find_parameters() use it.
+        the calibration's sigma (given, or the scenario's / the default) is the first guess.
+        Later calibration()/find_parameters() use it; the measured profiles are logged, kept in
+        :attr:`auto_result` and the CSV's "PSF profile", and a profile the Gaussian does not
+        describe is a warning.
         """
         from ..loops.autocalibrate import autocalibrate_detailed
 
@@ -181,9 +277,10 @@ class FindProcedure(Procedure):
         half = float(self.box_half_size)
         box = SafeStage(self.hardware.stage, box_lower_um=self._start_um - half,
                         box_upper_um=self._start_um + half, max_step_um=2 * half * 3**0.5)
-        guess = (float(self.sigma_x), float(self.sigma_y), float(self.sigma_z))
+        guess = self.calibration().sigma_um
         result = autocalibrate_detailed(box, self.hardware.counter, dwell_s=float(self.dwell),
                                         sigma_guess_um=guess, should_stop=self.should_stop)
+        self.auto_result = result
         self.auto_calibration = result.calibration
         self.auto_snr = float(result.snr)
         self._run_parameters = None
@@ -191,12 +288,23 @@ class FindProcedure(Procedure):
         log.info("auto-calibrated in %.0f measurements: sigma %s µm, I_max %.4g cps, "
                  "background %.4g cps, SNR %.3g", result.measurements,
                  fmt_um(cal.sigma_um), cal.peak_rate_cps, cal.background_cps, self.auto_snr)
+        log.info("auto-calibration profiles (noise %.2fx Poisson): %s", result.noise_factor,
+                 result.profile_text())
+        self.psf_profile = (result.profile_text() + "; " + (
+            result.model_mismatch or "the Gaussian model fits every profile"))
+        if result.model_mismatch:
+            log.warning("auto-calibration: %s", result.model_mismatch)
         self._record_parameters()
 
     def _record_parameters(self) -> None:
         p = self.run_parameters()
         self.delta_used, self.snr_used = p.delta, p.snr
         self.learning_rate_used = p.learning_rate if p.learning_rate is not None else 0.0
+        cal = self.calibration()
+        self.calibration_used = self.calibration_text()
+        self.sigma_used = fmt_um(cal.sigma_um)
+        self.peak_rate_used, self.background_used = cal.peak_rate_cps, cal.background_cps
+        log.info("calibration: %s", self.calibration_used)
 
     def clock(self):
         """Return the clock of the run (the simulator's, else None for wall-clock time)."""
