@@ -18,6 +18,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
 from find_plugin.loops.autocalibrate import autocalibrate
+from find_plugin.loops.outcome import Ending, Status
 
 ZONE = TargetZone(0.1)
 
@@ -99,9 +100,10 @@ def test_the_default_focuses_with_a_calibration_wrong_by_a_users_errors(f_i, f_s
 def test_a_far_wrong_sigma_falls_back_to_the_six_point_step_and_records_it():
     """A sigma 2.5x too large on every axis: the placed ML step's samples land where there is
     no signal and its fit contradicts the calibration; the run falls back to FiND-6, says why
-    in every later row and in the outcome, and still ends in the true zone."""
+    in every later row and in the outcome, and still ends in the true zone; its final check
+    sees a peak far sharper than the calibrated sigma and refuses to call it focused."""
     rng = np.random.default_rng(3)
-    inside, fell_back = [], []
+    inside, fell_back, contradicted = [], [], []
     for seed in range(10):
         hw = open_hardware(seed=200 + seed)
         rows: list[dict] = []
@@ -125,5 +127,8 @@ def test_a_far_wrong_sigma_falls_back_to_the_six_point_step_and_records_it():
             assert "fell back to FiND-6" in out.summary()
         # graded against the true sigma: the final position must be in the true zone
         inside.append(in_true_zone(hw, out.final_um, sigma))
+        contradicted.append(out.ending is Ending.CALIBRATION)
+        assert out.status != Status.FOCUSED, out.summary()
     assert sum(fell_back) >= 9, fell_back
+    assert sum(contradicted) >= 8, contradicted
     assert sum(inside) >= 8, inside

@@ -28,8 +28,10 @@ import numpy as np
 from ..core import Calibration, TargetZone
 from ..core.methods import DEFAULT_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
+from ..core.verification import CONFIRMED
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
+from .confirm import MAX_ROUNDS, confirm_focus
 from .outcome import Ending, FocusOutcome, Status
 from .rig import FindLoop, Halt, guarded, make_rig
 from .safety import MotionRefused, travel_quietly
@@ -43,6 +45,9 @@ BACKGROUND_LEVEL = 0.1
 ZONE_PROBABILITY = 0.95
 _NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
+
+#: Rounds of the final check after a spent budget that ended near a peak (a centre method).
+CONFIRM_AFTER_BUDGET_ROUNDS = 3
 
 #: Measurements of one of the paper's FiND-6 iterations (six samples and the centre): the unit
 #: of ``lost_iterations``, so that the loss rule waits as long for every method.
@@ -226,6 +231,8 @@ class _FocusRun:
         self.best_um, self.best_i = rig.start_um.copy(), -np.inf
         self.estimate = _NO_ESTIMATE
         self.t_focus, self.iteration = -1, 0
+        self.t_focus_measurements, self.t_focus_s = -1, float("nan")
+        self.confirmation = None  # the final check's Confirmation (None: no check ran)
         self.fallback = ""  # why the run fell back to the six-point step ("": it did not)
         self.status, self.ending, self.reason = Status.NOT_FOCUSED, Ending.MAX_ITERATIONS, \
             "max iterations"
@@ -277,8 +284,8 @@ class _FocusRun:
             self.trajectory.append(centre)
             self.rates.append(centre_rate)
             self.times.append(self.rig.now())
-            if in_zone and self.t_focus < 0:
-                self.t_focus = self.iteration
+            if in_zone and self.t_focus < 0 and not self.stop_when_focused:
+                self._mark_t_focus()
                 if loop.wants_centre:  # measured there (an estimate is not, until the end)
                     self.rig.safe.mark_safe(centre)
             label = Status.IN_ZONE if in_zone else Status.SEARCHING
@@ -290,12 +297,62 @@ class _FocusRun:
             if self.ending is Ending.EMITTER:
                 return
             if in_zone and self.stop_when_focused:
-                self._focused()
-                self._go_to_estimate()
+                self._confirm()
                 return
         if self.t_focus >= 0 and not self.stop_when_focused:
-            self._focused()
+            self._focused()  # a fixed number of iterations: the caller judges (a survey)
+        elif self.stop_when_focused and self.best_i >= 1.0 - 2.0 * self.zone.eps:
+            # the budget is spent near a peak (a centre method): the check may still confirm
+            self._confirm(max_rounds=CONFIRM_AFTER_BUDGET_ROUNDS)
+            return
         self._go_to_estimate()
+
+    def _mark_t_focus(self) -> None:
+        self.t_focus = self.iteration
+        self.t_focus_measurements = self.loop.measurements
+        self.t_focus_s = float(self.rig.now() - self.t0)
+
+    def _confirm(self, max_rounds: int = MAX_ROUNDS) -> None:
+        """Check the candidate focus with measurements (:func:`~.confirm.confirm_focus`): the
+        run is "focused" only when the check confirms it, and then ends where the check
+        measured the peak; otherwise it ends "not focused" with the check's reason."""
+        loop = self.loop
+        model = self._has_estimate()
+        candidate = self.estimate[0] if model else loop.centre_um()
+        post = loop.method.posterior() if model else None
+        amplitude = (float(np.atleast_1d(loop.method.rule.amplitude)[0]) if model
+                     and getattr(loop.method.rule, "fit_amplitude", False) else 1.0)
+
+        def on_round(check, where_um, rates) -> None:
+            self.iteration += 1
+            centre = self.rig.start_um + self.rig.calibration.to_um(check.position[0])
+            sd = self.rig.calibration.to_um(check.offset_sd[0])
+            self.estimate = (centre, sd, float(check.p_in_zone[0]))
+            self.trajectory.append(centre)
+            self.rates.append(float(rates[0]))
+            self.times.append(self.rig.now())
+            confirmed = bool(check.verdict[0] == CONFIRMED)
+            self._emit(rates[1:], 0.0, confirmed,
+                       Status.IN_ZONE if confirmed else Status.CONFIRMING)
+
+        found = confirm_focus(loop, candidate, prior_covariance=None if post is None
+                              else post[1][0], amplitude=max(amplitude, 0.05),
+                              max_rounds=max_rounds, on_round=on_round)
+        self.best_um = found.position_um.copy()
+        self.window.clear()
+        if np.isfinite(found.intensity):
+            self.window.append(found.intensity)
+        self.confirmation = found
+        if found.confirmed:
+            self._mark_t_focus()
+            self._focused()
+            travel_quietly(self.rig.safe, found.position_um, self.rig.settle_timeout_s)
+            self.rig.safe.mark_safe(found.position_um)
+            return
+        self.status = Status.NOT_FOCUSED
+        self.ending = Ending.CALIBRATION if found.contradiction else Ending.NOT_CONFIRMED
+        self.reason = found.reason
+        log.warning("focus: %s", found.reason)
 
     def _check_fit(self, loop: FindLoop) -> FindLoop:
         """Return the loop to go on with: after a model-based method's fit stopped describing
@@ -371,7 +428,8 @@ class _FocusRun:
             centre_rates_cps=np.array(self.rates), times_s=np.array(self.times) - self.t0,
             fault=fault, method=params.method, measurements=self.loop.measurements,
             estimate_um=self.estimate[0], estimate_sd_um=self.estimate[1],
-            p_in_zone=self.estimate[2], fallback=self.fallback)
+            p_in_zone=self.estimate[2], fallback=self.fallback,
+            t_focus_measurements=int(self.t_focus_measurements), t_focus_s=self.t_focus_s)
         if self.stop_when_focused:
             log.info("focus: %s", outcome.summary())
         else:  # a fixed number of iterations: the caller (e.g. a survey) judges the outcome

@@ -1,0 +1,249 @@
+"""The final check of a focus: is the stage really at the emitter's peak, whatever the PSF?
+
+A model-based method decides "in zone" from a Gaussian model it trusts; a gradient method from
+centre intensities normalised to a calibrated I_max. Both can be wrong when the model or the
+calibration is (an aberrated, asymmetric confocal PSF; a background far above the calibrated
+one; a blinking emitter). :class:`FocusCheck` verifies a candidate focus with measurements
+that need no PSF model beyond "a smooth peak":
+
+- a round measures the centre p and the six probes p +- h e_j (h ~ 1 sigma: FiND's own
+  stencil, whose force vanishes at the maximum of any smooth peak);
+- per axis, the balance r_j = (s+ - s-) / (s+ + s-) gives the remaining offset
+  d_j = artanh(r_j) / h (exact for a Gaussian of any amplitude, and zero exactly where the two
+  probes balance for any peak), with its noise from the counting statistics (and from the
+  rounds' own scatter once there are several);
+- the prior: the method's own posterior N(0, C) of the offset (a model-based method; its
+  estimate is p) is combined with the balance only while the two agree (a Mahalanobis test at
+  :data:`CONSISTENCY_P`); when they disagree the model is taken to be wrong, p moves by the
+  balance's offset (a polish step) and only model-free rounds decide from there;
+- "confirmed" when the probability that the emitter's peak is within the target zone of p is
+  >= ``probability`` and the centre is a peak (the probes' mean is below the centre);
+- a round in which the emitter is dark (centre and probes at background) is no evidence and
+  is dropped; a peak much flatter or fainter than the calibration predicts is a contradiction
+  of the calibration, reported as such and never confirmed.
+
+Normalised units: positions per-axis calibrated PSF sigma, intensities (rate - background) /
+I_max. Batched over N independent runs (ask/tell).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import stats
+
+from . import _validate
+from .likelihood import measurement_variance
+from .zone import TargetZone
+
+#: Verdicts, per run.
+PENDING, CONFIRMED, REJECTED = 0, 1, -1
+#: A round whose centre and probes are all below this fraction of the expected amplitude is
+#: taken as the emitter being dark (no evidence about position).
+DARK_LEVEL = 0.3
+#: The prior (the method's posterior) is kept while the balance's offset agrees with it at
+#: this level (chi-square, 3 degrees of freedom).
+CONSISTENCY_P = 0.99
+#: An axis whose offset is this many standard deviations from 0 is moved on (a polish step).
+SIGNIFICANT_Z = 3.0
+#: The peak's measured contrast (centre over probes, relative to the Gaussian's at the
+#: calibrated sigma) below which, with significance, the peak contradicts the calibration
+#: (background far above the calibrated one, or a PSF much wider than its sigma).
+MIN_CONTRAST = 0.4
+#: ... and above which it does (a PSF narrower than 0.6x the calibrated sigma).
+MAX_CONTRAST = 1.8
+#: Significance (standard deviations of the counting noise) of such a contradiction.
+CONTRADICTION_Z = 3.0
+
+
+class FocusCheck:
+    """Verify candidate foci with symmetric probes (see the module docstring).
+
+    Args:
+        position: (N, 3) the candidate foci (normalised).
+        radius: the probe distance h (normalised, per axis).
+        snr / photons, background: the noise model (as for the likelihood steps), scalars or
+            per run (N,).
+        eps: the target zone's intensity tolerance.
+        sigma_spread: the calibrated sigma is known to +-sigma_spread (relative).
+        probability: posterior probability of the zone needed to confirm.
+        prior_covariance: (N, 3, 3) the method's posterior covariance of its estimate (the
+            candidate), or None (a model-free method).
+        amplitude: (N,) the emitter's expected peak (normalised; 1 = the calibrated I_max, or
+            a model's fitted amplitude), for the dark and contradiction tests.
+        max_rounds: rounds (of 7 measurements) after which an unconfirmed focus is rejected.
+        max_move: cap on a polish step per axis (normalised).
+    """
+
+    MEASUREMENTS_PER_ROUND = 7
+
+    def __init__(self, position, radius: float = 1.0, *, snr=None, photons=None,
+                 background=0.0, eps: float = 0.1, sigma_spread: float = 0.1,
+                 probability: float = 0.99, prior_covariance=None, amplitude=None,
+                 max_rounds: int = 4, max_move: float = 0.5) -> None:
+        self.position = np.array(position, dtype=float, ndmin=2)
+        if self.position.ndim != 2 or self.position.shape[1] != 3:
+            raise ValueError(f"position must be (N, 3), got shape {self.position.shape}")
+        n = self.position.shape[0]
+        self.radius = float(_validate.positive("radius", radius))
+        self.snr, self.photons, self.background = _validate.noise_model(snr, photons,
+                                                                        background)
+        if not 0.0 < probability < 1.0:
+            raise ValueError(f"probability must be in (0, 1), got {probability!r}")
+        if int(max_rounds) != max_rounds or max_rounds < 1:
+            raise ValueError(f"max_rounds must be an integer >= 1, got {max_rounds!r}")
+        self.probability, self.max_rounds = float(probability), int(max_rounds)
+        self.max_move = float(_validate.positive("max_move", max_move))
+        self.zone = TargetZone(eps)
+        self._consistent = float(stats.chi2.ppf(CONSISTENCY_P, 3))
+        self.sigma_spread = float(sigma_spread)
+        self.prior = None if prior_covariance is None else np.array(prior_covariance, float)
+        if self.prior is not None and self.prior.shape != (n, 3, 3):
+            raise ValueError(f"prior_covariance must be ({n}, 3, 3), got {self.prior.shape}")
+        self.amplitude = (np.ones(n) if amplitude is None
+                          else np.broadcast_to(np.asarray(amplitude, float), (n,)).copy())
+        self.verdict = np.full(n, PENDING)
+        self.reason = [""] * n
+        self.contradicted = np.zeros(n, dtype=bool)  # the counts contradict the calibration
+        self.rounds = np.zeros(n, dtype=int)  # rounds measured (dark ones included)
+        self.dark_rounds = np.zeros(n, dtype=int)
+        self.moves = np.zeros(n, dtype=int)  # polish steps taken
+        self.offset = np.zeros((n, 3))  # the latest estimate of the peak relative to position
+        self.offset_sd = np.full((n, 3), np.inf)
+        self.p_in_zone = np.zeros(n)
+        self.centre = np.full(n, np.nan)  # pooled centre intensity at the current position
+        self.contrast = np.full(n, np.nan)
+        self._reset_pool(np.ones(n, dtype=bool))
+
+    def _reset_pool(self, which: np.ndarray) -> None:
+        if not hasattr(self, "_sum"):
+            n = which.size
+            self._sum, self._sq, self._k = np.zeros((n, 7)), np.zeros((n, 7)), np.zeros(n)
+        self._sum[which], self._sq[which], self._k[which] = 0.0, 0.0, 0.0
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """Get the (7, 3) offsets of one round: the centre, then +x, -x, +y, -y, +z, -z."""
+        out = np.zeros((7, 3))
+        for j in range(3):
+            out[1 + 2 * j, j], out[2 + 2 * j, j] = self.radius, -self.radius
+        return out
+
+    def ask(self) -> np.ndarray:
+        """Return the (N, 7, 3) positions of the next round (normalised)."""
+        return self.position[:, None, :] + self.offsets[None]
+
+    def _variance(self, values: np.ndarray) -> np.ndarray:
+        model = np.maximum(values, 0.0)
+        if self.photons is None:
+            return measurement_variance(model, snr=_column(self.snr))
+        return measurement_variance(model, photons=_column(self.photons),
+                                    background=_column(self.background))
+
+    def tell(self, values) -> np.ndarray:
+        """Add one round's (N, 7) normalised intensities (in :attr:`ask` order) and return the
+        (N,) verdicts (PENDING, CONFIRMED, REJECTED; runs already decided are unchanged)."""
+        v = np.asarray(values, dtype=float)
+        if v.shape != self._sum.shape:
+            raise ValueError(f"values must be {self._sum.shape}, got {v.shape}")
+        open_ = self.verdict == PENDING
+        self.rounds += open_
+        dark = open_ & np.all(v < DARK_LEVEL * self.amplitude[:, None], axis=1)
+        self.dark_rounds += dark
+        use = open_ & ~dark & np.all(np.isfinite(v), axis=1)
+        self._sum[use] += v[use]
+        self._sq[use] += v[use] ** 2
+        self._k[use] += 1
+        for n in np.flatnonzero(open_ & (self._k > 0)):
+            self._judge(n)
+        out_of_rounds = (self.verdict == PENDING) & (self.rounds >= self.max_rounds)
+        for n in np.flatnonzero(out_of_rounds):
+            self.verdict[n] = REJECTED
+            self.reason[n] = self._why_not(n)
+        return self.verdict.copy()
+
+    def _pooled(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (mean, variance of the mean) of the 7 intensities pooled at the position."""
+        k = self._k[n]
+        mean = self._sum[n] / k
+        var = np.broadcast_to(self._variance(mean[None, :]), (1, 7))[0].astype(float)
+        if k >= 3:  # the rounds' own scatter (an emitter's flicker) when it is the larger
+            scatter = np.maximum(self._sq[n] / k - mean**2, 0.0) * k / (k - 1)
+            var = np.maximum(var, scatter)
+        return mean, var / k
+
+    def _judge(self, n: int) -> None:
+        mean, var = self._pooled(n)
+        h = self.radius
+        c, plus, minus = mean[0], mean[1::2], mean[2::2]
+        vp, vm = var[1::2], var[2::2]
+        total = np.maximum(plus + minus, 1e-9)
+        r = np.clip((plus - minus) / total, -0.95, 0.95)
+        var_r = 4.0 * (minus**2 * vp + plus**2 * vm) / total**4
+        d = np.arctanh(r) / h
+        var_d = var_r / (h * (1.0 - r**2)) ** 2
+        # the peak's contrast relative to a Gaussian's at the calibrated sigma
+        expected = 1.0 - math.exp(-0.5 * h * h)
+        height = c - 0.5 * (plus + minus)
+        var_height = var[0] + 0.25 * (vp + vm)
+        self.centre[n] = c
+        self.contrast[n] = float(np.mean(height) / max(c * expected, 1e-9))
+        cov = np.diag(var_d)
+        est = d
+        if self.prior is not None and self.moves[n] == 0:
+            both = self.prior[n] + cov
+            m2 = float(d @ np.linalg.solve(both, d))
+            if m2 <= self._consistent:  # they agree: combine (precision-weighted)
+                inv = np.linalg.inv(self.prior[n]) + np.diag(1.0 / var_d)
+                cov = np.linalg.inv(inv)
+                est = cov @ (d / var_d)
+            else:  # the model is wrong here: from now on, the probes alone decide
+                self.prior = self.prior.copy()
+                self.prior[n] = np.diag(np.full(3, np.inf))
+        self.offset[n], self.offset_sd[n] = est, np.sqrt(np.diag(cov))
+        p = float(self.zone.probability_inside(est[None], cov[None], self.sigma_spread)[0])
+        self.p_in_zone[n] = p
+        # a contradiction of the calibration: the peak far flatter or far sharper than the
+        # calibrated sigma and background predict (significantly, per the counting noise)
+        sd_height = math.sqrt(max(float(np.sum(var_height)), 1e-18))
+        scale = 3 * c * expected
+        if (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z or (
+                c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z):
+            self.verdict[n] = REJECTED
+            self.contradicted[n] = True
+            flat = self.contrast[n] < 1.0
+            self.reason[n] = (
+                f"the counts contradict the calibration: the peak's contrast is "
+                f"{self.contrast[n]:.2f} of what the calibrated sigma and background predict ("
+                + ("background far above the calibrated one, or the PSF much wider than its "
+                   "sigma)" if flat else "the PSF much narrower than the calibrated sigma)"))
+            return
+        peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
+        if p >= self.probability and peak:
+            self.verdict[n] = CONFIRMED
+            return
+        z = np.abs(d) / np.sqrt(var_d)
+        if np.any(z > SIGNIFICANT_Z):  # polish: move onto the balance point, measure afresh
+            step = np.clip(np.where(z > SIGNIFICANT_Z, d, 0.0), -self.max_move, self.max_move)
+            self.position[n] += step
+            self.moves[n] += 1
+            if self.prior is not None:
+                self.prior = self.prior.copy()
+                self.prior[n] = np.diag(np.full(3, np.inf))
+            self._reset_pool(np.arange(self.position.shape[0]) == n)
+
+    def _why_not(self, n: int) -> str:
+        dark = (f"; the emitter was dark in {self.dark_rounds[n]} of them"
+                if self.dark_rounds[n] else "")
+        if self._k[n] == 0 and self.moves[n] == 0:
+            return (f"the final check measured no signal at the focus in its last rounds (the "
+                    f"emitter dark or gone{dark}): the focus is not confirmed")
+        return (f"the final check did not confirm the focus in {self.rounds[n]} rounds "
+                f"(P in zone {self.p_in_zone[n]:.2f} < {self.probability:g}, remaining offset "
+                f"{np.round(self.offset[n], 2).tolist()} sigma{dark})")
+
+
+def _column(value: np.ndarray) -> np.ndarray:
+    """A scalar or (N,) noise parameter as a column against (N, 7) values."""
+    return value[:, None] if np.ndim(value) == 1 else value

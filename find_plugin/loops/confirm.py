@@ -1,0 +1,88 @@
+"""The final check of a focus on hardware: :func:`confirm_focus` drives a core
+:class:`~find_plugin.core.verification.FocusCheck` (N = 1) through a run's
+:class:`~.rig.FindLoop`: it measures the centre and six probes at +-1 sigma per round and says
+"confirmed" only when those measurements show the stage at the emitter's peak.
+
+Positions in µm, rates in counts/s. The probes are measured where the safety layer allows
+(a probe outside the bounding box is measured at its edge and judged where it was measured).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.verification import CONFIRMED, PENDING, FocusCheck
+
+#: Probability that the confirmed position is in the target zone, required to confirm
+#: (``bench hardware`` / ``bench psf``: false "focused" <= 1 %).
+CONFIRM_PROBABILITY = 0.99
+#: Standard deviation (normalised, per axis) added to a model's posterior before it is
+#: combined with the probes: the model's own bias on a real, non-Gaussian PSF.
+MISSPECIFICATION_SD = 0.1
+#: Rounds (of 7 measurements) the check may take at most.
+MAX_ROUNDS = 8
+
+
+@dataclass
+class Confirmation:
+    """What the final check found: ``confirmed``, where (``position_um``, the probes'
+    balance point), the pooled centre intensity there (normalised), P(in zone), the rounds and
+    measurements it took, and, when not confirmed, why (``reason``; ``contradiction``: the
+    counts contradict the calibration)."""
+
+    confirmed: bool
+    position_um: np.ndarray
+    intensity: float
+    p_in_zone: float
+    rounds: int
+    measurements: int
+    reason: str = ""
+    contradiction: bool = False
+
+
+def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float = 1.0,
+                  max_rounds: int = MAX_ROUNDS, probability: float = CONFIRM_PROBABILITY,
+                  on_round: Callable[[FocusCheck, np.ndarray, np.ndarray], object] | None
+                  = None) -> Confirmation:
+    """Check the candidate focus ``candidate_um`` with ``loop``'s stage and counter.
+
+    ``prior_covariance``: (3, 3) the method's posterior covariance of the candidate
+    (normalised), widened here by :data:`MISSPECIFICATION_SD`; None for a model-free method.
+    ``amplitude``: the emitter's expected peak (normalised). ``on_round(check, positions_um,
+    rates_cps)`` is called after every round. Raises what ``loop.measure_at`` raises (stop,
+    motion refused, ...).
+    """
+    rig = loop.rig
+    cal = rig.calibration
+    knowledge = loop.params.knowledge
+    start = rig.start_um
+    prior = None
+    if prior_covariance is not None:
+        prior = (np.asarray(prior_covariance, float)
+                 + np.eye(3) * MISSPECIFICATION_SD**2)[None]
+    check = FocusCheck(cal.to_normalised(np.asarray(candidate_um, float) - start)[None],
+                       **knowledge.noise_kw(), eps=knowledge.eps,
+                       sigma_spread=knowledge.sigma_spread, probability=probability,
+                       prior_covariance=prior, amplitude=float(amplitude),
+                       max_rounds=int(max_rounds))
+    lower, upper = rig.safe.limits_um()
+    first = loop.measurements
+    while check.verdict[0] == PENDING:
+        wanted = start + cal.to_um(check.ask()[0])
+        where = np.clip(wanted, lower, upper)
+        rates = np.array([loop.measure_at(p) for p in where])
+        values = cal.normalise_rate(rates)
+        if np.any(where != wanted):  # a probe at the box edge: only its axis' balance counts
+            values = np.where(np.all(where == wanted, axis=1), values, np.nan)
+        check.tell(values[None])
+        if on_round is not None:
+            on_round(check, where, rates)
+    position = start + cal.to_um(check.position[0])
+    return Confirmation(confirmed=bool(check.verdict[0] == CONFIRMED), position_um=position,
+                        intensity=float(check.centre[0]), p_in_zone=float(check.p_in_zone[0]),
+                        rounds=int(check.rounds[0]), measurements=loop.measurements - first,
+                        reason=check.reason[0],
+                        contradiction=bool(check.contradicted[0]))
