@@ -227,13 +227,14 @@ class SurveyProcedure(FindProcedure):
         self.emitters_total = len(self.targets)
         self.emitters_done_before = len(self.previous_rows)
 
-    def calibration(self) -> Calibration:
-        """Return the calibration (FindProcedure.calibration), with the background measured on
-        the coarse map once a region has been scanned."""
-        cal = super().calibration()
+    def calibration_sources(self) -> tuple[Calibration, dict[str, str]]:
+        """Return the calibration (FindProcedure.calibration_sources), with the background
+        measured on the coarse map once a region has been scanned."""
+        cal, sources = super().calibration_sources()
         if self.measured_background_cps is None:
-            return cal
-        return dataclasses.replace(cal, background_cps=self.measured_background_cps)
+            return cal, sources
+        return (dataclasses.replace(cal, background_cps=self.measured_background_cps),
+                {**sources, "background": "the coarse map"})
 
     def _check_region(self) -> None:
         """The region's corners (and the scan plane) lie inside the opened stage's travel."""
@@ -309,10 +310,11 @@ class SurveyProcedure(FindProcedure):
         self.listed_times_s = dict(found.listed_times_s)
         if found.discovery is not None and found.discovery.background_estimated:
             # the background measured on the map replaces the assumed one for the focusing
+            assumed = self.calibration().background_cps
             self.measured_background_cps = float(found.discovery.background_cps)
             self._run_parameters = None
             log.info("SurveyProcedure: background %.4g cps measured on the coarse map (was "
-                     "%.4g cps)", self.measured_background_cps, float(self.background))
+                     "%.4g cps)", self.measured_background_cps, assumed)
         self.emitters_total = len(self.targets)
         self.emitter_list_used = str(self.candidates_path)
         return True
