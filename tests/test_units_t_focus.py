@@ -188,3 +188,21 @@ def test_survey_rows_summary_and_report_give_t_focus_in_measurements_and_s(
     assert not any("iteration" in label for label in focus)
     caption = html.split('id="fig-tfocus"')[1].split("</figcaption>")[0]
     assert "in measurements" in caption and " s)." in caption
+
+
+# -- files written before: read, not an error ---------------------------------------------------
+def test_a_survey_csv_with_t_focus_in_iterations_is_read_without_the_new_columns(tmp_path):
+    from find_plugin.loops.survey_csv import SurveyCsv
+    from find_plugin.procedures.survey import read_resume_rows
+
+    old = [c if c != C.T_FOCUS_MEASUREMENTS else C.LEGACY_T_FOCUS_ITERATIONS
+           for c in C.SURVEY_COLUMNS if c != C.T_FOCUS_S]
+    cells = {C.NAME: "E1", C.LEGACY_T_FOCUS_ITERATIONS: "3", C.OUTCOME: "focused",
+             C.REASON: "-", C.SEARCH: "-", C.METHOD: "paper", C.FALLBACK: "-"}
+    path = tmp_path / "old.csv"
+    path.write_text("#Data:\n" + ",".join(old) + "\n"
+                    + ",".join(cells.get(c, "1.0") for c in old) + "\n", encoding="utf-8")
+    (row,) = read_resume_rows([path])  # what a resume copies: the new columns are absent
+    assert row[C.NAME] == "E1" and C.T_FOCUS_MEASUREMENTS not in row
+    with pytest.raises(ValueError, match="its columns differ"):
+        SurveyCsv(path)  # no rows of the new layout appended under the old header

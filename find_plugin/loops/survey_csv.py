@@ -46,7 +46,11 @@ class SurveyCsv:
             lines = [ln for ln in self.path.read_text(encoding="utf-8").splitlines()
                      if not ln.startswith("#")]
             if not lines or lines[0] != header:
-                raise ValueError(f"{self.path}: not a survey CSV with the columns {header!r}")
+                older = bool(lines) and C.NAME in lines[0].split(",")
+                raise ValueError(
+                    f"{self.path}: not a survey CSV with the columns {header!r}" + (
+                        " (its columns differ, e.g. written before t_focus was counted in "
+                        "measurements: write to a new file)" if older else ""))
             data = self.path.read_bytes()
             if not data.endswith(b"\n"):  # a row cut short by a crash: drop the fragment
                 with self.path.open("rb+") as fh:
