@@ -14,6 +14,7 @@ from .clock import RealClock, SimClock
 from .emulator import ByteEmulator, ByteFaults
 from .field import FieldSpec, coarse_positions_um, emitter_list_csv, random_field
 from .microscope import SimulatedMicroscope
+from .optics import PSF_PRESETS, GaussianPSF, PSFModel, make_psf, psf_names
 from .sample import (
     PAPER_SIGMA_UM,
     Detector,
@@ -28,12 +29,12 @@ from .scenarios import Scenario, make_scenario, scenario_names
 from .server import EmulatorServer, serve_microscope
 
 __all__ = [
-    "PAPER_SIGMA_UM", "ByteEmulator", "ByteFaults", "Detector", "Drift", "E727Emulator",
-    "Emitter", "EmitterState", "EmulatorAdapter", "EmulatorDisconnectedError", "EmulatorServer",
-    "EmulatorTimeoutError", "FieldSpec", "RealClock", "SR400Emulator", "Sample", "Scenario",
-    "SimClock", "SimulatedMicroscope", "background_for_snr", "coarse_positions_um",
-    "emitter_list_csv", "in_focus_snr", "make_scenario", "random_field", "scenario_names",
-    "serve_microscope",
+    "PAPER_SIGMA_UM", "PSF_PRESETS", "ByteEmulator", "ByteFaults", "Detector", "Drift",
+    "E727Emulator", "Emitter", "EmitterState", "EmulatorAdapter", "GaussianPSF", "PSFModel",
+    "EmulatorDisconnectedError", "EmulatorServer", "EmulatorTimeoutError", "FieldSpec",
+    "RealClock", "SR400Emulator", "Sample", "Scenario", "SimClock", "SimulatedMicroscope",
+    "background_for_snr", "coarse_positions_um", "emitter_list_csv", "in_focus_snr", "make_psf",
+    "make_scenario", "psf_names", "random_field", "scenario_names", "serve_microscope",
 ]
 
 

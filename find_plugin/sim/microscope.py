@@ -17,7 +17,7 @@ from ..instruments.transport import LinkWrapper
 from .adapter import EmulatorAdapter
 from .clock import Clock, RealClock, SimClock
 from .emulator import ByteEmulator
-from .scenarios import Scenario, make_scenario
+from .scenarios import Scenario, make_scenario, with_psf
 
 DEFAULT_AXIS_MAP = {"x": "1", "y": "2", "z": "3"}
 GCS_READ_TERMINATION = "\n"  # the GCS driver frames replies itself; LF lets reads stop per line
@@ -29,6 +29,9 @@ class SimulatedMicroscope:
 
     :param scenario: a scenario name (see :func:`scenario_names`) or a built :class:`Scenario`.
     :param seed: seed of the scenario and of both emulators.
+    :param psf: the PSF the sample is seen through: a preset name of
+        :data:`~find_plugin.sim.optics.PSF_PRESETS` or a model (None / "gaussian": each
+        emitter's own Gaussian); see :func:`~find_plugin.sim.scenarios.with_psf`.
     :param realtime: use a :class:`RealClock` (live demo) instead of a :class:`SimClock`.
     :param overrides: ``stage_<kw>=...`` go to ``E727Emulator`` (e.g. ``stage_settle_tau_s``,
         ``stage_sensor_noise_um``, ``stage_start_um``), ``counter_<kw>=...`` to
@@ -40,7 +43,7 @@ class SimulatedMicroscope:
     """
 
     def __init__(self, scenario: str | Scenario = "default", seed: int = 0,
-                 realtime: bool = False, **overrides: Any) -> None:
+                 realtime: bool = False, psf: Any = None, **overrides: Any) -> None:
         stage_kw: dict[str, Any] = {}
         counter_kw: dict[str, Any] = {}
         axis_map = dict(DEFAULT_AXIS_MAP)
@@ -63,8 +66,8 @@ class SimulatedMicroscope:
         self.seed = int(seed)
         self.clock: Clock = clock if clock is not None else (
             RealClock() if realtime else SimClock())
-        self.scenario: Scenario = (scenario if isinstance(scenario, Scenario)
-                                   else make_scenario(scenario, self.seed))
+        self.scenario: Scenario = (with_psf(scenario, psf) if isinstance(scenario, Scenario)
+                                   else make_scenario(scenario, self.seed, psf))
         self.sample = self.scenario.sample
         self.axis_map: dict[str, str] = axis_map
 
@@ -116,6 +119,11 @@ class SimulatedMicroscope:
         """Return emitter ``i``'s true (x, y, z) position in µm at time ``t`` (s; None: now)."""
         return self.sample.emitter_position_um(i, self.clock.now() if t is None else t)
 
+    def true_peak_position_um(self, i: int = 0, t: float | None = None) -> np.ndarray:
+        """Return where emitter ``i``'s confocal maximum is, (x, y, z) µm at ``t`` (s; None:
+        now): its true position plus the PSF's focal shift (the same for a Gaussian)."""
+        return self.sample.peak_position_um(i, self.clock.now() if t is None else t)
+
     # -- transports ---------------------------------------------------------------------------
     def stage_adapter(self, timeout_s: float = 1.0, wrap_link: LinkWrapper | None = None
                       ) -> EmulatorAdapter:
@@ -150,8 +158,9 @@ class SimulatedMicroscope:
         return stage, counter
 
     def __repr__(self) -> str:
-        return (f"<SimulatedMicroscope scenario={self.scenario.name!r} seed={self.seed} "
-                f"clock={type(self.clock).__name__}>")
+        psf = self.scenario.psf.name if self.scenario.psf is not None else "gaussian"
+        return (f"<SimulatedMicroscope scenario={self.scenario.name!r} psf={psf!r} "
+                f"seed={self.seed} clock={type(self.clock).__name__}>")
 
 
 def at_command(emulator: ByteEmulator, count: int, action: Callable[[], object],

@@ -1,4 +1,4 @@
-"""The simulated sample: point-like emitters seen through a Gaussian confocal PSF.
+"""The simulated sample: point-like emitters seen through a Gaussian (or a realistic) confocal PSF.
 
 Pure numpy, no I/O. Positions are in µm, rates in counts/s (cps), times in s.
 
@@ -6,7 +6,9 @@ Physics model (what :meth:`Sample.detect` integrates over one dwell ``[t, t + T]
 
 * Each :class:`Emitter` has a true position ``p`` (µm), a peak rate ``I_max`` (cps, the rate
   collected with the focus exactly on it) and a PSF sigma per axis (µm); the rate collected with
-  the focus at ``f`` is ``I_max * exp(-sum(((f - p) / sigma)**2) / 2)``.
+  the focus at ``f`` is ``I_max * exp(-sum(((f - p) / sigma)**2) / 2)``. With a PSF model
+  (``Sample(psf=...)``, :mod:`find_plugin.sim.optics`) it is ``I_max * psf.weights(f - p)``
+  for every emitter instead (the model's maximum, at ``p + psf.peak_offset_um``, is 1).
 * Blinking is a two-state telegraph process (on -> off at ``blink_off_rate_per_s``, off -> on at
   ``blink_on_rate_per_s``); bleaching is a single exponential survival time drawn per emitter
   (rate ``bleach_rate_per_s``, independent of the illumination). The per-dwell weight of an
@@ -49,10 +51,15 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .drift import Drift
+from .snr import background_for_snr, flicker_for_snr, in_focus_snr  # noqa: F401 - re-exported
+
+if TYPE_CHECKING:
+    from .optics import PSFModel
 
 PAPER_SIGMA_UM: tuple[float, float, float] = (0.12, 0.10, 0.37)
 """PSF sigmas (x, y, z) in µm from the paper's Fig. 3a."""
@@ -198,76 +205,13 @@ class _Telegraph:
         return self.on
 
 
-def in_focus_snr(
-    signal_counts: float,
-    background_counts: float = 0.0,
-    dark_counts: float = 0.0,
-    technical_noise_rel: float = 0.0,
-    flicker_rel: float = 0.0,
-) -> float:
-    """Return the in-focus SNR = N / std of the per-dwell counts.
-
-    ``signal_counts`` N: the emitter's mean counts per dwell at focus; ``background_counts``:
-    laser background counts per dwell (fluctuates with the technical noise); ``dark_counts``:
-    dark counts per dwell. The variance is Poisson (N + background + dark) plus the variance of
-    the mean ``(1 + a) * (N * (1 + b) + background)`` with ``a`` the technical and ``b`` the
-    flicker fluctuation (independent Gaussians, relative std ``technical_noise_rel`` and
-    ``flicker_rel``). Without technical noise and flicker this is ``N / sqrt(N + B)``.
-    """
-    n, bl, d = float(signal_counts), float(background_counts), float(dark_counts)
-    if n < 0 or bl < 0 or d < 0:
-        raise ValueError("counts must be >= 0")
-    sa2, sb2 = technical_noise_rel**2, flicker_rel**2
-    mean_sq = (1 + sa2) * (n * n * (1 + sb2) + 2 * n * bl + bl * bl)
-    var = n + bl + d + mean_sq - (n + bl) ** 2
-    return n / math.sqrt(var) if var > 0 else math.inf
-
-
-def background_for_snr(
-    peak_rate_cps: float,
-    dwell_s: float,
-    target_snr: float,
-    dark_cps: float = 100.0,
-    technical_noise_rel: float = 0.0,
-) -> float:
-    """Return the laser background rate (counts/s) giving ``target_snr`` at focus for an emitter
-    of ``peak_rate_cps`` measured with ``dwell_s`` (the inverse of :func:`in_focus_snr`).
-
-    Raises ValueError when the target is unreachable (above the background-free SNR).
-    """
-    if not (peak_rate_cps > 0 and dwell_s > 0 and target_snr > 0):
-        raise ValueError("peak_rate_cps, dwell_s and target_snr must be > 0")
-    n = peak_rate_cps * dwell_s
-    d = dark_cps * dwell_s
-    r2 = technical_noise_rel**2
-    # var(x) = n + x + d + r2 (n + x)^2 must equal (n / snr)^2, x = background counts
-    a = r2
-    b = 1 + 2 * r2 * n
-    c = n + d + r2 * n * n - (n / target_snr) ** 2
-    if c > 0:
-        best = in_focus_snr(n, 0.0, d, technical_noise_rel)
-        raise ValueError(
-            f"target_snr {target_snr!r} is unreachable for {peak_rate_cps!r} cps in {dwell_s!r} s "
-            f"(at most {best:.3g} without background)")
-    x = -c / b if a == 0 else (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
-    return x / dwell_s
-
-
-def flicker_for_snr(signal_counts: float, background_counts: float, dark_counts: float,
-                    target_snr: float) -> float:
-    """Return the per-emitter ``flicker_rel`` giving ``target_snr`` (no technical noise), or 0
-    when Poisson noise alone already gives an SNR at or below the target."""
-    n = float(signal_counts)
-    extra = (n / target_snr) ** 2 - (n + background_counts + dark_counts)
-    return math.sqrt(extra) / n if extra > 0 and n > 0 else 0.0
-
-
 class Sample:
     """Emitters plus background, detector and drift, advanced in time.
 
     ``emitters``: the emitters; ``background_cps``: laser background (counts/s, uniform);
     ``detector``: dark counts, dead time, technical noise; ``drift``: sample motion (None: none);
-    ``seed``: seeds the counting noise and each emitter's own photophysics stream.
+    ``seed``: seeds the counting noise and each emitter's own photophysics stream; ``psf``: a
+    PSF model shared by every emitter (None: each emitter's own Gaussian of ``sigma_um``).
     """
 
     #: emitters whose PSF weight is below this in a dwell are skipped (their state is advanced
@@ -284,8 +228,10 @@ class Sample:
         detector: Detector | None = None,
         drift: Drift | None = None,
         seed: int | None = 0,
+        psf: PSFModel | None = None,
     ) -> None:
         self.emitters: list[Emitter] = list(emitters)
+        self.psf = psf
         self.background_cps = _nonneg(background_cps, "background_cps")
         self.detector = detector if detector is not None else Detector()
         self.drift = drift if drift is not None else Drift(seed=None)
@@ -328,6 +274,20 @@ class Sample:
                 if not blink.state_at(t_s):
                     return EmitterState.OFF
         return EmitterState.ON
+
+    def peak_position_um(self, i: int, t_s: float) -> np.ndarray:
+        """Return where emitter ``i``'s confocal maximum is at ``t_s`` (s), (x, y, z) µm: its
+        position plus the PSF model's ``peak_offset_um`` (the focal shift; 0 for a Gaussian)."""
+        shift = self.psf.peak_offset_um if self.psf is not None else 0.0
+        return self.emitter_position_um(i, t_s) + shift
+
+    def set_psf(self, psf: PSFModel | None) -> None:
+        """Use ``psf`` for every emitter from now on (None: their own Gaussians); re-reads the
+        emitters' ``sigma_um``."""
+        with self._lock:
+            self.psf = psf
+            self._inv_sigma = np.array([1.0 / e.sigma_um for e in self.emitters]).reshape(-1, 3)
+            self._build_index()
 
     def bleach_time_s(self, i: int) -> float:
         """Get the time (s) at which emitter ``i`` bleaches (inf: never)."""
@@ -376,8 +336,12 @@ class Sample:
         n = len(self.emitters)
         if n < self.INDEX_MIN_EMITTERS:
             return
-        reach = math.sqrt(2.0 * math.log(1.0 / self.CUTOFF)) / self._inv_sigma[:, :2]
-        self._cell_um = float(reach.max())
+        k = math.sqrt(2.0 * math.log(1.0 / self.CUTOFF))
+        reach = k / self._inv_sigma[:, :2]
+        if self.psf is not None:  # a model's weight is 0 beyond its lateral reach
+            reach = getattr(self.psf, "lateral_reach_um", None) or k * np.max(
+                self.psf.fitted_sigma_um[:2])
+        self._cell_um = float(np.max(reach))
         keys = np.floor(self._pos[:, :2] / self._cell_um).astype(np.int64)
         cells: dict[tuple[int, int], list[int]] = {}
         for i, (a, b) in enumerate(keys.tolist()):
@@ -401,6 +365,8 @@ class Sample:
 
     def _psf_weights(self, focus_um: np.ndarray, t_s: float) -> np.ndarray:
         offset = None if self.drift.is_static else self.drift.offset_um(t_s)
+        if self.psf is not None:
+            return self._model_weights(focus_um, offset)
         if self._cells is None:
             pos = self._pos if offset is None else self._pos + offset
             u = (focus_um - pos) * self._inv_sigma
@@ -412,6 +378,18 @@ class Sample:
             pos = self._near_pos if offset is None else self._near_pos + offset
             u = (focus_um - pos) * self._near_inv_sigma
             w[idx] = np.exp(-0.5 * (u * u).sum(axis=1))
+        return w
+
+    def _model_weights(self, focus_um: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+        """The PSF model's weights (as :meth:`_psf_weights`, the same lateral index)."""
+        if self._cells is None:
+            pos = self._pos if offset is None else self._pos + offset
+            return self.psf.weights(focus_um - pos)
+        f0 = focus_um if offset is None else focus_um - offset
+        idx = self._near(float(f0[0]), float(f0[1]))
+        w = np.zeros(len(self._pos))
+        if idx.size:
+            w[idx] = self.psf.weights(f0 - self._near_pos)
         return w
 
     def _on_fractions(self, w: np.ndarray, a: float, b: float) -> np.ndarray:

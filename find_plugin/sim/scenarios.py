@@ -31,6 +31,7 @@ import numpy as np
 
 from ..core.calibration import Calibration
 from .field import FieldSpec, coarse_positions_um, emitter_list_csv, field_emitters, random_field
+from .optics import PSFModel, resolve_psf
 from .sample import PAPER_SIGMA_UM, Detector, Drift, Emitter, Sample, background_for_snr
 
 CENTRE_UM = (50.0, 50.0, 50.0)
@@ -60,6 +61,8 @@ class Scenario:
     """Index pairs (i, j), i < j, of emitters placed closer than ~1 PSF sigma laterally."""
     region_um: np.ndarray | None = None
     """((x0, x1), (y0, y1), (z0, z1)) µm the emitters were drawn in, for fields."""
+    psf: PSFModel | None = None
+    """The realistic PSF under every emitter (:func:`with_psf`; None: their own Gaussians)."""
 
     def emitter_list_csv(self) -> str:
         """Return the coarse emitter list as CSV ``name,x_um,y_um,z_um``."""
@@ -340,11 +343,48 @@ def scenario_names() -> list[str]:
     return list(_SCENARIOS)
 
 
-def make_scenario(name: str = "default", seed: int = 0) -> Scenario:
-    """Return the scenario ``name`` built with ``seed`` (same seed, same sample and truth)."""
+def make_scenario(name: str = "default", seed: int = 0,
+                  psf: str | PSFModel | None = None) -> Scenario:
+    """Return the scenario ``name`` built with ``seed`` (same seed, same sample and truth),
+    seen through ``psf`` (a :data:`~find_plugin.sim.optics.PSF_PRESETS` name or a model;
+    None or "gaussian": each emitter's own Gaussian), see :func:`with_psf`."""
     try:
         build = _SCENARIOS[name]
     except KeyError:
         raise ValueError(
             f"unknown scenario {name!r}; choose one of {', '.join(_SCENARIOS)}") from None
-    return build(int(seed))
+    model = resolve_psf(psf)
+    return with_psf(build(int(seed)), model)
+
+
+def with_psf(scenario: Scenario, psf: str | PSFModel | None) -> Scenario:
+    """Put ``psf`` (a preset name or a model; None or "gaussian": no change) under every
+    emitter of ``scenario``, in place, and return it.
+
+    The emitters' ``sigma_um`` become the model's ``fitted_sigma_um`` (so that whatever reads
+    the scenario's sigma, e.g. :func:`scenario_calibration`, gets the honest value); the start
+    and the coarse positions keep their normalised offsets, now from each emitter's true peak
+    (``Sample.peak_position_um``: nominal position + ``peak_offset_um``) in units of the fitted
+    sigma, as a coarse scan through that PSF would see them. Positions are unchanged.
+    """
+    model = resolve_psf(psf)
+    if model is None:
+        return scenario
+    fitted = np.asarray(model.fitted_sigma_um, dtype=float)
+    shift = np.asarray(model.peak_offset_um, dtype=float)
+    emitters = scenario.emitters
+
+    def moved(point: np.ndarray, k: int) -> np.ndarray:
+        e = emitters[k]
+        return e.position_um + shift + (point - e.position_um) * fitted / e.sigma_um
+
+    if len(scenario.coarse_positions_um) == len(emitters):
+        scenario.coarse_positions_um = np.array(
+            [moved(p, k) for k, p in enumerate(scenario.coarse_positions_um)]).reshape(-1, 3)
+    scenario.start_um = moved(np.asarray(scenario.start_um, dtype=float), 0)
+    for e in {id(e): e for e in [*emitters, *scenario.sample.emitters]}.values():
+        e.sigma_um = fitted.copy()
+    scenario.sample.set_psf(model)
+    scenario.psf = model
+    scenario.description += f" PSF {model.name}: {model.description}."
+    return scenario
