@@ -149,9 +149,9 @@ class FocusOutcome:
     #: it did not)
     fallback: str = ""
     #: t_focus in measurements: the dwells (samples and centre measurements) counted up to and
-    #: including the iteration first flagged in zone (-1: never)
+    #: including the iteration first flagged in zone (-1: never); the same unit for every method
     t_focus_measurements: int = -1
-    #: t_focus in seconds: from the run's start to the end of that iteration (NaN: never)
+    #: t_focus in seconds: from the run's start to that moment (NaN: never)
     t_focus_s: float = float("nan")
 
     @property
