@@ -202,7 +202,7 @@ class ProfileAnalysis:
         """Return "" when the Gaussian fits, else why not, in one phrase."""
         if self.gaussian_fits:
             return ""
-        what = f"{kind} {axis}".strip() if kind else axis
+        what = f"{kind} ({axis})" if kind else axis
         why = []
         if self.asymmetric:
             why.append(f"asymmetry {self.asymmetry:+.2f}, limit {self.asymmetry_limit:.2f}")
