@@ -39,7 +39,7 @@ _COMMON_MAP = {"method": "method", "dwell": "dwell", "max_iterations": "max_iter
 
 #: procedure parameter (and other names errors use) -> the flag a user typed.
 FLAGS = {param: "--" + arg.replace("_", "-") for arg, param in _COMMON_MAP.items()} | {
-    "seed": "--seed", "scenario": "--scenario", "stage_address": "--stage",
+    "seed": "--seed", "scenario": "--scenario", "psf": "--psf", "stage_address": "--stage",
     "counter_address": "--counter", "duration": "--duration", "decimate": "--decimate",
     "emitter_file": "--emitters", "trace_periods": "--trace-periods", "output": "--output",
     "sigma_x": "--sigma (x)", "sigma_y": "--sigma (y)", "sigma_z": "--sigma (z)",
@@ -70,6 +70,12 @@ def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     parser.add_argument("--scenario", default=default_scenario,
                         help=f"simulated scenario (default {default_scenario})")
+    from ..sim.optics import DEFAULT_PSF, psf_names
+
+    parser.add_argument("--psf", default=DEFAULT_PSF, metavar="NAME",
+                        help="simulator: the PSF the sample is seen through: "
+                             + ", ".join(psf_names()) + f" (default {DEFAULT_PSF}: the "
+                             "scenario's Gaussian; the others need the 'psf' extra)")
     parser.add_argument("--stage", default="simulated", metavar="ADDRESS",
                         help="E-727 address, e.g. socket://192.168.0.5:50000 "
                              "(default: simulated)")
@@ -127,7 +133,7 @@ def _add_auto_calibrate(parser: argparse.ArgumentParser) -> None:
 
 def _procedure_kwargs(args: argparse.Namespace) -> dict:
     kw = {"stage_address": args.stage, "counter_address": args.counter,
-          "scenario": args.scenario, "seed": args.seed}
+          "scenario": args.scenario, "psf": args.psf, "seed": args.seed}
     for arg, param in _COMMON_MAP.items():
         value = getattr(args, arg, None)
         if value is not None:

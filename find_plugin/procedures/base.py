@@ -42,6 +42,7 @@ from ..hardware import (
     open_hardware,
 )
 from ..loops.safety import SafeStage
+from ..sim.optics import DEFAULT_PSF, psf_names
 from ..sim.scenarios import make_scenario, scenario_calibration, scenario_names
 from .validation import ParameterError, validate_parameter
 
@@ -74,6 +75,9 @@ class FindProcedure(Procedure):
     counter_address = Parameter("Counter address", default=SIMULATED,
                                 description="'simulated' or the photon counter's address")
     scenario = ListParameter("Scenario", choices=SCENARIOS, default="default")
+    psf = ListParameter("PSF", choices=psf_names(), default=DEFAULT_PSF,
+                        description="simulator: the PSF the sample is seen through (gaussian: "
+                                    "the scenario's own; others: vectorial presets, docs/psf.md)")
     seed = IntegerParameter("Seed", default=0, minimum=0, maximum=2**31 - 1)
     realtime = BooleanParameter("Real-time simulation", default=False)
     # -- calibration --------------------------------------------------------------------
@@ -136,7 +140,7 @@ class FindProcedure(Procedure):
         self._safe_um: np.ndarray | None = None
         self._completed = False
         self._run_parameters: RunParameters | None = None
-        self._scenario_cache: tuple[tuple[str, int], object] | None = None
+        self._scenario_cache: tuple[tuple[str, int, str], object] | None = None
         self.auto_result = None  # the AutoCalibrationResult of auto_calibrate()
 
     # -- validation ---------------------------------------------------------------------
@@ -201,7 +205,7 @@ class FindProcedure(Procedure):
         hw = self.hardware
         if hw is not None and hw.microscope is not None:
             return hw.microscope.scenario
-        key = (str(self.scenario), int(self.seed))
+        key = (str(self.scenario), int(self.seed), str(self.psf))
         if self._scenario_cache is None or self._scenario_cache[0] != key:
             self._scenario_cache = (key, make_scenario(*key))
         return self._scenario_cache[1]
@@ -314,7 +318,7 @@ class FindProcedure(Procedure):
         """Open the hardware from the parameters (validated first)."""
         return open_hardware(str(self.stage_address), str(self.counter_address),
                              scenario=str(self.scenario), seed=int(self.seed),
-                             realtime=bool(self.realtime))
+                             realtime=bool(self.realtime), psf=str(self.psf))
 
     # -- lifecycle ----------------------------------------------------------------------
     def prepare(self) -> None:
@@ -376,6 +380,7 @@ class FindProcedure(Procedure):
         self._safe_um = self._start_um.copy()
         self.hardware_used = (
             f"simulated scenario {self.scenario} seed {self.seed}"
+            + (f" psf {self.psf}" if str(self.psf) != DEFAULT_PSF else "")
             if self.hardware.microscope is not None
             else f"stage {self.stage_address} counter {self.counter_address}")
         self.start_position = fmt_um(self._start_um)

@@ -371,6 +371,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "free port)")
     parser.add_argument("--scenario", default="default", choices=scenario_names(),
                         help="simulated sample (default: default)")
+    from .optics import DEFAULT_PSF, psf_names
+
+    parser.add_argument("--psf", default=DEFAULT_PSF, metavar="NAME",
+                        help="the PSF the sample is seen through: " + ", ".join(psf_names())
+                             + f" (default {DEFAULT_PSF}: the scenario's Gaussian)")
     parser.add_argument("--seed", type=_seed_arg, default=0, metavar="SEED",
                         help="random seed, an integer >= 0 (default 0)")
     parser.add_argument("--realtime", action="store_true",
@@ -388,7 +393,12 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         print(f"find-plugin sim-server: --gcs-port and --counter-port are both {args.gcs_port}; "
               "give them different ports", file=sys.stderr)
         return 2
-    microscope = SimulatedMicroscope(args.scenario, seed=args.seed, realtime=args.realtime)
+    try:  # an unknown --psf, or one that needs the missing psf extra: one line
+        microscope = SimulatedMicroscope(args.scenario, seed=args.seed, realtime=args.realtime,
+                                         psf=getattr(args, "psf", None))
+    except ValueError as exc:
+        print(f"find-plugin sim-server: --psf: {exc}", file=sys.stderr)
+        return 2
     try:
         servers = serve_microscope(microscope, args.gcs_port, args.counter_port)
     except PortInUseError as exc:
