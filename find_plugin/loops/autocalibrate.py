@@ -19,10 +19,12 @@ Sequence and cost (defaults; one measurement = one dwell of ``dwell_s``):
    more measurements each), centred on the fit and over +- 2.5 fitted sigmas, while the fitted
    sigma differs from the scan's width by more than ``rescan_tolerance`` (25 %) or the scans
    do not yet reach ``tail_sigmas`` (1.5) fitted sigmas on both sides of the centre (the
-   profile's tails). The scans stay inside the stage's limits (the bounding box of a
-   :class:`~.safety.SafeStage`, and the travel): where a limit cuts a scan short,
-   ``min_tail_sigmas`` (1.0) on that side is accepted; less is an error that names the limit
-   (bounding box or travel) and what to change. Starting from the prior sigma (the guess),
+   profile's tails), or the emitter's Gaussian explains less than :data:`DETECTION_CHI2` of
+   chi-square over the background alone (a dim emitter: the same line again; after
+   ``max_scans``: "no emitter found"). The scans stay inside the stage's limits (the
+   bounding box of a :class:`~.safety.SafeStage`, and the travel): where a limit cuts a scan
+   short, ``min_tail_sigmas`` (1.0) on that side is accepted; less is an error that names the
+   limit (bounding box or travel) and what to change. Starting from the prior sigma (the guess),
    a PSF 3x wider than the guess (sigma_z 1 µm for a guess of 0.37 µm) takes 2-3 scans;
 3. in-focus trace: 800 periods of dwell/8 at the fitted focus: I_max = mean - background,
    SNR = I_max / std, the std scaled to one full dwell by 1/sqrt(8) (white noise such as shot
@@ -49,7 +51,8 @@ from ..core.profile import PoissonFit, ProfileAnalysis, analyse_profile, fit_poi
 from ..instruments.interfaces import Counter, Stage
 
 AXES = ("x", "y", "z")
-#: The chi-square an emitter's Gaussian must explain over the background alone (5 sd).
+#: The chi-square an emitter's Gaussian must explain over the background alone: 5 sd, and
+#: above the 99.9th percentile (~23) of what a scan of background alone gives a Gaussian fit.
 DETECTION_CHI2 = 25.0
 
 
@@ -158,7 +161,7 @@ def _scan_axis(stage: Stage, counter: Counter, centre: np.ndarray, i: int, width
     ys: list[float] = []
     mid, w = start, float(width)
     fit = None
-    for _ in range(int(opts["max_scans"])):
+    for scan in range(int(opts["max_scans"])):
         a, b = max(mid - span * w, lo), min(mid + span * w, hi)
         if not b - a > 0:
             raise _limit_error(stage, i, mid - span * w, mid + span * w, mid, w, span)
@@ -174,10 +177,11 @@ def _scan_axis(stage: Stage, counter: Counter, centre: np.ndarray, i: int, width
         fit = fit_poisson_gaussian(x_arr, y_arr, background, dwell)
         c, s = fit.centre, fit.sigma
         extent = x_arr.max() - x_arr.min()
-        found = (np.isfinite(c) and np.isfinite(s) and fit.amplitude > 0
-                 and fit.detection >= DETECTION_CHI2 and s > extent / 40
+        found = (np.isfinite(c) and np.isfinite(s) and fit.amplitude > 0 and s > extent / 40
                  and abs(c - start) <= span * max(guess, w, s))
-        if not found:
+        if found and fit.detection < DETECTION_CHI2 and scan + 1 < opts["max_scans"]:
+            continue  # a weak signal: scan the same line again (the counts add up)
+        if not found or fit.detection < DETECTION_CHI2:
             raise AutoCalibrationError(
                 f"no emitter found in the {axis} line scan (fit centre {c:.4g} µm, sigma "
                 f"{s:.4g} µm, amplitude {fit.amplitude:.4g} cps)", axis=axis, value=c)
