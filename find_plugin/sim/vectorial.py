@@ -40,7 +40,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 #: Bumped whenever the grid rule or the file layout changes (old cache files are then ignored).
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 CACHE_ENV = "FIND_PLUGIN_CACHE"
 DEFAULT_CACHE = Path("~/.cache/find-plugin/psf")
 INSTALL_HINT = 'pip install "find-plugin[psf]"'
@@ -161,8 +161,23 @@ def _pinhole_kernel(r: np.ndarray, rho: np.ndarray, radius: float) -> np.ndarray
     return 2.0 * half * pp * w[:, None]
 
 
+def _half_width(z: np.ndarray, p: np.ndarray, k: int) -> float:
+    """Return the FWHM of the peak of ``p`` (max 1) at index ``k`` (linear crossings)."""
+    lo, hi = k, k
+    while lo > 0 and p[lo - 1] >= 0.5:
+        lo -= 1
+    while hi < len(p) - 1 and p[hi + 1] >= 0.5:
+        hi += 1
+    left = (z[lo] - (p[lo] - 0.5) / max(p[lo] - p[lo - 1], 1e-12) * (z[lo] - z[lo - 1])
+            if lo else z[0])
+    right = (z[hi] + (p[hi] - 0.5) / max(p[hi] - p[hi + 1], 1e-12) * (z[hi + 1] - z[hi])
+             if hi < len(p) - 1 else z[-1])
+    return float(right - left)
+
+
 def _scout(lib, o: ConfocalOptics) -> tuple[float, float, float, float]:
-    """Return (peak, lo, hi, sigma_z) µm of the on-axis excitation x emission product."""
+    """Return (peak, lo, hi, sigma_z) µm of the on-axis excitation x emission product (lo, hi:
+    where it falls below EXTENT_LEVEL; sigma_z from its FWHM)."""
     scale = o.axial_scale_um()
     mismatch = abs(o.cover_thickness_um - o.cover_design_thickness_um)
     half = 3.0 + 4.0 * scale + 0.3 * o.depth_um + 0.15 * mismatch
@@ -176,28 +191,48 @@ def _scout(lib, o: ConfocalOptics) -> tuple[float, float, float, float]:
         if 0 < above[0] and above[-1] < len(z) - 1 or half > 60:
             break
         half *= 1.6
-    high = np.nonzero(p >= 0.5)[0]
-    sigma = max((z[high[-1]] - z[high[0]]) / 2.355, scale / 10)
+    sigma = max(_half_width(z, p, k) / 2.3548, scale / 10)
     return float(z[k]), float(z[above[0]]), float(z[above[-1]]), float(sigma)
 
 
 def compute_grid(optics: ConfocalOptics) -> dict:
     """Compute the normalised confocal PSF of ``optics`` on its (r, z) grid (see the module
-    docstring); returns the arrays and numbers a cache file holds. Needs ``psfmodels``."""
+    docstring); returns the arrays and numbers a cache file holds. Needs ``psfmodels``.
+
+    The grid is widened (and recomputed) until it holds the peak +- 4.5 fitted sigma_z and
+    4.5 fitted lateral sigmas."""
+    lib = _library()
+    t0 = time.perf_counter()
+    scout = _scout(lib, optics)
+    widen = 1.0
+    for _ in range(4):
+        grid = _grid(lib, optics, scout, widen)
+        s, peak = grid["sigma"], grid["peak_z"]
+        top = grid["z0"] + grid["dz"] * (len(grid["values"]) - 1)
+        if (grid["z0"] <= peak - 4.5 * s[2] and top >= peak + 4.5 * s[2]
+                and grid["dr"] * (grid["values"].shape[1] - 1) >= 4.5 * s[0]):
+            break
+        widen *= 1.5
+    grid.update(seconds=time.perf_counter() - t0,
+                library=f"psfmodels {getattr(lib, '__version__', '?')}")
+    return grid
+
+
+def _grid(lib, o: ConfocalOptics, scout: tuple[float, float, float, float],
+          widen: float) -> dict:
+    """One computation of the grid: axially the scout's extent, within [6, 8] x ``widen``
+    scout sigmas of its peak; laterally 1.5 lambda_em / NA x ``widen``."""
     from scipy.interpolate import CubicSpline, RectBivariateSpline
     from scipy.optimize import minimize_scalar
 
-    lib = _library()
-    o = optics
-    t0 = time.perf_counter()
-    peak, lo, hi, sz = _scout(lib, o)
-    lo, hi = min(max(lo, peak - 8 * sz), peak - 5 * sz), max(min(hi, peak + 8 * sz),
-                                                              peak + 5 * sz)
+    peak, lo, hi, sz = scout
+    lo = min(max(lo, peak - 8 * widen * sz), peak - 6 * widen * sz)
+    hi = max(min(hi, peak + 8 * widen * sz), peak + 6 * widen * sz)
     dz = sz / AXIAL_STEPS
     z = peak + dz * np.arange(math.floor((lo - peak) / dz), math.ceil((hi - peak) / dz) + 1)
     dr = o.excitation_um / (LATERAL_STEPS * o.na)
     airy = 1.22 * o.emission_um / o.na
-    n_r = int(math.ceil(1.5 * o.emission_um / o.na / dr)) + 1
+    n_r = int(math.ceil(1.5 * widen * o.emission_um / o.na / dr)) + 1
     pin = 0.5 * o.pinhole_au * airy
     n_em = int(math.ceil(pin / dr)) + n_r + 2
     ex = _rz(lib, o, o.excitation_um, z, n_r, dr)
@@ -225,9 +260,7 @@ def compute_grid(optics: ConfocalOptics) -> dict:
     edge = float(max(values[0].max(), values[-1].max(), values[:, -1].max()))
     return {"r0": 0.0, "dr": float(rf[1]), "z0": float(zf[0]), "dz": dzf,
             "values": values.astype(np.float32), "peak_z": float(zf[j]),
-            "sigma": sigma, "centre_z": centre, "edge": edge,
-            "seconds": time.perf_counter() - t0,
-            "library": f"psfmodels {getattr(lib, '__version__', '?')}"}
+            "sigma": sigma, "centre_z": centre, "edge": edge}
 
 
 def fit_gaussian(r: np.ndarray, z: np.ndarray, values: np.ndarray, peak_z: float,
