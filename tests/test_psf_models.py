@@ -147,6 +147,22 @@ def test_peak_is_one_at_the_peak_offset_and_the_grid_covers_the_focusing_range(p
         assert np.all(p.weights(far) == 0.0)
 
 
+def test_the_batched_and_the_single_offset_lookups_agree_up_to_the_grid_edges(presets):
+    p = presets("oil-1.3-water-5um")
+    lo, hi = p.axial_range_um
+    rng = np.random.default_rng(5)
+    r = rng.uniform(0, 1.05 * p.lateral_reach_um, 3000)
+    r[:300] = p.lateral_reach_um * (1 - rng.uniform(0, 1e-3, 300))  # the last cells
+    theta = rng.uniform(0, 2 * np.pi, r.size)
+    z = rng.uniform(lo - 0.1, hi + 0.1, r.size)
+    z[300:600] = hi - rng.uniform(0, 1e-3, 300)
+    pts = np.column_stack([r * np.cos(theta), r * np.sin(theta), z])
+    batched = p.weights(pts)
+    single = np.array([p.weights(q[None])[0] for q in pts])
+    assert batched == pytest.approx(single, abs=1e-9)
+    assert np.all(batched >= 0) and 0 < np.count_nonzero(batched) < len(pts)
+
+
 def test_the_confocal_psf_is_laterally_symmetric(presets):
     p = presets("oil-1.3-water-5um")
     r = np.linspace(0, 0.4, 9)

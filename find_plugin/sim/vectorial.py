@@ -363,7 +363,11 @@ class VectorialConfocalPSF:
         self._nz, self._nr = self._values.shape
         self._dr, self._z0, self._dz = float(grid["dr"]), float(grid["z0"]), float(grid["dz"])
         self._inv_dr, self._inv_dz = 1.0 / self._dr, 1.0 / self._dz
+        self._r_cap, self._z_cap = self._nr - 1 - 1e-9, self._nz - 1 - 1e-9  # last cells
         self._list = self._flat.tolist()
+        v = np.pad(self._values, ((0, 1), (0, 1)))  # the corners of every cell, for one gather
+        self._corners = np.stack([v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]],
+                                 axis=-1).reshape(-1, 4)
         self.peak_offset_um = np.array([0.0, 0.0, float(grid["peak_z"])])
         self.fitted_sigma_um = np.asarray(grid["sigma"], dtype=float).copy()
         self.fitted_centre_um = np.array([0.0, 0.0, float(grid["centre_z"])])
@@ -386,18 +390,17 @@ class VectorialConfocalPSF:
         d = np.asarray(offset_um, dtype=float).reshape(-1, 3)
         if len(d) == 1:  # the single-emitter case, in plain floats (a few µs)
             return np.array([self._weight(*d[0].tolist())])
-        fr = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) * self._inv_dr
-        fz = (d[:, 2] - self._z0) * self._inv_dz
+        x, y, z = d.T
+        fr = np.hypot(x, y) * self._inv_dr
+        fz = (z - self._z0) * self._inv_dz
         ok = (fr < self._nr - 1) & (fz >= 0) & (fz < self._nz - 1)  # NaN: False
-        fr = np.fmin(fr, self._nr - 1.5)  # fmin/fmax: NaN -> the bound (then weight 0)
-        fz = np.fmin(np.fmax(fz, 0.0), self._nz - 1.5)
-        i = fr.astype(np.intp)
-        j = fz.astype(np.intp)
+        fr = np.fmin(fr, self._r_cap)  # fmin/fmax: NaN -> the bound (then weight 0)
+        fz = np.fmin(np.fmax(fz, 0.0), self._z_cap)
+        i, j = fr.astype(np.intp), fz.astype(np.intp)
+        c = self._corners[j * self._nr + i]  # (K, 4): v[j, i], v[j, i+1], v[j+1, i], v[j+1, i+1]
         tr, tz = fr - i, fz - j
-        k = j * self._nr + i
-        v = self._flat
-        a = v[k] + tr * (v[k + 1] - v[k])
-        b = v[k + self._nr] + tr * (v[k + self._nr + 1] - v[k + self._nr])
+        a = c[:, 0] + tr * (c[:, 1] - c[:, 0])
+        b = c[:, 2] + tr * (c[:, 3] - c[:, 2])
         return (a + tz * (b - a)) * ok
 
     def _weight(self, x: float, y: float, z: float) -> float:
