@@ -55,7 +55,12 @@ def test_focus_procedure_headless_csv_matches_the_truth(tmp_path):
     np.testing.assert_allclose(data.iloc[0][[C.X, C.Y, C.Z]].astype(float), truth.start_um,
                                atol=1e-6)
     rows = data.iloc[:-1]
-    np.testing.assert_allclose(rows[C.INTENSITY], (rows[C.RATE] - 1100.0) / 200e3, atol=1e-9)
+    # normalised with the calibration the run used (on the simulator: the scenario's own)
+    meta = dict(line.strip("#\t").split(": ", 1) for line in path.read_text().splitlines()
+                if line.startswith("#\t") and ": " in line)
+    i_max, background = float(meta["I_max used (cps)"]), float(meta["Background used (cps)"])
+    np.testing.assert_allclose(rows[C.INTENSITY], (rows[C.RATE] - background) / i_max,
+                               rtol=1e-5, atol=1e-6)
     assert np.all(np.abs(rows[[C.X, C.Y, C.Z]].to_numpy(float) - truth.start_um) <= 2.0)
     header = path.read_text().split("#Data:")[0]
     # the delta the default method used: the sample radius where one sample carries the most

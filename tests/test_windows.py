@@ -112,6 +112,13 @@ def test_focus_window_draws_the_samples_and_the_estimate_of_the_default_method(q
     steps = data[~summary].iloc[1:]  # the start row has no sample
     view = window.tab.views[0]
     _check_t_focus_title(window, data)
+    # the final check's rounds (centre and +-1 sigma probes, their rates in the ±x/y/z
+    # columns) come last; before them one placed sample per iteration
+    checks = steps[C.STATUS].isin(["confirming", "in zone"]) & steps[C.SAMPLE_X].isna()
+    assert checks.any() and checks.iloc[-1]
+    assert steps[checks][list(C.SAMPLE_RATES)].notna().all().all()
+    last = steps.iloc[-1]
+    steps = steps[~checks]
     # one placed sample per iteration: its position and intensity are drawn
     cal = procedure.calibration()
     sx, sy = view.items["xy_samples"].getData()
@@ -122,8 +129,7 @@ def test_focus_window_draws_the_samples_and_the_estimate_of_the_default_method(q
     np.testing.assert_allclose(
         intensity, (steps[C.SAMPLE_RATE] - cal.background_cps) / cal.peak_rate_cps)
     assert steps[list(C.SAMPLE_RATES)].isna().all().all()  # not a ±delta stencil
-    # the latest estimate with its 1-sigma ellipse
-    last = steps.iloc[-1]
+    # the latest estimate (the final check's confirmed position) with its 1-sigma ellipse
     centre = last[[C.EST_X, C.EST_Y, C.EST_Z]].to_numpy(float)
     sd = last[[C.EST_SD_X, C.EST_SD_Y, C.EST_SD_Z]].to_numpy(float)
     assert np.all(sd > 0) and last[C.P_ZONE] >= 0.97
@@ -160,7 +166,11 @@ def test_focus_window_runs_the_paper_step_and_draws_zone_and_force_map(qtbot, tm
     _check_t_focus_title(window, data)
     assert view.items["eps_line"].value() == pytest.approx(1 - procedure.eps)
     assert view.items["xy_samples"].getData()[0].size == 0  # samples: the Rate ±x/y/z
-    assert view.state["estimate"] is None
+    # FiND-6 keeps no estimate; the final check's position and its 1-sigma are drawn
+    checked = steps[steps[C.EST_X].notna()]
+    assert (checked[C.STATUS].isin(["confirming", "in zone"])).all()
+    np.testing.assert_allclose(view.state["estimate"][0],
+                               checked.iloc[-1][[C.EST_X, C.EST_Y, C.EST_Z]].to_numpy(float))
     _check_zone(view, data, procedure)
     # Force map for the run's SNR with its (auto: optimal) operating point marked.
     params = procedure.run_parameters()

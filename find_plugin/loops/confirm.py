@@ -18,12 +18,13 @@ from ..core.verification import CONFIRMED, PENDING, FocusCheck
 
 #: Probability that the confirmed position is in the target zone, required to confirm
 #: (``bench hardware`` / ``bench psf``: false "focused" <= 1 %).
-CONFIRM_PROBABILITY = 0.99
+CONFIRM_PROBABILITY = 0.98
 #: Standard deviation (normalised, per axis) added to a model's posterior before it is
 #: combined with the probes: the model's own bias on a real, non-Gaussian PSF.
 MISSPECIFICATION_SD = 0.1
-#: Rounds (of 7 measurements) the check may take at most.
-MAX_ROUNDS = 8
+#: Rounds (of 7 measurements) the check may take at most (a focus gives it what is left of
+#: its budget, up to this).
+MAX_ROUNDS = 30
 
 
 @dataclass

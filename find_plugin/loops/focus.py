@@ -46,6 +46,8 @@ ZONE_PROBABILITY = 0.95
 _NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
 
+#: Rounds of the final check a run gets even when its budget is (nearly) spent.
+MIN_CONFIRM_ROUNDS = 4
 #: Rounds of the final check after a spent budget that ended near a peak (a centre method).
 CONFIRM_AFTER_BUDGET_ROUNDS = 3
 
@@ -312,11 +314,15 @@ class _FocusRun:
         self.t_focus_measurements = self.loop.measurements
         self.t_focus_s = float(self.rig.now() - self.t0)
 
-    def _confirm(self, max_rounds: int = MAX_ROUNDS) -> None:
+    def _confirm(self, max_rounds: int | None = None) -> None:
         """Check the candidate focus with measurements (:func:`~.confirm.confirm_focus`): the
         run is "focused" only when the check confirms it, and then ends where the check
         measured the peak; otherwise it ends "not focused" with the check's reason."""
         loop = self.loop
+        if max_rounds is None:  # what is left of the budget, at least MIN_CONFIRM_ROUNDS
+            per_iteration = loop.focuser.measurements_per_iteration + int(loop.wants_centre)
+            left = (self.max_iterations - self.iteration) * per_iteration
+            max_rounds = min(MAX_ROUNDS, max(MIN_CONFIRM_ROUNDS, left // 7))
         model = self._has_estimate()
         candidate = self.estimate[0] if model else loop.centre_um()
         post = loop.method.posterior() if model else None
@@ -329,7 +335,10 @@ class _FocusRun:
             sd = self.rig.calibration.to_um(check.offset_sd[0])
             self.estimate = (centre, sd, float(check.p_in_zone[0]))
             self.trajectory.append(centre)
-            self.rates.append(float(rates[0]))
+            # the rate at the check's position: its centre measurements pooled over the rounds
+            pooled = check.centre[0]
+            self.rates.append(float(self.rig.calibration.rate_cps(pooled))
+                              if np.isfinite(pooled) else float(rates[0]))
             self.times.append(self.rig.now())
             confirmed = bool(check.verdict[0] == CONFIRMED)
             self._emit(rates[1:], 0.0, confirmed,
