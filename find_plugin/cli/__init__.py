@@ -33,6 +33,8 @@ BENCHMARKS = {
                  "emulators, told only what a user knows"),
     "survey": ("find_plugin.bench.survey:cli", "discovery, drift following and lost-start "
                "recovery of an unattended survey"),
+    "psf": ("find_plugin.bench.psf:cli", "is \"focused\" right on realistic (vectorial) "
+            "confocal PSFs: every focusing method through the real drivers"),
     "tracking": ("find_plugin.bench.tracking:cli", "following a drifting emitter: error and "
                  "signal by drift speed, through the real drivers"),
 }

@@ -192,9 +192,9 @@ class SurveyTab(ResultsTab):
         self.candidate_names = []
         try:
             found = read_candidates(candidates_path)
-        except ValueError:
+        except ValueError:  # not written yet (the scan writes the map first): read it again
             self.candidates.clear()
-        else:
-            self.candidates.setData(found.x_um, found.y_um)
-            self.candidate_names = list(found.names)
+            return
+        self.candidates.setData(found.x_um, found.y_um)
+        self.candidate_names = list(found.names)
         self.map_source = (map_path, stamp)
