@@ -27,7 +27,7 @@ from find_plugin.sim.optics import (
     resolve_psf,
 )
 from find_plugin.sim.sample import Detector, Emitter, Sample
-from find_plugin.sim.scenarios import make_scenario, scenario_calibration
+from find_plugin.sim.scenarios import make_scenario, scenario_calibration, with_psf
 
 AIR = {"na": 0.95, "immersion_index": 1.0, "sample_index": 1.0}
 
@@ -304,6 +304,15 @@ def test_a_scenario_through_a_realistic_psf_tells_the_honest_sigma_and_the_true_
     assert at_peak == pytest.approx(det.saturate(
         e.peak_rate_cps + sc.sample.background_cps + det.dark_cps) - bg, rel=1e-9)
     assert at_nominal < 0.5 * at_peak  # 0.6 µm off in z: the nominal position is not the peak
+
+
+def test_a_second_psf_on_the_same_scenario_replaces_the_first(presets):
+    a, b = presets("oil-1.3-water-5um"), presets("air-0.95")
+    once = make_scenario("default", 4, b)
+    twice = with_psf(with_psf(make_scenario("default", 4), a), b)
+    assert np.allclose(twice.start_um, once.start_um)
+    assert np.array_equal(twice.emitters[0].sigma_um, b.fitted_sigma_um)
+    assert twice.sample.psf is b
 
 
 def test_a_field_through_a_realistic_psf_uses_the_lateral_index(presets):

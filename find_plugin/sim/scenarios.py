@@ -372,11 +372,12 @@ def with_psf(scenario: Scenario, psf: str | PSFModel | None) -> Scenario:
         return scenario
     fitted = np.asarray(model.fitted_sigma_um, dtype=float)
     shift = np.asarray(model.peak_offset_um, dtype=float)
+    old = 0.0 if scenario.psf is None else np.asarray(scenario.psf.peak_offset_um, dtype=float)
     emitters = scenario.emitters
 
     def moved(point: np.ndarray, k: int) -> np.ndarray:
         e = emitters[k]
-        return e.position_um + shift + (point - e.position_um) * fitted / e.sigma_um
+        return e.position_um + shift + (point - e.position_um - old) * fitted / e.sigma_um
 
     if len(scenario.coarse_positions_um) == len(emitters):
         scenario.coarse_positions_um = np.array(
