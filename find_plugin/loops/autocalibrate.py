@@ -98,9 +98,10 @@ class AutoCalibrationResult:
         """Get whether the Gaussian model fits every measured profile."""
         return not self.model_mismatch
 
-    def profile_text(self) -> str:
+    def profile_text(self, unit: str = "µm") -> str:
         """Return the profiles in one line (peak, sigma, asymmetry, misfit per axis)."""
-        return "; ".join(p.describe(a) for a, p in zip(AXES, self.profiles or (), strict=False))
+        return "; ".join(p.describe(a, unit)
+                         for a, p in zip(AXES, self.profiles or (), strict=False))
 
 
 def _move(stage: Stage, position_um: np.ndarray, timeout_s: float,

@@ -294,7 +294,7 @@ class FindProcedure(Procedure):
                  fmt_um(cal.sigma_um), cal.peak_rate_cps, cal.background_cps, self.auto_snr)
         log.info("auto-calibration profiles (noise %.2fx Poisson): %s", result.noise_factor,
                  result.profile_text())
-        self.psf_profile = (result.profile_text() + "; " + (
+        self.psf_profile = (result.profile_text("um") + "; " + (
             result.model_mismatch or "the Gaussian model fits every profile"))
         if result.model_mismatch:
             log.warning("auto-calibration: %s", result.model_mismatch)
