@@ -252,10 +252,16 @@ def test_the_cache_is_hit_on_the_second_construction(psf_cache, monkeypatch, tmp
 
 def test_an_unreadable_cache_file_is_recomputed(psf_cache, monkeypatch, tmp_path):
     optics = vectorial.ConfocalOptics(na=0.8, immersion_index=1.0, sample_index=1.0)
-    (tmp_path / f"confocal-{optics.key()}.npz").write_bytes(b"not a numpy file")
+    path = tmp_path / f"confocal-{optics.key()}.npz"
+    path.write_bytes(b"not a numpy file")
     monkeypatch.setattr(vectorial, "_MEMORY", {})
     p = vectorial.VectorialConfocalPSF(**vectorial.asdict(optics), cache_dir=tmp_path)
     assert p.loaded_from == "computed" and p.weights(p.peak_offset_um[None])[0] == 1.0
+    path.write_bytes(path.read_bytes()[:5000])  # a truncated file (a bad zip)
+    monkeypatch.setattr(vectorial, "_MEMORY", {})
+    p = vectorial.VectorialConfocalPSF(**vectorial.asdict(optics), cache_dir=tmp_path)
+    assert p.loaded_from == "computed"
+    assert [f.name for f in tmp_path.iterdir()] == [path.name]  # no temporary files left
 
 
 def test_without_psfmodels_a_realistic_psf_is_a_one_line_error(monkeypatch, tmp_path, capsys):

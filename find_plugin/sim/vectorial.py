@@ -17,10 +17,11 @@ minus the emitter's depth). With an index mismatch the maximum lies off that nom
 
 Grid: an on-axis scout over a wide window locates the peak and the axial extent; the (r, z)
 grid then spans the region where the on-axis product of excitation and emission is >= 2e-3 of
-its maximum (at least +-5, at most +-10 axial sigma around the peak) and r <= 1.5 lambda_em /
-NA (>= 7 lateral sigma), is computed at about sigma / 8 axially and lambda_ex / (16 NA)
-laterally and refined by cubic splines to a 3x finer grid (interpolation error < 0.1 % of the
-peak); outside it the weight is 0. See docs/psf.md.
+its maximum (at least +-6, at most +-8 scout sigmas around the peak; wider when the fitted
+sigma asks for more than +-4.5 sigma) and r <= 1.5 lambda_em / NA (>= 6 lateral sigma), is
+computed at sigma / 6 axially and lambda_ex / (12 NA) laterally and refined by cubic splines to
+a 3x finer grid (interpolation error <= 0.5 % of the peak, rms 0.03 %); outside it the weight
+is 0. See docs/psf.md.
 """
 
 from __future__ import annotations
@@ -311,7 +312,7 @@ def load_or_compute(optics: ConfocalOptics, directory: Path | None = None,
                 grid = {**meta, "values": data["values"], "sigma": np.array(meta["sigma"])}
             if meta.get("optics") != asdict(optics) or meta.get("format") != FORMAT_VERSION:
                 grid = None
-        except (OSError, ValueError, KeyError) as exc:
+        except Exception as exc:  # noqa: BLE001 - a damaged file (bad zip, JSON, ...): recompute
             log.warning("ignoring the unreadable PSF cache file %s (%s)", path, exc)
             grid = None
     if grid is None:
@@ -327,6 +328,7 @@ def _write(path: Path, optics: ConfocalOptics, grid: dict) -> None:
     meta = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
             for k, v in grid.items() if k != "values"}
     meta.update(format=FORMAT_VERSION, optics=asdict(optics))
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".tmp.npz", dir=path.parent)
@@ -334,6 +336,8 @@ def _write(path: Path, optics: ConfocalOptics, grid: dict) -> None:
             np.savez(f, values=grid["values"], meta=np.array(json.dumps(meta)))
         os.replace(tmp, path)
     except OSError as exc:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
         log.warning("could not write the PSF cache file %s (%s); it will be recomputed next "
                     "time", path, exc)
 
