@@ -43,7 +43,7 @@ from ..core.methods import Knowledge as _Knowledge
 from ..core.methods import is_model_based, make_method, method_names
 from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
-from ..loops.autocalibrate import autocalibrate
+from ..loops.autocalibrate import AutoCalibrationError, autocalibrate
 from ..loops.focus import focus
 from ..loops.outcome import Status
 from ..loops.safety import SafeStage
@@ -130,8 +130,13 @@ def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
     try:
         start = np.asarray(hw.stage.target_um(), dtype=float)
         if how == "auto":
-            cal = autocalibrate(hw.stage, hw.counter, dwell_s=condition.dwell_s,
-                                sigma_guess_um=psf.fitted_sigma_um)
+            try:
+                cal = autocalibrate(hw.stage, hw.counter, dwell_s=condition.dwell_s,
+                                    sigma_guess_um=psf.fitted_sigma_um)
+            except AutoCalibrationError:  # the product refuses to go on: nothing claimed
+                return dict(claimed=False, intensity=float("nan"), measurements=0,
+                            seconds=float(hw.clock.now()), fallback=False,
+                            calibration_failed=True)
             hw.stage.move_to_um(start)
             hw.stage.wait_on_target(1.0)  # back at the start
         else:
@@ -154,7 +159,7 @@ def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
         hw.close()
     true_i = float(psf.weights((np.asarray(final, dtype=float) - CENTRE_UM)[None])[0])
     return dict(claimed=bool(claimed), intensity=true_i, measurements=int(measurements),
-                seconds=float(seconds), fallback=fallback)
+                seconds=float(seconds), fallback=fallback, calibration_failed=False)
 
 
 def _run_task(task: Task) -> list[dict]:
@@ -194,7 +199,8 @@ def summarise(results: list[dict], budget: int) -> dict:
             "fix95": int(fix95) if np.isfinite(fix95) else ">budget",
             "s95": round(float(s95), 3) if np.isfinite(s95) else "-",
             "median measurements": int(np.median([r["measurements"] for r in results])),
-            "fallback": round(float(np.mean([r["fallback"] for r in results])), 3)}
+            "fallback": round(float(np.mean([r["fallback"] for r in results])), 3),
+            "calibration failed": int(sum(r["calibration_failed"] for r in results))}
 
 
 def run_benchmark(runs: int = 40, seed: int = 1, jobs: int = 2, cases=CASES,
@@ -223,7 +229,8 @@ def to_markdown(out: dict, command: str) -> str:
              "fix95: measurements after which 95 % of runs succeeded. See "
              "`find_plugin/bench/psf.py` for what each method is told.", ""]
     columns = ["SNR", "method", "calibration", "n", "success", "false focused",
-               "false 95 % CI", "fix95", "s95", "median measurements", "fallback"]
+               "false 95 % CI", "fix95", "s95", "median measurements", "fallback",
+               "calibration failed"]
     for case in dict.fromkeys(r["PSF"] for r in out["rows"]):
         lines += [f"## {case}", "", markdown_table(
             [r for r in out["rows"] if r["PSF"] == case], columns)]

@@ -16,8 +16,10 @@ that need no PSF model beyond "a smooth peak":
   estimate is p) is combined with the balance only while the two agree (a Mahalanobis test at
   :data:`CONSISTENCY_P`); when they disagree the model is taken to be wrong, p moves by the
   balance's offset (a polish step) and only model-free rounds decide from there;
-- "confirmed" when the probability that the emitter's peak is within the target zone of p is
-  >= ``probability`` and the centre is a peak (the probes' mean is below the centre);
+- "confirmed" when the probability that the peak is within the target zone of the polished
+  focus p + d (d the estimated offset, within half a probe distance) is >= ``probability``
+  and the centre is a peak (the probes' mean is below the centre); the confirmed focus is
+  p + d;
 - a round in which the emitter is dark (centre and probes at background) is no evidence and
   is dropped; a peak much flatter or fainter than the calibration predicts is a contradiction
   of the calibration, reported as such and never confirmed.
@@ -47,6 +49,9 @@ DARK_LEVEL = 0.3
 CONSISTENCY_P = 0.99
 #: An axis whose offset is this many standard deviations from 0 is moved on (a polish step).
 SIGNIFICANT_Z = 3.0
+#: Offsets (in units of the probe distance h) beyond which the balance's linear estimate is
+#: not trusted for a polish: the focus moves there and is measured afresh.
+LINEAR_RANGE = 0.5
 #: The peak's measured contrast (centre over probes, relative to the Gaussian's at the
 #: calibrated sigma) below which, with significance, the peak contradicts the calibration
 #: (background far above the calibrated one, or a PSF much wider than its sigma).
@@ -202,7 +207,9 @@ class FocusCheck:
                 self.prior = self.prior.copy()
                 self.prior[n] = np.diag(np.full(3, np.inf))
         self.offset[n], self.offset_sd[n] = est, np.sqrt(np.diag(cov))
-        p = float(self.zone.probability_inside(est[None], cov[None], self.sigma_spread)[0])
+        # the focus confirmed is the polished one, p + est: its error is N(0, cov)
+        p = float(self.zone.probability_inside(np.zeros((1, 3)), cov[None],
+                                               self.sigma_spread)[0])
         self.p_in_zone[n] = p
         # a contradiction of the calibration: the peak far flatter or far sharper than the
         # calibrated sigma and background predict (significantly, per the counting noise)
@@ -220,11 +227,13 @@ class FocusCheck:
                    "sigma)" if flat else "the PSF much narrower than the calibrated sigma)"))
             return
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
-        if p >= self.probability and peak:
-            self.verdict[n] = CONFIRMED
-            return
         z = np.abs(d) / np.sqrt(var_d)
-        if np.any(z > SIGNIFICANT_Z):  # polish: move onto the balance point, measure afresh
+        far = (z > SIGNIFICANT_Z) & (np.abs(d) > LINEAR_RANGE * h)
+        if p >= self.probability and peak and not np.any(far):
+            self.verdict[n] = CONFIRMED
+            self.position[n] += est  # the short polish onto the peak the probes show
+            return
+        if np.any(z > SIGNIFICANT_Z):  # a step onto the balance point, measured afresh there
             step = np.clip(np.where(z > SIGNIFICANT_Z, d, 0.0), -self.max_move, self.max_move)
             self.position[n] += step
             self.moves[n] += 1

@@ -19,9 +19,11 @@ from ..core.verification import CONFIRMED, PENDING, FocusCheck
 #: Probability that the confirmed position is in the target zone, required to confirm
 #: (``bench hardware`` / ``bench psf``: false "focused" <= 1 %).
 CONFIRM_PROBABILITY = 0.98
-#: Standard deviation (normalised, per axis) added to a model's posterior before it is
-#: combined with the probes: the model's own bias on a real, non-Gaussian PSF.
-MISSPECIFICATION_SD = 0.1
+#: Standard deviation (normalised, x, y, z) added to a model's posterior before it is combined
+#: with the probes: the Gaussian model's own bias on a real PSF, which is rotationally
+#: symmetric about the optical axis but not symmetric along it (index mismatch, spherical
+#: aberration), so that its bias is mostly axial.
+MISSPECIFICATION_SD = (0.1, 0.1, 0.25)
 #: Rounds (of 7 measurements) the check may take at most (a focus gives it what is left of
 #: its budget, up to this).
 MAX_ROUNDS = 30
@@ -45,25 +47,28 @@ class Confirmation:
 
 
 def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float = 1.0,
-                  max_rounds: int = MAX_ROUNDS, probability: float = CONFIRM_PROBABILITY,
+                  max_rounds: int = MAX_ROUNDS, probability: float | None = None,
                   on_round: Callable[[FocusCheck, np.ndarray, np.ndarray], object] | None
                   = None) -> Confirmation:
     """Check the candidate focus ``candidate_um`` with ``loop``'s stage and counter.
 
     ``prior_covariance``: (3, 3) the method's posterior covariance of the candidate
     (normalised), widened here by :data:`MISSPECIFICATION_SD`; None for a model-free method.
+    ``probability``: to confirm (default :data:`CONFIRM_PROBABILITY`).
     ``amplitude``: the emitter's expected peak (normalised). ``on_round(check, positions_um,
     rates_cps)`` is called after every round. Raises what ``loop.measure_at`` raises (stop,
     motion refused, ...).
     """
     rig = loop.rig
     cal = rig.calibration
+    probability = CONFIRM_PROBABILITY if probability is None else float(probability)
+    allowance = MISSPECIFICATION_SD
     knowledge = loop.params.knowledge
     start = rig.start_um
     prior = None
     if prior_covariance is not None:
         prior = (np.asarray(prior_covariance, float)
-                 + np.eye(3) * MISSPECIFICATION_SD**2)[None]
+                 + np.diag(np.asarray(allowance, float) ** 2))[None]
     check = FocusCheck(cal.to_normalised(np.asarray(candidate_um, float) - start)[None],
                        **knowledge.noise_kw(), eps=knowledge.eps,
                        sigma_spread=knowledge.sigma_spread, probability=probability,
@@ -82,8 +87,13 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
         if on_round is not None:
             on_round(check, where, rates)
     position = start + cal.to_um(check.position[0])
+    intensity = float(check.centre[0])
+    if check.verdict[0] == CONFIRMED:  # measured once where the polish put it
+        where = np.clip(position, lower, upper)
+        intensity = float(cal.normalise_rate(loop.measure_at(where)))
+        position = where
     return Confirmation(confirmed=bool(check.verdict[0] == CONFIRMED), position_um=position,
-                        intensity=float(check.centre[0]), p_in_zone=float(check.p_in_zone[0]),
+                        intensity=intensity, p_in_zone=float(check.p_in_zone[0]),
                         rounds=int(check.rounds[0]), measurements=loop.measurements - first,
                         reason=check.reason[0],
                         contradiction=bool(check.contradicted[0]))
