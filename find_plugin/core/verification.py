@@ -128,6 +128,11 @@ class FocusCheck:
         self._sum[which], self._sq[which], self._k[which] = 0.0, 0.0, 0.0
 
     @property
+    def pooled_rounds(self) -> np.ndarray:
+        """Get, per run, the rounds with signal pooled at the current position."""
+        return self._k.copy()
+
+    @property
     def offsets(self) -> np.ndarray:
         """Get the (7, 3) offsets of one round: the centre, then +x, -x, +y, -y, +z, -z."""
         out = np.zeros((7, 3))

@@ -24,6 +24,11 @@ CONFIRM_PROBABILITY = 0.98
 #: symmetric about the optical axis but not symmetric along it (index mismatch, spherical
 #: aberration), so that its bias is mostly axial.
 MISSPECIFICATION_SD = (0.1, 0.1, 0.25)
+#: The probes' distance from the centre (normalised: calibrated sigmas): FiND's own delta*
+#: (the balance's information per probe, ~ h exp(-h^2 / 2), is largest there on a
+#: background; 0.75 brings the balance point of an asymmetric PSF nearer its maximum but,
+#: with a smaller linear range, costs FiND-6 twice the rounds at SNR 5 in ``bench psf``).
+PROBE_RADIUS = 1.0
 #: Rounds (of 7 measurements) the check may take at most (a focus gives it what is left of
 #: its budget, up to this).
 MAX_ROUNDS = 30
@@ -44,6 +49,7 @@ class Confirmation:
     measurements: int
     reason: str = ""
     contradiction: bool = False
+    dark: bool = False  # the emitter was dark through the check's last rounds
 
 
 def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float = 1.0,
@@ -70,7 +76,7 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
         prior = (np.asarray(prior_covariance, float)
                  + np.diag(np.asarray(allowance, float) ** 2))[None]
     check = FocusCheck(cal.to_normalised(np.asarray(candidate_um, float) - start)[None],
-                       **knowledge.noise_kw(), eps=knowledge.eps,
+                       PROBE_RADIUS, **knowledge.noise_kw(), eps=knowledge.eps,
                        sigma_spread=knowledge.sigma_spread, probability=probability,
                        prior_covariance=prior, amplitude=float(amplitude),
                        max_rounds=int(max_rounds))
@@ -96,4 +102,5 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
                         intensity=intensity, p_in_zone=float(check.p_in_zone[0]),
                         rounds=int(check.rounds[0]), measurements=loop.measurements - first,
                         reason=check.reason[0],
-                        contradiction=bool(check.contradicted[0]))
+                        contradiction=bool(check.contradicted[0]),
+                        dark=bool(check.verdict[0] != CONFIRMED and check.pooled_rounds[0] == 0))

@@ -46,6 +46,11 @@ ZONE_PROBABILITY = 0.95
 _NO_ESTIMATE = (np.full(3, np.nan), np.full(3, np.nan), float("nan"))
 
 
+#: A centre method's focus is a candidate for the final check when its window's mean intensity
+#: is >= 1 - CANDIDATE_EPS_FACTOR eps; the check gets CENTRE_METHOD_ROUNDS rounds before the
+#: method steps on.
+CANDIDATE_EPS_FACTOR = 2.0
+CENTRE_METHOD_ROUNDS = 4
 #: Rounds of the final check a run gets even when its budget is (nearly) spent.
 MIN_CONFIRM_ROUNDS = 4
 #: Rounds of the final check after a spent budget that ended near a peak (a centre method).
@@ -298,12 +303,13 @@ class _FocusRun:
             self._emit(sample_rates, step_um, in_zone, label)
             if self.ending is Ending.EMITTER:
                 return
-            if in_zone and self.stop_when_focused:
-                self._confirm()
-                return
+            if self.stop_when_focused and self._candidate(in_zone):
+                if self._confirm(final=not loop.wants_centre):
+                    return
+                loop = self.loop  # a centre method goes on from its own centre
         if self.t_focus >= 0 and not self.stop_when_focused:
             self._focused()  # a fixed number of iterations: the caller judges (a survey)
-        elif self.stop_when_focused and self.best_i >= 1.0 - 2.0 * self.zone.eps:
+        elif self.stop_when_focused and self.best_i >= 1.0 - CANDIDATE_EPS_FACTOR * self.zone.eps:
             # the budget is spent near a peak (a centre method): the check may still confirm
             self._confirm(max_rounds=CONFIRM_AFTER_BUDGET_ROUNDS)
             return
@@ -314,15 +320,30 @@ class _FocusRun:
         self.t_focus_measurements = self.loop.measurements
         self.t_focus_s = float(self.rig.now() - self.t0)
 
-    def _confirm(self, max_rounds: int | None = None) -> None:
-        """Check the candidate focus with measurements (:func:`~.confirm.confirm_focus`): the
-        run is "focused" only when the check confirms it, and then ends where the check
-        measured the peak; otherwise it ends "not focused" with the check's reason."""
+    def _candidate(self, in_zone: bool) -> bool:
+        """Return whether the focus is worth the final check now: a model-based method's own
+        in-zone decision; for a centre method a full window whose mean intensity is >= 1 - 2
+        eps (its own decision, >= 1 - eps of a calibrated I_max that may be 10 % off, would
+        wait forever where the I_max is overestimated; the check needs no I_max)."""
+        if not self.loop.wants_centre:
+            return in_zone
+        full = len(self.window) == self.window.maxlen
+        return full and float(np.mean(self.window)) >= 1.0 - CANDIDATE_EPS_FACTOR * self.zone.eps
+
+    def _confirm(self, max_rounds: int | None = None, final: bool = True) -> bool:
+        """Check the candidate focus with measurements (:func:`~.confirm.confirm_focus`) and
+        return whether the run ends: it is "focused" only when the check confirms it (and
+        ends where the check measured the peak); a contradiction of the calibration ends it;
+        otherwise, when ``final`` (a model-based method, or the budget spent), it ends "not
+        focused" with the check's reason, else it goes on (a centre method steps on from its
+        own centre; the check's rounds count against the budget)."""
         loop = self.loop
+        per_iteration = loop.focuser.measurements_per_iteration + int(loop.wants_centre)
+        left = (self.max_iterations - self.iteration) * per_iteration
         if max_rounds is None:  # what is left of the budget, at least MIN_CONFIRM_ROUNDS
-            per_iteration = loop.focuser.measurements_per_iteration + int(loop.wants_centre)
-            left = (self.max_iterations - self.iteration) * per_iteration
             max_rounds = min(MAX_ROUNDS, max(MIN_CONFIRM_ROUNDS, left // 7))
+            if not final:
+                max_rounds = min(max_rounds, CENTRE_METHOD_ROUNDS)
         model = self._has_estimate()
         candidate = self.estimate[0] if model else loop.centre_um()
         post = loop.method.posterior() if model else None
@@ -357,11 +378,17 @@ class _FocusRun:
             self._focused()
             travel_quietly(self.rig.safe, found.position_um, self.rig.settle_timeout_s)
             self.rig.safe.mark_safe(found.position_um)
-            return
+            return True
+        if not (final or found.contradiction or found.dark):
+            self.estimate = _NO_ESTIMATE
+            self.best_i = -np.inf
+            log.info("focus: %s; stepping on", found.reason)
+            return False
         self.status = Status.NOT_FOCUSED
         self.ending = Ending.CALIBRATION if found.contradiction else Ending.NOT_CONFIRMED
         self.reason = found.reason
         log.warning("focus: %s", found.reason)
+        return True
 
     def _check_fit(self, loop: FindLoop) -> FindLoop:
         """Return the loop to go on with: after a model-based method's fit stopped describing
