@@ -165,6 +165,8 @@ class _TrackRun:
         self.intensity_sum, self.n_intensity = 0.0, 0
         self.status, self.ending, self.reason = Status.FINISHED, Ending.FINISHED, ""
         self.velocity = np.zeros(3)
+        #: the last tracked centre (a tracking method's estimate), where the run leaves the stage
+        self.estimate_um: np.ndarray | None = None
 
     def _acquire(self) -> np.ndarray | None:
         """A tracking method starts from a focus: acquire it; return where it ended (None
@@ -183,6 +185,7 @@ class _TrackRun:
             sample_rates, _, centre_rate = loop.iterate()
             self.iteration += 1
             centre = loop.centre_um()
+            self.estimate_um = centre
             t = rig.now()
             self.velocity = self.drift.add(t, centre)
             intensity = (float(cal.normalise_rate(centre_rate)) if loop.wants_centre
@@ -207,6 +210,7 @@ class _TrackRun:
                                f"re-focus")
                 return
             if label == Status.REFOCUSING:
+                self.estimate_um = None  # a re-focus leaves the stage at its own estimate
                 if not self._refocus():
                     return
                 loop = rig.loop(rig.safe.target_um())
@@ -259,11 +263,26 @@ class _TrackRun:
             C.VX: float(v[0]), C.VY: float(v[1]), C.VZ: float(v[2]),
             C.REFOCUS: int(self.refocus_count), C.STATUS: str(status)})
 
+    def _leave_at_estimate(self) -> None:
+        """Move the stage to the last tracked centre: a method that samples around its
+        estimate (the Kalman tracker) last measured delta sigma away from it."""
+        goal, rig = self.estimate_um, self.rig
+        if goal is None or not np.all(np.isfinite(goal)):
+            return
+        if np.linalg.norm(goal - rig.safe.target_um()) <= 1e-9:
+            return
+        halt = guarded(rig, lambda: rig.safe.travel_to_um(goal, None, rig.settle_timeout_s))
+        if halt is not None:
+            log.warning("track: could not move to the final estimate: %s", halt.reason)
+
     def finish(self, halt: Halt | None) -> TrackOutcome:
         if halt is not None:
             self.ending, self.reason = halt.ending, halt.reason
             self.status = (Status.LOST if halt.status is Status.NOT_FOUND else
                            _HALT_STATUS.get(halt.ending, Status.ERROR))
+        if (halt is None and self.ending in (Ending.FINISHED, Ending.EMITTER)) or (
+                halt is not None and halt.ending is Ending.STOPPED):
+            self._leave_at_estimate()
         outcome = TrackOutcome(
             status=self.status, ending=self.ending, reason=self.reason,
             iterations=self.iteration, refocus_count=self.refocus_count,
