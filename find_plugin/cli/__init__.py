@@ -24,19 +24,24 @@ COMMANDS = {
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
     "report": ("find_plugin.reports.survey_report:cli", "write the HTML report of a survey CSV"),
 }
+#: benchmark -> (module, help with its wall time on 2 cores, from the stored tables' own
+#: "wall" figures in benchmarks/).
 BENCHMARKS = {
-    "paper": ("find_plugin.bench.paper:cli", "reproduce the paper's figures"),
-    "compare": ("find_plugin.bench.compare:cli", "FiND variants against the baselines"),
-    "io": ("find_plugin.bench.io:cli", "software overhead per measurement"),
-    "soak": ("find_plugin.bench.soak:cli", "simulated overnight survey with faults"),
+    "paper": ("find_plugin.bench.paper:cli", "reproduce the paper's figures (~15 s)"),
+    "compare": ("find_plugin.bench.compare:cli", "FiND variants against the baselines (~3 min)"),
+    "io": ("find_plugin.bench.io:cli", "software overhead per measurement (~10 s)"),
+    "startup": ("find_plugin.bench.startup:cli", "wall time of --help, of a focus and of the "
+                "imports, against import numpy (~30 s)"),
+    "soak": ("find_plugin.bench.soak:cli", "simulated overnight survey of 1,000 emitters with "
+             "faults (~4 min; --emitters N for fewer)"),
     "hardware": ("find_plugin.bench.hardware:cli", "methods through the real drivers and "
-                 "emulators, told only what a user knows"),
+                 "emulators, told only what a user knows (~24 min)"),
     "survey": ("find_plugin.bench.survey:cli", "discovery, drift following and lost-start "
-               "recovery of an unattended survey"),
+               "recovery of an unattended survey (~10 min)"),
     "psf": ("find_plugin.bench.psf:cli", "is \"focused\" right on realistic (vectorial) "
-            "confocal PSFs: every focusing method through the real drivers"),
+            "confocal PSFs: every focusing method through the real drivers (~PSF_TIME)"),
     "tracking": ("find_plugin.bench.tracking:cli", "following a drifting emitter: error and "
-                 "signal by drift speed, through the real drivers"),
+                 "signal by drift speed, through the real drivers (~12 min)"),
 }
 
 
@@ -60,15 +65,33 @@ def add_gui_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_gui_cli(args: argparse.Namespace) -> int:
-    """Open the chosen PyMeasure window and run the Qt event loop until it is closed."""
+    """Open the chosen PyMeasure window and run the Qt event loop until it is closed; first
+    check that Qt can open a window here (:mod:`.desktop`): if not, say what to install (exit
+    code 2) instead of letting Qt abort."""
+    from .desktop import qt_display_problem
+
+    problem = qt_display_problem()
+    if problem:
+        sys.stderr.write(f"error: {problem}\n")
+        return EXIT_BAD_INPUT
     from ..gui.windows import main as window_main
 
     return window_main(args.kind)
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, wrapped at spaces only (``ml-placed`` is never split at its hyphen)."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        import textwrap
+
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
 def _add(subparsers, table: dict, made: dict) -> None:
     for command, (spec, help_text) in table.items():
-        parser = subparsers.add_parser(command, help=help_text, description=help_text)
+        parser = subparsers.add_parser(command, help=help_text, description=help_text,
+                                       formatter_class=HelpFormatter)
         parser.set_defaults(_spec=spec)
         made[spec] = parser
 
@@ -80,16 +103,36 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     emulators) are never imported.
     """
     parser = argparse.ArgumentParser(
-        prog="find-plugin",
+        prog="find-plugin", formatter_class=HelpFormatter,
         description="FiND: few-shot 3D focusing on point-like emitters (simulator by default).",
     )
     commands.add_logging_arguments(parser)
     made: dict[str, argparse.ArgumentParser] = {}
     sub = parser.add_subparsers(dest="command", required=True)
     _add(sub, COMMANDS, made)
-    bench = sub.add_parser("bench", help="run a benchmark and print its tables")
-    _add(bench.add_subparsers(dest="benchmark", required=True), BENCHMARKS, made)
+    bench = sub.add_parser(
+        "bench", help="run a benchmark and print its tables", formatter_class=HelpFormatter,
+        description="Run a benchmark and print its tables (markdown); the stored ones are in "
+                    "benchmarks/. Wall times are on 2 cores. Options of one benchmark: "
+                    "find-plugin bench NAME --help.")
+    bench_sub = bench.add_subparsers(dest="benchmark", required=True, metavar="NAME")
+    _add(bench_sub, BENCHMARKS, made)
+    parser.set_defaults(_choosers=(sub, bench_sub))
     return parser, made
+
+
+def _chosen_spec(parser: argparse.ArgumentParser, argv: list[str]) -> str | None:
+    """Return the module spec of the command ``argv`` names (None: none, e.g. ``bench
+    --help``), from a first pass that neither prints help nor insists on a command."""
+    choosers = parser.get_default("_choosers")
+    for chooser in choosers:
+        chooser.required = False
+    try:
+        known, _ = parser.parse_known_args([a for a in argv if a not in ("-h", "--help")])
+    finally:
+        for chooser in choosers:
+            chooser.required = True
+    return getattr(known, "_spec", None)
 
 
 def _interrupt(signum, frame) -> None:
@@ -107,10 +150,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, leaves = build_parser()
-    # First pass (help flags held back) finds the command; then its options are added.
-    known, _ = parser.parse_known_args([a for a in argv if a not in ("-h", "--help")] or argv)
-    add_arguments, run = _load(known._spec)
-    add_arguments(leaves[known._spec])
+    # First pass (help flags held back) finds the command; then only its options are added.
+    spec = _chosen_spec(parser, argv)
+    if spec is None:  # no command, or only a group (bench): argparse's help or usage error
+        parser.parse_args(argv)
+        return EXIT_BAD_INPUT
+    add_arguments, run = _load(spec)
+    add_arguments(leaves[spec])
     args = parser.parse_args(argv)
     verbose = bool(getattr(args, "verbose", False))
     try:

@@ -15,8 +15,22 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from ..loops import columns as C
+from .catalogue import (
+    DEFAULT_OUTPUT,
+    DEFAULT_PSF,
+    HARDWARE_BACKGROUND_CPS,
+    HARDWARE_PEAK_RATE_CPS,
+    HARDWARE_SIGMA_UM,
+    JOB_DEFAULTS,
+    METHODS,
+    PSF_SUMMARY,
+    SCENARIOS,
+    registered,
+    travel_limits,
+)
+from .catalogue import floats as _floats
 from .errors import EXIT_HARDWARE_FAULT, EXIT_OK, hardware_fault_text, is_hardware_fault, report
+from .lazy import import_experiment
 
 if TYPE_CHECKING:  # PyMeasure is imported only when a command runs
     from pymeasure.experiment import Procedure
@@ -49,67 +63,68 @@ FLAGS = {param: "--" + arg.replace("_", "-") for arg, param in _COMMON_MAP.items
 
 
 # -- command line -----------------------------------------------------------------------------
-def _floats(count_options: tuple[int, ...], what: str) -> Callable[[str], tuple[float, ...]]:
-    """An argparse type: comma-separated finite numbers, as many as one of ``count_options``."""
-    def parse(text: str) -> tuple[float, ...]:
-        try:
-            values = tuple(float(v) for v in text.split(","))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
-        if len(values) not in count_options or not all(v == v and abs(v) < 1e300
-                                                       for v in values):
-            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
-        return values
-    return parse
-
-
-def _add_common(parser: argparse.ArgumentParser, default_scenario: str) -> None:
-    parser.add_argument("--output", default=".", metavar="PATH",
-                        help="CSV file or directory (a unique name is made in a directory); "
-                             "default: the current directory")
+def _add_common(parser: argparse.ArgumentParser, command: str) -> None:
+    """Add the options every job command has, with ``command``'s defaults (every help line
+    states its default and unit: tests/test_help_defaults.py checks them against the
+    Procedures)."""
+    d = JOB_DEFAULTS[command]
+    parser.add_argument("--output", default=DEFAULT_OUTPUT, metavar="PATH",
+                        help="CSV file or directory (a unique name is made in a directory; "
+                             f"default {DEFAULT_OUTPUT}: a directory made in the current one)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
-    parser.add_argument("--scenario", default=default_scenario,
-                        help=f"simulated scenario (default {default_scenario})")
-    from ..sim.optics import DEFAULT_PSF, psf_names
-
+    parser.add_argument("--scenario", default=d["scenario"], metavar="NAME",
+                        help="simulated scenario: " + ", ".join(SCENARIOS)
+                             + f" (default {d['scenario']})")
     parser.add_argument("--psf", default=DEFAULT_PSF, metavar="NAME",
-                        help="simulator: the PSF the sample is seen through: "
-                             + ", ".join(psf_names()) + f" (default {DEFAULT_PSF}: the "
-                             "scenario's Gaussian; the others need the 'psf' extra)")
+                        help=f"simulator: the PSF the sample is seen through: {PSF_SUMMARY} "
+                             f"(default {DEFAULT_PSF}: the scenario's Gaussian; the others "
+                             "need the 'psf' extra)")
     parser.add_argument("--stage", default="simulated", metavar="ADDRESS",
                         help="E-727 address, e.g. socket://192.168.0.5:50000 "
-                             "(default: simulated)")
+                             "(default simulated)")
     parser.add_argument("--counter", default="simulated", metavar="ADDRESS",
-                        help="photon counter address, e.g. /dev/ttyUSB1 (default: simulated)")
-    parser.add_argument("--dwell", type=float, default=None, help="dwell per sample in s")
-    parser.add_argument("--max-iterations", type=int, default=None,
-                        help="budget in the paper's iterations of 7 measurements (a method "
-                             "with fewer measurements per iteration gets as many measurements)")
-    parser.add_argument("--eps", type=float, default=None, help="target-zone tolerance")
-    from ..core.methods import method_names
-
-    parser.add_argument("--method", default=None, choices=method_names(), metavar="NAME",
-                        help="focusing method: " + ", ".join(method_names())
-                             + " (default: ml-placed; tracking: paper)")
-    parser.add_argument("--snr", type=float, default=None,
-                        help="SNR for the auto FiND parameters")
-    parser.add_argument("--peak-rate", type=float, default=None,
+                        help="photon counter address, e.g. /dev/ttyUSB1 (default simulated)")
+    parser.add_argument("--dwell", type=float, default=d["dwell"], metavar="S",
+                        help=f"dwell per measurement in s (default {d['dwell']:g})")
+    if "max_iterations" in d:
+        parser.add_argument("--max-iterations", type=int, default=d["max_iterations"],
+                            metavar="N",
+                            help="budget in the paper's iterations of 7 measurements (a method "
+                                 "with fewer measurements per iteration gets as many "
+                                 f"measurements; default {d['max_iterations']})")
+    else:  # accepted as before, but tracking has no budget: see _procedure_kwargs
+        parser.add_argument("--max-iterations", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--eps", type=float, default=d["eps"],
+                        help="target-zone tolerance: in the zone at intensity >= 1 - eps "
+                             f"(default {d['eps']:g})")
+    parser.add_argument("--method", default=d["method"], type=registered("method"),
+                        metavar="NAME",
+                        help="focusing method: " + ", ".join(METHODS)
+                             + f" (default {d['method']})")
+    parser.add_argument("--snr", type=float, default=d["snr"],
+                        help="signal-to-noise ratio for the automatic FiND parameters (default "
+                             "0: from the counts the calibration implies, shot noise on the "
+                             "background)")
+    parser.add_argument("--peak-rate", type=float, default=None, metavar="CPS",
                         help="I_max in counts/s (default: the scenario's on the simulator, "
-                             "200000 on real hardware)")
-    parser.add_argument("--background", type=float, default=None,
-                        help="background counts/s (default: the scenario's on the simulator, "
-                             "1100 on real hardware)")
+                             f"{HARDWARE_PEAK_RATE_CPS:g} on real hardware)")
+    parser.add_argument("--background", type=float, default=None, metavar="CPS",
+                        help="background in counts/s (default: the scenario's on the "
+                             f"simulator, {HARDWARE_BACKGROUND_CPS:g} on real hardware)")
     parser.add_argument("--sigma", type=_floats((1, 3), "one or three numbers (µm)"),
                         default=None, metavar="S[,SY,SZ]",
                         help="PSF sigma in µm: one value for x, y, z or three (default: the "
-                             "scenario's on the simulator, the paper's 0.12,0.10,0.37 on real "
-                             "hardware)")
-    parser.add_argument("--delta", type=float, default=None, help="normalised step (0 auto)")
-    parser.add_argument("--learning-rate", type=float, default=None,
-                        help="normalised learning rate (0 auto)")
-    parser.add_argument("--box", type=float, default=None,
-                        help="bounding-box half-size in µm")
-    parser.add_argument("--max-step", type=float, default=None, help="max step in µm")
+                             "scenario's on the simulator, "
+                             + ",".join(f"{v:.2f}" for v in HARDWARE_SIGMA_UM)
+                             + " on real hardware)")
+    parser.add_argument("--delta", type=float, default=d["delta"],
+                        help="sampling radius in PSF sigmas (default 0: from the theory)")
+    parser.add_argument("--learning-rate", type=float, default=d["learning_rate"],
+                        help="normalised learning rate (default 0: from the theory)")
+    parser.add_argument("--box", type=float, default=d["box"], metavar="UM",
+                        help=f"bounding-box half-size in µm (default {d['box']:g})")
+    parser.add_argument("--max-step", type=float, default=d["max_step"], metavar="UM",
+                        help=f"largest step in µm (default {d['max_step']:g})")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_logging_arguments(parser, suppress=True)
 
@@ -198,6 +213,8 @@ def _last_data_row(path: Path) -> dict | None:
 
 def _exit_code(code: int, row: dict | None) -> int:
     """Return the process exit code: the run's own, or 3 when it recorded a hardware fault."""
+    from ..loops import columns as C  # the loops (and scipy) only when a job runs
+
     if code == EXIT_OK and row is not None and row.get(C.STATUS) == "error":
         return EXIT_HARDWARE_FAULT
     return code
@@ -273,6 +290,8 @@ def _run_fault(procedure: Procedure) -> str | None:
 
 def _ending_reason(procedure: Procedure, row: dict | None) -> str:
     """Return why the run ended: the outcome's reason, else the CSV's Reason column."""
+    from ..loops import columns as C  # the loops (and scipy) only when a job runs
+
     reason = str(getattr(getattr(procedure, "outcome", None), "reason", "") or "")
     if not reason and row is not None:
         reason = str(row.get(C.REASON, "") or "")
@@ -281,12 +300,13 @@ def _ending_reason(procedure: Procedure, row: dict | None) -> str:
 
 def add_focus_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``find-plugin focus`` options to ``parser`` and return it."""
-    _add_common(parser, "default")
+    _add_common(parser, "focus")
     _add_auto_calibrate(parser)
     return parser
 
 
 def _describe_focus(procedure: Procedure, row: dict | None) -> str | None:
+    from ..loops import columns as C
     from ..loops.outcome import describe_t_focus
 
     if row is None:
@@ -303,6 +323,7 @@ def _describe_focus(procedure: Procedure, row: dict | None) -> str | None:
 
 def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
     """Run a headless focus from parsed arguments; print the CSV and where the focus ended."""
+    import_experiment()
     from ..procedures.focus import FocusProcedure
 
     return _run_job(FocusProcedure, _procedure_kwargs(args), args, stream or sys.stdout,
@@ -311,16 +332,21 @@ def run_focus_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
 
 def add_track_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``find-plugin track`` options (``--duration SECONDS``) to ``parser``."""
-    _add_common(parser, "drift")
+    _add_common(parser, "track")
     _add_auto_calibrate(parser)
-    parser.add_argument("--duration", type=float, default=60.0, metavar="SECONDS",
-                        help="tracking duration in s (simulated time on the simulator)")
-    parser.add_argument("--decimate", type=int, default=None,
-                        help="write every n-th iteration row")
+    d = JOB_DEFAULTS["track"]
+    parser.add_argument("--duration", type=float, default=d["duration"], metavar="SECONDS",
+                        help="tracking duration in s (simulated time on the simulator; "
+                             f"default {d['duration']:g})")
+    parser.add_argument("--decimate", type=int, default=d["decimate"], metavar="N",
+                        help="write every N-th iteration row (default "
+                             f"{d['decimate']}: every row)")
     return parser
 
 
 def _describe_track(procedure: Procedure, row: dict | None) -> str | None:
+    from ..loops import columns as C  # the loops (and scipy) only when a job runs
+
     if row is None:
         return None
     reason = _ending_reason(procedure, None)
@@ -333,9 +359,13 @@ def _describe_track(procedure: Procedure, row: dict | None) -> str | None:
 
 def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
     """Run headless tracking from parsed arguments; print the CSV and where it ended."""
+    import_experiment()
     from ..procedures.track import TrackProcedure
 
     kw = _procedure_kwargs(args)
+    if kw.pop("max_iterations", None) is not None:  # accepted as before; tracking has no budget
+        sys.stderr.write("warning: --max-iterations has no effect on track: it runs for "
+                         "--duration\n")
     kw["duration"] = args.duration
     if args.decimate is not None:
         kw["decimate"] = args.decimate
@@ -345,12 +375,14 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
 def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``find-plugin survey`` options (``--emitters FILE`` or ``--region``, the drift,
     search and report options, ``--travel``)."""
-    _add_common(parser, "field")
+    _add_common(parser, "survey")
     parser.add_argument("--emitters", default="", metavar="FILE",
                         help="emitter list CSV name,x_um,y_um,z_um (default: generate a "
                              "simulated field and write its list next to the output)")
-    parser.add_argument("--trace-periods", type=int, default=None,
-                        help="intensity-trace periods recorded at focus (0: none)")
+    d = JOB_DEFAULTS["survey"]
+    parser.add_argument("--trace-periods", type=int, default=d["trace_periods"], metavar="N",
+                        help="dwells of the intensity trace recorded at each focus (0: none; "
+                             f"default {d['trace_periods']})")
     parser.add_argument("--region", type=_floats((4,), "X0,Y0,X1,Y1 (µm)"), default=None,
                         metavar="X0,Y0,X1,Y1",
                         help="scan this region (µm) for the emitters instead of reading a list: "
@@ -359,18 +391,21 @@ def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--z", type=float, default=None, metavar="Z",
                         help="focal plane of the region scan in µm (default: the stage's z)")
     parser.add_argument("--pixel", type=_floats((1, 2), "one or two numbers (µm)"),
-                        default=None, metavar="PX[,PY]",
-                        help="pixel of the region scan in µm (default 0.30,0.25)")
-    parser.add_argument("--scan-dwell", type=float, default=None, metavar="S",
-                        help="dwell per pixel of the region scan in s (default 0.0015)")
+                        default=d["pixel"], metavar="PX[,PY]",
+                        help="pixel of the region scan in µm (default "
+                             + ",".join(f"{v:g}" for v in d["pixel"]) + ")")
+    parser.add_argument("--scan-dwell", type=float, default=d["scan_dwell"], metavar="S",
+                        help=f"dwell per pixel of the region scan in s (default "
+                             f"{d['scan_dwell']:g})")
     parser.add_argument("--no-follow-drift", action="store_true",
                         help="do not correct the starts for the drift the survey measures")
-    parser.add_argument("--reference-every", type=float, default=None, metavar="S",
-                        help="re-focus a reference emitter every S seconds (default: never)")
+    parser.add_argument("--reference-every", type=float, default=d["reference_every"],
+                        metavar="S", help="re-focus a reference emitter every S seconds "
+                                          "(default 0: never)")
     parser.add_argument("--no-search", action="store_true",
                         help="no search around a start without signal")
-    parser.add_argument("--search-budget", type=int, default=None, metavar="N",
-                        help="measurements per search (default: automatic)")
+    parser.add_argument("--search-budget", type=int, default=d["search_budget"], metavar="N",
+                        help="measurements per search (default 0: automatic)")
     parser.add_argument("--no-report", action="store_true",
                         help="do not write the HTML report next to the CSV")
     parser.add_argument("--travel", type=_floats((2, 6), "LO,HI or X0,X1,Y0,Y1,Z0,Z1 (µm)"),
@@ -381,16 +416,6 @@ def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     return parser
 
 
-def travel_limits(values: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Return ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) µm from ``--travel`` values."""
-    pairs = [values[0:2]] * 3 if len(values) == 2 else [values[0:2], values[2:4], values[4:6]]
-    for (lo, hi), axis in zip(pairs, "xyz", strict=True):
-        if not lo < hi:
-            raise ValueError(f"--travel: the {axis} range [{lo:g}, {hi:g}] µm is empty "
-                             "(give LO,HI with LO < HI)")
-    return tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
-
-
 def _describe_survey(procedure: Procedure, row: dict | None) -> str | None:
     return getattr(procedure, "summary_text", None)
 
@@ -399,6 +424,7 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
     """Run a headless survey; an existing survey CSV as ``--output`` is resumed (with the
     numbered files earlier resumes of it wrote) into a new numbered file."""
     from ..loops.emitters import read_emitter_list
+    import_experiment()
     from ..procedures.survey import SurveyProcedure
 
     out = stream if stream is not None else sys.stdout

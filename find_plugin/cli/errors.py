@@ -16,12 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
-from ..hardware import HardwareError, OpenError
-from ..instruments.errors import InstrumentError, OpenFailed
-from ..loops.emitters import EmitterListError
-from ..loops.recovery import InstrumentFault
-from ..loops.safety import MotionRefused
-
 EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_BAD_INPUT = 2
@@ -60,6 +54,8 @@ def _flag(parameter: str, flags: Mapping[str, str], label: str) -> str:
 
 def hardware_fault_text(exc: BaseException) -> str:
     """Return the cause of a hardware fault in one line (device, call, what failed)."""
+    from ..loops.recovery import InstrumentFault  # the loops only once something failed
+
     if isinstance(exc, InstrumentFault):
         text = f"the {exc.device} failed during {exc.operation}: {one_line(exc.first_error)}"
         if exc.final_error is not None:
@@ -70,6 +66,10 @@ def hardware_fault_text(exc: BaseException) -> str:
 
 def is_hardware_fault(exc: BaseException | None) -> bool:
     """Return whether ``exc`` is a fault of the hardware or its link (not bad input, no bug)."""
+    from ..instruments.errors import InstrumentError
+    from ..loops.recovery import InstrumentFault
+    from ..loops.safety import MotionRefused
+
     return isinstance(exc, (InstrumentFault, InstrumentError, MotionRefused, ConnectionError,
                             OSError))
 
@@ -82,6 +82,9 @@ def explain(exc: BaseException, flags: Mapping[str, str] | None = None,
     ``--box``) so that messages name what the user typed; ``resume_hint`` is added to a
     hardware fault's line (e.g. how to resume a survey).
     """
+    from ..hardware import HardwareError, OpenError
+    from ..instruments.errors import OpenFailed
+    from ..loops.emitters import EmitterListError
     from ..procedures.headless import HeadlessRunError, OutputError
     from ..procedures.validation import ParameterError
 

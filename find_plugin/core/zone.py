@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from . import _validate
 from .psf import gaussian_psf
@@ -77,6 +76,8 @@ class TargetZone:
         the zone radius in the calibrated units is then r_eps f and the probability is
         averaged over f (5-point Gauss-Legendre).
         """
+        from scipy import stats  # imported when used: the command line starts without scipy
+
         var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)
         nc = np.einsum("ni,ni->n", offset, offset) / var
         if sigma_spread <= 0:

@@ -1,0 +1,103 @@
+"""What ``find-plugin --help`` says, known without importing the algorithm or PyMeasure.
+
+``--help`` must answer at once, so it cannot import the method registry (``core`` pulls in
+scipy), the PSF presets (``sim``) or the Procedures (PyMeasure's experiment machinery and pint).
+This module holds the names and defaults the help shows; ``tests/test_help_defaults.py``
+checks every one of them against the registries and the Procedures' parameters, so they cannot
+drift. A value typed on the command line is still checked against the real registry when the
+command runs (:func:`registered`), so a newly registered method or PSF works with ``--method``
+at once; only its listing here waits for one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+#: ``core.methods.method_names()`` and the defaults of focus / survey and of track.
+METHODS = ("paper", "tetrahedral", "lock-in", "shot-noise", "ml-6", "ml-4", "ml-placed",
+           "kalman")
+DEFAULT_METHOD = "ml-placed"
+DEFAULT_TRACKING_METHOD = "paper"
+
+#: ``sim.optics.psf_names()``: the Gaussian and the vectorial presets (grouped for the help).
+DEFAULT_PSF = "gaussian"
+PSFS = (DEFAULT_PSF, "air-0.8", "air-0.95",
+        *(f"oil-{na}-water-{depth}um" for na in ("1.3", "1.4", "1.45") for depth in (0, 5, 10, 20)),
+        *(f"air-0.95-cover{d:+d}um" for d in (-40, -20, 20, 40)))
+PSF_SUMMARY = ("gaussian, air-0.8, air-0.95, oil-NA-water-Dum (NA 1.3, 1.4, 1.45; depth D 0, "
+               "5, 10, 20 µm), air-0.95-coverDum (D -40, -20, +20, +40 µm)")
+
+#: ``sim.scenarios.scenario_names()``.
+SCENARIOS = ("default", "dim", "blinking", "bleaching", "drift", "field", "paper-field")
+
+#: The calibration real hardware gets when a value is not given (``procedures.base``).
+HARDWARE_SIGMA_UM = (0.12, 0.10, 0.37)
+HARDWARE_PEAK_RATE_CPS = 200000.0
+HARDWARE_BACKGROUND_CPS = 1100.0
+
+#: Each job command's defaults: the values of its Procedure's parameters.
+_SHARED = {"dwell": 0.002, "eps": 0.1, "snr": 0.0, "delta": 0.0, "learning_rate": 0.0,
+           "box": 2.0, "max_step": 0.5}
+JOB_DEFAULTS = {
+    "focus": {**_SHARED, "scenario": "default", "method": DEFAULT_METHOD, "max_iterations": 60},
+    "track": {**_SHARED, "scenario": "drift", "method": DEFAULT_TRACKING_METHOD, "box": 10.0,
+              "duration": 60.0, "decimate": 1},
+    "survey": {**_SHARED, "scenario": "field", "method": DEFAULT_METHOD, "dwell": 0.01,
+               "max_iterations": 30, "trace_periods": 100, "pixel": (0.3, 0.25),
+               "scan_dwell": 0.0015, "reference_every": 0.0, "search_budget": 0},
+}
+
+#: Where a job writes when ``--output`` is not given: a directory made in the current one
+#: (``/data/`` is in the repository's .gitignore).
+DEFAULT_OUTPUT = "data/"
+
+
+def registered(kind: str) -> Callable[[str], str]:
+    """An argparse type: a name of the ``kind`` ("method", "psf", "scenario") registry, looked
+    up when a value is given (the registry is imported then, never for ``--help``)."""
+    def names() -> list[str]:
+        if kind == "method":
+            from ..core.methods import method_names
+
+            return list(method_names())
+        if kind == "psf":
+            from ..sim.optics import psf_names
+
+            return list(psf_names())
+        from ..sim.scenarios import scenario_names
+
+        return list(scenario_names())
+
+    def check(text: str) -> str:
+        known = names()
+        if text not in known:
+            raise argparse.ArgumentTypeError(
+                f"invalid choice: {text!r} (choose from {', '.join(known)})")
+        return text
+    check.__name__ = kind  # argparse names the type in its messages
+    return check
+
+
+def floats(count_options: tuple[int, ...], what: str) -> Callable[[str], tuple[float, ...]]:
+    """An argparse type: comma-separated finite numbers, as many as one of ``count_options``."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if len(values) not in count_options or not all(v == v and abs(v) < 1e300
+                                                       for v in values):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return values
+    return parse
+
+
+def travel_limits(values: tuple[float, ...]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Return ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) µm from ``--travel`` values."""
+    pairs = [values[0:2]] * 3 if len(values) == 2 else [values[0:2], values[2:4], values[4:6]]
+    for (lo, hi), axis in zip(pairs, "xyz", strict=True):
+        if not lo < hi:
+            raise ValueError(f"--travel: the {axis} range [{lo:g}, {hi:g}] µm is empty "
+                             "(give LO,HI with LO < HI)")
+    return tuple(p[0] for p in pairs), tuple(p[1] for p in pairs)
