@@ -48,8 +48,50 @@ def test_a_psf_width_10_percent_off_does_not_bias_the_estimate():
 
 def test_a_blink_does_not_pull_the_estimate():
     """After 300 measurements, 40 of background only (a blink): every one of 50 estimates is
-    still within 0.25 sigma of the emitter; without the dark gate they are pulled off."""
-    gated = _run(_kalman(), 50, 340, np.random.default_rng(5), dark=(300, 340))
-    assert np.max(np.linalg.norm(gated[-1], axis=1)) < 0.25
-    ungated = _run(_kalman(gate_dark=1e9), 50, 340, np.random.default_rng(5), dark=(300, 340))
-    assert np.max(np.linalg.norm(ungated[-1], axis=1)) > 0.25
+    still within 0.25 sigma of the emitter and its amplitude still ~1, with the on/off model and
+    with the older hard gate; with neither the dark samples drag the amplitude down."""
+    for method in (_kalman(), _kalman(blink=False)):
+        gated = _run(method, 50, 340, np.random.default_rng(5), dark=(300, 340))
+        assert np.max(np.linalg.norm(gated[-1], axis=1)) < 0.25
+        assert np.min(method.rule.amplitude) > 0.9
+    ungated = _kalman(blink=False, gate_dark=1e9)
+    _run(ungated, 50, 340, np.random.default_rng(5), dark=(300, 340))
+    assert np.mean(ungated.rule.amplitude) < 0.8
+
+
+def test_dark_samples_are_not_used_and_the_uncertainty_grows_meanwhile():
+    """During a dark period the on-probability of every measurement is ~0, the estimate does
+    not move (beyond its drift prediction, ~0 here) and the position variance grows; the first
+    bright samples after it are believed again (on-probability ~1, variance shrinking)."""
+    method = _kalman()
+    rule = method.rule
+    focuser = method.focuser(np.zeros((20, 3)), keep_trajectory=False)
+    rng = np.random.default_rng(8)
+    var, on, est = [], [], []
+    for k in range(400):
+        x = focuser.ask()
+        g = np.exp(-0.5 * np.sum(x**2, axis=-1)) * (not 300 <= k < 330)
+        focuser.tell((rng.poisson(PHOTONS * g + BACKGROUND) - BACKGROUND) / PHOTONS)
+        var.append(np.trace(rule.covariance(), axis1=1, axis2=2))
+        on.append(rule.on_probability.copy())
+        est.append(rule.estimate.copy())
+    var, on, est = np.array(var), np.array(on), np.array(est)
+    assert np.all(on[302:330] < 0.01)  # dark: not used
+    assert np.all(on[200:300].mean(axis=0) > 0.97) and np.all(on[340:].mean(axis=0) > 0.97)
+    assert np.all(var[329] > 1.2 * var[299])  # the uncertainty grew while dark
+    assert np.max(np.abs(est[329] - est[299])) < 0.02  # and the estimate stayed put
+    assert np.all(var[399] < 0.9 * var[329])  # back: believed again
+    assert np.max(np.linalg.norm(est[-1], axis=1)) < 0.15
+
+
+def test_a_blinking_emitter_40_percent_dark_stays_tracked_in_the_fast_simulation():
+    """The batched simulation of bench tracking's emitter (SNR 25, 5 nm/s, widths and I_max
+    off by up to 10 %), blinking on -> off 20 /s, off -> on 30 /s (dark 40 %): in each of 16
+    runs (fixed seed) the true intensity at the focus stays >= 0.97 on average; the older
+    hard gate keeps the emitter too, but the on/off model is more precise."""
+    from find_plugin.bench.tracking_sim import Conditions, simulate
+
+    cond = Conditions(off_rate=20.0, on_rate=30.0)
+    res = simulate("kalman", cond, n_runs=16, duration_s=30.0, seed=3)
+    assert np.all(res["per_run_intensity"] >= 0.97), res["per_run_intensity"]
+    assert np.all(np.array(res["rms_nm"]) < [4.0, 4.0, 9.0]), res["rms_nm"]
