@@ -1,0 +1,180 @@
+"""``find-plugin bench startup``: how long a newcomer waits for the command line.
+
+Wall times of fresh processes (``sys.executable``, the same interpreter and environment),
+median of ``--repeat`` runs, the commands interleaved so that a busy machine slows all alike:
+
+- ``python -c "import numpy"``: the yardstick (the floor of any scientific Python tool);
+- ``python -c "import find_plugin"``;
+- ``find-plugin --help`` and ``find-plugin focus --help``;
+- ``find-plugin focus`` on the simulator (default method and scenario, a temporary output);
+- the focus's own work: a second ``focus`` in a process that has run one already (imports
+  done), i.e. what the run costs once nothing is left to import.
+
+Goals (issue 20): ``--help`` within 3x of ``import numpy``; ``focus`` within 1 s of ``--help``
+plus its work. A second table runs every command's ``--help`` once and lists the heavy
+libraries it imported (scipy, pint, PyMeasure's experiment machinery, pandas, Qt): ``--help``
+should import none of them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .report import markdown_table, publish
+
+#: Top-level modules whose import makes a ``--help`` slow.
+HEAVY = ("scipy", "pint", "pymeasure.experiment", "pandas", "IPython", "PySide6", "pyqtgraph",
+         "matplotlib")
+
+#: Run in a fresh interpreter: the command's ``main(argv)``, then the heavy modules it
+#: imported, as JSON on the last line of stdout.
+_PROBE = """
+import contextlib, io, json, sys
+from find_plugin.cli import main
+buffer = io.StringIO()
+with contextlib.redirect_stdout(buffer):
+    try:
+        code = main(sys.argv[1:])
+    except SystemExit as exc:
+        code = exc.code
+heavy = %r
+print(json.dumps({"code": code, "heavy": sorted(h for h in heavy if h in sys.modules)}))
+"""
+
+#: Run in a fresh interpreter: two focus runs, the second one timed.
+_WORK = """
+import contextlib, io, sys, time
+from find_plugin.cli import main
+with contextlib.redirect_stdout(io.StringIO()):
+    main(sys.argv[1:])
+    t0 = time.perf_counter()
+    code = main(sys.argv[1:])
+print(time.perf_counter() - t0 if code == 0 else -1.0)
+"""
+
+
+def _wall(argv: list[str]) -> float:
+    """Return the wall time (s) of running ``argv``; RuntimeError when it fails."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv[1:])} failed ({proc.returncode}): "
+                           f"{proc.stderr.strip()[-300:]}")
+    return wall
+
+
+def _work(focus_args: list[str]) -> float:
+    proc = subprocess.run([sys.executable, "-c", _WORK, *focus_args], capture_output=True,
+                          text=True, timeout=600)
+    value = float(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0 else -1.0
+    if value < 0:
+        raise RuntimeError(f"the in-process focus failed: {proc.stderr.strip()[-300:]}")
+    return value
+
+
+def help_commands() -> list[list[str]]:
+    """Return every command's and benchmark's ``--help`` argv (the top level first)."""
+    from ..cli import BENCHMARKS, COMMANDS
+
+    return [["--help"], *([c, "--help"] for c in COMMANDS), ["bench", "--help"],
+            *(["bench", b, "--help"] for b in BENCHMARKS)]
+
+
+def help_imports(argv: list[str]) -> dict:
+    """Run ``find-plugin ARGV`` in a fresh interpreter: its wall time and heavy imports."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _PROBE % (HEAVY,), *argv],
+                          capture_output=True, text=True, timeout=600)
+    wall = time.perf_counter() - t0
+    try:
+        probe = json.loads(proc.stdout.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        probe = {"code": proc.returncode, "heavy": ["(failed: " + proc.stderr[-200:] + ")"]}
+    return {"command": "find-plugin " + " ".join(argv), "exit code": probe["code"],
+            "wall (s)": wall, "heavy imports": ", ".join(probe["heavy"]) or "none"}
+
+
+def measure(repeat: int, output: Path) -> dict:
+    """Return the median wall times (s) and the goals' figures, ``repeat`` runs each."""
+    py = sys.executable
+    focus_args = ["focus", "--output", f"{output}/", "--quiet"]
+    probes = {
+        "python -c 'import numpy'": [py, "-c", "import numpy"],
+        "python -c 'import find_plugin'": [py, "-c", "import find_plugin"],
+        "find-plugin --help": [py, "-m", "find_plugin", "--help"],
+        "find-plugin focus --help": [py, "-m", "find_plugin", "focus", "--help"],
+        "find-plugin focus": [py, "-m", "find_plugin", *focus_args],
+    }
+    times: dict[str, list[float]] = {name: [] for name in probes}
+    times["focus work (in process, imports done)"] = []
+    for _ in range(repeat):
+        for name, argv in probes.items():
+            times[name].append(_wall(argv))
+        times["focus work (in process, imports done)"].append(_work(focus_args))
+    median = {name: statistics.median(values) for name, values in times.items()}
+    numpy_s, help_s = median["python -c 'import numpy'"], median["find-plugin --help"]
+    focus_s = median["find-plugin focus"]
+    work_s = median["focus work (in process, imports done)"]
+    goals = {
+        "--help / import numpy": help_s / numpy_s,
+        "--help / import numpy goal": 3.0,
+        "focus - (--help + work) (s)": focus_s - help_s - work_s,
+        "focus - (--help + work) goal (s)": 1.0,
+    }
+    rows = [{"command": name, "median (s)": median[name], "min (s)": min(values),
+             "max (s)": max(values), "runs": len(values)} for name, values in times.items()]
+    return {"repeat": repeat, "rows": rows, "goals": goals}
+
+
+def render(payload: dict) -> str:
+    """Return the payload as markdown."""
+    g = payload["goals"]
+    lines = [
+        "# `find-plugin bench startup`", "",
+        f"Command: `{payload['command']}`; {payload['python']}; wall {payload['wall_s']} s. "
+        "Fresh processes, commands interleaved, median of each.", "",
+        markdown_table(payload["rows"]), "",
+        f"- `--help` takes {g['--help / import numpy']:.2f}x `import numpy` (goal <= 3x): "
+        + ("met" if g["--help / import numpy"] <= 3.0 else "NOT met"),
+        f"- `focus` takes {g['focus - (--help + work) (s)']:.2f} s more than `--help` plus its "
+        "work (goal <= 1 s): " + ("met" if g["focus - (--help + work) (s)"] <= 1.0
+                                  else "NOT met"), ""]
+    if payload.get("help"):
+        lines += ["Every `--help`, once, and the heavy libraries it imported "
+                  f"({', '.join(HEAVY)}):", "", markdown_table(payload["help"])]
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the ``bench startup`` options."""
+    parser.add_argument("--json", type=Path, metavar="PATH",
+                        help="also write the results as JSON here (default: not written)")
+    parser.add_argument("--markdown", type=Path, metavar="PATH",
+                        help="also write the markdown here (default: not written)")
+    parser.add_argument("--repeat", type=int, default=5, metavar="N",
+                        help="runs of each command, the median reported (default 5)")
+    parser.add_argument("--quick", action="store_true",
+                        help="2 runs of each and no per-command --help table (smoke run)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``bench startup`` from parsed arguments."""
+    if args.repeat < 1:
+        raise ValueError("--repeat must be >= 1")
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="find-startup-") as tmp:
+        payload = measure(2 if args.quick else args.repeat, Path(tmp))
+    payload["help"] = [] if args.quick else [help_imports(a) for a in help_commands()]
+    payload["command"] = "find-plugin bench startup" + (" --quick" if args.quick else "")
+    payload["python"] = f"Python {sys.version.split()[0]}"
+    payload["wall_s"] = round(time.perf_counter() - t0, 1)
+    publish(render(payload), payload, args.json, args.markdown)
+    return 0
