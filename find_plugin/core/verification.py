@@ -21,8 +21,9 @@ that need no PSF model beyond "a smooth peak":
   and the centre is a peak (the probes' mean is below the centre); the confirmed focus is
   p + d;
 - a round in which the emitter is dark (centre and probes at background) is no evidence and
-  is dropped; a peak much flatter or fainter than the calibration predicts is a contradiction
-  of the calibration, reported as such and never confirmed.
+  is dropped; a peak much flatter or sharper than the calibration predicts is measured again
+  and, when the rounds (their scatter included in the noise) still show it, is a
+  contradiction of the calibration, reported as such and never confirmed.
 
 Normalised units: positions per-axis calibrated PSF sigma, intensities (rate - background) /
 I_max. Batched over N independent runs (ask/tell).
@@ -58,8 +59,10 @@ LINEAR_RANGE = 0.5
 MIN_CONTRAST = 0.4
 #: ... and above which it does (a PSF narrower than 0.6x the calibrated sigma).
 MAX_CONTRAST = 1.8
-#: Significance (standard deviations of the counting noise) of such a contradiction.
+#: Significance (standard deviations of the counting noise) of such a contradiction, and the
+#: rounds pooled before one is judged.
 CONTRADICTION_Z = 3.0
+CONTRADICTION_ROUNDS = 2
 
 
 class FocusCheck:
@@ -178,7 +181,7 @@ class FocusCheck:
         k = self._k[n]
         mean = self._sum[n] / k
         var = np.broadcast_to(self._variance(mean[None, :]), (1, 7))[0].astype(float)
-        if k >= 3:  # the rounds' own scatter (an emitter's flicker) when it is the larger
+        if k >= 2:  # the rounds' own scatter (an emitter's flicker) when it is the larger
             scatter = np.maximum(self._sq[n] / k - mean**2, 0.0) * k / (k - 1)
             var = np.maximum(var, scatter)
         return mean, var / k
@@ -220,16 +223,22 @@ class FocusCheck:
         # calibrated sigma and background predict (significantly, per the counting noise)
         sd_height = math.sqrt(max(float(np.sum(var_height)), 1e-18))
         scale = 3 * c * expected
-        if (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z or (
-                c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z):
-            self.verdict[n] = REJECTED
-            self.contradicted[n] = True
-            flat = self.contrast[n] < 1.0
-            self.reason[n] = (
-                f"the counts contradict the calibration: the peak's contrast is "
-                f"{self.contrast[n]:.2f} of what the calibrated sigma and background predict ("
-                + ("background far above the calibrated one, or the PSF much wider than its "
-                   "sigma)" if flat else "the PSF much narrower than the calibrated sigma)"))
+        flat = (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z
+        sharp = c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z
+        if flat or sharp:
+            # judged from CONTRADICTION_ROUNDS rounds on, when the variance includes the rounds'
+            # own scatter (a blinking emitter, dark at the centre or at a probe, is no sign);
+            # until then no confirmation either: the next round decides
+            if self._k[n] >= CONTRADICTION_ROUNDS:
+                self.verdict[n] = REJECTED
+                self.contradicted[n] = True
+                self.reason[n] = (
+                    f"the counts contradict the calibration: the peak's contrast is "
+                    f"{float(np.clip(self.contrast[n], -99, 99)):.2f} of what the calibrated "
+                    f"sigma and background predict ("
+                    + ("background far above the calibrated one, or the PSF much wider than "
+                       "its sigma)" if flat else "the PSF much narrower than the calibrated "
+                       "sigma)"))
             return
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
         z = np.abs(d) / np.sqrt(var_d)

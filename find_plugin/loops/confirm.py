@@ -37,7 +37,8 @@ MAX_ROUNDS = 30
 @dataclass
 class Confirmation:
     """What the final check found: ``confirmed``, where (``position_um``, the probes'
-    balance point), the pooled centre intensity there (normalised), P(in zone), the rounds and
+    balance point), the intensity there (normalised: the check's centre measurements and, when
+    confirmed, one more at the polished position, averaged), P(in zone), the rounds and
     measurements it took, and, when not confirmed, why (``reason``; ``contradiction``: the
     counts contradict the calibration)."""
 
@@ -94,9 +95,11 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
             on_round(check, where, rates)
     position = start + cal.to_um(check.position[0])
     intensity = float(check.centre[0])
-    if check.verdict[0] == CONFIRMED:  # measured once where the polish put it
-        where = np.clip(position, lower, upper)
-        intensity = float(cal.normalise_rate(loop.measure_at(where)))
+    if check.verdict[0] == CONFIRMED:  # measured once more where the polish put it: the
+        where = np.clip(position, lower, upper)  # intensity is that and the pooled centre's
+        last = float(cal.normalise_rate(loop.measure_at(where)))
+        k = float(check.pooled_rounds[0])
+        intensity = (k * intensity + last) / (k + 1.0)
         position = where
     return Confirmation(confirmed=bool(check.verdict[0] == CONFIRMED), position_um=position,
                         intensity=intensity, p_in_zone=float(check.p_in_zone[0]),
