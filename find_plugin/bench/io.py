@@ -79,13 +79,15 @@ def measure(transport: str, n: int, seed: int = 0, dwell_s: float = 1e-3) -> dic
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench io`` options."""
-    parser.add_argument("--json", type=Path, help="also write the table as JSON to this path")
+    parser.add_argument("--json", type=Path, metavar="PATH",
+                        help="also write the table as JSON to this path (default: not written)")
     parser.add_argument("-n", "--measurements", type=int, default=2000,
                         help="measurements per transport (default 2000)")
     parser.add_argument("--quick", action="store_true",
                         help="200 measurements per transport (a few seconds)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--markdown", type=Path, help="also write the markdown to this path")
+    parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    parser.add_argument("--markdown", type=Path, metavar="PATH",
+                        help="also write the markdown to this path (default: not written)")
 
 
 def run(args: argparse.Namespace) -> int:

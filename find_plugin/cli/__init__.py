@@ -39,7 +39,8 @@ BENCHMARKS = {
     "survey": ("find_plugin.bench.survey:cli", "discovery, drift following and lost-start "
                "recovery of an unattended survey (~10 min)"),
     "psf": ("find_plugin.bench.psf:cli", "is \"focused\" right on realistic (vectorial) "
-            "confocal PSFs: every focusing method through the real drivers (~PSF_TIME)"),
+            "confocal PSFs: every focusing method through the real drivers (~2 h, estimated from a "
+            "sample; --quick ~30 min)"),
     "tracking": ("find_plugin.bench.tracking:cli", "following a drifting emitter: error and "
                  "signal by drift speed, through the real drivers (~12 min)"),
 }

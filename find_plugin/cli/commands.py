@@ -312,6 +312,8 @@ def _describe_focus(procedure: Procedure, row: dict | None) -> str | None:
     if row is None:
         return None
     reason = str(row.get(C.REASON, "-") or "-")
+    if "contradict the calibration" in reason:  # what to change, in this command's words
+        reason += "; set --peak-rate, --background and --sigma, or use --auto-calibrate"
     why = f" ({reason})" if reason != "-" else ""
     spent = describe_t_focus(row.get(C.MEASUREMENTS), row.get(C.ELAPSED))
     spent = f" after {spent}" if spent != "-" else ""
@@ -387,7 +389,8 @@ def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
                         metavar="X0,Y0,X1,Y1",
                         help="scan this region (µm) for the emitters instead of reading a list: "
                              "the candidates and the coarse map are written next to the output "
-                             "(negative values: --region=-5,0,5,10)")
+                             "(default: none, the emitter list; a value starting with '-' needs "
+                             "the = form, e.g. --region=-5,0,5,10)")
     parser.add_argument("--z", type=float, default=None, metavar="Z",
                         help="focal plane of the region scan in µm (default: the stage's z)")
     parser.add_argument("--pixel", type=_floats((1, 2), "one or two numbers (µm)"),
@@ -411,8 +414,8 @@ def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--travel", type=_floats((2, 6), "LO,HI or X0,X1,Y0,Y1,Z0,Z1 (µm)"),
                         default=None, metavar="LO,HI",
                         help="stage travel in µm (LO,HI for every axis, or X0,X1,Y0,Y1,Z0,Z1) "
-                             "to check the emitter list against before connecting; the "
-                             "connected stage's own limits are always checked too")
+                             "to check the emitter list against before connecting (default: "
+                             "none; the connected stage's own limits are always checked)")
     return parser
 
 
