@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
-from ..core.methods import method_names
+from ..core.methods import Knowledge, information_radius, method_names
+from ..core.tracking_bound import tracking_bound_nm
 from ..hardware import open_hardware
 from ..loops import columns as C
 from ..loops.track import track
@@ -50,8 +51,11 @@ from .report import markdown_table, publish
 #: Every registered method runs in the track loop (the focusing-only ones show how soon a method
 #: that assumes a static emitter, or anneals its step, falls behind).
 METHODS = tuple(method_names())
-SPEEDS_NM_PER_S = (2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0, 5000.0)
+#: The methods that follow a moving emitter (the default of ``bench tracking``).
+TRACKERS = ("paper", "shot-noise", "tetrahedral", "kalman")
+SPEEDS_NM_PER_S = (2.0, 5.0, 20.0, 100.0, 200.0, 500.0, 700.0, 1000.0, 1500.0, 2000.0)
 #: The drift a run may cover (µm): it stays inside the 10 µm bounding box around the start.
+QUICK_SPEEDS_NM_PER_S = (5.0, 200.0, 700.0, 1500.0)
 MAX_TRAVEL_UM = 8.0
 HEADLINE_NM_PER_S = 5.0
 #: the methods whose learning rate needs an SNR (told one off by up to +-30 %); the others
@@ -74,15 +78,19 @@ def dwell_for_snr(snr: float = TARGET_SNR) -> float:
     return snr**2 * (PEAK_CPS + b_rate) / PEAK_CPS**2
 
 
-def _scenario(speed_nm_per_s: float, seed: int, blinking: bool = False) -> Scenario:
+def _scenario(speed_nm_per_s: float, seed: int, blinking=False,
+              walk_nm: float = WALK_NM_PER_SQRT_S) -> Scenario:
+    """``blinking``: False, True (the "blinking" scenario's rates) or (on -> off, off -> on)
+    rates in 1/s."""
     rng = np.random.default_rng([seed, 71])
     direction = rng.standard_normal(3)
     direction /= np.linalg.norm(direction)
     drift = Drift(velocity_um_per_s=tuple(direction * speed_nm_per_s * 1e-3),
-                  diffusion_um_per_sqrt_s=(WALK_NM_PER_SQRT_S * 1e-3,) * 3, seed=seed)
-    blinks = {"blink_off_rate_per_s": BLINK_OFF_PER_S, "blink_on_rate_per_s": BLINK_ON_PER_S}
-    emitter = Emitter(np.array(CENTRE_UM), PEAK_CPS, PAPER_SIGMA_UM, name="E",
-                      **(blinks if blinking else {}))
+                  diffusion_um_per_sqrt_s=(walk_nm * 1e-3,) * 3, seed=seed)
+    rates = (BLINK_OFF_PER_S, BLINK_ON_PER_S) if blinking is True else blinking
+    blinks = ({"blink_off_rate_per_s": rates[0], "blink_on_rate_per_s": rates[1]} if rates
+              else {})
+    emitter = Emitter(np.array(CENTRE_UM), PEAK_CPS, PAPER_SIGMA_UM, name="E", **blinks)
     sample = Sample([emitter], BACKGROUND_CPS, Detector(dark_cps=DARK_CPS), drift, seed=seed)
     dwell = dwell_for_snr()
     start = np.array(CENTRE_UM, dtype=float)
@@ -102,19 +110,35 @@ def _calibration(seed: int) -> tuple[Calibration, float]:
 
 
 def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
-              blinking: bool = False) -> dict:
-    """Track for ``duration_s`` simulated seconds (a blinking emitter when ``blinking``);
-    return the errors (nm) and the mean true intensity at the focus (blinks aside)."""
-    sc = _scenario(speed_nm_per_s, seed, blinking)
+              blinking=False, walk_nm: float = WALK_NM_PER_SQRT_S, step_nm: float = 0.0,
+              bleach_at_s: float | None = None) -> dict:
+    """Track for ``duration_s`` simulated seconds; return the errors (nm) and the mean true
+    intensity at the focus (blinks aside). ``blinking`` as for :func:`_scenario`; a creep jump
+    of ``step_nm`` along a random direction at mid-run; the emitter bleaching ``bleach_at_s``
+    after the start (the errors then up to the bleaching)."""
+    sc = _scenario(speed_nm_per_s, seed, blinking, walk_nm)
     cal, snr = _calibration(seed)
     microscope = SimulatedMicroscope(sc, seed=seed, stage_settle_tau_s=SETTLE_TAU_S)
     hw = open_hardware(microscope=microscope)
     errors: list[np.ndarray] = []
+    times: list[float] = []
+    t0 = hw.clock.now()
+    step = np.random.default_rng([seed, 73]).standard_normal(3)
+    step *= step_nm * 1e-3 / np.linalg.norm(step)
+    pending = {"step": step_nm > 0}
+    if bleach_at_s is not None:
+        microscope.bleach_emitter(0, t0 + bleach_at_s)
 
     def on_row(row: dict) -> None:
         centre = np.array([row[C.X], row[C.Y], row[C.Z]], dtype=float)
+        if bleach_at_s is not None and row[C.ELAPSED] >= bleach_at_s:
+            return
         if np.all(np.isfinite(centre)):
             errors.append(centre - microscope.true_emitter_position_um(0))
+            times.append(float(row[C.ELAPSED]))
+        if pending["step"] and row[C.ELAPSED] >= duration_s / 2:
+            microscope.displace_emitter(0, step)
+            pending["step"] = False
 
     try:
         out = track(hw.stage, hw.counter, cal, duration_s, method=method,
@@ -125,14 +149,16 @@ def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
     err = np.array(errors) if errors else np.full((1, 3), np.nan)
     steady = err[len(err) // 10:]
     u = steady / np.array(PAPER_SIGMA_UM)
+    dt = float(np.diff(times).mean()) if len(times) > 2 else float("nan")
     return {"rms_nm": (np.sqrt(np.mean(steady**2, axis=0)) * 1e3).tolist(),
             "mean_intensity": float(np.mean(np.exp(-0.5 * np.sum(u**2, axis=1)))),
-            "rows": len(err), "status": str(out.status), "refocus": int(out.refocus_count)}
+            "rows": len(err), "status": str(out.status), "refocus": int(out.refocus_count),
+            "row_dt_s": dt, "duration_s": float(out.duration_s)}
 
 
 def _task(args: tuple) -> tuple:
-    method, speed, seed, duration, blinking = args
-    return (method, speed, blinking), track_run(method, speed, seed, duration, blinking)
+    key, method, speed, seed, duration, kw = args
+    return key, track_run(method, speed, seed, duration, **kw)
 
 
 def speed_at_limit(speeds: Sequence[float], intensities: Sequence[float],
@@ -151,77 +177,123 @@ def speed_at_limit(speeds: Sequence[float], intensities: Sequence[float],
     return float(np.exp(lv))
 
 
-def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2) -> dict:
-    """Run every (method, speed) for a few seeds; return the tables as a dict."""
+def _summary(runs: list[dict]) -> dict:
+    rms = np.sqrt(np.nanmean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
+    return {"runs": len(runs),
+            "kept": sum(r["status"] == "finished" for r in runs),
+            "RMS x (nm)": round(float(rms[0]), 1), "RMS y (nm)": round(float(rms[1]), 1),
+            "RMS z (nm)": round(float(rms[2]), 1),
+            "mean intensity": round(float(np.mean([r["mean_intensity"] for r in runs])), 3),
+            "worst run intensity": round(float(np.min([r["mean_intensity"] for r in runs])), 3),
+            "re-focus": sum(r["refocus"] for r in runs),
+            "ended": ", ".join(sorted({r["status"] for r in runs}))}
+
+
+def _cells(duration: float) -> dict[str, dict]:
+    """The extended conditions at the headline drift (name -> track_run keywords)."""
+    return {
+        f"blinking 40 % dark, on 50 ms ({BLINK_OFF_PER_S:g}/{BLINK_ON_PER_S:g} /s)":
+            {"blinking": (BLINK_OFF_PER_S, BLINK_ON_PER_S)},
+        "blinking 40 % dark, on 200 ms (5/7.5 /s)": {"blinking": (5.0, 7.5)},
+        "blinking 20 % dark, on 20 ms (50/200 /s)": {"blinking": (50.0, 200.0)},
+        "blinking 67 % dark, on 50 ms (20/10 /s)": {"blinking": (20.0, 10.0)},
+        f"bleaches at {duration / 2:g} s (errors before)": {"bleach_at_s": duration / 2},
+        "walk 5 nm/sqrt(s)": {"walk_nm": 5.0},
+        f"50 nm creep jump at {duration / 2:g} s": {"step_nm": 50.0},
+    }
+
+
+def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
+                  methods: Sequence[str] | None = None, runs: int | None = None,
+                  duration: float | None = None) -> dict:
+    """Run the speed sweep and the extended cells for ``methods`` (default
+    :data:`TRACKERS`); return the tables as a dict."""
     t0 = time.perf_counter()
-    n_seeds = 2 if quick else 4
-    duration = 20.0 if quick else 60.0
-    speeds = SPEEDS_NM_PER_S[::2] if quick else SPEEDS_NM_PER_S
-    tasks = [(m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)), False)
-             for m in METHODS for v in speeds for k in range(n_seeds)]
-    tasks += [(m, HEADLINE_NM_PER_S, seed * 1013 + k, duration, True) for m in METHODS
-              for k in range(n_seeds)]
+    methods = tuple(methods or TRACKERS)
+    n_seeds = runs or (2 if quick else 8)
+    duration = duration or (10.0 if quick else 30.0)
+    speeds = QUICK_SPEEDS_NM_PER_S if quick else SPEEDS_NM_PER_S
+    tasks = [((m, "speed", v), m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)),
+              {}) for m in methods for v in speeds for k in range(n_seeds)]
+    cells = _cells(duration)
+    tasks += [((m, name, HEADLINE_NM_PER_S), m, HEADLINE_NM_PER_S, seed * 1013 + k, duration, kw)
+              for name, kw in cells.items() for m in methods for k in range(n_seeds)]
     results: dict[tuple, list[dict]] = {}
     with ProcessPoolExecutor(max_workers=max(1, int(jobs))) as pool:
         for key, res in pool.map(_task, tasks):
             results.setdefault(key, []).append(res)
-    rows, limits = [], []
-    for method in METHODS:
+    rows, limits, extended = [], [], []
+    for method in methods:
         means = []
         for v in speeds:
-            runs = results[(method, v, False)]
-            rms = np.sqrt(np.mean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
-            mean_i = float(np.mean([r["mean_intensity"] for r in runs]))
-            means.append(mean_i)
-            rows.append({"method": method, "drift (nm/s)": v, "runs": len(runs),
-                         "RMS x (nm)": round(float(rms[0]), 1),
-                         "RMS y (nm)": round(float(rms[1]), 1),
-                         "RMS z (nm)": round(float(rms[2]), 1),
-                         "mean intensity": round(mean_i, 3),
-                         "re-focus": sum(r["refocus"] for r in runs),
-                         "ended": ", ".join(sorted({r["status"] for r in runs}))})
+            summary = _summary(results[(method, "speed", v)])
+            means.append(summary["mean intensity"])
+            rows.append({"method": method, "drift (nm/s)": v, **summary})
         limit = speed_at_limit(speeds, means)
         text = (f"> {speeds[-1]:g}" if math.isinf(limit) else
                 f"< {speeds[0]:g}" if means[0] < INTENSITY_LIMIT else round(limit, 1))
         limits.append({"method": method, "drift at mean intensity 0.9 (nm/s)": text})
-    blinking = []
-    for method in METHODS:
-        runs = results[(method, HEADLINE_NM_PER_S, True)]
-        rms = np.sqrt(np.mean(np.array([r["rms_nm"] for r in runs]) ** 2, axis=0))
-        blinking.append({"method": method, "runs": len(runs),
-                         "finished (emitter kept)": sum(r["status"] == "finished" for r in runs),
-                         "RMS x (nm)": round(float(rms[0]), 1),
-                         "RMS y (nm)": round(float(rms[1]), 1),
-                         "RMS z (nm)": round(float(rms[2]), 1),
-                         "mean intensity": round(float(np.mean([r["mean_intensity"]
-                                                                for r in runs])), 3),
-                         "re-focus": sum(r["refocus"] for r in runs),
-                         "ended": ", ".join(sorted({r["status"] for r in runs}))})
+    for name in cells:
+        for method in methods:
+            extended.append({"condition": name, "method": method,
+                             **_summary(results[(method, name, HEADLINE_NM_PER_S)])})
+    dts = [r["row_dt_s"] for r in results[("kalman", "speed", HEADLINE_NM_PER_S)]] if (
+        "kalman" in methods) else [0.026]
+    dt = float(np.nanmean(dts))
+    know_delta = float(information_radius(Knowledge(photons=PEAK_CPS * dwell_for_snr(),
+                                                    background=(BACKGROUND_CPS + DARK_CPS)
+                                                    * dwell_for_snr())))
+    bound_kw = {"photons": PEAK_CPS * dwell_for_snr(),
+                "background": (BACKGROUND_CPS + DARK_CPS) * dwell_for_snr()}
+    bound = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta, **bound_kw)
+    bound_blink = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta,
+                                    on_fraction=0.6, **bound_kw)
+    vs_bound = []
+    for method in methods:
+        r = next(x for x in rows if x["method"] == method
+                 and x["drift (nm/s)"] == HEADLINE_NM_PER_S)
+        rms = [r["RMS x (nm)"], r["RMS y (nm)"], r["RMS z (nm)"]]
+        vs_bound.append({"method": method, **{f"RMS {a} / bound": round(v / b, 2)
+                                              for a, v, b in zip("xyz", rms, bound,
+                                                                 strict=True)}})
     return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
-            "blinking": blinking,
-            "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR, "speeds": list(speeds),
-            "rows": rows, "limits": limits, "wall_s": round(time.perf_counter() - t0, 1)}
+            "methods": list(methods), "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR,
+            "speeds": list(speeds), "rows": rows, "limits": limits, "extended": extended,
+            "measurement_dt_s": round(dt, 5), "delta": round(know_delta, 3),
+            "bound_nm": [round(float(b), 2) for b in bound],
+            "bound_blinking_nm": [round(float(b), 2) for b in bound_blink],
+            "vs_bound": vs_bound, "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 def report_markdown(out: dict, command: str) -> str:
     """Return the markdown report of :func:`run_benchmark`'s result."""
+    b, bb = out["bound_nm"], out["bound_blinking_nm"]
     head = ["# `find-plugin bench tracking`", "",
-            f"Command: `{command}`. The track loop through the real drivers and the E-727 / SR400 "
-            f"emulators on the simulated clock (settle 5 ms); one emitter at SNR {out['snr']:g} "
-            f"(dwell {out['dwell_s'] * 1e3:.2f} ms), drifting at the given speed along a random "
-            f"direction plus a 1 nm/sqrt(s) walk; {out['seeds']} runs of "
-            f"{out['duration_s']:g} simulated s per cell (at most 8 µm of drift); each method "
-            "told a user's "
-            "calibration (see `find_plugin/bench/tracking.py`). Errors against the true emitter "
-            "position, after the first 10 % of each run.", "",
+            f"Command: `{command}` (seed {out['seed']}). The track loop through the real drivers "
+            "and the E-727 / SR400 emulators on the simulated clock (settle 5 ms); one emitter "
+            f"at SNR {out['snr']:g} (dwell {out['dwell_s'] * 1e3:.2f} ms), drifting at the "
+            "given speed along a random direction plus a 1 nm/sqrt(s) walk; "
+            f"{out['seeds']} runs of {out['duration_s']:g} simulated s per cell (at most 8 µm "
+            "of drift); each method told a user's calibration (see "
+            "`find_plugin/bench/tracking.py`). Errors against the true emitter position, after "
+            f"the first 10 % of each run. Methods: {', '.join(out['methods'])} (the "
+            "focusing-only methods, which assume a static emitter, are left out: `--methods`).",
+            "",
+            f"**Tracking bound** (posterior Cramér–Rao, `core/tracking_bound.py`: the 1 nm/sqrt(s)"
+            f" walk, one sample per {out['measurement_dt_s'] * 1e3:.1f} ms measurement at "
+            f"+-{out['delta']:g} sigma cycling over the axes, Poisson counts): "
+            f"x {b[0]:g}, y {b[1]:g}, z {b[2]:g} nm RMS; blinking 40 % dark (state known): "
+            f"{bb[0]:g}, {bb[1]:g}, {bb[2]:g} nm.", "",
+            f"## RMS at {HEADLINE_NM_PER_S:g} nm/s over the bound", "",
+            markdown_table(out["vs_bound"]), "",
             "## Tracking error and signal by drift speed", "", markdown_table(out["rows"]), "",
             "## Drift speed at which the mean normalised intensity falls below 0.9", "",
             markdown_table(out["limits"]), "",
-            f"## A blinking emitter at {HEADLINE_NM_PER_S:g} nm/s (on -> off "
-            f"{BLINK_OFF_PER_S:g} /s, off -> on {BLINK_ON_PER_S:g} /s)", "",
-            "Mean intensity: of the PSF at the focus error (the blinks themselves aside). "
-            "'finished': the run kept the emitter for its whole duration.", "",
-            markdown_table(out["blinking"]), "", f"wall time {out['wall_s']} s", ""]
+            f"## Blinking, bleaching, random walk and a creep jump at {HEADLINE_NM_PER_S:g} nm/s",
+            "", "Mean intensity: of the PSF at the focus error (the blinks themselves aside); "
+            "'kept': the run kept the emitter for its whole duration (a bleaching emitter "
+            "should end 'bleached').", "",
+            markdown_table(out["extended"]), "", f"wall time {out['wall_s']} s", ""]
     return "\n".join(head)
 
 
@@ -231,15 +303,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--markdown", type=Path, help="also write the markdown here")
     parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
     parser.add_argument("--quick", action="store_true",
-                        help="2 runs of 20 s at every other speed (smoke run)")
+                        help="2 runs of 10 s at every other speed (smoke run)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--runs", type=int, help="runs per cell (default 8)")
+    parser.add_argument("--duration", type=float, help="simulated s per run (default 30)")
+    parser.add_argument("--methods", help="comma-separated methods (default: "
+                        f"{','.join(TRACKERS)}; 'all': every registered one)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``bench tracking`` from parsed arguments."""
-    out = run_benchmark(args.quick, args.seed, args.jobs)
-    command = f"find-plugin bench tracking --seed {args.seed}" + (" --quick" if args.quick
-                                                                  else "")
+    methods = (None if not getattr(args, "methods", None) else
+               METHODS if args.methods == "all" else tuple(args.methods.split(",")))
+    out = run_benchmark(args.quick, args.seed, args.jobs, methods,
+                        getattr(args, "runs", None), getattr(args, "duration", None))
+    command = "find-plugin bench tracking" + "".join(
+        f" --{name} {value}" for name, value in (
+            ("seed", args.seed), ("runs", getattr(args, "runs", None)),
+            ("duration", getattr(args, "duration", None)),
+            ("methods", getattr(args, "methods", None))) if value is not None) + (
+        " --quick" if args.quick else "")
     publish(report_markdown(out, command), out, args.json, args.markdown)
     return 0
 

@@ -292,3 +292,99 @@ class _TrackRun:
             final_um=self.rig.safe.target_um(), drift_um_per_s=self.velocity)
         log.info("track: %s", outcome.summary())
         return outcome
+
+
+# -- tracking beside the user's own measurement ------------------------------------------------
+
+def refocus(stage: Stage, counter: Counter, calibration: Calibration, *,
+            method: str = DEFAULT_METHOD, max_iterations: int = 30, **focus_options):
+    """Focus again on the emitter near the stage's target, e.g. between two points of a user's
+    own measurement; return the :class:`~.outcome.FocusOutcome` (the stage is left at the
+    focus, after :func:`~.focus.focus`'s final check). ``focus_options`` go to
+    :func:`~.focus.focus` (``clock``, ``bounding_box_um``, ``should_stop``, ...)."""
+    return focus(stage, counter, calibration, method=method, max_iterations=max_iterations,
+                 **focus_options)
+
+
+class KeepFocused:
+    """Keep the emitter in focus beside a user's measurement (a context manager).
+
+    The user's own loop (e.g. a PyMeasure Procedure's ``execute``) calls :meth:`check` between
+    its points, passing the rate it just measured; :meth:`check` re-focuses (with
+    :func:`refocus`) when ``every_s`` seconds of ``clock`` have passed since the last focus or
+    when the rate fell below ``below`` times the rate seen right after it. The user's counting
+    is paused meanwhile (check runs in the user's loop, between its points, and returns once
+    the stage is back on the emitter), so the counter is never shared::
+
+        with KeepFocused(stage, counter, cal, every_s=10, below=0.8, clock=clock) as keep:
+            for f in frequencies:
+                rate = counter.rate_cps(dwell)        # the user's own point
+                keep.check(rate)
+
+    ``on_refocus(outcome)`` is called after each re-focus; ``refocus_first`` focuses on entry.
+    ``refocuses`` counts them and ``outcomes`` keeps the last ``keep_outcomes``.
+    """
+
+    def __init__(self, stage: Stage, counter: Counter, calibration: Calibration, *,
+                 every_s: float | None = 30.0, below: float | None = 0.8, clock=None,
+                 method: str = DEFAULT_METHOD, refocus_first: bool = True,
+                 on_refocus: Callable[[object], object] | None = None, keep_outcomes: int = 20,
+                 **focus_options) -> None:
+        if every_s is not None and not every_s > 0:
+            raise ValueError(f"every_s must be > 0 s or None, got {every_s!r}")
+        if below is not None and not 0 < below < 1:
+            raise ValueError(f"below must be in (0, 1) or None, got {below!r}")
+        self.stage, self.counter, self.calibration = stage, counter, calibration
+        self.every_s, self.below, self.clock = every_s, below, clock
+        self.method, self.refocus_first, self.on_refocus = method, refocus_first, on_refocus
+        self.focus_options = focus_options
+        self.refocuses = 0
+        self.outcomes: deque = deque(maxlen=int(keep_outcomes))
+        self.reference_cps: float | None = None
+        self._last = float("-inf")
+
+    def _now(self) -> float:
+        import time
+
+        return self.clock.now() if self.clock is not None else time.monotonic()
+
+    def refocus(self):
+        """Re-focus now; return the FocusOutcome."""
+        outcome = refocus(self.stage, self.counter, self.calibration, method=self.method,
+                          clock=self.clock, **self.focus_options)
+        self.refocuses += 1
+        self.outcomes.append(outcome)
+        self._last = self._now()
+        self.reference_cps = None  # the next user rate is the new reference
+        log.info("keep focused: re-focus %d: %s", self.refocuses, outcome.status)
+        if self.on_refocus is not None:
+            self.on_refocus(outcome)
+        return outcome
+
+    def due(self, rate_cps: float | None = None) -> bool:
+        """Return whether a re-focus is due (time, or ``rate_cps`` under the fraction)."""
+        if self.every_s is not None and self._now() - self._last >= self.every_s:
+            return True
+        if rate_cps is None or self.below is None or self.reference_cps is None:
+            return False
+        return float(rate_cps) < self.below * self.reference_cps
+
+    def check(self, rate_cps: float | None = None) -> bool:
+        """Call between the user's points with the rate just measured (optional); re-focus
+        when due. Return whether it re-focused."""
+        if self.due(rate_cps):
+            self.refocus()
+            return True
+        if rate_cps is not None and self.reference_cps is None and np.isfinite(rate_cps):
+            self.reference_cps = float(rate_cps)
+        return False
+
+    def __enter__(self) -> KeepFocused:
+        if self.refocus_first:
+            self.refocus()
+        else:
+            self._last = self._now()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
