@@ -102,11 +102,24 @@ def test_a_calibration_10_percent_off_is_no_contradiction():
     rng = np.random.default_rng(3)
     for f_sigma in (0.9, 1.1):
         for f_i in (0.9, 1.1):
-            check = FocusCheck(np.zeros((20, 3)), photons=2000.0, background=8000.0)
+            check = FocusCheck(np.zeros((20, 3)), photons=2000.0, background=8000.0,
+                               peak_sd=0.2)
             run_checks(check, lambda u, f=f_sigma: gaussian(u / f), rng, 2000.0, 8000.0,
                        scale=f_i)
             assert not check.contradicted.any()
             assert (check.verdict == CONFIRMED).all()
+
+
+@pytest.mark.parametrize("scale", [0.3, 3.0])
+def test_a_peak_far_from_the_calibrated_i_max_contradicts_it(scale):
+    check = FocusCheck(np.zeros((1, 3)), photons=2000.0, background=10.0, peak_sd=0.2)
+    run_checks(check, gaussian, np.random.default_rng(6), 2000.0, 10.0, scale=scale)
+    assert check.verdict[0] == REJECTED and check.contradicted[0]
+    assert "calibrated I_max" in check.reason[0]
+    # a survey's emitter of unknown brightness (no peak_sd) is confirmed at any brightness
+    free = FocusCheck(np.zeros((1, 3)), photons=2000.0, background=10.0, amplitude=scale)
+    run_checks(free, gaussian, np.random.default_rng(6), 2000.0, 10.0, scale=scale)
+    assert free.verdict[0] == CONFIRMED
 
 
 def test_a_dark_emitter_is_no_evidence_and_is_never_confirmed():

@@ -19,8 +19,11 @@ around the true emitter):
   of the runs stay in the zone for the rest of the budget, with a distribution-free 95 %
   interval; ``s``: the 95 % quantile of the simulated time at which each run starts to stay;
 - ``final``: runs whose focus is in the zone at the end of the budget;
-- ``decided`` / ``right``: runs whose loop declared "in zone" within the budget, and of those
-  the share truly in the zone at that moment.
+- ``decided`` / ``right``: runs whose loop declared "focused" (its final check confirmed the
+  focus) within the budget, and of those the share truly in the zone where it left the stage.
+
+Every focus run ends at its own "focused" (the product's behaviour: the stage then holds the
+confirmed focus) or at its budget; fix95 counts the final check's measurements.
 
 Reference lines: the Cramér-Rao figure K_CR (asymptotic, prior-free) and the prior-free oracle
 ML figure (Monte-Carlo: samples at the true position +- sigma, known amplitude; the
@@ -193,9 +196,9 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
                      for j in range(n_runs)]
             for method in (DEFAULT_METHOD, "paper"):
                 key = ("main", ci, start_set, method)
-                for chunk in _chunks(seeds, 2):
+                for chunk in _chunks(seeds, 2):  # each run ends at its own (checked) claim
                     jobs.append(("focus", key, (method, c, start_set, chunk, TYPICAL_TAU_S,
-                                                False, None)))
+                                                True, None)))
             for name, cfg in (("raster + fit (tuned)", raster),
                               ("raster + fit (Qudi defaults)", QUDI_DEFAULTS)):
                 key = ("main", ci, start_set, name)
@@ -207,7 +210,7 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
         for tau in SETTLE_TAUS_S:
             for method in (DEFAULT_METHOD, "paper"):
                 jobs.append(("focus", ("settle", ci, tau, method),
-                             (method, c, "60 %", seeds, tau, False, None)))
+                             (method, c, "60 %", seeds, tau, True, None)))
     for dwell in (0.5e-3, 1e-3, 2e-3):
         c = photon_condition(100e3 * dwell, 200, dwell)
         seeds = [seed * 6151 + j for j in range(300 // div)]

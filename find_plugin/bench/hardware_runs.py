@@ -159,10 +159,13 @@ def focus_run(method: str, condition: Condition, r0: float, seed: int, *,
                     on_iteration=rows.append, clock=hw.clock)
     finally:
         hw.close()
-    return _trace(rows, out.t_focus, out.final_um, out.elapsed_s)
+    return _trace(rows, out, stop_when_focused)
 
 
-def _trace(rows: list[dict], t_focus: int, final_um, elapsed_s: float) -> Run:
+def _trace(rows: list[dict], out, stopped: bool) -> Run:
+    """Return the run's trace; a run that stops at its own "focused" ends with a checkpoint at
+    its last measurement where it left the stage (the check's polished focus): its claim is
+    judged there, and it holds that focus for the rest of the budget."""
     sigma = np.array(PAPER_SIGMA_UM)
     m = np.array([r[C.MEASUREMENTS] for r in rows], dtype=int)
     # where the loop would leave the stage: a model-based method's estimate (it finishes with a
@@ -171,9 +174,15 @@ def _trace(rows: list[dict], t_focus: int, final_um, elapsed_s: float) -> Run:
                     [r[C.X], r[C.Y], r[C.Z]] for r in rows], dtype=float)
     t = np.array([r[C.ELAPSED] for r in rows], dtype=float)
     it = np.array([r[C.ITERATION] for r in rows], dtype=int)
-    decided = int(m[np.flatnonzero(it == t_focus)[0]]) if t_focus >= 0 else -1
+    if stopped:  # the claim (if any) is the run's end, where it left the stage
+        m = np.append(m, int(out.measurements))
+        pos = np.vstack([pos, np.asarray(out.final_um, dtype=float)])
+        t = np.append(t, float(out.elapsed_s))
+        decided = int(out.measurements) if out.status == "focused" else -1
+    else:
+        decided = int(m[np.flatnonzero(it == out.t_focus)[0]]) if out.t_focus >= 0 else -1
     return Run(m, (pos - CENTRE_UM) / sigma, t, decided,
-               (np.asarray(final_um) - CENTRE_UM) / sigma, float(elapsed_s))
+               (np.asarray(out.final_um) - CENTRE_UM) / sigma, float(out.elapsed_s))
 
 
 def raster_run(config: RasterConfig, condition: Condition, r0: float, seed: int, *,

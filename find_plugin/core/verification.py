@@ -59,10 +59,13 @@ LINEAR_RANGE = 0.5
 MIN_CONTRAST = 0.4
 #: ... and above which it does (a PSF narrower than 0.6x the calibrated sigma).
 MAX_CONTRAST = 1.8
+#: A peak more than this many of the calibration's relative I_max errors from it contradicts
+#: the calibrated I_max.
+PEAK_Z = 3.0
 #: Significance (standard deviations of the counting noise) of such a contradiction, and the
 #: rounds pooled before one is judged.
 CONTRADICTION_Z = 3.0
-CONTRADICTION_ROUNDS = 2
+CONTRADICTION_ROUNDS = 3
 
 
 class FocusCheck:
@@ -82,6 +85,9 @@ class FocusCheck:
             a model's fitted amplitude), for the dark and contradiction tests.
         max_rounds: rounds (of 7 measurements) after which an unconfirmed focus is rejected.
         max_move: cap on a polish step per axis (normalised).
+        peak_sd: the calibrated I_max is known to +-peak_sd (relative); a peak farther than
+            :data:`PEAK_Z` of them from it contradicts the calibration (None: the emitter's
+            brightness is not known, as in a survey).
     """
 
     MEASUREMENTS_PER_ROUND = 7
@@ -89,7 +95,8 @@ class FocusCheck:
     def __init__(self, position, radius: float = 1.0, *, snr=None, photons=None,
                  background=0.0, eps: float = 0.1, sigma_spread: float = 0.1,
                  probability: float = 0.99, prior_covariance=None, amplitude=None,
-                 max_rounds: int = 4, max_move: float = 0.5) -> None:
+                 max_rounds: int = 4, max_move: float = 0.5,
+                 peak_sd: float | None = None) -> None:
         self.position = np.array(position, dtype=float, ndmin=2)
         if self.position.ndim != 2 or self.position.shape[1] != 3:
             raise ValueError(f"position must be (N, 3), got shape {self.position.shape}")
@@ -103,6 +110,7 @@ class FocusCheck:
             raise ValueError(f"max_rounds must be an integer >= 1, got {max_rounds!r}")
         self.probability, self.max_rounds = float(probability), int(max_rounds)
         self.max_move = float(_validate.positive("max_move", max_move))
+        self.peak_sd = None if peak_sd is None else float(_validate.positive("peak_sd", peak_sd))
         self.zone = TargetZone(eps)
         self._consistent = float(stats.chi2.ppf(CONSISTENCY_P, 3))
         self.sigma_spread = float(sigma_spread)
@@ -225,7 +233,10 @@ class FocusCheck:
         scale = 3 * c * expected
         flat = (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z
         sharp = c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z
-        if flat or sharp:
+        # the peak's own level against the calibrated I_max (when the brightness is known)
+        wrong_peak = self.peak_sd is not None and abs(c - 1.0) > PEAK_Z * self.peak_sd + (
+            CONTRADICTION_Z * math.sqrt(var[0]))
+        if flat or sharp or wrong_peak:
             # judged from CONTRADICTION_ROUNDS rounds on, when the variance includes the rounds'
             # own scatter (a blinking emitter, dark at the centre or at a probe, is no sign);
             # until then no confirmation either: the next round decides
@@ -238,7 +249,9 @@ class FocusCheck:
                     f"sigma and background predict ("
                     + ("background far above the calibrated one, or the PSF much wider than "
                        "its sigma)" if flat else "the PSF much narrower than the calibrated "
-                       "sigma)"))
+                       "sigma)")) if flat or sharp else (
+                    f"the counts contradict the calibration: the peak is {c:.2f} x the "
+                    f"calibrated I_max (expected 1 +- {self.peak_sd:g})")
             return
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
         z = np.abs(d) / np.sqrt(var_d)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.methods import UNKNOWN_AMPLITUDE_SD
 from ..core.verification import CONFIRMED, PENDING, FocusCheck
 
 #: Probability that the confirmed position is in the target zone, required to confirm
@@ -80,7 +81,9 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
                        PROBE_RADIUS, **knowledge.noise_kw(), eps=knowledge.eps,
                        sigma_spread=knowledge.sigma_spread, probability=probability,
                        prior_covariance=prior, amplitude=float(amplitude),
-                       max_rounds=int(max_rounds))
+                       max_rounds=int(max_rounds),
+                       peak_sd=(None if knowledge.amplitude_sd >= UNKNOWN_AMPLITUDE_SD
+                                else knowledge.amplitude_sd))
     lower, upper = rig.safe.limits_um()
     first = loop.measurements
     while check.verdict[0] == PENDING:
