@@ -9,10 +9,13 @@ emitter (a tracking method first acquires it with the default focusing method) a
 ``duration`` simulated seconds (shorter at high speeds: at most 8 µm of drift, inside the
 10 µm bounding box). Each method is told a user's calibration: I_max and each
 sigma off by up to +-10 %, the background measured in 100 dwells, no SNR (the gradient methods
-that need one for their learning rate: the SNR off by up to +-30 %). Every registered method
-runs; the model-based focusing methods (``ml-*``) assume a static emitter and keep a focus they
-are sure of, the lock-in variant anneals its learning rate: both fall behind a drift early,
-which is what the table shows.
+that need one for their learning rate: the SNR off by up to +-30 %). By default the methods
+that follow a moving emitter run (:data:`TRACKERS`; ``--methods all``: every registered one;
+the model-based focusing methods ``ml-*`` assume a static emitter and the lock-in variant
+anneals its learning rate: both fall behind a drift early). Extended cells at the headline
+5 nm/s: blinking at several duty cycles and on-times, bleaching mid-run, a 5 nm/sqrt(s) random
+walk, a 50 nm creep jump mid-run. The reference line is the posterior Cramér–Rao bound
+(:mod:`find_plugin.core.tracking_bound`) for the measured time per measurement.
 
 Per row the stage's centre is compared with the emitter's true position at that moment:
 
@@ -21,7 +24,7 @@ Per row the stage's centre is compared with the emitter's true position at that 
   the error in TRUE sigmas (what the user's signal loses to the tracking error);
 - per method, the drift speed at which the mean intensity falls below 0.9 (linear
   interpolation on the speed grid in log v; "> v_max" if it never does);
-- a blinking emitter (the "blinking" scenario's rates) at 5 nm/s: how many runs keep it.
+- per extended cell: how many runs keep the emitter, the RMS and the mean intensity.
 """
 
 from __future__ import annotations
