@@ -4,17 +4,20 @@ A small loop around a registered method's core :class:`~find_plugin.core.Focuser
 :class:`~.rig.FindLoop`): ask for sample positions, move a safe stage to each, count,
 normalise, tell, and (when the method wants it) measure at the new centre.
 
-In-zone decision (hardware cannot see the emitter):
+In-zone decision (hardware cannot see the emitter), then the final check:
 
-- a method that keeps an estimate of the emitter (the model-based ones) decides from it: the
-  posterior probability that the estimate lies within r_eps of the emitter is >= 0.95
-  (:data:`ZONE_PROBABILITY`); the run finishes with a move to the estimate, and every row
-  records the estimate and its uncertainty;
-- otherwise (the memoryless gradient methods, which measure at the centre after each
-  iteration) the centre's normalised intensity averaged over the last ``zone_window`` iterations
-  (a full window, the start counting as iteration 0) is >= 1 - eps. Inside the target zone the
-  noiseless intensity is >= exp(-eps) ~ 1 - eps, so the window mean estimates "inside" with a
-  noise of 1 / (SNR sqrt(zone_window)).
+- a method that keeps an estimate of the emitter (the model-based ones) proposes its estimate
+  once the posterior probability that it lies within r_eps of the emitter is >= its
+  ``decide_probability`` (0.97);
+- a memoryless gradient method (which measures at the centre after each iteration) proposes
+  its centre once the centre's normalised intensity averaged over the last ``zone_window``
+  iterations is >= 1 - 2 eps (>= 1 - eps is its in-zone flag in the rows);
+- "focused" is said only when the final check (:func:`~.confirm.confirm_focus`: the centre and
+  six probes at +-1 sigma per round, no PSF model beyond a smooth peak) confirms the proposal;
+  the run then ends at the check's polished focus. A check that finds the counts contradicting
+  the calibration ends the run "not focused" (Ending.CALIBRATION); one that cannot confirm
+  ends a model-based run "not focused" (Ending.NOT_CONFIRMED) and lets a gradient method step
+  on. ``stop_when_focused=False`` (a survey, which judges its own runs) runs no check.
 """
 
 from __future__ import annotations
