@@ -423,4 +423,33 @@ def main(kind: str = "focus", argv: Sequence[str] | None = None) -> int:
         app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
     window = WINDOWS[kind]()
     window.show()
-    return int(app.exec())
+    return _exec_until_signal(app)
+
+
+def _exec_until_signal(app) -> int:
+    """Run the Qt event loop; Ctrl-C, SIGTERM and SIGHUP close the application cleanly (exit
+    code 130, the command line's "interrupted") instead of raising inside a Qt callback.
+
+    Python sees a signal only when it runs, so a timer hands it control every 200 ms."""
+    import signal
+    import threading
+
+    def stop(signum, frame) -> None:
+        log.info("signal %s: closing the window", signum)
+        app.closeAllWindows()  # each FindWindow aborts its run and waits for it
+        app.exit(130)
+
+    saved = {}
+    if threading.current_thread() is threading.main_thread():
+        for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+            if hasattr(signal, name):
+                saved[name] = signal.signal(getattr(signal, name), stop)
+    timer = QtCore.QTimer()
+    timer.timeout.connect(lambda: None)
+    timer.start(200)
+    try:
+        return int(app.exec())
+    finally:
+        timer.stop()
+        for name, handler in saved.items():
+            signal.signal(getattr(signal, name), handler)
