@@ -1,14 +1,18 @@
 """pyqtgraph tabs for the FiND windows (PyMeasure ``TabWidget`` subclasses, see
 :mod:`.results_tab` for how PyMeasure drives them). Tabs:
 
-- :class:`FocusTab`: intensity vs iteration with the 1 - eps line; XY and XZ trajectory with the
-  target zone (ellipse of normalised radius r_eps = sqrt(2 eps), i.e. r_eps * sigma in µm, around
-  the current estimate of the focus: the latest position), the start (triangle) and end (square)
-  marked, with a legend; for a model-based method (one placed sample per iteration, no
-  centre measurement) also the samples (small open circles, their intensity in the intensity
-  plot) and the estimate with its 1-sigma ellipse; the force map -F_res(lambda, delta) at
-  r_eps for the run's SNR, transparent where the force is repulsive, with the run's operating point
-  and the theoretical optimum marked (the paper's Fig. 3c).
+- :class:`FocusTab`: intensity against measurements (dwells, the one unit of every method) with
+  the 1 - eps line: the intensity at the position or estimate (FiND-6's centre measurements, the
+  final check's at a model's estimate) as a line, every sample as a separate mark (a model's
+  placed samples: open circles; the ±delta stencil's, FiND-6's and the final check's probes:
+  open triangles) and the final, verified intensity as a diamond (its value in the title); XY
+  and XZ trajectory with the target zone (ellipse of normalised radius r_eps = sqrt(2 eps),
+  i.e. r_eps * sigma in µm, around the current estimate of the focus: the latest position), the
+  start (triangle) and end (square) marked; for a model-based method also the samples and the
+  estimate with its 1-sigma ellipse; the force map -F_res(lambda, delta) at r_eps for the run's
+  SNR, transparent where the force is repulsive, with the run's operating point and the
+  theoretical optimum marked (the paper's Fig. 3c). One legend for the four plots, in a row of
+  its own below them (it covers no data).
 - :class:`TrackTab`: intensity and x, y, z vs time, rolling and decimated (see its docstring).
 - :class:`~.survey_tab.SurveyTab` (in :mod:`.survey_tab`): the survey's outcomes, drift and
   coarse map.
@@ -51,8 +55,11 @@ class FocusTab(ResultsTab):
 
     #: Marks of a run's first and last position in the trajectory plots.
     START_SYMBOL, END_SYMBOL, MARK_SIZE = "t1", "s", 12
-    #: Marks of a model-based method's samples and its estimate.
-    SAMPLE_SIZE, ESTIMATE_SYMBOL = 6, "x"
+    #: Marks of a model-based method's samples and its estimate, of the ±delta stencil's samples
+    #: (FiND-6's six points, the final check's probes) and of the final, verified intensity.
+    SAMPLE_SIZE, ESTIMATE_SYMBOL, PROBE_SYMBOL, FINAL_SYMBOL = 6, "x", "t", "d"
+    #: The intensity plot's vertical range always holds 0 and this (room above 1 - eps).
+    INTENSITY_TOP = 1.12
 
     #: Grid of the force map, normalised units.
     LEARNING_RATES = np.linspace(0.02, 3.0, 150)
@@ -62,29 +69,17 @@ class FocusTab(ResultsTab):
         super().__init__(name, refresh_time=refresh_time, parent=parent)
 
     def _build_plots(self) -> None:
-        self.intensity_plot = self._plot(0, 0, "Intensity", "Iteration", "Normalised intensity")
+        self.intensity_plot = self._plot(0, 0, "Intensity", "Measurements (dwells)",
+                                         "Normalised intensity")
         self.force_plot = self._plot(0, 1, "Force map -F_res(r_eps)", "learning rate lambda",
                                      "step size delta")
         self.xy_plot = self._plot(1, 0, "Trajectory XY", "x (µm)", "y (µm)")
         self.xz_plot = self._plot(1, 1, "Trajectory XZ", "x (µm)", "z (µm)")
         for plot in (self.xy_plot, self.xz_plot):
             plot.setAspectLocked(True)
-        # one legend entry per kind of mark (not per run): zone, start, end
-        self.xy_legend = self.xy_plot.addLegend(
-            offset=(5, 5), labelTextColor=_FOREGROUND, brush=pg.mkBrush(255, 255, 255, 210),
-            pen=pg.mkPen("#999999"))
-        self.xy_legend.addItem(pg.PlotDataItem(pen=pg.mkPen("#555555", width=1.5,
-                                                            style=QtCore.Qt.DashLine)),
-                               "target zone (r_eps around the focus)")
-        for symbol, label in ((self.START_SYMBOL, "start"), (self.END_SYMBOL, "end")):
-            self.xy_legend.addItem(pg.ScatterPlotItem(symbol=symbol, size=self.MARK_SIZE,
-                                                      brush=pg.mkBrush("#555555"),
-                                                      pen=pg.mkPen("#000000")), label)
-        self.xy_legend.addItem(pg.PlotDataItem(pen=pg.mkPen("#555555", width=1)),
-                               "estimate ± 1 sd (model-based methods)")
-        self.xy_legend.addItem(pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE,
-                                                  brush=None, pen=pg.mkPen("#555555")),
-                               "samples (model-based methods)")
+        # one legend for every plot, one entry per kind of mark (not per run), in its own row
+        # below the plots: it never covers data
+        self.xy_legend = self._shared_legend()
         self.force_image = pg.ImageItem()
         self.force_plot.addItem(self.force_image)
         self.force_zero = pg.IsocurveItem(level=0.0, pen=pg.mkPen("#444444", width=1,
@@ -93,21 +88,51 @@ class FocusTab(ResultsTab):
         self.force_bar = pg.ColorBarItem(values=(0.0, 1.0), colorMap=pg.colormap.get("viridis"),
                                          interactive=False, label="-F_res (attraction)")
         self.graphics.addItem(self.force_bar, row=0, col=2)
-        self.force_legend = self.force_plot.addLegend(
-            offset=(-5, 5), labelTextColor=_FOREGROUND, brush=pg.mkBrush(255, 255, 255, 210),
-            pen=pg.mkPen("#999999"))
         self.optimum = pg.ScatterPlotItem(symbol="+", size=14, pen=pg.mkPen("#000000", width=2),
-                                          brush=pg.mkBrush("#000000"), name="theory optimum")
+                                          brush=pg.mkBrush("#000000"))
         self.optimum.setZValue(10)
         self.force_plot.addItem(self.optimum)
         self.force_plot.setXRange(self.LEARNING_RATES[0], self.LEARNING_RATES[-1], padding=0)
         self.force_plot.setYRange(self.DELTAS[0], self.DELTAS[-1], padding=0)
         self.force_snr: float | None = None
 
+    def _shared_legend(self) -> pg.LegendItem:
+        """The legend of all four plots, in a row of its own under them."""
+        legend = pg.LegendItem(colCount=3, labelTextColor=_FOREGROUND, horSpacing=20,
+                               brush=pg.mkBrush(255, 255, 255, 0), pen=None)
+        self.graphics.addItem(legend, row=2, col=0, colspan=3)
+        grey, black = pg.mkPen("#555555"), pg.mkPen("#000000")
+        dashed = pg.mkPen("#555555", width=1.5, style=QtCore.Qt.DashLine)
+        scatter = {"pen": grey, "brush": None, "size": self.SAMPLE_SIZE + 2}
+        for item, label in (
+                (pg.PlotDataItem(pen=grey, symbol="o", symbolSize=5, symbolBrush="#555555"),
+                 "intensity at the position / estimate"),
+                (pg.ScatterPlotItem(symbol="o", **scatter), "samples (model-based methods)"),
+                (pg.ScatterPlotItem(symbol=self.PROBE_SYMBOL, **scatter),
+                 "±delta samples (FiND-6, final check)"),
+                (pg.ScatterPlotItem(symbol=self.FINAL_SYMBOL, size=12, pen=black,
+                                    brush=pg.mkBrush("#555555")), "final intensity (verified)"),
+                (pg.PlotDataItem(pen=pg.mkPen("#555555", width=1, style=QtCore.Qt.DashLine)),
+                 "1 - eps: in the zone above"),
+                (pg.PlotDataItem(pen=dashed), "target zone (r_eps around the focus)"),
+                (pg.ScatterPlotItem(symbol=self.START_SYMBOL, size=self.MARK_SIZE,
+                                    brush=pg.mkBrush("#555555"), pen=black), "start"),
+                (pg.ScatterPlotItem(symbol=self.END_SYMBOL, size=self.MARK_SIZE,
+                                    brush=pg.mkBrush("#555555"), pen=black), "end"),
+                (pg.PlotDataItem(pen=pg.mkPen("#555555", width=1)),
+                 "estimate ± 1 sd (model-based methods)"),
+                (pg.ScatterPlotItem(symbol="+", size=12, pen=pg.mkPen("#000000", width=2)),
+                 "force map: theory optimum"),
+                (pg.ScatterPlotItem(symbol="star", size=14, pen=black,
+                                    brush=pg.mkBrush("#555555")),
+                 "force map: the run's operating point")):
+            legend.addItem(item, label)
+        return legend
+
     def _build_view(self, view: RunView) -> None:
         procedure = view.results.procedure
         eps = procedure_eps(procedure)
-        lam, delta, snr, auto = find_parameters(procedure)
+        lam, delta, snr, _ = find_parameters(procedure)
         view.state.update(eps=eps, snr=snr, sigma_um=procedure_sigma_um(procedure),
                           radius=TargetZone(eps).radius, learning_rate=lam, delta=delta,
                           rate_scale=procedure_rate_scale(procedure))
@@ -115,6 +140,15 @@ class FocusTab(ResultsTab):
                  pg.PlotDataItem(symbol="o", symbolSize=5))
         view.add("sample_intensity", self.intensity_plot,
                  pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE, brush=None))
+        view.add("probe_intensity", self.intensity_plot,
+                 pg.ScatterPlotItem(symbol=self.PROBE_SYMBOL, size=self.SAMPLE_SIZE, brush=None))
+        final = pg.ScatterPlotItem(symbol=self.FINAL_SYMBOL, size=14)
+        final.setZValue(8)
+        view.add("final", self.intensity_plot, final)
+        # invisible: keeps 0 and room above 1 - eps in the automatic range
+        view.add("range", self.intensity_plot,
+                 pg.ScatterPlotItem([0.0, 0.0], [0.0, self.INTENSITY_TOP], size=0, pen=None,
+                                    brush=None))
         for plane, plot in (("xy", self.xy_plot), ("xz", self.xz_plot)):
             view.add(f"{plane}_samples", plot,
                      pg.ScatterPlotItem(symbol="o", size=self.SAMPLE_SIZE, brush=None))
@@ -122,11 +156,8 @@ class FocusTab(ResultsTab):
             estimate = pg.ScatterPlotItem(symbol=self.ESTIMATE_SYMBOL, size=self.MARK_SIZE)
             estimate.setZValue(6)
             view.add(f"{plane}_estimate", plot, estimate)
-        view.add("eps_line", self.intensity_plot,
-                 pg.InfiniteLine(pos=1.0 - eps, angle=0, movable=False,
-                                 label=f"1 - eps = {1 - eps:g}",
-                                 labelOpts={"position": 0.55, "color": _FOREGROUND,
-                                            "anchors": [(0.5, 1.0), (0.5, 1.0)]}))
+        view.add("eps_line", self.intensity_plot,  # its meaning is in the legend
+                 pg.InfiniteLine(pos=1.0 - eps, angle=0, movable=False))
         view.add("xy_path", self.xy_plot, pg.PlotDataItem(symbol="o", symbolSize=4))
         view.add("xz_path", self.xz_plot, pg.PlotDataItem(symbol="o", symbolSize=4))
         view.add("xy_zone", self.xy_plot, pg.PlotDataItem())
@@ -139,8 +170,7 @@ class FocusTab(ResultsTab):
         # a model-based method has no learning rate: no operating point on the force map
         point = ([lam], [delta]) if lam is not None else ([], [])
         view.add("operating_point", self.force_plot,
-                 pg.ScatterPlotItem(*point, symbol="star", size=20,
-                                    name="operating point" + (" (auto)" if auto else "")))
+                 pg.ScatterPlotItem(*point, symbol="star", size=20))
 
     def restyle(self, view: RunView) -> None:
         pen = self._pen(view)
@@ -151,8 +181,10 @@ class FocusTab(ResultsTab):
             item.setSymbolBrush(view.color)
         for role in ("xy_zone", "xz_zone"):
             view.items[role].setPen(self._pen(view, 1.5, QtCore.Qt.DashLine))
-        for role in ("sample_intensity", "xy_samples", "xz_samples"):
+        for role in ("sample_intensity", "probe_intensity", "xy_samples", "xz_samples"):
             view.items[role].setPen(pen)
+        view.items["final"].setPen(pg.mkPen("#000000", width=1))
+        view.items["final"].setBrush(view.color)
         for plane in ("xy", "xz"):
             view.items[f"{plane}_estimate_sd"].setPen(self._pen(view, 1.0))
             view.items[f"{plane}_estimate"].setPen(pg.mkPen(view.color, width=2))
@@ -200,19 +232,31 @@ class FocusTab(ResultsTab):
         # (A file written before t_focus was counted in measurements has the iterations one.)
         summary = (np.isfinite(_column(data, col.T_FOCUS_MEASUREMENTS))
                    | np.isfinite(_column(data, col.LEGACY_T_FOCUS_ITERATIONS)))
+        # Intensity against measurements (dwells), the one unit of every method: the centre
+        # measurements (FiND-6's every iteration; the final check's at a model's estimate),
+        # the samples as separate marks, the final verified intensity as a diamond.
+        measured = _column(data, col.MEASUREMENTS)
+        if not np.isfinite(measured).any():  # a file written before measurements were counted
+            measured = _column(data, col.ITERATION)
         intensity = np.where(summary, np.nan, _column(data, col.INTENSITY))
-        iteration = _column(data, col.ITERATION)
         x, y, z = (_column(data, c) for c in (col.X, col.Y, col.Z))
-        view.items["intensity"].setData(*_finite(iteration, intensity))
-        self._draw_model(view, data, iteration)
+        view.items["intensity"].setData(*_finite(measured, intensity))
+        self._draw_model(view, data, measured)
+        self._draw_probes(view, data, measured, summary)
+        final = np.flatnonzero(summary)[-1:]
+        view.items["final"].setData(*_finite(measured[final],
+                                             _column(data, col.INTENSITY)[final]))
         if summary.any() and col.STATUS in data:
-            k = int(np.flatnonzero(summary)[-1])
+            k = int(final[0])
             view.state["outcome"] = str(data[col.STATUS].iloc[k])
             m = _column(data, col.T_FOCUS_MEASUREMENTS)[k]
             view.state["t_focus"] = describe_t_focus(m, _column(data, col.T_FOCUS_S)[k])
             view.state["t_focus_measurements"] = int(m) if np.isfinite(m) else -1
+            level = _column(data, col.INTENSITY)[k]
+            view.state["final_intensity"] = float(level)
+            at = f" at {level:.3g}" if np.isfinite(level) else ""
             self.intensity_plot.titleLabel.setText(
-                f"Intensity: {view.state['outcome']}, t_focus {view.state['t_focus']}",
+                f"Intensity: {view.state['outcome']}{at}, t_focus {view.state['t_focus']}",
                 color=_FOREGROUND)
         view.items["xy_path"].setData(*_finite(x, y))
         view.items["xz_path"].setData(*_finite(x, z))
@@ -233,13 +277,25 @@ class FocusTab(ResultsTab):
         view.items["xy_zone"].setData(*ellipse_xy(center[[0, 1]], radii[[0, 1]]))
         view.items["xz_zone"].setData(*ellipse_xy(center[[0, 2]], radii[[0, 2]]))
 
-    def _draw_model(self, view: RunView, data, iteration: np.ndarray) -> None:
-        """Draw a model-based method's samples (positions and intensities) and its latest
-        estimate with the 1-sigma ellipse; nothing for the six-point methods (NaN columns)."""
+    def _draw_probes(self, view: RunView, data, measured: np.ndarray,
+                     summary: np.ndarray) -> None:
+        """Draw the ±delta stencil's samples (FiND-6's six points of each iteration, the final
+        check's probes: the Rate ±x/y/z columns) at the measurements of their row."""
+        peak, background = view.state["rate_scale"]
+        rates = np.column_stack([_column(data, c) for c in col.SAMPLE_RATES])
+        rates[summary] = np.nan
+        at = np.repeat(measured[:, None], rates.shape[1], axis=1)
+        view.items["probe_intensity"].setData(
+            *_finite(at.ravel(), ((rates - background) / peak).ravel()))
+
+    def _draw_model(self, view: RunView, data, measured: np.ndarray) -> None:
+        """Draw a model-based method's samples (positions; intensities at the measurement each
+        was) and its latest estimate with the 1-sigma ellipse; nothing for the six-point
+        methods (NaN columns)."""
         peak, background = view.state["rate_scale"]
         sample_rate = _column(data, col.SAMPLE_RATE)
         view.items["sample_intensity"].setData(
-            *_finite(iteration, (sample_rate - background) / peak))
+            *_finite(measured, (sample_rate - background) / peak))
         sx, sy, sz = (_column(data, c) for c in col.SAMPLE_COLUMNS[:3])
         view.items["xy_samples"].setData(*_finite(sx, sy))
         view.items["xz_samples"].setData(*_finite(sx, sz))
