@@ -30,6 +30,8 @@ MISSPECIFICATION_SD = (0.1, 0.1, 0.25)
 #: background; 0.75 brings the balance point of an asymmetric PSF nearer its maximum but,
 #: with a smaller linear range, costs FiND-6 twice the rounds at SNR 5 in ``bench psf``).
 PROBE_RADIUS = 1.0
+#: A polish shorter than this (normalised) is not measured again (intensity change < 1 %).
+SMALL_POLISH = 0.15
 #: Rounds (of 7 measurements) the check may take at most (a focus gives it what is left of
 #: its budget, up to this).
 MAX_ROUNDS = 30
@@ -98,13 +100,15 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
             on_round(check, where, rates)
     position = start + cal.to_um(check.position[0])
     intensity = float(check.centre[0])
-    if check.verdict[0] == CONFIRMED:  # measured once more where the polish put it: the
-        where = np.clip(position, lower, upper)  # intensity is that and the pooled centre's
-        last = float(cal.normalise_rate(loop.measure_at(where)))
+    confirmed = check.verdict[0] == CONFIRMED
+    position = np.clip(position, lower, upper)
+    if confirmed and np.linalg.norm(check.offset[0]) > SMALL_POLISH:
+        # measured once more where a longer polish put it: the intensity is that and the
+        # pooled centre's (a short polish changes the intensity by < 1 %: not measured again)
+        last = float(cal.normalise_rate(loop.measure_at(position)))
         k = float(check.pooled_rounds[0])
         intensity = (k * intensity + last) / (k + 1.0)
-        position = where
-    return Confirmation(confirmed=bool(check.verdict[0] == CONFIRMED), position_um=position,
+    return Confirmation(confirmed=bool(confirmed), position_um=position,
                         intensity=intensity, p_in_zone=float(check.p_in_zone[0]),
                         rounds=int(check.rounds[0]), measurements=loop.measurements - first,
                         reason=check.reason[0],

@@ -376,7 +376,8 @@ class _FocusRun:
         if np.isfinite(found.intensity):
             self.window.append(found.intensity)
         self.confirmation = found
-        if found.confirmed:
+        if found.confirmed:  # the estimate is now the polished focus the check confirmed
+            self.estimate = (found.position_um.copy(), self.estimate[1], found.p_in_zone)
             self._mark_t_focus()
             self._focused()
             travel_quietly(self.rig.safe, found.position_um, self.rig.settle_timeout_s)
