@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -139,8 +140,10 @@ def render(payload: dict) -> str:
     g = payload["goals"]
     lines = [
         "# `find-plugin bench startup`", "",
-        f"Command: `{payload['command']}`; {payload['python']}; wall {payload['wall_s']} s. "
-        "Fresh processes, commands interleaved, median of each.", "",
+        f"Command: `{payload['command']}`; {payload['python']}; wall {payload['wall_s']} s; "
+        f"load average {payload.get('load', '?')} on {os.cpu_count()} cores at the start (a "
+        "busy machine slows every row). Fresh processes, commands interleaved, median of "
+        "each.", "",
         markdown_table(payload["rows"]), "",
         f"- `--help` takes {g['--help / import numpy']:.2f}x `import numpy` (goal <= 3x): "
         + ("met" if g["--help / import numpy"] <= 3.0 else "NOT met"),
@@ -170,11 +173,13 @@ def run(args: argparse.Namespace) -> int:
     if args.repeat < 1:
         raise ValueError("--repeat must be >= 1")
     t0 = time.perf_counter()
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
     with tempfile.TemporaryDirectory(prefix="find-startup-") as tmp:
         payload = measure(2 if args.quick else args.repeat, Path(tmp))
     payload["help"] = [] if args.quick else [help_imports(a) for a in help_commands()]
     payload["command"] = "find-plugin bench startup" + (" --quick" if args.quick else "")
     payload["python"] = f"Python {sys.version.split()[0]}"
+    payload["load"] = load
     payload["wall_s"] = round(time.perf_counter() - t0, 1)
     publish(render(payload), payload, args.json, args.markdown)
     return 0

@@ -6,7 +6,8 @@ This module holds the names and defaults the help shows; ``tests/test_help_defau
 checks every one of them against the registries and the Procedures' parameters, so they cannot
 drift. A value typed on the command line is still checked against the real registry when the
 command runs (:func:`registered`), so a newly registered method or PSF works with ``--method``
-at once; only its listing here waits for one line.
+at once; only its listing here waits for one line. The argparse types of the job options
+(:func:`floats`, :func:`travel_limits`) live here too, for the same reason.
 """
 
 from __future__ import annotations
