@@ -310,9 +310,11 @@ def ml_placed(knowledge: Knowledge, delta=None, learning_rate=None, points: int 
 
 
 def kalman(knowledge: Knowledge, delta=None, learning_rate=None) -> Method:
-    """Tracking: an extended Kalman filter of position and drift velocity (and amplitude), one
-    sample per measurement at the prediction +- delta e_j, the focus re-centred on the
-    prediction every measurement (:mod:`~find_plugin.core.kalman`)."""
+    """Tracking: a blink-aware Kalman filter of position, drift velocity and per-axis amplitude
+    (an on/off hidden Markov model over the counts weighs every sample; two dynamic models for
+    a steady drift and a creep jump), one sample per measurement at the prediction +- delta
+    e_j, the focus re-centred on the prediction every measurement
+    (:mod:`~find_plugin.core.kalman`)."""
     rule = KalmanTracker(**knowledge.noise_kw())
     radius = information_radius(knowledge) if delta is None else np.asarray(delta, float)
     return Method("Kalman tracker", RulePlacedStencil(rule), rule,
@@ -347,15 +349,18 @@ register_method("ml-4", "maximum-likelihood PSF fit of all samples, tetrahedral 
                 ml_four)
 register_method("ml-placed", "maximum-likelihood PSF fit, each sample placed at the "
                 "estimate +- 1 sigma where it carries the most information", ml_placed)
-register_method("kalman", "tracking: a Kalman filter of position and drift velocity, one "
-                "sample per measurement around the prediction", kalman)
+register_method("kalman", "tracking: a blink-aware Kalman filter of position and drift "
+                "velocity (on/off model of the counts), one sample per measurement around the "
+                "prediction", kalman)
 
 #: The method the benchmarks (``find-plugin bench compare``, ``bench hardware``) select for
 #: focusing.
 DEFAULT_METHOD = "ml-placed"
-#: The default for tracking: the paper's memoryless step, which also follows blinking emitters.
-#: "kalman" tracks a photostable emitter with 2-3x less jitter and follows ~6x faster drift
-#: (``bench hardware``), but loses an emitter that blinks off for long.
+#: The default for tracking: the paper's memoryless step, which keeps every blinking emitter.
+#: "kalman" (blink-aware) tracks with ~3x less error (1.7/1.4/4.0 nm against 4.7/3.8/14 nm at
+#: SNR 25, 5 nm/s) and keeps a 40 %-dark emitter at 0.999 of its intensity (paper: 0.87), but
+#: lost 1 of 8 runs at 20 % dark / 20 ms on-times and at 67 % dark (``bench tracking``), so it
+#: is not (yet) the default.
 DEFAULT_TRACKING_METHOD = "paper"
 
 
