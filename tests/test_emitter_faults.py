@@ -14,7 +14,7 @@ from find_plugin.core import Calibration, TargetZone
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
-from find_plugin.loops.focus import BACKGROUND_LEVEL, classify_loss
+from find_plugin.loops.loss import BACKGROUND_LEVEL, classify_loss
 from find_plugin.loops.track import track
 from find_plugin.sim.microscope import at_command
 

@@ -22,7 +22,8 @@ from ..core.methods import is_model_based
 from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
 from ..loops import columns as C
-from ..loops.focus import PAPER_ITERATION_MEASUREMENTS, focus
+from ..loops.focus import focus
+from ..loops.loss import PAPER_ITERATION_MEASUREMENTS
 from ..loops.safety import SafeStage
 from ..sim.microscope import SimulatedMicroscope
 from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample

@@ -11,7 +11,7 @@ times the PSF at the focus), and the lost-emitter evidence is the amplitude each
 (its intensity over the PSF at its planned distance delta from the estimate).
 
 Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
-``lost_iterations`` x 7 measurements (:class:`~.focus.LossWatch`: every measurement's evidence
+``lost_iterations`` x 7 measurements (:class:`~.loss.LossWatch`: every measurement's evidence
 under it, so that blinking is not taken for a loss) is re-focused with
 :func:`~.focus.focus`; after ``max_refocus`` re-focus attempts the run gives up with status
 "bleached" (the intensity fell to background after the emitter had been seen), "lost" (some
@@ -34,7 +34,8 @@ from ..core.methods import DEFAULT_METHOD, DEFAULT_TRACKING_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
-from .focus import LossWatch, focus
+from .focus import focus
+from .loss import LossWatch
 from .outcome import EMITTER_GONE, Ending, Status, TrackOutcome
 from .rig import Halt, Rig, Stopped, guarded, make_rig
 
