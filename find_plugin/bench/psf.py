@@ -217,7 +217,17 @@ def run_benchmark(runs: int = 40, seed: int = 1, jobs: int = 2, cases=CASES,
     for (case, snr, method, how), res in cells.items():
         rows.append({"PSF": case, "SNR": snr, "method": method, "calibration": how,
                      **summarise(res, BUDGETS[snr])})
-    return {"seed": seed, "runs": runs, "rows": rows,
+    pooled: dict[tuple, list] = {}  # every case: the false rate with a useful interval
+    for (case, snr, method, how), res in cells.items():
+        pooled.setdefault((method, how, "all SNR"), []).extend(res)
+        if snr >= 5:
+            pooled.setdefault((method, how, "SNR >= 5"), []).extend(res)
+    summary = [{"method": m, "calibration": how, "SNR": which,
+                **{k: v for k, v in summarise(res, 0).items()
+                   if k in ("n", "success", "false focused", "false 95 % CI", "fallback",
+                            "calibration failed")}}
+               for (m, how, which), res in pooled.items()]
+    return {"seed": seed, "runs": runs, "rows": rows, "summary": summary,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
@@ -231,6 +241,9 @@ def to_markdown(out: dict, command: str) -> str:
     columns = ["SNR", "method", "calibration", "n", "success", "false focused",
                "false 95 % CI", "fix95", "s95", "median measurements", "fallback",
                "calibration failed"]
+    lines += ["## Every PSF case together", "", markdown_table(out["summary"], [
+        "method", "calibration", "SNR", "n", "success", "false focused", "false 95 % CI",
+        "fallback", "calibration failed"])]
     for case in dict.fromkeys(r["PSF"] for r in out["rows"]):
         lines += [f"## {case}", "", markdown_table(
             [r for r in out["rows"] if r["PSF"] == case], columns)]
