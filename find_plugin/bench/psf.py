@@ -218,7 +218,7 @@ def run_benchmark(runs: int = 40, seed: int = 1, jobs: int = 2, cases=CASES,
         rows.append({"PSF": case, "SNR": snr, "method": method, "calibration": how,
                      **summarise(res, BUDGETS[snr])})
     pooled: dict[tuple, list] = {}  # every case: the false rate with a useful interval
-    for (case, snr, method, how), res in cells.items():
+    for (_case, snr, method, how), res in cells.items():
         pooled.setdefault((method, how, "all SNR"), []).extend(res)
         if snr >= 5:
             pooled.setdefault((method, how, "SNR >= 5"), []).extend(res)
