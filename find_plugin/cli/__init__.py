@@ -22,7 +22,7 @@ COMMANDS = {
     **commands.COMMANDS,
     "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
-    "report": ("find_plugin.reports.survey_report:cli", "write the HTML report of a survey CSV"),
+    "report": ("find_plugin.reports.report_cli:cli", "write the HTML report of a survey CSV"),
 }
 #: benchmark -> (module, help with its wall time on 2 cores, from the stored tables' own
 #: "wall" figures in benchmarks/).

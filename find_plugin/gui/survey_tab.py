@@ -14,7 +14,6 @@ Four plots, redrawn from each run's CSV while it runs:
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +22,7 @@ from pymeasure.display.Qt import QtCore, QtGui
 
 from ..loops import columns as col
 from ..loops.outcome import describe_t_focus
-from ..reports.reader import read_candidates, read_map
+from ..reports.reader import read_candidates, read_map, sibling_files
 from .results_tab import (
     _FOREGROUND,
     OTHER_OUTCOME_COLOR,
@@ -37,22 +36,6 @@ from .results_tab import (
 _DRIFT_STYLES = ((col.DRIFT_X, QtCore.Qt.PenStyle.SolidLine),
                  (col.DRIFT_Y, QtCore.Qt.PenStyle.DashLine),
                  (col.DRIFT_Z, QtCore.Qt.PenStyle.DotLine))
-
-
-def sibling_files(csv_path: str | Path) -> tuple[Path, Path]:
-    """Return (coarse map, candidate list) that a region survey wrote beside ``csv_path``
-    (``<stem>_map.npz``, ``<stem>_candidates.csv``; for a resumed ``<stem>_<n>.csv`` those of
-    ``<stem>`` when it has none of its own)."""
-    path = Path(csv_path)
-    stems = [path.stem]
-    match = re.fullmatch(r"(.+)_(\d+)", path.stem)
-    if match:
-        stems.append(match.group(1))
-    for stem in stems:
-        cmap = path.with_name(f"{stem}_map.npz")
-        if cmap.is_file():
-            return cmap, path.with_name(f"{stem}_candidates.csv")
-    return path.with_name(f"{path.stem}_map.npz"), path.with_name(f"{path.stem}_candidates.csv")
 
 
 class SurveyTab(ResultsTab):

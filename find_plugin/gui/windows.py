@@ -388,8 +388,31 @@ class SurveyWindow(FindWindow):
     y_axis_default = col.SNR
     display_candidates = ("scenario", "seed", "emitter_file", "region", "resume_from")
 
+    def __init__(self, procedure_class=None, **kwargs):
+        super().__init__(procedure_class, **kwargs)
+        self.manager.finished.connect(self.write_report)
+
     def make_tab(self) -> ResultsTab:
         return SurveyTab()
+
+    def write_report(self, experiment) -> Path | None:
+        """Write the HTML report of a survey that finished, as ``find-plugin survey`` does
+        (``<stem>_report.html`` beside its CSV, with the coarse map and candidates of a region
+        survey: :meth:`SurveyProcedure.write_report`); None when it did not finish (aborted,
+        failed) or wrote no CSV. A report that cannot be written is logged, not raised."""
+        procedure = experiment.procedure
+        write = getattr(procedure, "write_report", None)
+        if procedure.status != Procedure.FINISHED or not callable(write):
+            return None
+        try:
+            path = write()
+        except (OSError, ValueError) as error:
+            log.warning("no survey report written: %s; try find-plugin report %s", error,
+                        getattr(procedure, "output_path", "CSV"))
+            return None
+        if path is not None:
+            log.info("wrote the survey report %s", path)
+        return path
 
     def new_curve(self, wdg, results, color=None, **kwargs):
         """PyMeasure's "Results Graph" of a survey: points, not a line through the emitters

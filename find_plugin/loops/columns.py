@@ -63,9 +63,23 @@ REASON = "Reason"
 # issue 12: time, drift following and lost-start search (older CSVs lack them)
 TIME = "Time (s)"  # survey clock when the emitter's row was complete (s from the survey start)
 DURATION = "Duration (s)"  # time spent on the emitter: transit, search, focus, trace (s)
-# survey clock (s) the final position refers to: the mean time of the centre positions
-# averaged into it, or a model-based method's last measurement; the drift is measured then
-FOCUS_TIME = "Focus time (s)"
+# issue 16: how long the focusing took, and when (a file written before had only "Focus time
+# (s)", and it held the moment, not the duration: readers take it as FOCUSED_AT)
+#: seconds the emitter's focus runs took (their start to their final check; a second run after a
+#: search adds its own), not its probe, search, transit or trace
+FOCUS_DURATION = "Focus time (s)"
+#: survey clock (s from the survey start) the final position refers to: the mean time of the
+#: centre positions averaged into it, or a model-based method's last measurement; the drift is
+#: measured then
+FOCUSED_AT = "Focused at (s)"
+#: the name code used for that moment before it had its own column (bench/survey.py): an alias
+#: of FOCUSED_AT, NOT the column "Focus time (s)"
+FOCUS_TIME = FOCUSED_AT
+#: in a file without FOCUSED_AT, the column of this name is the moment (FOCUSED_AT)
+LEGACY_FOCUS_TIME = "Focus time (s)"
+#: the intensity at focus (the focus run's last rate above background) as a fraction of the
+#: emitter's own I_max (the trace's), not of the calibration's nominal one; no "(unit)"
+INTENSITY_OWN = "Intensity of own I_max"
 # the drift correction applied to the listed position (µm): start = listed + drift
 DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"
 DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)
@@ -75,9 +89,16 @@ SEARCH = "Search"  # why a search ran and how it ended ("-": none)
 METHOD = "Method"  # the focusing method's registered name
 # FALLBACK ("Fallback", above): why the method fell back to the six-point step
 SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z,
-                  T_FOCUS_MEASUREMENTS, T_FOCUS_S, OUTCOME, I_MAX, SNR, REASON, TIME, DURATION,
-                  FOCUS_TIME, DRIFT_X, DRIFT_Y, DRIFT_Z, SEARCH_MEASUREMENTS, SEARCH,
-                  MEASUREMENTS, METHOD, FALLBACK]
+                  T_FOCUS_MEASUREMENTS, T_FOCUS_S, OUTCOME, I_MAX, SNR, INTENSITY_OWN, REASON,
+                  TIME, DURATION, FOCUS_DURATION, FOCUSED_AT, DRIFT_X, DRIFT_Y, DRIFT_Z,
+                  SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
+#: the survey columns before issue 16 (no INTENSITY_OWN, no FOCUSED_AT; "Focus time (s)" held
+#: the moment): a file with exactly these is still read, resumed and appended to in its layout
+PREVIOUS_SURVEY_COLUMNS = (
+    "Name", "Start x (um)", "Start y (um)", "Start z (um)", "Final x (um)", "Final y (um)",
+    "Final z (um)", "t_focus measurements", "t_focus (s)", "Outcome", "I_max (cps)", "SNR",
+    "Reason", "Time (s)", "Duration (s)", "Focus time (s)", "Drift x (um)", "Drift y (um)",
+    "Drift z (um)", "Search measurements", "Search", "Measurements", "Method", "Fallback")
 #: survey columns holding text (the others are numbers)
 SURVEY_TEXT_COLUMNS = frozenset({NAME, OUTCOME, REASON, SEARCH, METHOD, FALLBACK})
 #: survey columns holding integers
@@ -101,3 +122,9 @@ MAP_TIMES = "times_s"  # (ny, nx): when each pixel was counted (s from the scan 
 #: a '#' header line of the survey CSV giving the coarse scan's duration, e.g.
 #: "#\tCoarse scan time: 812.5 s" (the number is read, the unit must be s)
 META_SCAN_TIME = "Coarse scan time"
+
+
+def legacy_focus_time(header) -> bool:
+    """Return whether the survey file with the column names ``header`` is one written before
+    issue 16, whose "Focus time (s)" is the moment focused (FOCUSED_AT), not a duration."""
+    return LEGACY_FOCUS_TIME in header and FOCUSED_AT not in header

@@ -79,6 +79,44 @@ def format_seconds(seconds) -> str:
     return f"{value:.3g} s" if abs(value) < 1000 else f"{value:.0f} s"
 
 
+def _finite(value) -> float | None:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if math.isfinite(number) else None
+
+
+def format_figure(value, digits: int = 3) -> str:
+    """Return a measured figure rounded to ``digits`` significant digits for people ("27.9",
+    "0.983", "242000": never an exponent); "-" when unknown (None, NaN, inf, not a number)."""
+    number = _finite(value)
+    if number is None:
+        return "-"
+    if number == 0:
+        return "0"
+    decimals = digits - 1 - math.floor(math.log10(abs(number)))
+    rounded = round(number, decimals)
+    if rounded and abs(rounded) >= 10.0 ** (digits - decimals):  # 0.996 -> 1.0, not 1.00
+        decimals -= 1
+        rounded = round(number, decimals)
+    return f"{rounded:.{max(decimals, 0)}f}"
+
+
+def format_rate(cps, digits: int = 3) -> str:
+    """Return a count rate for people, rounded to ``digits`` significant digits: "950 cps",
+    "242 kcps", "1.20 Mcps" ("? cps" when unknown)."""
+    number = _finite(cps)
+    if number is None:
+        return "? cps"
+    if number:
+        number = round(number, digits - 1 - math.floor(math.log10(abs(number))))
+    for scale, unit in ((1e6, "Mcps"), (1e3, "kcps")):
+        if abs(number) >= scale:
+            return f"{format_figure(number / scale, digits)} {unit}"
+    return f"{format_figure(number, digits)} cps"
+
+
 def count_measurements(n) -> str:
     """Return "1 measurement" / "17 measurements"."""
     n = int(n)
@@ -167,8 +205,8 @@ class FocusOutcome:
         return (f"{self.status}{why} after {count_measurements(self.measurements)} in "
                 f"{format_seconds(self.elapsed_s)} ({self.iterations} iterations), t_focus "
                 f"{t_focus}, final position ({x:.4f}, {y:.4f}, {z:.4f}) µm, intensity "
-                f"{self.final_intensity:.3f}" + (f"; fell back to FiND-6: {self.fallback}"
-                                                  if self.fallback else ""))
+                f"{format_figure(self.final_intensity)} of the calibration's I_max"
+                + (f"; fell back to FiND-6: {self.fallback}" if self.fallback else ""))
 
 
 @dataclass

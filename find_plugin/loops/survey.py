@@ -44,7 +44,14 @@ from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
 from .lost_start import DEFAULT_SEARCH_RADIUS
-from .outcome import Status, count_measurements, describe_t_focus, format_seconds
+from .outcome import (
+    Status,
+    count_measurements,
+    describe_t_focus,
+    format_figure,
+    format_rate,
+    format_seconds,
+)
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
@@ -119,13 +126,26 @@ class SurveyOutcome:
         return f"survey of {len(self.rows)} emitters{stop}: {parts or 'none'}{extra}"
 
 
+def describe_signal(row: Mapping) -> str:
+    """Return a survey row's signal for people, each figure rounded to its precision and the
+    intensity normalised to the emitter's own I_max (the trace's), not the nominal one:
+    "; I_max 242 kcps, SNR 27.9, intensity at focus 0.98 of its own I_max" ("" without an
+    I_max)."""
+    i_max = row.get(C.I_MAX, math.nan)
+    if format_figure(i_max) == "-":
+        return ""
+    text = f"; I_max {format_rate(i_max)}, SNR {format_figure(row.get(C.SNR))}"
+    own = format_figure(row.get(C.INTENSITY_OWN), 2)
+    return text + (f", intensity at focus {own} of its own I_max" if own != "-" else "")
+
+
 def clean_text(text: str, limit: int = 200) -> str:
     """Return ``text`` safe for a PyMeasure CSV cell (no commas or newlines, bounded length)."""
     return " ".join(str(text).replace(",", ";").split())[:limit]
 
 
 def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
-         focus_time_s: float, drift_um, method: str) -> dict:
+         focused_at_s: float, drift_um, method: str) -> dict:
     start, final = target.position, np.asarray(res.final_um, dtype=float)
     drift = np.asarray(drift_um, dtype=float)
     focused = res.status == Status.FOCUSED
@@ -135,9 +155,10 @@ def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s
             C.T_FOCUS_MEASUREMENTS: int(res.t_focus_measurements) if focused else -1,
             C.T_FOCUS_S: float(res.t_focus_s) if focused else math.nan,
             C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
-            C.SNR: float(res.snr), C.REASON: clean_text(res.reason) or "-",
+            C.SNR: float(res.snr), C.INTENSITY_OWN: float(res.intensity_own),
+            C.REASON: clean_text(res.reason) or "-",
             C.TIME: float(time_s), C.DURATION: float(duration_s),
-            C.FOCUS_TIME: float(focus_time_s),
+            C.FOCUS_DURATION: float(res.focus_s), C.FOCUSED_AT: float(focused_at_s),
             C.DRIFT_X: float(drift[0]), C.DRIFT_Y: float(drift[1]), C.DRIFT_Z: float(drift[2]),
             C.SEARCH_MEASUREMENTS: int(res.search_measurements),
             C.SEARCH: clean_text(res.search) or "-", C.MEASUREMENTS: int(res.measurements),
@@ -289,13 +310,14 @@ def survey(
             if reference_interval_s is not None and follower.reference is None:
                 follower.set_reference(target.name, focus_time, res.final_um)
         row = _row(target, res, time_s=t_end - t0, duration_s=t_end - t_start,
-                   focus_time_s=focus_time - t0, drift_um=correction, method=parameters.method)
+                   focused_at_s=focus_time - t0, drift_um=correction, method=parameters.method)
         result.rows.append(row)
         done.add(target.name)
-        log.info("survey: emitter %s: %s, t_focus %s; the emitter took %s (probe, search, "
+        log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
                  "focus) and %s%s", target.name, row[C.OUTCOME],
                  describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
-                 count_measurements(row[C.MEASUREMENTS] + row[C.SEARCH_MEASUREMENTS]),
+                 describe_signal(row), count_measurements(row[C.MEASUREMENTS]
+                                                          + row[C.SEARCH_MEASUREMENTS]),
                  format_seconds(row[C.DURATION]),
                  "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
         if on_emitter is not None:
@@ -342,7 +364,10 @@ def read_survey_rows(path: str | Path) -> list[dict]:
     """Return the complete data rows of a survey CSV (PyMeasure Results format) as dicts.
 
     '#' header lines are skipped; a final line cut short by a crash (wrong number of fields)
-    is ignored. Values stay strings except the numeric survey columns (floats/ints).
+    is ignored. Values stay strings except the numeric survey columns (floats/ints). A file
+    written before a column existed has no key for it (written again, it is NaN); in a file
+    written before issue 16, "Focus time (s)" was the moment focused: it is read as
+    ``Focused at (s)`` (and the duration, not recorded then, is absent).
     """
     lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
     data = [ln for ln in lines if not ln.startswith("#")]
@@ -351,6 +376,7 @@ def read_survey_rows(path: str | Path) -> list[dict]:
     header = data[0].rstrip("\r\n").split(",")
     if C.NAME not in header:
         raise ValueError(f"{path}: not a survey CSV (no {C.NAME!r} column in {header!r})")
+    legacy = C.legacy_focus_time(header)
     rows = []
     for ln in data[1:]:
         if not ln.endswith("\n"):
@@ -359,6 +385,8 @@ def read_survey_rows(path: str | Path) -> list[dict]:
         if len(cells) != len(header):
             continue
         row: dict = dict(zip(header, cells, strict=True))
+        if legacy:
+            row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
         for key in C.SURVEY_COLUMNS:
             if key in C.SURVEY_TEXT_COLUMNS or key not in row:
                 continue

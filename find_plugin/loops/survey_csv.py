@@ -32,9 +32,11 @@ class SurveyCsv:
 
     A new file gets ``metadata`` as '#' lines (``key: value``; a ``scan_time_s`` value is
     written as the :data:`~.columns.META_SCAN_TIME` line the report reads) and the column line;
-    an existing file (a resume) must have the same column line and is appended to, after the
-    fragment of a row a crash cut short (if any) is removed. A missing key is written as
-    ``nan``.
+    an existing file (a resume) must have the same column line, or the one written before
+    issue 16 (:data:`~.columns.PREVIOUS_SURVEY_COLUMNS`: its rows are then appended in that
+    file's own layout, the moment focused under its "Focus time (s)"), and is appended to,
+    after the fragment of a row a crash cut short (if any) is removed. A missing key is written
+    as ``nan``.
     """
 
     def __init__(self, path: str | Path, columns: Sequence[str] = C.SURVEY_COLUMNS,
@@ -45,6 +47,9 @@ class SurveyCsv:
         if self.path.exists() and self.path.stat().st_size:
             lines = [ln for ln in self.path.read_text(encoding="utf-8").splitlines()
                      if not ln.startswith("#")]
+            if (self.columns == C.SURVEY_COLUMNS and lines
+                    and lines[0] == ",".join(C.PREVIOUS_SURVEY_COLUMNS)):
+                self.columns, header = list(C.PREVIOUS_SURVEY_COLUMNS), lines[0]
             if not lines or lines[0] != header:
                 older = bool(lines) and C.NAME in lines[0].split(",")
                 raise ValueError(
@@ -67,7 +72,9 @@ class SurveyCsv:
 
     def write(self, row: Mapping[str, Any]) -> None:
         """Append one row and flush it to disk."""
-        line = ",".join(_cell(row.get(c, math.nan)) for c in self.columns) + "\n"
+        legacy = C.legacy_focus_time(self.columns)  # its "Focus time (s)" is the moment
+        keys = [C.FOCUSED_AT if legacy and c == C.LEGACY_FOCUS_TIME else c for c in self.columns]
+        line = ",".join(_cell(row.get(k, math.nan)) for k in keys) + "\n"
         with self.path.open("a", encoding="utf-8") as fh:
             fh.write(line)
             fh.flush()

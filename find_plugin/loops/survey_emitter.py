@@ -23,7 +23,9 @@ A hardware-state fault (servo off, a failed link recovery) propagates; a stop re
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -48,6 +50,24 @@ from .safety import (
 #: mean), to count as an emitter. The standard error, not the per-period std, is the right
 #: yardstick: a blinking emitter has a large per-period std but a clearly non-zero mean.
 MIN_TRACE_SIGNIFICANCE = 3.0
+
+_SURVEY_FOCUS = threading.local()  # .active: this thread runs a survey emitter's focus
+
+
+class _SurveyFocusSummary(logging.Filter):
+    """A survey emitter's focus run logs its summary at DEBUG, not INFO: that summary's
+    intensity is normalised to the calibration's nominal I_max, and the survey's own line for
+    the emitter gives it normalised to the emitter's own I_max (the trace's) instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if (getattr(_SURVEY_FOCUS, "active", False) and record.levelno == logging.INFO
+                and record.msg == "focus: %s" and isinstance(record.args, tuple)
+                and " of the calibration's I_max" in str(record.args[:1])):
+            record.levelno, record.levelname = logging.DEBUG, logging.getLevelName(logging.DEBUG)
+        return True
+
+
+logging.getLogger(focus.__module__).addFilter(_SurveyFocusSummary())
 
 
 @dataclass(frozen=True)
@@ -91,6 +111,11 @@ class EmitterResult:
     #: positions, or a model-based method's last measurement
     focus_time_s: float = math.nan
     fallback: str = ""
+    #: seconds the focus runs took (NaN: none ran)
+    focus_s: float = math.nan
+    #: the intensity at focus as a fraction of the emitter's own I_max (the trace's): the focus
+    #: run's final rate above background over ``i_max`` (NaN when either is unknown)
+    intensity_own: float = math.nan
     #: an emitter-level failure that a search around the start may cure (not an overload, a
     #: refused move or a stage that did not settle)
     searchable: bool = False
@@ -130,12 +155,13 @@ class _Emitter:
         self.searched: SearchResult | None = None
         self.search_text = "-"
         self.run_measurements: dict[int, int] = {}  # iteration -> the focus run's dwells
+        self.focus_s = math.nan  # seconds the focus runs took
 
     def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
         sm = self.searched.measurements if self.searched is not None else 0
         return EmitterResult(status, np.asarray(final_um, dtype=float).copy(), reason=reason,
                              measurements=self.measurements, search_measurements=sm,
-                             search=self.search_text, **kw)
+                             search=self.search_text, focus_s=self.focus_s, **kw)
 
     def _travel(self, goal) -> bool:
         if self.transit.travel_to_um(goal, self.should_stop, self.s.settle_timeout_s):
@@ -197,17 +223,23 @@ class _Emitter:
     def _focus(self) -> FocusOutcome:
         s = self.s
         self.run_measurements = {}
-        outcome = focus(self.transit, self.counter, self.cal, parameters=s.parameters,
-                        max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
-                        max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
-                        lost_threshold=None, should_stop=self.should_stop,
-                        settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now),
-                        on_iteration=self._count)
+        _SURVEY_FOCUS.active = True
+        try:
+            outcome = focus(self.transit, self.counter, self.cal, parameters=s.parameters,
+                            max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
+                            max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
+                            lost_threshold=None, should_stop=self.should_stop,
+                            settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now),
+                            on_iteration=self._count)
+        finally:
+            _SURVEY_FOCUS.active = False
         if outcome.fault is not None:
             raise outcome.fault
         if outcome.ending is Ending.STOPPED:
             raise _Stopped
         self.measurements += int(outcome.measurements)
+        self.focus_s = float(outcome.elapsed_s) + (
+            self.focus_s if math.isfinite(self.focus_s) else 0.0)
         return outcome
 
     def _count(self, row: dict) -> None:
@@ -265,7 +297,11 @@ class _Emitter:
         mean = float(np.mean(trace)) if len(trace) else math.nan
         std = float(np.std(trace, ddof=1)) if len(trace) > 1 else math.nan
         i_max = mean - bg
-        snr = mean / std if std > 0 else math.inf
+        # SNR = mean / std needs two periods that differ: NaN otherwise (never inf)
+        snr = mean / std if std > 0 and math.isfinite(std) else math.nan
+        focus_rate = float(outcome.final_intensity) * cal.peak_rate_cps
+        extra["intensity_own"] = (focus_rate / i_max if i_max > 0 and math.isfinite(focus_rate)
+                                  else math.nan)
         sem = std / math.sqrt(len(trace)) if len(trace) > 1 else math.nan
         significance = i_max / sem if sem > 0 else (math.inf if i_max > 0 else 0.0)
         if not significance >= MIN_TRACE_SIGNIFICANCE:

@@ -44,7 +44,7 @@ from ..hardware import (
 from ..loops.safety import SafeStage
 from ..sim.optics import DEFAULT_PSF, psf_names
 from ..sim.scenarios import make_scenario, scenario_calibration, scenario_names
-from .validation import ParameterError, validate_parameter
+from .validation import AutoFloatParameter, ParameterError, validate_parameter
 
 log = logging.getLogger(__name__)
 
@@ -81,31 +81,40 @@ class FindProcedure(Procedure):
     seed = IntegerParameter("Seed", default=0, minimum=0, maximum=2**31 - 1)
     realtime = BooleanParameter("Real-time simulation", default=False)
     # -- calibration --------------------------------------------------------------------
-    sigma_x = FloatParameter("Sigma x", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                 hw="0.12 um", lo=1e-3, hi=10, unit="um"))
-    sigma_y = FloatParameter("Sigma y", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                 hw="0.10 um", lo=1e-3, hi=10, unit="um"))
-    sigma_z = FloatParameter("Sigma z", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                             description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                 hw="0.37 um", lo=1e-3, hi=10, unit="um"))
-    peak_rate = FloatParameter("I_max", units="cps", default=0.0, minimum=0.0, maximum=1e8,
-                               description="peak rate above background; 0 = " + _AUTO_TEXT
-                               .format(hw="200000 cps", lo=1, hi=1e8, unit="cps"))
-    background = FloatParameter("Background", units="cps", default=-1.0, minimum=-1.0,
-                                maximum=1e8, description="-1 = " + _AUTO_TEXT.format(
-                                    hw="1100 cps", lo=0, hi=1e8, unit="cps"))
-    snr = FloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6,
-                         description="assumed SNR per dwell (0: from the calibration's counts, "
-                                     "shot noise on the background)")
+    # "auto" (0, or -1 for the background) is written "auto" in the CSV header, not as a number
+    sigma_x = AutoFloatParameter("Sigma x", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                                 auto_value=0.0, auto_text="auto",
+                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                     hw="0.12 um", lo=1e-3, hi=10, unit="um"))
+    sigma_y = AutoFloatParameter("Sigma y", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                                 auto_value=0.0, auto_text="auto",
+                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                     hw="0.10 um", lo=1e-3, hi=10, unit="um"))
+    sigma_z = AutoFloatParameter("Sigma z", units="um", default=0.0, minimum=0.0, maximum=10.0,
+                                 auto_value=0.0, auto_text="auto",
+                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                     hw="0.37 um", lo=1e-3, hi=10, unit="um"))
+    peak_rate = AutoFloatParameter("I_max", units="cps", default=0.0, minimum=0.0, maximum=1e8,
+                                   auto_value=0.0, auto_text="auto",
+                                   description="peak rate above background; 0 = " + _AUTO_TEXT
+                                   .format(hw="200000 cps", lo=1, hi=1e8, unit="cps"))
+    background = AutoFloatParameter("Background", units="cps", default=-1.0, minimum=-1.0,
+                                    maximum=1e8, auto_value=-1.0, auto_text="auto",
+                                    description="-1 = " + _AUTO_TEXT.format(
+                                        hw="1100 cps", lo=0, hi=1e8, unit="cps"))
+    snr = AutoFloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6, auto_value=0.0,
+                             auto_text="auto",
+                             description="assumed SNR per dwell (0: from the calibration's "
+                                         "counts, shot noise on the background)")
     # -- focusing ----------------------------------------------------------------------
     method = ListParameter("Method", choices=method_names(), default=DEFAULT_METHOD,
                            description="focusing method (find-plugin's registry)")
-    delta = FloatParameter("Delta", default=0.0, minimum=0.0, maximum=5.0,
-                           description="normalised step size; 0 = auto from the theory")
-    learning_rate = FloatParameter("Learning rate", default=0.0, minimum=0.0, maximum=100.0,
-                                   description="normalised learning rate; 0 = auto")
+    delta = AutoFloatParameter("Delta", default=0.0, minimum=0.0, maximum=5.0, auto_value=0.0,
+                               auto_text="auto",
+                               description="normalised step size; 0 = auto from the theory")
+    learning_rate = AutoFloatParameter("Learning rate", default=0.0, minimum=0.0, maximum=100.0,
+                                       auto_value=0.0, auto_text="auto",
+                                       description="normalised learning rate; 0 = auto")
     # at most 1 s: a count cannot be interrupted, and an abort must take effect within 1 s
     dwell = FloatParameter("Dwell", units="s", default=2e-3, minimum=1e-5, maximum=1.0)
     eps = FloatParameter("Epsilon", default=0.1, minimum=1e-3, maximum=0.9)
@@ -119,7 +128,7 @@ class FindProcedure(Procedure):
     hardware_used = Metadata("Hardware", default="unknown")
     start_position = Metadata("Start (um)", default="unknown")
     delta_used = Metadata("Delta used", default=0.0, fmt="%.6g")
-    learning_rate_used = Metadata("Learning rate used", default=0.0, fmt="%.6g")
+    learning_rate_used = Metadata("Learning rate used", default="-")  # "none": no such rate
     snr_used = Metadata("SNR used", default=0.0, fmt="%.6g")
     calibration_used = Metadata("Calibration", default="unknown")
     sigma_used = Metadata("Sigma used (um)", default="unknown")
@@ -303,7 +312,8 @@ class FindProcedure(Procedure):
     def _record_parameters(self) -> None:
         p = self.run_parameters()
         self.delta_used, self.snr_used = p.delta, p.snr
-        self.learning_rate_used = p.learning_rate if p.learning_rate is not None else 0.0
+        self.learning_rate_used = (f"{p.learning_rate:.6g}" if p.learning_rate is not None
+                                   else "none")
         cal = self.calibration()
         self.calibration_used = self.calibration_text()
         self.sigma_used = fmt_um(cal.sigma_um)

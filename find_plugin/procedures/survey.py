@@ -46,7 +46,7 @@ from ..loops.discover import (
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
 from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
-from .validation import ParameterError
+from .validation import AutoFloatParameter, AutoIntegerParameter, ParameterError
 
 log = logging.getLogger(__name__)
 
@@ -111,9 +111,10 @@ class SurveyProcedure(FindProcedure):
                              description="CSV name,x_um,y_um,z_um; empty = simulated field")
     resume_from = Parameter("Resume from", default="",
                             description="an interrupted survey CSV to complete")
-    snr = FloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6,
-                         description="assumed SNR per dwell (0: from the counts; the paper's "
-                                     "FiND-6 survey chose the low end, 10)")
+    snr = AutoFloatParameter("SNR", default=0.0, minimum=0.0, maximum=1e6, auto_value=0.0,
+                             auto_text="auto",
+                             description="assumed SNR per dwell (0: from the counts; the "
+                                         "paper's FiND-6 survey chose the low end, 10)")
     dwell = FloatParameter("Dwell", units="s", default=10e-3, minimum=1e-5, maximum=10.0)
     max_iterations = IntegerParameter("Max iterations", default=30, minimum=1, maximum=100000)
     trace_periods = IntegerParameter("Trace periods", default=100, minimum=0, maximum=1000000)
@@ -122,8 +123,10 @@ class SurveyProcedure(FindProcedure):
     region = Parameter("Region", default="",
                        description="X0,Y0,X1,Y1 in um: scan this region for the emitters "
                                    "instead of reading a list (empty: use the list)")
-    scan_z = FloatParameter("Scan z", units="um", default=-1.0, minimum=-1.0, maximum=1e4,
-                            description="focal plane of the coarse scan (-1: the stage's z)")
+    scan_z = AutoFloatParameter("Scan z", units="um", default=-1.0, minimum=-1.0, maximum=1e4,
+                                auto_value=-1.0, auto_text="stage z",
+                                description="focal plane of the coarse scan (-1: the stage's "
+                                            "z; the header says 'stage z')")
     scan_pixel_x = FloatParameter("Scan pixel x", units="um", default=DEFAULT_PIXEL_UM[0],
                                   minimum=0.01, maximum=10.0)
     scan_pixel_y = FloatParameter("Scan pixel y", units="um", default=DEFAULT_PIXEL_UM[1],
@@ -131,14 +134,16 @@ class SurveyProcedure(FindProcedure):
     scan_dwell = FloatParameter("Scan dwell", units="s", default=DEFAULT_DWELL_S, minimum=1e-5,
                                 maximum=10.0)
     follow_drift = BooleanParameter("Follow drift", default=True)
-    reference_interval = FloatParameter("Reference interval", units="s", default=0.0,
-                                        minimum=0.0, maximum=1e6,
-                                        description="re-focus a reference emitter this often "
-                                                    "(0: never)")
+    reference_interval = AutoFloatParameter("Reference interval", units="s", default=0.0,
+                                            minimum=0.0, maximum=1e6, auto_value=0.0,
+                                            auto_text="never",
+                                            description="re-focus a reference emitter this "
+                                                        "often (0: never)")
     search = BooleanParameter("Search", default=True,
                               description="search around a start without signal")
-    search_budget = IntegerParameter("Search budget", default=0, minimum=0, maximum=100000,
-                                     description="measurements per search (0: automatic)")
+    search_budget = AutoIntegerParameter("Search budget", default=0, minimum=0,
+                                         maximum=100000, auto_value=0, auto_text="auto",
+                                         description="measurements per search (0: automatic)")
 
     emitter_list_used = Metadata("Emitter list used", default="unknown")
     emitters_total = Metadata("Emitters", default=0)
@@ -211,7 +216,11 @@ class SurveyProcedure(FindProcedure):
                                                                      "_map.npz"))
                 self.map_path = earlier_map if earlier_map.is_file() else None
             else:
-                self.targets = []  # found by the coarse scan in execute()
+                self.targets = []  # found by the coarse scan in execute(), after the header
+                self.emitter_list_used = "the coarse scan's candidates (<stem>_candidates.csv)"
+                self.coarse_scan = ("runs after this header (its summary is in the log); "
+                                    "the background it measures on the map "
+                                    "replaces Background used")
         elif listed:
             self.targets = read_emitter_list(listed, self.travel_um)
             self.emitter_list_used = listed
@@ -224,7 +233,8 @@ class SurveyProcedure(FindProcedure):
                                               "<simulated field>")
         names = {t.name for t in self.targets}
         self.previous_rows = [r for r in self.previous_rows if r[C.NAME] in names]
-        self.emitters_total = len(self.targets)
+        self.emitters_total = (len(self.targets) if self.targets or self.region_um is None
+                               else "those the coarse scan finds")
         self.emitters_done_before = len(self.previous_rows)
 
     def calibration_sources(self) -> tuple[Calibration, dict[str, str]]:

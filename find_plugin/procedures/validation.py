@@ -20,6 +20,35 @@ from pymeasure.experiment import (
 )
 
 
+class _AutoText:
+    """A number parameter whose one sentinel value (``auto_value``, e.g. -1) means what no number
+    says ("the stage's z", "auto"): the CSV header shows ``auto_text`` for it, not the
+    sentinel, and a header read back (PyMeasure's ``Results.load``) takes the text as that
+    value. Inputs and the command line still give the number."""
+
+    def __init__(self, name, *args, auto_value, auto_text: str, **kwargs) -> None:
+        self.auto_value, self.auto_text = auto_value, str(auto_text)
+        super().__init__(name, *args, **kwargs)
+
+    def convert(self, value):
+        if isinstance(value, str) and value.strip() == self.auto_text:
+            return self.auto_value
+        return super().convert(value)
+
+    def __str__(self) -> str:
+        if self.is_set() and self.value == self.auto_value:
+            return self.auto_text
+        return super().__str__()
+
+
+class AutoFloatParameter(_AutoText, FloatParameter):
+    """A FloatParameter with a sentinel written as text (see :class:`_AutoText`)."""
+
+
+class AutoIntegerParameter(_AutoText, IntegerParameter):
+    """An IntegerParameter with a sentinel written as text (see :class:`_AutoText`)."""
+
+
 class ParameterError(ValueError):
     """A procedure parameter is missing or outside what it allows.
 
@@ -95,6 +124,9 @@ def validate_parameter(name: str, parameter: Parameter, value: object) -> object
     """
     if value is None:
         raise ParameterError(name, parameter.name, value, "a value (it is not set)")
+    if isinstance(parameter, _AutoText) and isinstance(value, str) and (
+            value.strip() == parameter.auto_text):
+        return parameter.auto_value
     if isinstance(parameter, BooleanParameter):
         if isinstance(value, (bool, np.bool_)):
             return bool(value)

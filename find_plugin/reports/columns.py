@@ -32,7 +32,12 @@ REASON = _L.REASON
 # -- issue 12 columns, each possibly absent --------------------------------------------------
 TIME = _L.TIME  # survey clock when the emitter finished (s)
 DURATION = _L.DURATION  # time spent on the emitter (s)
-FOCUS_TIME = _L.FOCUS_TIME  # survey clock when the emitter was focused (s)
+FOCUSED_AT = _L.FOCUSED_AT  # survey clock when the emitter was focused (s; issue 16)
+FOCUS_TIME = _L.FOCUS_TIME  # alias of FOCUSED_AT (code's older name; not the column below)
+FOCUS_DURATION = _L.FOCUS_DURATION  # "Focus time (s)": how long the focusing took (s)
+LEGACY_FOCUS_TIME = _L.LEGACY_FOCUS_TIME  # in older files: the moment focused
+INTENSITY_OWN = _L.INTENSITY_OWN  # intensity at focus over the emitter's own I_max
+legacy_focus_time = _L.legacy_focus_time  # header -> its "Focus time (s)" is the moment
 DRIFT_X, DRIFT_Y, DRIFT_Z = _L.DRIFT_X, _L.DRIFT_Y, _L.DRIFT_Z  # drift correction applied (µm)
 SEARCH_MEASUREMENTS = _L.SEARCH_MEASUREMENTS  # 0: no search needed
 SEARCH = _L.SEARCH  # why a search ran and how it ended

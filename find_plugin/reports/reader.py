@@ -86,13 +86,52 @@ def _number(cell: str) -> float:
     return math.nan if cell == "" else float(cell)
 
 
+_PROCEDURE_RE = re.compile(r"Procedure:\s*<(?:[\w.]+\.)?(\w+)>")
+
+
+def _check_survey(path: Path, header: list[str], line: int, metadata: list[str]) -> None:
+    """Refuse (ValueError naming the file and why) a CSV that is not a survey's: another
+    procedure's (a focus or tracking run: one row per iteration), or one without the survey's
+    one row per named emitter."""
+    for text in metadata:
+        match = _PROCEDURE_RE.match(text.strip())
+        if match and match.group(1) != "SurveyProcedure":
+            raise ValueError(f"{path}: not a survey CSV: written by {match.group(1)} (one row "
+                             f"per iteration), not by SurveyProcedure")
+    if C.NAME not in header:
+        known = sorted((C.NUMERIC_COLUMNS | C.TEXT_COLUMNS).intersection(header))
+        has = (f"it has only {', '.join(map(repr, known))} of them" if known
+               else "none of the survey columns")
+        raise ValueError(f"{path}, line {line}: not a survey CSV (no {C.NAME!r} column, one "
+                         f"row per emitter; {has})")
+
+
+def sibling_files(csv_path: str | Path) -> tuple[Path, Path]:
+    """Return (coarse map, candidate list) that a region survey wrote beside ``csv_path``
+    (``<stem>_map.npz``, ``<stem>_candidates.csv``; for a resumed ``<stem>_<n>.csv`` those of
+    ``<stem>`` when it has none of its own); the paths of ``csv_path``'s own stem when neither
+    exists."""
+    path = Path(csv_path)
+    stems = [path.stem]
+    match = re.fullmatch(r"(.+)_(\d+)", path.stem)
+    if match:
+        stems.append(match.group(1))
+    for stem in stems:
+        cmap = path.with_name(f"{stem}_map.npz")
+        if cmap.is_file():
+            return cmap, path.with_name(f"{stem}_candidates.csv")
+    return path.with_name(f"{path.stem}_map.npz"), path.with_name(f"{path.stem}_candidates.csv")
+
+
 def read_survey_csv(path: str | Path) -> SurveyTable:
     """Read a survey CSV (PyMeasure Results format: '#' header lines, a CSV header line, rows).
 
     '#' lines and blank lines are skipped anywhere; a last line without its line break that does
     not parse (a write cut short) is ignored with a note. Raises ValueError naming the file and
     line for a missing header, a duplicate or empty column name, a row with the wrong number of
-    fields or a non-number in a numeric column.
+    fields or a non-number in a numeric column, and for a CSV that is not a survey's (another
+    procedure's, or one without the ``Name`` column). In a file written before issue 16 the
+    column "Focus time (s)" is the moment focused: it is read as ``Focused at (s)``.
     """
     path = Path(path)
     lines = _read_lines(path)
@@ -118,14 +157,16 @@ def read_survey_csv(path: str | Path) -> SurveyTable:
             raise ValueError(f"{path}, line {header_line}: empty column name in the header")
         if header.count(name) > 1:
             raise ValueError(f"{path}, line {header_line}: duplicate column {name!r}")
-    known = C.NUMERIC_COLUMNS | C.TEXT_COLUMNS
-    if not known.intersection(header):
-        raise ValueError(f"{path}, line {header_line}: not a survey CSV (none of the survey "
-                         f"columns in the header {header!r})")
+    _check_survey(path, header, header_line, metadata)
+    notes: list[str] = []
+    if C.legacy_focus_time(header):  # written before issue 16: that column is the moment
+        header = [C.FOCUSED_AT if n == C.LEGACY_FOCUS_TIME else n for n in header]
+        notes.append(f"an older file: its {C.LEGACY_FOCUS_TIME!r} is the moment each emitter "
+                     f"was focused, read as {C.FOCUSED_AT!r} (the focusing's duration was not "
+                     "recorded)")
 
     numeric = [name in C.NUMERIC_COLUMNS for name in header]
     values: list[list] = [[] for _ in header]
-    notes: list[str] = []
     for k, (number, cells, complete) in enumerate(raw_rows):
         last = k == len(raw_rows) - 1
         try:

@@ -12,17 +12,15 @@ Command line: ``python -m find_plugin.reports.survey_report CSV [--map M] [--can
 
 from __future__ import annotations
 
-import argparse
 import html
 import math
 import sys
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..loops.outcome import describe_t_focus
+from ..loops.outcome import describe_t_focus, format_figure
 from . import columns as C
 from .reader import Candidates, CoarseMap, SurveyTable, read_candidates, read_map, read_survey_csv
 
@@ -154,6 +152,9 @@ def survey_summary(table: SurveyTable, cmap: CoarseMap | None = None) -> SurveyS
     times.append(TimeLine("coarse scan time", scan, how))
     if total is not None and scan is not None:
         times.append(TimeLine("coarse scan + survey", scan + total, "sum"))
+    if table.has(C.FOCUS_DURATION) and np.isfinite(table.numbers[C.FOCUS_DURATION]).any():
+        times.append(TimeLine("focusing time", float(np.nansum(
+            table.numbers[C.FOCUS_DURATION])), f"sum of {C.FOCUS_DURATION}"))
     per = _durations(table)
     if per is not None and per[0].size:
         times.append(TimeLine("mean time per emitter", float(per[0].mean()), per[1]))
@@ -356,9 +357,14 @@ def _focus_table(summary: SurveySummary) -> str:
         lines = [line for line in lines if not line[0].endswith("(s)")]
     if not lines:
         return ""
+    def shown(label: str, v: float | None) -> str:  # seconds to their precision (3 digits)
+        if v is None:
+            return "not reached"
+        return format_figure(v) if label.endswith("(s)") else f"{v:g}"
+
     body = "".join(
         f'<tr><td>{_e(label)}</td><td class="num" data-value="{"" if v is None else f"{v:g}"}">'
-        f'{"not reached" if v is None else f"{v:g}"}</td></tr>' for label, v in lines)
+        f'{shown(label, v)}</td></tr>' for label, v in lines)
     return f'<table id="focus">{body}</table>'
 
 
@@ -454,41 +460,8 @@ def write_survey_report(csv_path: str | Path, *, map_path: str | Path | None = N
     return out
 
 
-# -- command line ----------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the report options (for ``find-plugin report``)."""
-    parser.add_argument("csv", help="survey CSV (PyMeasure Results file)")
-    parser.add_argument("--map", dest="map_path", default=None,
-                        help="coarse map .npz (image_cps, x_um, y_um)")
-    parser.add_argument("--candidates", dest="candidates_path", default=None,
-                        help="emitter list CSV drawn on the map (name,x_um,y_um,z_um,...)")
-    parser.add_argument("--output", dest="out_path", default=None,
-                        help="HTML file to write (default: <csv stem>_report.html)")
-    parser.add_argument("--title", default=None, help="report title")
-
-
-def run(args: argparse.Namespace) -> int:
-    """Write the report; 0 on success, 2 (one-line error on stderr) on bad input."""
-    try:
-        path = write_survey_report(args.csv, map_path=args.map_path,
-                                   candidates_path=args.candidates_path,
-                                   out_path=args.out_path, title=args.title)
-    except (ValueError, OSError) as exc:
-        message = " ".join(str(exc).split())
-        print(f"report: error: {message}", file=sys.stderr)
-        return 2
-    print(f"wrote {path}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m find_plugin.reports.survey_report``."""
-    parser = argparse.ArgumentParser(
-        prog="python -m find_plugin.reports.survey_report",
-        description="Write a self-contained HTML report of a survey CSV.")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
+# -- command line (reports/report_cli.py; kept here for ``python -m`` and older imports) -------
+from .report_cli import add_arguments, main, run  # noqa: E402, F401
 
 if __name__ == "__main__":
     sys.exit(main())
