@@ -51,7 +51,15 @@ from ..sim.microscope import SimulatedMicroscope
 from ..sim.optics import make_psf
 from ..sim.sample import Detector, Emitter, Sample
 from ..sim.scenarios import Scenario
-from .hardware_runs import BOX_UM, CENTRE_UM, DARK_CPS, MAX_STEP_UM, Condition, snr_condition
+from .hardware_runs import (
+    BOX_UM,
+    CENTRE_UM,
+    DARK_CPS,
+    MAX_STEP_UM,
+    Condition,
+    photon_condition,
+    snr_condition,
+)
 from .metrics import wilson
 from .raster import QUDI_DEFAULTS, raster_refocus
 from .report import markdown_table, publish
@@ -110,6 +118,23 @@ def _user_calibration(condition: Condition, sigma_um, rng: np.random.Generator) 
                        background_cps=bg, dwell_s=condition.dwell_s)
 
 
+#: Above this SNR the background cannot be 4x the signal (the background-dominated conditions
+#: of ``bench hardware``): at SNR 50 that would be 5 Mcps, the detector's limit.
+MAX_BACKGROUND_DOMINATED_SNR = 20.0
+
+
+def condition_for(snr: float) -> Condition:
+    """Return the emitter of in-focus SNR ``snr`` per 10 ms dwell: background-dominated (B = 4 N,
+    as in ``bench hardware``) up to SNR 20; above, a bright emitter on the typical 1.1 kcps
+    background (SNR 50: 251 kcps)."""
+    if snr <= MAX_BACKGROUND_DOMINATED_SNR:
+        return snr_condition(snr, BUDGETS[snr])
+    b = 1100.0 * 10e-3
+    photons = 0.5 * (snr**2 + math.sqrt(snr**4 + 4.0 * snr**2 * b))  # N / sqrt(N + B) = snr
+    c = photon_condition(photons, BUDGETS[snr], 10e-3)
+    return Condition(f"SNR {snr:g}", c.photons, c.background, c.dwell_s, c.budget)
+
+
 def _parameters(cal: Calibration, method: str, snr_told: float):
     """Resolve ``method``'s parameters: a gradient method is told the SNR (+-30 %: it needs one
     for its learning rate), unless it models the counts itself; a model-based one is not."""
@@ -123,7 +148,7 @@ def _parameters(cal: Calibration, method: str, snr_told: float):
 
 def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
     """Run one focus; return its claim, true final intensity, measurements and seconds."""
-    condition = snr_condition(snr, BUDGETS[snr])
+    condition = condition_for(snr)
     sc, psf, _ = _scenario(case, condition, seed)
     hw = open_hardware(microscope=SimulatedMicroscope(sc, seed=seed, stage_settle_tau_s=5e-3))
     rng = np.random.default_rng([seed, 43])
