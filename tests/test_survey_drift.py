@@ -135,7 +135,7 @@ def run(follow: bool, search: bool):
         in_zone, err = [], []
         for r in out.rows:
             k = index[r[C.NAME]]
-            t_f = r[C.FOCUS_TIME] + t0
+            t_f = r[C.FOCUSED_AT] + t0
             final = np.array([r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]])
             in_zone.append(bool(math.isfinite(t_f) and zone.contains(
                 (final - hw.microscope.true_emitter_position_um(k, t_f)) / SIGMA)))

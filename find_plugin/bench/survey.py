@@ -184,7 +184,7 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
         focused = np.zeros(n, dtype=bool)
         on_some = 0
         for row in rows:
-            hit = _zones_of(scope, row[C.FOCUS_TIME] + t0, _final(row))
+            hit = _zones_of(scope, row[C.FOCUSED_AT] + t0, _final(row))
             focused[hit] = True
             on_some += bool(hit)
         pairs = {k for pair in scenario.close_pairs for k in pair}
@@ -270,11 +270,11 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
                                trace_periods=DRIFT_TRACE_PERIODS,
                                reference_interval_s=reference_s)
         rows = done.rows
-        focused = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
+        focused = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUSED_AT] + t0, _final(r))
                             for r in rows])
         alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
         other = sum(1 for r, ok in zip(rows, focused, strict=True) if not ok and _zones_of(
-            scope, r[C.FOCUS_TIME] + t0, _final(r)))
+            scope, r[C.FOCUSED_AT] + t0, _final(r)))
         sigma = np.asarray(scenario.emitters[0].sigma_um)
         err = []
         for r in rows:  # correction applied vs the true drift at the emitter's start
@@ -332,9 +332,9 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
                                user_calibration(seed), method=method, follow_drift=False,
                                search=search)
         rows = done.rows
-        ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUS_TIME] + t0, _final(r))
+        ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUSED_AT] + t0, _final(r))
                        for r in rows])
-        neighbour = np.array([not k and bool(_zones_of(scope, r[C.FOCUS_TIME] + t0, _final(r)))
+        neighbour = np.array([not k and bool(_zones_of(scope, r[C.FOCUSED_AT] + t0, _final(r)))
                               for r, k in zip(rows, ok, strict=True)])
         cost = np.array([r[C.SEARCH_MEASUREMENTS] for r in rows])
         alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]

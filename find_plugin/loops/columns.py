@@ -72,9 +72,6 @@ FOCUS_DURATION = "Focus time (s)"
 #: centre positions averaged into it, or a model-based method's last measurement; the drift is
 #: measured then
 FOCUSED_AT = "Focused at (s)"
-#: the name code used for that moment before it had its own column (bench/survey.py): an alias
-#: of FOCUSED_AT, NOT the column "Focus time (s)"
-FOCUS_TIME = FOCUSED_AT
 #: in a file without FOCUSED_AT, the column of this name is the moment (FOCUSED_AT)
 LEGACY_FOCUS_TIME = "Focus time (s)"
 #: the intensity at focus (the focus run's last rate above background) as a fraction of the

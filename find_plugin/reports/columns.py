@@ -33,7 +33,6 @@ REASON = _L.REASON
 TIME = _L.TIME  # survey clock when the emitter finished (s)
 DURATION = _L.DURATION  # time spent on the emitter (s)
 FOCUSED_AT = _L.FOCUSED_AT  # survey clock when the emitter was focused (s; issue 16)
-FOCUS_TIME = _L.FOCUS_TIME  # alias of FOCUSED_AT (code's older name; not the column below)
 FOCUS_DURATION = _L.FOCUS_DURATION  # "Focus time (s)": how long the focusing took (s)
 LEGACY_FOCUS_TIME = _L.LEGACY_FOCUS_TIME  # in older files: the moment focused
 INTENSITY_OWN = _L.INTENSITY_OWN  # intensity at focus over the emitter's own I_max
