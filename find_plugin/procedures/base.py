@@ -65,6 +65,14 @@ def fmt_um(p) -> str:
     return "(" + ", ".join(f"{float(v):.6f}" for v in p) + ")"
 
 
+
+def _sigma_parameter(axis: str, hardware_default: str) -> AutoFloatParameter:
+    """Return the PSF sigma parameter of one axis (µm; 0 = auto, written "auto")."""
+    return AutoFloatParameter(f"Sigma {axis}", units="um", default=0.0, minimum=0.0,
+                              maximum=10.0, auto_value=0.0, auto_text="auto",
+                              description="PSF sigma; 0 = " + _AUTO_TEXT.format(
+                                  hw=hardware_default, lo=1e-3, hi=10, unit="um"))
+
 class FindProcedure(Procedure):
     """Shared parameters and lifecycle of the FiND procedures (not queued by itself)."""
 
@@ -82,18 +90,9 @@ class FindProcedure(Procedure):
     realtime = BooleanParameter("Real-time simulation", default=False)
     # -- calibration --------------------------------------------------------------------
     # "auto" (0, or -1 for the background) is written "auto" in the CSV header, not as a number
-    sigma_x = AutoFloatParameter("Sigma x", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                                 auto_value=0.0, auto_text="auto",
-                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                     hw="0.12 um", lo=1e-3, hi=10, unit="um"))
-    sigma_y = AutoFloatParameter("Sigma y", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                                 auto_value=0.0, auto_text="auto",
-                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                     hw="0.10 um", lo=1e-3, hi=10, unit="um"))
-    sigma_z = AutoFloatParameter("Sigma z", units="um", default=0.0, minimum=0.0, maximum=10.0,
-                                 auto_value=0.0, auto_text="auto",
-                                 description="PSF sigma; 0 = " + _AUTO_TEXT.format(
-                                     hw="0.37 um", lo=1e-3, hi=10, unit="um"))
+    sigma_x = _sigma_parameter("x", "0.12 um")
+    sigma_y = _sigma_parameter("y", "0.10 um")
+    sigma_z = _sigma_parameter("z", "0.37 um")
     peak_rate = AutoFloatParameter("I_max", units="cps", default=0.0, minimum=0.0, maximum=1e8,
                                    auto_value=0.0, auto_text="auto",
                                    description="peak rate above background; 0 = " + _AUTO_TEXT
