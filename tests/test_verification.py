@@ -153,3 +153,13 @@ def test_bad_arguments_name_themselves(kwargs, name):
     args = {"snr": 5.0, **kwargs}
     with pytest.raises(ValueError, match=name):
         FocusCheck(np.zeros((1, 3)), **args)
+
+
+def test_a_focus_off_the_emitter_is_no_peak_not_a_calibration_error():
+    """Centre and probes all at 0.4 of the peak (a side lobe or a neighbour's tail, where a
+    model fit went astray): never confirmed, and not blamed on the calibration."""
+    check = FocusCheck(np.array([[2.5, 0.0, 0.0]]), photons=2000.0, background=10.0,
+                       max_rounds=6)
+    run_checks(check, lambda u: gaussian(u) * 0 + 0.4, np.random.default_rng(7), 2000.0, 10.0)
+    assert check.verdict[0] == REJECTED and not check.contradicted[0]
+    assert "no peak" in check.reason[0]

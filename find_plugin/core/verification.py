@@ -59,6 +59,9 @@ LINEAR_RANGE = 0.5
 MIN_CONTRAST = 0.4
 #: ... and above which it does (a PSF narrower than 0.6x the calibrated sigma).
 MAX_CONTRAST = 1.8
+#: A flat "peak" whose centre is below this fraction of the expected amplitude is no peak at
+#: all (the proposed focus is off the emitter), not a contradiction of the calibration.
+NO_PEAK_LEVEL = 0.5
 #: A peak more than this many of the calibration's relative I_max errors from it contradicts
 #: the calibrated I_max.
 PEAK_Z = 3.0
@@ -240,7 +243,12 @@ class FocusCheck:
             # judged from CONTRADICTION_ROUNDS rounds on, when the variance includes the rounds'
             # own scatter (a blinking emitter, dark at the centre or at a probe, is no sign);
             # until then no confirmation either: the next round decides
-            if self._k[n] >= CONTRADICTION_ROUNDS:
+            judged = self._k[n] >= CONTRADICTION_ROUNDS
+            if judged and flat and c < NO_PEAK_LEVEL * self.amplitude[n]:
+                self.verdict[n] = REJECTED  # not the calibration: there is no peak here
+                self.reason[n] = (f"no peak at the proposed focus (the centre measures "
+                                  f"{c:.2f} of the expected peak and the probes no less)")
+            elif judged:
                 self.verdict[n] = REJECTED
                 self.contradicted[n] = True
                 self.reason[n] = (
