@@ -3,8 +3,9 @@
 :class:`~.rig.FindLoop`: it measures the centre and six probes at +-1 sigma per round and says
 "confirmed" only when those measurements show the stage at the emitter's peak.
 
-Positions in µm, rates in counts/s. The probes are measured where the safety layer allows
-(a probe outside the bounding box is measured at its edge and judged where it was measured).
+Positions in µm, rates in counts/s. The probes are measured where the safety layer allows: a
+probe outside the bounding box is measured at its edge, and such a round is not used (its
+balance would be judged at the wrong distance), so a focus at the box's edge is not confirmed.
 """
 
 from __future__ import annotations
@@ -93,7 +94,7 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
         where = np.clip(wanted, lower, upper)
         rates = np.array([loop.measure_at(p) for p in where])
         values = cal.normalise_rate(rates)
-        if np.any(where != wanted):  # a probe at the box edge: only its axis' balance counts
+        if np.any(where != wanted):  # a probe at the box edge: the round is not used
             values = np.where(np.all(where == wanted, axis=1), values, np.nan)
         check.tell(values[None])
         if on_round is not None:
