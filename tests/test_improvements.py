@@ -20,7 +20,8 @@ from find_plugin.core.likelihood import (
     PlacedMaximumLikelihoodStep,
     RulePlacedStencil,
 )
-from find_plugin.core.methods import SINGLE_POINT_SNR, Knowledge, make_method
+from find_plugin.core.methods import Knowledge, make_method
+from find_plugin.core.methods.ml_placed import SINGLE_POINT_SNR
 from find_plugin.core.rules import ScheduledGradientStep, harmonic_schedule, lock_in_step
 from find_plugin.core.stencils import CyclingStencil, TetrahedralStencil
 from find_plugin.core.theory import resultant_force, shot_noise_level, shot_noise_parameters

@@ -11,6 +11,7 @@ from find_plugin.core import Calibration, TargetZone, gaussian_psf
 from find_plugin.core.methods import (
     DEFAULT_METHOD,
     Knowledge,
+    is_model_based,
     make_method,
     method_info,
     method_names,
@@ -131,8 +132,24 @@ def test_resolve_parameters_refuses_bad_values_by_name():
     assert TargetZone(auto.eps).radius == pytest.approx(np.sqrt(0.2))
 
 
-def test_is_model_based_names_the_methods_without_a_centre_measurement():
-    from find_plugin.core.methods import is_model_based
-
-    assert {n for n in method_names() if is_model_based(n)} == {"ml-6", "ml-4", "ml-placed",
-                                                                "kalman"}
+@pytest.mark.parametrize("name", METHODS)
+def test_the_declared_traits_are_what_the_built_method_does(name):
+    """A method's MethodInfo says what it is without building it; built, it is that: a
+    model-based method keeps an estimate and takes no centre measurement, a method that needs
+    an SNR builds from an SNR alone, one that needs photons refuses an SNR."""
+    info = method_info(name)
+    method = make_method(name, KNOW)
+    assert (method.name, method.wants_centre, method.tracks) == (name, info.wants_centre,
+                                                                 info.tracks)
+    assert is_model_based(name) == info.model_based
+    assert info.label and method.label.startswith(info.label)
+    focuser = method.focuser(np.array([[0.5, -0.4, 0.3]]))
+    focuser.tell(gaussian_psf(focuser.ask()))
+    assert (method.estimate is not None) == info.model_based
+    assert (method.learning_rate is not None) == (info.needs_snr or info.needs_photons)
+    if info.needs_photons:
+        with pytest.raises(ValueError, match="photons"):
+            make_method(name, Knowledge(snr=10.0))
+    else:
+        make_method(name, Knowledge(snr=10.0))
+    assert not (info.needs_snr and info.needs_photons)

@@ -59,7 +59,14 @@ import numpy as np
 
 from ..core import Calibration, GradientStep, SixPointStencil, TargetZone
 from ..core.cramer_rao import crb_measurements
-from ..core.methods import DEFAULT_METHOD, Knowledge, Method, make_method
+from ..core.methods import (
+    DEFAULT_METHOD,
+    Knowledge,
+    Method,
+    make_method,
+    method_info,
+    registered_methods,
+)
 from ..core.theory import optimal_parameters
 from . import baselines
 from .baselines import MethodTrace
@@ -112,7 +119,7 @@ def find_trace(method: Method, starts, noise, budget: int, rng, brightness=None
     k = focuser.measurements_per_iteration
     runs = run_focus(focuser, noise, budget // k, rng, brightness=brightness)
     m = np.arange(runs.offsets.shape[0]) * k
-    return MethodTrace(method.name, runs.offsets, m, m + (m > 0))
+    return MethodTrace(method.label, runs.offsets, m, m + (m > 0))
 
 
 def condition_knowledge(c: dict, **told) -> Knowledge:
@@ -128,30 +135,37 @@ REALISTIC = {DEFAULT_METHOD: "default, realistic (I_max, sigma +-10 %, SNR +-30 
              "paper": "FiND-6 (paper), realistic (same knowledge)"}
 
 
-#: Registered methods run in every condition (label -> registry name); "shot-noise" needs
-#: Poisson counts and runs in those conditions only.
-VARIANTS = {"FiND-6 (paper)": "paper", "FiND-4 tetrahedral": "tetrahedral",
-            "FiND-6 lock-in": "lock-in", "FiND-ML-6": "ml-6", "FiND-ML-4": "ml-4"}
+def variants(kind: str) -> dict[str, str]:
+    """Return the registered methods that run as they are in a condition of noise ``kind``
+    ("gauss", "poisson"): label -> registry name. Not the default (its own rows), not the
+    trackers, and a method that needs photon counts only in Poisson conditions."""
+    return {info.label: info.name for info in registered_methods()
+            if info.name != DEFAULT_METHOD and not info.tracks
+            and (kind == "poisson" or not info.needs_photons)}
 
 
 def find_methods(c: dict) -> dict[str, Callable[[], Method]]:
     """Return the FiND variants for condition ``c`` (factories: rules keep per-run memory)."""
     plain = condition_knowledge(c)
     told = condition_knowledge(c, **DEFAULT_KNOWLEDGE)
+    chosen = variants(c["kind"])
+    photons = {label: name for label, name in chosen.items()
+               if method_info(name).needs_photons}  # listed after the default's rows
     methods: dict[str, Callable[[], Method]] = {
-        label: (lambda name=name: make_method(name, plain)) for label, name in VARIANTS.items()}
+        label: (lambda name=name: make_method(name, plain))
+        for label, name in chosen.items() if label not in photons}
     methods["default, exact calibration"] = lambda: _renamed(
         make_method(DEFAULT_METHOD, plain), "default, told the exact I_max, sigma and SNR")
     methods["default"] = lambda: _renamed(
         make_method(DEFAULT_METHOD, told), "default, told the exact I_max and the 60 % start "
         "shell (informed)")
-    if c["kind"] == "poisson":
-        methods["FiND-6 shot-noise params"] = lambda: make_method("shot-noise", plain)
+    methods.update({label: (lambda name=name: make_method(name, plain))
+                    for label, name in photons.items()})
     return methods
 
 
-def _renamed(method: Method, name: str) -> Method:
-    method.name = name
+def _renamed(method: Method, label: str) -> Method:
+    method.label = label
     return method
 
 

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..core import TargetZone
 from ..core.cramer_rao import crb_measurements
-from ..core.methods import DEFAULT_METHOD
+from ..core.methods import DEFAULT_METHOD, method_info
 from . import baselines
 from .hardware_runs import Condition, Run, focus_run, photon_condition, raster_run, snr_condition
 from .metrics import quantile_ci, stay_index, wilson
@@ -99,7 +99,7 @@ def _task(job: tuple) -> tuple:
         method, condition, start_set, seeds, tau, stop, method_kw = args
         return key, [focus_run(method, condition, _r0(start_set, s), s, settle_tau_s=tau,
                                stop_when_focused=stop,
-                               knowledge_kw=dict(give_snr=method == "paper"),
+                               knowledge_kw=dict(give_snr=method_info(method).needs_snr),
                                method_kw=method_kw)
                      for s in seeds]
     config, condition, start_set, seeds, tau = args

@@ -39,8 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
-from ..core.methods import Knowledge as _Knowledge
-from ..core.methods import is_model_based, make_method, method_names
+from ..core.methods import method_info, registered_methods
 from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
 from ..loops.autocalibrate import AutoCalibrationError, autocalibrate
@@ -75,8 +74,7 @@ SUCCESS_LEVEL = 0.9
 
 def focusing_methods() -> list[str]:
     """Return the registered methods that focus (not the trackers)."""
-    probe = _Knowledge(photons=100.0, background=10.0)
-    return [m for m in method_names() if not make_method(m, probe).tracks]
+    return [info.name for info in registered_methods() if not info.tracks]
 
 
 @dataclass(frozen=True)
@@ -136,13 +134,10 @@ def condition_for(snr: float) -> Condition:
 
 
 def _parameters(cal: Calibration, method: str, snr_told: float):
-    """Resolve ``method``'s parameters: a gradient method is told the SNR (+-30 %: it needs one
-    for its learning rate), unless it models the counts itself; a model-based one is not."""
-    if not is_model_based(method):
-        try:
-            return resolve_parameters(cal, method, snr=snr_told, max_step_um=MAX_STEP_UM)
-        except ValueError:  # a method that needs the counts' photon numbers, not an SNR
-            pass
+    """Resolve ``method``'s parameters: a method that needs an SNR for its learning rate is
+    told one (+-30 %); the others (model-based, or modelling the counts) are not."""
+    if method_info(method).needs_snr:
+        return resolve_parameters(cal, method, snr=snr_told, max_step_um=MAX_STEP_UM)
     return resolve_parameters(cal, method, max_step_um=MAX_STEP_UM)
 
 

@@ -85,4 +85,4 @@ def realistic_trace(name: str, c: dict, starts: np.ndarray, budget: int,
         focuser.tell(measure(c, user, gaussian_psf(samples * scale[:, None, :]), rng))
         offsets[i + 1] = focuser.position * scale
     m = np.arange(iterations + 1) * k
-    return MethodTrace(label or f"{method.name} (realistic)", offsets, m, m + (m > 0))
+    return MethodTrace(label or f"{method.label} (realistic)", offsets, m, m + (m > 0))

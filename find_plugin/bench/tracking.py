@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
-from ..core.methods import Knowledge, information_radius, method_names
+from ..core.methods import Knowledge, information_radius, method_info, method_names
 from ..core.tracking_bound import tracking_bound_nm
 from ..hardware import open_hardware
 from ..loops import columns as C
@@ -61,9 +61,6 @@ SPEEDS_NM_PER_S = (2.0, 5.0, 20.0, 100.0, 200.0, 500.0, 700.0, 1000.0, 1500.0, 2
 QUICK_SPEEDS_NM_PER_S = (5.0, 200.0, 700.0, 1500.0)
 MAX_TRAVEL_UM = 8.0
 HEADLINE_NM_PER_S = 5.0
-#: the methods whose learning rate needs an SNR (told one off by up to +-30 %); the others
-#: model the counts
-GIVEN_SNR = ("paper", "lock-in", "tetrahedral")
 PEAK_CPS, BACKGROUND_CPS, DARK_CPS = 200e3, 1000.0, 100.0
 TARGET_SNR = 25.0
 SETTLE_TAU_S = 5e-3
@@ -145,7 +142,7 @@ def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
 
     try:
         out = track(hw.stage, hw.counter, cal, duration_s, method=method,
-                    snr=snr if method in GIVEN_SNR else None,
+                    snr=snr if method_info(method).needs_snr else None,
                     on_iteration=on_row, clock=hw.clock, bounding_box_um=10.0)
     finally:
         hw.close()

@@ -32,9 +32,10 @@ Two caveats when comparing a method's fix95 with it (neither changes the formula
   sup_{K' >= K} |error| is about 1.08 times that of |error(K)|, i.e. ~1.17 K_CR measurements.
 - K_CR counts only the information of the samples. A method that is also told where the
   emitter can be (a prior, e.g. the start-intensity shell |mu - start| = r0 +- sd used by
-  :func:`~find_plugin.core.methods.ml_placed` when the knowledge has ``start_distance_sd``)
-  carries extra information and may come close to or below K_CR; the Bayesian version adds the
-  prior's information to F (for the shell: 1 / sd^2 along the radial direction).
+  :func:`~find_plugin.core.methods.ml_placed.ml_placed` when the knowledge has
+  ``start_distance_sd``) carries extra information and may come close to or below K_CR; the
+  Bayesian version adds the prior's information to F (for the shell: 1 / sd^2 along the radial
+  direction).
 """
 
 from __future__ import annotations

@@ -124,14 +124,6 @@ class Focuser:
             self._trajectory.append(self.position.copy())
         return step
 
-    def move_to(self, position) -> None:
-        """Set the current position(s) (e.g. to return to the best point seen)."""
-        position = np.broadcast_to(np.asarray(position, dtype=float), self.position.shape)
-        self.position = _validate.finite_array("position", position, (self.n_runs, 3)).copy()
-        self._samples = None
-        if self.keep_trajectory:
-            self._trajectory[-1] = self.position.copy()
-
     def __repr__(self) -> str:
         return (
             f"Focuser(n_runs={self.n_runs}, stencil={self.stencil!r}, rule={self.rule!r}, "

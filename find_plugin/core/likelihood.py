@@ -318,7 +318,7 @@ class PlacedMaximumLikelihoodStep(MaximumLikelihoodStep):
       otherwise costs ~15 % more measurements before 95 % of runs *stay* inside.
 
     The Focuser asks :meth:`sample_positions` for the planned samples (absolute positions, so
-    a capped step or a ``move_to`` does not shift them); use it with :class:`RulePlacedStencil`,
+    a capped step does not shift them); use it with :class:`RulePlacedStencil`,
     which supplies the number of points and the first iteration's samples.
 
     ``sigma_spread`` s: the PSF width behind the normalisation is known to +-s (a calibration),

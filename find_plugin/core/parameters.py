@@ -18,13 +18,12 @@ Units: delta and lambda normalised (per-axis PSF sigma, intensity / I_max), step
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from functools import cache
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .calibration import Calibration
-from .methods import Knowledge, Method, is_model_based, make_method, method_info
+from .methods import Knowledge, Method, MethodInfo, make_method, method_info
 
 #: A given SNR may exceed the calibration's shot-noise limit N / sqrt(N + B) by this factor (the
 #: calibration's I_max may be off); beyond it the two contradict each other.
@@ -59,9 +58,19 @@ class RunParameters:
     move_cap_um: float
     knowledge: Knowledge
     measured_snr: float | None = None  # an auto-calibration's SNR (see the module docstring)
+    # the Method built while resolving, handed to the first build() (not copied by replace())
+    _unused: list = field(default_factory=list, init=False, repr=False, compare=False)
+
+    @property
+    def info(self) -> MethodInfo:
+        """Get the method's registry entry: its traits, without building it."""
+        return method_info(self.method)
 
     def build(self) -> Method:
-        """Return a fresh :class:`Method` with these parameters (one per Focuser)."""
+        """Return a fresh :class:`Method` with these parameters (one per Focuser): the first
+        call hands over the one built while resolving them, later calls build anew."""
+        if self._unused:
+            return self._unused.pop()
         return make_method(self.method, self.knowledge, delta=self.delta,
                            learning_rate=self.learning_rate)
 
@@ -77,26 +86,27 @@ class RunParameters:
         built = make_method(method, knowledge)
         d = float(built.delta)
         cap = float(self.max_step_um + 2.0 * np.max(calibration.delta_um(d)))
-        return RunParameters(method=method, delta=d, learning_rate=built.learning_rate,
-                             snr=float(knowledge.equivalent_snr) if self.measured_snr is not None
-                             else self.snr, eps=self.eps, max_step_um=self.max_step_um,
-                             move_cap_um=cap, knowledge=knowledge,
-                             measured_snr=self.measured_snr)
+        return _resolved(built, RunParameters(
+            method=method, delta=d, learning_rate=built.learning_rate,
+            snr=float(knowledge.equivalent_snr) if self.measured_snr is not None else self.snr,
+            eps=self.eps, max_step_um=self.max_step_um, move_cap_um=cap, knowledge=knowledge,
+            measured_snr=self.measured_snr))
 
 
-@cache
+def _resolved(built: Method, params: RunParameters) -> RunParameters:
+    """Return ``params`` holding ``built`` (the method they were resolved with) for their first
+    :meth:`~RunParameters.build`."""
+    params._unused.append(built)
+    return params
+
+
 def takes_snr(method: str) -> bool:
-    """Return whether the registered ``method`` chooses its parameters from an SNR (a gradient
-    method that accepts the paper's additive-noise knowledge), so that an SNR the
-    auto-calibration measured should reach it; False for the model-based methods (they model
-    the photon counts) and for those that need photon numbers ("shot-noise")."""
-    if is_model_based(method):
-        return False
-    try:
-        make_method(method, Knowledge(snr=10.0))
-    except ValueError:
-        return False
-    return True
+    """Return whether the registered ``method`` chooses its parameters from an SNR
+    (:attr:`~find_plugin.core.methods.MethodInfo.needs_snr`: a gradient method that accepts the
+    paper's additive-noise knowledge), so that an SNR the auto-calibration measured should
+    reach it; False for the model-based methods (they model the photon counts) and for those
+    that need photon numbers ("shot-noise")."""
+    return method_info(method).needs_snr
 
 
 def _noise_knowledge(method: str, photons: Knowledge, measured_snr: float | None) -> Knowledge:
@@ -148,9 +158,10 @@ def resolve_parameters(calibration: Calibration, method: str = "paper", *, snr=N
     built = make_method(method, knowledge_, delta=d, learning_rate=lam)
     d_used = float(built.delta)
     cap = float(max_step_um + 2.0 * np.max(calibration.delta_um(d_used)))
-    return RunParameters(method=method, delta=d_used, learning_rate=built.learning_rate,
-                         snr=float(snr_value), eps=float(eps), max_step_um=float(max_step_um),
-                         move_cap_um=cap, knowledge=knowledge_, measured_snr=measured_snr)
+    return _resolved(built, RunParameters(
+        method=method, delta=d_used, learning_rate=built.learning_rate, snr=float(snr_value),
+        eps=float(eps), max_step_um=float(max_step_um), move_cap_um=cap, knowledge=knowledge_,
+        measured_snr=measured_snr))
 
 
 def _positive(name: str, value, unit: str = "") -> float:

@@ -46,6 +46,41 @@ class UpdateRule(Protocol):
     # and Focuser.ask() uses it instead of the stencil around the current position.
 
 
+class RuleCapabilities(Protocol):
+    """What a rule that keeps a model of the emitter may offer beyond :class:`UpdateRule`.
+
+    Every attribute is optional: :class:`~find_plugin.core.methods.Method` reads each through
+    one accessor with a default (:data:`CAPABILITIES`), and the hardware loops ask the method,
+    never the rule. Shapes are per run of the batch (N runs), positions normalised.
+    """
+
+    #: (N, 3) emitter-position estimate (attribute or property; None before the first fit).
+    estimate: np.ndarray | None
+    #: (N,) fitted emitter amplitude in units of I_max (read when ``fit_amplitude``).
+    amplitude: np.ndarray
+    #: whether ``amplitude`` is fitted (False: the calibrated I_max is taken as known).
+    fit_amplitude: bool
+    #: relative uncertainty of the PSF sigma the in-zone decision allows for.
+    sigma_spread: float
+    #: posterior probability of the focus being in the zone at which "in zone" is declared.
+    decide_probability: float
+    #: per run, whether the rule has seen enough to decide at all (e.g. a full sample cycle).
+    can_decide: bool | np.ndarray
+
+    def covariance(self) -> np.ndarray:
+        """Return the (N, 3, 3) posterior covariance of ``estimate``."""
+
+    def fit_conflict(self) -> list[str]:
+        """Return, per run, why the fit no longer describes the counts ("" while it does)."""
+
+
+#: The optional capabilities of :class:`RuleCapabilities` and their defaults for a rule that
+#: lacks one (None: "the method has no such thing").
+CAPABILITIES = {"estimate": None, "amplitude": None, "fit_amplitude": False,
+                "sigma_spread": 0.0, "decide_probability": None, "can_decide": True,
+                "covariance": None, "fit_conflict": None}
+
+
 class GradientStep:
     """The paper's FiND update: D = lambda * gradient, i.e. lambda/(2 delta) sum_j (s+ - s-) e_j.
 

@@ -77,7 +77,6 @@ class SurveyTab(ResultsTab):
                                              pen=pg.mkPen("#ffffff", width=1.2))
         self.map_plot.addItem(self.candidates)
         self.map_source: tuple[Path, float] | None = None  # (file, mtime) drawn
-        self.candidate_names: list[str] = []
 
     def _build_view(self, view: RunView) -> None:
         view.add("scatter", self.scatter_plot, pg.ScatterPlotItem(size=9, symbol="o"))
@@ -172,12 +171,10 @@ class SurveyTab(ResultsTab):
         if finite.size:
             low, high = float(np.percentile(finite, 1)), float(np.percentile(finite, 99.5))
             self.colorbar.setLevels((low, max(high, low + 1.0)))
-        self.candidate_names = []
         try:
             found = read_candidates(candidates_path)
         except ValueError:  # not written yet (the scan writes the map first): read it again
             self.candidates.clear()
             return
         self.candidates.setData(found.x_um, found.y_um)
-        self.candidate_names = list(found.names)
         self.map_source = (map_path, stamp)

@@ -211,10 +211,9 @@ class _FocusRun:
         if post is not None:
             self.estimate = post
             self.best_um = post[0]
-            rule = self.loop.method.rule
-            threshold = getattr(rule, "decide_probability", None)
-            allowed = np.all(getattr(rule, "can_decide", True))
-            return bool(post[2] >= (threshold or ZONE_PROBABILITY) and allowed)
+            method = self.loop.method
+            threshold = method.decide_probability
+            return bool(post[2] >= (threshold or ZONE_PROBABILITY) and method.can_decide)
         smoothed = float(np.mean(self.window))
         full = len(self.window) == self.window.maxlen
         if full and smoothed > self.best_i:
@@ -298,8 +297,8 @@ class _FocusRun:
         model = self._has_estimate()
         candidate = self.estimate[0] if model else loop.centre_um()
         post = loop.method.posterior() if model else None
-        amplitude = (float(np.atleast_1d(loop.method.rule.amplitude)[0]) if model
-                     and getattr(loop.method.rule, "fit_amplitude", False) else 1.0)
+        amplitude = (float(np.atleast_1d(loop.method.amplitude)[0]) if model
+                     and loop.method.fits_amplitude else 1.0)
 
         def on_round(check, where_um, rates) -> None:
             self.iteration += 1

@@ -156,7 +156,7 @@ class FindLoop:
             return None
         estimate, cov = post
         cal = self.rig.calibration
-        spread = float(getattr(self.method.rule, "sigma_spread", 0.0))
+        spread = self.method.sigma_spread
         p = float(zone.probability_inside(np.zeros_like(estimate), cov, spread)[0])
         sd = cal.to_um(np.sqrt(np.maximum(np.diagonal(cov[0]), 0.0)))
         return self.rig.start_um + cal.to_um(estimate[0]), sd, p

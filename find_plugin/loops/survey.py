@@ -250,7 +250,7 @@ def survey(
         parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
                                         learning_rate=learning_rate, eps=eps,
                                         max_step_um=max_step_um, **SURVEY_KNOWLEDGE)
-    wants_centre = parameters.build().wants_centre
+    wants_centre = parameters.info.wants_centre
     now = clock.now if clock is not None else time.monotonic
     settings = EmitterSettings(
         parameters=parameters, wants_centre=wants_centre, max_iterations=int(max_iterations),

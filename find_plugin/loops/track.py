@@ -141,7 +141,7 @@ def _model_intensity(loop) -> float:
     estimate = method.estimate
     if estimate is None:
         return float("nan")
-    amplitude = float(np.asarray(getattr(method.rule, "amplitude", 1.0)).ravel()[0])
+    amplitude = float(np.asarray(1.0 if method.amplitude is None else method.amplitude).ravel()[0])
     offset = loop.focuser.position[0] - estimate[0]
     return amplitude * float(np.exp(-0.5 * offset @ offset))
 
@@ -176,7 +176,7 @@ class _TrackRun:
 
     def body(self) -> None:
         rig, cal = self.rig, self.rig.calibration
-        tracker = rig.params.build().tracks
+        tracker = rig.params.info.tracks
         start = self._acquire() if tracker else None
         if tracker and start is None:
             return
@@ -230,7 +230,7 @@ class _TrackRun:
         tracking can go on."""
         rig = self.rig
         params = rig.params
-        if params.build().tracks:
+        if params.info.tracks:
             params = params.with_method(DEFAULT_METHOD, rig.calibration)
         outcome = focus(rig.safe, rig.counter, rig.calibration, parameters=params,
                         max_iterations=self.refocus_iterations, bounding_box_um=self.box_um,
