@@ -44,6 +44,9 @@ class EmitterTarget:
     name: str
     position_um: tuple[float, float, float]
     line: int = 0  # line number in the list it came from
+    #: the coarse map merged two maxima into this candidate (a likely close pair): the survey
+    #: tests its shape with more rounds
+    close_pair: bool = False
 
     @property
     def position(self) -> np.ndarray:
