@@ -1,9 +1,6 @@
-"""The backend registry: addresses by scheme, and a new counter backend in one module + one line.
-
-The recipe of docs/architecture.md, proved here: a small counter backend defined in this file
-(it counts photons straight from a simulated sample, no wire protocol), registered by scheme,
-runs a focus through the command line's own code path against the E-727 emulator over TCP.
-"""
+"""The backend registry: addresses by scheme, checked before anything opens, and one-line
+open failures. (The recipe of docs/architecture.md, a new counter backend from another
+distribution focusing through the command line, is tests/test_recipes.py.)"""
 
 from __future__ import annotations
 
@@ -12,11 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from find_plugin import cli
 from find_plugin.hardware import HardwareError, check_address
 from find_plugin.instruments import backends
 from find_plugin.instruments.errors import OpenFailed
-from find_plugin.loops import columns as C
 from find_plugin.sim.microscope import SimulatedMicroscope
 from find_plugin.sim.server import EmulatorServer
 
@@ -66,21 +61,23 @@ def sample_backend():
         server.close()
 
 
-def test_a_new_counter_backend_runs_a_focus_through_the_command_line(sample_backend, tmp_path,
-                                                                     capsys):
-    microscope, server, made = sample_backend
-    code = cli.main(["focus", "--stage", server.url, "--counter", "sample://nv0",
-                     "--output", str(tmp_path / "focus.csv"), "--quiet"])
-    out = capsys.readouterr().out
-    assert code == 0, out
-    assert "focus ended focused" in out
-    assert made and made[0].calls >= 3  # the photons came through the new backend
-    lines = (tmp_path / "focus.csv").read_text().splitlines()
-    header = next(ln for ln in lines if not ln.startswith("#")).split(",")
-    last = dict(zip(header, lines[-1].split(","), strict=True))
-    truth = microscope.true_emitter_position_um(0)
-    final = np.array([float(last[C.X]), float(last[C.Y]), float(last[C.Z])])
-    assert np.linalg.norm((final - truth) / microscope.sample.emitters[0].sigma_um) < 0.6
+def test_a_scheme_is_any_rfc_3986_scheme():
+    """``ni-daqmx`` (a hyphen), ``x+y.z``: schemes as ``transport.address_kind`` reads them;
+    the recipe's focus through the command line with a new backend is tests/test_recipes.py."""
+    try:
+        backend = backends.register_counter("ni-daqmx", "nidaq:open", "NI-DAQmx counter")
+        assert backends.backend_for("counter", "ni-daqmx://Dev1/ctr0") is backend
+        assert "ni-daqmx" in backends.schemes("counter")
+        backends.register_stage("x+y.z", "xyz:open", "a stage")
+        assert backends.backend_for("stage", "X+Y.Z://a").scheme == "x+y.z"
+    finally:
+        backends.unregister("counter", "ni-daqmx")
+        backends.unregister("stage", "x+y.z")
+    for bad in ("1daq", "ni daq", "ni_daq", ""):
+        with pytest.raises(ValueError, match="scheme must be a letter"):
+            backends.register_counter(bad, "nidaq:open", "refused")
+    with pytest.raises(ValueError, match="role must be one of stage, counter"):
+        backends._register("laser", "ni-daqmx", "nidaq:open", "refused")
 
 
 def test_addresses_are_checked_by_scheme_before_anything_opens(sample_backend):

@@ -106,7 +106,8 @@ def _procedures():
 EXTRA = {"seed": "seed", "scenario": "scenario", "psf": "psf", "stage": "stage_address",
          "counter": "counter_address", "duration": "duration", "decimate": "decimate",
          "trace_periods": "trace_periods", "scan_dwell": "scan_dwell",
-         "reference_every": "reference_interval", "search_budget": "search_budget"}
+         "reference_every": "reference_interval", "search_budget": "search_budget",
+         "max_scan_hours": "max_scan_hours"}
 UNITS = {"s": " s", "um": "µm", "cps": "counts/s"}
 
 
@@ -146,11 +147,13 @@ def test_track_hides_the_budget_it_does_not_have():
 
 def test_the_names_the_help_lists_are_the_registries():
     from find_plugin.core.methods import DEFAULT_METHOD, DEFAULT_TRACKING_METHOD, method_names
+    from find_plugin.instruments.backends import schemes
     from find_plugin.procedures.base import HARDWARE_DEFAULTS
     from find_plugin.sim.optics import DEFAULT_PSF, psf_names
     from find_plugin.sim.scenarios import scenario_names
 
-    assert list(K.METHODS) == list(method_names()), "add the method to cli/catalogue.py"
+    assert list(K.method_choices()) == list(method_names()), "add it to cli/catalogue.py"
+    assert all(K.scheme_choices(role) == schemes(role) for role in ("stage", "counter"))
     assert (K.DEFAULT_METHOD, K.DEFAULT_TRACKING_METHOD) == (DEFAULT_METHOD,
                                                              DEFAULT_TRACKING_METHOD)
     assert list(K.PSFS) == list(psf_names()) and K.DEFAULT_PSF == DEFAULT_PSF

@@ -17,7 +17,8 @@ from find_plugin.bench.startup import HEAVY, help_commands, help_imports
 #: ``--help`` of these imports nothing heavy (their modules are the command line's own).
 LIGHT = [["--help"], ["focus", "--help"], ["track", "--help"], ["survey", "--help"],
          ["gui", "--help"], ["bench", "--help"], ["bench", "io", "--help"],
-         ["bench", "soak", "--help"], ["bench", "startup", "--help"]]
+         ["bench", "soak", "--help"], ["bench", "startup", "--help"], ["methods", "--help"],
+         ["backends", "--help"]]
 
 #: Their modules import the algorithm (core, whose package imports scipy) at module level; the
 #: fix is in those modules and in the core / sim / loops package __init__s (issue 20 report).

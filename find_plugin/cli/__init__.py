@@ -23,6 +23,10 @@ COMMANDS = {
     "gui": ("find_plugin.cli:gui", "open the experiment window"),
     "sim-server": ("find_plugin.sim.server:cli", "serve the emulators on loopback TCP"),
     "report": ("find_plugin.reports.report_cli:cli", "write the HTML report of a survey CSV"),
+    "methods": ("find_plugin.cli.listing:methods", "list the focusing methods (installed ones "
+                "too) with their traits"),
+    "backends": ("find_plugin.cli.listing:backends", "list the stage and counter backends by "
+                 "address scheme (installed ones too)"),
 }
 #: benchmark -> (module, help with its wall time on 2 cores, from the stored tables' own
 #: "wall" figures in benchmarks/).

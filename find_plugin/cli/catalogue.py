@@ -13,13 +13,21 @@ at once; only its listing here waits for one line. The argparse types of the job
 from __future__ import annotations
 
 import argparse
+import functools
 from collections.abc import Callable
 
-#: ``core.methods.method_names()`` and the defaults of focus / survey and of track.
+#: The built-in ``core.methods.method_names()`` and the defaults of focus / survey and of track.
 METHODS = ("paper", "tetrahedral", "lock-in", "shot-noise", "ml-6", "ml-4", "ml-placed",
            "kalman")
 DEFAULT_METHOD = "ml-placed"
 DEFAULT_TRACKING_METHOD = "paper"
+
+#: The built-in address schemes of ``instruments.backends.schemes(role)``.
+SCHEMES = ("socket", "serial", "visa")
+#: The entry-point groups of other distributions' methods and backends
+#: (``core.methods.registry.ENTRY_POINT_GROUP``, ``instruments.backends.ENTRY_POINT_GROUP``).
+METHOD_GROUP = "find_plugin.methods"
+BACKEND_GROUP = "find_plugin.backends"
 
 #: ``sim.optics.psf_names()``: the Gaussian and the vectorial presets (grouped for the help).
 DEFAULT_PSF = "gaussian"
@@ -52,6 +60,47 @@ JOB_DEFAULTS = {
 #: Where a job writes when ``--output`` is not given: a directory made in the current one
 #: (``/data/`` is in the repository's .gitignore).
 DEFAULT_OUTPUT = "data/"
+
+
+@functools.cache
+def _entry_point_names(group: str) -> tuple[str, ...]:
+    """Return the names of the installed entry points of ``group`` (nothing is imported)."""
+    from importlib import metadata
+
+    return tuple(entry.name for entry in metadata.entry_points(group=group))
+
+
+def method_choices() -> list[str]:
+    """Return the names ``--method`` takes: the built-in methods, then those other installed
+    distributions declare (named by their entry points, none of them imported)."""
+    return [*METHODS, *(n for n in _entry_point_names(METHOD_GROUP) if n not in METHODS)]
+
+
+def scheme_choices(role: str) -> list[str]:
+    """Return the address schemes of ``role`` ("stage", "counter"): the built-in ones, then
+    those other installed distributions declare (entry points ``<role>.<scheme>``)."""
+    plugins = (name.partition(".")[2] for name in _entry_point_names(BACKEND_GROUP)
+               if name.partition(".")[0] == role)
+    return [*SCHEMES, *(s.lower() for s in plugins if s and s.lower() not in SCHEMES)]
+
+
+#: What ``--stage`` / ``--counter`` take, before the list of schemes.
+_ADDRESS_EXAMPLES = {"stage": "E-727 address, e.g. socket://192.168.0.5:50000",
+                     "counter": "photon counter address, e.g. /dev/ttyUSB1"}
+
+
+def address_help(role: str) -> str:
+    """Return the help of ``--stage`` / ``--counter``: an example and every scheme a backend
+    opens (installed ones too)."""
+    return (f"{_ADDRESS_EXAMPLES[role]}, or SCHEME://... of a {role} backend (schemes: "
+            f"{', '.join(scheme_choices(role))}; find-plugin backends lists them; default "
+            "simulated)")
+
+
+def method_help(default: str) -> str:
+    """Return the help of ``--method``: every method name (installed ones too)."""
+    return (f"focusing method: {', '.join(method_choices())} (find-plugin methods describes "
+            f"them; default {default})")
 
 
 def registered(kind: str) -> Callable[[str], str]:

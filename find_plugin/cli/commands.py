@@ -22,9 +22,10 @@ from .catalogue import (
     HARDWARE_PEAK_RATE_CPS,
     HARDWARE_SIGMA_UM,
     JOB_DEFAULTS,
-    METHODS,
     PSF_SUMMARY,
     SCENARIOS,
+    address_help,
+    method_help,
     registered,
     travel_limits,
 )
@@ -80,10 +81,9 @@ def _add_common(parser: argparse.ArgumentParser, command: str) -> None:
                              f"(default {DEFAULT_PSF}: the scenario's Gaussian; the others "
                              "need the 'psf' extra)")
     parser.add_argument("--stage", default="simulated", metavar="ADDRESS",
-                        help="E-727 address, e.g. socket://192.168.0.5:50000 "
-                             "(default simulated)")
+                        help=address_help("stage"))
     parser.add_argument("--counter", default="simulated", metavar="ADDRESS",
-                        help="photon counter address, e.g. /dev/ttyUSB1 (default simulated)")
+                        help=address_help("counter"))
     parser.add_argument("--dwell", type=float, default=d["dwell"], metavar="S",
                         help=f"dwell per measurement in s (default {d['dwell']:g})")
     if "max_iterations" in d:
@@ -98,9 +98,7 @@ def _add_common(parser: argparse.ArgumentParser, command: str) -> None:
                         help="target-zone tolerance: in the zone at intensity >= 1 - eps "
                              f"(default {d['eps']:g})")
     parser.add_argument("--method", default=d["method"], type=registered("method"),
-                        metavar="NAME",
-                        help="focusing method: " + ", ".join(METHODS)
-                             + f" (default {d['method']})")
+                        metavar="NAME", help=method_help(d["method"]))
     parser.add_argument("--snr", type=float, default=d["snr"],
                         help="signal-to-noise ratio for the automatic FiND parameters (default "
                              "0: from the counts the calibration implies, shot noise on the "

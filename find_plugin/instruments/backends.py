@@ -6,9 +6,15 @@ An address's scheme is what :func:`~.transport.address_kind` returns: ``socket``
 PI E-727 (GCS 2.0) for stages and the SRS SR400 for counters on the three transport schemes.
 
 Adding a counter backend (an NI-DAQmx counter input, a Swabian Time Tagger) is one module with
-an opener ``open_x(address, *, timeout_s, wrap_link) -> Counter`` and one line here::
+an opener ``open_x(address, *, timeout_s, wrap_link) -> Counter`` and one line: in this package
+a line at the end of this module::
 
-    register_counter("nidaq", "find_plugin.instruments.nidaq:open_counter", "NI-DAQmx counter")
+    register_counter("ni-daqmx", "find_plugin.instruments.nidaq:open_counter", "NI-DAQmx")
+
+and in another distribution an entry point of group :data:`ENTRY_POINT_GROUP` named
+``<role>.<scheme>`` (``counter.ni-daqmx = nidaq_backend:open_counter``), registered on the first
+question to the registry without importing the module. A scheme is that of RFC 3986 (a letter,
+then letters, digits, ``+``, ``-``, ``.``).
 
 Openers may be given as callables or as ``"module:function"`` strings (imported when first
 used, so that checking an address imports no driver). Every opener raises
@@ -19,6 +25,9 @@ Times in s.
 from __future__ import annotations
 
 import importlib
+import logging
+import re
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -32,6 +41,12 @@ from .transport import LinkWrapper, address_kind
 DEFAULT_TIMEOUT_S = 0.2
 
 Opener = Callable[..., Any]
+#: The entry-point group through which other distributions add backends.
+ENTRY_POINT_GROUP = "find_plugin.backends"
+ROLES = ("stage", "counter")
+_SCHEME = re.compile(r"^[a-z][a-z0-9+.-]*$")  # RFC 3986, as transport.address_kind reads it
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -53,15 +68,52 @@ class Backend:
 
 
 _BACKENDS: dict[tuple[str, str], Backend] = {}
+_entry_points = {"loaded": False}
+_LOAD_LOCK = threading.Lock()
 
 
 def _register(role: str, scheme: str, opener: Opener | str, description: str) -> Backend:
     scheme = scheme.strip().lower()
-    if not scheme.isidentifier() and scheme not in ("socket", "serial", "visa"):
-        raise ValueError(f"scheme must be a plain word, got {scheme!r}")
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    if not _SCHEME.match(scheme):
+        raise ValueError(f"scheme must be a letter followed by letters, digits, '+', '-' or "
+                         f"'.', got {scheme!r}")
     backend = Backend(role, scheme, opener, description)
     _BACKENDS[(role, scheme)] = backend
     return backend
+
+
+def _load_entry_points() -> None:
+    """Register the backends other distributions declare (once; no module is imported)."""
+    with _LOAD_LOCK:
+        if _entry_points["loaded"]:
+            return
+        from importlib import metadata
+
+        for entry in metadata.entry_points(group=ENTRY_POINT_GROUP):
+            _add_entry_point(entry)
+        _entry_points["loaded"] = True
+
+
+def _add_entry_point(entry) -> None:
+    role, _, scheme = entry.name.partition(".")
+    origin = getattr(entry.dist, "name", None) or entry.value
+    if (role, scheme.lower()) in _BACKENDS:
+        log.warning("backend entry point %r of %s ignored: a %s backend for %s:// is already "
+                    "registered", entry.name, origin, role, scheme)
+        return
+    try:
+        _register(role, scheme, entry.value, f"from {origin} ({entry.value})")
+    except ValueError as exc:
+        log.warning("backend entry point %r of %s ignored: %s (name it <role>.<scheme>, role "
+                    "stage or counter)", entry.name, origin, exc)
+
+
+def registered_backends() -> list[Backend]:
+    """Return every registered backend (built-in first, then those of other packages)."""
+    _load_entry_points()
+    return list(_BACKENDS.values())
 
 
 def register_stage(scheme: str, opener: Opener | str, description: str) -> Backend:
@@ -81,13 +133,14 @@ def unregister(role: str, scheme: str) -> None:
 
 def schemes(role: str) -> list[str]:
     """Return the address schemes registered for ``role``."""
-    return [s for (r, s) in _BACKENDS if r == role]
+    return [b.scheme for b in registered_backends() if b.role == role]
 
 
 def backend_for(role: str, address: str) -> Backend:
     """Return the backend that opens ``address`` as a ``role``; ValueError naming the accepted
     forms otherwise (no I/O)."""
     scheme = address_kind(address)
+    _load_entry_points()
     try:
         return _BACKENDS[(role, scheme)]
     except KeyError:

@@ -242,6 +242,12 @@ def _load_entry_point(entry: metadata.EntryPoint) -> None:
         log.warning("method %r: %s", entry.name, _BROKEN[entry.name])
 
 
+def unavailable_methods() -> dict[str, str]:
+    """Return the methods other distributions declare that did not load: name -> why."""
+    _load_all()
+    return dict(_BROKEN)
+
+
 def _order(info: MethodInfo) -> int:
     module = info.origin.rpartition(".")[2]
     inside = info.origin.startswith(f"{__package__}.") and module in BUILTIN_MODULES
