@@ -1,4 +1,4 @@
-"""Auto-calibration defects of issue 15 (item 3): the measured SNR and the default's noise
+"""Auto-calibration: the measured SNR and the default's noise
 model, limits named right, wide axial PSFs, and the measured profiles' shape (asymmetry,
 misfit) with thresholds that a Gaussian PSF at the same counts does not trigger."""
 

@@ -1,5 +1,5 @@
 """On the simulator the command line and the Procedures take the scenario's own calibration
-for every value the user does not give (issue 15, item 4); real hardware keeps the defaults."""
+for every value the user does not give; real hardware keeps the defaults."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 11: what a user meets when things go wrong, through the real command line (a subprocess)
+"""What a user meets when things go wrong, through the real command line (a subprocess)
 and, where a device is needed, the real emulator server socket.
 
 Each test asserts the exit code (README "Exit codes": 2 bad input or a device that cannot be

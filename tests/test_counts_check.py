@@ -1,4 +1,4 @@
-"""An SNR that the calibrated photon counts cannot give is refused (issue 11, item 8)."""
+"""An SNR that the calibrated photon counts cannot give is refused."""
 
 from __future__ import annotations
 

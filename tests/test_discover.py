@@ -1,4 +1,4 @@
-"""Discovery (issue 12 item 1): a coarse 2D scan through the real drivers and emulators, in
+"""Discovery: a coarse 2D scan through the real drivers and emulators, in
 boustrophedon order within the step cap and the region, candidates from the map, and the map and
 candidate files the survey and the report read."""
 
@@ -175,7 +175,7 @@ def test_survey_order_starts_with_the_last_band_and_snakes():
 
 
 def test_the_report_of_a_real_discovery_and_survey_has_every_figure(tmp_path):
-    """Issue 12 item 4 on real output: discover, survey the candidates (rows written as they
+    """On real output: discover, survey the candidates (rows written as they
     come), write the report; its four figures are embedded and not empty, and its tables match
     the CSV."""
     from test_survey_report import assert_not_empty, decode_png, parse

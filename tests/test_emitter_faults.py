@@ -1,4 +1,4 @@
-"""Emitter faults (issue 6 item 3) on the simulated microscope through the real drivers:
+"""Emitter faults on the simulated microscope through the real drivers:
 bleaching, blinking and loss give a clear outcome instead of wandering, and the memoryless FiND
 update still focuses on a blinking emitter (paper Supplementary Note 4). The simulator's truth
 only grades the runs."""

@@ -1,4 +1,4 @@
-"""Robustness of the emulators and of ``find-plugin sim-server`` (issue 11): any bytes, huge lines
+"""Robustness of the emulators and of ``find-plugin sim-server``: any bytes, huge lines
 included, leave both emulators serving the next client; framing is linear in time; an over-long
 line is answered as the device would; a second TCP client is turned away cleanly; bad
 command-line values end in one error line and exit code 2; Ctrl-C stops a busy server at once."""

@@ -1,4 +1,4 @@
-"""Issue 6 fault matrix: every fault x every procedure, headless on the simulator through the
+"""The fault matrix: every fault x every procedure, headless on the simulator through the
 real drivers (in-process adapters), the fault armed at a chosen command of the run.
 
 For each cell: the outcome is recorded (CSV Status / Outcome / Reason, or the HeadlessRunError
@@ -34,7 +34,7 @@ SURVEY_BOX_UM = 1.0
 TRANSIT_STEP_UM = 10.0
 N_SURVEY = 3
 FOCUS_ITERATIONS = 20
-#: The longest allowed time between two should_stop() polls (s), issue 6.
+#: The longest allowed time between two should_stop() polls (s).
 MAX_POLL_GAP_S = 1.0
 
 

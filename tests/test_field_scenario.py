@@ -1,4 +1,4 @@
-"""The realistic 'field' scenario (issue 12): density and region, z spread, close pairs, drift
+"""The realistic 'field' scenario: density and region, z spread, close pairs, drift
 over hours (constant velocity + random walk), reproducibility, and the cost of querying it."""
 
 from __future__ import annotations

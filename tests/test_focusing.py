@@ -23,7 +23,7 @@ def calibration_for(hw, dwell_s=None) -> Calibration:
 
 
 def test_focus_acceptance_200_seeds():
-    """Issue 4: default scenario (paper PSF, SNR ~20, start one sigma off in a random
+    """Default scenario (paper PSF, SNR ~20, start one sigma off in a random
     direction): focused in <= 10 iterations for >= 95 % of 200 seeds (all 200 are run)."""
     zone = TargetZone(0.1)
     reported, true_entry, ended_inside = [], [], []
@@ -118,7 +118,7 @@ def test_drift_estimator_recovers_a_linear_drift():
 
 @pytest.mark.parametrize("seed", [1])
 def test_tracking_acceptance_10_minutes(seed):
-    """Issue 4: SNR 25 (3 ms dwell: measured SNR 24.4), 5 nm/s drift, 10 simulated minutes:
+    """SNR 25 (3 ms dwell: measured SNR 24.4), 5 nm/s drift, 10 simulated minutes:
     mean normalised intensity >= 0.9 and RMS error vs the true emitter position <= 10 nm in
     x, y and <= 30 nm in z (paper: ~9, 8, 9 nm). Measured: 0.993; 4.5, 3.8, 14.0 nm."""
     hw = open_hardware(scenario="drift", seed=seed)
@@ -157,7 +157,7 @@ def test_tracking_a_bleached_emitter_gives_up_after_max_refocus():
                     refocus_iterations=20, on_iteration=rows.append, clock=hw.clock)
     finally:
         hw.close()
-    # issue 6: a bleached emitter is reported as such (intensity at background), not "lost"
+    # a bleached emitter is reported as such (intensity at background), not "lost"
     assert out.status == "bleached" and out.refocus_count == 2
     assert "after 2 re-focus" in out.reason and "background" in out.reason
     assert [r[C.STATUS] for r in rows].count("refocusing") == 2

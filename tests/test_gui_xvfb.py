@@ -1,4 +1,4 @@
-"""The windows on a real X11 display (issue 20): under Xvfb, where it is installed.
+"""The windows on a real X11 display: under Xvfb, where it is installed.
 
 The other GUI tests run Qt's offscreen platform, which needs none of the X11 libraries a desktop
 install may lack. Here a FocusWindow opens on an Xvfb server through Qt's xcb plugin, runs a

@@ -1,4 +1,4 @@
-"""Help that tells the truth (issue 20): every option states its real default and unit.
+"""Help that tells the truth: every option states its real default and unit.
 
 The help is read from each sub-command's parser (what ``--help`` prints); the stated default is
 compared with the parser's own, the job commands' defaults with their Procedures' parameters,

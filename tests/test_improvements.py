@@ -1,4 +1,4 @@
-"""Core plug-ins of issue 5: stencils, schedules, shot-noise parameters, ML step, CRB, default."""
+"""The core's plug-ins: stencils, schedules, shot-noise parameters, ML step, CRB, default."""
 
 from __future__ import annotations
 

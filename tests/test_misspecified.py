@@ -1,4 +1,4 @@
-"""Focusing with what a user knows (issue 10, item 5): the default method on the real drivers
+"""Focusing with what a user knows: the default method on the real drivers
 and emulators, given the calibration the auto-calibration measured, or one wrong by the
 amounts a user's would be (I_max and sigma +-10 %, the SNR +-30 %), and the fallback to the
 six-point step when the calibration is far off. The simulator's truth only grades the runs.

@@ -1,4 +1,4 @@
-"""Property tests (hypothesis) of the reply parsers and the emitter-list reader (issue 6 item 7).
+"""Property tests (hypothesis) of the reply parsers and the emitter-list reader.
 
 The real drivers (PIGCSController, SR400) talk through the in-process EmulatorAdapter to a
 scripted device that answers every command with arbitrary bytes (well-formed replies, mutated

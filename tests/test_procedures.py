@@ -135,7 +135,7 @@ def _count_rows(path: Path) -> int:
 
 
 def test_survey_100_emitters_killed_and_resumed(tmp_path):
-    """Issue 4 acceptance: 100 simulated emitters (SNR 5-50, I_max 25-250 kcps): >= 90 %
+    """Acceptance: 100 simulated emitters (SNR 5-50, I_max 25-250 kcps): >= 90 %
     focused within 26 iterations, one row per emitter; a SIGKILL halfway and a rerun on the
     same output complete the rest without duplicating rows."""
     out = tmp_path / "survey.csv"

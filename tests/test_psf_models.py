@@ -1,4 +1,4 @@
-"""Realistic PSFs in the simulator (issue 15, item 2): the PSF models, their cache, the Gaussian
+"""Realistic PSFs in the simulator: the PSF models, their cache, the Gaussian
 path left bit-identical, and a vectorial PSF served through the real drivers and emulators.
 
 The vectorial tests need the optional ``psfmodels`` library (extra ``psf``) and skip without

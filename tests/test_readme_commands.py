@@ -1,4 +1,4 @@
-"""Every README line works as written (issue 20).
+"""Every README line works as written.
 
 The commands are read from README.md itself: every ``bash`` block line and every ``python``
 block. ``find-plugin`` lines run as they are, with only their output paths replaced (``/tmp/fp``

@@ -198,7 +198,7 @@ def test_bad_addresses_give_one_clear_error_before_anything_opens():
         open_hardware("simulated", "socket://127.0.0.1:1")
 
 
-# -- communication faults: one recovery attempt, then a clear error (issue 6 item 4) -------------
+# -- communication faults: one recovery attempt, then a clear error ---------------------------
 def test_dropped_stage_reply_flush_err_and_position_reread_then_the_call_is_repeated():
     """Byte-exact on the E-727 emulator: the lost POS? reply is followed by the driver's ERR?,
     then the recovery's ERR? and POS?, then the repeated POS?."""

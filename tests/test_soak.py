@@ -1,4 +1,4 @@
-"""A quick soak (issue 6 item 8): a short simulated survey with faults injected at random through
+"""A quick soak: a short simulated survey with faults injected at random through
 the real SurveyProcedure, drivers and emulators completes every emitter and loses no row."""
 
 from __future__ import annotations

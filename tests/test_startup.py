@@ -1,4 +1,4 @@
-"""Start-up (issue 20): ``--help`` answers at once, a focus starts without what it never uses.
+"""Start-up: ``--help`` answers at once, a focus starts without what it never uses.
 
 Every check runs a fresh interpreter: what a command imports is only visible there.
 """
@@ -21,7 +21,7 @@ LIGHT = [["--help"], ["focus", "--help"], ["track", "--help"], ["survey", "--hel
          ["backends", "--help"]]
 
 #: Their modules import the algorithm (core, whose package imports scipy) at module level; the
-#: fix is in those modules and in the core / sim / loops package __init__s (issue 20 report).
+#: fix is in those modules and in the core / sim / loops package __init__s.
 HEAVY_MODULES = [a for a in help_commands() if a not in LIGHT]
 
 

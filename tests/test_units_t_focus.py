@@ -1,4 +1,4 @@
-"""Issue 15 item 6, honest units: t_focus is given in measurements and in seconds, never in bare
+"""Honest units: t_focus is given in measurements and in seconds, never in bare
 iterations. An iteration is seven measurements of FiND-6 ("paper") but one of ``ml-placed``, so
 a bare count compares nothing. Checked for both kinds of method in the outcome's summary, the
 focus CSV's summary row and the CLI line, the survey rows, summary line and report, and the

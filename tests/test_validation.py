@@ -1,4 +1,4 @@
-"""Bad input (issue 6 item 6): every procedure parameter is validated with a message naming it
+"""Bad input: every procedure parameter is validated with a message naming it
 and its allowed range, before any hardware is opened; malformed emitter lists and bad addresses
 give one clear error; the command line prints it and exits 2 without a traceback."""
 

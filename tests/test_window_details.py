@@ -1,4 +1,4 @@
-"""Issue 11 in the windows: an emitter list outside the stage travel is refused before anything
+"""The windows: an emitter list outside the stage travel is refused before anything
 is queued; the browser shows the delta and learning rate a run uses; the focus trajectory has a
 legend and start / end marks; the survey's "Results Graph" draws points, not a line."""
 

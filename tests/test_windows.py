@@ -160,7 +160,7 @@ def test_focus_window_runs_the_paper_step_and_draws_zone_and_force_map(qtbot, tm
     tab = window.tab
     view = tab.views[0]
     x, y = view.items["intensity"].getData()
-    np.testing.assert_allclose(x, steps[C.MEASUREMENTS])  # against measurements (issue 20)
+    np.testing.assert_allclose(x, steps[C.MEASUREMENTS])  # against measurements
     np.testing.assert_allclose(y, steps[C.INTENSITY])
     assert view.state["outcome"] == "focused"
     _check_t_focus_title(window, data)

@@ -10,7 +10,7 @@ median of ``--repeat`` runs, the commands interleaved so that a busy machine slo
 - the focus's own work: a second ``focus`` in a process that has run one already (imports
   done), i.e. what the run costs once nothing is left to import.
 
-Goals (issue 20): ``--help`` within 3x of ``import numpy``; ``focus`` within 1 s of ``--help``
+Goals: ``--help`` within 3x of ``import numpy``; ``focus`` within 1 s of ``--help``
 plus its work. A second table runs every command's ``--help`` once and lists the heavy
 libraries it imported (scipy, pint, PyMeasure's experiment machinery, pandas, Qt): ``--help``
 should import none of them.

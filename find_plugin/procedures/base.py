@@ -276,12 +276,12 @@ class FindProcedure(Procedure):
 
     def auto_calibrate(self) -> None:
         """Measure I_max, background, SNR and the PSF sigma per axis at the current position
-        (:func:`~find_plugin.procedures.autocalibrate.autocalibrate_detailed`: a background
+        (:func:`~find_plugin.loops.autocalibrate.autocalibrate_detailed`: a background
         trace beside the emitter, three line scans, an in-focus trace), inside the bounding box;
         the calibration's sigma (given, or the scenario's / the default) is the first guess.
-        Later calibration()/find_parameters() use it; the measured profiles are logged, kept in
-        :attr:`auto_result` and the CSV's "PSF profile", and a profile the Gaussian does not
-        describe is a warning.
+        Later :meth:`calibration` and :meth:`run_parameters` use it; the measured profiles are
+        logged, kept in :attr:`auto_result` and the CSV's "PSF profile", and a profile the
+        Gaussian does not describe is a warning.
         """
         from ..loops.autocalibrate import autocalibrate_detailed
 

@@ -134,14 +134,14 @@ def _paper_field(seed: int) -> Scenario:
     return Scenario(
         name="paper-field", seed=seed, sample=sample, emitters=emitters,
         start_um=coarse[0].copy(), dwell_s=dwell, description="The paper's Fig. 4 survey (the "
-        "'field' scenario before issue 12): 100 NV-NDs at least 4 µm apart in x, y 10-90 µm, "
+        "earlier 'field' scenario): 100 NV-NDs at least 4 µm apart in x, y 10-90 µm, "
         "z 49.5-50.5 µm, no drift: I_max 25-250 kcps, SNR 5-50 at a 10 ms dwell; coarse "
         "positions 0.5-2 sigma off.",
         target_snr=sample.in_focus_snr(dwell, 0), coarse_positions_um=coarse,
         region_um=np.array([[10.0, 90.0], [10.0, 90.0], [49.5, 50.5]]))
 
 
-# -- the realistic survey field (issue 12) ----------------------------------------------------
+# -- the realistic survey field --------------------------------------------------------------
 FIELD_N_EMITTERS = 150
 FIELD_REGION_UM = ((30.0, 70.0), (30.0, 70.0))
 """Default lateral region of :func:`field_scenario`: 40 x 40 µm centred on the travel."""
