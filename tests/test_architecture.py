@@ -3,6 +3,7 @@
 - ``core`` imports only numpy, scipy, the standard library and itself;
 - ``instruments`` never imports the loops, procedures, gui, cli, sim, bench or hardware;
 - ``sim`` imports none of the loops, procedures, gui, cli, bench or hardware;
+- ``io`` (file machinery: locks, checked writes, streamed maps) imports no other layer;
 - ``loops`` imports neither PyMeasure's experiment machinery, the procedures, gui, cli, sim nor
   bench;
 - only ``gui`` imports Qt or pyqtgraph (or PyMeasure's display package);
@@ -70,6 +71,8 @@ def test_core_imports_only_numpy_scipy_and_itself(path):
 
 
 RULES = {
+    "io": _inner("core", "instruments", "sim", "loops", "hardware", "procedures", "gui", "cli",
+                 "bench", "reports"),
     "instruments": _inner("loops", "procedures", "gui", "cli", "sim", "bench", "hardware"),
     "sim": _inner("loops", "procedures", "gui", "cli", "bench", "hardware"),
     "loops": [*_inner("procedures", "gui", "cli", "sim", "bench", "hardware"),

@@ -95,7 +95,8 @@ def fault_rig(transport):
 def test_connect_and_read_back(rig):
     sr = rig.sr
     assert sr.connect(0.012) == pytest.approx(0.01)
-    assert rig.emulator.log[:3] == [b"SW0", b"SS", b"CM0"]
+    # SS first: it clears what an earlier session left set, then SW0
+    assert rig.emulator.log[:4] == [b"SS", b"SW0", b"SS", b"CM0"]
     assert sr.counting_mode == "A,B"
     assert sr.counter_a.input == "INPUT1"
     assert sr.counter_t.input == "10MHz"

@@ -306,7 +306,8 @@ def test_configure_counting_sequence():
 
 
 def test_connect_sequence():
-    with sr400([("SW0", None), OK, *STANDARD]) as inst:
+    """A bare terminator and SS first (clearing what an earlier session left), then SW0."""
+    with sr400([("", None), OK, ("SW0", None), OK, *STANDARD]) as inst:
         assert inst.connect(0.01) == pytest.approx(0.01)
 
 

@@ -54,7 +54,8 @@ JOB_DEFAULTS = {
               "duration": 60.0, "decimate": 1},
     "survey": {**_SHARED, "scenario": "field", "method": DEFAULT_METHOD, "dwell": 0.01,
                "max_iterations": 30, "trace_periods": 100, "pixel": (0.3, 0.25),
-               "scan_dwell": 0.0015, "reference_every": 0.0, "search_budget": 0},
+               "scan_dwell": 0.0015, "reference_every": 0.0, "search_budget": 0,
+               "max_scan_hours": 2.0},
 }
 
 #: Where a job writes when ``--output`` is not given: a directory made in the current one

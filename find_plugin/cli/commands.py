@@ -10,6 +10,7 @@ one-line summary. Every failure is one line from :func:`~.errors.report` with it
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -27,7 +28,6 @@ from .catalogue import (
     address_help,
     method_help,
     registered,
-    travel_limits,
 )
 from .catalogue import floats as _floats
 from .errors import EXIT_HARDWARE_FAULT, EXIT_OK, hardware_fault_text, is_hardware_fault, report
@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # PyMeasure is imported only when a command runs
 COMMANDS = {
     "focus": ("find_plugin.cli.commands:focus", "focus on one emitter, headless"),
     "track": ("find_plugin.cli.commands:track", "track one emitter for a duration"),
-    "survey": ("find_plugin.cli.commands:survey",
+    "survey": ("find_plugin.cli.survey_command:survey",
                "focus on a list of emitters, or on those a scan of a region finds"),
 }
 
@@ -60,7 +60,8 @@ FLAGS = {param: "--" + arg.replace("_", "-") for arg, param in _COMMON_MAP.items
     "sigma_x": "--sigma (x)", "sigma_y": "--sigma (y)", "sigma_z": "--sigma (z)",
     "resume_from": "--output (the survey to resume)", "region": "--region", "scan_z": "--z",
     "scan_pixel_x": "--pixel (x)", "scan_pixel_y": "--pixel (y)", "scan_dwell": "--scan-dwell",
-    "reference_interval": "--reference-every", "search_budget": "--search-budget"}
+    "reference_interval": "--reference-every", "search_budget": "--search-budget",
+    "max_scan_hours": "--max-scan-hours"}
 
 
 # -- command line -----------------------------------------------------------------------------
@@ -238,9 +239,12 @@ def _run_job(procedure_cls, kw: dict, args: argparse.Namespace, out: TextIO,
              describe: Callable[[Procedure, dict | None], str | None],
              check: Callable[[], object] | None = None, resume_hint: str = "",
              on_start: Callable[[Procedure, Path], object] | None = None,
-             made: Callable[[Procedure], object] | None = None) -> int:
+             made: Callable[[Procedure], object] | None = None,
+             hold: contextlib.ExitStack | None = None) -> int:
     """Validate, run and report one job; every failure is one line (see :mod:`.errors`).
-    ``made`` is called with the validated procedure before it runs."""
+    ``made`` is called with the validated procedure before it runs; ``hold`` keeps the
+    output's lock after the run (see :func:`~find_plugin.procedures.headless.run_headless`)."""
+    from ..io.checked import WriteFailed
     from ..procedures.headless import HeadlessRunError, run_headless
 
     flags = FLAGS
@@ -249,10 +253,14 @@ def _run_job(procedure_cls, kw: dict, args: argparse.Namespace, out: TextIO,
         if made is not None:
             made(procedure)
         path = run_headless(procedure, args.output, progress=not args.quiet,
-                            on_start=(lambda p: on_start(procedure, p)) if on_start else None)
+                            on_start=(lambda p: on_start(procedure, p)) if on_start else None,
+                            hold=hold)
     except HeadlessRunError as exc:  # the run started: its CSV holds the rows so far
         out.write(f"wrote {exc.path}\n")
-        line = describe(procedure, _last_data_row(exc.path))
+        # after a failed write only the error line, which counts the rows on disk: a summary
+        # of the run would count rows that are not in the file
+        line = (None if isinstance(exc.cause, WriteFailed)
+                else describe(procedure, _last_data_row(exc.path)))
         if line:
             out.write(line + "\n")
         out.flush()
@@ -372,114 +380,5 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     return _run_job(TrackProcedure, kw, args, stream or sys.stdout, _describe_track)
 
 
-def add_survey_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``find-plugin survey`` options (``--emitters FILE`` or ``--region``, the drift,
-    search and report options, ``--travel``)."""
-    _add_common(parser, "survey")
-    parser.add_argument("--emitters", default="", metavar="FILE",
-                        help="emitter list CSV name,x_um,y_um,z_um (default: generate a "
-                             "simulated field and write its list next to the output)")
-    d = JOB_DEFAULTS["survey"]
-    parser.add_argument("--trace-periods", type=int, default=d["trace_periods"], metavar="N",
-                        help="dwells of the intensity trace recorded at each focus (0: none; "
-                             f"default {d['trace_periods']})")
-    parser.add_argument("--region", type=_floats((4,), "X0,Y0,X1,Y1 (µm)"), default=None,
-                        metavar="X0,Y0,X1,Y1",
-                        help="scan this region (µm) for the emitters instead of reading a list: "
-                             "the candidates and the coarse map are written next to the output "
-                             "(default: none, the emitter list; a value starting with '-' needs "
-                             "the = form, e.g. --region=-5,0,5,10)")
-    parser.add_argument("--z", type=float, default=None, metavar="Z",
-                        help="focal plane of the region scan in µm (default: the stage's z)")
-    parser.add_argument("--pixel", type=_floats((1, 2), "one or two numbers (µm)"),
-                        default=d["pixel"], metavar="PX[,PY]",
-                        help="pixel of the region scan in µm (default "
-                             + ",".join(f"{v:g}" for v in d["pixel"]) + ")")
-    parser.add_argument("--scan-dwell", type=float, default=d["scan_dwell"], metavar="S",
-                        help=f"dwell per pixel of the region scan in s (default "
-                             f"{d['scan_dwell']:g})")
-    parser.add_argument("--no-follow-drift", action="store_true",
-                        help="do not correct the starts for the drift the survey measures")
-    parser.add_argument("--reference-every", type=float, default=d["reference_every"],
-                        metavar="S", help="re-focus a reference emitter every S seconds "
-                                          "(default 0: never)")
-    parser.add_argument("--no-search", action="store_true",
-                        help="no search around a start without signal")
-    parser.add_argument("--search-budget", type=int, default=d["search_budget"], metavar="N",
-                        help="measurements per search (default 0: automatic)")
-    parser.add_argument("--no-report", action="store_true",
-                        help="do not write the HTML report next to the CSV")
-    parser.add_argument("--travel", type=_floats((2, 6), "LO,HI or X0,X1,Y0,Y1,Z0,Z1 (µm)"),
-                        default=None, metavar="LO,HI",
-                        help="stage travel in µm (LO,HI for every axis, or X0,X1,Y0,Y1,Z0,Z1) "
-                             "to check the emitter list against before connecting (default: "
-                             "none; the connected stage's own limits are always checked)")
-    return parser
-
-
-def _describe_survey(procedure: Procedure, row: dict | None) -> str | None:
-    return getattr(procedure, "summary_text", None)
-
-
-def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
-    """Run a headless survey; an existing survey CSV as ``--output`` is resumed (with the
-    numbered files earlier resumes of it wrote) into a new numbered file."""
-    from ..loops.emitters import read_emitter_list
-    import_experiment()
-    from ..procedures.survey import SurveyProcedure
-
-    out = stream if stream is not None else sys.stdout
-    kw = _procedure_kwargs(args)
-    kw["emitter_file"] = args.emitters
-    if args.trace_periods is not None:
-        kw["trace_periods"] = args.trace_periods
-    if args.region is not None:
-        kw["region"] = ",".join(f"{v:g}" for v in args.region)
-    if args.z is not None:
-        kw["scan_z"] = args.z
-    if args.pixel is not None:
-        kw["scan_pixel_x"], kw["scan_pixel_y"] = (args.pixel * 2)[:2]
-    if args.scan_dwell is not None:
-        kw["scan_dwell"] = args.scan_dwell
-    if args.reference_every is not None:
-        kw["reference_interval"] = args.reference_every
-    if args.search_budget is not None:
-        kw["search_budget"] = args.search_budget
-    kw["follow_drift"] = not args.no_follow_drift
-    kw["search"] = not args.no_search
-    output = Path(args.output)
-    if output.is_file():
-        kw["resume_from"] = str(output)
-
-    def check() -> None:
-        travel = travel_limits(args.travel) if args.travel is not None else None
-        if args.emitters:
-            read_emitter_list(args.emitters, travel)
-
-    def on_start(procedure: Procedure, path: Path) -> None:
-        if not procedure.resumed_files:
-            return
-        files = ", ".join(str(p) for p in procedure.resumed_files)
-        out.write(f"resuming the survey of {files}: {procedure.emitters_done_before} of "
-                  f"{procedure.emitters_total} emitters done; writing {path}\n")
-        out.flush()
-
-    procedures: list[Procedure] = []
-    code = _run_job(SurveyProcedure, kw, args, out, _describe_survey, check=check,
-                    resume_hint=f"rerun the same command (--output {output}) to resume",
-                    on_start=on_start, made=procedures.append)
-    if procedures and code == EXIT_OK:
-        procedure = procedures[0]
-        for path in (procedure.candidates_path, procedure.map_path):
-            if path is not None and Path(path).is_file():
-                out.write(f"wrote {path}\n")
-        if not args.no_report:
-            try:
-                report_path = procedure.write_report()
-            except (OSError, ValueError) as exc:
-                sys.stderr.write(f"warning: no report written: {exc}; try find-plugin report "
-                                 "CSV\n")
-            else:
-                if report_path is not None:
-                    out.write(f"wrote {report_path}\n")
-    return code
+# the survey command lives in its own module (kept importable from here)
+from .survey_command import add_survey_arguments, run_survey_cli  # noqa: E402, F401

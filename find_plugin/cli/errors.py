@@ -28,7 +28,8 @@ EXIT_CODES = {
     EXIT_INTERNAL: "an unexpected error (a bug): rerun with --verbose and report it",
     EXIT_BAD_INPUT: "bad input (a value, an emitter list, --output) or a device that cannot be "
                     "opened; nothing was written",
-    EXIT_HARDWARE_FAULT: "a hardware fault during the run; the CSV holds the rows so far",
+    EXIT_HARDWARE_FAULT: "a hardware fault, or a failed write (a full disk), during the run; the "
+                         "CSV holds the rows so far",
     EXIT_INTERRUPTED: "interrupted (Ctrl-C, SIGTERM or SIGHUP): stopped cleanly, stage halted",
 }
 
@@ -84,11 +85,17 @@ def explain(exc: BaseException, flags: Mapping[str, str] | None = None,
     """
     from ..hardware import HardwareError, OpenError
     from ..instruments.errors import OpenFailed
+    from ..io.checked import WriteFailed
+    from ..io.output_lock import OutputBusy
     from ..loops.emitters import EmitterListError
     from ..procedures.headless import HeadlessRunError, OutputError
     from ..procedures.validation import ParameterError
 
     flags = flags or {}
+    if isinstance(exc, WriteFailed):
+        return Problem(EXIT_HARDWARE_FAULT, one_line(exc.line()))
+    if isinstance(exc, OutputBusy):
+        return Problem(EXIT_BAD_INPUT, one_line(f"{flags.get('output', 'output')} {exc}"))
     if isinstance(exc, HeadlessRunError):
         return _explain_run(exc, flags, resume_hint)
     if isinstance(exc, KeyboardInterrupt):
@@ -124,6 +131,11 @@ def _explain_run(exc, flags: Mapping[str, str], resume_hint: str) -> Problem:
     cause = exc.cause
     if cause is None:
         return Problem(EXIT_INTERNAL, f"run aborted; {where}")
+    from ..io.checked import WriteFailed
+
+    if isinstance(cause, WriteFailed):  # the disk, not the hardware: say which file, what is in it
+        hint = f"; {resume_hint}" if resume_hint else ""
+        return Problem(EXIT_HARDWARE_FAULT, one_line(f"the run stopped: {cause.line()}{hint}"))
     if is_hardware_fault(cause):
         hint = f"; {resume_hint}" if resume_hint else ""
         return Problem(EXIT_HARDWARE_FAULT, one_line(
@@ -180,6 +192,20 @@ def _console_filter(verbose: bool) -> Callable[[logging.LogRecord], bool]:
     return keep
 
 
+class _QuietFileHandler(logging.FileHandler):
+    """A log file whose failed write (a full disk) is one warning line on stderr, once, instead
+    of logging's "--- Logging error ---" traceback for every record."""
+
+    _warned = False
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: N802 - logging's name
+        if not self._warned:
+            self._warned = True
+            exc = sys.exc_info()[1]
+            sys.stderr.write(f"warning: cannot write the log file {self.baseFilename} "
+                             f"({one_line(exc)}); logging to it stopped\n")
+
+
 def configure_logging(verbose: bool = False, log_file: str | Path | None = None,
                       stream: TextIO | None = None) -> Callable[[], None]:
     """Log find-plugin's warnings to ``stream`` (stderr) one line each, errors not (the command
@@ -199,7 +225,7 @@ def configure_logging(verbose: bool = False, log_file: str | Path | None = None,
     handlers: list[logging.Handler] = [console]
     if log_file is not None:
         # opened now, so that a path it cannot be written to is refused at once (OSError)
-        file_handler = logging.FileHandler(log_file, encoding="utf-8")
+        file_handler = _QuietFileHandler(log_file, encoding="utf-8")
         file_handler.setLevel(logging.INFO)
         file_handler.setFormatter(logging.Formatter(
             "%(asctime)s %(levelname)s %(threadName)s %(name)s: %(message)s"))

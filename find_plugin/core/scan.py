@@ -44,6 +44,42 @@ def scan_path(
     return points, (int(n[1]), int(n[0])), x_um, y_um
 
 
+def scan_grid(x0: float, y0: float, x1: float, y1: float, pixel_um
+              ) -> tuple[tuple[int, int], np.ndarray, np.ndarray]:
+    """Return ``(shape, x_um, y_um)`` of :func:`scan_path` without the pixel order (nothing
+    of the region's size is made: the centres of a row and a column only)."""
+    for name, value in (("x0", x0), ("y0", y0), ("x1", x1), ("y1", y1)):
+        if not np.isfinite(float(value)):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+    lo = np.array([x0, y0], dtype=float)
+    hi = np.array([x1, y1], dtype=float)
+    if not (hi[0] > lo[0] and hi[1] > lo[1]):
+        raise ValueError(f"need x0 < x1 and y0 < y1, got {(x0, y0, x1, y1)!r}")
+    pitch = _pixel_pair(pixel_um)
+    n = np.maximum(1, np.ceil((hi - lo) / pitch - 1e-9)).astype(int)
+    centre = (lo + hi) / 2.0
+    x_um = centre[0] + (np.arange(n[0]) - (n[0] - 1) / 2.0) * pitch[0]
+    y_um = centre[1] + (np.arange(n[1]) - (n[1] - 1) / 2.0) * pitch[1]
+    return (int(n[1]), int(n[0])), x_um, y_um
+
+
+#: time per pixel beyond its dwell (s): the one-pixel move, its settling and the count's
+#: round trip (an allowance; see README "Survey options" for what a scan measured)
+PIXEL_OVERHEAD_S = 3e-3
+#: bytes per pixel of the map on disk and in memory: the rate and the time, float64 each
+MAP_BYTES_PER_PIXEL = 16
+
+
+def scan_cost(x0: float, y0: float, x1: float, y1: float, pixel_um, dwell_s: float,
+              overhead_s: float = PIXEL_OVERHEAD_S) -> tuple[tuple[int, int], float, int]:
+    """Return ``(shape, seconds, map_bytes)`` a coarse scan of the region costs: ``shape`` (ny,
+    nx) pixels, the estimated time (s: dwell plus ``overhead_s`` per pixel) and the map's
+    size (bytes). Nothing of the region's size is made."""
+    shape, _, _ = scan_grid(x0, y0, x1, y1, pixel_um)
+    pixels = shape[0] * shape[1]
+    return shape, pixels * (float(dwell_s) + float(overhead_s)), pixels * MAP_BYTES_PER_PIXEL
+
+
 def image_from_scan(values, shape: tuple[int, int]) -> np.ndarray:
     """Return the (ny, nx) image of ``values`` recorded in :func:`scan_path` order."""
     ny, nx = (int(s) for s in shape)

@@ -1,7 +1,9 @@
 """The SR400 as a :class:`~find_plugin.instruments.interfaces.Counter` (counts, counts/s, s).
 
 :func:`open_sr400_counter` opens one from an address and checks that an SR400 answers (the
-backend registry's counter opener); :meth:`SR400Counter.recover` is the SR400 recovery a generic
+backend registry's counter opener; a device that closes the link at once is reported busy, and
+the status and command-error bits an earlier session left set are read and cleared first, see
+:meth:`~.sr400.SR400.connect`); :meth:`SR400Counter.recover` is the SR400 recovery a generic
 recovery layer calls after a communication fault.
 """
 
@@ -12,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from pymeasure.adapters import Adapter
 
+from . import transport
 from .errors import OpenFailed
 from .sr400 import SR400, CounterError, achieved_dwell, open_sr400
 from .transport import Link, LinkWrapper
@@ -77,7 +80,11 @@ def open_sr400_counter(address: str, *, timeout_s: float = 0.2,
     try:
         return SR400Counter(sr400, connect=True)
     except CounterError as exc:
+        busy = transport.peer_closed(sr400.adapter)
         sr400.adapter.close()
+        if busy:
+            raise OpenFailed(address, transport.busy_cause(address),
+                             transport.BUSY_HINT) from exc
         raise OpenFailed(address, f"no valid reply from {address} to the SR400's status query "
                          f"(SS): not an SR400 ({exc})",
                          "is this the counter's address (and not the stage's)?") from exc

@@ -599,11 +599,29 @@ class SR400(Instrument):
         return achieved
 
     def connect(self, dwell_s: float = 0.01) -> float:
-        """Open the session: no RS-232 wait (SW0), then :meth:`configure_counting`.
+        """Open the session: end any line an earlier client left unfinished, read and clear
+        the status byte (``SS`` clears its event bits: a command error or an overflow an
+        earlier session left set would otherwise be blamed on this session's first command;
+        logged when one was set), then no RS-232 wait (SW0) and :meth:`configure_counting`.
 
         Returns the achieved dwell (s)."""
+        self.clear_latched_status()
         self.rs232_wait = 0
         return self.configure_counting(dwell_s)
+
+    def clear_latched_status(self) -> Status:
+        """Terminate a partial line, then read the status byte (which clears its event bits)
+        without raising on them; log the error bits found. Returns the status read."""
+        self.write("")  # a bare terminator ends an unfinished line (the SR400 ignores it)
+        status = self._read_status("connect", raise_errors=False)
+        stale = status & (Status.COMMAND_ERROR | Status.OVERFLOW | Status.RATE_ERROR
+                          | Status.RECALL_ERROR)
+        if stale:
+            log.warning("SR400: cleared the status bits %d an earlier session left set "
+                        "(status byte %d: %s)", int(stale), int(status),
+                        ", ".join(str(b.name).lower().replace("_", " ") for b in Status
+                                  if b in stale))
+        return status
 
     def _wait_data_ready(self, period_s: float, context: str) -> None:
         """Poll SS until data ready, raising on error bits or after period + margin (s)."""

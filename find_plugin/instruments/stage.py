@@ -5,21 +5,28 @@ Which controller axis is x, y or z is configuration (``axis_map``). Positions ar
 (``TMN?``/``TMX?``, via :meth:`PIGCSController.move_all`) but applies no other safety policy.
 
 :func:`open_gcs_stage` opens one from an address and checks that a GCS controller answers
-(the backend registry's stage opener); :meth:`GCSStage.recover` is the GCS recovery a generic
-recovery layer calls after a communication fault.
+(the backend registry's stage opener): a device that closes the link at once is reported busy,
+the error an earlier session left latched is read and cleared (``ERR?``, logged), and a
+controller without the three axes is refused naming the axes found and needed.
+:meth:`GCSStage.recover` is the GCS recovery a generic recovery layer calls after a
+communication fault.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Mapping
 
 import numpy as np
 from pymeasure.adapters import Adapter
 
+from . import transport
 from .errors import OpenFailed
 from .pi_gcs import GCSError, PIGCSController, open_gcs
 from .transport import Link, LinkWrapper
+
+log = logging.getLogger(__name__)
 
 AXIS_NAMES = ("x", "y", "z")
 #: How long :meth:`GCSStage.recover` waits for a late reply after a set command's error check
@@ -146,10 +153,14 @@ class GCSStage:
 
 
 def identify(controller: PIGCSController, address: str) -> str:
-    """Return the controller's ``*IDN?``; OpenFailed when nothing GCS-like answers."""
+    """Return the controller's ``*IDN?``; OpenFailed when nothing GCS-like answers, or when
+    the device closed the link at once (busy: another client holds it)."""
     try:
         idn = str(controller.id)
     except GCSError as exc:
+        if transport.peer_closed(controller.adapter):
+            raise OpenFailed(address, transport.busy_cause(address),
+                             transport.BUSY_HINT) from exc
         raise OpenFailed(address, f"no reply to *IDN? from {address}: not a PI GCS controller",
                          "is this the stage's address (and not the counter's)?") from exc
     if "PI" not in idn and "Physik" not in idn:
@@ -165,10 +176,36 @@ def open_gcs_stage(address: str, *, timeout_s: float = 0.2, wrap_link: LinkWrapp
     controller = open_gcs(address, timeout_s=timeout_s, wrap_link=wrap_link, **kwargs)
     try:
         identify(controller, address)
+        clear_latched_error(controller, address)
+        stage = GCSStage(controller, axis_map=axis_map)
+        check_axes(stage, address)
     except BaseException:
         controller.adapter.close()
         raise
-    return GCSStage(controller, axis_map=axis_map)
+    return stage
+
+
+def clear_latched_error(controller: PIGCSController, address: str) -> int:
+    """Read and clear the error an earlier session left latched (``ERR?``), so that it is not
+    blamed on this run's first command; log it when there was one. Returns the code."""
+    code = int(controller.error)
+    if code:
+        log.warning("stage %s: cleared the error %d an earlier session left latched (ERR?)",
+                    address, code)
+    return code
+
+
+def check_axes(stage: GCSStage, address: str) -> None:
+    """Check that the controller has the three axes the run needs (``SAI?``); OpenFailed
+    naming the axes found and the axes needed otherwise."""
+    known = tuple(stage.controller.connect())
+    missing = [a for a in stage.axis_ids if a not in known]
+    if missing:
+        found = ", ".join(known) or "none"
+        needed = ", ".join(f"{n} on axis {a}" for n, a in stage.axis_map.items())
+        raise OpenFailed(address, f"the controller at {address} has {len(known)} "
+                         f"ax{'i' if len(known) == 1 else 'e'}s ({found}) but the run needs 3 "
+                         f"({needed})", "give the address of the XYZ controller")
 
 
 def gcs_stage_on(adapter: Adapter, *, name: str = "PI GCS 2.0 controller",

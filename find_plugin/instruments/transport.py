@@ -128,6 +128,32 @@ def open_serial(address: str, *, timeout_s: float, baudrate: int = 9600, bytesiz
     return port
 
 
+def peer_closed(adapter: Any) -> bool:
+    """Return whether the far end of ``adapter``'s TCP link has closed it (end of file waiting
+    to be read): a device that serves one client at a time turns a second one away like this.
+    False for any other link (serial, VISA) or when that cannot be told."""
+    connection = getattr(adapter, "connection", None)
+    sock = getattr(connection, "_socket", None)
+    if not isinstance(sock, socket.socket):
+        return False
+    try:
+        return sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) == b""
+    except BlockingIOError:
+        return False
+    except OSError:  # reset by the peer: closed as well
+        return True
+
+
+def busy_cause(address: str) -> str:
+    """Return what a user is told when the device at ``address`` closed the link at once
+    (:func:`peer_closed`)."""
+    return (f"the device at {address} is busy: it closed the connection at once without "
+            "answering (another program, or another find-plugin run, holds its link)")
+
+
+BUSY_HINT = "it serves one client at a time: close that program or its connection first"
+
+
 def require_visa() -> None:
     """Raise OpenFailed when no VISA implementation for Python (pyvisa-py) is installed."""
     if importlib.util.find_spec("pyvisa_py") is None:

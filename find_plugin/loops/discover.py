@@ -22,6 +22,7 @@ Positions in µm, rates in counts/s, times in s.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -33,8 +34,10 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.discovery import Candidate, Discovery, find_candidates
-from ..core.scan import scan_path
+from ..core.scan import scan_grid
 from ..instruments.interfaces import Counter, Stage
+from ..io.checked import atomic_path, write_atomic
+from ..io.map_stream import MapSpool
 from . import columns as C
 from .emitters import EmitterTarget
 from .safety import SafeCounter, SafeStage, halt_quietly
@@ -42,6 +45,8 @@ from .safety import SafeCounter, SafeStage, halt_quietly
 log = logging.getLogger(__name__)
 
 DEFAULT_PIXEL_UM = (0.30, 0.25)
+#: the map's key saying whether the scan was complete (False: stopped, only the rows reached)
+MAP_COMPLETE = "complete"
 DEFAULT_DWELL_S = 1.5e-3
 
 
@@ -143,18 +148,23 @@ def coarse_scan(
     should_stop: Callable[[], bool] = lambda: False,
     on_line: Callable[[int, float, np.ndarray], object] | None = None,
     clock=None,
+    arrays_for: Callable[[tuple[int, int]], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> CoarseScan:
     """Scan ``region_um`` = (X0, Y0, X1, Y1) µm at the plane ``z_um`` (default: the stage's
     current z target) with ``pixel_um`` pixels (µm, scalar or (px, py)), one ``dwell_s`` (s)
     count each; see the module docstring. ``on_line(j, y_um, rates_cps)`` is called after each
     row with its rates in increasing x. Raises ValueError naming the field for bad input or a
     region outside the travel, before any motion; a detector overload halts and propagates.
+    ``arrays_for(shape)`` returns the (image, times) arrays to fill (NaN; e.g. memory maps on
+    disk, :class:`~find_plugin.io.map_stream.MapSpool`); the pixels are visited row by row,
+    nothing of the region's size is made in memory beyond them. A stopped scan keeps only the
+    rows it reached (``complete`` False).
     """
     x0, y0, x1, y1 = check_region(region_um)
     dwell = float(dwell_s)
     if not (math.isfinite(dwell) and dwell > 0):
         raise ValueError(f"dwell_s must be > 0 s, got {dwell_s!r}")
-    points, shape, x, y = scan_path(x0, y0, x1, y1, pixel_um)
+    shape, x, y = scan_grid(x0, y0, x1, y1, pixel_um)
     pitch = np.array([x[1] - x[0] if x.size > 1 else 0.0, y[1] - y[0] if y.size > 1 else 0.0])
     if shape[0] < 2 or shape[1] < 2:
         raise ValueError(f"pixel_um {pixel_um!r} is too coarse for the region: at least 2 x 2 "
@@ -173,37 +183,42 @@ def coarse_scan(
     safe_counter = SafeCounter(counter, max_rate_cps)
     now = clock.now if clock is not None else time.monotonic
     ny, nx = shape
-    image = np.full(shape, np.nan)
-    times = np.full(shape, np.nan)
-    first = np.array([points[0, 0], points[0, 1], z])
+    if arrays_for is not None:
+        image, times = arrays_for(shape)
+    else:
+        image, times = np.full(shape, np.nan), np.full(shape, np.nan)
+    first = np.array([x[0], y[0], z])
     if not transit.travel_to_um(first, should_stop, settle_timeout_s):
         halt_quietly(transit)
-        return CoarseScan(image, x, y, z, dwell, times, now(), 0.0, False)
+        return CoarseScan(image[:0], x, y[:0], z, dwell, times[:0], now(), 0.0, False)
     box_lo = np.array([x[0], y[0], z])
     box_hi = np.array([x[-1], y[-1], z])
     scan = SafeStage(transit, box_lo, box_hi, cap, safe_position_um=first)
     t_start = now()
     complete = True
+    rows = 0  # rows reached
     try:
-        for k, (px, py) in enumerate(points):
-            if should_stop():
-                complete = False
-                halt_quietly(scan)
+        for j in range(ny):
+            columns = range(nx) if j % 2 == 0 else range(nx - 1, -1, -1)
+            for i in columns:
+                if should_stop() or not scan.travel_to_um((x[i], y[j], z), should_stop,
+                                                          settle_timeout_s):
+                    complete = False
+                    halt_quietly(scan)
+                    break
+                rows = j + 1
+                t = now()
+                image[j, i] = safe_counter.rate_cps(dwell)
+                times[j, i] = 0.5 * (t + now()) - t_start
+            if not complete:
                 break
-            if not scan.travel_to_um((px, py, z), should_stop, settle_timeout_s):
-                complete = False
-                halt_quietly(scan)
-                break
-            j, col = divmod(k, nx)
-            i = col if j % 2 == 0 else nx - 1 - col
-            t = now()
-            image[j, i] = safe_counter.rate_cps(dwell)
-            times[j, i] = 0.5 * (t + now()) - t_start
-            if col == nx - 1 and on_line is not None:
-                on_line(j, float(y[j]), image[j].copy())
+            if on_line is not None:
+                on_line(j, float(y[j]), np.array(image[j]))
     except BaseException:
         halt_quietly(scan)
         raise
+    if not complete:  # keep only what was scanned
+        image, times, y = image[:rows], times[:rows], y[:rows]
     duration = now() - t_start
     log.info("coarse scan of %s µm at z %.3f µm: %d x %d pixels in %.1f s%s",
              [x0, y0, x1, y1], z, nx, ny, duration, "" if complete else " (stopped)")
@@ -266,13 +281,19 @@ def discover(
     ``band_um``). The map and the candidate list are written to ``map_path`` / ``candidates_path``
     when given (also for a stopped scan: the map, with NaN where not scanned).
     """
-    scan = coarse_scan(stage, counter, region_um, z_um=z_um, pixel_um=pixel_um,
-                       dwell_s=dwell_s, transit_step_um=transit_step_um,
-                       max_rate_cps=max_rate_cps, settle_timeout_s=settle_timeout_s,
-                       should_stop=should_stop, on_line=on_line, clock=clock)
-    result = DiscoveryResult(scan, None)
-    if map_path is not None:
-        result.map_path = write_map(map_path, scan)
+    with contextlib.ExitStack() as spool:
+        def on_disk(shape):  # the map's arrays on disk beside the map (bounded memory)
+            arrays = spool.enter_context(MapSpool(map_path, shape)).arrays
+            return arrays["image"], arrays["times"]
+
+        scan = coarse_scan(stage, counter, region_um, z_um=z_um, pixel_um=pixel_um,
+                           dwell_s=dwell_s, transit_step_um=transit_step_um,
+                           max_rate_cps=max_rate_cps, settle_timeout_s=settle_timeout_s,
+                           should_stop=should_stop, on_line=on_line, clock=clock,
+                           arrays_for=on_disk if map_path is not None else None)
+        result = DiscoveryResult(scan, None)
+        if map_path is not None:
+            result.map_path = write_map(map_path, scan)
     if not scan.complete:
         log.info("discovery: %s", result.summary())
         return result
@@ -289,7 +310,8 @@ def discover(
     for rank, k in enumerate(order, start=1):
         c = cands[k]
         name = f"{name_prefix}{rank:0{width}d}"
-        result.targets.append(EmitterTarget(name, (c.x_um, c.y_um, scan.z_um), rank))
+        result.targets.append(EmitterTarget(name, (c.x_um, c.y_um, scan.z_um), rank,
+                                            close_pair=bool(c.close_pair)))
         result.candidates.append(c)
         result.listed_times_s[name] = scan.start_time_s + float(t_peak[k])
     if candidates_path is not None:
@@ -300,13 +322,14 @@ def discover(
 
 def write_map(path: str | Path, scan: CoarseScan) -> Path:
     """Write the coarse map as ``.npz`` (see :mod:`.columns`: image, axes, scan time, plane,
-    dwell, pixel times) and return its path."""
+    dwell, pixel times; :data:`MAP_COMPLETE` False for a stopped scan, which holds only the rows
+    it reached) whole or not at all, and return its path."""
     path = Path(path)
-    with path.open("wb") as fh:  # np.savez on a path would append ".npz"
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:  # whole or not at all
         np.savez(fh, **{C.MAP_IMAGE: scan.image_cps, C.MAP_X: scan.x_um, C.MAP_Y: scan.y_um,
                         C.MAP_SCAN_TIME: np.float64(scan.scan_time_s),
                         C.MAP_Z: np.float64(scan.z_um), C.MAP_DWELL: np.float64(scan.dwell_s),
-                        C.MAP_TIMES: scan.times_s})
+                        C.MAP_TIMES: scan.times_s, MAP_COMPLETE: np.bool_(scan.complete)})
     return path
 
 
@@ -323,5 +346,4 @@ def write_candidates(path: str | Path, result: DiscoveryResult) -> Path:
             f"{t.name},{x:.6f},{y:.6f},{z:.6f},{c.rate_cps:.6g},{int(c.edge)},"
             f"{int(c.close_pair)},{c.significance:.4g},{c.x_err_um:.4g},{c.y_err_um:.4g},"
             f"{result.listed_times_s[t.name] - start:.6g}")
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
+    return write_atomic(path, "\n".join(lines) + "\n")  # whole or not at all

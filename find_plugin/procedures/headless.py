@@ -9,7 +9,16 @@ something is wrong:
    open the hardware, check positions against the stage travel; each failure raises its own
    one-line error and closes what was opened);
 3. only then makes the fresh CSV (a new file: PyMeasure silently reloads an existing one
-   instead of writing) and runs a Worker, polling it (a bare ``Worker.join()`` aborts the run).
+   instead of writing; :func:`~.output_files.create_results` gives it a name no other run
+   gets) and runs a Worker, polling it (a bare ``Worker.join()`` aborts the run).
+
+One writer per output: a file output's lock (:func:`~.output_files.lock_output`,
+``<output>.lock``) is taken before step 2 and held until the run ends (or, with ``hold``, until
+the caller has written its side files): a second run on it is refused with
+:class:`~find_plugin.io.output_lock.OutputBusy` naming the holder. Every row is written and
+checked on its own (:class:`~.output_files.CheckedRows`): a failed write (a full disk) stops the
+run, and :class:`HeadlessRunError` carries the :class:`~find_plugin.io.checked.WriteFailed`
+(the file and the rows safely on disk) as its ``cause``.
 
 Ctrl-C, SIGTERM and SIGHUP stop the run cleanly (like the window's Abort: the procedure halts
 the stage and writes its summary row); :class:`HeadlessRunError` then says which signal. The
@@ -33,10 +42,11 @@ from typing import TextIO
 
 from pymeasure.experiment import Procedure, Results, Worker, unique_filename
 
-log = logging.getLogger(__name__)
+from ..io.checked import WriteFailed
+from .output_files import PREFIX as _PREFIX
+from .output_files import CheckedRows, create_results, lock_output
 
-_PREFIX = {"FocusProcedure": "focus_", "TrackProcedure": "track_",
-           "SurveyProcedure": "survey_"}
+log = logging.getLogger(__name__)
 
 #: Signals that stop a headless run cleanly, like Ctrl-C (a service manager, a closed terminal).
 STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP")
@@ -150,13 +160,39 @@ def _bar(fraction: float, width: int = 30) -> str:
 
 
 class _Worker(Worker):
-    """PyMeasure's Worker, keeping the exception that failed the run (``error``)."""
+    """PyMeasure's Worker, keeping the exception that failed the run (``error``), writing each
+    row itself through :class:`CheckedRows` (PyMeasure's Recorder would log a failed write as a
+    traceback and carry on) and stopping the run at the first failed write (``rows.failed``)."""
 
     error: BaseException | None = None
+    rows: CheckedRows | None = None
+
+    def handle_record(self, record) -> None:
+        if self.rows is None:
+            self.rows = CheckedRows(self.results.data_filename,
+                                    on_failure=lambda exc: self.stop())
+        self.rows.write(self.results.formatter.format(record))
 
     def handle_error(self) -> None:
         self.error = sys.exc_info()[1]
         super().handle_error()
+
+    def shutdown(self) -> None:
+        try:
+            super().shutdown()
+        except WriteFailed as exc:  # a row written while the procedure shut down
+            self.error = self.error or exc
+            self.update_status(Procedure.FAILED)
+            self.recorder.stop()
+            self.monitor_queue.put(None)
+        finally:
+            if self.rows is not None:
+                self.rows.close()
+
+    @property
+    def write_failed(self) -> WriteFailed | None:
+        """Get the failed write that stopped the run, if any."""
+        return self.rows.failed if self.rows is not None else None
 
 
 def _raise_interrupted(signum, frame) -> None:
@@ -180,17 +216,13 @@ def stop_signals_interrupt() -> Iterator[None]:
             signal.signal(signum, handler)
 
 
-def _make_results(procedure: Procedure, output: str | Path) -> Results:
-    """Create the fresh CSV (after prepare()); OutputError when the system refuses it (a
-    partly written file is removed: it was new)."""
-    path = None
+def _make_results(procedure: Procedure, output: str | Path,
+                  stack: contextlib.ExitStack) -> Results:
+    """Create the fresh CSV (after prepare()); OutputError when the system refuses it (no
+    partial file is left: it is written under a temporary name first)."""
     try:
-        path = fresh_output_path(output, procedure)
-        procedure.output_path = path
-        return Results(procedure, str(path))
+        return create_results(procedure, output, stack)
     except OSError as exc:
-        if path is not None and path.is_file():
-            path.unlink()
         where = Path(exc.filename).parent if getattr(exc, "filename", None) else output
         raise OutputError(output, f"cannot create a file in {where} ({exc.strerror or exc})",
                           "choose another path") from None
@@ -199,7 +231,8 @@ def _make_results(procedure: Procedure, output: str | Path) -> Results:
 def run_headless(procedure: Procedure, output: str | Path, progress: bool = True,
                  stream: TextIO | None = None, timeout_s: float | None = None,
                  stop_after_s: float | None = None,
-                 on_start: Callable[[Path], object] | None = None) -> Path:
+                 on_start: Callable[[Path], object] | None = None,
+                 hold: contextlib.ExitStack | None = None) -> Path:
     """Run ``procedure`` in a PyMeasure Worker, writing a fresh CSV under ``output``.
 
     Before any file is made: :func:`check_output`, then ``procedure.prepare()`` if it has one
@@ -209,25 +242,34 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
     run FAILED or was ABORTED (the CSV stays valid). ``timeout_s`` aborts a run that takes
     longer (wall clock, s); ``stop_after_s`` requests a clean stop after that many wall-clock
     seconds (like the window's Abort). Ctrl-C, SIGTERM and SIGHUP stop the run cleanly.
+    The output's locks are held until the run ends, or in ``hold`` (until the caller closes
+    it: e.g. after writing a report beside the CSV); OutputBusy when another run holds them.
     """
     stream = stream if stream is not None else sys.stderr
     check_output(output)
-    with stop_signals_interrupt():
-        prepare = getattr(procedure, "prepare", None)
-        if callable(prepare):
-            prepare()
-        try:
-            results = _make_results(procedure, output)
-        except BaseException:
-            release = getattr(procedure, "release_hardware", None)
-            if callable(release):
-                release()
-            raise
-        path = Path(procedure.output_path)
-        worker = _Worker(results)
-        worker.start()
-        signal_name = _wait(worker, procedure, progress, stream, timeout_s, stop_after_s,
-                            (lambda: on_start(path)) if on_start is not None else None)
+    with contextlib.ExitStack() as own:
+        stack = hold if hold is not None else own
+        with stop_signals_interrupt():
+            lock_output(output, stack)
+            prepare = getattr(procedure, "prepare", None)
+            if callable(prepare):
+                prepare()
+            try:
+                results = _make_results(procedure, output, stack)
+            except BaseException:
+                release = getattr(procedure, "release_hardware", None)
+                if callable(release):
+                    release()
+                raise
+            path = Path(procedure.output_path)
+            worker = _Worker(results)
+            worker.start()
+            signal_name = _wait(worker, procedure, progress, stream, timeout_s, stop_after_s,
+                                (lambda: on_start(path)) if on_start is not None else None)
+    failed = worker.write_failed
+    if failed is not None:
+        raise HeadlessRunError(f"run stopped: {failed.line()}", path, Procedure.FAILED,
+                               cause=failed, signal_name=None)
     status = procedure.status
     if status != Procedure.FINISHED:
         strings = getattr(Procedure, "STATUS_STRINGS", {})

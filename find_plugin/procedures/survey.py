@@ -35,6 +35,8 @@ from pymeasure.experiment import (
 )
 
 from ..core import Calibration
+from ..core.scan import scan_cost
+from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
 from ..loops.discover import (
     DEFAULT_DWELL_S,
@@ -46,6 +48,7 @@ from ..loops.discover import (
 from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
 from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
+from .resume_check import ResumeMismatch, check_resumable
 from .validation import AutoFloatParameter, AutoIntegerParameter, ParameterError
 
 log = logging.getLogger(__name__)
@@ -88,6 +91,25 @@ def read_resume_rows(paths: list[Path]) -> list[dict]:
                 seen.add(row[C.NAME])
                 rows.append(row)
     return rows
+
+
+#: the default limit of a region scan's estimated time (h)
+MAX_SCAN_HOURS = 2.0
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _size(n_bytes: float) -> str:
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.1f} {unit}"
+    return f"{n_bytes:.0f} B"
 
 
 def parse_region(text: str) -> tuple[float, float, float, float] | None:
@@ -133,6 +155,9 @@ class SurveyProcedure(FindProcedure):
                                   minimum=0.01, maximum=10.0)
     scan_dwell = FloatParameter("Scan dwell", units="s", default=DEFAULT_DWELL_S, minimum=1e-5,
                                 maximum=10.0)
+    max_scan_hours = FloatParameter("Max scan hours", units="h", default=MAX_SCAN_HOURS,
+                                    minimum=1e-4, maximum=1e4,
+                                    description="refuse a region scan estimated to take longer")
     follow_drift = BooleanParameter("Follow drift", default=True)
     reference_interval = AutoFloatParameter("Reference interval", units="s", default=0.0,
                                             minimum=0.0, maximum=1e6, auto_value=0.0,
@@ -167,6 +192,7 @@ class SurveyProcedure(FindProcedure):
         self.candidates_path: Path | None = None
         self.discovery = None
         self.measured_background_cps: float | None = None  # from a region's coarse map
+        self.scan_estimate: str | None = None  # the region scan's cost, one line
 
     def _validate_more(self) -> None:
         """The emitter list (when given) reads cleanly; "Resume from" is a survey CSV."""
@@ -177,6 +203,7 @@ class SurveyProcedure(FindProcedure):
                                  "empty when an emitter list is given (give one of the two)")
         if region is not None:
             self.region_um = region
+            self._check_scan_cost()
         elif listed:
             parse_check = read_emitter_list(listed)  # EmitterListError: line and field
             if not parse_check:  # pragma: no cover - read_emitter_list refuses empty lists
@@ -203,6 +230,14 @@ class SurveyProcedure(FindProcedure):
         assert self.hardware is not None
         previous = str(self.resume_from).strip()
         self.resumed_files = resume_family(previous) if previous else []
+        for path in self.resumed_files:  # columns, units, parameters: refused before any file
+            try:
+                check_resumable(path, self)
+            except ResumeMismatch as exc:
+                raise ParameterError("resume_from", "Resume from", str(path),
+                                     f"a CSV of this same survey, but {exc.why}; resume with "
+                                     "the options it was run with, or write to another "
+                                     "output") from None
         self.previous_rows = read_resume_rows(self.resumed_files)
         listed = str(self.emitter_file).strip()
         if self.region_um is not None:
@@ -246,6 +281,23 @@ class SurveyProcedure(FindProcedure):
         return (dataclasses.replace(cal, background_cps=self.measured_background_cps),
                 {**sources, "background": "the coarse map"})
 
+    def _check_scan_cost(self) -> None:
+        """Estimate the coarse scan (pixels, time, map size: :attr:`scan_estimate`, one line)
+        and refuse it above ``Max scan hours`` (ParameterError naming the region), before any
+        hardware is opened."""
+        assert self.region_um is not None
+        pixel = (float(self.scan_pixel_x), float(self.scan_pixel_y))
+        (ny, nx), seconds, size = scan_cost(*self.region_um, pixel, float(self.scan_dwell))
+        self.scan_estimate = (f"region scan of {nx} x {ny} = {nx * ny:,} pixels "
+                              f"({pixel[0]:g} x {pixel[1]:g} µm, {float(self.scan_dwell):g} s "
+                              f"dwell): estimated {_duration(seconds)}, map {_size(size)}")
+        limit = float(self.max_scan_hours)
+        if seconds > limit * 3600.0:
+            raise ParameterError("region", "Region", str(self.region),
+                                 f"a scan of at most {limit:g} h (Max scan hours): this "
+                                 f"{self.scan_estimate}; use a coarser pixel, a smaller "
+                                 "region or a larger Max scan hours")
+
     def _check_region(self) -> None:
         """The region's corners (and the scan plane) lie inside the opened stage's travel."""
         assert self.region_um is not None
@@ -287,7 +339,7 @@ class SurveyProcedure(FindProcedure):
         super().startup()
         if self._generated_text is not None:
             self.generated_list = self._generated_list_path()
-            self.generated_list.write_text(self._generated_text, encoding="utf-8")
+            write_atomic(self.generated_list, self._generated_text)
             self.emitter_list_used = str(self.generated_list)
 
     def _generated_list_path(self) -> Path:
@@ -332,15 +384,24 @@ class SurveyProcedure(FindProcedure):
     def write_report(self) -> Path | None:
         """Write the HTML report next to the output CSV (with the coarse map and candidates of
         a region survey) and return its path; None without an output CSV."""
-        from ..reports.survey_report import write_survey_report
+        from ..reports.survey_report import default_report_path, write_survey_report
 
         if self.output_path is None or not Path(self.output_path).is_file():
             return None
         has_map = self.map_path is not None and Path(self.map_path).is_file()
         has_list = self.candidates_path is not None and Path(self.candidates_path).is_file()
-        return write_survey_report(self.output_path,
-                                   map_path=self.map_path if has_map else None,
-                                   candidates_path=self.candidates_path if has_list else None)
+        out = default_report_path(self.output_path)
+        with atomic_path(out) as tmp:  # whole or not at all (WriteFailed; no partial file)
+            try:
+                write_survey_report(self.output_path, out_path=tmp,
+                                    map_path=self.map_path if has_map else None,
+                                    candidates_path=self.candidates_path if has_list else None)
+            except ValueError as exc:  # the report's own write failed: raise its OSError
+                cause = exc.__context__
+                if isinstance(cause, OSError) and "cannot write the report" in str(exc):
+                    raise cause from None
+                raise
+        return out
 
     def execute(self) -> None:
         """Copy the resumed rows, then run survey.survey() on the remaining emitters."""
