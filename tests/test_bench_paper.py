@@ -45,18 +45,29 @@ def test_survey_isotropic_and_anisotropic():
     assert 0.80 <= aniso <= 0.97
 
 
+def rows_where(rows: list[dict], expected: int, **match) -> list[dict]:
+    """Return the rows whose fields equal ``match`` (a callable value: a test of the field),
+    insisting there are ``expected`` of them: a renamed row or column fails, never passes."""
+    def fits(row, key, want):
+        assert key in row, f"no column {key!r} in {sorted(row)}"
+        return want(row[key]) if callable(want) else row[key] == want
+
+    chosen = [r for r in rows if all(fits(r, k, v) for k, v in match.items())]
+    assert len(chosen) == expected, (match, len(chosen), rows)
+    return chosen
+
+
 def test_tracking_holds_intensity_under_drift():
     rows = paper.track_table(300, np.random.default_rng(303), iterations=300)
-    for row in rows:
-        if row["size (sigma/iteration)"] <= 0.03:
-            assert row["mean intensity"] >= 0.98, row
+    # no drift, and random walk / constant velocity of 0.01 and 0.03 sigma per iteration
+    for row in rows_where(rows, 5, **{"size (sigma/iteration)": lambda s: s <= 0.03}):
+        assert row["mean intensity"] >= 0.98, row
 
 
 def test_force_table_monte_carlo_agrees():
     rows = paper.force_table(20_000, np.random.default_rng(404))
-    for row in rows:
-        if row["table"] == "monte-carlo":
-            assert row["deviation / (3 s.e. + 2 %)"] <= 1.0, row
+    for row in rows_where(rows, 7, table="monte-carlo"):
+        assert row["deviation / (3 s.e. + 2 %)"] <= 1.0, row
 
 
 def test_bench_paper_command_writes_json(tmp_path):
@@ -71,6 +82,7 @@ def test_bench_paper_command_writes_json(tmp_path):
     # the JSON holds the figures the tables print, and they say what the paper says (quick
     # run: N = 1000 per SNR, so the 3-sigma binomial floor of a 100 % rate is ~99 %)
     by_snr = {row["SNR"]: row for row in data["snr"]}
+    assert {1, 5, 20} <= set(by_snr), sorted(by_snr)
     n = data["N"]["snr"]
     fig3e = proc.stdout.split("Fig. 3e", 1)[1].splitlines()
     for snr, row in by_snr.items():
@@ -79,7 +91,7 @@ def test_bench_paper_command_writes_json(tmp_path):
     assert by_snr[5]["t_focus median"] <= 3
     assert by_snr[5]["success within 60"] >= 1 - 3 * math.sqrt(0.01 * 0.99 / n) - 0.01
     assert by_snr[20]["t_focus median"] <= 2
-    optimum = [row for row in data["force"] if row["table"] == "optimum"]
+    optimum = rows_where(data["force"], 5, table="optimum")  # SNR 1, 5, 20, 26, 100
     assert all(1.0 <= row["delta*"] <= 1.07 for row in optimum)  # the paper's delta_opt 1.03
     # the survey's design learning rate (SNR 10): the paper's 1.48
     assert data["survey"][0]["lambda design"] == pytest.approx(1.48, abs=0.005)
