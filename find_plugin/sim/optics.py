@@ -16,7 +16,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from .sample import PAPER_SIGMA_UM
+from ..core.calibration import PAPER_SIGMA_UM
 from .vectorial import INSTALL_HINT, PSFUnavailable, VectorialConfocalPSF
 
 __all__ = ["DEFAULT_PSF", "INSTALL_HINT", "PSF_PRESETS", "GaussianPSF", "PSFModel",
