@@ -80,6 +80,23 @@ def test_a_scheme_is_any_rfc_3986_scheme():
         backends._register("laser", "ni-daqmx", "nidaq:open", "refused")
 
 
+def test_installed_backends_are_registered_by_role_and_scheme_without_an_import(caplog):
+    from importlib import metadata
+
+    group = backends.ENTRY_POINT_GROUP
+    try:
+        backends._add_entry_point(metadata.EntryPoint("counter.tc-x", "no_such_mod:open", group))
+        backends._add_entry_point(metadata.EntryPoint("laser.tc-x", "no_such_mod:open", group))
+        backends._add_entry_point(metadata.EntryPoint("stage.socket", "no_such_mod:open", group))
+        backend = backends.backend_for("counter", "tc-x://a")
+        assert backend.opener == "no_such_mod:open"  # a string: imported only when opened
+        assert "tc-x" not in backends.schemes("stage")
+        assert backends.backend_for("stage", "socket://h:1").opener != "no_such_mod:open"
+        assert "name it <role>.<scheme>" in caplog.text and "already registered" in caplog.text
+    finally:
+        backends.unregister("counter", "tc-x")
+
+
 def test_addresses_are_checked_by_scheme_before_anything_opens(sample_backend):
     assert check_address("--counter", "sample://x", "counter") == "sample://x"
     with pytest.raises(HardwareError, match="--stage 'sample://x': no stage backend for sample"):

@@ -153,3 +153,29 @@ def test_the_declared_traits_are_what_the_built_method_does(name):
     else:
         make_method(name, Knowledge(snr=10.0))
     assert not (info.needs_snr and info.needs_photons)
+
+
+def test_an_installed_method_that_does_not_load_is_named_with_the_reason(caplog):
+    """An entry point whose module fails to import, or registers nothing under its name, is
+    left out with a warning; asking for it says why (the other methods still work)."""
+    from importlib import metadata
+
+    from find_plugin.core.methods import registry
+
+    group = registry.ENTRY_POINT_GROUP
+    entries = [metadata.EntryPoint("broken", "no_such_module_for_find_plugin", group),
+               metadata.EntryPoint("silent", "json", group),
+               metadata.EntryPoint("paper", "json", group)]
+    try:
+        for entry in entries:
+            registry._load_entry_point(entry)
+        why = registry.unavailable_methods()
+        assert "failed to load" in why["broken"] and "registered no method" in why["silent"]
+        with pytest.raises(ValueError, match=r"'broken' is installed but its entry point "
+                                             "no_such_module_for_find_plugin failed to load"):
+            method_info("broken")
+        assert method_info("paper").origin == "find_plugin.core.methods.paper"  # not replaced
+        assert "already registered" in caplog.text
+    finally:
+        registry._BROKEN.pop("broken", None)
+        registry._BROKEN.pop("silent", None)
