@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..core import Calibration, TargetZone
-from ..core.methods import DEFAULT_METHOD
+from ..core.methods import DEFAULT_METHOD, FALLBACK_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..core.verification import CONFIRMED
 from ..instruments.interfaces import Counter, Stage
@@ -344,8 +344,9 @@ class _FocusRun:
     def _check_fit(self, loop: FindLoop) -> FindLoop:
         """Return the loop to go on with: after a model-based method's fit stopped describing
         the counts (:meth:`~find_plugin.core.methods.Method.fit_conflict`, e.g. a wrong
-        calibration), FiND-6 ("paper") from the focus position with the rest of the budget
-        in measurements, recorded as ``fallback``."""
+        calibration), the model-free :data:`~find_plugin.core.methods.FALLBACK_METHOD` (FiND-6)
+        from the focus position with the rest of the budget in measurements, recorded as
+        ``fallback``."""
         conflict = loop.method.fit_conflict()
         if not conflict or not conflict[0]:
             return loop
@@ -354,7 +355,7 @@ class _FocusRun:
         centre = loop.centre_um()
         per_iteration = loop.focuser.measurements_per_iteration
         left = max(0, (self.max_iterations - self.iteration) * per_iteration)
-        new = rig.loop(centre, rig.params.with_method("paper", rig.calibration))
+        new = rig.loop(centre, rig.params.with_method(FALLBACK_METHOD, rig.calibration))
         new.measurements = loop.measurements
         new.measured_um = loop.measured_um
         self.max_iterations = self.iteration + max(1, left // PAPER_ITERATION_MEASUREMENTS)

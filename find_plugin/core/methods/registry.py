@@ -47,6 +47,10 @@ DEFAULT_METHOD = "ml-placed"
 #: is not (yet) the default.
 DEFAULT_TRACKING_METHOD = "paper"
 
+#: The model-free method a model-based run continues with when its fit contradicts the
+#: calibration (:meth:`Method.fit_conflict`): FiND-6 needs no PSF model.
+FALLBACK_METHOD = "paper"
+
 #: The built-in methods' modules (in this package), in the order the registry lists them.
 BUILTIN_MODULES = ("paper", "tetrahedral", "lock_in", "shot_noise", "ml_six", "ml_four",
                    "ml_placed", "kalman_tracker")
