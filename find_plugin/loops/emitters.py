@@ -14,6 +14,7 @@ import csv
 import io
 import math
 import re
+import stat
 import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +38,7 @@ class EmitterListError(ValueError):
         super().__init__(f"{path}: {where}, field {field!r}: {message}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class EmitterTarget:
     """A named coarse emitter position (µm) to survey."""
 
@@ -63,8 +64,15 @@ def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
     duplicate name, position outside travel, no emitters).
     """
     label = str(path)
+    key = _cache_key(path)
+    if key is not None and _LAST_READ.get("key") == key:  # e.g. a pipe, read once already
+        targets = _LAST_READ["targets"]
+        if limits_um is not None:
+            check_in_travel(targets, limits_um, label)
+        return list(targets)
     try:
-        text = Path(path).read_text(encoding="utf-8-sig")
+        with open(path, encoding="utf-8-sig", newline="") as fh:  # streamed, line by line
+            targets = _parse_records(_iter_records(_lines(fh, label), label), None, label)
     except FileNotFoundError:
         raise EmitterListError(label, 0, "file", "no such file") from None
     except UnicodeDecodeError as exc:
@@ -72,7 +80,50 @@ def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
     except OSError as exc:  # a directory, no permission, an I/O error
         raise EmitterListError(label, 0, "file",
                                f"cannot be read ({exc.strerror or exc})") from None
-    return parse_emitter_list(text, limits_um, label)
+    key = _cache_key(path)  # after the read: a pipe's times change as it is read
+    if key is not None:
+        _LAST_READ.clear()
+        _LAST_READ.update(key=key, targets=targets)
+    if limits_um is not None:
+        check_in_travel(targets, limits_um, label)
+    return list(targets)
+
+
+#: the last list read (a pipe can be read only once: its later reads are served from here)
+_LAST_READ: dict = {}
+
+
+def _cache_key(path: str | Path) -> tuple | None:
+    """Return what identifies the list at ``path`` as read (None: do not keep it)."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return None
+    if not stat.S_ISREG(st.st_mode):  # a pipe: the same one (it cannot be read twice)
+        return (str(path), st.st_dev, st.st_ino, st.st_mode)
+    return (str(path), st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size, st.st_mode)
+
+
+def check_in_travel(targets: list[EmitterTarget], limits_um, label: str) -> None:
+    """Refuse (EmitterListError naming the line and field) a target outside ``limits_um``
+    ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) µm."""
+    lower = np.asarray(limits_um[0], dtype=float).reshape(3)
+    upper = np.asarray(limits_um[1], dtype=float).reshape(3)
+    for t in targets:
+        for k, axis in enumerate("xyz"):
+            value = t.position_um[k]
+            if not lower[k] <= value <= upper[k]:
+                raise EmitterListError(
+                    label, t.line, f"{axis}_um",
+                    f"{value:g} µm outside the travel [{lower[k]:g}, {upper[k]:g}] µm")
+
+
+def _lines(fh, label: str):
+    """Yield the lines of ``fh``; EmitterListError at a NUL byte (binary junk)."""
+    for line in fh:
+        if "\x00" in line:
+            raise EmitterListError(label, 0, "file", "contains NUL bytes (not a CSV text file)")
+        yield line
 
 
 def _name_problem(name: str) -> str | None:
@@ -100,22 +151,20 @@ def _number(raw: str) -> float | str:
     return value if math.isfinite(value) else f"not finite: {raw!r}"
 
 
-def _records(text: str, label: str) -> list[tuple[int, list[str]]]:
-    """Return the (line number, cells) of non-blank, non-comment CSV records of ``text``."""
-    text = text.replace("\r\n", "\n").replace("\r", "\n")
-    reader = csv.reader(io.StringIO(text, newline=""))
-    records = []
+def _iter_records(lines, label: str):
+    """Yield the (line number, cells) of non-blank, non-comment CSV records of ``lines``."""
+    reader = csv.reader(lines)
     while True:
         try:
             row = next(reader)
         except StopIteration:
-            return records
+            return
         except csv.Error as exc:
             raise EmitterListError(label, reader.line_num, "file",
                                    f"not a readable CSV line ({exc})") from None
         line = reader.line_num
         if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#"):
-            records.append((line, row))
+            yield line, row
 
 
 def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
@@ -123,14 +172,20 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
     """Parse emitter-list CSV ``text`` (see :func:`read_emitter_list`)."""
     if "\x00" in text:
         raise EmitterListError(label, 0, "file", "contains NUL bytes (not a CSV text file)")
+    records = _iter_records(io.StringIO(text, newline=""), label)
+    return _parse_records(records, limits_um, label)
+
+
+def _parse_records(records, limits_um, label: str) -> list[EmitterTarget]:
+    """Parse the records (an iterator: the list is streamed, read once)."""
     lower = upper = None
     if limits_um is not None:
         lower = np.asarray(limits_um[0], dtype=float).reshape(3)
         upper = np.asarray(limits_um[1], dtype=float).reshape(3)
-    rows = _records(text, label)
-    if not rows:
+    first = next(records, None)
+    if first is None:
         raise EmitterListError(label, 0, "header", "empty file (expected name,x_um,y_um,z_um)")
-    header_line, header = rows[0]
+    header_line, header = first
     keys = [h.strip().lower() for h in header]
     index: dict[str, int] = {}
     for field_name, aliases in [(_NAME_FIELD, (_NAME_FIELD,)), *_AXIS_FIELDS.items()]:
@@ -143,7 +198,7 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
         index[field_name] = keys.index(found[0])
     targets: list[EmitterTarget] = []
     seen: dict[str, int] = {}
-    for line, row in rows[1:]:
+    for line, row in records:
         def cell(key: str, row=row, line=line) -> str:
             i = index[key]
             if i >= len(row) or not row[i].strip():

@@ -250,7 +250,8 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
     with contextlib.ExitStack() as own:
         stack = hold if hold is not None else own
         with stop_signals_interrupt():
-            lock_output(output, stack)
+            lock_output(output, stack, "find-plugin " + _PREFIX.get(
+                type(procedure).__name__, "run_").rstrip("_"))
             prepare = getattr(procedure, "prepare", None)
             if callable(prepare):
                 prepare()
