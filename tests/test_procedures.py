@@ -18,10 +18,9 @@ from pymeasure.experiment import Procedure, Results
 
 from find_plugin.cli.commands import (
     add_focus_arguments,
-    add_survey_arguments,
     run_focus_cli,
-    run_survey_cli,
 )
+from find_plugin.cli.survey_command import add_survey_arguments, run_survey_cli
 from find_plugin.core import PAPER_SIGMA_UM, TargetZone
 from find_plugin.loops import columns as C
 from find_plugin.loops.survey import read_survey_rows
@@ -139,7 +138,7 @@ def test_survey_100_emitters_killed_and_resumed(tmp_path):
     focused within 26 iterations, one row per emitter; a SIGKILL halfway and a rerun on the
     same output complete the rest without duplicating rows."""
     out = tmp_path / "survey.csv"
-    code = ("import argparse,sys;from find_plugin.cli.commands import *;"
+    code = ("import argparse,sys;from find_plugin.cli.survey_command import *;"
             "p=add_survey_arguments(argparse.ArgumentParser());"
             "sys.exit(run_survey_cli(p.parse_args(sys.argv[1:])))")
     child = subprocess.Popen([sys.executable, "-c", code, "--output", str(out), "--quiet",

@@ -22,10 +22,9 @@ from pymeasure.experiment import Results
 
 from find_plugin.cli.commands import (
     add_focus_arguments,
-    add_survey_arguments,
     run_focus_cli,
-    run_survey_cli,
 )
+from find_plugin.cli.survey_command import add_survey_arguments, run_survey_cli
 from find_plugin.loops import columns as C
 from find_plugin.loops.outcome import (
     Ending,

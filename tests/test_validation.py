@@ -14,12 +14,11 @@ import pytest
 
 from find_plugin.cli.commands import (
     add_focus_arguments,
-    add_survey_arguments,
     add_track_arguments,
     run_focus_cli,
-    run_survey_cli,
     run_track_cli,
 )
+from find_plugin.cli.survey_command import add_survey_arguments, run_survey_cli
 from find_plugin.hardware import HardwareError
 from find_plugin.loops.emitters import EmitterListError, read_emitter_list
 from find_plugin.procedures.focus import FocusProcedure

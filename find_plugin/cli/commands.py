@@ -378,7 +378,3 @@ def run_track_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int
     if args.decimate is not None:
         kw["decimate"] = args.decimate
     return _run_job(TrackProcedure, kw, args, stream or sys.stdout, _describe_track)
-
-
-# the survey command lives in its own module (kept importable from here)
-from .survey_command import add_survey_arguments, run_survey_cli  # noqa: E402, F401
