@@ -95,3 +95,19 @@ def test_a_blinking_emitter_40_percent_dark_stays_tracked_in_the_fast_simulation
     res = simulate("kalman", cond, n_runs=16, duration_s=30.0, seed=3)
     assert np.all(res["per_run_intensity"] >= 0.97), res["per_run_intensity"]
     assert np.all(np.array(res["rms_nm"]) < [4.0, 4.0, 9.0]), res["rms_nm"]
+
+
+def test_the_photostable_error_is_at_the_bound_of_runs_of_that_length():
+    """bench tracking's emitter in the fast simulation (SNR 25, 5 nm/s plus a 1 nm/sqrt(s)
+    walk, widths and I_max off by up to 10 %), 32 runs of 30 s (fixed seed): the RMS error on
+    every axis is within 1.15x the posterior Cramér–Rao bound of such runs (1.39 / 1.24 / 3.14
+    nm; the figure's sampling error is ~5 % here). With the older acceleration noise (q 1e-9,
+    the velocity wandering within the ~5 s the axial estimate averages) the axial error was
+    1.19x."""
+    from find_plugin.bench.tracking_sim import Conditions, simulate
+    from find_plugin.core.tracking_bound import tracking_bound_nm
+
+    res = simulate("kalman", Conditions(dt_s=0.026), n_runs=32, duration_s=30.0, seed=5)
+    bound = tracking_bound_nm((0.12, 0.10, 0.37), 1.0, 0.026, 1.404, photons=630.0,
+                              background=3.4, duration_s=30.0)
+    assert np.all(np.array(res["rms_nm"]) < 1.15 * bound), (res["rms_nm"], bound)

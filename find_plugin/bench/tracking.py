@@ -245,9 +245,12 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
                                                     * dwell_for_snr())))
     bound_kw = {"photons": PEAK_CPS * dwell_for_snr(),
                 "background": (BACKGROUND_CPS + DARK_CPS) * dwell_for_snr()}
-    bound = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta, **bound_kw)
+    # the bound of runs of this length (the velocity learnt as they go), and the long run's
+    bound = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta,
+                              duration_s=duration, **bound_kw)
+    long_run = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta, **bound_kw)
     bound_blink = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta,
-                                    on_fraction=0.6, **bound_kw)
+                                    on_fraction=0.6, duration_s=duration, **bound_kw)
     vs_bound = []
     for method in methods:
         r = next(x for x in rows if x["method"] == method
@@ -255,19 +258,22 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
         rms = [r["RMS x (nm)"], r["RMS y (nm)"], r["RMS z (nm)"]]
         vs_bound.append({"method": method, **{f"RMS {a} / bound": round(v / b, 2)
                                               for a, v, b in zip("xyz", rms, bound,
-                                                                 strict=True)}})
+                                                                 strict=True)},
+                         **{f"RMS {a} / long-run bound": round(v / b, 2)
+                            for a, v, b in zip("xyz", rms, long_run, strict=True)}})
     return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
             "methods": list(methods), "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR,
             "speeds": list(speeds), "rows": rows, "limits": limits, "extended": extended,
             "measurement_dt_s": round(dt, 5), "delta": round(know_delta, 3),
             "bound_nm": [round(float(b), 2) for b in bound],
+            "bound_long_run_nm": [round(float(b), 2) for b in long_run],
             "bound_blinking_nm": [round(float(b), 2) for b in bound_blink],
             "vs_bound": vs_bound, "wall_s": round(time.perf_counter() - t0, 1)}
 
 
 def report_markdown(out: dict, command: str) -> str:
     """Return the markdown report of :func:`run_benchmark`'s result."""
-    b, bb = out["bound_nm"], out["bound_blinking_nm"]
+    b, bb, lr = out["bound_nm"], out["bound_blinking_nm"], out["bound_long_run_nm"]
     head = ["# `find-plugin bench tracking`", "",
             f"Command: `{command}` (seed {out['seed']}). The track loop through the real drivers "
             "and the E-727 / SR400 emulators on the simulated clock (settle 5 ms); one emitter "
@@ -279,11 +285,16 @@ def report_markdown(out: dict, command: str) -> str:
             f"the first 10 % of each run. Methods: {', '.join(out['methods'])} (the "
             "focusing-only methods, which assume a static emitter, are left out: `--methods`).",
             "",
-            f"**Tracking bound** (posterior Cramér–Rao, `core/tracking_bound.py`: the 1 nm/sqrt(s)"
-            f" walk, one sample per {out['measurement_dt_s'] * 1e3:.1f} ms measurement at "
-            f"+-{out['delta']:g} sigma cycling over the axes, Poisson counts): "
-            f"x {b[0]:g}, y {b[1]:g}, z {b[2]:g} nm RMS; blinking 40 % dark (state known): "
-            f"{bb[0]:g}, {bb[1]:g}, {bb[2]:g} nm.", "",
+            f"**Tracking bound** (posterior Cramér–Rao, `core/tracking_bound.py`: the "
+            f"{HEADLINE_NM_PER_S:g} nm/s drift (its velocity unknown) and the 1 nm/sqrt(s) walk, "
+            f"one sample per {out['measurement_dt_s'] * 1e3:.1f} ms measurement at "
+            f"+-{out['delta']:g} sigma cycling over the axes, Poisson counts; runs of "
+            f"{out['duration_s']:g} s from the tracker's prior, averaged after their first "
+            f"10 % as the RMS is): x {b[0]:g}, y {b[1]:g}, z {b[2]:g} nm RMS; blinking 40 % dark "
+            f"(state known): {bb[0]:g}, {bb[1]:g}, {bb[2]:g} nm. The long-run bound (the "
+            f"velocity known, the steady state): x {lr[0]:g}, y {lr[1]:g}, z {lr[2]:g} nm; a "
+            "run of finite length is above it because it learns the drift velocity as it goes "
+            "(the axial position is averaged over ~5 s).", "",
             f"## RMS at {HEADLINE_NM_PER_S:g} nm/s over the bound", "",
             markdown_table(out["vs_bound"]), "",
             "## Tracking error and signal by drift speed", "", markdown_table(out["rows"]), "",

@@ -38,6 +38,7 @@ class Conditions:
     step_nm: float = 0.0  # a creep jump of this length along a random direction ...
     step_s: float = np.inf  # ... at this time
     miscalibration: float = 0.1  # I_max and each sigma off by up to this fraction
+    start_error: float = 0.05  # the start (a focus) off the emitter by this sd per axis (sigma)
 
 
 def _telegraph_dwell(on, off_rate, on_rate, dwell, rng):
@@ -83,7 +84,7 @@ def simulate(method: str, cond: Conditions, n_runs: int = 16, duration_s: float 
     step_dir = rng.standard_normal((n_runs, 3))
     step_dir /= np.linalg.norm(step_dir, axis=1, keepdims=True)
     step = step_dir * cond.step_nm / sigma_nm
-    truth = rng.normal(0.0, 0.05, (n_runs, 3))  # a focus to start from: 0.05 sigma off
+    truth = rng.normal(0.0, cond.start_error, (n_runs, 3))  # a focus to start from
     focuser = m.focuser(truth * 0.0, keep_trajectory=False)
     blinking = cond.off_rate > 0
     on = (rng.random(n_runs) < cond.on_rate / (cond.on_rate + cond.off_rate) if blinking

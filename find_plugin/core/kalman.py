@@ -75,9 +75,18 @@ class KalmanTracker:
         agile: the agile model's noise, in multiples of the quiet one (1 = a single model);
             to_agile, to_quiet: the model switching probabilities per measurement.
         The defaults assume a drift about as fast in µm on every axis, so about 10x smaller
-        in axial sigma^2 (the axial PSF ~3x longer than the lateral one): q_pos 5x, q 10x.
+        in axial sigma^2 (the axial PSF ~3x longer than the lateral one): q_pos 5x, q 10x;
+        q (1e-13 lateral) is a drift velocity that changes by ~1 nm/s in ~10 s (a sigma of
+        0.1 µm, 26 ms per measurement). A larger q lets the velocity wander within the ~5 s
+        over which the axial position is averaged (the fast simulation,
+        ``bench.tracking_sim``, 30 s runs at 5 nm/s: axial 3.7 nm RMS with 1e-9, 3.1 nm with
+        1e-13, the bound for such runs 3.1 nm).
         p0, v0: initial uncertainty of the position (sigma) and of the velocity (sigma per
-            measurement).
+            measurement; 0.05 is ~200 nm/s laterally at 26 ms per measurement, and drifts of
+            1000 nm/s are still followed from a focus). A larger v0 lets the first noisy
+            samples set a velocity that a long dark period then coasts on (the fast
+            simulation, 67 % dark, 20 s: 8 of 64 runs strayed over 1 sigma from the emitter
+            with 0.2, 1 of 64 with 0.05).
         amplitude_q: > 0 tracks the amplitude as a random walk of that variance per
             measurement (a bleaching or blinking emitter); 0 keeps A = 1.
         blink: model the on/off state (see the module docstring); off_prob, on_prob,
@@ -88,8 +97,8 @@ class KalmanTracker:
             update itself uses the noise model alone).
     """
 
-    def __init__(self, snr=None, photons=None, background=0.0, q=(1e-9, 1e-9, 1e-10),
-                 q_pos=(1e-6, 1e-6, 2e-7), p0: float = 1.0, v0: float = 0.2,
+    def __init__(self, snr=None, photons=None, background=0.0, q=(1e-13, 1e-13, 1e-14),
+                 q_pos=(1e-6, 1e-6, 2e-7), p0: float = 1.0, v0: float = 0.05,
                  amplitude_q: float = 1e-5, gate: float = 5.0, gate_dark: float = 5.0,
                  agile: float = 100.0, to_agile: float = 0.002, to_quiet: float = 0.05,
                  blink: bool = True,

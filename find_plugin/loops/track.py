@@ -5,19 +5,26 @@ method's core Focuser ask/tell, never a copied rule). The drift velocity (µm/s)
 least-squares line through the centre positions of the last ``velocity_window_s`` seconds.
 
 A tracking method (one that follows a moving emitter from a focus, e.g. "kalman") first
-acquires the emitter with the default focusing method, then tracks from there. For a method
-that takes no centre measurement the row's intensity is the model's (the estimated amplitude
-times the PSF at the focus), and the lost-emitter evidence is the amplitude each sample implies
-(its intensity over the PSF at its planned distance delta from the estimate).
+acquires the emitter with the default focusing method's samples until that method's posterior
+puts it in the target zone, without the final check (a drifting emitter would move away during
+the check's rounds; the tracker checks the focus by tracking it), and tracks from there; when
+that fit contradicts the calibration (a blinking emitter looks dim to it) the tracker, which
+models the blinks, starts where the run started; when no estimate comes within the budget,
+the full :func:`~.focus.focus` acquires it. For a method that takes no centre measurement the
+row's intensity is the model's (the estimated amplitude times the PSF at the focus), and the
+lost-emitter evidence is the amplitude each sample implies (its intensity over the PSF at its
+planned distance delta from the estimate).
 
 Emitter faults: an emitter whose intensity stays under ``lost_threshold`` for
 ``lost_iterations`` x 7 measurements (:class:`~.loss.LossWatch`: every measurement's evidence
-under it, so that blinking is not taken for a loss) is re-focused with
-:func:`~.focus.focus`; after ``max_refocus`` re-focus attempts the run gives up with status
-"bleached" (the intensity fell to background after the emitter had been seen), "lost" (some
-signal left) or "not found" (never seen). Detector overload: stop counting, go back to the last
-position that was in zone (or the start) and end with status "detector overload". A hardware
-fault (a communication failure the recovery could not mend) ends the run with status "error".
+under it, so that blinking is not taken for a loss) is re-focused with :func:`~.focus.focus`
+from where it was last seen (a measurement's evidence >= :data:`SEEN_EVIDENCE`), moved on by
+the drift velocity measured then; after ``max_refocus`` re-focus attempts the run gives up
+with status "bleached" (the intensity fell to background after the emitter had been seen),
+"lost" (some signal left) or "not found" (never seen). Detector overload: stop counting, go
+back to the last position that was in zone (or the start) and end with status "detector
+overload". A hardware fault (a communication failure the recovery could not mend) ends the
+run with status "error".
 Memory is bounded: nothing grows with the run's duration.
 """
 
@@ -38,8 +45,19 @@ from .focus import focus
 from .loss import LossWatch
 from .outcome import EMITTER_GONE, Ending, Status, TrackOutcome
 from .rig import Halt, Rig, Stopped, guarded, make_rig
+from .safety import MotionRefused
 
 log = logging.getLogger(__name__)
+
+#: A tracking method's quick acquisition (:meth:`_TrackRun._quick_acquire`): the posterior
+#: probability of the target zone that hands over to the tracker, and the most measurements.
+ACQUIRE_PROBABILITY = 0.95
+ACQUIRE_MIN = 12
+ACQUIRE_MEASUREMENTS = 60
+#: A measurement whose evidence (:meth:`~.rig.FindLoop.evidence`, in units of the peak) reaches
+#: this saw the emitter where the method expected it: a re-focus starts from the last such
+#: centre, moved on by the drift velocity measured then.
+SEEN_EVIDENCE = 0.5
 
 #: The tracking status after each way a run can be cut short.
 _HALT_STATUS = {Ending.STOPPED: Status.STOPPED, Ending.DETECTOR_OVERLOAD: Status.DETECTOR_OVERLOAD,
@@ -168,11 +186,47 @@ class _TrackRun:
         self.velocity = np.zeros(3)
         #: the last tracked centre (a tracking method's estimate), where the run leaves the stage
         self.estimate_um: np.ndarray | None = None
+        #: where and when the emitter was last seen (and the drift velocity then, µm/s): where
+        #: a re-focus starts (the start until then)
+        self.seen_um, self.seen_t, self.seen_v = rig.safe.target_um(), self.t0, np.zeros(3)
+        self.refocus_since_seen = 0
 
     def _acquire(self) -> np.ndarray | None:
         """A tracking method starts from a focus: acquire it; return where it ended (None
-        when the run must end)."""
+        when the run must end). First the quick acquisition (:meth:`_quick_acquire`), else
+        the full :func:`~.focus.focus` with its final check."""
+        quick = self._quick_acquire()
+        if quick is not None:
+            return quick
         return self.rig.safe.target_um() if self._focus_once() else None
+
+    def _quick_acquire(self) -> np.ndarray | None:
+        """Return where the tracker starts, or None for the full focus: the default focusing
+        method's own samples until its posterior puts the emitter in the target zone with
+        probability >= :data:`ACQUIRE_PROBABILITY` (after at least :data:`ACQUIRE_MIN`, at
+        most :data:`ACQUIRE_MEASUREMENTS` measurements): that estimate (µm). No final check:
+        the tracker checks the focus by tracking it (its loss rule re-focuses with the full
+        check), and a drifting emitter moves away during a check's rounds (at 700 nm/s a
+        round of seven measurements is ~1 lateral sigma). When the fit contradicts the
+        calibration (its amplitude far under I_max: a blinking emitter, dark half of the time,
+        looks dim to a fit that assumes it is always on) the tracker, which models the blinks,
+        starts where the run started; without an estimate, or no decision within the budget:
+        None."""
+        rig = self.rig
+        start = rig.safe.target_um()
+        params = rig.params.with_method(DEFAULT_METHOD, rig.calibration)
+        loop = rig.loop(start, params)
+        while loop.measurements < ACQUIRE_MEASUREMENTS:
+            loop.iterate()
+            conflict = loop.method.fit_conflict()
+            if conflict and conflict[0]:
+                return start
+            post = loop.posterior_um(self.zone)
+            if post is None:
+                return None
+            if post[2] >= ACQUIRE_PROBABILITY and loop.measurements >= ACQUIRE_MIN:
+                return post[0]
+        return None
 
     def body(self) -> None:
         rig, cal = self.rig, self.rig.calibration
@@ -194,7 +248,11 @@ class _TrackRun:
             self.window.append(intensity)
             self.intensity_sum += intensity
             self.n_intensity += 1
-            gone = watch.add(loop.evidence(sample_rates, centre_rate))
+            evidence = loop.evidence(sample_rates, centre_rate)
+            gone = watch.add(evidence)
+            if float(np.nanmax(evidence, initial=-np.inf)) >= SEEN_EVIDENCE:
+                self.seen_um, self.seen_t, self.seen_v = centre.copy(), t, self.velocity.copy()
+                self.refocus_since_seen = 0
             label, why = Status.TRACKING, ""
             if float(np.mean(self.window)) >= 1.0 - self.zone.eps:
                 rig.safe.mark_safe(centre)
@@ -219,11 +277,28 @@ class _TrackRun:
                 watch.reset()
 
     def _refocus(self) -> bool:
-        """Re-focus a lost emitter; False (with the run's status set) when the run must end."""
+        """Re-focus a lost emitter from where it was last seen, moved on by the drift velocity
+        measured then; False (with the run's status set) when the run must end."""
         self.refocus_count += 1
         log.info("tracking: emitter lost, re-focus %d of %d", self.refocus_count,
                  self.max_refocus)
+        self._go_where_last_seen()
         return self._focus_once()
+
+    def _go_where_last_seen(self) -> None:
+        """Travel to where the emitter is expected: last seen at ``seen_um`` (``seen_t``),
+        drifting at ``seen_v`` since; from the second re-focus without a sighting in between
+        (the velocity may be the tracker's own error running away), or when the extrapolation
+        leaves the box, that position itself."""
+        rig = self.rig
+        self.refocus_since_seen += 1
+        goal = self.seen_um + (self.seen_v * (rig.now() - self.seen_t)
+                               if self.refocus_since_seen == 1 else 0.0)
+        try:
+            rig.safe.check_target_only(goal)
+        except MotionRefused:
+            goal = self.seen_um
+        rig.safe.travel_to_um(goal, None, rig.settle_timeout_s)
 
     def _focus_once(self) -> bool:
         """Focus (a tracking method with the default focusing method); return whether
