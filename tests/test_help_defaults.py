@@ -152,8 +152,11 @@ def test_the_names_the_help_lists_are_the_registries():
     from find_plugin.sim.optics import DEFAULT_PSF, psf_names
     from find_plugin.sim.scenarios import scenario_names
 
-    assert list(K.method_choices()) == list(method_names()), "add it to cli/catalogue.py"
-    assert all(K.scheme_choices(role) == schemes(role) for role in ("stage", "counter"))
+    builtin = len(K.METHODS)  # in order; then the installed ones, in any order
+    assert K.method_choices()[:builtin] == method_names()[:builtin], "add it to catalogue.py"
+    assert sorted(K.method_choices()) == sorted(method_names())
+    for role in ("stage", "counter"):
+        assert sorted(K.scheme_choices(role)) == sorted(schemes(role))
     assert (K.DEFAULT_METHOD, K.DEFAULT_TRACKING_METHOD) == (DEFAULT_METHOD,
                                                              DEFAULT_TRACKING_METHOD)
     assert list(K.PSFS) == list(psf_names()) and K.DEFAULT_PSF == DEFAULT_PSF
@@ -164,6 +167,14 @@ def test_the_names_the_help_lists_are_the_registries():
     for name in psf_names():  # the summary the help prints covers every preset
         family = re.sub(r"-?\d+(\.\d+)?um$", "", name.replace("+", "-"))
         assert family.split("-")[0] in K.PSF_SUMMARY
+
+
+@pytest.mark.parametrize("group", ["console_scripts", K.METHOD_GROUP, K.BACKEND_GROUP])
+def test_the_help_finds_the_entry_points_importlib_metadata_finds(group):
+    from importlib import metadata
+
+    assert sorted(K._entry_point_names(group)) == sorted(
+        e.name for e in metadata.entry_points(group=group))
 
 
 def test_sigma_help_gives_the_real_hardware_default():

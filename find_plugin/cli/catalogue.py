@@ -14,7 +14,11 @@ from __future__ import annotations
 
 import argparse
 import functools
+import os
+import re
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 #: The built-in ``core.methods.method_names()`` and the defaults of focus / survey and of track.
 METHODS = ("paper", "tetrahedral", "lock-in", "shot-noise", "ml-6", "ml-4", "ml-placed",
@@ -65,10 +69,44 @@ DEFAULT_OUTPUT = "data/"
 
 @functools.cache
 def _entry_point_names(group: str) -> tuple[str, ...]:
-    """Return the names of the installed entry points of ``group`` (nothing is imported)."""
-    from importlib import metadata
+    """Return the names of the installed entry points of ``group`` (nothing is imported).
 
-    return tuple(entry.name for entry in metadata.entry_points(group=group))
+    Read as ``importlib.metadata.entry_points(group=...)`` finds them (the ``entry_points.txt``
+    of every ``*.dist-info`` / ``*.egg-info`` on ``sys.path``, the first distribution of a name
+    winning) without importing ``importlib.metadata``, which alone costs a third of a
+    ``--help`` (tests/test_help_defaults.py checks that both agree)."""
+    names: list[str] = []
+    seen: set[str] = set()
+    for folder in sys.path:
+        try:
+            entries = sorted(os.listdir(folder or "."))
+        except OSError:
+            continue
+        for entry in entries:
+            if not entry.endswith((".dist-info", ".egg-info")):
+                continue
+            dist = re.sub(r"[-_.]+", "_", entry.rpartition(".")[0].split("-")[0]).lower()
+            if dist in seen:
+                continue
+            seen.add(dist)
+            try:
+                text = Path(folder or ".", entry, "entry_points.txt").read_text("utf-8")
+            except OSError:
+                continue
+            names += _section_names(text, group)
+    return tuple(names)
+
+
+def _section_names(text: str, group: str) -> list[str]:
+    """Return the names of section ``[group]`` of an ``entry_points.txt``."""
+    names, inside = [], False
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("["):
+            inside = line == f"[{group}]"
+        elif inside and "=" in line and not line.startswith(("#", ";")):
+            names.append(line.split("=", 1)[0].strip())
+    return names
 
 
 def method_choices() -> list[str]:
