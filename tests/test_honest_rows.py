@@ -56,13 +56,22 @@ def _survey(monkeypatch, method="ml-placed", trace_periods=20, n=2):
 
     monkeypatch.setattr(survey_emitter, "focus", spy)
     start = EMITTER + np.array([0.05, -0.04, 0.1])
-    targets = [EmitterTarget(f"E{k}", tuple(start)) for k in range(n)]
     hw = open_hardware(scenario="default", seed=3)
-    try:
-        out = survey(hw.stage, hw.counter, CAL, targets, method=method,
-                     trace_periods=trace_periods, clock=hw.clock)
+    try:  # one survey per name: two names listed at one spot would be an unresolved pair
+        t0, runs = hw.clock.now(), []
+        for k in range(n):
+            began = hw.clock.now()
+            runs.append((began, survey(hw.stage, hw.counter, CAL,
+                                       [EmitterTarget(f"E{k}", tuple(start))], method=method,
+                                       trace_periods=trace_periods, clock=hw.clock)))
     finally:
         hw.close()
+    out = runs[0][1]
+    for began, run in runs[1:]:  # times from the first survey's start, as one survey's
+        for row in run.rows:
+            row[C.FOCUSED_AT] += began - t0
+            row[C.TIME] += began - t0
+        out.rows.extend(run.rows)
     return out, seen
 
 

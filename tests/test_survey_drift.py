@@ -65,15 +65,39 @@ def start_errors(anchor: bool, runs: int = 100) -> np.ndarray:
     return out
 
 
-def test_the_anchor_keeps_listing_errors_from_being_taken_for_drift():
-    """A(t_ref) = 0 is known; telling the tracker so lowers the start error. 100 runs x 35
-    emitters x 3 axes: the RMS is known to ~1 %, the gain expected is ~15 %."""
+def test_listing_errors_are_not_taken_for_drift():
+    """Zero-mean listing errors of 0.8 sigma: after 5 emitters the start error stays well
+    inside the capture range, anchored or not (the list offset state takes what the anchor
+    took before). 100 runs x 35 emitters x 3 axes: the RMS is known to ~1 %."""
     anchored, free = start_errors(True), start_errors(False)
     rms_a = np.sqrt(np.mean(anchored[:, 5:] ** 2))
     rms_f = np.sqrt(np.mean(free[:, 5:] ** 2))
-    assert rms_a < 0.9 * rms_f and rms_a < 0.5  # and well inside the capture range
+    assert rms_a < 0.45 and rms_a <= 1.03 * rms_f
     # before any emitter the correction is zero either way
     assert np.all(anchored[:, 0] == free[:, 0])
+
+
+def test_the_emitters_depths_are_not_taken_for_a_z_drift():
+    """A region survey lists every candidate at the scan plane's z; the emitters sit at depths
+    uniform in -0.1 +- 0.5 µm around it (a mean depth 0.1 µm below the plane). No drift: the z
+    drift the follower states after 10 emitters (14 s) must be within 3 of its own standard
+    deviations of zero in >= 95 % of 200 runs (binomial: >= 183 expected at 97.7 % coverage),
+    and the list offset must carry the mean depth."""
+    inside, offsets, drift = 0, [], []
+    for rep in range(200):
+        rng = np.random.default_rng([rep, 16])
+        f = DriftFollower()
+        for k in range(10):
+            t = 1.4 * (k + 1)
+            depth = np.array([0.0, 0.0, rng.uniform(-0.6, 0.4)])
+            f.observe(t, np.zeros(3), depth + rng.normal(0.0, 0.02, 3))
+        z, sd = f.drift_since_listing_um(14.0)[2], f.drift_sd_um(14.0)[2]
+        inside += abs(z) <= 3 * sd
+        offsets.append(f.list_offset_um[2])
+        drift.append(z)
+    assert inside >= 183
+    assert np.sqrt(np.mean(np.square(drift))) < 0.115
+    assert abs(np.mean(offsets) + 0.1) < 0.03  # mean depth, sd of the mean ~0.01
 
 
 def test_following_off_corrects_nothing_and_learns_nothing():

@@ -3,6 +3,8 @@ cost, bounding box), a hardware fault mid-search, and a resume through the plain
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -60,7 +62,9 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     (row,), (outcome,) = out.rows, seen
     assert row[C.OUTCOME] == "focused" and in_zone(row) and row[C.METHOD] == method
     assert row[C.SEARCH_MEASUREMENTS] == 0 and row[C.SEARCH] == "-"
-    assert row[C.MEASUREMENTS] == outcome.measurements + 1  # the focus and the start probe
+    # the focus, the start probe and the shape test's rounds of the ring (centre + 8)
+    ring = row[C.MEASUREMENTS] - outcome.measurements - 1
+    assert ring % 9 == 0 and 2 <= ring // 9 <= 6 and math.isfinite(row[C.PAIR_EVIDENCE])
     if method == "paper":
         assert np.allclose(final(row), outcome.trajectory_um[-10:].mean(axis=0), atol=1e-9)
         assert outcome.iterations == 30

@@ -14,15 +14,24 @@ Model, per axis (x, y, z independent; µm and s throughout):
 - a measured offset is ``d(t_i) + e_i``, ``e_i`` with standard deviation
   ``measurement_sigma_um`` (the listing error, ~0.5-2 PSF sigma, and the focus error).
 
-It is a Kalman filter on the state (d, v) per axis. A measurement is tested before use: its
-innovation (measured minus predicted offset) over the innovation covariance gives a chi-square
-with 3 degrees of freedom, rejected above the ``gate_probability`` quantile (a wrong emitter,
-off by a neighbour's distance, or a failed focus). Rejections that come ``readmit_after`` in a row
-and agree with each other are taken as real: if they share one offset once the estimated velocity
-is taken out, as a jump of the sample (the offset is re-initialised from them, the velocity kept);
-if they only lie on a common straight line, as a wrong velocity estimate (both re-initialised;
-this happens when the very first measurement was an outlier). A measurement flagged ``ok=False``
-(a focus that reported failure) is ignored.
+Drift, not depth: a list's entries share a constant offset ``b`` from where the emitters are (a
+coarse scan in one plane lists every emitter at that plane's z, while the emitters sit at their
+own depths around it, at a mean depth ``b_z`` off the plane; a list from another session can be
+offset as a whole). With ``list_offset_sigma_um`` the state gains ``b`` (constant, that prior
+standard deviation): a listed emitter's offset measures ``d(t) + b``, while a direct drift
+measurement (an anchor, a reference emitter) measures ``d(t)`` alone, so the offsets' common
+part goes to ``b`` and only their change over time to the drift.
+
+It is a Kalman filter on the state (d, v) per axis, (d, v, b) with the list offset. A
+measurement is tested before use: its innovation (measured minus predicted offset) over the
+innovation covariance gives a chi-square with 3 degrees of freedom, rejected above the
+``gate_probability`` quantile (a wrong emitter, off by a neighbour's distance, or a failed
+focus). Rejections that come ``readmit_after`` in a row and agree with each other are taken as
+real: if they share one offset once the estimated velocity is taken out, as a jump of the sample
+(the offset is re-initialised from them, the velocity kept); if they only lie on a common
+straight line, as a wrong velocity estimate (both re-initialised; this happens when the very
+first measurement was an outlier). A measurement flagged ``ok=False`` (a focus that reported
+failure) is ignored.
 
 The filter's own ``prediction_sigma_um`` is the standard deviation of its prediction error when
 the model holds; :func:`steady_state_prediction_sigma` gives its long-run value for regularly
@@ -82,10 +91,12 @@ def _per_axis_nonneg(name: str, value) -> np.ndarray:
     return arr.astype(float)
 
 
-def _transition(dt: float, q_d: np.ndarray, q_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """F (2, 2) and per-axis Q (3, 2, 2) for a time step dt."""
-    f = np.array([[1.0, dt], [0.0, 1.0]])
-    q = np.zeros((3, 2, 2))
+def _transition(dt: float, q_d: np.ndarray, q_v: np.ndarray, n: int = 2
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """F (n, n) and per-axis Q (3, n, n) for a time step dt (n = 3: the constant list offset)."""
+    f = np.eye(n)
+    f[0, 1] = dt
+    q = np.zeros((3, n, n))
     q[:, 0, 0] = q_d * dt + q_v * dt**3 / 3.0
     q[:, 0, 1] = q[:, 1, 0] = q_v * dt**2 / 2.0
     q[:, 1, 1] = q_v * dt
@@ -138,6 +149,9 @@ class DriftTracker:
         Prior uncertainty of the drift before the first measurement (µm). Default 10.
     initial_velocity_sigma_um_per_s
         Prior uncertainty of the drift velocity (µm/s). Default 0.02 (20 nm/s).
+    list_offset_sigma_um
+        Prior standard deviation (µm, per axis) of a constant offset shared by every listed
+        position (see the module docstring); None (default): no such offset.
     gate_probability
         Share of good measurements the chi-square gate lets through. Default 0.999.
     readmit_after
@@ -154,6 +168,7 @@ class DriftTracker:
         initial_velocity_sigma_um_per_s=0.02,
         gate_probability: float = 0.999,
         readmit_after: int = 3,
+        list_offset_sigma_um=None,
     ) -> None:
         self._r = _per_axis("measurement_sigma_um", measurement_sigma_um) ** 2
         self._q_d = _per_axis_nonneg("random_walk_um_per_sqrt_s", random_walk_um_per_sqrt_s) ** 2
@@ -169,13 +184,17 @@ class DriftTracker:
         self._gate = float(stats.chi2.ppf(gp, 3))
         self._gate_probability = gp
         self._readmit_after = int(readmit_after)
-        self._x = np.zeros((3, 2))  # (offset, velocity) per axis
-        self._p = np.zeros((3, 2, 2))
+        n = 2 if list_offset_sigma_um is None else 3
+        self._n = n
+        self._x = np.zeros((3, n))  # (offset, velocity[, list offset]) per axis
+        self._p = np.zeros((3, n, n))
         self._p[:, 0, 0] = p_d
         self._p[:, 1, 1] = p_v
+        if n == 3:
+            self._p[:, 2, 2] = _per_axis("list_offset_sigma_um", list_offset_sigma_um) ** 2
         self._prior = self._p.copy()
         self._t: float | None = None
-        self._pending: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self._pending: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
         self.n_accepted = 0
         self.n_rejected = 0
         self.n_readmitted = 0
@@ -187,9 +206,32 @@ class DriftTracker:
         return self._t
 
     @property
+    def measurement_sigma_um(self) -> np.ndarray:
+        """Get the (3,) standard deviation of one measured offset (µm): the listing error."""
+        return np.sqrt(self._r)
+
+    @property
     def velocity_um_per_s(self) -> np.ndarray:
         """Get the (3,) estimated drift velocity (µm/s)."""
         return self._x[:, 1].copy()
+
+    @property
+    def list_offset_um(self) -> np.ndarray:
+        """Get the (3,) estimated offset shared by the listed positions (µm; zeros without)."""
+        return self._x[:, 2].copy() if self._n == 3 else np.zeros(3)
+
+    @property
+    def list_offset_sigma_um(self) -> np.ndarray:
+        """Get the (3,) standard deviation of the list offset (µm; zeros without)."""
+        return np.sqrt(self._p[:, 2, 2]) if self._n == 3 else np.zeros(3)
+
+    def _h(self, listed: bool) -> np.ndarray:
+        """The measurement row: a listed emitter's offset is d + b, a direct one d."""
+        h = np.zeros(self._n)
+        h[0] = 1.0
+        if listed and self._n == 3:
+            h[2] = 1.0
+        return h
 
     @property
     def velocity_sigma_um_per_s(self) -> np.ndarray:
@@ -200,7 +242,7 @@ class DriftTracker:
         if self._t is None:
             return self._x.copy(), self._p.copy()
         dt = t_s - self._t
-        f, q = _transition(dt, self._q_d, self._q_v)
+        f, q = _transition(dt, self._q_d, self._q_v, self._n)
         x = self._x @ f.T
         p = f @ self._p @ f.T + q
         return x, p
@@ -227,40 +269,45 @@ class DriftTracker:
     def start_sigma_um(self, t_s: float) -> np.ndarray:
         """Return the (3,) expected spread (µm) of a listed emitter around its corrected start.
 
-        That is the drift prediction's uncertainty and the listing error in quadrature: compare
-        with FiND's capture range to decide whether a search may be needed.
+        That is the prediction's uncertainty (drift and list offset) and the listing error in
+        quadrature: compare with FiND's capture range to decide whether a search may be needed.
         """
         _, p = self._propagate(self._check_time(t_s))
-        return np.sqrt(p[:, 0, 0] + self._r)
+        h = self._h(True)
+        return np.sqrt(np.einsum("i,aij,j->a", h, p, h) + self._r)
 
     def covariance(self, t_s: float) -> np.ndarray:
         """Return the per-axis (3, 2, 2) covariance of (offset µm, velocity µm/s) at ``t_s``."""
         _, p = self._propagate(self._check_time(t_s))
-        return p
+        return p[:, :2, :2].copy()
 
     # -- measurements ----------------------------------------------------------------------
-    def update(self, t_s: float, offset_um, *, ok: bool = True, sigma_um=None) -> DriftUpdate:
+    def update(self, t_s: float, offset_um, *, ok: bool = True, sigma_um=None,
+               direct: bool = False) -> DriftUpdate:
         """Take the offset ``f - p`` (µm, (3,)) measured at time ``t_s`` (s).
 
         ``ok=False`` records a focus that reported failure: nothing is learnt from it.
         ``sigma_um`` overrides ``measurement_sigma_um`` for this measurement (scalar or (3,)).
-        Times must not decrease.
+        ``direct``: the offset measures the drift itself, not a listed position's offset (an
+        anchor, a reference emitter; without a list offset the two are the same). Times must not
+        decrease.
         """
         t = self._check_time(t_s)
         z = _validate.finite_array("offset_um", offset_um, (3,))
         r = self._r if sigma_um is None else _per_axis("sigma_um", sigma_um) ** 2
         if not ok:
             return DriftUpdate("ignored", math.nan, np.full(3, math.nan))
+        h = self._h(not direct)
         x, p = self._propagate(t)
-        innov = z - x[:, 0]
-        s = p[:, 0, 0] + r
+        innov = z - x @ h
+        s = np.einsum("i,aij,j->a", h, p, h) + r
         chi2 = float(np.sum(innov**2 / s))
         if chi2 <= self._gate:
-            self._apply(t, x, p, z, r)
+            self._apply(t, x, p, z, r, h)
             self._pending.clear()
             self.n_accepted += 1
             return DriftUpdate("accepted", chi2, innov)
-        self._pending.append((t, z, r))
+        self._pending.append((t, z, r, h))
         self.n_rejected += 1
         mode = self._pending_agree() if len(self._pending) >= self._readmit_after else None
         if mode is not None:
@@ -269,11 +316,13 @@ class DriftTracker:
             return DriftUpdate("readmitted", chi2, innov)
         return DriftUpdate("rejected", chi2, innov)
 
-    def _apply(self, t: float, x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray):
-        s = p[:, 0, 0] + r
-        gain = p[:, :, 0] / s[:, None]  # (3, 2)
-        self._x = x + gain * (z - x[:, 0])[:, None]
-        ikh = np.eye(2)[None] - gain[:, :, None] * np.array([1.0, 0.0])[None, None, :]
+    def _apply(self, t: float, x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray,
+               h: np.ndarray):
+        ph = p @ h  # (3, n)
+        s = ph @ h + r
+        gain = ph / s[:, None]  # (3, n)
+        self._x = x + gain * (z - x @ h)[:, None]
+        ikh = np.eye(self._n)[None] - gain[:, :, None] * h[None, None, :]
         # Joseph form: stays symmetric positive definite
         self._p = ikh @ p @ ikh.transpose(0, 2, 1) + r[:, None, None] * (
             gain[:, :, None] * gain[:, None, :])
@@ -288,9 +337,9 @@ class DriftTracker:
         ``gate_probability``.
         """
         recent = self._pending[-self._readmit_after :]
-        ts = np.array([t for t, _, _ in recent])
-        zs = np.array([z for _, z, _ in recent])
-        w = 1.0 / np.array([r for _, _, r in recent])
+        ts = np.array([t for t, _, _, _ in recent])
+        zs = np.array([z for _, z, _, _ in recent])
+        w = 1.0 / np.array([r for _, _, r, _ in recent])
         dt = ts - ts[-1]
         shifted = zs - self._x[:, 1] * dt[:, None]
         mean = np.sum(shifted * w, axis=0) / np.sum(w, axis=0)
@@ -319,16 +368,17 @@ class DriftTracker:
         recent = self._pending[-self._readmit_after :]
         self._pending.clear()
         x = self._x.copy()
-        x[:, 0] = recent[0][1]
+        t0, z0, _, h0 = recent[0]
+        x[:, 0] = z0 - (x[:, 2] * h0[2] if self._n == 3 else 0.0)  # the list offset kept
         p = self._p.copy()
         p[:, 0, 0] = self._prior[:, 0, 0]
-        p[:, 0, 1] = p[:, 1, 0] = 0.0
+        p[:, 0, 1:] = p[:, 1:, 0] = 0.0
         if mode == "velocity":
             x[:, 1] = 0.0
             p[:, 1, 1] = self._prior[:, 1, 1]
-        self._x, self._p, self._t = x, p, recent[0][0]
-        for t, z, r in recent:
+        self._x, self._p, self._t = x, p, t0
+        for t, z, r, h in recent:
             xp, pp = self._propagate(t)
-            self._apply(t, xp, pp, z, r)
+            self._apply(t, xp, pp, z, r, h)
         self.n_accepted += len(recent)
         self.n_rejected -= len(recent)

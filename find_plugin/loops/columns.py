@@ -77,7 +77,9 @@ LEGACY_FOCUS_TIME = "Focus time (s)"
 #: the intensity at focus (the focus run's last rate above background) as a fraction of the
 #: emitter's own I_max (the trace's), not of the calibration's nominal one; no "(unit)"
 INTENSITY_OWN = "Intensity of own I_max"
-# the drift correction applied to the listed position (µm): start = listed + drift
+# the estimated drift since the position was listed (µm): start = listed + drift + the list's
+# common offset (its estimate is logged and in the summary; for a scan, the emitters' mean depth
+# off the scan plane)
 DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"
 DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)
 SEARCH_MEASUREMENTS = "Search measurements"  # dwells of the lost-start search (0: no search)
@@ -85,10 +87,22 @@ SEARCH = "Search"  # why a search ran and how it ended ("-": none)
 # MEASUREMENTS ("Measurements", above): dwells at the emitter outside the search and the trace
 METHOD = "Method"  # the focusing method's registered name
 # FALLBACK ("Fallback", above): why the method fell back to the six-point step
+#: the estimated drift's standard deviation at the emitter's start (µm)
+DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z = "Drift sd x (um)", "Drift sd y (um)", "Drift sd z (um)"
+DRIFT_SD_COLUMNS = (DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z)
+#: the shape test's evidence for two emitters (2 ln likelihood ratio; NaN: not tested)
+PAIR_EVIDENCE = "Pair evidence"
+#: the other member's row name of a close pair ("-": none found)
+PAIR = "Pair"
+#: a close pair's fitted lateral separation (PSF sigmas; NaN: no pair)
+PAIR_SEPARATION = "Pair separation (sigma)"
+#: the other listed emitter the focus ended at ("-": none)
+NEIGHBOUR = "Neighbour"
 SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z,
                   T_FOCUS_MEASUREMENTS, T_FOCUS_S, OUTCOME, I_MAX, SNR, INTENSITY_OWN, REASON,
                   TIME, DURATION, FOCUS_DURATION, FOCUSED_AT, DRIFT_X, DRIFT_Y, DRIFT_Z,
-                  SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
+                  DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z, PAIR_EVIDENCE, PAIR, PAIR_SEPARATION,
+                  NEIGHBOUR, SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
 #: the survey columns before issue 16 (no INTENSITY_OWN, no FOCUSED_AT; "Focus time (s)" held
 #: the moment): a file with exactly these is still read, resumed and appended to in its layout
 PREVIOUS_SURVEY_COLUMNS = (
@@ -97,7 +111,8 @@ PREVIOUS_SURVEY_COLUMNS = (
     "Reason", "Time (s)", "Duration (s)", "Focus time (s)", "Drift x (um)", "Drift y (um)",
     "Drift z (um)", "Search measurements", "Search", "Measurements", "Method", "Fallback")
 #: survey columns holding text (the others are numbers)
-SURVEY_TEXT_COLUMNS = frozenset({NAME, OUTCOME, REASON, SEARCH, METHOD, FALLBACK})
+SURVEY_TEXT_COLUMNS = frozenset({NAME, OUTCOME, REASON, SEARCH, METHOD, FALLBACK, PAIR,
+                                 NEIGHBOUR})
 #: survey columns holding integers
 SURVEY_INT_COLUMNS = frozenset({T_FOCUS_MEASUREMENTS, SEARCH_MEASUREMENTS, MEASUREMENTS})
 

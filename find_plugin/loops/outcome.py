@@ -25,6 +25,10 @@ class Status(str, Enum):
     LOST = "lost"
     NOT_FOUND = "not found"
     ERROR = "error"
+    # outcomes of a survey emitter that is not what its name says
+    PAIR_UNRESOLVED = "pair (unresolved)"  # two emitters under one peak, not separable
+    NEIGHBOUR = "neighbour"  # the focus ended at another listed emitter
+    MOVED_OFF = "moved off"  # farther from its start than drift and listing error explain
     # rows while a run goes on
     START = "start"
     SEARCHING = "searching"

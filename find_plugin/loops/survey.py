@@ -30,7 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +39,7 @@ import numpy as np
 from ..core import Calibration
 from ..core.drift import DriftTracker
 from ..core.methods import DEFAULT_METHOD
+from ..core.pair_test import WidthPopulation
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -55,6 +56,7 @@ from .outcome import (
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
+from .survey_place import ListedPositions, PeakRegistry, judge_place
 from .survey_state import DriftFollower
 
 __all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
@@ -145,10 +147,14 @@ def clean_text(text: str, limit: int = 200) -> str:
 
 
 def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
-         focused_at_s: float, drift_um, method: str) -> dict:
+         focused_at_s: float, drift_um, drift_sd_um, method: str, neighbour: str = "",
+         pair: str = "") -> dict:
     start, final = target.position, np.asarray(res.final_um, dtype=float)
     drift = np.asarray(drift_um, dtype=float)
+    drift_sd = np.asarray(drift_sd_um, dtype=float)
     focused = res.status == Status.FOCUSED
+    shape = res.shape
+    paired = shape is not None and shape.kind in ("pair", "blend")
     return {C.NAME: target.name,
             C.START_X: float(start[0]), C.START_Y: float(start[1]), C.START_Z: float(start[2]),
             C.FINAL_X: float(final[0]), C.FINAL_Y: float(final[1]), C.FINAL_Z: float(final[2]),
@@ -160,6 +166,14 @@ def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s
             C.TIME: float(time_s), C.DURATION: float(duration_s),
             C.FOCUS_DURATION: float(res.focus_s), C.FOCUSED_AT: float(focused_at_s),
             C.DRIFT_X: float(drift[0]), C.DRIFT_Y: float(drift[1]), C.DRIFT_Z: float(drift[2]),
+            C.DRIFT_SD_X: float(drift_sd[0]), C.DRIFT_SD_Y: float(drift_sd[1]),
+            C.DRIFT_SD_Z: float(drift_sd[2]),
+            C.PAIR_EVIDENCE: float(shape.fit.ratio) if shape is not None and shape.fit
+            is not None else math.nan,
+            C.PAIR: clean_text(pair) or "-",
+            C.PAIR_SEPARATION: float(shape.fit.separation) if paired and shape.fit is not None
+            else math.nan,
+            C.NEIGHBOUR: clean_text(neighbour) or "-",
             C.SEARCH_MEASUREMENTS: int(res.search_measurements),
             C.SEARCH: clean_text(res.search) or "-", C.MEASUREMENTS: int(res.measurements),
             C.METHOD: clean_text(method) or "-", C.FALLBACK: clean_text(res.fallback) or "-"}
@@ -198,6 +212,7 @@ def survey(
     on_emitter: Callable[[dict], object] | None = None,
     settle_timeout_s: float = 0.5,
     clock=None,
+    shape_test: bool = True,
 ) -> SurveyOutcome:
     """Focus on each target not in ``done_names``; call ``on_emitter(row)`` (SURVEY_COLUMNS).
 
@@ -224,6 +239,12 @@ def survey(
 
     ``clock``: an object with ``now()`` in s (default: time.monotonic); rows' times are s from
     the survey's start.
+
+    Claims checked (``shape_test``, :mod:`.survey_pair`, :mod:`.survey_place`): a focused peak's
+    shape is tested for two emitters (a resolved pair gives a second row, ``<name>.b``; a blend
+    is "pair (unresolved)"), and a focus that ended nearer another listed position than its own
+    start is "neighbour" (the Neighbour column names it), one farther than the drift and the
+    listing error explain is "moved off"; neither is ever "focused".
     """
     if int(trace_periods) < 0:
         raise ValueError(f"trace_periods must be >= 0, got {trace_periods!r}")
@@ -264,6 +285,12 @@ def survey(
     t_ref = max(times.values()) if times else t0
     follower = DriftFollower(drift_tracker, enabled=follow_drift, reference_time_s=t_ref)
     done = set(done_names)
+    if not isinstance(targets, Sequence):
+        targets = list(targets)
+    listed = ListedPositions((t.name, t.position) for t in targets)
+    names = {t.name for t in targets}
+    population = WidthPopulation() if shape_test else None
+    peaks = PeakRegistry()
     transit = SafeStage(stage, max_step_um=transit_step_um)
     safe_counter = SafeCounter(counter, max_rate_cps)
     result = SurveyOutcome(drift=follower)
@@ -276,16 +303,23 @@ def survey(
             break
         t_start = now()
         listed_time = times.get(target.name)
-        correction = np.zeros(3)
+        correction = drift = np.zeros(3)
+        drift_sd = np.full(3, np.nan)
+        start_sd = follower.start_sigma_um(t_start)
         try:
             if follower.reference_due(t_start, reference_interval_s):
                 if not _check_reference(transit, safe_counter, calibration, settings,
                                         follower, result, should_stop, t0):
                     result.stopped = True
                     break
-            correction = follower.correction_um(now(), listed_time)
+            t_corr = now()
+            correction = follower.correction_um(t_corr, listed_time)
+            drift = follower.drift_since_listing_um(t_corr, listed_time)
+            drift_sd = follower.drift_sd_um(t_corr)
+            start_sd = follower.start_sigma_um(t_corr)
             res = survey_emitter(transit, safe_counter, calibration,
-                                 target.position + correction, settings, should_stop)
+                                 target.position + correction, settings, should_stop,
+                                 population, close_pair=target.close_pair)
         except HARDWARE_FAULTS as exc:
             log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
             halt_quietly(transit)
@@ -302,16 +336,47 @@ def survey(
             break
         t_end = now()
         focus_time = res.focus_time_s
-        if res.focused:
+        place, same_as = None, ""
+        if res.status in (Status.FOCUSED, Status.PAIR_UNRESOLVED):
+            place = judge_place(target.name, res.final_um, target.position + correction,
+                                correction, start_sd, listed, sigma_um=calibration.sigma_um,
+                                searched_radius=search_radius if res.search_measurements > 0
+                                else None)
+            if place.kind == "neighbour":
+                res.status, res.reason = Status.NEIGHBOUR, place.reason
+            elif place.kind == "moved off":
+                res.status, res.reason = Status.MOVED_OFF, place.reason
+            elif place.kind == "ambiguous":
+                res.status, res.reason = Status.PAIR_UNRESOLVED, place.reason
+                same_as = place.neighbour
+            else:
+                earlier = peaks.same_peak(res.final_um, correction, calibration.sigma_um)
+                if earlier:
+                    res.status = Status.PAIR_UNRESOLVED
+                    res.reason = (f"same peak as {earlier}'s row: two listed emitters under one "
+                                  "peak")
+                    same_as = earlier
+        if res.focused or (place is not None and place.kind == "moved off"):
+            # a moved-off offset is offered too: the tracker's gate rejects it, or takes it
+            # with others that agree as a jump of the sample
             update = follower.observe(focus_time, target.position, res.final_um, listed_time)
             if update is not None and not update.accepted:
                 log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
                          np.round(res.final_um - target.position, 3).tolist(), update.status)
             if reference_interval_s is not None and follower.reference is None:
                 follower.set_reference(target.name, focus_time, res.final_um)
+        partner = _partner_name(target.name, names) if _resolved_pair(res) else same_as
         row = _row(target, res, time_s=t_end - t0, duration_s=t_end - t_start,
-                   focused_at_s=focus_time - t0, drift_um=correction, method=parameters.method)
-        result.rows.append(row)
+                   focused_at_s=focus_time - t0, drift_um=drift, drift_sd_um=drift_sd,
+                   method=parameters.method,
+                   neighbour=place.neighbour if place and place.kind == "neighbour" else "",
+                   pair=partner)
+        rows = [row] + ([_partner_row(row, res, target.name, partner)]
+                        if _resolved_pair(res) else [])
+        result.rows.extend(rows)
+        if res.status in (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR):
+            for r in rows:
+                peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]], correction)
         done.add(target.name)
         log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
                  "focus) and %s%s", target.name, row[C.OUTCOME],
@@ -321,9 +386,39 @@ def survey(
                  format_seconds(row[C.DURATION]),
                  "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
         if on_emitter is not None:
-            on_emitter(row)
+            for r in rows:
+                on_emitter(r)
     log.info("%s", result.summary())
     return result
+
+
+def _resolved_pair(res: EmitterResult) -> bool:
+    return res.focused and res.shape is not None and res.shape.kind == "pair"
+
+
+def _partner_name(name: str, names: set[str]) -> str:
+    """The row name of ``name``'s pair partner: ``name.b`` (``.c``, ... if listed already)."""
+    for suffix in "bcdefghijklmnopqrstuvwxyz":
+        if f"{name}.{suffix}" not in names:
+            return f"{name}.{suffix}"
+    return f"{name}.pair"
+
+
+def _partner_row(row: dict, res: EmitterResult, name: str, partner: str) -> dict:
+    """The resolved pair partner's row: its fitted position and amplitude (no trace of its own),
+    the same times, drift and costs as the own member's row."""
+    shape = res.shape
+    assert shape is not None and shape.members_um is not None
+    other = 1 - res.own_member
+    pos = shape.members_um[other]
+    out = dict(row)
+    out.update({C.NAME: partner, C.FINAL_X: float(pos[0]), C.FINAL_Y: float(pos[1]),
+                C.FINAL_Z: float(pos[2]), C.I_MAX: float(shape.amplitudes_cps[other]),
+                C.SNR: math.nan, C.INTENSITY_OWN: math.nan, C.PAIR: name,
+                C.REASON: clean_text(f"pair partner of {name} (P in zone "
+                                     f"{shape.p_in_zone[other]:.3f}); I_max is its fitted "
+                                     "amplitude"), C.NEIGHBOUR: "-"})
+    return out
 
 
 def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Calibration,

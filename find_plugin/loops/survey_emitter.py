@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
+from ..core.pair_test import WidthPopulation
 from ..core.parameters import RunParameters
 from . import columns as C
 from .focus import focus, retrospective_t_focus
@@ -45,6 +46,7 @@ from .safety import (
     ServoOff,
     travel_quietly,
 )
+from .survey_pair import ShapeVerdict, measure_shape
 
 #: Minimum significance of the trace's signal, (mean - background) / (standard error of the
 #: mean), to count as an emitter. The standard error, not the per-period std, is the right
@@ -119,6 +121,10 @@ class EmitterResult:
     #: an emitter-level failure that a search around the start may cure (not an overload, a
     #: refused move or a stage that did not settle)
     searchable: bool = False
+    #: the shape test's verdict (None: not tested); for a resolved pair the row is for
+    #: ``own_member`` (0 or 1) of ``shape.members_um``
+    shape: ShapeVerdict | None = None
+    own_member: int = 0
 
     @property
     def focused(self) -> bool:
@@ -131,12 +137,19 @@ class _Stopped(Exception):
 
 
 def survey_emitter(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
-                   start_um, settings: EmitterSettings, should_stop: Callable[[], bool]
+                   start_um, settings: EmitterSettings, should_stop: Callable[[], bool],
+                   population: WidthPopulation | None = None, *, close_pair: bool = False
                    ) -> EmitterResult | None:
     """Do one emitter from ``start_um`` (µm, the corrected start); None when stopped before
-    its result was complete (a resume redoes it)."""
+    its result was complete (a resume redoes it).
+
+    ``population``: the survey's lateral PSF widths learnt so far; with it, a focused peak's
+    shape is tested (one emitter, a resolved pair or a blend, :mod:`.survey_pair`) and a single
+    emitter's widths are added to it. ``close_pair``: the coarse map flagged the candidate.
+    """
     emitter = _Emitter(transit, counter, calibration, np.asarray(start_um, dtype=float),
                        settings, should_stop)
+    emitter.population, emitter.close_pair = population, bool(close_pair)
     try:
         return emitter.run()
     except _Stopped:
@@ -156,6 +169,8 @@ class _Emitter:
         self.search_text = "-"
         self.run_measurements: dict[int, int] = {}  # iteration -> the focus run's dwells
         self.focus_s = math.nan  # seconds the focus runs took
+        self.population: WidthPopulation | None = None
+        self.close_pair = False
 
     def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
         sm = self.searched.measurements if self.searched is not None else 0
@@ -278,6 +293,16 @@ class _Emitter:
             self.transit.travel_to_um(final, self.should_stop, s.settle_timeout_s)
             if self.should_stop():
                 raise _Stopped
+            shape = self._shape(outcome, final) if outcome.status == Status.FOCUSED else None
+            extra["shape"] = shape
+            if shape is not None and shape.kind == "pair":
+                own = int(np.argmin(np.linalg.norm(
+                    (shape.members_um - self.start) / np.asarray(cal.sigma_um), axis=1)))
+                extra["own_member"] = own
+                self.transit.travel_to_um(shape.members_um[own], self.should_stop,
+                                          s.settle_timeout_s)
+                if self.should_stop():
+                    raise _Stopped
             if s.trace_periods > 0:
                 trace = self.counter.trace_cps(s.trace_periods, s.trace_dwell_s)
             else:
@@ -328,7 +353,28 @@ class _Emitter:
         if t_focus < 0:
             return self._result(Status.NOT_FOCUSED, here, why, i_max=i_max, snr=snr,
                                 searchable=True, **extra)
+        shape = extra.get("shape")
+        if shape is not None and shape.kind == "blend":
+            return self._result(Status.PAIR_UNRESOLVED, here, shape.describe(), i_max=i_max,
+                                snr=snr, **extra)
+        if shape is not None and shape.kind == "pair":  # the own member's fitted amplitude
+            i_max = float(shape.amplitudes_cps[extra["own_member"]])
         return self._result(Status.FOCUSED, here, "", i_max=i_max, snr=snr, **cost, **extra)
+
+    def _shape(self, outcome: FocusOutcome, final: np.ndarray) -> ShapeVerdict | None:
+        """Test the focused peak's shape (None without a width population); stopped raises."""
+        if self.population is None:
+            return None
+        sd = np.asarray(outcome.estimate_sd_um, dtype=float)
+        z_sd = float(sd[2] / self.cal.sigma_um[2]) if np.isfinite(sd[2]) else 0.25
+        verdict = measure_shape(self.transit, self.counter, self.cal, final, self.population,
+                             flagged=self.close_pair, eps=self.s.parameters.eps, z_sd=z_sd,
+                             settle_timeout_s=self.s.settle_timeout_s,
+                             should_stop=self.should_stop)
+        if verdict is None:
+            raise _Stopped
+        self.measurements += verdict.measurements
+        return verdict
 
 
 class _Clock:

@@ -15,6 +15,14 @@ taken as ``v * (t_l - t_ref)`` from the estimated velocity ``v`` (the random wal
 few minutes is a few tens of nm). A measured offset ``f - p`` is therefore fed to the tracker as
 ``f - p + A(t_l)``, and the correction for a start is ``A(t) - A(t_l)``.
 
+Drift, not depth: the listed positions share an offset ``b`` from where the emitters are (a
+coarse scan lists every emitter at the scan plane's z, the emitters sit at their own depths
+around a mean depth off that plane). The tracker keeps ``b`` as its own constant state (the
+core's ``list_offset_sigma_um``): the offsets' common part goes to ``b``, only their change
+over time to the drift, so the emitters' depths are not taken for a z drift. A start is
+corrected by ``A(t) - A(t_l) + b``; the rows record the drift ``A(t) - A(t_l)`` with its
+standard deviation.
+
 Reference emitter (the option Qudi's POI manager offers): every ``interval_s`` the survey
 re-focuses one reference emitter; its displacement since it was first focused, plus the drift
 estimated then, is a measurement of ``A(t)`` whose error is the focus error (a fraction of a
@@ -62,11 +70,16 @@ class DriftFollower:
 
     #: how exactly the anchor pins ``A(t_ref) = 0`` (µm)
     ANCHOR_SIGMA_UM = 1e-3
+    #: the prior standard deviation (µm, x y z) of the list's common offset ``b``: laterally a
+    #: list made on this stage is where the stage put it (an old list's offset is learnt as
+    #: drift, or re-acquired as a jump); in z the emitters' mean depth off a scan plane
+    LIST_OFFSET_SIGMA_UM = (0.1, 0.1, 0.5)
 
     def __init__(self, tracker: DriftTracker | None = None, *, enabled: bool = True,
                  reference_time_s: float = 0.0, focus_sigma_um=(0.03, 0.025, 0.09),
                  anchor: bool = True) -> None:
-        self.tracker = tracker if tracker is not None else DriftTracker()
+        self.tracker = tracker if tracker is not None else DriftTracker(
+            list_offset_sigma_um=self.LIST_OFFSET_SIGMA_UM)
         self.enabled = bool(enabled)
         t_ref = float(reference_time_s)
         if not math.isfinite(t_ref):
@@ -79,7 +92,7 @@ class DriftFollower:
         self.reference: ReferenceEmitter | None = None
         self.updates: list[DriftUpdate] = []
         if anchor and self.enabled and self.tracker.time_s is None:
-            self.tracker.update(t_ref, np.zeros(3), sigma_um=self.ANCHOR_SIGMA_UM)
+            self.tracker.update(t_ref, np.zeros(3), sigma_um=self.ANCHOR_SIGMA_UM, direct=True)
 
     # -- predictions -------------------------------------------------------------------------
     def _now(self, t_s: float) -> float:
@@ -100,16 +113,40 @@ class DriftFollower:
             return np.zeros(3)
         return self.tracker.predict(self._now(t_s))
 
-    def correction_um(self, t_s: float, listed_time_s: float | None = None) -> np.ndarray:
-        """Return the (3,) correction (µm) to add at time ``t_s`` to a position listed at
-        ``listed_time_s``: ``A(t) - A(t_l)`` (zeros when not enabled or before any
-        measurement)."""
+    def drift_since_listing_um(self, t_s: float, listed_time_s: float | None = None
+                               ) -> np.ndarray:
+        """Return the (3,) estimated drift (µm) from ``listed_time_s`` to ``t_s``:
+        ``A(t) - A(t_l)`` (zeros when not enabled or before any measurement)."""
         if not self.enabled or self.tracker.time_s is None:
             return np.zeros(3)
         return self.drift_um(t_s) - self.drift_at_listing_um(listed_time_s)
 
+    def drift_sd_um(self, t_s: float) -> np.ndarray:
+        """Return the (3,) standard deviation (µm) of the estimated drift at ``t_s`` (NaN when
+        not enabled)."""
+        if not self.enabled or self.tracker.time_s is None:
+            return np.full(3, np.nan)
+        return self.tracker.prediction_sigma_um(self._now(t_s))
+
+    @property
+    def list_offset_um(self) -> np.ndarray:
+        """Get the (3,) estimated offset ``b`` (µm) shared by the listed positions."""
+        return self.tracker.list_offset_um if self.enabled else np.zeros(3)
+
+    def correction_um(self, t_s: float, listed_time_s: float | None = None) -> np.ndarray:
+        """Return the (3,) correction (µm) to add at time ``t_s`` to a position listed at
+        ``listed_time_s``: ``A(t) - A(t_l) + b`` (zeros when not enabled or before any
+        measurement)."""
+        if not self.enabled or self.tracker.time_s is None:
+            return np.zeros(3)
+        return self.drift_since_listing_um(t_s, listed_time_s) + self.list_offset_um
+
     def start_sigma_um(self, t_s: float) -> np.ndarray:
-        """Return the expected spread (µm, per axis) of an emitter around its corrected start."""
+        """Return the expected spread (µm, per axis) of an emitter around its corrected start:
+        the listing error and the drift prediction's (only the listing error when drift
+        following is off or before any measurement: no drift is assumed then)."""
+        if not self.enabled or self.tracker.time_s is None:
+            return self.tracker.measurement_sigma_um
         return self.tracker.start_sigma_um(self._now(t_s))
 
     # -- measurements ------------------------------------------------------------------------
@@ -162,6 +199,7 @@ class DriftFollower:
         sigma = np.sqrt(ref.drift_sigma_um**2 + 2.0 * self.focus_sigma_um**2)
         if not np.all(np.isfinite(offset)) or not np.all(np.isfinite(sigma)):
             ok, offset, sigma = False, np.zeros(3), None
-        update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma)
+        update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma,
+                                     direct=True)
         self.updates.append(update)
         return update

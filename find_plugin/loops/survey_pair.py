@@ -1,0 +1,128 @@
+"""A survey emitter's shape test on the stage: one emitter, a resolved pair, or a blend.
+
+After the final check has confirmed a focus, :func:`measure_shape` measures rounds of the lateral
+ring of :mod:`find_plugin.core.pair_test` (the centre and eight points at 1.25 calibrated sigmas,
+in the focal plane) and fits one and two emitters to the counts. A single emitter's fitted
+widths teach the survey's :class:`~find_plugin.core.pair_test.WidthPopulation`; a pair is
+*resolved* when both fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside
+the target zone of the positions the survey records for them, else it is a blend the survey
+must not call focused. A candidate the coarse map flagged as a close pair gets more rounds.
+
+Positions in µm, rates in counts/s, times in s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import Calibration, TargetZone
+from ..core.pair_test import (
+    PAIR_THRESHOLD,
+    SINGLE_THRESHOLD,
+    ShapeFit,
+    WidthPopulation,
+    fit_shape,
+    ring_offsets,
+)
+from .safety import SafeCounter, SafeStage
+
+#: Both members of a pair are recorded as focused only when each lies in the target zone of
+#: its recorded position with at least this probability (as the final check's 0.98).
+MEMBER_PROBABILITY = 0.98
+#: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
+MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 6
+#: The members' unknown depth offset from the blend's focus (normalised z sd): the ring is
+#: measured in one focal plane, and a close pair's members lie within about +-sigma_z / 4 of
+#: their common focus.
+MEMBER_Z_SD = 0.15
+
+
+@dataclass(frozen=True)
+class ShapeVerdict:
+    """What the shape test found.
+
+    ``kind``: "single", "pair" (resolved: ``members_um`` (2, 3) µm, the brighter first, their
+    ``amplitudes_cps`` (2,) and ``p_in_zone`` (2,)) or "blend" (two emitters that cannot be
+    located apart); ``fit``: the last fit; ``measurements``: dwells spent.
+    """
+
+    kind: str
+    fit: ShapeFit | None
+    measurements: int
+    rounds: int
+    members_um: np.ndarray | None = None
+    amplitudes_cps: np.ndarray | None = None
+    p_in_zone: np.ndarray | None = None
+
+    def describe(self) -> str:
+        """Return the verdict for people (one line, no commas)."""
+        if self.fit is None:
+            return "shape not tested"
+        f = self.fit
+        head = (f"two emitters {f.separation:.2g} sigma apart (likelihood ratio "
+                f"{f.ratio:.3g} in {self.rounds} ring rounds)")
+        if self.kind == "pair":
+            return head + "; both located"
+        if self.kind == "blend":
+            return head + "; not separable: the blend's peak is recorded"
+        return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
+
+
+def _members_p_in_zone(fit: ShapeFit, z_sd: float, eps: float) -> np.ndarray:
+    """P(each member lies in the zone of its fitted position), in the fitted PSF's sigmas."""
+    w = np.exp(fit.pair_log_width)
+    cov = np.zeros((2, 3, 3))
+    cov[:, :2, :2] = fit.pair_covariance / np.outer(w, w)[None]
+    cov[:, 2, 2] = z_sd**2 + MEMBER_Z_SD**2
+    return np.asarray(TargetZone(eps).probability_inside(np.zeros((2, 3)), cov), dtype=float)
+
+
+def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration, focus_um,
+               population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
+               settle_timeout_s: float, should_stop: Callable[[], bool]) -> ShapeVerdict | None:
+    """Measure the ring around ``focus_um`` (µm) and judge the peak; None when stopped.
+
+    ``z_sd``: the focus's normalised z uncertainty (the final check's); the stage ends back at
+    ``focus_um``.
+    """
+    focus = np.asarray(focus_um, dtype=float)
+    sigma = np.asarray(calibration.sigma_um, dtype=float)
+    dwell = calibration.dwell_s
+    one = ring_offsets()
+    offsets, counts = [], []
+    background = calibration.background_cps
+    prior = population.prior()
+    fit, measured, rounds = None, 0, 0
+    least = FLAGGED_ROUNDS if flagged else MIN_ROUNDS
+    while rounds < MAX_ROUNDS:
+        for dxy in one:
+            goal = focus + np.array([dxy[0] * sigma[0], dxy[1] * sigma[1], 0.0])
+            if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
+                return None
+            n = counter.counts(dwell)
+            measured += 1
+            achieved = counter.achieved_dwell_s(dwell)
+            offsets.append(dxy)
+            counts.append(float(n) * dwell / achieved if achieved > 0 else math.nan)
+        rounds += 1
+        if should_stop():
+            return None
+        ok = np.isfinite(counts)
+        fit = fit_shape(np.array(offsets)[ok], np.array(counts)[ok], background * dwell, prior)
+        if rounds >= least and (fit.ratio < SINGLE_THRESHOLD or fit.ratio > 2 * PAIR_THRESHOLD):
+            break
+    if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+        return None
+    assert fit is not None
+    if fit.ratio <= PAIR_THRESHOLD:
+        population.add(fit.log_width, fit.log_width_sd)
+        return ShapeVerdict("single", fit, measured, rounds)
+    p = _members_p_in_zone(fit, z_sd, eps)
+    members = np.column_stack([focus[:2] + fit.pair_centres * sigma[:2],
+                               np.full(2, focus[2])])
+    kind = "pair" if np.all(p >= MEMBER_PROBABILITY) else "blend"
+    return ShapeVerdict(kind, fit, measured, rounds, members, fit.pair_amplitudes / dwell, p)

@@ -1,0 +1,151 @@
+"""Where did a survey emitter's focus end: at its own emitter, at a neighbour, or moved off?
+
+A focus climbs whatever peak is nearest; a row may only say "focused" under the emitter's name
+when the focus ended where that emitter can be. :class:`ListedPositions` holds every listed
+position of the survey (a list's other entries, a scan's other candidates) on a lateral grid,
+and :func:`judge_place` compares the final position with
+
+- the emitter's own corrected start, in units of the start's expected error (the listing error
+  and the drift prediction's, per axis): beyond :data:`MOVED_OFF_CHI2` (or, after a lost-start
+  search, beyond the search's radius) it is "moved off";
+- the other listed positions (corrected by the same drift): ending nearer one of them than the
+  own start (in the same units) is "neighbour: <name>", and ending about as near (the
+  likelihood ratio of the two below 49) leaves it unknown which of the two it is;
+- the peaks earlier rows ended on (:class:`PeakRegistry`): ending on the same peak as an earlier
+  row (target zones overlapping, allowing for the drift since) means two listed names under one
+  peak, an unresolved pair ("same peak as <name>").
+
+Positions in µm.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+#: The chi-square (3 degrees of freedom) of the final position's offset from the own start,
+#: over the start's expected error, beyond which a focus is "moved off": P = 1e-6 for a start
+#: error as stated (about 5.5 standard deviations).
+MOVED_OFF_CHI2 = 30.7
+#: After a lost-start search, the focus may end up to the search radius plus this (normalised
+#: calibrated sigmas) from the start.
+SEARCH_MARGIN = 1.5
+#: The focus is this emitter's, not a listed neighbour's, only when the neighbour's chi-square
+#: exceeds its own by this: a likelihood ratio of 49 (P(own) >= 0.98 between the two);
+#: closer, the row is an unresolved pair of the two names.
+AMBIGUOUS_CHI2 = 7.8
+#: Lateral grid cell of the listed positions (µm).
+CELL_UM = 2.0
+
+
+#: Two final positions closer than this (normalised, calibrated sigmas) are one peak: the
+#: target zones (radius 0.46 for eps = 0.1) of two emitters there overlap.
+SAME_PEAK = 0.9
+
+
+@dataclass(frozen=True)
+class Place:
+    """The verdict: ``kind`` "own", "neighbour" (``neighbour``: its name), "ambiguous" (as near
+    the listed ``neighbour``) or "moved off"; ``reason`` for people."""
+
+    kind: str
+    neighbour: str = ""
+    reason: str = ""
+
+
+class ListedPositions:
+    """Every listed position of a survey (name -> (3,) µm), indexed on a lateral grid."""
+
+    def __init__(self, listed: Iterable[tuple[str, np.ndarray]]) -> None:
+        self._cells: dict[tuple[int, int], list[tuple[str, np.ndarray]]] = {}
+        for name, pos in listed:
+            p = np.asarray(pos, dtype=float)
+            self._cells.setdefault(self._cell(p), []).append((name, p))
+
+    @staticmethod
+    def _cell(p: np.ndarray) -> tuple[int, int]:
+        return int(math.floor(p[0] / CELL_UM)), int(math.floor(p[1] / CELL_UM))
+
+    def near(self, p: np.ndarray, radius_um: float) -> list[tuple[str, np.ndarray]]:
+        """Return the listed positions within ``radius_um`` laterally of ``p`` (µm)."""
+        cx, cy = self._cell(p)
+        k = int(math.ceil(radius_um / CELL_UM))
+        out = []
+        for ix in range(cx - k, cx + k + 1):
+            for iy in range(cy - k, cy + k + 1):
+                for name, q in self._cells.get((ix, iy), ()):
+                    if math.hypot(q[0] - p[0], q[1] - p[1]) <= radius_um:
+                        out.append((name, q))
+        return out
+
+
+def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
+                listed: ListedPositions | None, *, sigma_um, searched_radius: float | None
+                ) -> Place:
+    """Judge where the focus of ``name`` ended.
+
+    ``final_um``: the final position; ``start_um``: its corrected start; ``correction_um``: the
+    drift correction applied (added to the other listed positions too); ``start_sd_um`` (3,):
+    the start's expected error per axis; ``sigma_um``: the calibration's PSF sigmas;
+    ``searched_radius``: the normalised radius of the lost-start search that ran (None: none).
+    """
+    final = np.asarray(final_um, dtype=float)
+    start = np.asarray(start_um, dtype=float)
+    sd = np.maximum(np.asarray(start_sd_um, dtype=float), np.asarray(sigma_um, dtype=float))
+    own = float(np.sum(((final - start) / sd) ** 2))
+    if listed is not None:
+        corr = np.asarray(correction_um, dtype=float)
+        # nearer in start errors is nearer laterally within the x/y sigma ratio: search wide
+        reach = 2.0 * float(np.linalg.norm(final[:2] - start[:2])) + 3.0 * float(np.max(sd[:2]))
+        best = None
+        for other, q in listed.near(final - corr, reach):
+            if other == name:
+                continue
+            d = float(np.sum(((final - q - corr) / sd) ** 2))
+            if d < own + AMBIGUOUS_CHI2 and (best is None or d < best[1]):
+                best = (other, d)
+        if best is not None and best[1] < own:
+            return Place("neighbour", best[0],
+                         f"ended nearer {best[0]}'s listed position ({math.sqrt(best[1]):.2g} "
+                         f"start errors) than its own ({math.sqrt(own):.2g})")
+        if best is not None:
+            return Place("ambiguous", best[0],
+                         f"ended almost as near {best[0]}'s listed position "
+                         f"({math.sqrt(best[1]):.2g} start errors) as its own "
+                         f"({math.sqrt(own):.2g}): which of the two is not known")
+    if searched_radius is not None:
+        norm = float(np.linalg.norm((final - start) / np.asarray(sigma_um, dtype=float)))
+        if norm <= float(searched_radius) + SEARCH_MARGIN:
+            return Place("own")
+        return Place("moved off", reason=f"ended {norm:.2g} sigma from its start, beyond the "
+                                         f"search's {searched_radius:g} sigma")
+    if own > MOVED_OFF_CHI2:
+        return Place("moved off", reason=f"ended {math.sqrt(own):.2g} start errors from its "
+                                         "start: more than drift and listing error explain")
+    return Place("own")
+
+
+class PeakRegistry:
+    """The peaks earlier rows of a survey ended on: (name, final position µm, drift then µm)."""
+
+    def __init__(self) -> None:
+        self._peaks = ListedPositions(())
+
+    def add(self, name: str, final_um, drift_um) -> None:
+        """Record that ``name``'s row ended at ``final_um`` with the drift ``drift_um`` (µm)."""
+        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+        self._peaks._cells.setdefault(self._peaks._cell(p), []).append((name, p))
+
+    def same_peak(self, final_um, drift_um, sigma_um) -> str:
+        """Return the name of an earlier row that ended on the same peak ("" if none)."""
+        sigma = np.asarray(sigma_um, dtype=float)
+        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+        best = ("", SAME_PEAK)
+        for name, q in self._peaks.near(p, SAME_PEAK * float(sigma[:2].max())):
+            d = float(np.linalg.norm((p - q) / sigma))
+            if d < best[1]:
+                best = (name, d)
+        return best[0]
