@@ -16,7 +16,7 @@ One writer per output: a file output's lock (:func:`~.output_files.lock_output`,
 ``<output>.lock``) is taken before step 2 and held until the run ends (or, with ``hold``, until
 the caller has written its side files): a second run on it is refused with
 :class:`~find_plugin.io.output_lock.OutputBusy` naming the holder. Every row is written and
-checked on its own (:class:`~.output_files.CheckedRows`): a failed write (a full disk) stops the
+checked on its own (:class:`~.output_files.CheckedWorker`): a failed write (a full disk) stops the
 run, and :class:`HeadlessRunError` carries the :class:`~find_plugin.io.checked.WriteFailed`
 (the file and the rows safely on disk) as its ``cause``.
 
@@ -40,11 +40,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TextIO
 
-from pymeasure.experiment import Procedure, Results, Worker, unique_filename
+from pymeasure.experiment import Procedure, Results, unique_filename
 
-from ..io.checked import WriteFailed
 from .output_files import PREFIX as _PREFIX
-from .output_files import CheckedRows, create_results, lock_output
+from .output_files import CheckedWorker, create_results, lock_output
 
 log = logging.getLogger(__name__)
 
@@ -159,42 +158,6 @@ def _bar(fraction: float, width: int = 30) -> str:
     return "[" + "#" * filled + "-" * (width - filled) + f"] {100 * fraction:5.1f} %"
 
 
-class _Worker(Worker):
-    """PyMeasure's Worker, keeping the exception that failed the run (``error``), writing each
-    row itself through :class:`CheckedRows` (PyMeasure's Recorder would log a failed write as a
-    traceback and carry on) and stopping the run at the first failed write (``rows.failed``)."""
-
-    error: BaseException | None = None
-    rows: CheckedRows | None = None
-
-    def handle_record(self, record) -> None:
-        if self.rows is None:
-            self.rows = CheckedRows(self.results.data_filename,
-                                    on_failure=lambda exc: self.stop())
-        self.rows.write(self.results.formatter.format(record))
-
-    def handle_error(self) -> None:
-        self.error = sys.exc_info()[1]
-        super().handle_error()
-
-    def shutdown(self) -> None:
-        try:
-            super().shutdown()
-        except WriteFailed as exc:  # a row written while the procedure shut down
-            self.error = self.error or exc
-            self.update_status(Procedure.FAILED)
-            self.recorder.stop()
-            self.monitor_queue.put(None)
-        finally:
-            if self.rows is not None:
-                self.rows.close()
-
-    @property
-    def write_failed(self) -> WriteFailed | None:
-        """Get the failed write that stopped the run, if any."""
-        return self.rows.failed if self.rows is not None else None
-
-
 def _raise_interrupted(signum, frame) -> None:
     raise Interrupted(signum)
 
@@ -214,6 +177,19 @@ def stop_signals_interrupt() -> Iterator[None]:
     finally:
         for signum, handler in saved.items():
             signal.signal(signum, handler)
+
+
+def _lock_output(procedure: Procedure, output: str | Path, stack: contextlib.ExitStack) -> None:
+    """Take the output's lock into ``stack``; OutputBusy when another run holds it, OutputError
+    (bad input, exit 2) when the system refuses the lock file (e.g. a directory such as /proc
+    that takes no new files): nothing was made."""
+    command = "find-plugin " + _PREFIX.get(type(procedure).__name__, "run_").rstrip("_")
+    try:
+        lock_output(output, stack, command)
+    except OSError as exc:
+        where = Path(exc.filename).parent if getattr(exc, "filename", None) else output
+        raise OutputError(output, f"cannot create a file in {where} ({exc.strerror or exc})",
+                          "choose another path") from None
 
 
 def _make_results(procedure: Procedure, output: str | Path,
@@ -250,8 +226,7 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
     with contextlib.ExitStack() as own:
         stack = hold if hold is not None else own
         with stop_signals_interrupt():
-            lock_output(output, stack, "find-plugin " + _PREFIX.get(
-                type(procedure).__name__, "run_").rstrip("_"))
+            _lock_output(procedure, output, stack)
             prepare = getattr(procedure, "prepare", None)
             if callable(prepare):
                 prepare()
@@ -263,7 +238,7 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
                     release()
                 raise
             path = Path(procedure.output_path)
-            worker = _Worker(results)
+            worker = CheckedWorker(results)
             worker.start()
             signal_name = _wait(worker, procedure, progress, stream, timeout_s, stop_after_s,
                                 (lambda: on_start(path)) if on_start is not None else None)
@@ -282,7 +257,7 @@ def run_headless(procedure: Procedure, output: str | Path, progress: bool = True
     return path
 
 
-def _wait(worker: Worker, procedure: Procedure, progress: bool, stream: TextIO,
+def _wait(worker: CheckedWorker, procedure: Procedure, progress: bool, stream: TextIO,
           timeout_s: float | None, stop_after_s: float | None,
           first: Callable[[], object] | None = None) -> str | None:
     """Poll ``worker`` until it ends (progress bar, time limits, stop signals); return the name
