@@ -64,7 +64,7 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     assert row[C.SEARCH_MEASUREMENTS] == 0 and row[C.SEARCH] == "-"
     # the focus, the start probe and the shape test's rounds of the ring (centre + 8)
     ring = row[C.MEASUREMENTS] - outcome.measurements - 1
-    assert ring % 9 == 0 and 2 <= ring // 9 <= 6 and math.isfinite(row[C.PAIR_EVIDENCE])
+    assert ring % 9 == 0 and 2 <= ring // 9 <= 8 and math.isfinite(row[C.PAIR_EVIDENCE])
     if method == "paper":
         assert np.allclose(final(row), outcome.trajectory_um[-10:].mean(axis=0), atol=1e-9)
         assert outcome.iterations == 30

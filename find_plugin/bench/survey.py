@@ -20,6 +20,16 @@ simulator's truth is used afterwards, for scoring only:
   travel.
 - **recovery**: drift-free field, every start displaced by 3-5 sigma (normalised, random
   direction): the share recovered by the lost-start search and its cost, against no search.
+- **pairs**: a drift-free field where 40 % of the emitters sit in close pairs 0.3-2 lateral
+  sigmas apart, discovered and surveyed: how often both members of a pair are focused and named
+  (by separation), and what the survey claims about the rest.
+
+Every part gives the survey's **over-claim**: the points by which the share of rows the survey
+calls "focused" exceeds the share of rows truly focused on what they name (a listed emitter: in
+its own target zone; a scan's candidate or a pair partner's row: in the zone of an emitter no
+other correct row claims), and the **drift coverage**: the share of rows whose stated drift
+(since the position was listed) lies within 3 of its stated standard deviations of the true drift
+on every axis.
 
 "Focused" is strict: within the target zone of the listed emitter itself. The fields hold close
 pairs (5 % of the emitters, < 1 sigma apart, by design) and chance neighbours, on whose combined
@@ -133,6 +143,52 @@ def _pct(k: float, n: float) -> float:
     return 100.0 * k / n if n else math.nan
 
 
+def _claims(scope, rows, t0: float, index: dict[str, int] | None) -> tuple[int, int]:
+    """Return (rows the survey calls focused, those truly focused on what they name).
+
+    ``index``: listed name -> emitter (a list survey: a named row must be in its own emitter's
+    zone); None or a name not in it (a scan's candidates, a pair partner's row): the row must be
+    in the zone of an emitter that no other correct row claims already."""
+    claimed = correct = 0
+    taken: set[int] = set()
+    for r in rows:
+        if r[C.OUTCOME] != "focused":
+            continue
+        claimed += 1
+        zones = _zones_of(scope, r[C.FOCUSED_AT] + t0, _final(r))
+        k = index.get(r[C.NAME]) if index is not None else None
+        hit = [k] if k is not None and k in zones else [] if k is not None else [
+            z for z in zones if z not in taken]
+        if hit:
+            correct += 1
+            taken.add(hit[0])
+    return claimed, correct
+
+
+def _drift_coverage(scenario, rows, t0: float, listed_at) -> float:
+    """% of rows with a stated drift whose truth (``listed_at(name)``: the clock time the
+    position was listed) lies within 3 stated sd of it on every axis."""
+    inside = n = 0
+    for r in rows:
+        sd = np.array([r.get(c, math.nan) for c in C.DRIFT_SD_COLUMNS], dtype=float)
+        if not np.all(np.isfinite(sd)) or "." in r[C.NAME]:
+            continue
+        t_start = r[C.TIME] - r[C.DURATION] + t0
+        drift = scenario.sample.drift
+        truth = drift.offset_um(t_start) - drift.offset_um(listed_at(r[C.NAME]))
+        est = np.array([r[c] for c in C.DRIFT_COLUMNS], dtype=float)
+        n += 1
+        inside += bool(np.all(np.abs(est - truth) <= 3.0 * sd + 1e-9))
+    return _pct(inside, n)
+
+
+def _over_claim(rows, claimed: int, correct: int) -> dict:
+    return {"survey's own focused %": _pct(claimed, len(rows)),
+            "truly focused %": _pct(correct, len(rows)),
+            "over-claim (points)": _pct(claimed - correct, len(rows)),
+            "false claims": claimed - correct}
+
+
 # -- discovery -------------------------------------------------------------------------------
 def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str = DEFAULT_METHOD,
                   pixel_um=(0.30, 0.25), dwell_s: float = 3e-3) -> dict:
@@ -189,6 +245,9 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             on_some += bool(hit)
         pairs = {k for pair in scenario.close_pairs for k in pair}
         alone = isolated(scenario)
+        claimed, correct = _claims(scope, rows, t0, None)
+        listed_at = {t.name: found.listed_times_s[t.name] for t in found.targets}
+        coverage = _drift_coverage(scenario, rows, t0, lambda name: listed_at[name])
         report = write_survey_report(out_dir / "discovery_survey.csv", map_path=found.map_path,
                                      candidates_path=found.candidates_path)
         survey_time = max((r[C.TIME] for r in rows), default=0.0)
@@ -206,8 +265,10 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             "focused % of isolated discovered": _pct(int((focused & discovered & alone).sum()),
                                                      int((discovered & alone).sum())),
             "candidates focused on an emitter %": _pct(on_some, len(found.targets) - false),
-            "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
-                                           len(rows)),
+            **_over_claim(rows, claimed, correct),
+            "pair / neighbour rows": sum(r[C.OUTCOME] in ("pair (unresolved)", "neighbour",
+                                                          "moved off") for r in rows),
+            "drift within 3 sd %": coverage,
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
             "discovered, not focused": [
                 f"{scenario.emitters[k].name}"
@@ -270,11 +331,14 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
                                trace_periods=DRIFT_TRACE_PERIODS,
                                reference_interval_s=reference_s)
         rows = done.rows
+        rows = [r for r in rows if r[C.NAME] in index]  # a pair partner's row has its own name
         focused = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUSED_AT] + t0, _final(r))
                             for r in rows])
         alone = isolated(scenario)[[index[r[C.NAME]] for r in rows]]
         other = sum(1 for r, ok in zip(rows, focused, strict=True) if not ok and _zones_of(
             scope, r[C.FOCUSED_AT] + t0, _final(r)))
+        claimed, correct = _claims(scope, done.rows, t0, index)
+        coverage = _drift_coverage(scenario, rows, t0, lambda name: t0)
         sigma = np.asarray(scenario.emitters[0].sigma_um)
         err = []
         for r in rows:  # correction applied vs the true drift at the emitter's start
@@ -291,8 +355,8 @@ def run_drift(seed: int, out_dir: Path, *, follow: bool, quick: bool = False,
             "isolated": int(alone.sum()),
             "focused % of isolated": _pct(int((focused & alone).sum()), int(alone.sum())),
             "ended on another emitter": other,
-            "survey's own focused %": _pct(sum(r[C.OUTCOME] == "focused" for r in rows),
-                                           len(rows)),
+            **_over_claim(done.rows, claimed, correct),
+            "drift within 3 sd %": coverage,
             "searches": sum(r[C.SEARCH_MEASUREMENTS] > 0 for r in rows),
             "reference checks": len(done.reference_checks),
             "duration (h)": duration / 3600.0,
@@ -331,7 +395,8 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
                                {"method": method, "seed": seed, "search": search},
                                user_calibration(seed), method=method, follow_drift=False,
                                search=search)
-        rows = done.rows
+        claimed, correct = _claims(scope, done.rows, t0, index)
+        rows = [r for r in done.rows if r[C.NAME] in index]
         ok = np.array([_in_zone(scope, index[r[C.NAME]], r[C.FOCUSED_AT] + t0, _final(r))
                        for r in rows])
         neighbour = np.array([not k and bool(_zones_of(scope, r[C.FOCUSED_AT] + t0, _final(r)))
@@ -342,6 +407,7 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
         return {
             "seed": seed, "method": method, "search": search, "emitters": len(rows),
             "focused %": _pct(int(ok.sum()), len(rows)),
+            **_over_claim(done.rows, claimed, correct),
             "searches": int(searched.sum()),
             "recovered by the search %": _pct(int((ok & searched).sum()), searched.sum()),
             "recovered % of isolated searched": _pct(int((ok & searched & alone).sum()),
@@ -357,6 +423,80 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
         hw.close()
 
 
+# -- pairs -----------------------------------------------------------------------------------
+#: the pair field's separation bins (lateral PSF sigmas)
+PAIR_BINS = ((0.3, 0.6), (0.6, 1.0), (1.0, 1.5), (1.5, 2.0))
+
+
+def run_pairs(seed: int, out_dir: Path, *, quick: bool = False, method: str = DEFAULT_METHOD,
+              pixel_um=(0.30, 0.25), dwell_s: float = 3e-3) -> dict:
+    """Discover and survey a drift-free field rich in close pairs (0.3-2 sigma apart); score
+    each pair by whether both members were focused and named (two rows claiming focused, one
+    in each member's zone), and the survey's claims."""
+    from ..sim.scenarios import field_scenario
+
+    n, side = (30, 20.0) if quick else (80, 30.0)
+    region_xy = ((35.0, 35.0 + side), (35.0, 35.0 + side))
+    scenario = field_scenario(seed + 500, n_emitters=n, region_um=region_xy,
+                              close_pair_fraction=0.4, close_pair_sigmas=(0.3, 2.0),
+                              drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0)
+    m = SCAN_MARGIN_UM
+    region = (region_xy[0][0] - m, region_xy[1][0] - m, region_xy[0][1] + m,
+              region_xy[1][1] + m)
+    hw = _open(scenario, seed)
+    wall = time.monotonic()
+    try:
+        scope = hw.microscope
+        found = discover(hw.stage, hw.counter, user_calibration(seed), region, z_um=50.0,
+                         pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock)
+        done, t0 = _run_survey(hw, found.targets, out_dir / "pairs_survey.csv",
+                               {"method": method, "seed": seed}, user_calibration(seed),
+                               method=method, listed_times_s=found.listed_times_s,
+                               follow_drift=False, trace_periods=100)
+        rows = done.rows
+        claimed, correct = _claims(scope, rows, t0, None)
+        sigma = np.asarray(scenario.emitters[0].sigma_um)
+        zones = [(r, _zones_of(scope, r[C.FOCUSED_AT] + t0, _final(r))) for r in rows]
+        bins = {b: [0, 0, 0] for b in PAIR_BINS}  # pairs, both named and focused, flagged
+        for a, b in scenario.close_pairs:
+            d = (scenario.emitters[a].position_um - scenario.emitters[b].position_um) / sigma
+            sep = float(np.hypot(d[0], d[1]))
+            key = next((k for k in PAIR_BINS if k[0] <= sep < k[1] + 1e-9), None)
+            if key is None:
+                continue
+            on_a = [r[C.NAME] for r, z in zones if a in z and r[C.OUTCOME] == "focused"]
+            on_b = [r[C.NAME] for r, z in zones if b in z and r[C.OUTCOME] == "focused"]
+            both = bool(on_a and on_b and set(on_a) != set(on_b))
+            flagged = any((a in z or b in z or _near(scope, r, t0, (a, b), sigma))
+                          and (r[C.OUTCOME] == "pair (unresolved)" or r[C.PAIR] != "-")
+                          for r, z in zones)
+            bins[key][0] += 1
+            bins[key][1] += both
+            bins[key][2] += flagged
+        by_sep = {f"{lo:g}-{hi:g} sigma: both focused and named": f"{v[1]}/{v[0]}"
+                  for (lo, hi), v in bins.items()}
+        by_sep.update({f"{lo:g}-{hi:g} sigma: flagged a pair": f"{v[2]}/{v[0]}"
+                       for (lo, hi), v in bins.items()})
+        return {"seed": seed, "method": method, "emitters": n,
+                "pairs": len(scenario.close_pairs), "candidates": len(found.targets),
+                **by_sep, **_over_claim(rows, claimed, correct),
+                "pair rows": sum(r[C.OUTCOME] == "pair (unresolved)" for r in rows),
+                "resolved pairs": sum(1 for r in rows if r[C.PAIR] != "-"
+                                      and r[C.OUTCOME] == "focused") // 2,
+                "wall (s)": time.monotonic() - wall}
+    finally:
+        hw.close()
+
+
+def _near(scope, row, t0: float, members, sigma) -> bool:
+    """Whether ``row`` ended within 1.5 sigma of either member (its peak is theirs)."""
+    t = row[C.FOCUSED_AT] + t0
+    if not math.isfinite(t):
+        return False
+    return any(float(np.linalg.norm((_final(row) - scope.true_emitter_position_um(k, t))
+                                    / sigma)) < 1.5 for k in members)
+
+
 # -- command line ----------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench survey`` options."""
@@ -370,16 +510,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", type=Path, default=None,
                         help="directory for the survey CSVs, map, candidates and report "
                              "(default: a new temporary directory)")
-    parser.add_argument("--parts", default="discovery,drift,recovery",
+    parser.add_argument("--parts", default="discovery,drift,recovery,pairs",
                         help="comma-separated parts to run (default: all)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``bench survey`` from parsed arguments."""
     parts = [p.strip() for p in str(args.parts).split(",") if p.strip()]
-    unknown = set(parts) - {"discovery", "drift", "recovery"}
+    unknown = set(parts) - {"discovery", "drift", "recovery", "pairs"}
     if unknown or not parts:
-        raise SystemExit(f"--parts must name discovery, drift and/or recovery, got {args.parts!r}")
+        raise SystemExit(f"--parts must name discovery, drift, recovery and/or pairs, got "
+                         f"{args.parts!r}")
     out = args.output or Path(tempfile.mkdtemp(prefix="find_bench_survey_"))
     out.mkdir(parents=True, exist_ok=True)
     seed, quick, method = int(args.seed), bool(args.quick), str(args.method)
@@ -423,6 +564,11 @@ def run(args: argparse.Namespace) -> int:
                 for s in (True, False)]
         payload["recovery"] = rows
         text += ["## Recovery (starts 3-5 sigma off)", "", markdown_table(rows), ""]
+    if "pairs" in parts:
+        p = run_pairs(seed, out, quick=quick, method=method)
+        payload["pairs"] = p
+        text += ["## Close pairs (40 % of the emitters, 0.3-2 lateral sigmas apart)", "",
+                 markdown_table([p]), ""]
     publish("\n".join(text) + "\n", payload, args.json, args.markdown)
     return 0
 

@@ -37,10 +37,10 @@ RING_POINTS = 8
 #: The ring's normalised radius (in calibrated sigmas): where a lateral elongation changes the
 #: rate most for its photons.
 RING_RADIUS = 1.25
-#: The likelihood ratio above which the ring calls a pair (2 ln L ratio; chosen on simulated
-#: single emitters with the widths' prior, where it gives < 0.5 % false pairs; see
-#: tests/test_pair_test.py).
-PAIR_THRESHOLD = 16.0
+#: The likelihood ratio above which the ring calls a pair (2 ln L ratio over the dispersion;
+#: on simulated single emitters with the widths' prior its 99.5 % quantile is 8-10 for 2-4
+#: rounds at 300-1000 counts, see tests/test_pair_test.py).
+PAIR_THRESHOLD = 12.0
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
 

@@ -34,7 +34,10 @@ from .safety import SafeCounter, SafeStage
 #: its recorded position with at least this probability (as the final check's 0.98).
 MEMBER_PROBABILITY = 0.98
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
-MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 6
+MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
+#: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
+#: rounds is called single at once.
+QUIET_DISPERSION = 1.5
 #: The members' unknown depth offset from the blend's focus (normalised z sd): the ring is
 #: measured in one focal plane, and a close pair's members lie within about +-sigma_z / 4 of
 #: their common focus.
@@ -113,7 +116,10 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
             return None
         ok = np.isfinite(counts)
         fit = fit_shape(np.array(offsets)[ok], np.array(counts)[ok], background * dwell, prior)
-        if rounds >= least and (fit.ratio < SINGLE_THRESHOLD or fit.ratio > 2 * PAIR_THRESHOLD):
+        # clear evidence ends early; a flickering emitter (counts spread well beyond Poisson)
+        # says little per round, so it is measured for all the rounds before it is called single
+        clear_single = fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION
+        if rounds >= least and (clear_single or fit.ratio > 2 * PAIR_THRESHOLD):
             break
     if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
         return None

@@ -1,0 +1,117 @@
+"""A survey row says "focused" only under the right name: neighbours, moved-off focuses, close
+pairs (loops/survey_place.py, loops/survey_pair.py) on the simulator and on the judge itself."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.survey import survey
+from find_plugin.loops.survey_place import ListedPositions, PeakRegistry, judge_place
+from find_plugin.sim.scenarios import field_scenario
+
+SIGMA = np.array(PAPER_SIGMA_UM)
+CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+EMITTER = np.array([50.0, 50.0, 50.0])  # the "default" scenario's one emitter
+
+
+def final(row) -> np.ndarray:
+    return np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
+
+
+# -- the judge ----------------------------------------------------------------------------------
+def judge(final_um, start_um, others=(), searched=None, start_sd=SIGMA):
+    listed = ListedPositions([("A", np.asarray(start_um, float))] + [
+        (n, np.asarray(p, float)) for n, p in others])
+    return judge_place("A", final_um, start_um, np.zeros(3), start_sd, listed, sigma_um=SIGMA,
+                       searched_radius=searched)
+
+
+def test_a_focus_at_its_own_start_is_its_own():
+    start = EMITTER + SIGMA * [0.8, -0.5, 0.6]
+    assert judge(EMITTER, start, [("B", EMITTER + SIGMA * [6, 0, 0])]).kind == "own"
+
+
+def test_a_focus_nearer_another_listed_position_is_that_neighbour():
+    start = EMITTER + SIGMA * [2.5, 0.0, 0.0]
+    place = judge(EMITTER, start, [("B", EMITTER + SIGMA * [0.2, 0.1, 0.0])])
+    assert place.kind == "neighbour" and place.neighbour == "B" and "B" in place.reason
+
+
+def test_about_as_near_two_listed_positions_is_not_known():
+    start = EMITTER + SIGMA * [0.6, 0.0, 0.0]
+    place = judge(EMITTER, start, [("B", EMITTER - SIGMA * [0.7, 0.0, 0.0])])
+    assert place.kind == "ambiguous" and place.neighbour == "B"
+
+
+def test_far_beyond_the_start_error_is_moved_off_unless_a_search_went_there():
+    start = EMITTER + SIGMA * [6.0, 0.0, 0.0]
+    assert judge(EMITTER, start).kind == "moved off"
+    assert judge(EMITTER, start, searched=5.0).kind == "own"
+    assert judge(EMITTER, start, searched=3.0).kind == "moved off"
+    # a start error stated as large (a drift not yet learnt) explains it
+    assert judge(EMITTER, start, start_sd=SIGMA * 3).kind == "own"
+
+
+def test_an_earlier_row_on_the_same_peak_is_found_allowing_for_drift():
+    peaks = PeakRegistry()
+    peaks.add("E1", EMITTER, np.zeros(3))
+    drift = np.array([0.3, -0.2, 0.0])
+    assert peaks.same_peak(EMITTER + drift + SIGMA * 0.2, drift, SIGMA) == "E1"
+    assert peaks.same_peak(EMITTER + SIGMA * [1.5, 0, 0], np.zeros(3), SIGMA) == ""
+
+
+# -- on the simulator ---------------------------------------------------------------------------
+def test_a_neighbours_name_never_gets_its_focus():
+    """A listed 0.1 sigma from the emitter, B 3 sigma off it (within a FiND capture range, and
+    far enough that A's focus is A's with a likelihood ratio > 49 at a listing error of one
+    sigma): B's focus climbs to the emitter, which is A's: B's row must say neighbour A."""
+    targets = [EmitterTarget("A", tuple(EMITTER + SIGMA * [0.1, 0.0, 0.1])),
+               EmitterTarget("B", tuple(EMITTER + SIGMA * [3.0, 0.3, 0.0]))]
+    hw = open_hardware(scenario="default", seed=4)
+    try:
+        out = survey(hw.stage, hw.counter, CAL, targets, trace_periods=10, clock=hw.clock,
+                     follow_drift=False)
+    finally:
+        hw.close()
+    a, b = out.rows
+    assert a[C.OUTCOME] == "focused" and a[C.NEIGHBOUR] == "-"
+    assert b[C.OUTCOME] != "focused"
+    if b[C.OUTCOME] == "neighbour":  # (else the focus did not climb there: not focused either)
+        assert b[C.NEIGHBOUR] == "A" and "A's listed position" in b[C.REASON]
+
+
+def test_a_close_pair_is_never_one_focused_emitter():
+    """Two bright, steady emitters 1.6 sigma apart, listed once at their midpoint: the survey
+    must either resolve them (two focused rows, each in a member's zone) or call the row a pair
+    (unresolved); never one "focused" row on the blend. Three seeds."""
+    zone = TargetZone(0.1)
+    for seed in (1, 2, 3):
+        scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
+                                  close_pair_fraction=1.0, close_pair_sigmas=(1.6, 1.6),
+                                  drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
+                                  peak_range_cps=(180e3, 200e3), snr_range=(400.0, 400.0))
+        pos = np.array([e.position_um for e in scenario.emitters])
+        mid = pos.mean(axis=0)
+        hw = open_hardware(scenario=scenario, seed=seed)
+        try:
+            t0 = hw.clock.now()
+            out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("P", tuple(mid))],
+                         trace_periods=10, clock=hw.clock, follow_drift=False)
+            truth = [[hw.microscope.true_emitter_position_um(k, r[C.FOCUSED_AT] + t0)
+                      for k in range(2)] for r in out.rows]
+        finally:
+            hw.close()
+        outcomes = [r[C.OUTCOME] for r in out.rows]
+        assert outcomes in (["focused", "focused"], ["pair (unresolved)"]), outcomes
+        assert math.isfinite(out.rows[0][C.PAIR_SEPARATION])
+        if len(out.rows) == 2:
+            assert out.rows[1][C.NAME] == "P.b" and out.rows[0][C.PAIR] == "P.b"
+            hits = [[bool(zone.contains((final(r) - t) / SIGMA)) for t in ts]
+                    for r, ts in zip(out.rows, truth, strict=True)]
+            assert sorted(h.index(True) for h in hits if any(h)) == [0, 1], hits
