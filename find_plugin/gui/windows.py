@@ -5,7 +5,15 @@ and "Experiment Log") plus one FiND tab from :mod:`find_plugin.procedures.plots`
 PyMeasure's behaviour the windows:
 
 - never reuse a data file: :meth:`FindWindow.queue` always asks ``unique_filename`` for a name that
-  does not exist yet (``Results`` on an existing file silently reloads it instead of writing);
+  does not exist yet (``Results`` on an existing file silently reloads it instead of writing)
+  and claims it as the command line does (written under a temporary name, then linked to it: two
+  windows, or a window and a command, never get one name);
+- run as the command line does (:class:`~.checked_manager.CheckedManager`): a run holds the
+  lock of its output (``<csv>.lock``) for its lifetime, so a second run on it, in this window,
+  another one or ``find-plugin``, is refused with a message naming the holder (the log and the
+  status bar; the run is marked Failed and the next one starts), and every row is written and
+  checked on its own: a failed write (a full disk) stops the run with one line naming the file
+  and the rows safely on disk, not a traceback;
 - work with or without the file-input widget (``enable_file_input``);
 - tear down cleanly on close: abort a running procedure and wait for it, stop the estimator
   thread, and remove the log handler ``ManagedWindow`` put on the root logger (PyMeasure 0.16
@@ -33,15 +41,13 @@ from pathlib import Path
 
 from pymeasure.display.Qt import QtCore, QtWidgets
 from pymeasure.display.windows import ManagedWindow
-from pymeasure.experiment import (
-    Procedure,
-    Results,
-    unique_filename,
-)
+from pymeasure.experiment import Procedure, unique_filename
 from pymeasure.experiment.parameters import Parameter
 
 from ..loops import columns as col
 from ..procedures.focus import FocusProcedure
+from ..procedures.output_files import claim_results
+from .checked_manager import CheckedManager
 from .plots import FocusTab, TrackTab
 from .results_tab import ResultsTab
 from .survey_tab import SurveyTab
@@ -57,6 +63,9 @@ PROCEDURES: dict[str, tuple[str, str]] = {
 
 #: Seconds ``release()`` waits for an aborted procedure to return.
 ABORT_WAIT_S = 10.0
+
+#: Names :meth:`FindWindow.queue` tries before giving up (each taken meanwhile by another run).
+CLAIM_TRIES = 100
 
 
 def load_procedure_class(kind: str) -> type[Procedure]:
@@ -133,6 +142,27 @@ class FindWindow(ManagedWindow):
         """Return the FiND tab of this window."""
         raise NotImplementedError
 
+    def _setup_ui(self) -> None:
+        """PyMeasure's widgets, with a :class:`CheckedManager` in place of its Manager (the
+        signals ``ManagedWindow._setup_ui`` connects are connected to it instead)."""
+        super()._setup_ui()
+        plain = self.manager
+        self.manager = CheckedManager(self.widget_list, self.browser, log_level=self.log_level,
+                                      parent=self)
+        for name, slot in (("abort_returned", self.abort_returned), ("queued", self.queued),
+                           ("running", self.running), ("finished", self.finished),
+                           ("log", self.log.handle)):
+            getattr(plain, name).disconnect(slot)
+            getattr(self.manager, name).connect(slot)
+        plain.deleteLater()
+        self.manager.refused.connect(self.show_refused)
+
+    def show_refused(self, experiment, message: str) -> None:
+        """Say in the status bar why a run was not started (the log has it too), and leave
+        the buttons as after a run that ended."""
+        self.statusBar().showMessage(message)
+        self.finished(experiment)
+
     # -- queueing -------------------------------------------------------------------------------
     def new_filename(self, procedure: Procedure) -> str:
         """Return a data file name that does not exist yet (never reuse: Results would reload).
@@ -176,12 +206,13 @@ class FindWindow(ManagedWindow):
             except ValueError as error:
                 self.report_invalid(error)
                 return None
-        filename = self.new_filename(procedure)
-        if os.path.exists(filename):  # unique_filename guarantees it; Results would reload it
-            raise FileExistsError(f"refusing to reuse the data file {filename}")
-        if hasattr(procedure, "output_path"):
-            procedure.output_path = Path(filename)  # e.g. where a survey writes its own list
-        results = Results(procedure, filename)
+        for _ in range(CLAIM_TRIES):  # a name another run took meanwhile: ask for the next
+            filename = self.new_filename(procedure)
+            results = claim_results(procedure, filename)  # sets procedure.output_path
+            if results is not None:
+                break
+        else:
+            raise FileExistsError(f"no free data file name near {filename}")
         experiment = self.new_experiment(results)
         self.manager.queue(experiment)
         self.show_used_parameters(experiment)
@@ -221,6 +252,7 @@ class FindWindow(ManagedWindow):
                 if app is not None:
                     app.processEvents(QtCore.QEventLoop.AllEvents, 50)
                 time.sleep(0.01)
+        self.manager.release_all()
         if getattr(self, "use_estimator", False):
             thread = self.estimator.update_thread
             thread.stop()
