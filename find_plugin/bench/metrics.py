@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import stats
 
 from ..core import TargetZone
 from .baselines import MethodTrace
@@ -32,6 +31,7 @@ def stay_index(offsets: np.ndarray, zone: TargetZone) -> np.ndarray:
 def quantile_ci(sorted_idx: np.ndarray, q: float, m: np.ndarray) -> tuple:
     """Return the ``q`` quantile of sorted checkpoint indices as measurements ``m``, with its
     distribution-free 95 % interval from binomial order statistics (None: beyond ``m``)."""
+    from scipy import stats
     n = sorted_idx.size
     k = int(math.ceil(q * n)) - 1
     lo = int(stats.binom.ppf(0.025, n, q)) - 1

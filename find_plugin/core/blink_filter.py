@@ -24,7 +24,6 @@ uncertainty), and a bright sample after a dark period is believed at once.
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import gammaln, logsumexp, ndtr
 
 from . import _validate
 from .likelihood import measurement_variance
@@ -64,6 +63,7 @@ class BlinkModel:
         self.p_on = np.ones(int(n_runs))
 
     def _log_off(self, values: np.ndarray) -> np.ndarray:
+        from scipy.special import gammaln
         if self.photons is None:
             return log_normal(values, 0.0, measurement_variance(np.zeros_like(values),
                                                                 self.snr))
@@ -73,6 +73,7 @@ class BlinkModel:
         return c * np.log(b) - b - gammaln(c + 1.0) + np.log(n)  # a density in v
 
     def _log_switched(self, values: np.ndarray, model: np.ndarray) -> np.ndarray:
+        from scipy.special import ndtr
         m = np.maximum(model, 1e-6)
         s = np.sqrt(measurement_variance(0.5 * m, self.snr, self.photons, self.background))
         mass = ndtr((m - values) / s) - ndtr(-values / s)
@@ -89,6 +90,7 @@ class BlinkModel:
         value ``model`` (N,). Return the logs of (the prior of "on the whole dwell", the joint
         probability of the other hypotheses and that of "switched on"), each (N,); the
         tracker multiplies the first by its on-likelihood and calls :meth:`posterior`."""
+        from scipy.special import logsumexp
         start_on = self.prior_on()
         e = self.switch_prob
         log_whole_on = np.log(np.maximum(start_on * (1.0 - e), 1e-300))

@@ -43,7 +43,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import optimize, stats
 
 from . import _validate
 from .zone import TargetZone
@@ -68,6 +67,7 @@ def information_per_sample(u, snr: float | None = None, photons: float | None = 
 def max_information_per_sample(snr: float | None = None, photons: float | None = None,
                                background: float = 0.0) -> tuple[float, float]:
     """Return (J_max, best |u|): the largest single-sample information and where it is."""
+    from scipy import optimize
     if snr is not None and photons is None:
         snr = float(_validate.positive("snr", snr))
         return snr**2 / math.e, 1.0
@@ -84,6 +84,7 @@ def crb_measurements(snr: float | None = None, photons: float | None = None,
                      background: float = 0.0, eps: float = 0.1, probability: float = 0.95
                      ) -> float:
     """Return K_CR = max(3, 3 chi2_3(p) / (r_eps^2 J_max)), the bound (not rounded up)."""
+    from scipy import stats
     if not 0.0 < probability < 1.0:
         raise ValueError(f"probability must be in (0, 1), got {probability!r}")
     radius = TargetZone(eps).radius

@@ -51,7 +51,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage, stats
 
 from . import _validate
 from .matched_filter import (
@@ -197,6 +196,7 @@ def find_candidates(
         fitted by two close components (~0.9 sigma apart for 10 % wider, ~1.3 for 20 %); the
         default 2 keeps a PSF up to ~20 % too wide from being split or flagged.
     """
+    from scipy import ndimage, stats
     image = _validate.finite_array("image_cps", image_cps, (None, None))
     if np.any(image < 0):
         raise ValueError("image_cps must be >= 0 (count rates)")
@@ -313,6 +313,7 @@ def _grid_axis(name: str, value, n: int) -> np.ndarray:
 def _local_maxima(s: np.ndarray, above: np.ndarray, pitch: np.ndarray,
                   sigma: np.ndarray) -> list[tuple[int, int]]:
     """(row, col) of local maxima of ``s`` within ~1 sigma, one per plateau, where ``above``."""
+    from scipy import ndimage
     hy, hx = np.maximum(1, np.rint(sigma[::-1] / pitch[::-1])).astype(int)
     yy, xx = np.mgrid[-hy : hy + 1, -hx : hx + 1]
     footprint = (yy / hy) ** 2 + (xx / hx) ** 2 <= 1.0 + 1e-9

@@ -44,7 +44,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg, stats
 
 from . import _validate
 
@@ -115,6 +114,7 @@ def steady_state_prediction_sigma(
     covariance converges to the solution of the discrete Riccati equation; this is the square
     root of its offset term per axis: the bound on the RMS prediction error when the model holds.
     """
+    from scipy import linalg
     dt = float(_validate.positive("interval_s", interval_s))
     r = _per_axis("measurement_sigma_um", measurement_sigma_um) ** 2
     q_d = _per_axis_nonneg("random_walk_um_per_sqrt_s", random_walk_um_per_sqrt_s) ** 2
@@ -170,6 +170,7 @@ class DriftTracker:
         readmit_after: int = 3,
         list_offset_sigma_um=None,
     ) -> None:
+        from scipy import stats
         self._r = _per_axis("measurement_sigma_um", measurement_sigma_um) ** 2
         self._q_d = _per_axis_nonneg("random_walk_um_per_sqrt_s", random_walk_um_per_sqrt_s) ** 2
         self._q_v = _per_axis_nonneg("velocity_walk_um_per_s_per_sqrt_s",
@@ -336,6 +337,7 @@ class DriftTracker:
         after an early outlier was accepted). Both are chi-square tests of their scatter at
         ``gate_probability``.
         """
+        from scipy import stats
         recent = self._pending[-self._readmit_after :]
         ts = np.array([t for t, _, _, _ in recent])
         zs = np.array([z for _, z, _, _ in recent])

@@ -39,7 +39,6 @@ acquires one with the default focusing method first.
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import logsumexp
 
 from . import _validate
 from .blink_filter import BlinkModel, log_normal
@@ -224,6 +223,7 @@ class KalmanTracker:
         self.P = np.einsum("nm,nmde->nde", mu, self.Pm + d[..., :, None] * d[..., None, :])
 
     def _update_one(self, sample: np.ndarray, value: np.ndarray) -> None:
+        from scipy.special import logsumexp
         tracked = self.xm.shape[2] == 9
         # IMM mixing: each model starts from the mixture of the models it may have come from
         c = self.mu @ self._pi  # (N, M) predicted model probabilities

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage, special
 
 from . import _validate
 from .scan import _pixel_pair
@@ -32,6 +31,7 @@ def matched_kernel(pixel_um, sigma_um=DEFAULT_SIGMA_XY_UM, weight_levels: int = 
     where the rounded weight reaches 0 (about 2.4 sigma for 8 levels, at least the 3x3 pixels
     around the centre when the pixels are coarse).
     """
+    from scipy import special
     pitch = _pixel_pair(pixel_um)
     sigma = _sigma_pair(sigma_um)
     levels = int(weight_levels)
@@ -169,6 +169,7 @@ def estimate_background(counts, kernel: np.ndarray, mask_snr: float = 3.0,
     light sinks into the noise, while background fluctuations (which rarely reach
     ``seed_snr``) are not, so the estimate is not biased low by masking noise.
     """
+    from scipy import ndimage
     counts = np.asarray(counts)
     w = np.asarray(kernel, dtype=float)
     s = ndimage.correlate(counts.astype(float), w, mode="constant", cval=0.0)

@@ -35,7 +35,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from . import _validate
 from .fitting import batched_levenberg_marquardt, fit_gaussian_line, gaussian_line
@@ -214,6 +213,7 @@ class ProfileAnalysis:
 def misfit_limit(samples: int, false_alarm: float = MISFIT_FALSE_ALARM) -> float:
     """Return the reduced chi-square a Gaussian profile of ``samples`` points exceeds with
     probability ``false_alarm`` (3 fitted parameters)."""
+    from scipy import stats
     dof = max(int(samples) - 3, 1)
     return float(stats.chi2.isf(false_alarm, dof) / dof)
 

@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy import stats
 
 from . import _validate
 
@@ -89,6 +88,7 @@ def neighbour_offsets(spacing: float = DEFAULT_SPACING) -> np.ndarray:
 @lru_cache(maxsize=4096)
 def count_threshold(background_counts: float, alpha: float) -> int:
     """Return the least count n with ``P(Poisson(background_counts) >= n) <= alpha``."""
+    from scipy import stats
     b = float(background_counts)
     if not np.isfinite(b) or b < 0:
         raise ValueError(f"background_counts must be finite and >= 0, got {background_counts!r}")

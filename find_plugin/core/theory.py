@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import integrate, optimize
 
 from . import _validate
 from .zone import TargetZone
@@ -88,6 +87,8 @@ def optimal_parameters(snr, eps: float = 0.1, r: float | None = None) -> Optimal
         a, b = _coefficients(radius, d, nbar)
         return -(a * a) / (4.0 * b)
 
+    from scipy import optimize  # here: importing scipy costs a command's start-up ~1 s
+
     res = optimize.minimize_scalar(neg_attraction, bounds=(0.05, 5.0), method="bounded",
                                    options={"xatol": 1e-7})
     d = float(res.x)
@@ -127,6 +128,8 @@ def predicted_t_focus(r0: float, learning_rate: float, delta: float, snr, eps: f
 
     def integrand(r: float) -> float:
         return float(2.0 * r / -resultant_force(r, learning_rate, delta, snr))
+
+    from scipy import integrate
 
     value, _ = integrate.quad(integrand, radius, r0, limit=200)
     return float(value)
@@ -178,6 +181,8 @@ def shot_noise_parameters(photons: float, background: float = 0.0, eps: float = 
         snr = 1.0 / shot_noise_level(d, photons, background, radius)
         lam = best_learning_rate(d, snr, radius)
         return float(resultant_force(radius, lam, d, snr))
+
+    from scipy import optimize
 
     res = optimize.minimize_scalar(neg_attraction, bounds=(0.2, 3.0), method="bounded",
                                    options={"xatol": 1e-6})
