@@ -6,15 +6,36 @@ behind the motion and detector safety layer (:mod:`.safety`) and the device-free
 :mod:`.outcome` the statuses and outcomes, :mod:`.columns` the CSV record format and
 :mod:`.emitters` the emitter-list format. Nothing here imports PyMeasure's experiment machinery,
 Qt or the simulator; scripts call these functions directly.
+The names below are imported from their modules when first used (PEP 562), so a focus run
+never imports what only a survey, a track or an auto-calibration needs (their scipy parts).
 """
 
-from .autocalibrate import AutoCalibrationError, autocalibrate, autocalibrate_detailed
-from .focus import focus
-from .outcome import Ending, FocusOutcome, Status, TrackOutcome
-from .rig import FocusError
-from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
-from .survey import SurveyOutcome, survey
-from .track import track
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING
+
+#: name -> the submodule that defines it
+_WHERE = {
+    "AutoCalibrationError": "autocalibrate",
+    "autocalibrate": "autocalibrate",
+    "autocalibrate_detailed": "autocalibrate",
+    "focus": "focus",
+    "Ending": "outcome",
+    "FocusOutcome": "outcome",
+    "Status": "outcome",
+    "TrackOutcome": "outcome",
+    "FocusError": "rig",
+    "DetectorOverload": "safety",
+    "MotionRefused": "safety",
+    "SafeCounter": "safety",
+    "SafeStage": "safety",
+    "SurveyOutcome": "survey",
+    "survey": "survey",
+    "track": "track",
+}
 
 __all__ = [
     "AutoCalibrationError",
@@ -34,3 +55,39 @@ __all__ = [
     "survey",
     "track",
 ]
+
+if TYPE_CHECKING:  # the names as static analysers and IDEs see them
+    from .autocalibrate import AutoCalibrationError, autocalibrate, autocalibrate_detailed
+    from .focus import focus
+    from .outcome import Ending, FocusOutcome, Status, TrackOutcome
+    from .rig import FocusError
+    from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
+    from .survey import SurveyOutcome, survey
+    from .track import track
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_WHERE])
+
+
+class _Package(types.ModuleType):
+    """This package: ``focus``, ``survey`` and ``track`` stay the functions when their
+    submodules are imported (the import system would bind the submodule to its name here), as
+    they were when the package imported them eagerly."""
+
+    def __setattr__(self, name: str, value) -> None:
+        if _WHERE.get(name) == name and isinstance(value, types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

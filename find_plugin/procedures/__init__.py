@@ -4,11 +4,35 @@
 :class:`~.focus.FocusProcedure`, :class:`~.track.TrackProcedure` and
 :class:`~.survey.SurveyProcedure`; each opens its hardware in ``startup()``, calls one loop of
 :mod:`find_plugin.loops` in ``execute()`` and always leaves the stage safe in ``shutdown()``.
+Each is imported from its module when first asked for (PEP 562): a focus run does not import
+the survey's or the track's procedure (nor what they import).
 """
 
-from .base import FindProcedure
-from .focus import FocusProcedure
-from .survey import SurveyProcedure
-from .track import TrackProcedure
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+_WHERE = {"FindProcedure": "base", "FocusProcedure": "focus", "SurveyProcedure": "survey",
+          "TrackProcedure": "track"}
 
 __all__ = ["FindProcedure", "FocusProcedure", "SurveyProcedure", "TrackProcedure"]
+
+if TYPE_CHECKING:
+    from .base import FindProcedure
+    from .focus import FocusProcedure
+    from .survey import SurveyProcedure
+    from .track import TrackProcedure
+
+
+def __getattr__(name: str):
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_WHERE])
