@@ -34,9 +34,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import stats
 
 from . import _validate
+from ._special import chi2_3_ppf
 from .likelihood import measurement_variance
 from .zone import TargetZone
 
@@ -115,7 +115,7 @@ class FocusCheck:
         self.max_move = float(_validate.positive("max_move", max_move))
         self.peak_sd = None if peak_sd is None else float(_validate.positive("peak_sd", peak_sd))
         self.zone = TargetZone(eps)
-        self._consistent = float(stats.chi2.ppf(CONSISTENCY_P, 3))
+        self._consistent = chi2_3_ppf(CONSISTENCY_P)
         self.sigma_spread = float(sigma_spread)
         self.prior = None if prior_covariance is None else np.array(prior_covariance, float)
         if self.prior is not None and self.prior.shape != (n, 3, 3):

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
+from ._special import ncx2_3_cdf
 from .psf import gaussian_psf
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(5)
@@ -76,12 +77,10 @@ class TargetZone:
         the zone radius in the calibrated units is then r_eps f and the probability is
         averaged over f (5-point Gauss-Legendre).
         """
-        from scipy import stats  # imported when used: the command line starts without scipy
-
         var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)
         nc = np.einsum("ni,ni->n", offset, offset) / var
         if sigma_spread <= 0:
-            return stats.ncx2.cdf(self.radius**2 / var, 3, nc)
+            return ncx2_3_cdf(self.radius**2 / var, nc)
         f = 1.0 + float(sigma_spread) * _GL_NODES
-        p = stats.ncx2.cdf((self.radius * f[:, None]) ** 2 / var[None, :], 3, nc[None, :])
+        p = ncx2_3_cdf((self.radius * f[:, None]) ** 2 / var[None, :], nc[None, :])
         return 0.5 * np.einsum("k,kn->n", _GL_WEIGHTS, p)
