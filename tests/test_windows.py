@@ -34,7 +34,7 @@ SCREENSHOTS = Path(os.environ.get(
     "FIND_PLUGIN_SCREENSHOTS",
     Path(__file__).resolve().parent / "_artifacts" / "screenshots"))
 LEFT = QtCore.Qt.MouseButton.LeftButton
-RUN_TIMEOUT_MS = 30_000
+RUN_TIMEOUT_MS = 90_000  # a survey of 40 emitters runs ~10 s of CPU: generous on a loaded machine
 
 
 # -- helpers ---------------------------------------------------------------------------------

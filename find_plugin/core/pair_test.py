@@ -212,7 +212,7 @@ def _minimise(theta0, xy, counts, background, n_emitters, prior, iterations: int
         trial = _clip(theta + step, n_emitters)
         f, g, i = _evaluate(trial, xy, counts, background, n_emitters, prior)
         if f < nll:
-            converged = nll - f < 1e-4
+            converged = nll - f < 1e-3
             theta, nll, grad, info, mu = trial, f, g, i, max(mu / 5.0, 1e-7)
             if converged:
                 break
@@ -244,8 +244,15 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     theta1, nll1, info1 = _minimise(theta1, xy, n, background, 1, prior)
     cov1 = np.linalg.pinv(info1)
     a1 = math.exp(theta1[0])
+    # start the pair along the residuals' elongation (their second harmonic on the ring) and
+    # +-45 degrees from it
+    lam1, _ = _model(theta1, xy, background, 1)
+    rel = xy - theta1[1:3]
+    angle = np.arctan2(rel[:, 1], rel[:, 0])
+    resid = (n - lam1) * (np.hypot(rel[:, 0], rel[:, 1]) > 0.5)
+    axis = 0.5 * math.atan2(float(resid @ np.sin(2 * angle)), float(resid @ np.cos(2 * angle)))
     best = None
-    for phi in np.deg2rad([0.0, 45.0, 90.0, 135.0]):
+    for phi in axis + np.deg2rad([0.0, 45.0, -45.0]):
         frac = 0.6
         d = 1.0 * np.array([math.cos(phi), math.sin(phi)])
         th = np.concatenate([[math.log(a1 * frac + 1e-3), math.log(a1 * (1 - frac) + 1e-3)],

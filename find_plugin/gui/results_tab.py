@@ -37,6 +37,9 @@ OUTCOME_COLORS: dict[str, str] = {
     "lost": "#ff7f0e",
     "not found": "#8c564b",
     "error": "#000000",
+    "pair (unresolved)": "#e377c2",
+    "neighbour": "#17becf",
+    "moved off": "#bcbd22",
 }
 OTHER_OUTCOME_COLOR = "#7f7f7f"
 

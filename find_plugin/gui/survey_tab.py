@@ -50,7 +50,7 @@ class SurveyTab(ResultsTab):
         self.scatter_plot = self._plot(0, 0, "SNR vs I_max by outcome", "I_max (kcps)", "SNR")
         self.histogram_plot = self._plot(0, 1, self.HISTOGRAM_TITLE,
                                          "t_focus (measurements)", "Emitters")
-        self.drift_plot = self._plot(1, 0, "Drift applied to the starts", "Time (s)",
+        self.drift_plot = self._plot(1, 0, "Estimated drift (bars: +-1 sd)", "Time (s)",
                                      "Drift (µm)")
         self.map_plot = self._plot(1, 1, "Coarse map", "x (µm)", "y (µm)")
         self.map_plot.setAspectLocked(True)
@@ -84,6 +84,7 @@ class SurveyTab(ResultsTab):
                  pg.PlotDataItem(stepMode="center", fillLevel=0))
         for name, _ in _DRIFT_STYLES:
             view.add(name, self.drift_plot, pg.PlotDataItem(symbol="o", symbolSize=4))
+            view.add(name + " sd", self.drift_plot, pg.ErrorBarItem(beam=0.0))
         view.add("final", self.map_plot, pg.ScatterPlotItem(size=7, symbol="x"))
 
     def restyle(self, view: RunView) -> None:
@@ -98,6 +99,7 @@ class SurveyTab(ResultsTab):
             item.setPen(self._pen(view, style=style))
             item.setSymbolBrush(view.color)
             item.setSymbolPen(None)
+            view.items[name + " sd"].setData(pen=self._pen(view))
 
     def _draw(self, view: RunView, data) -> None:
         i_max_kcps = _column(data, col.I_MAX) / 1e3
@@ -113,8 +115,11 @@ class SurveyTab(ResultsTab):
         view.state["outcomes"] = outcomes
         self._draw_histogram(view, data, outcomes)
         time_s = _column(data, col.TIME)
-        for name, _ in _DRIFT_STYLES:
+        for (name, _), sd_name in zip(_DRIFT_STYLES, col.DRIFT_SD_COLUMNS, strict=True):
             view.items[name].setData(*_finite(time_s, _column(data, name)))
+            drift, sd = _column(data, name), _column(data, sd_name)
+            ok = np.isfinite(time_s) & np.isfinite(drift) & np.isfinite(sd)
+            view.items[name + " sd"].setData(x=time_s[ok], y=drift[ok], height=2 * sd[ok])
         x, y = _column(data, col.FINAL_X), _column(data, col.FINAL_Y)
         shown = np.isfinite(x) & np.isfinite(y)
         view.items["final"].setData(x[shown], y[shown], pen=[

@@ -114,6 +114,8 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
         rounds += 1
         if should_stop():
             return None
+        if rounds < least or (rounds - least) % 2:  # judged every second round
+            continue
         ok = np.isfinite(counts)
         fit = fit_shape(np.array(offsets)[ok], np.array(counts)[ok], background * dwell, prior)
         # clear evidence ends early; a flickering emitter (counts spread well beyond Poisson)

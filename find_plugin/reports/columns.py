@@ -37,7 +37,7 @@ FOCUS_DURATION = _L.FOCUS_DURATION  # "Focus time (s)": how long the focusing to
 LEGACY_FOCUS_TIME = _L.LEGACY_FOCUS_TIME  # in older files: the moment focused
 INTENSITY_OWN = _L.INTENSITY_OWN  # intensity at focus over the emitter's own I_max
 legacy_focus_time = _L.legacy_focus_time  # header -> its "Focus time (s)" is the moment
-DRIFT_X, DRIFT_Y, DRIFT_Z = _L.DRIFT_X, _L.DRIFT_Y, _L.DRIFT_Z  # drift correction applied (µm)
+DRIFT_X, DRIFT_Y, DRIFT_Z = _L.DRIFT_X, _L.DRIFT_Y, _L.DRIFT_Z  # the drift since listing (µm)
 SEARCH_MEASUREMENTS = _L.SEARCH_MEASUREMENTS  # 0: no search needed
 SEARCH = _L.SEARCH  # why a search ran and how it ended
 MEASUREMENTS = _L.MEASUREMENTS  # focus measurements
@@ -45,6 +45,7 @@ METHOD = _L.METHOD
 FALLBACK = _L.FALLBACK
 
 DRIFT_COLUMNS = _L.DRIFT_COLUMNS
+DRIFT_SD_COLUMNS = _L.DRIFT_SD_COLUMNS  # the drift estimate's standard deviation (µm)
 
 #: columns read as numbers (empty cells and "nan" read as NaN); every other column is text
 NUMERIC_COLUMNS = frozenset(set(_L.SURVEY_COLUMNS) - _L.SURVEY_TEXT_COLUMNS)

@@ -142,9 +142,11 @@ def coarse_map(cmap: CoarseMap, candidates: Candidates | None,
     return fig
 
 
-def drift_vs_time(time_s: np.ndarray, drift_um: np.ndarray, time_label: str) -> Figure:
+def drift_vs_time(time_s: np.ndarray, drift_um: np.ndarray, time_label: str,
+                  drift_sd_um: np.ndarray | None = None) -> Figure:
     """Return the estimated drift x, y, z (µm, ``drift_um`` (n, 3), NaN gaps allowed) against
-    ``time_s`` (s; labelled ``time_label``)."""
+    ``time_s`` (s; labelled ``time_label``), with a band of +-1 standard deviation where
+    ``drift_sd_um`` (n, 3) gives one."""
     fig = new_figure()
     ax = fig.add_subplot()
     order = np.argsort(time_s, kind="stable")
@@ -155,10 +157,16 @@ def drift_vs_time(time_s: np.ndarray, drift_um: np.ndarray, time_label: str) -> 
         if ok.any():
             ax.plot(time_s[order][ok], values[ok], marker=".", markersize=4, linewidth=1.2,
                     linestyle=line, color=colour, label=f"drift {axis}")
+            sd = drift_sd_um[order, k] if drift_sd_um is not None else None
+            band = ok & np.isfinite(sd) if sd is not None else None
+            if band is not None and band.any():
+                ax.fill_between(time_s[order][band], values[band] - sd[band],
+                                values[band] + sd[band], color=colour, alpha=0.15,
+                                linewidth=0)
     ax.axhline(0.0, color="grey", linewidth=0.6)
     ax.set_xlabel(time_label)
     ax.set_ylabel("estimated drift (µm)")
-    ax.set_title("Drift estimate applied to each emitter's start")
+    ax.set_title("Estimated drift at each emitter's start (band: +-1 sd)")
     ax.grid(True, alpha=0.25)
     ax.legend(fontsize=8)
     return fig

@@ -298,9 +298,13 @@ def _drift(table: SurveyTable, notes: list[str]) -> ReportFigure | None:
         t, label = np.arange(n, dtype=float), "emitter number (no time column)"
         notes.append(f"no {C.TIME!r} or {C.DURATION!r} column: drift plotted against the "
                      "emitter order")
-    fig = figures.drift_vs_time(t, drift, label)
-    return ReportFigure("fig-drift", "Estimated drift applied to each emitter's start.",
-                        figures.png_data_uri(fig))
+    sd = np.column_stack([table.numbers[c] if table.has(c) else np.full(n, np.nan)
+                          for c in C.DRIFT_SD_COLUMNS]) if n else np.zeros((0, 3))
+    fig = figures.drift_vs_time(t, drift, label, sd)
+    caption = ("Estimated drift since each emitter was listed, at its start, with +-1 standard "
+               "deviation" if np.isfinite(sd).any() else
+               "Estimated drift applied to each emitter's start (no uncertainty recorded)")
+    return ReportFigure("fig-drift", caption + ".", figures.png_data_uri(fig))
 
 
 # -- HTML ------------------------------------------------------------------------------------
