@@ -14,15 +14,17 @@ import pytest
 
 from find_plugin.bench.startup import HEAVY, help_commands, help_imports
 
-#: ``--help`` of these imports nothing heavy (their modules are the command line's own).
-LIGHT = [["--help"], ["focus", "--help"], ["track", "--help"], ["survey", "--help"],
-         ["gui", "--help"], ["bench", "--help"], ["bench", "io", "--help"],
-         ["bench", "soak", "--help"], ["bench", "startup", "--help"], ["methods", "--help"],
-         ["backends", "--help"]]
+#: Every command's and every benchmark's ``--help`` (the top level first).
+HELPS = help_commands()
 
-#: Their modules import the algorithm (core, whose package imports scipy) at module level; the
-#: fix is in those modules and in the core / sim / loops package __init__s.
-HEAVY_MODULES = [a for a in help_commands() if a not in LIGHT]
+
+def test_every_command_and_benchmark_has_its_help_checked():
+    from find_plugin.cli import BENCHMARKS, COMMANDS
+
+    commands = {a[0] for a in HELPS if a[0] != "bench" and len(a) == 2}
+    benchmarks = {a[1] for a in HELPS if a[0] == "bench" and len(a) == 3}
+    assert commands == set(COMMANDS) and {"methods", "backends", "report"} <= commands
+    assert benchmarks == set(BENCHMARKS) and ["bench", "--help"] in HELPS
 
 
 def _importtime(argv: list[str]) -> tuple[int, set[str]]:
@@ -38,7 +40,7 @@ def _heavy(names: set[str]) -> list[str]:
     return sorted(n for n in names if any(n == h or n.startswith(h + ".") for h in HEAVY))
 
 
-@pytest.mark.parametrize("argv", LIGHT, ids=" ".join)
+@pytest.mark.parametrize("argv", HELPS, ids=" ".join)
 def test_help_imports_neither_scipy_nor_the_experiment_machinery_nor_pint(argv):
     code, names = _importtime(argv)
     assert code == 0
@@ -46,13 +48,6 @@ def test_help_imports_neither_scipy_nor_the_experiment_machinery_nor_pint(argv):
     assert not _heavy(names), _heavy(names)[:10]
     probe = help_imports(argv)  # and sys.modules at the end agrees
     assert probe["exit code"] == 0 and probe["heavy imports"] == "none", probe
-
-
-@pytest.mark.parametrize("argv", HEAVY_MODULES, ids=" ".join)
-@pytest.mark.xfail(reason="the command's module imports core/loops/sim at module level, and "
-                          "their package __init__s import scipy (others' files)", strict=False)
-def test_help_of_the_other_commands_is_light_too(argv):
-    assert help_imports(argv)["heavy imports"] == "none"
 
 
 def test_import_find_plugin_is_light():
@@ -65,18 +60,71 @@ def test_import_find_plugin_is_light():
 def test_a_job_imports_the_experiment_machinery_without_ipython():
     code = ("import sys; from find_plugin.cli.lazy import import_experiment; "
             "import_experiment(); import pymeasure.experiment as e; "
-            "print(e.Procedure.__name__, 'IPython' in sys.modules)")
+            "print(e.Procedure.__name__, 'IPython' in sys.modules, 'pandas' in sys.modules)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["Procedure", "False"]
+    assert proc.stdout.split() == ["Procedure", "False", "False"]
     assert "IPython" not in proc.stderr  # PyMeasure's "could not be imported" is not shown
     later = ("import sys; from find_plugin.cli.lazy import import_experiment; "
              "import_experiment(); import importlib.util; "
-             "print(sys.modules.get('IPython', 'absent'))")
+             "print(sys.modules.get('IPython', 'absent'), sys.modules.get('pandas', 'absent'))")
     proc = subprocess.run([sys.executable, "-c", later], capture_output=True, text=True,
                           timeout=120)
-    assert proc.stdout.strip() == "absent"  # held back only while PyMeasure was imported
+    assert proc.stdout.split() == ["absent", "absent"]  # held back only while importing
+
+
+def test_the_units_the_command_line_takes_without_pint_are_pints():
+    """Every unit the fast path accepts parses in pint's own registry, and every unit of the
+    procedures' columns is one of them (else that procedure would pay for the registry)."""
+    import pint
+    from pymeasure.experiment import Procedure
+
+    from find_plugin.cli.lazy import _UNITS, CHECKED_UNITS
+    from find_plugin.procedures import FocusProcedure, SurveyProcedure, TrackProcedure
+
+    registry = pint.UnitRegistry()
+    for text in CHECKED_UNITS:
+        assert isinstance(registry.Quantity(text).units, pint.Unit), text
+    for procedure in (FocusProcedure, SurveyProcedure, TrackProcedure):
+        for column in procedure.DATA_COLUMNS:
+            match = _UNITS.search(column)
+            assert match is None or match.group("units") in CHECKED_UNITS, column
+        assert set(Procedure.parse_columns(procedure.DATA_COLUMNS)) == {
+            c for c in procedure.DATA_COLUMNS if _UNITS.search(c)}
+
+
+#: A focus run by the command line in a fresh interpreter; ``plain`` first imports PyMeasure
+#: as it is (its own unit check, pandas and pint's registry). Prints what was imported.
+_FOCUS = """
+import sys
+if sys.argv[1] == "plain":
+    import pymeasure.experiment
+from find_plugin.cli import main
+assert main(["focus", "--output", sys.argv[2], "--quiet"]) == 0
+import pint
+print(sorted(m for m in ("pandas", "scipy.stats", "scipy.special", "scipy.optimize",
+                         "IPython", "PySide6") if m in sys.modules),
+      type(pint.get_application_registry()._registry).__name__)
+from pymeasure.experiment import Results
+from find_plugin.procedures.focus import FocusProcedure
+print(len(Results.load(sys.argv[2], FocusProcedure).data))
+"""
+
+
+def test_a_focus_writes_pymeasures_csv_without_pints_registry_pandas_or_scipy(tmp_path):
+    runs = {}
+    for kind in ("fast", "plain"):
+        out = tmp_path / f"{kind}.csv"
+        proc = subprocess.run([sys.executable, "-c", _FOCUS, kind, str(out)],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        runs[kind] = (out.read_bytes(), proc.stdout.splitlines())
+    fast, plain = runs["fast"], runs["plain"]
+    assert fast[1][-2] == "[] LazyRegistry"  # nothing heavy, the registry never set up
+    assert "'pandas'" in plain[1][-2] and plain[1][-2].endswith(" UnitRegistry")  # control
+    assert fast[0] == plain[0]  # the same CSV, byte for byte
+    assert int(fast[1][-1]) > 3  # and PyMeasure reads it back (pandas imported then)
 
 
 def test_bench_startup_measures_the_goals(tmp_path):

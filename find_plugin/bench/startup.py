@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -61,20 +62,36 @@ print(time.perf_counter() - t0 if code == 0 else -1.0)
 """
 
 
-def _wall(argv: list[str]) -> float:
-    """Return the wall time (s) of running ``argv``; RuntimeError when it fails."""
+def child_env(pycache: Path) -> dict[str, str]:
+    """Return the environment of the timed processes: this one's, with bytecode caching on as
+    on a user's machine (where ``pip install`` and the first run leave ``.pyc`` files). An
+    environment that turns it off (``PYTHONDONTWRITEBYTECODE``, e.g. a test farm) would make
+    every run compile the package's sources again; the cache then goes to ``pycache`` (a
+    temporary directory) rather than into the source tree."""
+    env = dict(os.environ)
+    if env.pop("PYTHONDONTWRITEBYTECODE", None) or sys.dont_write_bytecode:
+        env["PYTHONPYCACHEPREFIX"] = str(pycache)
+    return env
+
+
+def _timed(argv: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """Return the wall time and the CPU time (user + system, s) of running ``argv``;
+    RuntimeError when it fails."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(argv[1:])} failed ({proc.returncode}): "
                            f"{proc.stderr.strip()[-300:]}")
-    return wall
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
 
 
-def _work(focus_args: list[str]) -> float:
+def _work(focus_args: list[str], env: dict[str, str] | None = None) -> float:
     proc = subprocess.run([sys.executable, "-c", _WORK, *focus_args], capture_output=True,
-                          text=True, timeout=600)
+                          text=True, timeout=600, env=env)
     value = float(proc.stdout.strip().splitlines()[-1]) if proc.returncode == 0 else -1.0
     if value < 0:
         raise RuntimeError(f"the in-process focus failed: {proc.stderr.strip()[-300:]}")
@@ -104,8 +121,10 @@ def help_imports(argv: list[str]) -> dict:
 
 
 def measure(repeat: int, output: Path) -> dict:
-    """Return the median wall times (s) and the goals' figures, ``repeat`` runs each."""
+    """Return the median wall and CPU times (s) and the goals' figures, ``repeat`` runs each
+    after one round not counted (it fills the bytecode cache, see :func:`child_env`)."""
     py = sys.executable
+    env = child_env(output / "pycache")
     focus_args = ["focus", "--output", f"{output}/", "--quiet"]
     probes = {
         "python -c 'import numpy'": [py, "-c", "import numpy"],
@@ -114,25 +133,38 @@ def measure(repeat: int, output: Path) -> dict:
         "find-plugin focus --help": [py, "-m", "find_plugin", "focus", "--help"],
         "find-plugin focus": [py, "-m", "find_plugin", *focus_args],
     }
+    work = "focus work (in process, imports done)"
     times: dict[str, list[float]] = {name: [] for name in probes}
-    times["focus work (in process, imports done)"] = []
-    for _ in range(repeat):
+    cpus: dict[str, list[float]] = {name: [] for name in probes}
+    times[work] = []
+    for counted in [False] + [True] * repeat:
         for name, argv in probes.items():
-            times[name].append(_wall(argv))
-        times["focus work (in process, imports done)"].append(_work(focus_args))
+            wall, cpu = _timed(argv, env)
+            if counted:
+                times[name].append(wall)
+                cpus[name].append(cpu)
+        if counted:
+            times[work].append(_work(focus_args, env))
     median = {name: statistics.median(values) for name, values in times.items()}
     numpy_s, help_s = median["python -c 'import numpy'"], median["find-plugin --help"]
     focus_s = median["find-plugin focus"]
-    work_s = median["focus work (in process, imports done)"]
+    work_s = median[work]
     goals = {
         "--help / import numpy": help_s / numpy_s,
         "--help / import numpy goal": 3.0,
         "focus - (--help + work) (s)": focus_s - help_s - work_s,
         "focus - (--help + work) goal (s)": 1.0,
+        "focus / import numpy": focus_s / numpy_s,
     }
     rows = [{"command": name, "median (s)": median[name], "min (s)": min(values),
-             "max (s)": max(values), "runs": len(values)} for name, values in times.items()]
-    return {"repeat": repeat, "rows": rows, "goals": goals}
+             "max (s)": max(values),
+             "CPU median (s)": statistics.median(cpus[name]) if cpus.get(name) else "-",
+             "runs": len(values)} for name, values in times.items()]
+    return {"repeat": repeat, "rows": rows, "goals": goals,
+            "bytecode": "cached in a temporary directory (PYTHONPYCACHEPREFIX; this "
+                        "environment turns caching off)"
+                        if env.get("PYTHONPYCACHEPREFIX") == str(output / "pycache")
+                        else "cached as usual"}
 
 
 def render(payload: dict) -> str:
@@ -142,14 +174,17 @@ def render(payload: dict) -> str:
         "# `find-plugin bench startup`", "",
         f"Command: `{payload['command']}`; {payload['python']}; wall {payload['wall_s']} s; "
         f"load average {payload.get('load', '?')} on {os.cpu_count()} cores at the start (a "
-        "busy machine slows every row). Fresh processes, commands interleaved, median of "
-        "each.", "",
+        "busy machine slows every row: the CPU column, user + system time of the process, is "
+        "less sensitive to it than wall time). Fresh processes, commands interleaved, one "
+        f"round not counted, median of each; bytecode {payload.get('bytecode', '?')}.", "",
         markdown_table(payload["rows"]), "",
         f"- `--help` takes {g['--help / import numpy']:.2f}x `import numpy` (goal <= 3x): "
         + ("met" if g["--help / import numpy"] <= 3.0 else "NOT met"),
         f"- `focus` takes {g['focus - (--help + work) (s)']:.2f} s more than `--help` plus its "
         "work (goal <= 1 s): " + ("met" if g["focus - (--help + work) (s)"] <= 1.0
-                                  else "NOT met"), ""]
+                                  else "NOT met")
+        + (f"; `focus` takes {g['focus / import numpy']:.2f}x `import numpy`"
+           if "focus / import numpy" in g else ""), ""]
     if payload.get("help"):
         lines += ["Every `--help`, once, and the heavy libraries it imported "
                   f"({', '.join(HEAVY)}):", "", markdown_table(payload["help"])]
