@@ -15,9 +15,6 @@ import pytest
 from find_plugin.cli import BENCHMARKS, COMMANDS, _load, build_parser
 from find_plugin.cli import catalogue as K
 
-#: The command-line modules of the job commands and the benchmarks kept here.
-OWN = {"focus", "track", "survey", "gui", "bench startup", "bench io"}
-
 
 def _leaves() -> dict[str, argparse.ArgumentParser]:
     parser, leaves = build_parser()
@@ -71,17 +68,13 @@ def default_problems(parser: argparse.ArgumentParser) -> list[str]:
 LEAVES = _leaves()
 
 
-@pytest.mark.parametrize("name", sorted(n for n in LEAVES if n in OWN))
+@pytest.mark.parametrize("name", sorted(LEAVES))
 def test_every_option_states_the_parsers_default(name):
     assert not default_problems(LEAVES[name])
 
 
-@pytest.mark.parametrize("name", sorted(n for n in LEAVES if n not in OWN))
-@pytest.mark.xfail(reason="options of modules outside the command line (sim.server, "
-                          "reports, the other benchmarks) without a stated default",
-                   strict=False)
-def test_the_other_modules_state_their_defaults_too(name):
-    assert not default_problems(LEAVES[name])
+def test_every_command_and_benchmark_is_checked():
+    assert set(LEAVES) == set(COMMANDS) | {f"bench {b}" for b in BENCHMARKS}
 
 
 def test_the_checker_catches_a_wrong_or_missing_default():

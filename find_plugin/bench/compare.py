@@ -282,8 +282,10 @@ def _survey_row(tr: MethodTrace, k: int | None, zone: TargetZone) -> dict:
 # -- main -----------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench compare`` options to ``parser``."""
-    parser.add_argument("--json", metavar="PATH", help="also write the tables as JSON")
-    parser.add_argument("--markdown", metavar="PATH", help="also write the markdown here")
+    parser.add_argument("--json", metavar="PATH",
+                        help="also write the tables as JSON (default: not written)")
+    parser.add_argument("--markdown", metavar="PATH",
+                        help="also write the markdown here (default: not written)")
     parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
     parser.add_argument("--quick", action="store_true", help="N / 10 everywhere (smoke run)")
     parser.add_argument("--jobs", type=int, default=2,

@@ -225,11 +225,13 @@ def render(payload: dict) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench paper`` options."""
-    parser.add_argument("--json", type=Path, help="also write the tables as JSON to this path")
+    parser.add_argument("--json", type=Path,
+                        help="also write the tables as JSON to this path (default: not written)")
     parser.add_argument("--seed", type=int, default=None,
                         help="random seed (default: a fresh one, printed)")
     parser.add_argument("--quick", action="store_true", help="divide every N by ten")
-    parser.add_argument("--markdown", type=Path, help="also write the markdown to this path")
+    parser.add_argument("--markdown", type=Path,
+                        help="also write the markdown to this path (default: not written)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -272,8 +272,10 @@ def to_markdown(out: dict, command: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the benchmark's options."""
-    parser.add_argument("--json", default=None, help="also write the results as JSON here")
-    parser.add_argument("--markdown", default=None, help="also write the tables here")
+    parser.add_argument("--json", default=None,
+                        help="also write the results as JSON here (default: not written)")
+    parser.add_argument("--markdown", default=None,
+                        help="also write the tables here (default: not written)")
     parser.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
     parser.add_argument("--runs", type=int, default=40, help="runs per cell (default 40)")
     parser.add_argument("--quick", action="store_true", help="10 runs per cell (smoke run)")

@@ -471,9 +471,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench soak`` options."""
     parser.add_argument("--emitters", type=int, default=1000,
                         help="emitters in the simulated field (default 1000)")
-    parser.add_argument("--json", type=Path, help="also write the results as JSON here")
-    parser.add_argument("--markdown", type=Path, help="also write the markdown here")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", type=Path,
+                        help="also write the results as JSON here (default: not written)")
+    parser.add_argument("--markdown", type=Path,
+                        help="also write the markdown here (default: not written)")
+    parser.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
     parser.add_argument("--fault-rate", type=float, default=0.35,
                         help="probability of a fault per emitter (default 0.35)")
     parser.add_argument("--output", type=Path, default=None,

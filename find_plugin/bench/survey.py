@@ -500,8 +500,10 @@ def _near(scope, row, t0: float, members, sigma) -> bool:
 # -- command line ----------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench survey`` options."""
-    parser.add_argument("--json", type=Path, help="also write the results as JSON to this path")
-    parser.add_argument("--markdown", type=Path, help="also write the markdown to this path")
+    parser.add_argument("--json", type=Path,
+                        help="also write the results as JSON to this path (default: not written)")
+    parser.add_argument("--markdown", type=Path,
+                        help="also write the markdown to this path (default: not written)")
     parser.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
     parser.add_argument("--quick", action="store_true",
                         help="small fields and a short drift run (about a minute)")
@@ -511,7 +513,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directory for the survey CSVs, map, candidates and report "
                              "(default: a new temporary directory)")
     parser.add_argument("--parts", default="discovery,drift,recovery,pairs",
-                        help="comma-separated parts to run (default: all)")
+                        help="comma-separated parts to run (default "
+                             "discovery,drift,recovery,pairs: all)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -310,8 +310,10 @@ def report_markdown(out: dict, command: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench tracking`` options."""
-    parser.add_argument("--json", type=Path, help="also write the results as JSON here")
-    parser.add_argument("--markdown", type=Path, help="also write the markdown here")
+    parser.add_argument("--json", type=Path,
+                        help="also write the results as JSON here (default: not written)")
+    parser.add_argument("--markdown", type=Path,
+                        help="also write the markdown here (default: not written)")
     parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
     parser.add_argument("--quick", action="store_true",
                         help="2 runs of 10 s at every other speed (smoke run)")

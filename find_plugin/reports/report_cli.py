@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: <csv stem>_candidates.csv beside the CSV, if there)")
     parser.add_argument("--output", dest="out_path", default=None,
                         help="HTML file to write (default: <csv stem>_report.html)")
-    parser.add_argument("--title", default=None, help="report title")
+    parser.add_argument("--title", default=None,
+                        help="report title (default: \"Survey report: <CSV name>\")")
 
 
 def _one_line(exc: BaseException) -> str:
