@@ -15,12 +15,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from test_window_runs import stop_when, window_up_for  # the same check as SIGINT, SIGHUP
 
 from find_plugin.cli import desktop
 
@@ -127,25 +126,7 @@ def test_find_plugin_gui_starts_on_x11_and_closes_on_sigterm(display):
     proc = subprocess.Popen([sys.executable, "-m", "find_plugin", "--verbose", "gui", "focus"],
                             env=_env(display), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
-    reader.start()
-    try:
-        deadline = time.monotonic() + 120  # the window is up once PyMeasure logs it
-        while (time.monotonic() < deadline and proc.poll() is None
-               and not any("ManagedWindow connected to logging" in ln for ln in lines)):
-            time.sleep(0.1)
-        time.sleep(2.0)  # into the event loop
-        assert proc.poll() is None, "".join(lines)[-2000:]
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    reader.join(10)
-    stderr = "".join(lines)
-    assert proc.returncode == 130, stderr[-2000:]
-    assert "Traceback" not in stderr and "closing the window" in stderr
+    stop_when(proc, window_up_for(2.0), signal.SIGTERM)  # exit 130, no traceback
 
 
 def test_missing_qt_libraries_are_named_with_the_apt_line(monkeypatch, capsys):

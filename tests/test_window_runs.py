@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
@@ -24,6 +23,7 @@ import time
 from pathlib import Path
 
 import pytest
+from test_disk_full import _FillingFile  # a file that takes N rows, then ENOSPC
 
 from find_plugin.gui.windows import FocusWindow
 from find_plugin.io import checked
@@ -76,30 +76,6 @@ def test_a_window_run_holds_its_output_and_a_held_output_is_refused(qtbot, tmp_p
     assert not lock_path_for(done.data_filename).exists()  # released when the run ended
 
 
-class _FillingFile:
-    """A binary append file that takes ``rows`` writes, then half a row and ENOSPC."""
-
-    def __init__(self, path: Path, rows: int) -> None:
-        self._fh = open(path, "ab", buffering=0)  # noqa: SIM115 - closed by close()
-        self._left = rows
-
-    def write(self, data) -> int:
-        if self._left <= 0:
-            self._fh.write(bytes(data[: len(data) // 2]))
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        self._left -= 1
-        return self._fh.write(data)
-
-    def flush(self) -> None:
-        self._fh.flush()
-
-    def fileno(self) -> int:
-        return self._fh.fileno()
-
-    def close(self) -> None:
-        self._fh.close()
-
-
 def test_a_failed_write_stops_a_window_run_with_one_line(qtbot, tmp_path, monkeypatch, caplog):
     window = _window(qtbot, tmp_path)
     monkeypatch.setattr(checked, "_open_append", lambda path: _FillingFile(path, 2))
@@ -123,11 +99,41 @@ def _env() -> dict:
     return {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
 
 
-def _read_lines(proc: subprocess.Popen) -> tuple[list[str], threading.Thread]:
+def stop_when(proc: subprocess.Popen, ready, signum: int) -> tuple[str, str]:
+    """Send ``signum`` to ``proc`` once ``ready(stderr lines)`` (within 60 s; the process
+    still running); return its stdout and stderr once it ended (killed after 30 s)."""
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
     reader.start()
-    return lines, reader
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None and not ready(lines):
+            time.sleep(0.05)
+        assert proc.poll() is None and ready(lines), "".join(lines)[-2000:]
+        proc.send_signal(signum)
+        proc.wait(30)
+        stdout = proc.stdout.read() if proc.stdout is not None else ""  # a line or two
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(5)
+    stderr = "".join(lines)
+    assert proc.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr and "closing the window" in stderr, stderr[-2000:]
+    return stdout, stderr
+
+
+def window_up_for(seconds: float):
+    """Return a ``ready(stderr lines)`` for :func:`stop_when`: the window is up (PyMeasure
+    logs it) and has been for ``seconds`` (into the event loop)."""
+    up: list[float] = []
+
+    def ready(lines: list[str]) -> bool:
+        if not up and any("ManagedWindow connected to logging" in ln for ln in lines):
+            up.append(time.monotonic())
+        return bool(up) and time.monotonic() > up[0] + seconds
+
+    return ready
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGHUP],
@@ -136,23 +142,7 @@ def test_find_plugin_gui_closes_on_a_stop_signal(signum):
     proc = subprocess.Popen([sys.executable, "-m", "find_plugin", "--verbose", "gui", "focus"],
                             env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
-    lines, reader = _read_lines(proc)
-    try:
-        deadline = time.monotonic() + 60  # the window is up once PyMeasure logs it
-        while (time.monotonic() < deadline and proc.poll() is None
-               and not any("ManagedWindow connected to logging" in ln for ln in lines)):
-            time.sleep(0.05)
-        time.sleep(0.5)  # into the event loop
-        assert proc.poll() is None, "".join(lines)[-2000:]
-        proc.send_signal(signum)
-        proc.wait(20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    reader.join(5)
-    stderr = "".join(lines)
-    assert proc.returncode == 130, stderr[-2000:]
-    assert "Traceback" not in stderr and "closing the window" in stderr
+    stop_when(proc, window_up_for(0.5), signum)
 
 
 #: A track window running a long track through the emulators at argv[1], argv[2]; the Qt event
@@ -182,32 +172,22 @@ def test_ctrl_c_aborts_the_running_procedure_keeping_its_rows(tmp_path):
     signum = signal.SIGINT  # the same handler as SIGTERM and SIGHUP (the test above)
     microscope = SimulatedMicroscope("drift", seed=1, realtime=True)
     stage, counter = serve_microscope(microscope, 0, 0)
+    rows = []  # the rows on disk when the signal is sent
+
+    def ready(lines: list[str]) -> bool:
+        csvs = list(tmp_path.glob("track_*.csv"))
+        rows[:] = [data_rows_on_disk(csvs[0]) if csvs else 0]
+        return rows[0] >= 5
+
     try:
         proc = subprocess.Popen([sys.executable, "-c", _RUNNING, stage.url, counter.url,
                                  str(tmp_path)], env=_env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
-        lines, reader = _read_lines(proc)
-        try:
-            deadline = time.monotonic() + 60
-            before = 0
-            while time.monotonic() < deadline and proc.poll() is None and before < 5:
-                csvs = list(tmp_path.glob("track_*.csv"))
-                before = data_rows_on_disk(csvs[0]) if csvs else 0
-                time.sleep(0.05)
-            assert before >= 5, "".join(lines)[-2000:]
-            proc.send_signal(signum)
-            stdout, _ = proc.communicate(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-        reader.join(5)
-        stderr = "".join(lines)
-        assert proc.returncode == 130, stderr[-2000:]
-        assert "Traceback" not in stderr and "closing the window" in stderr
+        stdout, _ = stop_when(proc, ready, signum)
         end = json.loads(stdout.strip().splitlines()[-1])
         assert end["status"] == FocusProcedure.ABORTED
         path = Path(end["csv"])
-        assert data_rows_on_disk(path) >= before  # the rows emitted before the signal kept
+        assert data_rows_on_disk(path) >= rows[0]  # the rows emitted before the signal kept
         assert path.read_bytes().endswith(b"\n")
         assert not lock_path_for(path).exists()
         motion = [c for c in microscope.stage_emulator.log

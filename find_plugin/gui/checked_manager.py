@@ -122,28 +122,39 @@ class CheckedManager(Manager):
         if stack is not None:
             stack.close()
 
-    def _finish(self) -> None:
+    def _ended(self, handle) -> None:
+        """Run PyMeasure's slot ``handle`` for the run's end, then release its locks."""
         experiment = self._running_experiment
         try:
-            super()._finish()  # emits finished (a survey window writes its report), then next()
+            handle()  # emits finished (a survey window writes its report); may start the next
         finally:
             self._release(experiment)
+
+    def _finish(self) -> None:
+        self._ended(super()._finish)
 
     def _failed(self) -> None:
-        experiment = self._running_experiment
-        try:
-            super()._failed()
-        finally:
-            self._release(experiment)
+        self._ended(super()._failed)
 
     def _abort_returned(self) -> None:
-        experiment = self._running_experiment
-        try:
-            super()._abort_returned()
-        finally:
-            self._release(experiment)
+        self._ended(super()._abort_returned)
 
     def release_all(self) -> None:
         """Release every lock still held (a window closing)."""
         for key in list(self._locks):
             self._locks.pop(key).close()
+
+
+def install_checked_manager(window) -> CheckedManager:
+    """Put a CheckedManager in place of the plain Manager ``ManagedWindow._setup_ui`` made for
+    ``window``, with the window's slots it connected; return it."""
+    plain = window.manager
+    window.manager = CheckedManager(window.widget_list, window.browser,
+                                    log_level=window.log_level, parent=window)
+    for name, slot in (("abort_returned", window.abort_returned), ("queued", window.queued),
+                       ("running", window.running), ("finished", window.finished),
+                       ("log", window.log.handle)):
+        getattr(plain, name).disconnect(slot)
+        getattr(window.manager, name).connect(slot)
+    plain.deleteLater()
+    return window.manager

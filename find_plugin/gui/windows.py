@@ -8,12 +8,9 @@ PyMeasure's behaviour the windows:
   does not exist yet (``Results`` on an existing file silently reloads it instead of writing)
   and claims it as the command line does (written under a temporary name, then linked to it: two
   windows, or a window and a command, never get one name);
-- run as the command line does (:class:`~.checked_manager.CheckedManager`): a run holds the
-  lock of its output (``<csv>.lock``) for its lifetime, so a second run on it, in this window,
-  another one or ``find-plugin``, is refused with a message naming the holder (the log and the
-  status bar; the run is marked Failed and the next one starts), and every row is written and
-  checked on its own: a failed write (a full disk) stops the run with one line naming the file
-  and the rows safely on disk, not a traceback;
+- run as the command line does (:class:`~.checked_manager.CheckedManager`): one writer per
+  output (a run on an output another run holds is refused, naming the holder), every row
+  written and checked (a failed write stops the run with one line, not a traceback);
 - work with or without the file-input widget (``enable_file_input``);
 - tear down cleanly on close: abort a running procedure and wait for it, stop the estimator
   thread, and remove the log handler ``ManagedWindow`` put on the root logger (PyMeasure 0.16
@@ -47,7 +44,7 @@ from pymeasure.experiment.parameters import Parameter
 from ..loops import columns as col
 from ..procedures.focus import FocusProcedure
 from ..procedures.output_files import claim_results
-from .checked_manager import CheckedManager
+from .checked_manager import install_checked_manager
 from .plots import FocusTab, TrackTab
 from .results_tab import ResultsTab
 from .survey_tab import SurveyTab
@@ -143,19 +140,9 @@ class FindWindow(ManagedWindow):
         raise NotImplementedError
 
     def _setup_ui(self) -> None:
-        """PyMeasure's widgets, with a :class:`CheckedManager` in place of its Manager (the
-        signals ``ManagedWindow._setup_ui`` connects are connected to it instead)."""
+        """PyMeasure's widgets, with a :class:`CheckedManager` in place of its Manager."""
         super()._setup_ui()
-        plain = self.manager
-        self.manager = CheckedManager(self.widget_list, self.browser, log_level=self.log_level,
-                                      parent=self)
-        for name, slot in (("abort_returned", self.abort_returned), ("queued", self.queued),
-                           ("running", self.running), ("finished", self.finished),
-                           ("log", self.log.handle)):
-            getattr(plain, name).disconnect(slot)
-            getattr(self.manager, name).connect(slot)
-        plain.deleteLater()
-        self.manager.refused.connect(self.show_refused)
+        install_checked_manager(self).refused.connect(self.show_refused)
 
     def show_refused(self, experiment, message: str) -> None:
         """Say in the status bar why a run was not started (the log has it too), and leave
