@@ -84,6 +84,27 @@ def check_address(argument: str, address: str, role: str = "stage") -> str:
     return value
 
 
+def check_addresses(stage_address: str, counter_address: str, stage_name: str = "stage address",
+                    counter_name: str = "counter address") -> tuple[str, str]:
+    """Return the (stage, counter) addresses stripped, checked as one pair (no I/O).
+
+    The one check of a run's addresses, used by the command line (``--stage``/``--counter``),
+    the Procedures (and so the windows) and :func:`open_hardware` (scripts): each address is
+    "simulated" or one its role's backend opens (:func:`check_address`), both are "simulated"
+    or neither is, and two real addresses are not the same device. ``stage_name`` and
+    ``counter_name`` are what the messages call them. Raises HardwareError naming them.
+    """
+    stage = check_address(stage_name, stage_address, "stage")
+    counter = check_address(counter_name, counter_address, "counter")
+    if (stage == SIMULATED) != (counter == SIMULATED):
+        raise HardwareError(f"{stage_name} and {counter_name} must both be 'simulated' or both "
+                            f"real addresses (got {stage_address!r} and {counter_address!r})")
+    if stage != SIMULATED and stage.lower() == counter.lower():
+        raise HardwareError(f"{stage_name} and {counter_name} are the same address {stage!r}: "
+                            "the counter has its own port or device (e.g. the next TCP port)")
+    return stage, counter
+
+
 @dataclass
 class Hardware:
     """An opened stage and counter (and the simulated microscope behind them, if any)."""
@@ -113,7 +134,8 @@ def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULAT
                   **sim_overrides: Any) -> Hardware:
     """Open the stage and counter; "simulated" builds the simulated microscope for both.
 
-    Either both addresses are "simulated" or neither is. ``scenario`` (a name or a Scenario),
+    Either both addresses are "simulated" or neither is, and two real ones differ
+    (:func:`check_addresses`). ``scenario`` (a name or a Scenario),
     ``seed``, ``realtime`` and ``sim_overrides`` (``stage_*``/``counter_*``, see
     SimulatedMicroscope) apply to the simulator only; ``microscope`` re-uses an existing one.
     ``wrap_link`` wraps each byte link before the drivers see it (fault injection). The
@@ -124,12 +146,7 @@ def open_hardware(stage_address: str = SIMULATED, counter_address: str = SIMULAT
     """
     if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s <= 60):
         raise HardwareError(f"timeout_s must be in (0, 60] s, got {timeout_s!r}")
-    stage_address = check_address("stage address", stage_address, "stage")
-    counter_address = check_address("counter address", counter_address, "counter")
-    if (stage_address == SIMULATED) != (counter_address == SIMULATED):
-        raise HardwareError(
-            "stage and counter must both be 'simulated' or both real addresses "
-            f"(got stage {stage_address!r}, counter {counter_address!r})")
+    stage_address, counter_address = check_addresses(stage_address, counter_address)
     if stage_address == SIMULATED:
         from .sim.microscope import SimulatedMicroscope
 

@@ -75,6 +75,9 @@ def test_good_parameters_are_converted_and_stored_back():
     ({"stage_address": "not an address"}, HardwareError, "Stage address (stage_address)"),
     ({"counter_address": ""}, HardwareError, "Counter address (counter_address)"),
     ({"stage_address": "socket://127.0.0.1:1"}, HardwareError, "must both be 'simulated'"),
+    ({"stage_address": "socket://127.0.0.1:50000", "counter_address": "socket://127.0.0.1:50000"},
+     HardwareError, "Stage address (stage_address) and Counter address (counter_address) are "
+                    "the same address 'socket://127.0.0.1:50000'"),
     ({"snr": 0.0, "peak_rate": 1.0, "background": 0.0, "dwell": 1e-5}, None, None),
 ])
 def test_addresses_and_combinations(kw, error, words):
@@ -85,6 +88,20 @@ def test_addresses_and_combinations(kw, error, words):
     with pytest.raises(error) as info:
         procedure.validate()
     assert words in str(info.value)
+
+
+def test_scripts_get_the_same_address_check():
+    """open_hardware (what scripts call) checks the pair as the CLI and the Procedures do,
+    before anything is opened."""
+    from find_plugin.hardware import check_addresses, open_hardware
+
+    with pytest.raises(HardwareError, match="the same address 'socket://127.0.0.1:1'"):
+        open_hardware("socket://127.0.0.1:1", " SOCKET://127.0.0.1:1 ")
+    with pytest.raises(HardwareError, match="must both be 'simulated'"):
+        open_hardware("simulated", "socket://127.0.0.1:1")
+    assert check_addresses(" simulated", "Simulated ") == ("simulated", "simulated")
+    assert check_addresses("socket://h:50000", "socket://h:50001") == (
+        "socket://h:50000", "socket://h:50001")
 
 
 def test_survey_files_are_checked(tmp_path):

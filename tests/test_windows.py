@@ -440,6 +440,21 @@ def test_queue_refuses_invalid_parameters_with_one_message(qtbot, tmp_path, monk
     assert len(window.manager.experiments.queue) == 0
 
 
+def test_queue_refuses_the_same_address_for_stage_and_counter(qtbot, tmp_path, monkeypatch):
+    """The window runs the one address check (hardware.check_addresses) the command line runs:
+    one device given as both stage and counter is refused before a file is made."""
+    window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
+    warnings = []
+    monkeypatch.setattr(QtWidgets.QMessageBox, "warning",
+                        staticmethod(lambda parent, title, text: warnings.append(text)))
+    procedure = window.make_procedure()
+    procedure.stage_address = procedure.counter_address = "socket://127.0.0.1:50000"
+    assert window.queue(procedure=procedure) is None
+    assert len(warnings) == 1 and "the same address 'socket://127.0.0.1:50000'" in warnings[0]
+    assert "Counter address (counter_address)" in warnings[0]
+    assert len(window.manager.experiments.queue) == 0 and not list(tmp_path.iterdir())
+
+
 def test_focus_run_goes_to_its_start_and_records_the_snr_used(qtbot, tmp_path):
     window = _open(qtbot, FocusWindow, tmp_path, enable_file_input=False)
     start = make_scenario("default", 0).start_um + np.array([3.0, -2.0, 1.0])

@@ -161,16 +161,9 @@ def _procedure_kwargs(args: argparse.Namespace) -> dict:
 
 
 def _check_hardware_args(args: argparse.Namespace) -> None:
-    from ..hardware import SIMULATED, HardwareError, check_address
+    from ..hardware import check_addresses
 
-    stage = check_address("--stage", args.stage)
-    counter = check_address("--counter", args.counter, "counter")
-    if (stage == SIMULATED) != (counter == SIMULATED):
-        raise HardwareError("--stage and --counter must both be 'simulated' or both real "
-                            f"addresses (got {args.stage!r} and {args.counter!r})")
-    if stage != SIMULATED and stage.lower() == counter.lower():
-        raise HardwareError(f"--stage and --counter are the same address {stage!r}: the "
-                            "counter has its own port or device (e.g. the next TCP port)")
+    check_addresses(args.stage, args.counter, "--stage", "--counter")
 
 
 #: calibration parameter -> (label, lowest, highest, units) a value typed on the command line

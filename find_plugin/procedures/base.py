@@ -38,7 +38,7 @@ from ..hardware import (
     Hardware,
     HardwareError,
     OpenError,
-    check_address,
+    check_addresses,
     open_hardware,
 )
 from ..loops.safety import SafeStage
@@ -164,14 +164,8 @@ class FindProcedure(Procedure):
         for name, parameter in self._parameters.items():
             value = validate_parameter(name, parameter, getattr(self, name))
             setattr(self, name, value)
-        stage = check_address("Stage address (stage_address)", str(self.stage_address))
-        counter = check_address("Counter address (counter_address)", str(self.counter_address),
-                                "counter")
-        if (stage == SIMULATED) != (counter == SIMULATED):
-            raise HardwareError(
-                "Stage address (stage_address) and Counter address (counter_address) must both "
-                f"be 'simulated' or both real addresses (got {self.stage_address!r} and "
-                f"{self.counter_address!r})")
+        check_addresses(str(self.stage_address), str(self.counter_address),
+                        "Stage address (stage_address)", "Counter address (counter_address)")
         self._check_calibration_values()
         self.calibration()  # ValueError naming sigma/I_max/background/dwell
         self._run_parameters = None
