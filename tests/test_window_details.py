@@ -102,3 +102,20 @@ def test_the_survey_results_graph_draws_points_not_a_line(qtbot, tmp_path):
                  is window.plot_widget)
     assert curve.opts["pen"].style() == QtCore.Qt.PenStyle.NoPen
     assert curve.opts["symbol"] == "o"
+
+
+@pytest.mark.parametrize("window_class", [FocusWindow, SurveyWindow])
+def test_legends_sit_in_a_row_of_their_own_not_over_the_data(qtbot, tmp_path, window_class):
+    """Every window's legend is one item of the tab's layout, below the plots; no plot holds a
+    legend of its own (a legend inside a plot's box covers the points under it)."""
+    import pyqtgraph as pg
+
+    window = _open(qtbot, window_class, tmp_path, enable_file_input=False)
+    tab = window.tab
+    legend = getattr(tab, "xy_legend", None) or tab.legend
+    layout = tab.graphics.ci
+    plots = [item for item in layout.items if isinstance(item, pg.PlotItem)]
+    assert len(plots) >= 4 and all(p.legend is None for p in plots)  # (+ a colour bar)
+    row = max(r for r, _ in layout.items[legend])
+    assert row > max(max(r for r, _ in layout.items[p]) for p in plots)
+    assert len(legend.items) >= 9

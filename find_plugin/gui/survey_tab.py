@@ -54,19 +54,7 @@ class SurveyTab(ResultsTab):
                                      "Drift (µm)")
         self.map_plot = self._plot(1, 1, "Coarse map", "x (µm)", "y (µm)")
         self.map_plot.setAspectLocked(True)
-        legend = self.scatter_plot.addLegend(offset=(10, 10), labelTextColor=_FOREGROUND,
-                                             brush=pg.mkBrush(255, 255, 255, 210),
-                                             pen=pg.mkPen("#999999"))
-        for outcome, color in OUTCOME_COLORS.items():
-            legend.addItem(pg.ScatterPlotItem(symbol="o", size=8, brush=color, pen=None), outcome)
-        self.legend = legend
-        drift_legend = self.drift_plot.addLegend(offset=(10, 10), labelTextColor=_FOREGROUND,
-                                                 brush=pg.mkBrush(255, 255, 255, 210),
-                                                 pen=pg.mkPen("#999999"))
-        for (_, style), axis in zip(_DRIFT_STYLES, "xyz", strict=True):
-            pen = pg.mkPen(_FOREGROUND, width=1.5)
-            pen.setStyle(style)
-            drift_legend.addItem(pg.PlotDataItem(pen=pen), axis)
+        self.legend = self._shared_legend()
         # the coarse map is the sample's, shared by the runs: the latest one found is shown
         self.map_image = pg.ImageItem(axisOrder="row-major")
         self.map_plot.addItem(self.map_image)
@@ -77,6 +65,20 @@ class SurveyTab(ResultsTab):
                                              pen=pg.mkPen("#ffffff", width=1.2))
         self.map_plot.addItem(self.candidates)
         self.map_source: tuple[Path, float] | None = None  # (file, mtime) drawn
+
+    def _shared_legend(self) -> pg.LegendItem:
+        """One legend for the plots, in a row of its own under them (it covers no data): the
+        outcomes' colours (the scatter and the map) and the drift axes' line styles."""
+        legend = pg.LegendItem(colCount=6, labelTextColor=_FOREGROUND, horSpacing=20,
+                               brush=pg.mkBrush(255, 255, 255, 0), pen=None)
+        self.graphics.addItem(legend, row=2, col=0, colspan=2)
+        for outcome, color in OUTCOME_COLORS.items():
+            legend.addItem(pg.ScatterPlotItem(symbol="o", size=8, brush=color, pen=None), outcome)
+        for (_, style), axis in zip(_DRIFT_STYLES, "xyz", strict=True):
+            pen = pg.mkPen(_FOREGROUND, width=1.5)
+            pen.setStyle(style)
+            legend.addItem(pg.PlotDataItem(pen=pen), f"drift {axis}")
+        return legend
 
     def _build_view(self, view: RunView) -> None:
         view.add("scatter", self.scatter_plot, pg.ScatterPlotItem(size=9, symbol="o"))
