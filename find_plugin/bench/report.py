@@ -63,3 +63,11 @@ def publish(text: str, payload: dict, json_path: str | Path | None = None,
         markdown_path.parent.mkdir(parents=True, exist_ok=True)
         markdown_path.write_text(text, encoding="utf-8")
         print(f"wrote {markdown_path}")
+
+
+def add_output_arguments(parser, what: str = "results") -> None:
+    """Add a benchmark's ``--json PATH`` and ``--markdown PATH`` (neither written by default)."""
+    parser.add_argument("--json", type=Path, metavar="PATH",
+                        help=f"also write the {what} as JSON here (default: not written)")
+    parser.add_argument("--markdown", type=Path, metavar="PATH",
+                        help="also write the markdown here (default: not written)")

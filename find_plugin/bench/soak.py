@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .faults import FAULT_WEIGHTS, LINK_TIMEOUT_S, FaultyLink
-from .report import markdown_table, publish
+from .report import add_output_arguments, markdown_table, publish
 
 log = logging.getLogger(__name__)
 
@@ -471,10 +471,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench soak`` options."""
     parser.add_argument("--emitters", type=int, default=1000,
                         help="emitters in the simulated field (default 1000)")
-    parser.add_argument("--json", type=Path,
-                        help="also write the results as JSON here (default: not written)")
-    parser.add_argument("--markdown", type=Path,
-                        help="also write the markdown here (default: not written)")
+    add_output_arguments(parser)
     parser.add_argument("--seed", type=int, default=0, help="base random seed (default 0)")
     parser.add_argument("--fault-rate", type=float, default=0.35,
                         help="probability of a fault per emitter (default 0.35)")

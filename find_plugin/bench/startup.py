@@ -29,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .report import markdown_table, publish
+from .report import add_output_arguments, markdown_table, publish
 
 #: Top-level modules whose import makes a ``--help`` slow.
 HEAVY = ("scipy", "pint", "pymeasure.experiment", "pandas", "IPython", "PySide6", "pyqtgraph",
@@ -193,10 +193,7 @@ def render(payload: dict) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench startup`` options."""
-    parser.add_argument("--json", type=Path, metavar="PATH",
-                        help="also write the results as JSON here (default: not written)")
-    parser.add_argument("--markdown", type=Path, metavar="PATH",
-                        help="also write the markdown here (default: not written)")
+    add_output_arguments(parser)
     parser.add_argument("--repeat", type=int, default=5, metavar="N",
                         help="runs of each command, the median reported (default 5)")
     parser.add_argument("--quick", action="store_true",

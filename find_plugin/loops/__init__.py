@@ -12,10 +12,11 @@ never imports what only a survey, a track or an auto-calibration needs (their sc
 
 from __future__ import annotations
 
-import importlib
 import sys
 import types
 from typing import TYPE_CHECKING
+
+from .._lazy import lazy_attributes
 
 #: name -> the submodule that defines it
 _WHERE = {
@@ -36,6 +37,8 @@ _WHERE = {
     "survey": "survey",
     "track": "track",
 }
+
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)
 
 __all__ = [
     "AutoCalibrationError",
@@ -64,19 +67,6 @@ if TYPE_CHECKING:  # the names as static analysers and IDEs see them
     from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage
     from .survey import SurveyOutcome, survey
     from .track import track
-
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_WHERE])
 
 
 class _Package(types.ModuleType):

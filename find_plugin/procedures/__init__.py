@@ -10,11 +10,14 @@ the survey's or the track's procedure (nor what they import).
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING
+
+from .._lazy import lazy_attributes
 
 _WHERE = {"FindProcedure": "base", "FocusProcedure": "focus", "SurveyProcedure": "survey",
           "TrackProcedure": "track"}
+
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)
 
 __all__ = ["FindProcedure", "FocusProcedure", "SurveyProcedure", "TrackProcedure"]
 
@@ -23,16 +26,3 @@ if TYPE_CHECKING:
     from .focus import FocusProcedure
     from .survey import SurveyProcedure
     from .track import TrackProcedure
-
-
-def __getattr__(name: str):
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted([*globals(), *_WHERE])
