@@ -23,7 +23,7 @@ from find_plugin.instruments.pi_gcs import (
     PIGCSController,
     open_gcs,
 )
-from find_plugin.instruments.stage import GCSStage
+from find_plugin.instruments.gcs_stage import GCSStage
 from find_plugin.sim.adapter import EmulatorAdapter
 from find_plugin.sim.clock import SimClock
 from find_plugin.sim.e727 import DEFAULT_IDN, E727Emulator

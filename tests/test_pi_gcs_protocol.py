@@ -19,7 +19,7 @@ from find_plugin.instruments.pi_gcs import (
     PIGCSAxis,
     PIGCSController,
 )
-from find_plugin.instruments.stage import GCSStage
+from find_plugin.instruments.gcs_stage import GCSStage
 
 IDN = b"(c)2015 Physik Instrumente (PI) GmbH & Co. KG, E-727, 0116044408, 13.21.00.09"
 AXES = {"axes": ("1", "2", "3")}  # skip SAI? in most tests

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from find_plugin.instruments.counter import SR400Counter
+from find_plugin.instruments.sr400_counter import SR400Counter
 from find_plugin.instruments.interfaces import Counter
 from find_plugin.instruments.sr400 import (
     SR400,

@@ -163,7 +163,7 @@ def open_counter(address: str, *, timeout_s: float = DEFAULT_TIMEOUT_S,
 
 
 for _scheme in ("socket", "serial", "visa"):
-    register_stage(_scheme, "find_plugin.instruments.stage:open_gcs_stage",
+    register_stage(_scheme, "find_plugin.instruments.gcs_stage:open_gcs_stage",
                    "PI E-727 piezo controller (GCS 2.0)")
-    register_counter(_scheme, "find_plugin.instruments.counter:open_sr400_counter",
+    register_counter(_scheme, "find_plugin.instruments.sr400_counter:open_sr400_counter",
                      "SRS SR400 photon counter")
