@@ -11,7 +11,7 @@ import pytest
 import find_plugin.loops.survey_emitter as survey_emitter
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
 from find_plugin.core.methods import DEFAULT_METHOD
-from find_plugin.core.search import ShellSearch
+from find_plugin.core.survey.search import ShellSearch
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
@@ -64,7 +64,7 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     assert row[C.SEARCH_MEASUREMENTS] == 0 and row[C.SEARCH] == "-"
     # the focus, the start probe and the shape test's rounds of the ring (centre + 8)
     ring = row[C.MEASUREMENTS] - outcome.measurements - 1
-    assert ring % 9 == 0 and 2 <= ring // 9 <= 8 and math.isfinite(row[C.PAIR_EVIDENCE])
+    assert ring % 9 == 0 and 2 <= ring // 9 <= 14 and math.isfinite(row[C.PAIR_EVIDENCE])
     if method == "paper":
         assert np.allclose(final(row), outcome.trajectory_um[-10:].mean(axis=0), atol=1e-9)
         assert outcome.iterations == 30

@@ -18,7 +18,8 @@ The widths have a prior: the survey learns them from the emitters it has judged 
 (:class:`WidthPopulation`; the calibration's own widths, known to +-10 %, before that), so a
 calibration error, which elongates every emitter alike along x or y, is not taken for a pair,
 while a pair, which elongates one emitter along its own axis, is. The likelihood ratio
-``2 (nll_single - nll_pair)`` decides (:data:`PAIR_THRESHOLD`). When it calls a pair, the two
+drop in chi-square from one emitter to two (with variances that allow for the emitter's
+flicker, which grows with its brightness) decides (:data:`PAIR_THRESHOLD`). When it calls a pair, the two
 fitted centres and their Fisher covariance say whether each member can be located inside its
 target zone (a *resolved* pair) or not.
 
@@ -37,7 +38,7 @@ RING_POINTS = 8
 #: The ring's normalised radius (in calibrated sigmas): where a lateral elongation changes the
 #: rate most for its photons.
 RING_RADIUS = 1.25
-#: The likelihood ratio above which the ring calls a pair (2 ln L ratio over the dispersion;
+#: The evidence above which the ring calls a pair (a likelihood-ratio-like chi-square drop;
 #: on simulated single emitters with the widths' prior its 99.5 % quantile is 8-10 for 2-4
 #: rounds at 300-1000 counts, see tests/test_pair_test.py).
 PAIR_THRESHOLD = 12.0
@@ -121,7 +122,8 @@ class WidthPopulation:
 class ShapeFit:
     """The ring test's two fits (normalised lateral units, counts per dwell).
 
-    ``ratio``: 2 (nll_single - nll_pair) over ``dispersion``, the evidence for two emitters;
+    ``ratio``: the evidence for two emitters, the drop in chi-square from one to two emitters
+    with flicker-aware variances, over the two-emitter fit's chi-square per degree of freedom;
     ``single_centre`` (2,), ``single_amplitude``, ``log_width`` (2,) and ``log_width_sd`` (2,):
     the one-emitter fit;
     ``pair_centres`` (2, 2), ``pair_amplitudes`` (2,) (the brighter first) and
@@ -267,15 +269,26 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     if theta2[1] > theta2[0]:  # the brighter first
         theta2 = np.concatenate([theta2[[1, 0]], theta2[4:6], theta2[2:4], theta2[6:]])
         pair_cov = pair_cov[::-1].copy()
-    # quasi-likelihood: an emitter's flicker spreads the counts beyond Poisson; the two-emitter
-    # model's Pearson dispersion (>= 1) scales the ratio, so flicker is not taken for a pair
+    # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
+    # (var = lambda + f^2 (lambda - background)^2): the evidence is the drop in chi-square
+    # with those variances (f^2 by moments from the one-emitter fit), and the two-emitter
+    # fit's chi-square per degree of freedom (>= 1) scales what is left, so flicker is not
+    # taken for a pair
+    lam1, _ = _model(theta1, xy, background, 1)
     lam2, _ = _model(theta2, xy, background, 2)
+    bright = np.maximum(lam1 - background, 0.0)
+    excess = float(np.sum((n - lam1) ** 2 - lam1))
+    f2 = max(excess / max(float(np.sum(bright**2)), 1e-12), 0.0)
+    var = np.maximum(lam1 + f2 * bright**2, 1e-12)
+    chi1 = float(np.sum((n - lam1) ** 2 / var))
+    chi2 = float(np.sum((n - lam2) ** 2 / var))
     dof = max(n.size - theta2.size, 1)
-    dispersion = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
+    dispersion = max(chi2 / dof, 1.0)
+    poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
     return ShapeFit(
-        ratio=max(2.0 * (nll1 - nll2), 0.0) / dispersion, dispersion=dispersion,
+        ratio=max(chi1 - chi2, 0.0) / dispersion, dispersion=poisson,
         single_centre=theta1[1:3].copy(), single_amplitude=a1, log_width=theta1[3:5].copy(),
-        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[3:5] * dispersion, 1e-12)),
+        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[3:5] * poisson, 1e-12)),
         pair_centres=np.array([theta2[2:4], theta2[4:6]]),
         pair_amplitudes=np.exp(np.clip(theta2[:2], _MIN_LOG_AMPLITUDE, 30.0)),
-        pair_covariance=pair_cov * dispersion, pair_log_width=theta2[6:8].copy())
+        pair_covariance=pair_cov * poisson, pair_log_width=theta2[6:8].copy())

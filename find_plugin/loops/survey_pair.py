@@ -35,6 +35,12 @@ from .safety import SafeCounter, SafeStage
 MEMBER_PROBABILITY = 0.98
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
+#: Rounds at most once the ring shows two emitters: measured on until both are located.
+PAIR_ROUNDS = 14
+#: A pair is recorded as two focused emitters only when its evidence exceeds this many times
+#: the pair threshold (on single flickering emitters the evidence reaches the threshold now
+#: and then; twice it, rarely).
+RESOLVED_EVIDENCE = 2.0
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
 QUIET_DISPERSION = 1.5
@@ -101,7 +107,8 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     prior = population.prior()
     fit, measured, rounds = None, 0, 0
     least = FLAGGED_ROUNDS if flagged else MIN_ROUNDS
-    while rounds < MAX_ROUNDS:
+    limit = MAX_ROUNDS
+    while rounds < limit:
         for dxy in one:
             goal = focus + np.array([dxy[0] * sigma[0], dxy[1] * sigma[1], 0.0])
             if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
@@ -121,8 +128,13 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
         # clear evidence ends early; a flickering emitter (counts spread well beyond Poisson)
         # says little per round, so it is measured for all the rounds before it is called single
         clear_single = fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION
-        if rounds >= least and (clear_single or fit.ratio > 2 * PAIR_THRESHOLD):
+        if clear_single:
             break
+        if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both members are located
+            limit = PAIR_ROUNDS
+            if (fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
+                    and np.all(_members_p_in_zone(fit, z_sd, eps) >= MEMBER_PROBABILITY)):
+                break
     if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
         return None
     assert fit is not None
@@ -132,5 +144,8 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     p = _members_p_in_zone(fit, z_sd, eps)
     members = np.column_stack([focus[:2] + fit.pair_centres * sigma[:2],
                                np.full(2, focus[2])])
-    kind = "pair" if np.all(p >= MEMBER_PROBABILITY) else "blend"
+    # two rows claiming "focused" need strong evidence (a false pair makes two false claims);
+    # weaker evidence only withholds the claim ("pair (unresolved)")
+    located = np.all(p >= MEMBER_PROBABILITY) and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
+    kind = "pair" if located else "blend"
     return ShapeVerdict(kind, fit, measured, rounds, members, fit.pair_amplitudes / dwell, p)
