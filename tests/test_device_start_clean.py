@@ -19,9 +19,9 @@ from pymeasure.test import expected_protocol
 from find_plugin.cli.commands import FLAGS
 from find_plugin.cli.errors import EXIT_BAD_INPUT, explain
 from find_plugin.hardware import OpenError, open_hardware
+from find_plugin.instruments.gcs_stage import clear_latched_error
 from find_plugin.instruments.pi_gcs import PIGCSController
 from find_plugin.instruments.sr400 import SR400
-from find_plugin.instruments.gcs_stage import clear_latched_error
 from find_plugin.sim.clock import SimClock
 from find_plugin.sim.e727 import E727Emulator
 from find_plugin.sim.microscope import SimulatedMicroscope

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy import ndimage, stats
 
-from find_plugin.core.discovery import find_candidates
-from find_plugin.core.matched_filter import compound_poisson_tail, matched_kernel
-from find_plugin.core.scan import image_from_scan, scan_path
+from find_plugin.core.survey.discovery import find_candidates
+from find_plugin.core.survey.matched_filter import compound_poisson_tail, matched_kernel
+from find_plugin.core.survey.scan import image_from_scan, scan_path
 
 SIG = np.array([0.12, 0.10])
 BG = 1100.0

@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 
+from find_plugin.instruments.gcs_stage import GCSStage
 from find_plugin.instruments.pi_gcs import (
     GCSConnectionError,
     GCSError,
@@ -23,7 +24,6 @@ from find_plugin.instruments.pi_gcs import (
     PIGCSController,
     open_gcs,
 )
-from find_plugin.instruments.gcs_stage import GCSStage
 from find_plugin.sim.adapter import EmulatorAdapter
 from find_plugin.sim.clock import SimClock
 from find_plugin.sim.e727 import DEFAULT_IDN, E727Emulator

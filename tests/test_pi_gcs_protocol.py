@@ -11,6 +11,7 @@ import inspect
 import pytest
 from pymeasure.test import expected_protocol
 
+from find_plugin.instruments.gcs_stage import GCSStage
 from find_plugin.instruments.pi_gcs import (
     GCS_ERROR_TEXT,
     GCSError,
@@ -19,7 +20,6 @@ from find_plugin.instruments.pi_gcs import (
     PIGCSAxis,
     PIGCSController,
 )
-from find_plugin.instruments.gcs_stage import GCSStage
 
 IDN = b"(c)2015 Physik Instrumente (PI) GmbH & Co. KG, E-727, 0116044408, 13.21.00.09"
 AXES = {"axes": ("1", "2", "3")}  # skip SAI? in most tests

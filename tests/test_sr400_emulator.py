@@ -12,7 +12,6 @@ import time
 import numpy as np
 import pytest
 
-from find_plugin.instruments.sr400_counter import SR400Counter
 from find_plugin.instruments.interfaces import Counter
 from find_plugin.instruments.sr400 import (
     SR400,
@@ -23,6 +22,7 @@ from find_plugin.instruments.sr400 import (
     Status,
     open_sr400,
 )
+from find_plugin.instruments.sr400_counter import SR400Counter
 from find_plugin.sim.adapter import EmulatorAdapter
 from find_plugin.sim.clock import RealClock, SimClock
 from find_plugin.sim.server import EmulatorServer

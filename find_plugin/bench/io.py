@@ -21,10 +21,10 @@ from .report import markdown_table, publish
 
 def _stack(transport: str, seed: int):
     """Return (stage, counter, closers) for ``transport`` "in-process" or "tcp"."""
-    from ..instruments.sr400_counter import SR400Counter
+    from ..instruments.gcs_stage import GCSStage
     from ..instruments.pi_gcs import PIGCSController, open_gcs
     from ..instruments.sr400 import SR400, open_sr400
-    from ..instruments.gcs_stage import GCSStage
+    from ..instruments.sr400_counter import SR400Counter
     from ..sim.microscope import SimulatedMicroscope
     from ..sim.server import serve_microscope
 

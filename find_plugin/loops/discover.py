@@ -1,13 +1,13 @@
 """Discover emitters in a region: a coarse 2D confocal scan, then candidates from the map.
 
 :func:`coarse_scan` counts one dwell at every pixel centre of the region, in boustrophedon
-order (:func:`~find_plugin.core.scan.scan_path`), through the same Stage/Counter interfaces and
-safety layer as every other loop: a :class:`~.safety.SafeStage` whose bounding box is the
-scanned cells (at the scan plane) and whose step cap is the pixel pitch, so a scan never moves
-by more than one pixel at a time, and a :class:`~.safety.SafeCounter` (a detector overload
-stops the scan, halted). :func:`discover` runs the scan and
-:func:`~find_plugin.core.discovery.find_candidates` on the map (a matched filter with an exact
-shot-noise threshold on the background measured in the map itself; candidates closer than
+order (:func:`~find_plugin.core.survey.scan.scan_path`), through the same Stage/Counter
+interfaces and safety layer as every other loop: a :class:`~.safety.SafeStage` whose bounding
+box is the scanned cells (at the scan plane) and whose step cap is the pixel pitch, so a scan
+never moves by more than one pixel at a time, and a :class:`~.safety.SafeCounter` (a detector
+overload stops the scan, halted). :func:`discover` runs the scan and
+:func:`~find_plugin.core.survey.discovery.find_candidates` on the map (a matched filter with an
+exact shot-noise threshold on the background measured in the map itself; candidates closer than
 ``min_separation_sigmas`` merged and flagged ``close_pair``; candidates cut by the region's edge
 kept and flagged ``edge``), and returns them as emitter targets in survey order, with the time
 the scan passed each one (for drift following, see :mod:`.survey_state`). It can write the map
@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
-from ..core.discovery import Candidate, Discovery, find_candidates
-from ..core.scan import scan_grid
+from ..core.survey.discovery import Candidate, Discovery, find_candidates
+from ..core.survey.scan import scan_grid
 from ..instruments.interfaces import Counter, Stage
 from ..io.checked import atomic_path, write_atomic
 from ..io.map_stream import MapSpool

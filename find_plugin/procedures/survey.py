@@ -35,7 +35,7 @@ from pymeasure.experiment import (
 )
 
 from ..core import Calibration
-from ..core.scan import scan_cost
+from ..core.survey.scan import scan_cost
 from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
 from ..loops.discover import (

@@ -144,8 +144,8 @@ class SimulatedMicroscope:
         """Return the real drivers (E-727 GCSStage, SR400Counter) on in-process adapters to
         the emulators, on the simulated clock: every byte a real instrument would see is
         exchanged. ``wrap_link`` wraps each emulator link (fault injection)."""
-        from ..instruments.sr400_counter import sr400_counter_on
         from ..instruments.gcs_stage import gcs_stage_on
+        from ..instruments.sr400_counter import sr400_counter_on
 
         clock = self.clock
         stage = gcs_stage_on(self.stage_adapter(timeout_s, wrap_link),

@@ -1,0 +1,8 @@
+"""What a survey computes, pure numpy/scipy like the rest of core.
+
+- :mod:`.scan`: the coarse scan's path and cost, and its map;
+- :mod:`.matched_filter`: the matched kernel and its compound-Poisson tail;
+- :mod:`.peak_fit`: one peak (or a crowded few) fitted on the map;
+- :mod:`.discovery`: candidates found on a coarse map;
+- :mod:`.search`: the shell search for a lost start.
+"""
