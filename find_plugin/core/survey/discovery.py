@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _validate
+from .. import _validate
 from .matched_filter import (
     DEFAULT_SIGMA_XY_UM,
     _NullModel,

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from . import _validate
+from .. import _validate
 from .scan import _pixel_pair
 
 #: Lateral PSF widths (sigma_x, sigma_y) in µm measured in the paper (Fig. 3a).

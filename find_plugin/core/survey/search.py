@@ -34,7 +34,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from . import _validate
+from .. import _validate
 
 #: BCC nearest-neighbour spacing whose covering radius is exactly 1 normalised unit.
 DEFAULT_SPACING = math.sqrt(12.0 / 5.0)
