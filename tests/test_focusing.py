@@ -10,7 +10,7 @@ from find_plugin.core import Calibration, TargetZone
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
-from find_plugin.loops.track import DriftEstimator, track
+from find_plugin.loops.track import track
 
 
 def calibration_for(hw, dwell_s=None) -> Calibration:
@@ -106,14 +106,6 @@ def test_bleaching_emitter_is_reported():
         hw.close()
     assert out.status == "bleached", out
     assert out.times_s[-1] > bleach_t - 1.0
-
-
-def test_drift_estimator_recovers_a_linear_drift():
-    est = DriftEstimator(window_s=10.0)
-    rng = np.random.default_rng(0)
-    for t in np.arange(0, 30, 0.1):
-        v = est.add(t, np.array([0.003, -0.004, 0.0]) * t + rng.normal(0, 0.002, 3))
-    np.testing.assert_allclose(v, [0.003, -0.004, 0.0], atol=4e-4)
 
 
 @pytest.mark.parametrize("seed", [1])

@@ -37,6 +37,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..core import Calibration, TargetZone
+from ..core.drift_velocity import DriftVelocity
 from ..core.methods import DEFAULT_METHOD, DEFAULT_TRACKING_METHOD
 from ..core.parameters import RunParameters, resolve_parameters
 from ..instruments.interfaces import Counter, Stage
@@ -63,38 +64,6 @@ SEEN_EVIDENCE = 0.5
 _HALT_STATUS = {Ending.STOPPED: Status.STOPPED, Ending.DETECTOR_OVERLOAD: Status.DETECTOR_OVERLOAD,
                 Ending.MOTION_REFUSED: Status.MOTION_REFUSED,
                 Ending.SERVO_OFF: Status.MOTION_REFUSED}
-
-
-class DriftEstimator:
-    """Least-squares drift velocity (µm/s) over a sliding time window of positions."""
-
-    def __init__(self, window_s: float = 30.0) -> None:
-        if not window_s > 0:
-            raise ValueError(f"velocity_window_s must be > 0 s, got {window_s!r}")
-        self.window_s = float(window_s)
-        self._t: deque[float] = deque()
-        self._p: deque[np.ndarray] = deque()
-
-    def add(self, t_s: float, position_um) -> np.ndarray:
-        """Add a sample and return the current (3,) velocity estimate in µm/s (0 if < 3)."""
-        self._t.append(float(t_s))
-        self._p.append(np.asarray(position_um, dtype=float))
-        while self._t and self._t[0] < t_s - self.window_s:
-            self._t.popleft()
-            self._p.popleft()
-        return self.velocity()
-
-    def velocity(self) -> np.ndarray:
-        """Return the slope of position vs time per axis (µm/s)."""
-        if len(self._t) < 3:
-            return np.zeros(3)
-        t = np.asarray(self._t)
-        t = t - t.mean()
-        denom = float(t @ t)
-        if denom <= 0:
-            return np.zeros(3)
-        p = np.asarray(self._p)
-        return (t @ (p - p.mean(axis=0))) / denom
 
 
 def track(
@@ -147,7 +116,7 @@ def track(
                    settle_timeout_s=settle_timeout_s, clock=clock)
     run = _TrackRun(rig, float(duration_s), float(lost_threshold), int(lost_iterations),
                     int(max_refocus), int(refocus_iterations), int(intensity_window),
-                    DriftEstimator(velocity_window_s), float(bounding_box_um),
+                    DriftVelocity(velocity_window_s), float(bounding_box_um),
                     float(max_rate_cps), clock, on_iteration)
     halt = guarded(rig, run.body)
     return run.finish(halt)
@@ -169,7 +138,7 @@ class _TrackRun:
 
     def __init__(self, rig: Rig, duration_s: float, lost_threshold: float, lost_iterations: int,
                  max_refocus: int, refocus_iterations: int, intensity_window: int,
-                 drift: DriftEstimator, bounding_box_um: float, max_rate_cps: float, clock,
+                 drift: DriftVelocity, bounding_box_um: float, max_rate_cps: float, clock,
                  on_iteration) -> None:
         self.rig, self.duration_s = rig, duration_s
         self.lost_threshold, self.lost_iterations = lost_threshold, lost_iterations
