@@ -29,19 +29,21 @@ import resource
 import sys
 import time
 import tracemalloc
-from collections import Counter as Tally
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .faults import FAULT_WEIGHTS, LINK_TIMEOUT_S, FaultyLink
-from .report import add_output_arguments, markdown_table, publish
+from .report import add_output_arguments, publish
+from .soak_summary import SoakRun, report_markdown, summarise
 
 log = logging.getLogger(__name__)
 
 TRAVEL_UM = (0.0, 100.0)  # the emulated P-561 travel per axis (µm)
+
 
 # -- the simulated field -----------------------------------------------------------------------
 def soak_scenario(n: int, seed: int):
@@ -180,8 +182,11 @@ class SoakHarness:
         self.current = Episode(name, kind, blinking=blinking)
         self.warnings.count = 0
         self._at_arm = (self.stage_link.commands, self.counter_link.commands)
-        if kind is None:
-            return
+        if kind is not None:
+            self._arm_fault(kind, k)
+
+    def _arm_fault(self, kind: str, k: int) -> None:
+        """Arm a fault of ``kind`` on emitter ``k``'s episode, on the link it belongs to."""
         # within the mean commands an emitter used on the link (a guess for the first five)
         (st, sn), (ct, cn) = self._per_emitter["stage"], self._per_emitter["counter"]
         stage_n = int(self.rng.integers(1, max(2, int(st / sn if sn >= 5 else 150))))
@@ -298,26 +303,13 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
              max_iterations: int = 20, trace_periods: int = 20,
              progress: Callable[[str], object] | None = None) -> dict:
     """Run the soak and return its results (see the module docstring)."""
-    import tempfile
+    from ..sim.microscope import SimulatedMicroscope
 
-    from ..loops import columns as C
-    from ..loops.survey import read_survey_rows
-    from ..procedures.headless import HeadlessRunError, run_headless
-
-    if n_emitters < 1:
-        raise ValueError(f"n_emitters must be >= 1, got {n_emitters!r}")
-    if not 0 <= fault_rate <= 1:
-        raise ValueError(f"fault_rate must be in [0, 1], got {fault_rate!r}")
-    out_dir = Path(directory) if directory is not None else Path(tempfile.mkdtemp(prefix="soak_"))
-    out_dir.mkdir(parents=True, exist_ok=True)
+    _check_soak(n_emitters, fault_rate)
+    out_dir = _output_directory(directory)
     scenario = soak_scenario(n_emitters, seed)
     listed = out_dir / "soak_emitters.csv"
     listed.write_text(scenario.emitter_list_csv(), encoding="utf-8")
-
-    from ..sim.microscope import SimulatedMicroscope
-
-    loggers = [logging.getLogger("find_plugin"), logging.getLogger("pymeasure")]
-    saved = [(lg.propagate, lg.level) for lg in loggers]
     if trace_memory:
         tracemalloc.start(1)
     t0 = time.monotonic()
@@ -325,146 +317,85 @@ def run_soak(n_emitters: int = 1000, seed: int = 0, fault_rate: float = 0.35,
     sim0 = scope.clock.now()
     harness = SoakHarness(scope, scenario, fault_rate, np.random.default_rng(seed + 2),
                           n_emitters, trace_memory)
-    for lg in loggers:
-        lg.addHandler(harness.warnings)
-        lg.propagate = False  # thousands of expected warnings: counted, not printed
-        lg.setLevel(logging.WARNING)
-    cls = _soak_procedure_class()
-    status, resume, resumes, stop_reasons = "finished", "", 0, []
-    try:
-        while True:
-            hw, stage_link, counter_link = _open_faulty(scope, seed + resumes)
-            harness.attach(hw, stage_link, counter_link)
-            procedure = cls(hardware=hw, harness=harness, emitter_file=str(listed),
-                            resume_from=resume, scenario="field",
-                            seed=seed, max_iterations=max_iterations,
-                            trace_periods=trace_periods, box_half_size=2.0)
-            try:
-                path = run_headless(procedure, out_dir, progress=False)
-                break
-            except HeadlessRunError as exc:  # a hardware fault stopped the survey: resume it
-                path, resume = exc.path, str(exc.path)
-                stop_reasons.append(harness.warnings.last_error)
-                harness.stopped()
-                resumes += 1
-                if progress is not None:
-                    progress(f"survey stopped ({harness.warnings.last_error}); resuming")
-                if resumes > max(10, n_emitters // 5):
-                    status = f"gave up after {resumes} resumes: {exc}"
-                    break
-    finally:
-        for lg, (propagate, level) in zip(loggers, saved, strict=True):
-            lg.removeHandler(harness.warnings)
-            lg.propagate, lg.level = propagate, level
-    wall = time.monotonic() - t0
-    sim_s = scope.clock.now() - sim0
-    final_target = scope.stage_emulator.target_um()
+    settings = dict(emitter_file=str(listed), scenario="field", seed=seed,
+                    max_iterations=max_iterations, trace_periods=trace_periods,
+                    box_half_size=2.0)
+    with _warnings_counted(harness.warnings):
+        path, status, stop_reasons = _survey_resuming(scope, harness, out_dir, settings, seed,
+                                                      n_emitters, progress)
+    target = scope.stage_emulator.target_um()
+    inside = bool(np.all((target >= TRAVEL_UM[0]) & (target <= TRAVEL_UM[1])))
+    run = SoakRun(wall_s=time.monotonic() - t0, sim_s=scope.clock.now() - sim0,
+                  final_target_inside=inside, status=status, path=path,
+                  n_emitters=n_emitters, seed=seed, fault_rate=fault_rate)
     if trace_memory:
         tracemalloc.stop()
-    if resumes:
-        status += f" after {resumes} resumes"
-
-    rows = read_survey_rows(path)
-    data_lines = [ln for ln in path.read_text(encoding="utf-8").splitlines()
-                  if ln and not ln.startswith("#")][1:]  # after the column header
-    names = [r[C.NAME] for r in rows]
-    attempted = len(harness.state.episodes) + (1 if harness.current is not None else 0)
-    target_names = [e.name for e in scenario.emitters]
-    lost = sorted(set(target_names[:attempted]) - set(names))
-    result = _summarise(harness.state, scenario, rows, data_lines, names, attempted, lost,
-                        status, wall, sim_s, final_target, path, n_emitters, seed, fault_rate)
-    result["summary"]["survey resumes"] = resumes
+    result = summarise(harness, scenario, run)
+    result["summary"]["survey resumes"] = len(stop_reasons)
     result["stop reasons"] = stop_reasons
     return result
 
 
-def _summarise(state: SoakState, scenario, rows, data_lines, names, attempted, lost, status,
-               wall, sim_s, final_target, path, n_emitters, seed, fault_rate) -> dict:
-    from ..loops import columns as C
-
-    episodes = state.episodes
-    by_name = {e.name: i for i, e in enumerate(episodes)}
-    faults = []
-    for kind in FAULT_WEIGHTS:
-        eps = [e for e in episodes if e.kind == kind and e.fired]
-        seen = [e for e in eps if e.outcome != "focused" or e.reason not in ("", "-")
-                or e.warnings > 0]
-        survived = [e for e in eps if e.moves_outside == 0 and (
-            by_name[e.name] + 1 < len(episodes) or by_name[e.name] == n_emitters - 1)]
-        outcomes = Tally(e.outcome for e in eps)
-        faults.append({"fault": kind,
-                       "armed": sum(1 for e in episodes if e.kind == kind),
-                       "injected": len(eps), "seen": len(seen), "survived": len(survived),
-                       "stopped the survey (resumed)": sum(1 for e in eps if e.stops),
-                       "outcomes": ", ".join(f"{n} {o}" for o, n in outcomes.most_common())})
-    blinking = [e for e in episodes if e.blinking and e.kind is None]
-    faults.append({"fault": "blinking emitter (no other fault)", "armed": len(blinking),
-                   "injected": len(blinking),
-                   "seen": sum(1 for e in blinking if e.outcome != "focused" or e.warnings),
-                   "survived": len(blinking), "stopped the survey (resumed)": 0,
-                   "outcomes": ", ".join(f"{n} {o}" for o, n in
-                                         Tally(e.outcome for e in blinking).most_common())})
-    clean = [e for e in episodes if e.kind is None and not e.blinking]
-    totals = {k: sum(f[k] for f in faults) for k in ("armed", "injected", "seen", "survived")}
-    outcomes = Tally(r[C.OUTCOME] for r in rows)
-    summary = {
-        "emitters": n_emitters, "emitters attempted": attempted, "emitters done": len(episodes),
-        "rows on disk": len(rows), "data lines": len(data_lines),
-        "duplicate rows": len(names) - len(set(names)), "rows lost": len(lost),
-        "run status": status, "faults injected": totals["injected"],
-        "faults seen": totals["seen"], "faults survived": totals["survived"],
-        "moves audited": state.moves_checked, "moves outside travel": state.moves_outside,
-        "final stage target inside travel": bool(np.all((final_target >= TRAVEL_UM[0])
-                                                        & (final_target <= TRAVEL_UM[1]))),
-        "focused fraction (no fault, not blinking)": (sum(e.outcome == "focused" for e in clean)
-                                             / max(len(clean), 1)),
-        "wall time (s)": wall, "simulated time (s)": sim_s,
-        "wall ms per emitter": 1e3 * wall / max(len(episodes), 1),
-    }
-    return {"seed": seed, "fault rate": fault_rate, "csv": str(path), "summary": summary,
-            "outcomes": dict(outcomes), "faults": faults, "memory": state.memory,
-            "lost names": lost[:20]}
+def _check_soak(n_emitters: int, fault_rate: float) -> None:
+    if n_emitters < 1:
+        raise ValueError(f"n_emitters must be >= 1, got {n_emitters!r}")
+    if not 0 <= fault_rate <= 1:
+        raise ValueError(f"fault_rate must be in [0, 1], got {fault_rate!r}")
 
 
-def _memory_rows(memory: list[dict]) -> list[dict]:
-    """Return the samples nearest 10 %, 50 % and 100 % of the run."""
-    picked = []
-    for f in (0.1, 0.5, 1.0):
-        if memory:
-            picked.append({"at": f"{int(f * 100)} %",
-                           **min(memory, key=lambda m: abs(m["fraction"] - f))})
-    return picked
+def _output_directory(directory: str | Path | None) -> Path:
+    import tempfile
+
+    out_dir = Path(directory) if directory is not None else Path(tempfile.mkdtemp(prefix="soak_"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir
 
 
-def report_markdown(result: dict, command: str) -> str:
-    """Return the soak result as markdown."""
-    s = result["summary"]
-    key_rows = [{"quantity": k, "value": v} for k, v in s.items()]
-    lines = [
-        "# `find-plugin bench soak`", "",
-        f"Command: `{command}` (seed {result['seed']}, fault rate {result['fault rate']:g} per "
-        "emitter). A simulated overnight survey through the real SurveyProcedure (PyMeasure "
-        "Worker and Results CSV), the real drivers and the emulators over the in-process "
-        "adapter, with one fault injected at random into about a third of the emitters "
-        "(see `find_plugin/bench/soak.py`). Acceptance: every emitter done, 0 rows lost, "
-        "memory flat.", "",
-        "## Summary", "", markdown_table(key_rows),
-        "## Faults", "",
-        "*armed*: drawn for an emitter; *injected*: the fault really happened (a fault armed for "
-        "a command count the emitter never reached is not injected); *seen*: the emitter's row "
-        "says so (outcome not focused or a reason) or a warning was logged while it ran; "
-        "*survived*: the survey went on to the next emitter and no move left the travel.", "",
-        markdown_table(result["faults"]),
-        "## Outcomes", "", markdown_table([{"outcome": k, "emitters": v}
-                                           for k, v in sorted(result["outcomes"].items())]),
-        "## Memory", "",
-        "Sampled after the emitter at 10 %, 50 % and 100 % of the run: tracemalloc "
-        "(Python allocations; peak since the start) and the process's max RSS.", "",
-        markdown_table(_memory_rows(result["memory"]),
-                       ["at", "emitters done", "traced current (MiB)", "traced peak (MiB)",
-                        "max RSS (MiB)", "wall (s)"]),
-    ]
-    return "\n".join(lines)
+@contextmanager
+def _warnings_counted(handler: logging.Handler):
+    """Count the package's and PyMeasure's warnings with ``handler`` instead of printing them
+    (thousands are expected), then restore the loggers."""
+    loggers = [logging.getLogger("find_plugin"), logging.getLogger("pymeasure")]
+    saved = [(lg.propagate, lg.level) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.propagate = False
+        lg.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        for lg, (propagate, level) in zip(loggers, saved, strict=True):
+            lg.removeHandler(handler)
+            lg.propagate, lg.level = propagate, level
+
+
+def _survey_resuming(scope, harness: SoakHarness, out_dir: Path, settings: dict, seed: int,
+                     n_emitters: int, progress) -> tuple[Path, str, list[str]]:
+    """Run the survey procedure, resuming it after each hardware fault that stops it; return
+    the CSV, the run's status and why each stop happened."""
+    from ..procedures.headless import HeadlessRunError, run_headless
+
+    cls = _soak_procedure_class()
+    status, resume, stop_reasons = "finished", "", []
+    while True:
+        hw, stage_link, counter_link = _open_faulty(scope, seed + len(stop_reasons))
+        harness.attach(hw, stage_link, counter_link)
+        procedure = cls(hardware=hw, harness=harness, resume_from=resume, **settings)
+        try:
+            path = run_headless(procedure, out_dir, progress=False)
+            break
+        except HeadlessRunError as exc:  # a hardware fault stopped the survey: resume it
+            path, resume = exc.path, str(exc.path)
+            stop_reasons.append(harness.warnings.last_error)
+            harness.stopped()
+            if progress is not None:
+                progress(f"survey stopped ({harness.warnings.last_error}); resuming")
+            if len(stop_reasons) > max(10, n_emitters // 5):
+                status = f"gave up after {len(stop_reasons)} resumes: {exc}"
+                break
+    if stop_reasons:
+        status += f" after {len(stop_reasons)} resumes"
+    return path, status, stop_reasons
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
