@@ -17,7 +17,8 @@ from matplotlib.image import imread
 
 from find_plugin.reports import columns as C
 from find_plugin.reports.reader import read_candidates, read_map, read_survey_csv
-from find_plugin.reports.survey_report import main, write_survey_report
+from find_plugin.reports.report_cli import main
+from find_plugin.reports.survey_report import write_survey_report
 
 #: the first survey files: t_focus in iterations (not comparable across methods)
 OLD_COLUMNS = [C.NAME, C.START_X, C.START_Y, C.START_Z, C.FINAL_X, C.FINAL_Y, C.FINAL_Z,
@@ -354,7 +355,7 @@ def test_command_line_writes_and_fails_with_exit_2(full_survey, tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "nope.csv" in err and err.startswith("report: error:")
     # the module entry point, as a user would call it
-    proc = subprocess.run([sys.executable, "-m", "find_plugin.reports.survey_report",
+    proc = subprocess.run([sys.executable, "-m", "find_plugin.reports",
                            str(missing)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "nope.csv" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1

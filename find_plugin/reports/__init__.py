@@ -10,7 +10,7 @@ __all__ = ["build_report_html", "read_candidates", "read_map", "read_survey_csv"
            "survey_summary", "write_survey_report"]
 
 _HOME = {
-    "build_report_html": "survey_report", "survey_summary": "survey_report",
+    "build_report_html": "survey_report", "survey_summary": "summary",
     "write_survey_report": "survey_report", "read_candidates": "reader", "read_map": "reader",
     "read_survey_csv": "reader",
 }

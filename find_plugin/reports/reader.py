@@ -130,72 +130,93 @@ def read_survey_csv(path: str | Path) -> SurveyTable:
     not parse (a write cut short) is ignored with a note. Raises ValueError naming the file and
     line for a missing header, a duplicate or empty column name, a row with the wrong number of
     fields or a non-number in a numeric column, and for a CSV that is not a survey's (another
-    procedure's, or one without the ``Name`` column). In a file written before issue 16 the
-    column "Focus time (s)" is the moment focused: it is read as ``Focused at (s)``.
+    procedure's, or one without the ``Name`` column). In a file written before the survey
+    recorded the focusing's duration apart from its moment, the column "Focus time (s)" is the
+    moment focused: it is read as ``Focused at (s)``.
     """
     path = Path(path)
-    lines = _read_lines(path)
-    metadata: list[str] = []
-    header: list[str] | None = None
-    header_line = 0
-    raw_rows: list[tuple[int, list[str], bool]] = []  # (line number, cells, complete)
-    for number, line in enumerate(lines, start=1):
-        if line.startswith("#"):
-            if header is None:
-                metadata.append(line[1:].rstrip("\r\n"))
-            continue
-        if not line.strip():
-            continue
-        if header is None:
-            header, header_line = _cells(line), number
-            continue
-        raw_rows.append((number, _cells(line), line.endswith(("\n", "\r"))))
-    if header is None:
-        raise ValueError(f"{path}: no CSV header line (only '#' lines or nothing)")
-    for name in header:
-        if not name:
-            raise ValueError(f"{path}, line {header_line}: empty column name in the header")
-        if header.count(name) > 1:
-            raise ValueError(f"{path}, line {header_line}: duplicate column {name!r}")
+    metadata, header, header_line, raw_rows = _split_lines(path, _read_lines(path))
+    _check_header(path, header, header_line)
     _check_survey(path, header, header_line, metadata)
     notes: list[str] = []
-    if C.legacy_focus_time(header):  # written before issue 16: that column is the moment
-        header = [C.FOCUSED_AT if n == C.LEGACY_FOCUS_TIME else n for n in header]
-        notes.append(f"an older file: its {C.LEGACY_FOCUS_TIME!r} is the moment each emitter "
-                     f"was focused, read as {C.FOCUSED_AT!r} (the focusing's duration was not "
-                     "recorded)")
-
+    header = _read_legacy_header(header, notes)
     numeric = [name in C.NUMERIC_COLUMNS for name in header]
     values: list[list] = [[] for _ in header]
     for k, (number, cells, complete) in enumerate(raw_rows):
-        last = k == len(raw_rows) - 1
         try:
-            if len(cells) != len(header):
-                raise ValueError(f"{path}, line {number}: expected {len(header)} fields, "
-                                 f"got {len(cells)}")
-            row = []
-            for name, cell, is_num in zip(header, cells, numeric, strict=True):
-                if not is_num:
-                    row.append(cell)
-                    continue
-                try:
-                    row.append(_number(cell))
-                except ValueError:
-                    raise ValueError(f"{path}, line {number}: column {name!r}: {cell!r} is not "
-                                     f"a number") from None
+            row = _parse_row(path, header, numeric, number, cells)
         except ValueError:
-            if last and not complete:
+            if k == len(raw_rows) - 1 and not complete:
                 notes.append(f"ignored the partial last line {number} (cut short while "
                              f"writing)")
                 break
             raise
         for column, value in zip(values, row, strict=True):
             column.append(value)
-    numbers = {n: np.asarray(v, dtype=float) for n, v, is_num in zip(header, values, numeric,
-                                                                       strict=True) if is_num}
-    text = {n: list(v) for n, v, is_num in zip(header, values, numeric, strict=True)
-            if not is_num}
+    columns = list(zip(header, values, numeric, strict=True))
+    numbers = {n: np.asarray(v, dtype=float) for n, v, is_num in columns if is_num}
+    text = {n: list(v) for n, v, is_num in columns if not is_num}
     return SurveyTable(path, list(header), numbers, text, metadata, notes)
+
+
+def _split_lines(path: Path, lines: list[str]
+                 ) -> tuple[list[str], list[str], int, list[tuple[int, list[str], bool]]]:
+    """Return the '#' lines before the header, the header's cells and line number, and the data
+    rows as (line number, cells, ends with a line break); ValueError without a header."""
+    metadata: list[str] = []
+    header: list[str] | None = None
+    header_line = 0
+    raw_rows: list[tuple[int, list[str], bool]] = []
+    for number, line in enumerate(lines, start=1):
+        if line.startswith("#"):
+            if header is None:
+                metadata.append(line[1:].rstrip("\r\n"))
+        elif not line.strip():
+            continue
+        elif header is None:
+            header, header_line = _cells(line), number
+        else:
+            raw_rows.append((number, _cells(line), line.endswith(("\n", "\r"))))
+    if header is None:
+        raise ValueError(f"{path}: no CSV header line (only '#' lines or nothing)")
+    return metadata, header, header_line, raw_rows
+
+
+def _check_header(path: Path, header: list[str], line: int) -> None:
+    for name in header:
+        if not name:
+            raise ValueError(f"{path}, line {line}: empty column name in the header")
+        if header.count(name) > 1:
+            raise ValueError(f"{path}, line {line}: duplicate column {name!r}")
+
+
+def _read_legacy_header(header: list[str], notes: list[str]) -> list[str]:
+    """An older file's "Focus time (s)" is the moment focused: return the header naming it so."""
+    if not C.legacy_focus_time(header):
+        return header
+    notes.append(f"an older file: its {C.LEGACY_FOCUS_TIME!r} is the moment each emitter "
+                 f"was focused, read as {C.FOCUSED_AT!r} (the focusing's duration was not "
+                 "recorded)")
+    return [C.FOCUSED_AT if n == C.LEGACY_FOCUS_TIME else n for n in header]
+
+
+def _parse_row(path: Path, header: list[str], numeric: list[bool], number: int,
+               cells: list[str]) -> list:
+    """Return one data row's values (floats in numeric columns); ValueError naming the line."""
+    if len(cells) != len(header):
+        raise ValueError(f"{path}, line {number}: expected {len(header)} fields, "
+                         f"got {len(cells)}")
+    row = []
+    for name, cell, is_num in zip(header, cells, numeric, strict=True):
+        if not is_num:
+            row.append(cell)
+            continue
+        try:
+            row.append(_number(cell))
+        except ValueError:
+            raise ValueError(f"{path}, line {number}: column {name!r}: {cell!r} is not "
+                             f"a number") from None
+    return row
 
 
 @dataclass
@@ -215,6 +236,20 @@ def read_map(path: str | Path) -> CoarseMap:
     (ny,) and optionally a scalar ``scan_time_s``; a decreasing axis is flipped to increasing.
     Raises ValueError naming the file for a missing array or inconsistent shapes."""
     path = Path(path)
+    arrays = _load_npz(path)
+    image, x, y = _map_arrays(path, arrays)
+    if x.size > 1 and np.all(np.diff(x) < 0):
+        image, x = image[:, ::-1], x[::-1]
+    if y.size > 1 and np.all(np.diff(y) < 0):
+        image, y = image[::-1, :], y[::-1]
+    for coords, name in ((x, C.MAP_X), (y, C.MAP_Y)):
+        if not np.all(np.diff(coords) > 0):
+            raise ValueError(f"{path}: {name} must be strictly monotonic")
+    return CoarseMap(path, image, x, y, _map_scan_time(arrays))
+
+
+def _load_npz(path: Path) -> dict[str, np.ndarray]:
+    """Return the arrays of the ``.npz`` at ``path``; ValueError naming it when it is not one."""
     try:
         with path.open("rb") as fh:
             magic = fh.read(4)
@@ -224,9 +259,14 @@ def read_map(path: str | Path) -> CoarseMap:
         raise ValueError(f"{path}: not an .npz archive (no zip signature)")
     try:
         with np.load(path, allow_pickle=False) as npz:
-            arrays = {k: np.asarray(npz[k]) for k in npz.files}
+            return {k: np.asarray(npz[k]) for k in npz.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"{path}: not a readable .npz map ({exc})") from None
+
+
+def _map_arrays(path: Path, arrays: dict[str, np.ndarray]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the map's (image, x, y) as floats, checked present, numeric, finite and matching."""
     missing = [k for k in (C.MAP_IMAGE, C.MAP_X, C.MAP_Y) if k not in arrays]
     if missing:
         raise ValueError(f"{path}: missing array(s) {', '.join(missing)} (has "
@@ -242,19 +282,14 @@ def read_map(path: str | Path) -> CoarseMap:
                          f"({y.size}, {x.size}), got {image.shape}")
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
         raise ValueError(f"{path}: {C.MAP_X} and {C.MAP_Y} must be finite")
-    if x.size > 1 and np.all(np.diff(x) < 0):
-        image, x = image[:, ::-1], x[::-1]
-    if y.size > 1 and np.all(np.diff(y) < 0):
-        image, y = image[::-1, :], y[::-1]
-    for coords, name in ((x, C.MAP_X), (y, C.MAP_Y)):
-        if not np.all(np.diff(coords) > 0):
-            raise ValueError(f"{path}: {name} must be strictly monotonic")
-    scan_time = None
-    if C.MAP_SCAN_TIME in arrays:
-        st = arrays[C.MAP_SCAN_TIME]
-        if st.size == 1 and np.isfinite(float(st.reshape(-1)[0])):
-            scan_time = float(st.reshape(-1)[0])
-    return CoarseMap(path, image, x, y, scan_time)
+    return image, x, y
+
+
+def _map_scan_time(arrays: dict[str, np.ndarray]) -> float | None:
+    st = arrays.get(C.MAP_SCAN_TIME)
+    if st is not None and st.size == 1 and np.isfinite(float(st.reshape(-1)[0])):
+        return float(st.reshape(-1)[0])
+    return None
 
 
 @dataclass

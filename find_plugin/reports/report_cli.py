@@ -5,7 +5,7 @@ and one line naming the file and why; nothing is written then. Without ``--map``
 ``--candidates`` the coarse map and candidate list a region survey wrote beside the CSV
 (``<stem>_map.npz``, ``<stem>_candidates.csv``, those of ``<stem>`` for a resumed
 ``<stem>_<n>.csv``) are found and used; one found but unreadable is skipped with a one-line
-warning. Also ``python -m find_plugin.reports.survey_report``.
+warning. Also ``python -m find_plugin.reports``.
 """
 
 from __future__ import annotations
@@ -87,9 +87,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``python -m find_plugin.reports.survey_report``."""
+    """Entry point of ``python -m find_plugin.reports``."""
     parser = argparse.ArgumentParser(
-        prog="python -m find_plugin.reports.survey_report",
+        prog="python -m find_plugin.reports",
         description="Write a self-contained HTML report of a survey CSV.")
     add_arguments(parser)
     return run(parser.parse_args(argv))

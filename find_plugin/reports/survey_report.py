@@ -4,18 +4,19 @@ Contents: the paper's Fig. 4 scatter (SNR vs I_max by outcome), the t_focus hist
 measurements, with seconds: units that mean the same for every method) with its 90 % quantile,
 the coarse map with the candidates coloured by outcome (when a map is given), the drift
 estimate against time (when the CSV has drift columns), and tables of outcomes and time spent.
-A column an older CSV lacks skips its figure or table line with a note.
+A column an older CSV lacks skips its figure or table line with a note. The numbers come from
+:mod:`.summary`.
 
-Command line: ``python -m find_plugin.reports.survey_report CSV [--map M] [--candidates C]
-[--output HTML] [--title T]`` (exit 2 with a one-line error on bad input).
+Command line: ``find-plugin report CSV [--map M] [--candidates C] [--output HTML] [--title T]``
+or ``python -m find_plugin.reports CSV ...`` (:mod:`.report_cli`; exit 2 with a one-line error
+on bad input).
 """
 
 from __future__ import annotations
 
 import html
 import math
-import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,68 +24,7 @@ import numpy as np
 from ..loops.outcome import describe_t_focus, format_figure
 from . import columns as C
 from .reader import Candidates, CoarseMap, SurveyTable, read_candidates, read_map, read_survey_csv
-
-QUANTILE = 0.9  # the paper's "90 % of the emitters are focused within 26 iterations"
-
-
-# -- numbers -------------------------------------------------------------------------------
-@dataclass
-class TimeLine:
-    """One line of the time table: ``value_s`` (s) or None when unknown, with how it was got."""
-
-    label: str
-    value_s: float | None
-    how: str = ""
-
-
-@dataclass
-class SurveySummary:
-    """What the report's tables show (times in s, t_focus in measurements and in s).
-
-    ``focused_t_focus`` (measurements) and ``focused_t_focus_s`` (s, NaN where unknown) are
-    those of the same focused emitters; the quantiles are in measurements and, ``..._s``, in s
-    (each over its own values)."""
-
-    n_rows: int
-    outcome_counts: dict[str, int]
-    has_t_focus: bool  # the file has the t_focus measurements column
-    focused_t_focus: np.ndarray
-    t_focus_q90_focused: float | None  # 90 % quantile over the focused emitters
-    t_focus_q90_all: float | None  # measurements within which 90 % of ALL rows were focused
-    times: list[TimeLine] = field(default_factory=list)
-    search: list[tuple[str, str]] = field(default_factory=list)  # (label, value) lines
-    methods: dict[str, int] = field(default_factory=dict)
-    fallbacks: int | None = None
-    notes: list[str] = field(default_factory=list)
-    focused_t_focus_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    t_focus_q90_focused_s: float | None = None
-    t_focus_q90_all_s: float | None = None
-
-
-def outcome_labels(table: SurveyTable) -> list[str]:
-    """Return each row's outcome ("unknown" for every row when the column is absent)."""
-    if table.has(C.OUTCOME):
-        return [o.strip() or "unknown" for o in table.text[C.OUTCOME]]
-    return ["unknown"] * len(table)
-
-
-def inverted_cdf_quantile(values: np.ndarray, q: float) -> float | None:
-    """Return the smallest value v such that a fraction >= ``q`` of ``values`` is <= v."""
-    if values.size == 0:
-        return None
-    return float(np.quantile(values, q, method="inverted_cdf"))
-
-
-def _durations(table: SurveyTable) -> tuple[np.ndarray, str] | None:
-    """Return the time per emitter (s) and where it came from, or None."""
-    if table.has(C.DURATION):
-        d = table.numbers[C.DURATION]
-        return d[np.isfinite(d)], C.DURATION
-    if table.has(C.TIME):
-        t = np.sort(table.numbers[C.TIME][np.isfinite(table.numbers[C.TIME])])
-        if t.size:
-            return np.diff(t, prepend=0.0), f"differences of {C.TIME} (clock from 0)"
-    return None
+from .summary import SurveySummary, outcome_labels, survey_summary
 
 
 def _fmt_s(value: float) -> str:
@@ -95,109 +35,6 @@ def _fmt_s(value: float) -> str:
     h, rest = divmod(total, 3600)
     m, s = divmod(rest, 60)
     return f"{value:.1f} s ({h}:{m:02d}:{s:02d})"
-
-
-def survey_summary(table: SurveyTable, cmap: CoarseMap | None = None) -> SurveySummary:
-    """Return the outcome counts, t_focus statistics and time budget of a survey table."""
-    n = len(table)
-    labels = outcome_labels(table)
-    notes: list[str] = []
-    if not table.has(C.OUTCOME):
-        notes.append(f"no {C.OUTCOME!r} column: every row counts as 'unknown'")
-    counts = {o: labels.count(o) for o in C.ordered_outcomes(labels)}
-
-    focused_t = focused_s = np.zeros(0)
-    q90_focused = q90_all = q90_focused_s = q90_all_s = None
-    if table.has(C.T_FOCUS_MEASUREMENTS):
-        t = table.numbers[C.T_FOCUS_MEASUREMENTS]
-        ok = np.isfinite(t) & (t >= 0)
-        if table.has(C.OUTCOME):
-            ok &= np.asarray(labels, dtype=object) == C.FOCUSED
-        focused_t = t[ok]
-        focused_s = (table.numbers[C.T_FOCUS_S][ok] if table.has(C.T_FOCUS_S)
-                     else np.full(focused_t.size, np.nan))
-        known_s = focused_s[np.isfinite(focused_s)]
-        q90_focused = inverted_cdf_quantile(focused_t, QUANTILE)
-        q90_focused_s = inverted_cdf_quantile(known_s, QUANTILE)
-        need = math.ceil(QUANTILE * n - 1e-9)
-        if n and focused_t.size >= need:
-            q90_all = float(np.sort(focused_t)[need - 1]) if need > 0 else 0.0
-        if n and known_s.size >= need:
-            q90_all_s = float(np.sort(known_s)[need - 1]) if need > 0 else 0.0
-    elif table.has(C.LEGACY_T_FOCUS_ITERATIONS):
-        notes.append(f"no {C.T_FOCUS_MEASUREMENTS!r} column (a file written before t_focus "
-                     f"was counted in measurements; its {C.LEGACY_T_FOCUS_ITERATIONS!r} column "
-                     "counts iterations, seven measurements of FiND-6 but one of ml-placed): "
-                     "t_focus histogram and quantiles skipped")
-    else:
-        notes.append(f"no {C.T_FOCUS_MEASUREMENTS!r} column: t_focus histogram and quantiles "
-                     "skipped")
-
-    times: list[TimeLine] = []
-    total: float | None = None
-    if table.has(C.TIME) and np.isfinite(table.numbers[C.TIME]).any():
-        total = float(np.nanmax(table.numbers[C.TIME]))
-        times.append(TimeLine("total survey time", total, f"last {C.TIME}"))
-    elif table.has(C.DURATION) and np.isfinite(table.numbers[C.DURATION]).any():
-        total = float(np.nansum(table.numbers[C.DURATION]))
-        times.append(TimeLine("total survey time", total, f"sum of {C.DURATION}"))
-    else:
-        times.append(TimeLine("total survey time", None,
-                              f"no {C.TIME!r} or {C.DURATION!r} column"))
-    scan = cmap.scan_time_s if cmap is not None and cmap.scan_time_s is not None else None
-    how = f"map's {C.MAP_SCAN_TIME}" if scan is not None else ""
-    if scan is None:
-        scan = table.scan_time_s()
-        how = f"'{C.META_SCAN_TIME}' header line" if scan is not None else "not recorded"
-    times.append(TimeLine("coarse scan time", scan, how))
-    if total is not None and scan is not None:
-        times.append(TimeLine("coarse scan + survey", scan + total, "sum"))
-    if table.has(C.FOCUS_DURATION) and np.isfinite(table.numbers[C.FOCUS_DURATION]).any():
-        times.append(TimeLine("focusing time", float(np.nansum(
-            table.numbers[C.FOCUS_DURATION])), f"sum of {C.FOCUS_DURATION}"))
-    per = _durations(table)
-    if per is not None and per[0].size:
-        times.append(TimeLine("mean time per emitter", float(per[0].mean()), per[1]))
-        times.append(TimeLine("median time per emitter", float(np.median(per[0])), per[1]))
-    else:
-        times.append(TimeLine("time per emitter", None, f"no {C.DURATION!r} or {C.TIME!r}"))
-
-    search: list[tuple[str, str]] = []
-    if table.has(C.SEARCH_MEASUREMENTS):
-        s = table.numbers[C.SEARCH_MEASUREMENTS]
-        ok = np.isfinite(s)
-        searched = int((s[ok] > 0).sum())
-        pct = 100.0 * searched / ok.sum() if ok.sum() else 0.0
-        search.append(("emitters that needed a search", f"{searched} ({pct:.1f} %)"))
-        search.append(("search measurements", f"{int(s[ok].sum())}"))
-        if table.has(C.MEASUREMENTS):
-            m = table.numbers[C.MEASUREMENTS]
-            both = ok & np.isfinite(m)
-            search.append(("focus measurements", f"{int(m[both].sum())}"))
-            if table.has(C.DURATION):
-                d = table.numbers[C.DURATION]
-                use = both & np.isfinite(d) & ((s + m) > 0)
-                est = float(np.sum(d[use] * s[use] / (s[use] + m[use])))
-                times.append(TimeLine("search time (estimate)", est,
-                                      f"{C.DURATION} split by the share of search "
-                                      f"measurements"))
-        else:
-            notes.append(f"no {C.MEASUREMENTS!r} column: search time not estimated")
-    else:
-        notes.append(f"no {C.SEARCH_MEASUREMENTS!r} column: search statistics skipped")
-
-    methods: dict[str, int] = {}
-    if table.has(C.METHOD):
-        for m in table.text[C.METHOD]:
-            key = m or "(empty)"
-            methods[key] = methods.get(key, 0) + 1
-    fallbacks = None
-    if table.has(C.FALLBACK):
-        fallbacks = sum(1 for f in table.text[C.FALLBACK]
-                        if f.strip().lower() not in ("", "0", "false", "no", "-", "none", "nan"))
-    return SurveySummary(n, counts, table.has(C.T_FOCUS_MEASUREMENTS), focused_t, q90_focused,
-                         q90_all, times, search, methods, fallbacks, notes, focused_s,
-                         q90_focused_s, q90_all_s)
 
 
 # -- figures ---------------------------------------------------------------------------------
@@ -462,10 +299,3 @@ def write_survey_report(csv_path: str | Path, *, map_path: str | Path | None = N
     except OSError as exc:
         raise ValueError(f"{out}: cannot write the report ({exc.strerror or exc})") from None
     return out
-
-
-# -- command line (reports/report_cli.py; kept here for ``python -m`` and older imports) -------
-from .report_cli import add_arguments, main, run  # noqa: E402, F401
-
-if __name__ == "__main__":
-    sys.exit(main())
