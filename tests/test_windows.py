@@ -286,7 +286,7 @@ def test_abort_mid_run_leaves_aborted_run_and_valid_csv(qtbot, tmp_path):
 
 def test_track_window_rolls_and_decimates(qtbot, tmp_path):
     window = _open(qtbot, TrackWindow, tmp_path)
-    window.inputs.duration.setValue(20.0)
+    window.inputs.duration.setValue(8.0)  # the default tracker: a row per measurement
     window.tab.window_rows, window.tab.max_points = 120, 40
     experiment = _click_queue_and_wait(qtbot, window)
     assert experiment.procedure.status == Procedure.FINISHED

@@ -24,7 +24,7 @@ from pathlib import Path
 METHODS = ("paper", "tetrahedral", "lock-in", "shot-noise", "ml-6", "ml-4", "ml-placed",
            "kalman")
 DEFAULT_METHOD = "ml-placed"
-DEFAULT_TRACKING_METHOD = "paper"
+DEFAULT_TRACKING_METHOD = "kalman"
 
 #: The built-in address schemes of ``instruments.backends.schemes(role)``.
 SCHEMES = ("socket", "serial", "visa")

@@ -40,12 +40,11 @@ log = logging.getLogger(__name__)
 #: The method the benchmarks (``find-plugin bench compare``, ``bench hardware``) select for
 #: focusing.
 DEFAULT_METHOD = "ml-placed"
-#: The default for tracking: the paper's memoryless step, which keeps every blinking emitter.
-#: "kalman" (blink-aware) tracks with ~3x less error (1.7/1.4/4.0 nm against 4.7/3.8/14 nm at
-#: SNR 25, 5 nm/s) and keeps a 40 %-dark emitter at 0.999 of its intensity (paper: 0.87), but
-#: lost 1 of 8 runs at 20 % dark / 20 ms on-times and at 67 % dark (``bench tracking``), so it
-#: is not (yet) the default.
-DEFAULT_TRACKING_METHOD = "paper"
+#: The default for tracking: the blink-aware Kalman tracker (``bench tracking``, SNR 25, 5 nm/s:
+#: 1.4/1.4/3.7 nm RMS against FiND-6's 4.5/3.8/13.8 nm, within 1.2x of the bound of such runs;
+#: every blinking emitter kept at >= 0.999 of its intensity, FiND-6 0.83-0.93; mean intensity
+#: 0.9 up to 730 nm/s of drift, FiND-6 227 nm/s).
+DEFAULT_TRACKING_METHOD = "kalman"
 
 #: The model-free method a model-based run continues with when its fit contradicts the
 #: calibration (:meth:`Method.fit_conflict`): FiND-6 needs no PSF model.
