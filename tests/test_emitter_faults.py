@@ -62,17 +62,21 @@ def test_blinking_emitter_is_focused_by_the_memoryless_update():
     assert settled >= min_successes(n, 0.8)
 
 
-def test_tracking_a_blinking_emitter_does_not_take_blinking_for_a_loss():
+@pytest.mark.parametrize("method", ["paper", "kalman"])
+def test_tracking_a_blinking_emitter_does_not_take_blinking_for_a_loss(method):
     hw = open_hardware(scenario="blinking", seed=2)
     rows = []
     try:
-        out = track(hw.stage, hw.counter, calibration_for(hw), 10.0, snr=20,
+        out = track(hw.stage, hw.counter, calibration_for(hw), 10.0, snr=20, method=method,
                     on_iteration=rows.append, clock=hw.clock)
         emitter = hw.microscope.true_emitter_position_um(0)
     finally:
         hw.close()
     assert out.status == "finished" and out.refocus_count == 0
-    assert 0.4 < out.mean_intensity < 0.8  # ~ duty cycle 0.6 x in-focus intensity
+    if method == "paper":  # the centre's measured rate: ~ duty cycle 0.6 x in-focus intensity
+        assert 0.4 < out.mean_intensity < 0.8
+    else:  # the tracker's on-state model at its focus (the blinks are modelled, not averaged)
+        assert out.mean_intensity > 0.9
     pos = np.array([[r[C.X], r[C.Y], r[C.Z]] for r in rows])[20:]
     rms_nm = np.sqrt(((pos - emitter) ** 2).mean(axis=0)) * 1e3
     assert np.all(rms_nm < [60, 60, 200])  # measured 22, 23, 91 nm (sigma 120, 100, 370)

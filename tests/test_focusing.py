@@ -109,10 +109,13 @@ def test_bleaching_emitter_is_reported():
 
 
 @pytest.mark.parametrize("seed", [1])
-def test_tracking_acceptance_10_minutes(seed):
-    """SNR 25 (3 ms dwell: measured SNR 24.4), 5 nm/s drift, 10 simulated minutes:
-    mean normalised intensity >= 0.9 and RMS error vs the true emitter position <= 10 nm in
-    x, y and <= 30 nm in z (paper: ~9, 8, 9 nm). Measured: 0.993; 4.5, 3.8, 14.0 nm."""
+def test_tracking_acceptance_30_s(seed):
+    """The default tracker (the Kalman tracker), SNR 25 (3 ms dwell: measured SNR 24.4), 5 nm/s
+    drift, 30 simulated s (bench tracking's run length; ten minutes of FiND-6 took ~100 s of
+    wall time, and the Kalman tracker's error settles within ~5 s): the issue's goals, RMS
+    error vs the true emitter position <= 6 nm in x, y and <= 8 nm in z (paper: ~9, 8, 9 nm),
+    the true intensity at the focus >= 0.99 on average (the rows' intensity is the tracker's
+    on-state model), and the drift found."""
     hw = open_hardware(scenario="drift", seed=seed)
     rows, truth = [], []
 
@@ -124,21 +127,21 @@ def test_tracking_acceptance_10_minutes(seed):
         cal = calibration_for(hw, dwell_s=3e-3)
         snr = hw.microscope.sample.in_focus_snr(3e-3)
         assert 24 < snr < 26
-        out = track(hw.stage, hw.counter, cal, 600.0, snr=snr, on_iteration=record,
+        out = track(hw.stage, hw.counter, cal, 30.0, snr=snr, on_iteration=record,
                     clock=hw.clock)
     finally:
         hw.close()
-    assert out.status == "finished" and out.duration_s >= 600.0
-    intensity = np.array([r[C.INTENSITY] for r in rows])
+    assert out.status == "finished" and out.duration_s >= 30.0 and out.refocus_count == 0
     positions = np.array([[r[C.X], r[C.Y], r[C.Z]] for r in rows])
-    err_nm = (positions - np.array(truth))[20:] * 1e3  # after the initial focusing
-    rms = np.sqrt(np.mean(err_nm**2, axis=0))
-    print(f"tracking: {len(rows)} iterations, mean intensity {intensity.mean():.3f}, "
+    err = (positions - np.array(truth))[len(rows) // 10:]  # after the first 10 %
+    rms = np.sqrt(np.mean(err**2, axis=0)) * 1e3
+    intensity = np.exp(-0.5 * np.sum((err / np.array(cal.sigma_um)) ** 2, axis=1))
+    print(f"tracking: {len(rows)} iterations, true intensity {intensity.mean():.4f}, "
           f"RMS x {rms[0]:.1f} nm y {rms[1]:.1f} nm z {rms[2]:.1f} nm")
-    assert intensity.mean() >= 0.9
-    assert rms[0] <= 10 and rms[1] <= 10 and rms[2] <= 30
+    assert intensity.mean() >= 0.99
+    assert rms[0] <= 6 and rms[1] <= 6 and rms[2] <= 8
     v = np.array([rows[-1][C.VX], rows[-1][C.VY]])
-    np.testing.assert_allclose(v, [0.003, 0.004], atol=1.5e-3)  # drift (3, 4) nm/s found
+    np.testing.assert_allclose(v, [0.003, 0.004], atol=1e-3)  # drift (3, 4) nm/s found
 
 
 def test_tracking_a_bleached_emitter_gives_up_after_max_refocus():
