@@ -196,88 +196,137 @@ def find_candidates(
         fitted by two close components (~0.9 sigma apart for 10 % wider, ~1.3 for 20 %); the
         default 2 keeps a PSF up to ~20 % too wide from being split or flagged.
     """
-    from scipy import ndimage, stats
+    from scipy import ndimage
+
     image = _validate.finite_array("image_cps", image_cps, (None, None))
     if np.any(image < 0):
         raise ValueError("image_cps must be >= 0 (count rates)")
     ny, nx = image.shape
-    x = _grid_axis("x_um", x_um, nx)
-    y = _grid_axis("y_um", y_um, ny)
     dwell = float(_validate.positive("dwell_s", dwell_s))
-    sigma = _sigma_pair(sigma_um)
     fa = float(_validate.positive("false_alarms_per_map", false_alarms_per_map))
     min_sep = float(_validate.non_negative("min_separation_sigmas", min_separation_sigmas))
-    fit_hw = float(_validate.positive("fit_half_width_sigmas", fit_half_width_sigmas))
     if int(passes) != passes or passes < 1:
         raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
     model_error = float(_validate.non_negative("model_error", model_error))
     split_min_sigmas = float(_validate.non_negative("split_min_sigmas", split_min_sigmas))
-    pitch = np.array([x[1] - x[0], y[1] - y[0]])
+    m = _Map(np.rint(image * dwell).astype(np.int64), _grid_axis("x_um", x_um, nx),
+             _grid_axis("y_um", y_um, ny), _sigma_pair(sigma_um),
+             float(_validate.positive("fit_half_width_sigmas", fit_half_width_sigmas)))
+    kernel = matched_kernel(m.pitch, m.sigma, weight_levels)
+    estimated = background_cps is None
+    b = (estimate_background(m.counts, kernel) if estimated
+         else float(_validate.non_negative("background_cps", background_cps)) * dwell)
 
-    counts = np.rint(image * dwell).astype(np.int64)
-    kernel = matched_kernel(pitch, sigma, weight_levels)
-    if background_cps is None:
-        b = estimate_background(counts, kernel)
-        estimated = True
-    else:
-        b = float(_validate.non_negative("background_cps", background_cps)) * dwell
-        estimated = False
-
-    alpha = fa / counts.size
-    null = _NullModel(kernel, counts.shape, b, alpha)
-    s = ndimage.correlate(counts, kernel, mode="constant", cval=0)
-    peaks = _local_maxima(s, s >= null.threshold, pitch, sigma)
-    snr = null.snr(s)
-    bmap = np.full(counts.shape, b)
-    found = []  # [x, y, amp_counts, significance, err_x, err_y, j, i, origin]
-    for j, i in peaks:
-        xf, yf, amp, err = _fit_peak(counts, x, y, j, i, bmap, sigma, pitch, fit_hw)
-        found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, "peak"])
-    for _ in range(2):  # neighbours within a few sigma bias each other's fits
-        found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
-
-    # Residual passes: maxima hidden on the flank of a brighter neighbour.
-    kf = kernel.astype(float)
+    alpha = fa / m.counts.size
+    null = _NullModel(kernel, m.counts.shape, b, alpha)
+    s = ndimage.correlate(m.counts, kernel, mode="constant", cval=0)
+    found = _peak_pass(m, s, null, b)
     for _ in range(max(0, int(passes) - 1)):
-        if not found:
+        more = _residual_pass(m, s, null, b, kernel.astype(float), found, model_error)
+        if not more:
             break
-        model = _render(found, counts.shape, x, y, sigma)
-        excess = ndimage.correlate(model, kf, mode="constant", cval=0.0)
-        var = (ndimage.correlate(model + b, kf**2, mode="constant", cval=0.0)
-               + (model_error * excess) ** 2)
-        resid = s - b * null.sum_w - excess
-        z2 = resid / np.sqrt(np.maximum(var, 1e-300))
-        near = excess > 0.5 * null.sd  # only where a fitted neighbour matters
-        ok = near & (z2 >= null.interior_snr) & (s >= null.threshold)
-        taken = {(int(f[6]), int(f[7])) for f in found}
-        new = [(j, i) for j, i in _local_maxima(resid, ok, pitch, sigma) if (j, i) not in taken]
-        if not new:
-            break
-        for j, i in new:
-            xf, yf, amp, err = _fit_peak(counts, x, y, j, i, b + model, sigma, pitch, fit_hw)
-            found.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, "residual"])
-        for _ in range(2):
-            found = _refit_crowded(found, counts, x, y, b, sigma, pitch, fit_hw)
-
+        found = m.refit_crowded(found + more, b)
     if split and found:
-        # unresolved pairs: a peak that two PSFs fit much better than one
-        lr_threshold = max(float(stats.chi2.isf(min(0.5, fa / len(found)), 3)),
-                           null.interior_snr**2)
-        model = _render(found, counts.shape, x, y, sigma)
-        out = []
-        for f in found:
-            own = _render([f], counts.shape, x, y, sigma)
-            rows = _try_split(f, counts, x, y, b + model - own, sigma, pitch, fit_hw,
-                              lr_threshold, split_min_sigmas)
-            out.extend(rows if rows is not None else [f])
-        found = out
+        found = _split_pairs(m, found, b, null, fa, split_min_sigmas)
 
     raw = [[f[0], f[1], f[2] / dwell, *f[3:]] for f in found]
-    merged = _merge_close(raw, sigma, min_sep)
+    cands = _candidates(m, _merge_close(raw, m.sigma, min_sep))
+    return Discovery(
+        candidates=tuple(cands), background_cps=b / dwell, background_estimated=estimated,
+        threshold_snr=float(null.interior_snr), threshold_counts=null.interior_threshold,
+        pixel_false_alarm=alpha, false_alarms_per_map=fa, n_pixels=int(m.counts.size),
+    )
 
-    lo = np.array([x[0], y[0]]) - pitch / 2.0
-    hi = np.array([x[-1], y[-1]]) + pitch / 2.0
-    margin = np.maximum(sigma, pitch)
+
+@dataclass(frozen=True)
+class _Map:
+    """The counts of a map on its pixel grid (µm), the PSF widths and the fit window (sigma)."""
+
+    counts: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    sigma: np.ndarray
+    fit_hw: float
+
+    @property
+    def pitch(self) -> np.ndarray:
+        return np.array([self.x[1] - self.x[0], self.y[1] - self.y[0]])
+
+    def fit(self, j: int, i: int, bmap) -> tuple:
+        """Fit one PSF at pixel (j, i) over the expected counts ``bmap`` without it."""
+        return _fit_peak(self.counts, self.x, self.y, j, i, bmap, self.sigma, self.pitch,
+                         self.fit_hw)
+
+    def render(self, found: list) -> np.ndarray:
+        return _render(found, self.counts.shape, self.x, self.y, self.sigma)
+
+    def refit_crowded(self, found: list, b: float) -> list:
+        """Refit, twice, the candidates with close neighbours (they bias each other's fits)."""
+        for _ in range(2):
+            found = _refit_crowded(found, self.counts, self.x, self.y, b, self.sigma,
+                                   self.pitch, self.fit_hw)
+        return found
+
+
+def _peak_pass(m: _Map, s: np.ndarray, null: _NullModel, b: float) -> list:
+    """Fit the local maxima of the filtered map ``s`` above the threshold: the found rows
+    [x, y, amp_counts, significance, err_x, err_y, j, i, origin]."""
+    snr = null.snr(s)
+    bmap = np.full(m.counts.shape, b)
+    found = []
+    for j, i in _local_maxima(s, s >= null.threshold, m.pitch, m.sigma):
+        xf, yf, amp, err = m.fit(j, i, bmap)
+        found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, "peak"])
+    return m.refit_crowded(found, b)
+
+
+def _residual_pass(m: _Map, s: np.ndarray, null: _NullModel, b: float, kf: np.ndarray,
+                   found: list, model_error: float) -> list:
+    """The maxima hidden on the flank of a brighter neighbour: those of the filtered map minus
+    the fitted PSFs, near them, tested against shot noise plus ``model_error`` of their light
+    (new rows, fitted over the others' model)."""
+    from scipy import ndimage
+
+    if not found:
+        return []
+    model = m.render(found)
+    excess = ndimage.correlate(model, kf, mode="constant", cval=0.0)
+    var = (ndimage.correlate(model + b, kf**2, mode="constant", cval=0.0)
+           + (model_error * excess) ** 2)
+    resid = s - b * null.sum_w - excess
+    z2 = resid / np.sqrt(np.maximum(var, 1e-300))
+    near = excess > 0.5 * null.sd  # only where a fitted neighbour matters
+    ok = near & (z2 >= null.interior_snr) & (s >= null.threshold)
+    taken = {(int(f[6]), int(f[7])) for f in found}
+    more = []
+    for j, i in _local_maxima(resid, ok, m.pitch, m.sigma):
+        if (j, i) not in taken:
+            xf, yf, amp, err = m.fit(j, i, b + model)
+            more.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, "residual"])
+    return more
+
+
+def _split_pairs(m: _Map, found: list, b: float, null: _NullModel, fa: float,
+                 split_min_sigmas: float) -> list:
+    """Unresolved pairs: each peak that two PSFs fit much better than one becomes two rows."""
+    from scipy import stats
+
+    lr_threshold = max(float(stats.chi2.isf(min(0.5, fa / len(found)), 3)),
+                       null.interior_snr**2)
+    model = m.render(found)
+    out = []
+    for f in found:
+        rows = _try_split(f, m.counts, m.x, m.y, b + model - m.render([f]), m.sigma, m.pitch,
+                          m.fit_hw, lr_threshold, split_min_sigmas)
+        out.extend(rows if rows is not None else [f])
+    return out
+
+
+def _candidates(m: _Map, merged: list) -> list[Candidate]:
+    """The merged rows as candidates, flagged near the region's edge, most significant first."""
+    lo = np.array([m.x[0], m.y[0]]) - m.pitch / 2.0
+    hi = np.array([m.x[-1], m.y[-1]]) + m.pitch / 2.0
+    margin = np.maximum(m.sigma, m.pitch)
     cands = []
     for row, n_merged, nearest in merged:
         xf, yf, rate, z, ex, ey, j, i, origin = row
@@ -290,11 +339,7 @@ def find_candidates(
             origin=str(origin),
         ))
     cands.sort(key=lambda c: -c.significance)
-    return Discovery(
-        candidates=tuple(cands), background_cps=b / dwell, background_estimated=estimated,
-        threshold_snr=float(null.interior_snr), threshold_counts=null.interior_threshold,
-        pixel_false_alarm=alpha, false_alarms_per_map=fa, n_pixels=int(counts.size),
-    )
+    return cands
 
 
 def _grid_axis(name: str, value, n: int) -> np.ndarray:

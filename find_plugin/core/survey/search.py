@@ -279,30 +279,31 @@ class ShellSearch:
         ``background_cps`` is the background + dark rate there (counts/s), known from a longer
         measurement away from emitters.
         """
-        try:
-            n_f = float(counts)
-        except (TypeError, ValueError):
-            raise ValueError(f"counts must be one integer >= 0, got {counts!r}") from None
-        if not math.isfinite(n_f) or n_f < 0 or n_f != int(n_f):
-            raise ValueError(f"counts must be one integer >= 0, got {counts!r}")
-        n = int(n_f)
+        n = _counts(counts)
         dwell = _scalar("dwell_s", dwell_s, strict=True)
         bg = _scalar("background_cps", background_cps, strict=False)
         if self._pending is None:
             raise RuntimeError("tell() without a pending ask()")
         offset, stage = self._pending
         self._pending = None
-        b = bg * dwell
         if stage == "search":
             self._covered += 1
-            hit = n >= count_threshold(b, self.alpha_1)
-        elif stage == "confirm":
-            hit = self.alpha_2 >= 1.0 or n >= count_threshold(b, self.alpha_2)
-        else:
-            hit = False
+        hit = self._hit(stage, n, bg * dwell)
         self.measurements.append(Measurement(np.array(offset, dtype=float), n, dwell, bg,
-                                             stage, bool(hit)))
-        k = len(self.measurements) - 1
+                                             stage, hit))
+        self._advance(stage, hit, len(self.measurements) - 1)
+
+    # -- internals -------------------------------------------------------------------------
+    def _hit(self, stage: str, n: int, b: float) -> bool:
+        """Whether ``n`` counts over a background of ``b`` counts are light at this ``stage``."""
+        if stage == "search":
+            return n >= count_threshold(b, self.alpha_1)
+        if stage == "confirm":
+            return self.alpha_2 >= 1.0 or n >= count_threshold(b, self.alpha_2)
+        return False
+
+    def _advance(self, stage: str, hit: bool, k: int) -> None:
+        """The next status after measurement ``k`` of ``stage``."""
         if stage == "search" and hit:
             if self.confirm and self.alpha_2 < 1.0:
                 self._status = "confirming"
@@ -316,7 +317,6 @@ class ShellSearch:
         elif stage == "refine":
             self._refine_step(k)
 
-    # -- internals -------------------------------------------------------------------------
     def _confirmed(self, k: int) -> None:
         self._found = True
         self._best = k
@@ -366,3 +366,14 @@ class ShellSearch:
     def _finish(self) -> None:
         self._pending = None
         self._status = "found" if self._found else "not_found"
+
+
+def _counts(counts) -> int:
+    """``counts`` as an int; ValueError unless it is one integer >= 0."""
+    try:
+        n_f = float(counts)
+    except (TypeError, ValueError):
+        raise ValueError(f"counts must be one integer >= 0, got {counts!r}") from None
+    if not math.isfinite(n_f) or n_f < 0 or n_f != int(n_f):
+        raise ValueError(f"counts must be one integer >= 0, got {counts!r}")
+    return int(n_f)
