@@ -155,6 +155,7 @@ def measure(repeat: int, output: Path) -> dict:
         "focus - (--help + work) (s)": focus_s - help_s - work_s,
         "focus - (--help + work) goal (s)": 1.0,
         "focus / import numpy": focus_s / numpy_s,
+        "focus - (--help + work) / import numpy": (focus_s - help_s - work_s) / numpy_s,
     }
     rows = [{"command": name, "median (s)": median[name], "min (s)": min(values),
              "max (s)": max(values),
@@ -183,8 +184,10 @@ def render(payload: dict) -> str:
         f"- `focus` takes {g['focus - (--help + work) (s)']:.2f} s more than `--help` plus its "
         "work (goal <= 1 s): " + ("met" if g["focus - (--help + work) (s)"] <= 1.0
                                   else "NOT met")
-        + (f"; `focus` takes {g['focus / import numpy']:.2f}x `import numpy`"
-           if "focus / import numpy" in g else ""), ""]
+        + (f"; `focus` takes {g['focus / import numpy']:.2f}x `import numpy` and the gap is "
+           f"{g['focus - (--help + work) / import numpy']:.2f}x `import numpy` (on a busy "
+           "machine every row is slower: scale by the time `import numpy` takes on yours)"
+           if "focus - (--help + work) / import numpy" in g else ""), ""]
     if payload.get("help"):
         lines += ["Every `--help`, once, and the heavy libraries it imported "
                   f"({', '.join(HEAVY)}):", "", markdown_table(payload["help"])]
