@@ -65,10 +65,23 @@ def _check_t_focus_title(window, data):
 
 def _screenshot(qtbot, window, name):
     qtbot.wait(300)  # let the tab timers and the layout settle
+    _nothing_clipped(window.tab)
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     path = SCREENSHOTS / name
     assert window.grab().save(str(path))
     assert path.stat().st_size > 10_000
+
+
+def _nothing_clipped(tab):
+    """Every plot, colour bar and legend of the tab lies inside its view (a title or a label
+    too wide for its column pushes the last column off the tab's right edge)."""
+    view = tab.graphics
+    width, height = view.viewport().width(), view.viewport().height()
+    for item in view.ci.items:
+        rect = view.mapFromScene(item.sceneBoundingRect()).boundingRect()
+        assert rect.left() >= -1 and rect.right() <= width + 1, (type(item).__name__, rect,
+                                                                  width)
+        assert rect.bottom() <= height + 1, (type(item).__name__, rect, height)
 
 
 def _field_list(tmp_path, n, seed=0):

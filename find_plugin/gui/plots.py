@@ -86,7 +86,8 @@ class FocusTab(ResultsTab):
                                                                    style=QtCore.Qt.DashLine))
         self.force_zero.setParentItem(self.force_image)
         self.force_bar = pg.ColorBarItem(values=(0.0, 1.0), colorMap=pg.colormap.get("viridis"),
-                                         interactive=False, label="-F_res (attraction)")
+                                         interactive=False,
+                                         label="-F_res (attraction; blank: repulsive)")
         self.graphics.addItem(self.force_bar, row=0, col=2)
         self.optimum = pg.ScatterPlotItem(symbol="+", size=14, pen=pg.mkPen("#000000", width=2),
                                           brush=pg.mkBrush("#000000"))
@@ -222,7 +223,8 @@ class FocusTab(ResultsTab):
         best = optimal_parameters(snr, eps=eps)
         self.optimum.setData([best.learning_rate], [best.delta])
         self.force_snr = float(snr)
-        title = (f"Force map -F_res(r_eps), SNR {snr:.3g} (blank: repulsive)" if gradient_method
+        # short titles: a wider one widens its column and pushes the colour bar off the tab
+        title = (f"Force map -F_res(r_eps), SNR {snr:.3g}" if gradient_method
                  else f"FiND-6's force map -F_res(r_eps), SNR {snr:.3g}")
         self.force_plot.titleLabel.setText(title, color=_FOREGROUND)
 
