@@ -201,65 +201,20 @@ class FocusCheck:
         mean, var = self._pooled(n)
         h = self.radius
         c, plus, minus = mean[0], mean[1::2], mean[2::2]
-        vp, vm = var[1::2], var[2::2]
-        total = np.maximum(plus + minus, 1e-9)
-        r = np.clip((plus - minus) / total, -0.95, 0.95)
-        var_r = 4.0 * (minus**2 * vp + plus**2 * vm) / total**4
-        d = np.arctanh(r) / h
-        var_d = var_r / (h * (1.0 - r**2)) ** 2
+        d, var_d = _balance(plus, minus, var[1::2], var[2::2], h)
         # the peak's contrast relative to a Gaussian's at the calibrated sigma
         expected = 1.0 - math.exp(-0.5 * h * h)
         height = c - 0.5 * (plus + minus)
-        var_height = var[0] + 0.25 * (vp + vm)
+        var_height = var[0] + 0.25 * (var[1::2] + var[2::2])
         self.centre[n] = c
         self.contrast[n] = float(np.mean(height) / max(c * expected, 1e-9))
-        cov = np.diag(var_d)
-        est = d
-        if self.prior is not None and self.moves[n] == 0:
-            both = self.prior[n] + cov
-            m2 = float(d @ np.linalg.solve(both, d))
-            if m2 <= self._consistent:  # they agree: combine (precision-weighted)
-                inv = np.linalg.inv(self.prior[n]) + np.diag(1.0 / var_d)
-                cov = np.linalg.inv(inv)
-                est = cov @ (d / var_d)
-            else:  # the model is wrong here: from now on, the probes alone decide
-                self.prior = self.prior.copy()
-                self.prior[n] = np.diag(np.full(3, np.inf))
+        est, cov = self._with_prior(n, d, var_d)
         self.offset[n], self.offset_sd[n] = est, np.sqrt(np.diag(cov))
         # the focus confirmed is the polished one, p + est: its error is N(0, cov)
         p = float(self.zone.probability_inside(np.zeros((1, 3)), cov[None],
                                                self.sigma_spread)[0])
         self.p_in_zone[n] = p
-        # a contradiction of the calibration: the peak far flatter or far sharper than the
-        # calibrated sigma and background predict (significantly, per the counting noise)
-        sd_height = math.sqrt(max(float(np.sum(var_height)), 1e-18))
-        scale = 3 * c * expected
-        flat = (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z
-        sharp = c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z
-        # the peak's own level against the calibrated I_max (when the brightness is known)
-        wrong_peak = self.peak_sd is not None and abs(c - 1.0) > PEAK_Z * self.peak_sd + (
-            CONTRADICTION_Z * math.sqrt(var[0]))
-        if flat or sharp or wrong_peak:
-            # judged from CONTRADICTION_ROUNDS rounds on, when the variance includes the rounds'
-            # own scatter (a blinking emitter, dark at the centre or at a probe, is no sign);
-            # until then no confirmation either: the next round decides
-            judged = self._k[n] >= CONTRADICTION_ROUNDS
-            if judged and flat and c < NO_PEAK_LEVEL * self.amplitude[n]:
-                self.verdict[n] = REJECTED  # not the calibration: there is no peak here
-                self.reason[n] = (f"no peak at the proposed focus (the centre measures "
-                                  f"{c:.2f} of the expected peak and the probes no less)")
-            elif judged:
-                self.verdict[n] = REJECTED
-                self.contradicted[n] = True
-                self.reason[n] = (
-                    f"the counts contradict the calibration: the peak's contrast is "
-                    f"{float(np.clip(self.contrast[n], -99, 99)):.2f} of what the calibrated "
-                    f"sigma and background predict ("
-                    + ("background far above the calibrated one, or the PSF much wider than "
-                       "its sigma)" if flat else "the PSF much narrower than the calibrated "
-                       "sigma)")) if flat or sharp else (
-                    f"the counts contradict the calibration: the peak is {c:.2f} x the "
-                    f"calibrated I_max (expected 1 +- {self.peak_sd:g})")
+        if self._contradicts(n, c, height, var_height, float(var[0]), expected):
             return
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
         z = np.abs(d) / np.sqrt(var_d)
@@ -267,15 +222,71 @@ class FocusCheck:
         if p >= self.probability and peak and not np.any(far):
             self.verdict[n] = CONFIRMED
             self.position[n] += est  # the short polish onto the peak the probes show
-            return
-        if np.any(z > SIGNIFICANT_Z):  # a step onto the balance point, measured afresh there
-            step = np.clip(np.where(z > SIGNIFICANT_Z, d, 0.0), -self.max_move, self.max_move)
-            self.position[n] += step
-            self.moves[n] += 1
-            if self.prior is not None:
-                self.prior = self.prior.copy()
-                self.prior[n] = np.diag(np.full(3, np.inf))
-            self._reset_pool(np.arange(self.position.shape[0]) == n)
+        elif np.any(z > SIGNIFICANT_Z):  # a step onto the balance point, measured afresh there
+            self._step(n, np.where(z > SIGNIFICANT_Z, d, 0.0))
+
+    def _with_prior(self, n: int, d: np.ndarray, var_d: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """The probes' offset ``d`` combined with the method's posterior while the two agree
+        (before the first polish step): (estimate, covariance)."""
+        cov = np.diag(var_d)
+        if self.prior is None or self.moves[n] != 0:
+            return d, cov
+        both = self.prior[n] + cov
+        if float(d @ np.linalg.solve(both, d)) <= self._consistent:  # precision-weighted
+            cov = np.linalg.inv(np.linalg.inv(self.prior[n]) + np.diag(1.0 / var_d))
+            return cov @ (d / var_d), cov
+        self._forget_prior(n)  # the model is wrong here: from now on, the probes alone decide
+        return d, cov
+
+    def _forget_prior(self, n: int) -> None:
+        self.prior = self.prior.copy()
+        self.prior[n] = np.diag(np.full(3, np.inf))
+
+    def _contradicts(self, n: int, c: float, height: np.ndarray, var_height: np.ndarray,
+                     var_c: float, expected: float) -> bool:
+        """Whether the counts contradict the calibration: the peak far flatter or far sharper
+        than the calibrated sigma and background predict (significantly, per the counting
+        noise), or its level far from the calibrated I_max (when the brightness is known).
+        Judged from CONTRADICTION_ROUNDS rounds on, when the variance includes the rounds' own
+        scatter (a blinking emitter, dark at the centre or at a probe, is no sign); until then
+        no confirmation either: the next round decides."""
+        sd_height = math.sqrt(max(float(np.sum(var_height)), 1e-18))
+        scale = 3 * c * expected
+        flat = (np.sum(height) - MIN_CONTRAST * scale) / sd_height < -CONTRADICTION_Z
+        sharp = c > 0 and (np.sum(height) - MAX_CONTRAST * scale) / sd_height > CONTRADICTION_Z
+        wrong_peak = self.peak_sd is not None and abs(c - 1.0) > PEAK_Z * self.peak_sd + (
+            CONTRADICTION_Z * math.sqrt(var_c))
+        if not (flat or sharp or wrong_peak):
+            return False
+        if self._k[n] < CONTRADICTION_ROUNDS:
+            return True
+        self.verdict[n] = REJECTED
+        if flat and c < NO_PEAK_LEVEL * self.amplitude[n]:
+            self.reason[n] = (f"no peak at the proposed focus (the centre measures "
+                              f"{c:.2f} of the expected peak and the probes no less)")
+            return True  # not the calibration: there is no peak here
+        self.contradicted[n] = True
+        if flat or sharp:
+            self.reason[n] = (
+                f"the counts contradict the calibration: the peak's contrast is "
+                f"{float(np.clip(self.contrast[n], -99, 99)):.2f} of what the calibrated "
+                f"sigma and background predict ("
+                + ("background far above the calibrated one, or the PSF much wider than "
+                   "its sigma)" if flat else "the PSF much narrower than the calibrated "
+                   "sigma)"))
+        else:
+            self.reason[n] = (f"the counts contradict the calibration: the peak is {c:.2f} x "
+                              f"the calibrated I_max (expected 1 +- {self.peak_sd:g})")
+        return True
+
+    def _step(self, n: int, d: np.ndarray) -> None:
+        """Step onto the balance point (capped) and measure afresh there, without the prior."""
+        self.position[n] += np.clip(d, -self.max_move, self.max_move)
+        self.moves[n] += 1
+        if self.prior is not None:
+            self._forget_prior(n)
+        self._reset_pool(np.arange(self.position.shape[0]) == n)
 
     def _why_not(self, n: int) -> str:
         dark = (f"; the emitter was dark in {self.dark_rounds[n]} of them"
@@ -291,3 +302,13 @@ class FocusCheck:
 def _column(value: np.ndarray) -> np.ndarray:
     """A scalar or (N,) noise parameter as a column against (N, 7) values."""
     return value[:, None] if np.ndim(value) == 1 else value
+
+
+def _balance(plus: np.ndarray, minus: np.ndarray, vp: np.ndarray, vm: np.ndarray, h: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The peak's offset per axis from the probes' balance at +-h (model-free: zero at the
+    maximum of any smooth peak; exact for a Gaussian) and its variance."""
+    total = np.maximum(plus + minus, 1e-9)
+    r = np.clip((plus - minus) / total, -0.95, 0.95)
+    var_r = 4.0 * (minus**2 * vp + plus**2 * vm) / total**4
+    return np.arctanh(r) / h, var_r / (h * (1.0 - r**2)) ** 2
