@@ -23,7 +23,8 @@ import numpy as np
 from pymeasure.experiment import BooleanParameter, FloatParameter, IntegerParameter, Procedure
 
 from find_plugin.hardware import open_hardware
-from find_plugin.loops.track import KeepFocused, refocus
+from find_plugin.loops.options import FocusOptions
+from find_plugin.loops.track import REFOCUS_ITERATIONS, KeepFocused, refocus
 from find_plugin.sim.scenarios import scenario_calibration
 
 CENTRE_HZ, WIDTH_HZ, CONTRAST = 2.87e9, 8e6, 0.15
@@ -47,10 +48,11 @@ def odmr_run(duration_s: float = 300.0, refocus_on: bool = True, every_s: float 
         freqs = np.linspace(CENTRE_HZ - 30e6, CENTRE_HZ + 30e6, points)
         sweeps: list[float] = []
         t0 = hw.clock.now()
+        options = FocusOptions(max_iterations=REFOCUS_ITERATIONS, clock=hw.clock)
         keep = KeepFocused(hw.stage, hw.counter, cal, every_s=every_s if refocus_on else None,
-                           below=below if refocus_on else None, clock=hw.clock)
+                           below=below if refocus_on else None, options=options)
         if not refocus_on:  # focused once, at the start
-            refocus(hw.stage, hw.counter, cal, clock=hw.clock)
+            refocus(hw.stage, hw.counter, cal, options=options)
             keep.refocus_first = False
         with keep:
             while hw.clock.now() - t0 < duration_s and not should_stop():

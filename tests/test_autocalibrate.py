@@ -12,6 +12,7 @@ from find_plugin.loops.autocalibrate import (
     autocalibrate,
     autocalibrate_detailed,
 )
+from find_plugin.loops.options import AutoCalibrationOptions
 
 
 class FakeStage:
@@ -105,7 +106,7 @@ def test_recovers_parameters_within_10_percent_under_200_measurements():
     misses, ratios = 0, []
     for seed in range(30):
         stage, counter = _setup(seed, peak, bg)
-        res = autocalibrate_detailed(stage, counter, dwell_s=dwell)
+        res = autocalibrate_detailed(stage, counter, AutoCalibrationOptions(dwell_s=dwell))
         cal = res.calibration
         assert res.measurements < 200
         assert counter.dwell_total_s / dwell < 200  # the same count from the counter's side
@@ -122,14 +123,15 @@ def test_recovers_parameters_within_10_percent_under_200_measurements():
 def test_dim_emitter_and_other_psf_are_still_recovered():
     sigma = np.array([0.15, 0.15, 0.5])
     stage, counter = _setup(3, peak=60e3, bg=2e3, sigma=sigma)
-    res = autocalibrate_detailed(stage, counter, dwell_s=2e-3, sigma_guess_um=(0.12, 0.1, 0.37))
+    res = autocalibrate_detailed(stage, counter, AutoCalibrationOptions(
+        dwell_s=2e-3, sigma_guess_um=(0.12, 0.1, 0.37)))
     np.testing.assert_allclose(res.calibration.sigma, sigma, rtol=0.10)
     assert res.calibration.peak_rate_cps == pytest.approx(60e3, rel=0.10)
 
 
 def test_autocalibrate_returns_the_core_calibration():
     stage, counter = _setup(5)
-    cal = autocalibrate(stage, counter, dwell_s=1e-3)
+    cal = autocalibrate(stage, counter, AutoCalibrationOptions(dwell_s=1e-3))
     assert cal.sigma.shape == (3,)
     assert cal.photons_at_peak == pytest.approx(200.0, rel=0.1)
 
@@ -156,7 +158,7 @@ def test_scan_outside_travel_raises():
 def test_bad_arguments_name_themselves(kwargs, name):
     stage, counter = _setup(0)
     with pytest.raises(ValueError, match=name):
-        autocalibrate(stage, counter, **kwargs)
+        autocalibrate(stage, counter, AutoCalibrationOptions(**kwargs))
 
 
 def test_line_fit_recovers_a_noiseless_gaussian():

@@ -13,6 +13,7 @@ from find_plugin.core.parameters import resolve_parameters, takes_snr
 from find_plugin.core.profile import ASYMMETRY_FLOOR, analyse_profile, misfit_limit
 from find_plugin.hardware import open_hardware
 from find_plugin.loops.autocalibrate import AutoCalibrationError, autocalibrate_detailed
+from find_plugin.loops.options import AutoCalibrationOptions
 from find_plugin.loops.safety import SafeStage
 from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.procedures.headless import run_headless
@@ -138,7 +139,7 @@ def test_a_wide_axial_psf_in_a_small_box_names_the_bounding_box_and_the_flag():
     stage = Stage(EMITTER + [0.0, 0.0, 0.6])
     with pytest.raises(AutoCalibrationError) as info:
         autocalibrate_detailed(_boxed(stage, 1.0), Counter(stage, sigma, seed=1),
-                               dwell_s=1e-3, sigma_guess_um=sigma)
+                               AutoCalibrationOptions(dwell_s=1e-3, sigma_guess_um=sigma))
     err = info.value
     assert err.axis == "z" and err.limit == "bounding box"
     text = str(err)
@@ -150,7 +151,8 @@ def test_an_emitter_at_the_end_of_the_travel_names_the_travel():
     emitter = np.array([50.0, 40.0, 0.2])
     stage = Stage(emitter)
     with pytest.raises(AutoCalibrationError) as info:
-        autocalibrate_detailed(stage, Counter(stage, seed=2, emitter=emitter), dwell_s=1e-3)
+        autocalibrate_detailed(stage, Counter(stage, seed=2, emitter=emitter),
+                               AutoCalibrationOptions(dwell_s=1e-3))
     assert info.value.axis == "z" and info.value.limit == "travel"
     assert "the travel ends at 0.000 µm" in str(info.value)
     assert "bounding box" not in str(info.value)
@@ -163,7 +165,8 @@ def test_sigma_z_of_one_micron_is_calibrated_inside_the_default_box(guess_z):
     for seed in range(4):
         stage = Stage(_start(seed, sigma))
         res = autocalibrate_detailed(_boxed(stage), Counter(stage, sigma, seed=seed),
-                                     dwell_s=1e-3, sigma_guess_um=(0.12, 0.10, guess_z))
+                                     AutoCalibrationOptions(
+                                         dwell_s=1e-3, sigma_guess_um=(0.12, 0.10, guess_z)))
         np.testing.assert_allclose(res.calibration.sigma, sigma, rtol=0.10)
         assert np.all(np.abs(res.focus_um - EMITTER) <= 0.1 * sigma + 0.02), res.focus_um
         assert res.gaussian_fits, res.model_mismatch
@@ -176,8 +179,8 @@ def test_sigma_z_of_one_micron_through_the_simulated_drivers():
         scenario = make_scenario("default", seed, psf=GaussianPSF((0.12, 0.10, 1.0)))
         hw = open_hardware(scenario=scenario, seed=seed)
         try:
-            res = autocalibrate_detailed(_boxed(hw.stage), hw.counter, dwell_s=2e-3,
-                                         sigma_guess_um=(0.12, 0.10, 0.37))
+            res = autocalibrate_detailed(_boxed(hw.stage), hw.counter, AutoCalibrationOptions(
+                dwell_s=2e-3, sigma_guess_um=(0.12, 0.10, 0.37)))
         finally:
             hw.close()
         np.testing.assert_allclose(res.calibration.sigma, (0.12, 0.10, 1.0), rtol=0.10)
@@ -189,7 +192,8 @@ def test_sigma_z_of_one_micron_through_the_simulated_drivers():
 # -- 4. the profiles ---------------------------------------------------------------------------
 def test_the_line_scans_are_kept_and_their_shape_derived():
     stage = Stage(_start(3))
-    res = autocalibrate_detailed(stage, Counter(stage, seed=3), dwell_s=1e-3)
+    res = autocalibrate_detailed(stage, Counter(stage, seed=3),
+                                 AutoCalibrationOptions(dwell_s=1e-3))
     scanned = sum(p.positions.size for p in res.profiles)
     assert scanned == 19 + 19 + 31  # one scan per axis (no rescan needed here)
     for i, p in enumerate(res.profiles):
@@ -227,8 +231,8 @@ def test_a_gaussian_psf_at_the_same_counts_does_not_trigger_the_mismatch(peak, b
                                                                           seeds):
     for seed in range(seeds):
         stage = Stage(_start(100 + seed))
-        res = autocalibrate_detailed(_boxed(stage), Counter(stage, peak=peak, bg=bg,
-                                                            seed=seed), dwell_s=dwell)
+        res = autocalibrate_detailed(_boxed(stage), Counter(stage, peak=peak, bg=bg, seed=seed),
+                                     AutoCalibrationOptions(dwell_s=dwell))
         assert res.gaussian_fits, res.model_mismatch
 
 
@@ -237,7 +241,8 @@ def test_an_asymmetric_axial_profile_is_reported():
     for seed in range(4):
         stage = Stage(_start(seed))
         res = autocalibrate_detailed(_boxed(stage), Counter(stage, seed=seed, below=0.28,
-                                                            above=0.50), dwell_s=1e-3)
+                                                            above=0.50),
+                                     AutoCalibrationOptions(dwell_s=1e-3))
         z = res.profiles[2]
         assert z.asymmetric and z.asymmetry == pytest.approx(0.28, abs=0.1)
         assert not res.gaussian_fits
@@ -254,8 +259,8 @@ def test_the_oil_into_water_psf_is_reported_through_the_simulated_drivers():
         scenario = make_scenario("default", seed, psf="oil-1.4-water-10um")
         hw = open_hardware(scenario=scenario, seed=seed)
         try:
-            res = autocalibrate_detailed(_boxed(hw.stage), hw.counter, dwell_s=2e-3,
-                                         sigma_guess_um=scenario_calibration(scenario).sigma_um)
+            res = autocalibrate_detailed(_boxed(hw.stage), hw.counter, AutoCalibrationOptions(
+                dwell_s=2e-3, sigma_guess_um=scenario_calibration(scenario).sigma_um))
         finally:
             hw.close()
         assert "axial (z) profile" in res.model_mismatch

@@ -8,6 +8,7 @@ from find_plugin.core import Calibration
 from find_plugin.core.parameters import resolve_parameters
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import Ending, Status, focus
+from find_plugin.loops.options import FocusOptions
 
 
 def test_an_snr_the_calibrated_photons_cannot_give_is_refused_before_the_run():
@@ -24,7 +25,7 @@ def test_counts_that_match_the_calibration_pass():
     hw = open_hardware(seed=1)
     cal = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=2e-3)
     try:
-        out = focus(hw.stage, hw.counter, cal, snr=20.0, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, cal, options=FocusOptions(snr=20.0, clock=hw.clock))
     finally:
         hw.close()
     assert out.status == Status.FOCUSED and out.ending is Ending.FOCUSED

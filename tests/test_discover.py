@@ -14,6 +14,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.discover import coarse_scan, discover, survey_order
 from find_plugin.loops.emitters import read_emitter_list
+from find_plugin.loops.options import DiscoverOptions
 from find_plugin.loops.safety import DetectorOverload
 from find_plugin.reports.reader import read_candidates, read_map
 from find_plugin.sim.scenarios import field_scenario
@@ -40,9 +41,9 @@ def test_scan_is_boustrophedon_inside_the_region_and_finds_every_emitter(tmp_pat
     hw = open_hardware(scenario=scenario, seed=4)
     try:
         t_before = hw.clock.now()
-        res = discover(hw.stage, hw.counter, CAL, REGION, z_um=50.0, pixel_um=PIXEL,
-                       dwell_s=3e-3, clock=hw.clock, map_path=tmp_path / "map.npz",
-                       candidates_path=tmp_path / "cands.csv")
+        res = discover(hw.stage, hw.counter, CAL, DiscoverOptions(
+            region_um=REGION, z_um=50.0, pixel_um=PIXEL, dwell_s=3e-3, clock=hw.clock,
+            map_path=tmp_path / "map.npz", candidates_path=tmp_path / "cands.csv"))
         mv = moves(hw)
         elapsed = hw.clock.now() - t_before
     finally:
@@ -101,8 +102,9 @@ def test_a_candidate_cut_by_the_region_edge_is_kept_with_a_flag():
     x0 = e.position_um[0] - 0.05  # the region starts just left of emitter 0's centre
     hw = open_hardware(scenario=scenario, seed=4)
     try:
-        res = discover(hw.stage, hw.counter, CAL, (x0, 44.0, x0 + 3.0, 50.0), z_um=50.0,
-                       pixel_um=PIXEL, dwell_s=3e-3, clock=hw.clock)
+        res = discover(hw.stage, hw.counter, CAL, DiscoverOptions(
+            region_um=(x0, 44.0, x0 + 3.0, 50.0), z_um=50.0, pixel_um=PIXEL, dwell_s=3e-3,
+            clock=hw.clock))
     finally:
         hw.close()
     near = [c for c in res.candidates
@@ -127,7 +129,8 @@ def test_bad_input_is_refused_naming_the_field_before_any_motion(region, kw, wor
     hw = open_hardware(scenario=small_field(), seed=4)
     try:
         with pytest.raises(ValueError, match=words):
-            coarse_scan(hw.stage, hw.counter, region, clock=hw.clock, **kw)
+            coarse_scan(hw.stage, hw.counter, DiscoverOptions(
+                region_um=region, clock=hw.clock, **kw))
         assert hw.microscope.stage_emulator.moves_log == []
     finally:
         hw.close()
@@ -137,9 +140,9 @@ def test_a_stopped_scan_halts_and_gives_no_candidates(tmp_path):
     hw = open_hardware(scenario=small_field(), seed=4)
     log = hw.microscope.stage_emulator.moves_log
     try:
-        res = discover(hw.stage, hw.counter, CAL, REGION, z_um=50.0, pixel_um=PIXEL,
-                       clock=hw.clock, should_stop=lambda: len(log) >= 100,
-                       map_path=tmp_path / "map.npz")
+        res = discover(hw.stage, hw.counter, CAL, DiscoverOptions(
+            region_um=REGION, z_um=50.0, pixel_um=PIXEL, clock=hw.clock,
+            should_stop=lambda: len(log) >= 100, map_path=tmp_path / "map.npz"))
         n_moves = len(log)
     finally:
         hw.close()
@@ -155,7 +158,8 @@ def test_a_detector_overload_stops_the_scan():
     hw = open_hardware(scenario=scenario, seed=4)
     try:
         with pytest.raises(DetectorOverload):
-            coarse_scan(hw.stage, hw.counter, REGION, z_um=50.0, pixel_um=PIXEL, clock=hw.clock)
+            coarse_scan(hw.stage, hw.counter, DiscoverOptions(
+                region_um=REGION, z_um=50.0, pixel_um=PIXEL, clock=hw.clock))
         n = len(hw.microscope.stage_emulator.moves_log)
         last = moves(hw)[-1]
         # the scan ended at (or one pixel before) the bright spot: no further move
@@ -187,9 +191,9 @@ def test_the_report_of_a_real_discovery_and_survey_has_every_figure(tmp_path):
     scenario = small_field(drift_nm_per_s=5.0)
     hw = open_hardware(scenario=scenario, seed=4)
     try:
-        res = discover(hw.stage, hw.counter, CAL, REGION, z_um=50.0, pixel_um=PIXEL,
-                       dwell_s=3e-3, clock=hw.clock, map_path=tmp_path / "map.npz",
-                       candidates_path=tmp_path / "cands.csv")
+        res = discover(hw.stage, hw.counter, CAL, DiscoverOptions(
+            region_um=REGION, z_um=50.0, pixel_um=PIXEL, dwell_s=3e-3, clock=hw.clock,
+            map_path=tmp_path / "map.npz", candidates_path=tmp_path / "cands.csv"))
         csv = SurveyCsv(tmp_path / "survey.csv", metadata={"scan_time_s": res.scan.scan_time_s})
         out = survey(hw.stage, hw.counter, CAL, res.targets, listed_times_s=res.listed_times_s,
                      trace_periods=20, clock=hw.clock, on_emitter=csv.write)

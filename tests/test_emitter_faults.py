@@ -15,6 +15,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
 from find_plugin.loops.loss import BACKGROUND_LEVEL, classify_loss
+from find_plugin.loops.options import FocusOptions, TrackOptions
 from find_plugin.loops.track import track
 from find_plugin.sim.microscope import at_command
 
@@ -46,8 +47,8 @@ def test_blinking_emitter_is_focused_by_the_memoryless_update():
         hw = open_hardware(scenario="blinking", seed=seed)
         try:
             cal = calibration_for(hw)
-            out = focus(hw.stage, hw.counter, cal, method="paper", snr=20, max_iterations=30,
-                        stop_when_focused=False, clock=hw.clock)
+            out = focus(hw.stage, hw.counter, cal, "paper", FocusOptions(
+                snr=20, max_iterations=30, stop_when_focused=False, clock=hw.clock))
             emitter = hw.microscope.true_emitter_position_um(0)
         finally:
             hw.close()
@@ -67,8 +68,8 @@ def test_tracking_a_blinking_emitter_does_not_take_blinking_for_a_loss(method):
     hw = open_hardware(scenario="blinking", seed=2)
     rows = []
     try:
-        out = track(hw.stage, hw.counter, calibration_for(hw), 10.0, snr=20, method=method,
-                    on_iteration=rows.append, clock=hw.clock)
+        out = track(hw.stage, hw.counter, calibration_for(hw), method, TrackOptions(
+            duration_s=10.0, snr=20, on_row=rows.append, clock=hw.clock))
         emitter = hw.microscope.true_emitter_position_um(0)
     finally:
         hw.close()
@@ -92,8 +93,8 @@ def test_bleaching_mid_focus_is_reported_and_the_run_stops():
     try:
         _bleach_at(hw, 300)  # after a few iterations, once the emitter has been seen
         t0 = hw.clock.now()
-        out = focus(hw.stage, hw.counter, calibration_for(hw), max_iterations=300,
-                    stop_when_focused=False, on_iteration=rows.append, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, calibration_for(hw), options=FocusOptions(
+            max_iterations=300, stop_when_focused=False, on_row=rows.append, clock=hw.clock))
         t_bleach = hw.microscope.sample.bleach_time_s(0)
         emitter = hw.microscope.true_emitter_position_um(0)
     finally:
@@ -114,9 +115,9 @@ def test_an_emitter_gone_mid_track_ends_bleached_after_the_refocus_attempts():
     try:
         at_command(hw.microscope.stage_emulator, 400,
                    lambda: hw.microscope.displace_emitter(0, (3.0, 0.0, 0.0)))
-        out = track(hw.stage, hw.counter, calibration_for(hw), 60.0, max_refocus=2,
-                    refocus_iterations=15, bounding_box_um=2.0, on_iteration=rows.append,
-                    clock=hw.clock)
+        out = track(hw.stage, hw.counter, calibration_for(hw), options=TrackOptions(
+            duration_s=60.0, max_refocus=2, max_iterations=15, bounding_box_um=2.0,
+            on_row=rows.append, clock=hw.clock))
         start = hw.microscope.scenario.start_um
         moves = [np.array([t["1"], t["2"], t["3"]]) for _, t in
                  hw.microscope.stage_emulator.moves_log]
@@ -131,8 +132,8 @@ def test_an_emitter_gone_mid_track_ends_bleached_after_the_refocus_attempts():
 def test_tracking_from_a_dark_position_reports_not_found():
     hw = open_hardware(seed=2, stage_start_um=(47.0, 47.0, 50.0))
     try:
-        out = track(hw.stage, hw.counter, calibration_for(hw), 30.0, max_refocus=1,
-                    refocus_iterations=10, clock=hw.clock)
+        out = track(hw.stage, hw.counter, calibration_for(hw), options=TrackOptions(
+            duration_s=30.0, max_refocus=1, max_iterations=10, clock=hw.clock))
     finally:
         hw.close()
     assert out.status == "not found" and out.duration_s < 5.0

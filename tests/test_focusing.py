@@ -10,6 +10,7 @@ from find_plugin.core import Calibration, TargetZone
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
+from find_plugin.loops.options import FocusOptions, TrackOptions
 from find_plugin.loops.track import track
 
 
@@ -32,7 +33,8 @@ def test_focus_acceptance_200_seeds():
         try:
             cal = calibration_for(hw)
             assert 19 < hw.microscope.scenario.target_snr < 21
-            out = focus(hw.stage, hw.counter, cal, snr=20, max_iterations=60, clock=hw.clock)
+            out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
+                snr=20, max_iterations=60, clock=hw.clock))
             emitter = hw.microscope.true_emitter_position_um(0)
             offsets = cal.to_normalised(out.trajectory_um - emitter)[:, None, :]
             reported.append(out.t_focus if out.focused else 10**6)
@@ -50,8 +52,8 @@ def test_focus_rows_are_floats_and_match_the_outcome():
     hw = open_hardware(seed=7)
     rows = []
     try:
-        out = focus(hw.stage, hw.counter, calibration_for(hw), on_iteration=rows.append,
-                    clock=hw.clock)
+        out = focus(hw.stage, hw.counter, calibration_for(hw), options=FocusOptions(
+            on_row=rows.append, clock=hw.clock))
     finally:
         hw.close()
     assert out.focused and rows[0][C.STATUS] == "start"
@@ -73,8 +75,8 @@ def test_should_stop_ends_the_run_within_one_sample_point():
 
     try:
         start = hw.stage.target_um()
-        out = focus(hw.stage, hw.counter, calibration_for(hw), method="paper",
-                    should_stop=stop, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, calibration_for(hw), "paper", FocusOptions(
+            should_stop=stop, clock=hw.clock))
     finally:
         hw.close()
     assert out.status == "not focused" and out.reason == "stopped" and out.iterations == 0
@@ -86,8 +88,8 @@ def test_should_stop_ends_the_run_within_one_sample_point():
 def test_dark_position_reports_not_found_and_returns_to_the_best_position():
     hw = open_hardware(seed=2, stage_start_um=(47.0, 47.0, 50.0))  # 3 µm away: no signal
     try:
-        out = focus(hw.stage, hw.counter, calibration_for(hw), clock=hw.clock,
-                    bounding_box_um=1.0)
+        out = focus(hw.stage, hw.counter, calibration_for(hw), options=FocusOptions(
+            clock=hw.clock, bounding_box_um=1.0))
     finally:
         hw.close()
     assert out.status == "not found" and ("never reached" in out.reason
@@ -99,8 +101,8 @@ def test_bleaching_emitter_is_reported():
     hw = open_hardware(scenario="bleaching", seed=4)
     try:
         cal = calibration_for(hw)
-        out = focus(hw.stage, hw.counter, cal, clock=hw.clock, stop_when_focused=False,
-                    max_iterations=2000)
+        out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
+            clock=hw.clock, stop_when_focused=False, max_iterations=2000))
         bleach_t = hw.microscope.sample.bleach_time_s(0)
     finally:
         hw.close()
@@ -127,8 +129,8 @@ def test_tracking_acceptance_30_s(seed):
         cal = calibration_for(hw, dwell_s=3e-3)
         snr = hw.microscope.sample.in_focus_snr(3e-3)
         assert 24 < snr < 26
-        out = track(hw.stage, hw.counter, cal, 30.0, snr=snr, on_iteration=record,
-                    clock=hw.clock)
+        out = track(hw.stage, hw.counter, cal, options=TrackOptions(
+            duration_s=30.0, snr=snr, on_row=record, clock=hw.clock))
     finally:
         hw.close()
     assert out.status == "finished" and out.duration_s >= 30.0 and out.refocus_count == 0
@@ -148,8 +150,8 @@ def test_tracking_a_bleached_emitter_gives_up_after_max_refocus():
     hw = open_hardware(scenario="bleaching", seed=4)
     rows = []
     try:
-        out = track(hw.stage, hw.counter, calibration_for(hw), 120.0, max_refocus=2,
-                    refocus_iterations=20, on_iteration=rows.append, clock=hw.clock)
+        out = track(hw.stage, hw.counter, calibration_for(hw), options=TrackOptions(
+            duration_s=120.0, max_refocus=2, max_iterations=20, on_row=rows.append, clock=hw.clock))
     finally:
         hw.close()
     # a bleached emitter is reported as such (intensity at background), not "lost"

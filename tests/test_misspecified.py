@@ -18,6 +18,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import focus
 from find_plugin.loops.autocalibrate import autocalibrate
+from find_plugin.loops.options import AutoCalibrationOptions, FocusOptions
 from find_plugin.loops.outcome import Ending, Status
 
 ZONE = TargetZone(0.1)
@@ -55,10 +56,10 @@ def test_the_default_focuses_with_the_calibration_the_auto_calibration_measured(
             _, sigma, _, _ = truth(hw)
             hw.stage.move_to_um(truth(hw)[0])
             assert hw.stage.wait_on_target(1.0)
-            cal = autocalibrate(hw.stage, hw.counter, dwell_s=hw.microscope.scenario.dwell_s,
-                                sigma_guess_um=(0.15, 0.15, 0.45))
+            cal = autocalibrate(hw.stage, hw.counter, AutoCalibrationOptions(
+                dwell_s=hw.microscope.scenario.dwell_s, sigma_guess_um=(0.15, 0.15, 0.45)))
             move_to_start(hw, sigma, rng)
-            out = focus(hw.stage, hw.counter, cal, clock=hw.clock)
+            out = focus(hw.stage, hw.counter, cal, options=FocusOptions(clock=hw.clock))
             assert out.method == DEFAULT_METHOD
             inside.append(out.focused and in_true_zone(hw, out.final_um, sigma))
             used_fallback.append(bool(out.fallback))
@@ -87,8 +88,8 @@ def test_the_default_focuses_with_a_calibration_wrong_by_a_users_errors(f_i, f_s
                               peak_rate_cps=peak * f_i, background_cps=background,
                               dwell_s=hw.microscope.scenario.dwell_s)
             move_to_start(hw, sigma, rng)
-            out = focus(hw.stage, hw.counter, cal, snr=hw.microscope.scenario.target_snr * f_snr,
-                        clock=hw.clock)
+            out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
+                snr=hw.microscope.scenario.target_snr * f_snr, clock=hw.clock))
             inside.append(out.focused and in_true_zone(hw, out.final_um, sigma))
             used_fallback.append(bool(out.fallback))
         finally:
@@ -112,8 +113,8 @@ def test_a_far_wrong_sigma_falls_back_to_the_six_point_step_and_records_it():
             cal = Calibration(sigma_um=tuple(2.5 * sigma), peak_rate_cps=peak,
                               background_cps=background, dwell_s=hw.microscope.scenario.dwell_s)
             move_to_start(hw, sigma, rng)
-            out = focus(hw.stage, hw.counter, cal, on_iteration=rows.append, clock=hw.clock,
-                        bounding_box_um=3.0)
+            out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
+                on_row=rows.append, clock=hw.clock, bounding_box_um=3.0))
         finally:
             hw.close()
         fell_back.append(bool(out.fallback))

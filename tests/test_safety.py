@@ -11,6 +11,7 @@ import pytest
 from find_plugin.core import Calibration
 from find_plugin.hardware import HardwareError, open_hardware
 from find_plugin.loops import focus
+from find_plugin.loops.options import FocusOptions
 from find_plugin.loops.safety import (
     DetectorOverload,
     MotionRefused,
@@ -163,7 +164,7 @@ def test_focus_on_a_too_bright_emitter_stops_and_moves_back():
     stage = FakeStage((50.05, 50.0, 50.1))
     counter = FakeCounter(stage, peak_cps=8e6)
     cal = Calibration(peak_rate_cps=8e6, background_cps=1100, dwell_s=1e-3)
-    out = focus(stage, counter, cal, max_rate_cps=5e6)
+    out = focus(stage, counter, cal, options=FocusOptions(max_rate_cps=5e6))
     assert out.status == "not focused" and "detector overload" in out.reason
     np.testing.assert_allclose(out.final_um, (50.05, 50.0, 50.1))  # back at the start
 
@@ -175,7 +176,8 @@ def test_no_move_outside_the_box_reaches_the_emulator():
     try:
         start = hw.stage.target_um()
         cal = Calibration(peak_rate_cps=200e3, background_cps=1100, dwell_s=2e-3)
-        out = focus(hw.stage, hw.counter, cal, bounding_box_um=0.05, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
+            bounding_box_um=0.05, clock=hw.clock))
         # refused (FiND-6), or, for a method that measures a sample outside the box at the
         # box's edge, ended without an emitter in reach
         assert (out.status == "not focused" and "motion refused" in out.reason) or (

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from find_plugin.hardware import open_hardware
+from find_plugin.loops.options import FocusOptions
 from find_plugin.loops.track import KeepFocused
 from find_plugin.sim.scenarios import scenario_calibration
 
@@ -43,7 +44,7 @@ def test_keep_focused_refocuses_when_the_rate_drops():
     try:
         cal = scenario_calibration(hw.microscope.scenario)
         with KeepFocused(hw.stage, hw.counter, cal, every_s=None, below=0.8,
-                         clock=hw.clock) as keep:
+                         options=FocusOptions(max_iterations=30, clock=hw.clock)) as keep:
             assert keep.refocuses == 1  # on entry
             assert not keep.check(100e3) and keep.reference_cps == 100e3
             assert not keep.check(85e3)

@@ -10,6 +10,7 @@ import pytest
 from find_plugin.core import Calibration
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
+from find_plugin.loops.options import TrackOptions
 from find_plugin.loops.track import track
 
 
@@ -26,8 +27,8 @@ def test_the_final_position_is_the_estimate_and_the_stage_is_left_there(method):
     hw = open_hardware(seed=5)
     rows = []
     try:
-        out = track(hw.stage, hw.counter, _calibration(hw), 2.0, method=method,
-                    on_iteration=rows.append, clock=hw.clock)
+        out = track(hw.stage, hw.counter, _calibration(hw), method, TrackOptions(
+            duration_s=2.0, on_row=rows.append, clock=hw.clock))
         target = np.asarray(hw.stage.target_um(), dtype=float)
         emitter = hw.microscope.true_emitter_position_um(0)
     finally:
@@ -46,9 +47,9 @@ def test_a_stopped_kalman_run_also_ends_at_its_estimate():
     hw = open_hardware(seed=6)
     rows = []
     try:
-        out = track(hw.stage, hw.counter, _calibration(hw), 30.0, method="kalman",
-                    on_iteration=rows.append, should_stop=lambda: len(rows) >= 300,
-                    clock=hw.clock)
+        out = track(hw.stage, hw.counter, _calibration(hw), "kalman", TrackOptions(
+            duration_s=30.0, on_row=rows.append, should_stop=lambda: len(rows) >= 300,
+            clock=hw.clock))
         target = np.asarray(hw.stage.target_um(), dtype=float)
     finally:
         hw.close()

@@ -24,6 +24,7 @@ from ..hardware import open_hardware
 from ..loops import columns as C
 from ..loops.focus import focus
 from ..loops.loss import PAPER_ITERATION_MEASUREMENTS
+from ..loops.options import FocusOptions
 from ..loops.safety import SafeStage
 from ..sim.microscope import SimulatedMicroscope
 from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
@@ -154,10 +155,10 @@ def focus_run(method: str, condition: Condition, r0: float, seed: int, *,
     try:
         params = resolve_parameters(know.calibration, method, snr=know.snr,
                                     max_step_um=MAX_STEP_UM, **(method_kw or {}))
-        out = focus(hw.stage, hw.counter, know.calibration, parameters=params,
-                    max_measurements=condition.budget, bounding_box_um=BOX_UM,
-                    stop_when_focused=stop_when_focused, lost_threshold=None,
-                    on_iteration=rows.append, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, know.calibration, params, FocusOptions(
+            max_measurements=condition.budget, bounding_box_um=BOX_UM,
+            stop_when_focused=stop_when_focused, lost_threshold=None, on_row=rows.append,
+            clock=hw.clock))
     finally:
         hw.close()
     return _trace(rows, out, stop_when_focused)
@@ -240,11 +241,11 @@ def survey_emitter_run(method: str, seed: int, k: int, settle_tau_s: float = 5e-
         params = resolve_parameters(cal, method, snr=None if model_based else 10.0,
                                     max_step_um=MAX_STEP_UM,
                                     **({"amplitude_sd": 1.0} if model_based else {}))
-        out = focus(hw.stage, hw.counter, cal, parameters=params,
-                    max_measurements=max(26 * PAPER_ITERATION_MEASUREMENTS, 156)
-                    if model_based else 26 * PAPER_ITERATION_MEASUREMENTS,
-                    stop_when_focused=model_based, bounding_box_um=BOX_UM,
-                    lost_threshold=None, on_iteration=rows.append, clock=hw.clock)
+        out = focus(hw.stage, hw.counter, cal, params, FocusOptions(
+            max_measurements=max(26 * PAPER_ITERATION_MEASUREMENTS, 156)
+            if model_based else 26 * PAPER_ITERATION_MEASUREMENTS,
+            stop_when_focused=model_based, bounding_box_um=BOX_UM, lost_threshold=None,
+            on_row=rows.append, clock=hw.clock))
     finally:
         hw.close()
     truth = emitter.position_um

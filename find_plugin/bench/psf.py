@@ -44,6 +44,7 @@ from ..core.parameters import resolve_parameters
 from ..hardware import open_hardware
 from ..loops.autocalibrate import AutoCalibrationError, autocalibrate
 from ..loops.focus import focus
+from ..loops.options import AutoCalibrationOptions, FocusOptions
 from ..loops.outcome import Status
 from ..loops.safety import SafeStage
 from ..sim.microscope import SimulatedMicroscope
@@ -151,8 +152,8 @@ def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
         start = np.asarray(hw.stage.target_um(), dtype=float)
         if how == "auto":
             try:
-                cal = autocalibrate(hw.stage, hw.counter, dwell_s=condition.dwell_s,
-                                    sigma_guess_um=psf.fitted_sigma_um)
+                cal = autocalibrate(hw.stage, hw.counter, AutoCalibrationOptions(
+                    dwell_s=condition.dwell_s, sigma_guess_um=psf.fitted_sigma_um))
             except AutoCalibrationError:  # the product refuses to go on: nothing claimed
                 return dict(claimed=False, intensity=float("nan"), measurements=0,
                             seconds=float(hw.clock.now()), fallback=False,
@@ -168,9 +169,9 @@ def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
             claimed, measurements, fallback = True, QUDI_DEFAULTS.measurements, False
         else:
             params = _parameters(cal, method, condition.snr * rng.uniform(0.7, 1.3))
-            out = focus(hw.stage, hw.counter, cal, parameters=params,
-                        max_measurements=condition.budget, bounding_box_um=BOX_UM,
-                        lost_threshold=None, clock=hw.clock)
+            out = focus(hw.stage, hw.counter, cal, params, FocusOptions(
+                max_measurements=condition.budget, bounding_box_um=BOX_UM, lost_threshold=None,
+                clock=hw.clock))
             final = out.final_um
             claimed, measurements = out.status == Status.FOCUSED, out.measurements
             fallback = bool(out.fallback)

@@ -54,6 +54,7 @@ from ..core.methods import is_model_based
 from ..loops import columns as C
 from ..loops.discover import discover, survey_order
 from ..loops.emitters import EmitterTarget
+from ..loops.options import DiscoverOptions
 from ..loops.survey import DEFAULT_METHOD, survey
 from ..loops.survey_csv import SurveyCsv
 from .hardware_runs import Condition, user_knowledge
@@ -208,10 +209,10 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
     try:
         scope = hw.microscope
         calibration = user_calibration(seed)
-        found = discover(hw.stage, hw.counter, calibration, region, z_um=50.0,
-                         pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock,
-                         map_path=out_dir / "discovery_map.npz",
-                         candidates_path=out_dir / "discovery_candidates.csv")
+        found = discover(hw.stage, hw.counter, calibration, DiscoverOptions(
+            region_um=region, z_um=50.0, pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock,
+            map_path=out_dir / "discovery_map.npz",
+            candidates_path=out_dir / "discovery_candidates.csv"))
         scan = found.scan
         done, t0 = _run_survey(hw, found.targets, out_dir / "discovery_survey.csv",
                                {"scan_time_s": scan.scan_time_s, "method": method,
@@ -447,8 +448,8 @@ def run_pairs(seed: int, out_dir: Path, *, quick: bool = False, method: str = DE
     wall = time.monotonic()
     try:
         scope = hw.microscope
-        found = discover(hw.stage, hw.counter, user_calibration(seed), region, z_um=50.0,
-                         pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock)
+        found = discover(hw.stage, hw.counter, user_calibration(seed), DiscoverOptions(
+            region_um=region, z_um=50.0, pixel_um=pixel_um, dwell_s=dwell_s, clock=hw.clock))
         done, t0 = _run_survey(hw, found.targets, out_dir / "pairs_survey.csv",
                                {"method": method, "seed": seed}, user_calibration(seed),
                                method=method, listed_times_s=found.listed_times_s,

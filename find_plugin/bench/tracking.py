@@ -43,6 +43,7 @@ from ..core.methods import Knowledge, information_radius, method_info, method_na
 from ..core.tracking_bound import tracking_bound_nm
 from ..hardware import open_hardware
 from ..loops import columns as C
+from ..loops.options import TrackOptions
 from ..loops.track import track
 from ..sim.drift import Drift
 from ..sim.microscope import SimulatedMicroscope
@@ -141,9 +142,9 @@ def track_run(method: str, speed_nm_per_s: float, seed: int, duration_s: float,
             pending["step"] = False
 
     try:
-        out = track(hw.stage, hw.counter, cal, duration_s, method=method,
-                    snr=snr if method_info(method).needs_snr else None,
-                    on_iteration=on_row, clock=hw.clock, bounding_box_um=10.0)
+        out = track(hw.stage, hw.counter, cal, method, TrackOptions(
+            duration_s=duration_s, snr=snr if method_info(method).needs_snr else None,
+            on_row=on_row, clock=hw.clock, bounding_box_um=10.0))
     finally:
         hw.close()
     err = np.array(errors) if errors else np.full((1, 3), np.nan)

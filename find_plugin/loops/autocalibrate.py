@@ -45,10 +45,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import PAPER_SIGMA_UM, Calibration
+from ..core import Calibration
 from ..core.fitting import LineFit, trace_statistics
 from ..core.profile import PoissonFit, ProfileAnalysis, analyse_profile, fit_poisson_gaussian
 from ..instruments.interfaces import Counter, Stage
+from .options import AutoCalibrationOptions
 
 AXES = ("x", "y", "z")
 #: The chi-square an emitter's Gaussian must explain over the background alone: 5 sd, and
@@ -222,53 +223,18 @@ def _line_fit(fit: PoissonFit) -> LineFit:
                    a([rms]))
 
 
-def _check(dwell_s, guess, points, span_sigmas, counts: dict) -> None:
-    if not dwell_s > 0:
-        raise ValueError(f"dwell_s must be > 0 s, got {dwell_s!r}")
-    if guess.shape != (3,) or np.any(~np.isfinite(guess)) or np.any(guess <= 0):
-        raise ValueError(f"sigma_guess_um must be 3 values > 0 µm, got {guess.tolist()!r}")
-    for name, v in points.items():
-        if int(v) != v or v < 7:
-            raise ValueError(f"{name} must be an integer >= 7, got {v!r}")
-    if not span_sigmas > 0:
-        raise ValueError(f"span_sigmas must be > 0, got {span_sigmas!r}")
-    for name, v in counts.items():
-        if int(v) != v or v < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-    if counts["trace_periods"] < 3 or counts["background_periods"] < 3:
-        raise ValueError("trace_periods and background_periods must be >= 3")
-
-
-def autocalibrate_detailed(
-    stage: Stage,
-    counter: Counter,
-    dwell_s: float = 1e-3,
-    sigma_guess_um=PAPER_SIGMA_UM,
-    points_per_line: int = 19,
-    span_sigmas: float = 2.5,
-    trace_periods: int = 800,
-    background_periods: int = 100,
-    periods_per_dwell: int = 8,
-    background_offset_sigmas: float = 5.0,
-    settle_timeout_s: float = 1.0,
-    rescan_tolerance: float = 0.25,
-    should_stop: Callable[[], bool] | None = None,
-    axial_points: int = 31,
-    tail_sigmas: float = 1.5,
-    min_tail_sigmas: float = 1.0,
-    max_scans: int = 4,
-) -> AutoCalibrationResult:
-    """Run the auto-calibration (see the module docstring) and return all its results.
-
-    ``sigma_guess_um``: the prior sigma per axis (µm) the first scans are sized by.
-    """
-    guess = np.asarray(sigma_guess_um, dtype=float)
-    _check(dwell_s, guess, {"points_per_line": points_per_line, "axial_points": axial_points},
-           span_sigmas, {"trace_periods": trace_periods, "background_periods": background_periods,
-                         "periods_per_dwell": periods_per_dwell, "max_scans": max_scans})
-    if not 0 < min_tail_sigmas <= tail_sigmas:
-        raise ValueError(f"need 0 < min_tail_sigmas <= tail_sigmas, got {min_tail_sigmas!r}, "
-                         f"{tail_sigmas!r}")
+def autocalibrate_detailed(stage: Stage, counter: Counter,
+                           options: AutoCalibrationOptions | None = None
+                           ) -> AutoCalibrationResult:
+    """Run the auto-calibration (see the module docstring and
+    :class:`~.options.AutoCalibrationOptions`) and return all its results."""
+    o = AutoCalibrationOptions() if options is None else options
+    if not isinstance(o, AutoCalibrationOptions):
+        raise TypeError(f"options must be AutoCalibrationOptions, got {type(o).__name__}")
+    guess = np.asarray(o.sigma_guess_um, dtype=float)
+    dwell_s, periods_per_dwell, should_stop = o.dwell_s, o.periods_per_dwell, o.should_stop
+    settle_timeout_s, background_offset_sigmas = o.settle_timeout_s, o.background_offset_sigmas
+    background_periods, trace_periods = o.background_periods, o.trace_periods
     dwell = float(counter.achieved_dwell_s(dwell_s))
     period = float(counter.achieved_dwell_s(dwell / periods_per_dwell))
     k = max(1, int(round(dwell / period)))
@@ -291,14 +257,15 @@ def autocalibrate_detailed(
     measurements += background_periods * period / dwell
 
     # 2. line scans x, y, z
-    opts = {"timeout": settle_timeout_s, "tolerance": rescan_tolerance, "tail": tail_sigmas,
-            "min_tail": min_tail_sigmas, "max_scans": max_scans}
+    opts = {"timeout": settle_timeout_s, "tolerance": o.rescan_tolerance,
+            "tail": o.tail_sigmas, "min_tail": o.min_tail_sigmas, "max_scans": o.max_scans}
     centre = start.copy()
     fits, scans = [], []
     for i in range(3):
-        points = axial_points if i == 2 else points_per_line
+        points = o.axial_points if i == 2 else o.points_per_line
         fit, xs, ys, n = _scan_axis(stage, counter, centre, i, float(guess[i]), float(guess[i]),
-                                    points, span_sigmas, dwell, background, opts, should_stop)
+                                    points, o.span_sigmas, dwell, background, opts,
+                                    should_stop)
         measurements += n
         centre[i] = fit.centre
         fits.append(fit)
@@ -327,6 +294,7 @@ def autocalibrate_detailed(
                                  noise_factor=noise_factor)
 
 
-def autocalibrate(stage: Stage, counter: Counter, **kwargs) -> Calibration:
+def autocalibrate(stage: Stage, counter: Counter,
+                  options: AutoCalibrationOptions | None = None) -> Calibration:
     """Return the core Calibration from :func:`autocalibrate_detailed` (same arguments)."""
-    return autocalibrate_detailed(stage, counter, **kwargs).calibration
+    return autocalibrate_detailed(stage, counter, options).calibration

@@ -25,8 +25,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,14 +39,13 @@ from ..io.checked import atomic_path, write_atomic
 from ..io.map_stream import MapSpool
 from . import columns as C
 from .emitters import EmitterTarget
+from .options import DiscoverOptions
 from .safety import SafeCounter, SafeStage, halt_quietly
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PIXEL_UM = (0.30, 0.25)
 #: the map's key saying whether the scan was complete (False: stopped, only the rows reached)
 MAP_COMPLETE = "complete"
-DEFAULT_DWELL_S = 1.5e-3
 
 
 @dataclass
@@ -110,69 +108,34 @@ class DiscoveryResult:
                 f"{d.threshold_snr:.2f} sd")
 
 
-class RegionError(ValueError):
-    """A region that is not X0,Y0,X1,Y1 with X0 < X1 and Y0 < Y1; ``expected`` says what it
-    must be."""
-
-    def __init__(self, region, expected: str) -> None:
-        super().__init__(f"region_um must be {expected}, got {region!r}")
-        self.expected = expected
-
-
-def check_region(region_um: Sequence[float]) -> tuple[float, float, float, float]:
-    """Return ``region_um`` as (X0, Y0, X1, Y1) µm; RegionError unless it is four finite
-    numbers with X0 < X1 and Y0 < Y1."""
-    try:
-        values = [float(v) for v in region_um]
-    except (TypeError, ValueError):
-        raise RegionError(region_um, "four numbers X0,Y0,X1,Y1 in µm") from None
-    if len(values) != 4 or not all(math.isfinite(v) for v in values):
-        raise RegionError(region_um, "four finite numbers X0,Y0,X1,Y1 in µm")
-    x0, y0, x1, y1 = values
-    if not (x1 > x0 and y1 > y0):
-        raise RegionError(region_um, "X0 < X1 and Y0 < Y1 (µm)")
-    return x0, y0, x1, y1
-
-
 def coarse_scan(
     stage: Stage,
     counter: Counter,
-    region_um: Sequence[float],
-    *,
-    z_um: float | None = None,
-    pixel_um=DEFAULT_PIXEL_UM,
-    dwell_s: float = DEFAULT_DWELL_S,
-    transit_step_um: float = 10.0,
-    max_rate_cps: float = 5e6,
-    settle_timeout_s: float = 0.5,
-    should_stop: Callable[[], bool] = lambda: False,
-    on_line: Callable[[int, float, np.ndarray], object] | None = None,
-    clock=None,
+    options: DiscoverOptions,
     arrays_for: Callable[[tuple[int, int]], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> CoarseScan:
-    """Scan ``region_um`` = (X0, Y0, X1, Y1) µm at the plane ``z_um`` (default: the stage's
-    current z target) with ``pixel_um`` pixels (µm, scalar or (px, py)), one ``dwell_s`` (s)
-    count each; see the module docstring. ``on_line(j, y_um, rates_cps)`` is called after each
-    row with its rates in increasing x. Raises ValueError naming the field for bad input or a
-    region outside the travel, before any motion; a detector overload halts and propagates.
-    ``arrays_for(shape)`` returns the (image, times) arrays to fill (NaN; e.g. memory maps on
-    disk, :class:`~find_plugin.io.map_stream.MapSpool`); the pixels are visited row by row,
-    nothing of the region's size is made in memory beyond them. A stopped scan keeps only the
-    rows it reached (``complete`` False).
+    """Scan ``options.region_um`` = (X0, Y0, X1, Y1) µm at the plane ``z_um`` (default: the
+    stage's current z target) with ``pixel_um`` pixels (µm, scalar or (px, py)), one
+    ``dwell_s`` (s) count each; see the module docstring and :class:`~.options.DiscoverOptions`.
+    ``on_line(j, y_um, rates_cps)`` is called after each row with its rates in increasing x.
+    Raises ValueError naming the field for a pixel too coarse or a region outside the travel,
+    before any motion; a detector overload halts and propagates. ``arrays_for(shape)`` returns
+    the (image, times) arrays to fill (NaN; e.g. memory maps on disk,
+    :class:`~find_plugin.io.map_stream.MapSpool`); the pixels are visited row by row, nothing
+    of the region's size is made in memory beyond them. A stopped scan keeps only the rows it
+    reached (``complete`` False).
     """
-    x0, y0, x1, y1 = check_region(region_um)
-    dwell = float(dwell_s)
-    if not (math.isfinite(dwell) and dwell > 0):
-        raise ValueError(f"dwell_s must be > 0 s, got {dwell_s!r}")
+    o = options
+    should_stop, settle_timeout_s, pixel_um = o.should_stop, o.settle_timeout_s, o.pixel_um
+    x0, y0, x1, y1 = o.region_um
+    dwell = o.dwell_s
     shape, x, y = scan_grid(x0, y0, x1, y1, pixel_um)
     pitch = np.array([x[1] - x[0] if x.size > 1 else 0.0, y[1] - y[0] if y.size > 1 else 0.0])
     if shape[0] < 2 or shape[1] < 2:
         raise ValueError(f"pixel_um {pixel_um!r} is too coarse for the region: at least 2 x 2 "
                          f"pixels needed, got {shape[1]} x {shape[0]}")
-    transit = SafeStage(stage, max_step_um=transit_step_um)
-    z = float(transit.target_um()[2]) if z_um is None else float(z_um)
-    if not math.isfinite(z):
-        raise ValueError(f"z_um must be finite, got {z_um!r}")
+    transit = SafeStage(stage, max_step_um=o.transit_step_um)
+    z = float(transit.target_um()[2]) if o.z_um is None else o.z_um
     lower, upper = transit.travel_lower_um, transit.travel_upper_um
     for name, value, k in (("X0", x[0], 0), ("X1", x[-1], 0), ("Y0", y[0], 1),
                            ("Y1", y[-1], 1), ("z", z, 2)):
@@ -180,8 +143,8 @@ def coarse_scan(
             raise ValueError(f"region {name} = {value:.6g} µm is outside the travel "
                              f"[{lower[k]:g}, {upper[k]:g}] µm")
     cap = float(np.max(pitch)) * (1.0 + 1e-9)
-    safe_counter = SafeCounter(counter, max_rate_cps)
-    now = clock.now if clock is not None else time.monotonic
+    safe_counter = SafeCounter(counter, o.max_rate_cps)
+    now = o.now()
     ny, nx = shape
     if arrays_for is not None:
         image, times = arrays_for(shape)
@@ -212,8 +175,8 @@ def coarse_scan(
                 times[j, i] = 0.5 * (t + now()) - t_start
             if not complete:
                 break
-            if on_line is not None:
-                on_line(j, float(y[j]), np.array(image[j]))
+            if o.on_line is not None:
+                o.on_line(j, float(y[j]), np.array(image[j]))
     except BaseException:
         halt_quietly(scan)
         raise
@@ -249,30 +212,9 @@ def survey_order(positions_um: np.ndarray, times_s: np.ndarray, band_um: float =
     return np.asarray(order, dtype=int)
 
 
-def discover(
-    stage: Stage,
-    counter: Counter,
-    calibration: Calibration,
-    region_um: Sequence[float],
-    *,
-    z_um: float | None = None,
-    pixel_um=DEFAULT_PIXEL_UM,
-    dwell_s: float = DEFAULT_DWELL_S,
-    background_cps: float | None = None,
-    false_alarms_per_map: float = 0.01,
-    min_separation_sigmas: float = 2.0,
-    band_um: float = 2.0,
-    name_prefix: str = "C",
-    map_path: str | Path | None = None,
-    candidates_path: str | Path | None = None,
-    transit_step_um: float = 10.0,
-    max_rate_cps: float = 5e6,
-    settle_timeout_s: float = 0.5,
-    should_stop: Callable[[], bool] = lambda: False,
-    on_line: Callable[[int, float, np.ndarray], object] | None = None,
-    clock=None,
-) -> DiscoveryResult:
-    """Scan ``region_um`` (X0, Y0, X1, Y1 µm) and find the emitter candidates in it.
+def discover(stage: Stage, counter: Counter, calibration: Calibration,
+             options: DiscoverOptions) -> DiscoveryResult:
+    """Scan ``options.region_um`` (X0, Y0, X1, Y1 µm) and find the emitter candidates in it.
 
     The scan is :func:`coarse_scan` (``z_um``, ``pixel_um``, ``dwell_s``, ...); the detection is
     :func:`find_candidates` with the calibration's lateral PSF sigmas, ``background_cps`` (None:
@@ -281,15 +223,13 @@ def discover(
     ``band_um``). The map and the candidate list are written to ``map_path`` / ``candidates_path``
     when given (also for a stopped scan: the map, with NaN where not scanned).
     """
+    map_path = options.map_path
     with contextlib.ExitStack() as spool:
         def on_disk(shape):  # the map's arrays on disk beside the map (bounded memory)
             arrays = spool.enter_context(MapSpool(map_path, shape)).arrays
             return arrays["image"], arrays["times"]
 
-        scan = coarse_scan(stage, counter, region_um, z_um=z_um, pixel_um=pixel_um,
-                           dwell_s=dwell_s, transit_step_um=transit_step_um,
-                           max_rate_cps=max_rate_cps, settle_timeout_s=settle_timeout_s,
-                           should_stop=should_stop, on_line=on_line, clock=clock,
+        scan = coarse_scan(stage, counter, options,
                            arrays_for=on_disk if map_path is not None else None)
         result = DiscoveryResult(scan, None)
         if map_path is not None:
@@ -298,24 +238,25 @@ def discover(
         log.info("discovery: %s", result.summary())
         return result
     found = find_candidates(scan.image_cps, scan.x_um, scan.y_um, dwell_s=scan.dwell_s,
-                            sigma_um=calibration.sigma[:2], background_cps=background_cps,
-                            false_alarms_per_map=false_alarms_per_map,
-                            min_separation_sigmas=min_separation_sigmas)
+                            sigma_um=calibration.sigma[:2],
+                            background_cps=options.background_cps,
+                            false_alarms_per_map=options.false_alarms_per_map,
+                            min_separation_sigmas=options.min_separation_sigmas)
     result.discovery = found
     cands = list(found.candidates)
     t_peak = np.array([scan.times_s[c.pixel] for c in cands]) if cands else np.zeros(0)
     order = survey_order(np.array([[c.x_um, c.y_um] for c in cands]).reshape(-1, 2), t_peak,
-                         band_um)
+                         options.band_um)
     width = max(3, len(str(len(cands))))
     for rank, k in enumerate(order, start=1):
         c = cands[k]
-        name = f"{name_prefix}{rank:0{width}d}"
+        name = f"{options.name_prefix}{rank:0{width}d}"
         result.targets.append(EmitterTarget(name, (c.x_um, c.y_um, scan.z_um), rank,
                                             close_pair=bool(c.close_pair)))
         result.candidates.append(c)
         result.listed_times_s[name] = scan.start_time_s + float(t_peak[k])
-    if candidates_path is not None:
-        result.candidates_path = write_candidates(candidates_path, result)
+    if options.candidates_path is not None:
+        result.candidates_path = write_candidates(options.candidates_path, result)
     log.info("discovery: %s", result.summary())
     return result
 

@@ -24,18 +24,18 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Callable
 
 import numpy as np
 
 from ..core import Calibration, TargetZone
 from ..core.methods import DEFAULT_METHOD, FALLBACK_METHOD
-from ..core.parameters import RunParameters, resolve_parameters
+from ..core.parameters import RunParameters
 from ..core.verification import CONFIRMED
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .confirm import MAX_ROUNDS, confirm_focus
 from .loss import PAPER_ITERATION_MEASUREMENTS, LossWatch
+from .options import FocusOptions
 from .outcome import Ending, FocusOutcome, Status
 from .rig import FindLoop, Halt, guarded, make_rig
 from .safety import MotionRefused, travel_quietly
@@ -91,81 +91,40 @@ def focus(
     stage: Stage,
     counter: Counter,
     calibration: Calibration,
-    *,
-    method: str = DEFAULT_METHOD,
-    delta=None,
-    learning_rate=None,
-    snr=None,
-    parameters: RunParameters | None = None,
-    max_iterations: int = 60,
-    max_measurements: int | None = None,
-    eps: float = 0.1,
-    bounding_box_um: float = 2.0,
-    max_step_um: float = 0.5,
-    max_rate_cps: float = 5e6,
-    zone_window: int = 3,
-    stop_when_focused: bool = True,
-    lost_threshold: float | None = 0.3,
-    lost_iterations: int = 5,
-    should_stop: Callable[[], bool] = lambda: False,
-    on_iteration: Callable[[dict], object] | None = None,
-    settle_timeout_s: float = 0.5,
-    clock=None,
+    method: str | RunParameters = DEFAULT_METHOD,
+    options: FocusOptions | None = None,
+    **keywords,
 ) -> FocusOutcome:
     """Focus on the emitter near the stage's current target.
 
     Args:
         stage, counter: any Stage / Counter (wrapped here in SafeStage / SafeCounter).
         calibration: PSF sigma per axis (µm), I_max and background (counts/s), dwell (s).
-        method: a registered focusing method (:func:`~find_plugin.core.method_names`).
-        delta, learning_rate: normalised parameters; None/"auto" from the theory.
-        snr: SNR used for "auto" (default: the calibration's shot-noise SNR).
-        parameters: already resolved parameters (then method/delta/learning_rate/snr/eps/
-            max_step_um are taken from them).
-        max_iterations: the budget, in iterations of the paper's six-point step (7 measurements
-            each, >= 1); a method that takes fewer measurements per iteration gets as many
-            measurements (e.g. 60 -> 420 one-sample iterations).
-        max_measurements: the budget in measurements instead (the benchmarks).
-        eps: intensity tolerance of the target zone (0 < eps < 1).
-        bounding_box_um: half-size (µm) of the box around the start no move may leave.
-        max_step_um: cap (µm) on the centre's displacement per iteration.
-        max_rate_cps: detector protection; above it the run stops (detector overload).
-        zone_window: iterations averaged by the in-zone estimator.
-        stop_when_focused: stop at the first iteration flagged in zone.
-        lost_threshold: normalised intensity under which the emitter counts as lost when
-            the evidence of ``lost_iterations`` x 7 measurements in a row (the measurements of
-            that many of the paper's iterations) stays under it (:class:`LossWatch`; None:
-            never declare lost).
-        should_stop: polled before every sample point; True ends the run ("stopped").
-        on_iteration: called with one FOCUS_COLUMNS row (dict of floats) per iteration.
-        settle_timeout_s: wait for on-target per move (s).
-        clock: object with ``now()`` in s (default: time.monotonic).
+        method: a registered focusing method (:func:`~find_plugin.core.method_names`), resolved
+            here with the options' delta, learning rate, SNR, eps and step cap, or one already
+            resolved (:class:`~find_plugin.core.parameters.RunParameters`, built once per run).
+        options: :class:`~.options.FocusOptions` (default: its defaults): the bounding box, step
+            cap, budget, detector's maximum rate, settle timeout, stop predicate, clock, row
+            callback (one FOCUS_COLUMNS row per iteration), in-zone window, lost-emitter rule.
 
     Returns a :class:`FocusOutcome`; a run that does not focus ends at the best position seen.
     """
-    max_iterations = int(max_iterations)
-    if max_iterations < 1:
-        raise ValueError(f"max_iterations must be >= 1, got {max_iterations!r}")
-    if int(zone_window) < 1:
-        raise ValueError(f"zone_window must be >= 1, got {zone_window!r}")
-    if lost_threshold is not None and not 0 < lost_threshold < 1:
-        raise ValueError(f"lost_threshold must be in (0, 1) or None, got {lost_threshold!r}")
-    if parameters is None:
-        parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
-                                        learning_rate=learning_rate, eps=eps,
-                                        max_step_um=max_step_um)
-    rig = make_rig(stage, counter, calibration, parameters, bounding_box_um=bounding_box_um,
-                   max_rate_cps=max_rate_cps, should_stop=should_stop,
-                   settle_timeout_s=settle_timeout_s, clock=clock)
+    if keywords:  # the keyword form loops/survey_emitter.py calls until it takes options
+        method = keywords.pop("parameters", method)
+        keywords["on_row"] = keywords.pop("on_iteration", None)
+        options = FocusOptions(**keywords)
+    o = FocusOptions() if options is None else options
+    if not isinstance(o, FocusOptions):
+        raise TypeError(f"options must be FocusOptions, got {type(o).__name__}")
+    parameters = o.resolve(calibration, method)
+    rig = make_rig(stage, counter, calibration, parameters, o)
     loop = rig.loop()
     per_iteration = loop.focuser.measurements_per_iteration + (1 if loop.wants_centre else 0)
-    if max_measurements is not None:
-        max_iterations = max(1, int(max_measurements) // per_iteration)
+    if o.max_measurements is not None:
+        max_iterations = max(1, o.max_measurements // per_iteration)
     else:
-        max_iterations *= max(1, PAPER_ITERATION_MEASUREMENTS // per_iteration)
-    run = _FocusRun(rig, loop, TargetZone(parameters.eps), max_iterations,
-                    int(zone_window), stop_when_focused, lost_threshold, int(lost_iterations),
-                    on_iteration)
+        max_iterations = o.max_iterations * max(1, PAPER_ITERATION_MEASUREMENTS // per_iteration)
+    run = _FocusRun(rig, loop, TargetZone(parameters.eps), max_iterations, o)
     halt = guarded(rig, run.body)
     return run.finish(halt)
 
@@ -174,13 +133,14 @@ class _FocusRun:
     """The state of one :func:`focus` run (its body runs inside :func:`~.rig.guarded`)."""
 
     def __init__(self, rig, loop: FindLoop, zone: TargetZone, max_iterations: int,
-                 zone_window: int, stop_when_focused: bool, lost_threshold: float | None,
-                 lost_iterations: int, on_iteration) -> None:
+                 options: FocusOptions) -> None:
         self.rig, self.loop, self.zone = rig, loop, zone
         self.max_iterations = max_iterations
-        self.stop_when_focused = stop_when_focused
-        self.lost_threshold, self.lost_iterations = lost_threshold, lost_iterations
-        self.on_iteration = on_iteration
+        self.stop_when_focused = options.stop_when_focused
+        self.lost_threshold, self.lost_iterations = (options.lost_threshold,
+                                                     options.lost_iterations)
+        self.on_iteration = options.on_row
+        zone_window = options.zone_window
         self.t0 = rig.now()
         self.trajectory = [rig.start_um.copy()]
         self.rates: list[float] = []

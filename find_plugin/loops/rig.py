@@ -18,7 +18,6 @@ Positions in µm, rates in counts/s, times in s.
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -28,6 +27,7 @@ from ..core import Calibration
 from ..core.methods import Method
 from ..core.parameters import RunParameters
 from ..instruments.interfaces import Counter, Stage
+from .options import RunOptions
 from .outcome import Ending, Status
 from .recovery import InstrumentFault
 from .safety import DetectorOverload, MotionRefused, SafeCounter, SafeStage, ServoOff, halt_quietly
@@ -84,16 +84,17 @@ class Rig:
         return FindLoop(self, method, focuser, params)
 
 
-def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: RunParameters, *,
-             bounding_box_um: float, max_rate_cps: float, should_stop: Callable[[], bool],
-             settle_timeout_s: float, clock=None) -> Rig:
-    """Wrap ``stage``/``counter`` for one run starting at the stage's current target."""
-    now = clock.now if clock is not None else time.monotonic
+def make_rig(stage: Stage, counter: Counter, calibration: Calibration, params: RunParameters,
+             options: RunOptions) -> Rig:
+    """Wrap ``stage``/``counter`` for one run starting at the stage's current target: the
+    options' bounding box around it, the detector's maximum rate, stop predicate, settle
+    timeout and clock."""
     start = np.asarray(stage.target_um(), dtype=float)
-    safe = SafeStage.around(stage, start, bounding_box_um, params.move_cap_um)
-    return Rig(safe=safe, counter=SafeCounter(counter, max_rate_cps), calibration=calibration,
-               params=params, start_um=start, should_stop=should_stop,
-               settle_timeout_s=float(settle_timeout_s), now=now)
+    safe = SafeStage.around(stage, start, options.bounding_box_um, params.move_cap_um)
+    return Rig(safe=safe, counter=SafeCounter(counter, options.max_rate_cps),
+               calibration=calibration, params=params, start_um=start,
+               should_stop=options.should_stop, settle_timeout_s=options.settle_timeout_s,
+               now=options.now())
 
 
 class FindLoop:

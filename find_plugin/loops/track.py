@@ -39,11 +39,12 @@ import numpy as np
 from ..core import Calibration, TargetZone
 from ..core.drift_velocity import DriftVelocity
 from ..core.methods import DEFAULT_METHOD, DEFAULT_TRACKING_METHOD
-from ..core.parameters import RunParameters, resolve_parameters
+from ..core.parameters import RunParameters
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .focus import focus
 from .loss import LossWatch
+from .options import FocusOptions, TrackOptions
 from .outcome import EMITTER_GONE, Ending, Status, TrackOutcome
 from .rig import Halt, Rig, Stopped, guarded, make_rig
 from .safety import MotionRefused
@@ -70,54 +71,24 @@ def track(
     stage: Stage,
     counter: Counter,
     calibration: Calibration,
-    duration_s: float,
-    *,
-    method: str = DEFAULT_TRACKING_METHOD,
-    delta=None,
-    learning_rate=None,
-    snr=None,
-    parameters: RunParameters | None = None,
-    eps: float = 0.1,
-    bounding_box_um: float = 10.0,
-    max_step_um: float = 0.5,
-    max_rate_cps: float = 5e6,
-    lost_threshold: float = 0.3,
-    lost_iterations: int = 5,
-    max_refocus: int = 3,
-    refocus_iterations: int = 60,
-    intensity_window: int = 3,
-    velocity_window_s: float = 30.0,
-    should_stop: Callable[[], bool] = lambda: False,
-    on_iteration: Callable[[dict], object] | None = None,
-    settle_timeout_s: float = 0.5,
-    clock=None,
+    method: str | RunParameters = DEFAULT_TRACKING_METHOD,
+    options: TrackOptions | None = None,
 ) -> TrackOutcome:
-    """Track the emitter near the stage's target for ``duration_s`` seconds (of ``clock``).
+    """Track the emitter near the stage's target for ``options.duration_s`` seconds (of its
+    clock).
 
-    Rows (TRACK_COLUMNS, floats except Status) go to ``on_iteration``; see the module docstring
-    for the drift estimate and the lost-emitter rule. ``bounding_box_um`` is the half-size of
-    the box around the start that tracking may never leave (drift included). ``method``,
-    ``delta``, ``learning_rate``, ``snr`` or ``parameters``: as for :func:`~.focus.focus`.
+    Rows (TRACK_COLUMNS, floats except Status) go to ``options.on_row``; see the module
+    docstring for the drift estimate and the lost-emitter rule, and
+    :class:`~.options.TrackOptions` for the options (``duration_s`` is required).
+    ``method``: as for :func:`~.focus.focus`.
     """
-    if not (np.isfinite(duration_s) and duration_s > 0):
-        raise ValueError(f"duration_s must be > 0 s, got {duration_s!r}")
-    if not 0 < lost_threshold < 1:
-        raise ValueError(f"lost_threshold must be in (0, 1), got {lost_threshold!r}")
-    if int(lost_iterations) < 1:
-        raise ValueError(f"lost_iterations must be >= 1, got {lost_iterations!r}")
-    if int(max_refocus) < 0:
-        raise ValueError(f"max_refocus must be >= 0, got {max_refocus!r}")
-    if parameters is None:
-        parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
-                                        learning_rate=learning_rate, eps=eps,
-                                        max_step_um=max_step_um)
-    rig = make_rig(stage, counter, calibration, parameters, bounding_box_um=bounding_box_um,
-                   max_rate_cps=max_rate_cps, should_stop=should_stop,
-                   settle_timeout_s=settle_timeout_s, clock=clock)
-    run = _TrackRun(rig, float(duration_s), float(lost_threshold), int(lost_iterations),
-                    int(max_refocus), int(refocus_iterations), int(intensity_window),
-                    DriftVelocity(velocity_window_s), float(bounding_box_um),
-                    float(max_rate_cps), clock, on_iteration)
+    if not isinstance(options, TrackOptions):
+        raise TypeError("track needs TrackOptions (with duration_s), got "
+                        f"{type(options).__name__}")
+    o = options
+    parameters = o.resolve(calibration, method)
+    rig = make_rig(stage, counter, calibration, parameters, o)
+    run = _TrackRun(rig, o, DriftVelocity(o.velocity_window_s))
     halt = guarded(rig, run.body)
     return run.finish(halt)
 
@@ -136,17 +107,14 @@ def _model_intensity(loop) -> float:
 class _TrackRun:
     """The state of one :func:`track` run (its body runs inside :func:`~.rig.guarded`)."""
 
-    def __init__(self, rig: Rig, duration_s: float, lost_threshold: float, lost_iterations: int,
-                 max_refocus: int, refocus_iterations: int, intensity_window: int,
-                 drift: DriftVelocity, bounding_box_um: float, max_rate_cps: float, clock,
-                 on_iteration) -> None:
-        self.rig, self.duration_s = rig, duration_s
-        self.lost_threshold, self.lost_iterations = lost_threshold, lost_iterations
-        self.max_refocus, self.refocus_iterations = max_refocus, refocus_iterations
-        self.window: deque[float] = deque(maxlen=intensity_window)
+    def __init__(self, rig: Rig, options: TrackOptions, drift: DriftVelocity) -> None:
+        self.rig, self.options, self.duration_s = rig, options, options.duration_s
+        self.lost_threshold, self.lost_iterations = (options.lost_threshold,
+                                                     options.lost_iterations)
+        self.max_refocus = options.max_refocus
+        self.window: deque[float] = deque(maxlen=options.intensity_window)
         self.drift = drift
-        self.box_um, self.max_rate_cps, self.clock = bounding_box_um, max_rate_cps, clock
-        self.on_iteration = on_iteration
+        self.on_iteration = options.on_row
         self.zone = TargetZone(rig.params.eps)
         self.t0 = rig.now()
         self.iteration, self.refocus_count = 0, 0
@@ -276,10 +244,8 @@ class _TrackRun:
         params = rig.params
         if params.info.tracks:
             params = params.with_method(DEFAULT_METHOD, rig.calibration)
-        outcome = focus(rig.safe, rig.counter, rig.calibration, parameters=params,
-                        max_iterations=self.refocus_iterations, bounding_box_um=self.box_um,
-                        max_rate_cps=self.max_rate_cps, should_stop=rig.should_stop,
-                        settle_timeout_s=rig.settle_timeout_s, clock=self.clock)
+        outcome = focus(rig.safe, rig.counter, rig.calibration, params,
+                        self.options.focus_options())
         return self._after_focus(outcome)
 
     def _after_focus(self, outcome) -> bool:
@@ -341,14 +307,19 @@ class _TrackRun:
 
 # -- tracking beside the user's own measurement ------------------------------------------------
 
-def refocus(stage: Stage, counter: Counter, calibration: Calibration, *,
-            method: str = DEFAULT_METHOD, max_iterations: int = 30, **focus_options):
+#: The budget of a :func:`refocus` (iterations of the paper's six-point step).
+REFOCUS_ITERATIONS = 30
+
+
+def refocus(stage: Stage, counter: Counter, calibration: Calibration,
+            method: str | RunParameters = DEFAULT_METHOD, options: FocusOptions | None = None):
     """Focus again on the emitter near the stage's target, e.g. between two points of a user's
     own measurement; return the :class:`~.outcome.FocusOutcome` (the stage is left at the
-    focus, after :func:`~.focus.focus`'s final check). ``focus_options`` go to
-    :func:`~.focus.focus` (``clock``, ``bounding_box_um``, ``should_stop``, ...)."""
-    return focus(stage, counter, calibration, method=method, max_iterations=max_iterations,
-                 **focus_options)
+    focus, after :func:`~.focus.focus`'s final check). ``options``: the focus's (default:
+    :class:`~.options.FocusOptions` with a budget of :data:`REFOCUS_ITERATIONS`)."""
+    if options is None:
+        options = FocusOptions(max_iterations=REFOCUS_ITERATIONS)
+    return focus(stage, counter, calibration, method, options)
 
 
 class KeepFocused:
@@ -361,28 +332,33 @@ class KeepFocused:
     is paused meanwhile (check runs in the user's loop, between its points, and returns once
     the stage is back on the emitter), so the counter is never shared::
 
-        with KeepFocused(stage, counter, cal, every_s=10, below=0.8, clock=clock) as keep:
+        with KeepFocused(stage, counter, cal, every_s=10, below=0.8,
+                         options=FocusOptions(clock=clock)) as keep:
             for f in frequencies:
                 rate = counter.rate_cps(dwell)        # the user's own point
                 keep.check(rate)
 
+    ``options``: each re-focus's :class:`~.options.FocusOptions` (default: a budget of
+    :data:`REFOCUS_ITERATIONS`; its ``clock`` is the one ``every_s`` is measured on).
     ``on_refocus(outcome)`` is called after each re-focus; ``refocus_first`` focuses on entry.
     ``refocuses`` counts them and ``outcomes`` keeps the last ``keep_outcomes``.
     """
 
     def __init__(self, stage: Stage, counter: Counter, calibration: Calibration, *,
-                 every_s: float | None = 30.0, below: float | None = 0.8, clock=None,
-                 method: str = DEFAULT_METHOD, refocus_first: bool = True,
-                 on_refocus: Callable[[object], object] | None = None, keep_outcomes: int = 20,
-                 **focus_options) -> None:
+                 every_s: float | None = 30.0, below: float | None = 0.8,
+                 method: str | RunParameters = DEFAULT_METHOD,
+                 options: FocusOptions | None = None, refocus_first: bool = True,
+                 on_refocus: Callable[[object], object] | None = None,
+                 keep_outcomes: int = 20) -> None:
         if every_s is not None and not every_s > 0:
             raise ValueError(f"every_s must be > 0 s or None, got {every_s!r}")
         if below is not None and not 0 < below < 1:
             raise ValueError(f"below must be in (0, 1) or None, got {below!r}")
         self.stage, self.counter, self.calibration = stage, counter, calibration
-        self.every_s, self.below, self.clock = every_s, below, clock
+        self.options = (FocusOptions(max_iterations=REFOCUS_ITERATIONS) if options is None
+                        else options)
+        self.every_s, self.below, self.clock = every_s, below, self.options.clock
         self.method, self.refocus_first, self.on_refocus = method, refocus_first, on_refocus
-        self.focus_options = focus_options
         self.refocuses = 0
         self.outcomes: deque = deque(maxlen=int(keep_outcomes))
         self.reference_cps: float | None = None
@@ -395,8 +371,8 @@ class KeepFocused:
 
     def refocus(self):
         """Re-focus now; return the FocusOutcome."""
-        outcome = refocus(self.stage, self.counter, self.calibration, method=self.method,
-                          clock=self.clock, **self.focus_options)
+        outcome = refocus(self.stage, self.counter, self.calibration, self.method,
+                          self.options)
         self.refocuses += 1
         self.outcomes.append(outcome)
         self._last = self._now()

@@ -41,6 +41,7 @@ from ..hardware import (
     check_addresses,
     open_hardware,
 )
+from ..loops.options import AutoCalibrationOptions
 from ..loops.safety import SafeStage
 from ..sim.optics import DEFAULT_PSF, psf_names
 from ..sim.scenarios import make_scenario, scenario_calibration, scenario_names
@@ -284,8 +285,8 @@ class FindProcedure(Procedure):
         box = SafeStage(self.hardware.stage, box_lower_um=self._start_um - half,
                         box_upper_um=self._start_um + half, max_step_um=2 * half * 3**0.5)
         guess = self.calibration().sigma_um
-        result = autocalibrate_detailed(box, self.hardware.counter, dwell_s=float(self.dwell),
-                                        sigma_guess_um=guess, should_stop=self.should_stop)
+        result = autocalibrate_detailed(box, self.hardware.counter, AutoCalibrationOptions(
+            dwell_s=float(self.dwell), sigma_guess_um=guess, should_stop=self.should_stop))
         self.auto_result = result
         self.auto_calibration = result.calibration
         self.auto_snr = float(result.snr)

@@ -9,6 +9,7 @@ from pymeasure.experiment import BooleanParameter, FloatParameter, IntegerParame
 
 from ..loops import columns as C
 from ..loops.focus import focus
+from ..loops.options import FocusOptions
 from ..loops.safety import SafeStage
 from .base import FindProcedure, fmt_um
 from .validation import ParameterError, check_text
@@ -97,13 +98,11 @@ class FocusProcedure(FindProcedure):
             self.emit("progress", float(min(100.0, 100.0 * row[C.ITERATION] / total)))
 
         outcome = focus(self.hardware.stage, self.hardware.counter, self.calibration(),
-                        parameters=self.run_parameters(), max_iterations=total,
-                        bounding_box_um=float(self.box_half_size),
-                        max_rate_cps=float(self.max_rate),
-                        zone_window=int(self.zone_window),
-                        stop_when_focused=bool(self.stop_when_focused),
-                        should_stop=self.should_stop, on_iteration=on_iteration,
-                        clock=self.clock())
+                        self.run_parameters(), FocusOptions(
+            max_iterations=total, bounding_box_um=float(self.box_half_size),
+            max_rate_cps=float(self.max_rate), zone_window=int(self.zone_window),
+            stop_when_focused=bool(self.stop_when_focused), should_stop=self.should_stop,
+            on_row=on_iteration, clock=self.clock()))
         self.outcome = outcome
         self._safe_um = np.asarray(outcome.final_um, dtype=float)
         self.emit("results", summary_row(outcome))

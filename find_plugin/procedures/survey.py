@@ -38,14 +38,15 @@ from ..core import Calibration
 from ..core.survey.scan import scan_cost
 from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
-from ..loops.discover import (
+from ..loops.discover import discover
+from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
+from ..loops.options import (
     DEFAULT_DWELL_S,
     DEFAULT_PIXEL_UM,
+    DiscoverOptions,
     RegionError,
     check_region,
-    discover,
 )
-from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
 from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
 from .base import SCENARIOS, FindProcedure
 from .resume_check import ResumeMismatch, check_resumable
@@ -356,13 +357,14 @@ class SurveyProcedure(FindProcedure):
             self.map_path.name.replace("_map.npz", "_candidates.csv"))
         z = float(self.scan_z)
         found = discover(self.hardware.stage, self.hardware.counter, self.calibration(),
-                         self.region_um, z_um=None if z < 0 else z,
-                         pixel_um=(float(self.scan_pixel_x), float(self.scan_pixel_y)),
-                         dwell_s=float(self.scan_dwell), map_path=self.map_path,
-                         candidates_path=self.candidates_path,
-                         transit_step_um=float(self.transit_step),
-                         max_rate_cps=float(self.max_rate), should_stop=self.should_stop,
-                         clock=self.clock())
+                         DiscoverOptions(
+                             region_um=self.region_um, z_um=None if z < 0 else z,
+                             pixel_um=(float(self.scan_pixel_x), float(self.scan_pixel_y)),
+                             dwell_s=float(self.scan_dwell), map_path=self.map_path,
+                             candidates_path=self.candidates_path,
+                             transit_step_um=float(self.transit_step),
+                             max_rate_cps=float(self.max_rate), should_stop=self.should_stop,
+                             clock=self.clock()))
         self.discovery = found
         self.coarse_scan = found.summary()
         log.info("SurveyProcedure: %s", found.summary())

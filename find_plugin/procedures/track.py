@@ -20,6 +20,7 @@ from pymeasure.experiment import (
 
 from ..core.methods import DEFAULT_TRACKING_METHOD, method_names
 from ..loops import columns as C
+from ..loops.options import TrackOptions
 from ..loops.outcome import Status
 from ..loops.track import track
 from .base import SCENARIOS, FindProcedure
@@ -78,15 +79,12 @@ class TrackProcedure(FindProcedure):
                 self.emit("progress", float(min(100.0, 100.0 * row[C.ELAPSED] / duration)))
 
         outcome = track(self.hardware.stage, self.hardware.counter, self.calibration(),
-                        duration, parameters=self.run_parameters(),
-                        bounding_box_um=float(self.box_half_size),
-                        max_rate_cps=float(self.max_rate),
-                        lost_threshold=float(self.lost_threshold),
-                        lost_iterations=int(self.lost_iterations),
-                        max_refocus=int(self.max_refocus),
-                        velocity_window_s=float(self.velocity_window),
-                        should_stop=self.should_stop, on_iteration=on_iteration,
-                        clock=self.clock())
+                        self.run_parameters(), TrackOptions(
+            duration_s=duration, bounding_box_um=float(self.box_half_size),
+            max_rate_cps=float(self.max_rate), lost_threshold=float(self.lost_threshold),
+            lost_iterations=int(self.lost_iterations), max_refocus=int(self.max_refocus),
+            velocity_window_s=float(self.velocity_window), should_stop=self.should_stop,
+            on_row=on_iteration, clock=self.clock()))
         self.outcome = outcome
         x, y, z = (float(v) for v in outcome.final_um)
         vx, vy, vz = (float(v) for v in np.asarray(outcome.drift_um_per_s))
