@@ -178,57 +178,71 @@ def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
 
 def _parse_records(records, limits_um, label: str) -> list[EmitterTarget]:
     """Parse the records (an iterator: the list is streamed, read once)."""
-    lower = upper = None
-    if limits_um is not None:
-        lower = np.asarray(limits_um[0], dtype=float).reshape(3)
-        upper = np.asarray(limits_um[1], dtype=float).reshape(3)
     first = next(records, None)
     if first is None:
         raise EmitterListError(label, 0, "header", "empty file (expected name,x_um,y_um,z_um)")
     header_line, header = first
+    rows = _Rows(label, header, _column_index(label, header_line, header), limits_um)
+    targets = [rows.target(line, row) for line, row in records]
+    if not targets:
+        raise EmitterListError(label, 0, "rows", "no emitters after the header")
+    return targets
+
+
+def _column_index(label: str, header_line: int, header: list[str]) -> dict[str, int]:
+    """The column of the name and of each axis (by any of its aliases), or EmitterListError."""
     keys = [h.strip().lower() for h in header]
     index: dict[str, int] = {}
     for field_name, aliases in [(_NAME_FIELD, (_NAME_FIELD,)), *_AXIS_FIELDS.items()]:
         found = [k for k in aliases if k in keys]
         if not found:
-            want = " or ".join(aliases)
-            shown = ",".join(header)[:200]
-            raise EmitterListError(label, header_line, want,
-                                   f"missing column (header is {shown!r})")
+            raise EmitterListError(label, header_line, " or ".join(aliases),
+                                   f"missing column (header is {','.join(header)[:200]!r})")
         index[field_name] = keys.index(found[0])
-    targets: list[EmitterTarget] = []
-    seen: dict[str, int] = {}
-    for line, row in records:
-        def cell(key: str, row=row, line=line) -> str:
-            i = index[key]
-            if i >= len(row) or not row[i].strip():
-                raise EmitterListError(label, line, header[index[key]].strip(), "empty value")
-            return row[i].strip()
+    return index
 
-        name = cell(_NAME_FIELD)
+
+class _Rows:
+    """Turns an emitter list's rows into targets: names unique, positions numbers inside the
+    travel ``limits_um`` ((lower, upper) µm per axis, or None)."""
+
+    def __init__(self, label: str, header: list[str], index: dict[str, int],
+                 limits_um) -> None:
+        self.label, self.header, self.index = label, header, index
+        self.lower = self.upper = None
+        if limits_um is not None:
+            self.lower = np.asarray(limits_um[0], dtype=float).reshape(3)
+            self.upper = np.asarray(limits_um[1], dtype=float).reshape(3)
+        self.seen: dict[str, int] = {}
+
+    def _cell(self, line: int, row: list[str], key: str) -> str:
+        i = self.index[key]
+        if i >= len(row) or not row[i].strip():
+            raise EmitterListError(self.label, line, self.header[i].strip(), "empty value")
+        return row[i].strip()
+
+    def target(self, line: int, row: list[str]) -> EmitterTarget:
+        name = self._cell(line, row, _NAME_FIELD)
         problem = _name_problem(name)
         if problem:
-            raise EmitterListError(label, line, "name", problem)
-        if name in seen:
-            raise EmitterListError(label, line, "name",
-                                   f"duplicate name {name!r} (first on line {seen[name]})")
-        values = []
-        for k, axis in enumerate("xyz"):
-            raw = cell(axis)
-            field_label = header[index[axis]].strip()
-            value = _number(raw[:100])
-            if isinstance(value, str):
-                raise EmitterListError(label, line, field_label, value)
-            if lower is not None and not lower[k] <= value <= upper[k]:
-                raise EmitterListError(
-                    label, line, field_label,
-                    f"{value:g} µm outside the travel [{lower[k]:g}, {upper[k]:g}] µm")
-            values.append(value)
-        seen[name] = line
-        targets.append(EmitterTarget(name, (values[0], values[1], values[2]), line))
-    if not targets:
-        raise EmitterListError(label, 0, "rows", "no emitters after the header")
-    return targets
+            raise EmitterListError(self.label, line, "name", problem)
+        if name in self.seen:
+            raise EmitterListError(self.label, line, "name",
+                                   f"duplicate name {name!r} (first on line {self.seen[name]})")
+        x, y, z = (self._coordinate(line, row, k, axis) for k, axis in enumerate("xyz"))
+        self.seen[name] = line
+        return EmitterTarget(name, (x, y, z), line)
+
+    def _coordinate(self, line: int, row: list[str], k: int, axis: str) -> float:
+        field_label = self.header[self.index[axis]].strip()
+        value = _number(self._cell(line, row, axis)[:100])
+        if isinstance(value, str):
+            raise EmitterListError(self.label, line, field_label, value)
+        if self.lower is not None and not self.lower[k] <= value <= self.upper[k]:
+            raise EmitterListError(
+                self.label, line, field_label,
+                f"{value:g} µm outside the travel [{self.lower[k]:g}, {self.upper[k]:g}] µm")
+        return value
 
 
 def write_emitter_list(path: str | Path, targets: list[EmitterTarget]) -> Path:

@@ -262,44 +262,63 @@ def _wait(worker: CheckedWorker, procedure: Procedure, progress: bool, stream: T
           first: Callable[[], object] | None = None) -> str | None:
     """Poll ``worker`` until it ends (progress bar, time limits, stop signals); return the name
     of the stop signal that interrupted the run, if any. ``first()`` is called at once."""
-    t0 = time.monotonic()
-    last_fraction, last_print = 0.0, 0.0
+    watch = _Watch(worker, progress, stream, timeout_s, stop_after_s)
     signal_name: str | None = None
     while worker.is_alive() or first is not None:
         try:
             if first is not None:
                 call, first = first, None
                 call()
-            try:
-                item = worker.monitor_queue.get(timeout=0.05)
-            except queue.Empty:
-                item = ("tick", None)
-            if item is None:
-                continue
-            topic, record = item
-            if topic == "progress":
-                last_fraction = float(record) / 100.0
-            elapsed = time.monotonic() - t0
-            if progress and elapsed - last_print >= 0.2:
-                stream.write("\r" + _bar(last_fraction) + f"  {elapsed:6.1f} s")
-                stream.flush()
-                last_print = elapsed
-            if timeout_s is not None and elapsed > timeout_s:
-                log.warning("headless run exceeded %s s; aborting", timeout_s)
-                worker.stop()
-            if stop_after_s is not None and elapsed > stop_after_s:
-                worker.stop()
+            watch.poll()
         except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM, SIGHUP: stop cleanly, keep waiting
             name = exc.args[0] if isinstance(exc, Interrupted) else "SIGINT"
             if signal_name is None:
-                stream.write(("\n" if progress else "") + f"{name}: stopping the run cleanly"
-                             " ...\n")
-                stream.flush()
+                watch.say(f"{name}: stopping the run cleanly ...")
             signal_name = signal_name or name
             worker.stop()
     worker.join(timeout=5.0)  # already finished: returns at once (never a bare join())
-    if progress:
-        done = procedure.status == Procedure.FINISHED
-        stream.write("\r" + _bar(1.0 if done else last_fraction) + "\n")
-        stream.flush()
+    watch.end(procedure.status == Procedure.FINISHED)
     return signal_name
+
+
+class _Watch:
+    """A running worker's progress bar (redrawn every 0.2 s) and time limits (s)."""
+
+    def __init__(self, worker: CheckedWorker, progress: bool, stream: TextIO,
+                 timeout_s: float | None, stop_after_s: float | None) -> None:
+        self.worker, self.progress, self.stream = worker, progress, stream
+        self.timeout_s, self.stop_after_s = timeout_s, stop_after_s
+        self.t0 = time.monotonic()
+        self.fraction, self.last_print = 0.0, 0.0
+
+    def poll(self) -> None:
+        """Take one message from the worker (waiting at most 50 ms), redraw, check the limits."""
+        try:
+            item = self.worker.monitor_queue.get(timeout=0.05)
+        except queue.Empty:
+            item = ("tick", None)
+        if item is None:
+            return
+        topic, record = item
+        if topic == "progress":
+            self.fraction = float(record) / 100.0
+        elapsed = time.monotonic() - self.t0
+        if self.progress and elapsed - self.last_print >= 0.2:
+            self.stream.write("\r" + _bar(self.fraction) + f"  {elapsed:6.1f} s")
+            self.stream.flush()
+            self.last_print = elapsed
+        if self.timeout_s is not None and elapsed > self.timeout_s:
+            log.warning("headless run exceeded %s s; aborting", self.timeout_s)
+            self.worker.stop()
+        if self.stop_after_s is not None and elapsed > self.stop_after_s:
+            self.worker.stop()
+
+    def say(self, text: str) -> None:
+        """Write one line (after the bar, on a line of its own)."""
+        self.stream.write(("\n" if self.progress else "") + text + "\n")
+        self.stream.flush()
+
+    def end(self, finished: bool) -> None:
+        if self.progress:
+            self.stream.write("\r" + _bar(1.0 if finished else self.fraction) + "\n")
+            self.stream.flush()

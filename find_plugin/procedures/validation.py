@@ -114,6 +114,17 @@ def check_text(name: str, label: str, value: object, max_length: int = 1000,
     return text
 
 
+def _boolean(name: str, parameter: Parameter, value: object) -> bool:
+    """``value`` as a bool: a bool, "true"/"false" or 0/1 (ParameterError otherwise)."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+        return value.strip().lower() == "true"
+    if isinstance(value, (int, float)) and value in (0, 1):
+        return bool(value)
+    raise ParameterError(name, parameter.name, value, "true or false")
+
+
 def validate_parameter(name: str, parameter: Parameter, value: object) -> object:
     """Return ``value`` converted for ``parameter`` (attribute ``name``); ParameterError naming
     the parameter and its allowed values (range and units) otherwise.
@@ -128,13 +139,7 @@ def validate_parameter(name: str, parameter: Parameter, value: object) -> object
             value.strip() == parameter.auto_text):
         return parameter.auto_value
     if isinstance(parameter, BooleanParameter):
-        if isinstance(value, (bool, np.bool_)):
-            return bool(value)
-        if isinstance(value, str) and value.strip().lower() in ("true", "false"):
-            return value.strip().lower() == "true"
-        if isinstance(value, (int, float)) and value in (0, 1):
-            return bool(value)
-        raise ParameterError(name, parameter.name, value, "true or false")
+        return _boolean(name, parameter, value)
     if isinstance(parameter, IntegerParameter):
         return _number(name, parameter, value, integer=True)
     if isinstance(parameter, FloatParameter):
