@@ -224,35 +224,15 @@ def field_scenario(
     if n < 1:
         raise ValueError(f"n_emitters must be >= 1, got {n_emitters!r}")
     lateral = np.asarray(region_um, dtype=float)
-    if lateral.shape != (2, 2) or np.any(lateral[:, 1] <= lateral[:, 0]):
-        raise ValueError(f"region_um must be ((x0, x1), (y0, y1)) with x0 < x1 and y0 < y1 µm, "
-                         f"got {region_um!r}")
-    if not z_spread_um >= 0:
-        raise ValueError(f"z_spread_um must be >= 0 µm, got {z_spread_um!r}")
-    region = np.vstack([lateral, [z_centre_um - z_spread_um, z_centre_um + z_spread_um]])
-    if np.any(region < TRAVEL_UM[0]) or np.any(region > TRAVEL_UM[1]):
-        raise ValueError(f"the field ({region.tolist()} µm) must lie inside the stage's travel "
-                         f"{TRAVEL_UM} µm")
+    region = _field_region(lateral, region_um, z_centre_um, z_spread_um)
     if not 0 <= close_pair_fraction <= 1:
         raise ValueError(f"close_pair_fraction must be in [0, 1], got {close_pair_fraction!r}")
     lo, hi = close_pair_sigmas
     if not 0 < lo <= hi:
         raise ValueError(f"close_pair_sigmas must be 0 < lo <= hi, got {close_pair_sigmas!r}")
-    if not (drift_nm_per_s >= 0 and random_walk_nm_per_sqrt_s >= 0):
-        raise ValueError("drift_nm_per_s and random_walk_nm_per_sqrt_s must be >= 0")
-    direction = np.asarray(drift_direction, dtype=float).reshape(-1)
-    norm = float(np.linalg.norm(direction)) if direction.shape == (3,) else 0.0
-    if drift_nm_per_s > 0 and not (norm > 0 and math.isfinite(norm)):
-        raise ValueError(f"drift_direction must be a non-zero (x, y, z), got {drift_direction!r}")
-    if "min_spacing_um" in spec_overrides:
-        raise ValueError("field_scenario places emitters without a minimum spacing "
-                         "(use random_field for that)")
-    spec = FieldSpec(reference_dwell_s=dwell_s, background_cps=background_cps,
-                     dark_cps=dark_cps, min_spacing_um=0.0)
-    for key in spec_overrides:
-        if key not in FieldSpec.__dataclass_fields__:
-            raise ValueError(f"unknown field_scenario option {key!r}")
-    spec = replace(spec, **spec_overrides)
+    direction, norm = _drift_direction(drift_nm_per_s, random_walk_nm_per_sqrt_s,
+                                       drift_direction)
+    spec = _field_spec(dwell_s, background_cps, dark_cps, spec_overrides)
     sigma = np.asarray(spec.sigma_um, dtype=float)
 
     pos_seq, photo_seq, coarse_seq, drift_seq = np.random.SeedSequence(seed).spawn(4)
@@ -295,6 +275,48 @@ def field_scenario(
         name=name, seed=seed, sample=sample, emitters=emitters, start_um=coarse[0].copy(),
         dwell_s=dwell_s, description=description, target_snr=sample.in_focus_snr(dwell_s, 0),
         coarse_positions_um=coarse, close_pairs=pairs, region_um=region)
+
+
+def _field_region(lateral: np.ndarray, region_um, z_centre_um: float,
+                  z_spread_um: float) -> np.ndarray:
+    """The field's (3, 2) box (µm), checked inside the stage's travel."""
+    if lateral.shape != (2, 2) or np.any(lateral[:, 1] <= lateral[:, 0]):
+        raise ValueError(f"region_um must be ((x0, x1), (y0, y1)) with x0 < x1 and y0 < y1 µm, "
+                         f"got {region_um!r}")
+    if not z_spread_um >= 0:
+        raise ValueError(f"z_spread_um must be >= 0 µm, got {z_spread_um!r}")
+    region = np.vstack([lateral, [z_centre_um - z_spread_um, z_centre_um + z_spread_um]])
+    if np.any(region < TRAVEL_UM[0]) or np.any(region > TRAVEL_UM[1]):
+        raise ValueError(f"the field ({region.tolist()} µm) must lie inside the stage's travel "
+                         f"{TRAVEL_UM} µm")
+    return region
+
+
+def _drift_direction(drift_nm_per_s: float, random_walk_nm_per_sqrt_s: float,
+                     drift_direction) -> tuple[np.ndarray, float]:
+    """The drift's direction and its norm, checked (a direction is needed only for a drift)."""
+    if not (drift_nm_per_s >= 0 and random_walk_nm_per_sqrt_s >= 0):
+        raise ValueError("drift_nm_per_s and random_walk_nm_per_sqrt_s must be >= 0")
+    direction = np.asarray(drift_direction, dtype=float).reshape(-1)
+    norm = float(np.linalg.norm(direction)) if direction.shape == (3,) else 0.0
+    if drift_nm_per_s > 0 and not (norm > 0 and math.isfinite(norm)):
+        raise ValueError(f"drift_direction must be a non-zero (x, y, z), got {drift_direction!r}")
+    return direction, norm
+
+
+def _field_spec(dwell_s: float, background_cps: float, dark_cps: float,
+                overrides: dict) -> FieldSpec:
+    """The field's photophysics: the defaults at this dwell and background, then
+    ``overrides`` (FieldSpec fields; no minimum spacing in a Poisson field)."""
+    if "min_spacing_um" in overrides:
+        raise ValueError("field_scenario places emitters without a minimum spacing "
+                         "(use random_field for that)")
+    for key in overrides:
+        if key not in FieldSpec.__dataclass_fields__:
+            raise ValueError(f"unknown field_scenario option {key!r}")
+    spec = FieldSpec(reference_dwell_s=dwell_s, background_cps=background_cps,
+                     dark_cps=dark_cps, min_spacing_um=0.0)
+    return replace(spec, **overrides)
 
 
 def _field(seed: int) -> Scenario:
