@@ -32,9 +32,10 @@ class SurveyCsv:
 
     A new file gets ``metadata`` as '#' lines (``key: value``; a ``scan_time_s`` value is
     written as the :data:`~.columns.META_SCAN_TIME` line the report reads) and the column line;
-    an existing file (a resume) must have the same column line, or the one written before
-    issue 16 (:data:`~.columns.PREVIOUS_SURVEY_COLUMNS`: its rows are then appended in that
-    file's own layout, the moment focused under its "Focus time (s)"), and is appended to,
+    an existing file (a resume) must have the same column line, or that of the files written
+    before the focusing's duration was recorded apart from its moment
+    (:data:`~.columns.PREVIOUS_SURVEY_COLUMNS`: its rows are then appended in that file's own
+    layout, the moment focused under its "Focus time (s)"), and is appended to,
     after the fragment of a row a crash cut short (if any) is removed. A missing key is written
     as ``nan``.
     """
@@ -43,31 +44,40 @@ class SurveyCsv:
                  metadata: Mapping[str, Any] | None = None) -> None:
         self.path = Path(path)
         self.columns = list(columns)
-        header = ",".join(self.columns)
         if self.path.exists() and self.path.stat().st_size:
-            lines = [ln for ln in self.path.read_text(encoding="utf-8").splitlines()
-                     if not ln.startswith("#")]
-            if (self.columns == C.SURVEY_COLUMNS and lines
-                    and lines[0] == ",".join(C.PREVIOUS_SURVEY_COLUMNS)):
-                self.columns, header = list(C.PREVIOUS_SURVEY_COLUMNS), lines[0]
-            if not lines or lines[0] != header:
-                older = bool(lines) and C.NAME in lines[0].split(",")
-                raise ValueError(
-                    f"{self.path}: not a survey CSV with the columns {header!r}" + (
-                        " (its columns differ, e.g. written before t_focus was counted in "
-                        "measurements: write to a new file)" if older else ""))
-            data = self.path.read_bytes()
-            if not data.endswith(b"\n"):  # a row cut short by a crash: drop the fragment
-                with self.path.open("rb+") as fh:
-                    fh.truncate(data.rfind(b"\n") + 1)
-            return
+            self._resume()
+        else:
+            self._start(metadata or {})
+
+    def _resume(self) -> None:
+        """Check an existing file's column line (taking an older file's layout) and drop the
+        fragment of a row a crash cut short."""
+        header = ",".join(self.columns)
+        lines = [ln for ln in self.path.read_text(encoding="utf-8").splitlines()
+                 if not ln.startswith("#")]
+        if (self.columns == C.SURVEY_COLUMNS and lines
+                and lines[0] == ",".join(C.PREVIOUS_SURVEY_COLUMNS)):
+            self.columns, header = list(C.PREVIOUS_SURVEY_COLUMNS), lines[0]
+        if not lines or lines[0] != header:
+            older = bool(lines) and C.NAME in lines[0].split(",")
+            raise ValueError(
+                f"{self.path}: not a survey CSV with the columns {header!r}" + (
+                    " (its columns differ, e.g. written before t_focus was counted in "
+                    "measurements: write to a new file)" if older else ""))
+        data = self.path.read_bytes()
+        if not data.endswith(b"\n"):  # a row cut short by a crash: drop the fragment
+            with self.path.open("rb+") as fh:
+                fh.truncate(data.rfind(b"\n") + 1)
+
+    def _start(self, metadata: Mapping[str, Any]) -> None:
+        """Write a new file's '#' lines and column line."""
         out = ["#Survey (find_plugin.loops.survey)"]
-        for key, value in (metadata or {}).items():
+        for key, value in metadata.items():
             if key == "scan_time_s":
                 out.append(f"#\t{C.META_SCAN_TIME}: {float(value):.6g} s")
             else:
                 out.append(f"#\t{clean_text(key)}: {clean_text(value)}")
-        out += ["#Data:", header]
+        out += ["#Data:", ",".join(self.columns)]
         self.path.write_text("\n".join(out) + "\n", encoding="utf-8")
 
     def write(self, row: Mapping[str, Any]) -> None:
