@@ -185,8 +185,14 @@ def _chunks(seeds: list[int], k: int) -> list[list[int]]:
 def plan(quick: bool, seed: int) -> tuple[list, dict]:
     """Return the tasks and the layout of the tables (what each task key means)."""
     div = 10 if quick else 1
+    jobs, layout = _main_jobs(div, seed, 40 if quick else 300)
+    return jobs + _settle_jobs(div, seed) + _refocus_jobs(div, seed), layout
+
+
+def _main_jobs(div: int, seed: int, n_tune: int) -> tuple[list, dict]:
+    """The main table: every condition and start set, the default and FiND-6 (each run ends
+    at its own checked claim), the tuned raster and Qudi's defaults."""
     jobs, layout = [], {}
-    n_tune = 40 if quick else 300
     for ci, c in enumerate(conditions()):
         n_runs = (200 if c.budget <= 120 else 100) // div
         raster = tuned_raster(c, seed + ci, n_tune)
@@ -196,13 +202,19 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
                      for j in range(n_runs)]
             for method in (DEFAULT_METHOD, "paper"):
                 key = ("main", ci, start_set, method)
-                for chunk in _chunks(seeds, 2):  # each run ends at its own (checked) claim
+                for chunk in _chunks(seeds, 2):
                     jobs.append(("focus", key, (method, c, start_set, chunk, TYPICAL_TAU_S,
                                                 True, None)))
             for name, cfg in (("raster + fit (tuned)", raster),
                               ("raster + fit (Qudi defaults)", QUDI_DEFAULTS)):
                 key = ("main", ci, start_set, name)
                 jobs.append(("raster", key, (cfg, c, start_set, seeds, TYPICAL_TAU_S)))
+    return jobs, layout
+
+
+def _settle_jobs(div: int, seed: int) -> list:
+    """The settle table: SNR 5 and 20 at each settle time constant."""
+    jobs = []
     for ci, c in enumerate(conditions()):
         if c.label not in ("SNR 5", "SNR 20"):
             continue
@@ -211,6 +223,13 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
             for method in (DEFAULT_METHOD, "paper"):
                 jobs.append(("focus", ("settle", ci, tau, method),
                              (method, c, "60 %", seeds, tau, True, None)))
+    return jobs
+
+
+def _refocus_jobs(div: int, seed: int) -> list:
+    """One refocus of a 100 kcps emitter: the default (careful) at three dwells, Qudi's
+    raster at its 20 ms."""
+    jobs = []
     for dwell in (0.5e-3, 1e-3, 2e-3):
         c = photon_condition(100e3 * dwell, 200, dwell)
         seeds = [seed * 6151 + j for j in range(300 // div)]
@@ -223,7 +242,7 @@ def plan(quick: bool, seed: int) -> tuple[list, dict]:
     jobs.append(("raster", ("qudi", 20e-3, "Qudi defaults"),
                  (QUDI_DEFAULTS, c, "U[0.5, 2]", [seed * 6151 + j for j in range(100 // div)],
                   TYPICAL_TAU_S)))
-    return jobs, layout
+    return jobs
 
 
 def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
@@ -255,9 +274,14 @@ def _cost(task: tuple) -> float:
 
 
 def _tables(results: dict, layout: dict, seed: int, quick: bool) -> dict:
-    conds = conditions()
+    return dict(seed=seed, quick=quick, default_method=DEFAULT_METHOD,
+                settle_tau_s=TYPICAL_TAU_S, conditions=_main_table(results, layout, seed, quick),
+                settle=_settle_table(results), qudi=_refocus_table(results))
+
+
+def _main_table(results: dict, layout: dict, seed: int, quick: bool) -> list[dict]:
     main = []
-    for ci, c in enumerate(conds):
+    for ci, c in enumerate(conditions()):
         k_cr = crb_measurements(photons=c.photons, background=c.background)
         entry = dict(condition=c.label, snr=round(c.snr, 3), photons=c.photons,
                      background=c.background, dwell_s=c.dwell_s, budget=c.budget,
@@ -271,14 +295,22 @@ def _tables(results: dict, layout: dict, seed: int, quick: bool) -> dict:
                 row = summarise(runs, budget) if runs else {}
                 entry["rows"].append(dict(start=start_set, method=method, **row))
         main.append(entry)
+    return main
+
+
+def _settle_table(results: dict) -> list[dict]:
     settle = []
-    for ci, c in enumerate(conds):
+    for ci, c in enumerate(conditions()):
         for tau in SETTLE_TAUS_S:
             for method in (DEFAULT_METHOD, "paper"):
                 runs = results.get(("settle", ci, tau, method))
                 if runs:
                     settle.append(dict(condition=c.label, tau_ms=tau * 1e3, method=method,
                                        **summarise(runs, c.budget)))
+    return settle
+
+
+def _refocus_table(results: dict) -> list[dict]:
     qudi = []
     for key, runs in sorted((k, v) for k, v in results.items() if k[0] == "qudi"):
         _, dwell, method = key
@@ -290,8 +322,7 @@ def _tables(results: dict, layout: dict, seed: int, quick: bool) -> dict:
                                                                         len(runs))),
                          median_s=round(float(np.median(secs)), 4),
                          p95_s=round(float(np.quantile(secs, 0.95)), 4)))
-    return dict(seed=seed, quick=quick, default_method=DEFAULT_METHOD,
-                settle_tau_s=TYPICAL_TAU_S, conditions=main, settle=settle, qudi=qudi)
+    return qudi
 
 
 # -- report ----------------------------------------------------------------------------------
