@@ -181,7 +181,8 @@ def test_readme_python_block_runs(tmp_path, index):
 
 def test_the_api_example_opens_focuses_and_reads_the_outcome(tmp_path):
     api = next(b for b in blocks("python") if "open_hardware()" in b)
-    assert "loops import focus" in api and "outcome" in api and len(api.splitlines()) <= 14
+    assert "loops import FocusOptions, focus" in api and "FocusOptions(clock=hw.clock)" in api
+    assert "outcome" in api and len(api.splitlines()) <= 14
     script = tmp_path / "api.py"
     script.write_text(api, encoding="utf-8")
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
