@@ -13,6 +13,7 @@ import pytest
 
 import find_plugin.sim.scenarios as scenarios
 from find_plugin.bench import survey as bench
+from find_plugin.bench import survey_score as score
 from find_plugin.hardware import open_hardware
 
 
@@ -34,12 +35,12 @@ def test_a_focus_is_scored_in_the_zone_of_where_the_emitter_is_then():
         for k, emitter in enumerate(scenario.emitters):
             here = scope.true_emitter_position_um(k, 10.0)
             sigma = np.asarray(emitter.sigma_um)
-            assert bench._in_zone(scope, k, 10.0, here)
-            assert bench._zones_of(scope, 10.0, here) == [k]
-            assert not bench._in_zone(scope, k, 10.0, here + sigma * [0.5, 0.0, 0.0])
-            assert not bench._in_zone(scope, k, 1210.0, here)  # 6 µm of drift later
-            assert not bench._in_zone(scope, k, 10.0, np.full(3, np.nan))
-            assert not bench._in_zone(scope, k, float("nan"), here)
+            assert score.in_zone(scope, k, 10.0, here)
+            assert score.zones_of(scope, 10.0, here) == [k]
+            assert not score.in_zone(scope, k, 10.0, here + sigma * [0.5, 0.0, 0.0])
+            assert not score.in_zone(scope, k, 1210.0, here)  # 6 µm of drift later
+            assert not score.in_zone(scope, k, 10.0, np.full(3, np.nan))
+            assert not score.in_zone(scope, k, float("nan"), here)
     finally:
         hw.close()
 
@@ -50,8 +51,8 @@ def test_only_emitters_without_a_close_neighbour_count_as_isolated():
     field = SimpleNamespace(emitters=[SimpleNamespace(position_um=np.array(p), sigma_um=sigma)
                                       for p in at])
     # 0.5 sigma apart (a pair), then 2.5 sigma apart (separable)
-    assert bench.isolated(field).tolist() == [False, False, True, True]
-    assert bench.isolated(field, min_sigmas=3.0).tolist() == [False, False, False, False]
+    assert score.isolated(field).tolist() == [False, False, True, True]
+    assert score.isolated(field, min_sigmas=3.0).tolist() == [False, False, False, False]
 
 
 def test_the_user_calibration_is_off_by_at_most_ten_percent_and_seeded():
