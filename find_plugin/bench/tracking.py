@@ -214,16 +214,49 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
     n_seeds = runs or (2 if quick else 8)
     duration = duration or (10.0 if quick else 30.0)
     speeds = QUICK_SPEEDS_NM_PER_S if quick else SPEEDS_NM_PER_S
+    cells = _cells(duration)
+    results = _run_tasks(_tasks(methods, speeds, cells, seed, n_seeds, duration), jobs)
+    rows, limits = _speed_rows(results, methods, speeds)
+    extended = [{"condition": name, "method": method,
+                 **_summary(results[(method, name, HEADLINE_NM_PER_S)])}
+                for name in cells for method in methods]
+    dts = [r["row_dt_s"] for r in results[("kalman", "speed", HEADLINE_NM_PER_S)]] if (
+        "kalman" in methods) else [0.026]
+    dt = float(np.nanmean(dts))
+    know_delta, bound, long_run, bound_blink = _bounds(dt, duration)
+    return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
+            "methods": list(methods), "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR,
+            "speeds": list(speeds), "rows": rows, "limits": limits, "extended": extended,
+            "measurement_dt_s": round(dt, 5), "delta": round(know_delta, 3),
+            "bound_nm": [round(float(b), 2) for b in bound],
+            "bound_long_run_nm": [round(float(b), 2) for b in long_run],
+            "bound_blinking_nm": [round(float(b), 2) for b in bound_blink],
+            "vs_bound": _vs_bound(rows, methods, bound, long_run),
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _tasks(methods, speeds, cells: dict, seed: int, n_seeds: int, duration: float) -> list:
+    """The speed sweep's runs (each at most MAX_TRAVEL_UM of drift), then the extended
+    cells' at the headline speed."""
     tasks = [((m, "speed", v), m, v, seed * 1009 + k, min(duration, MAX_TRAVEL_UM / (v * 1e-3)),
               {}) for m in methods for v in speeds for k in range(n_seeds)]
-    cells = _cells(duration)
     tasks += [((m, name, HEADLINE_NM_PER_S), m, HEADLINE_NM_PER_S, seed * 1013 + k, duration, kw)
               for name, kw in cells.items() for m in methods for k in range(n_seeds)]
+    return tasks
+
+
+def _run_tasks(tasks: list, jobs: int) -> dict[tuple, list[dict]]:
     results: dict[tuple, list[dict]] = {}
     with ProcessPoolExecutor(max_workers=max(1, int(jobs))) as pool:
         for key, res in pool.map(_task, tasks):
             results.setdefault(key, []).append(res)
-    rows, limits, extended = [], [], []
+    return results
+
+
+def _speed_rows(results: dict, methods, speeds) -> tuple[list[dict], list[dict]]:
+    """The sweep's rows, and per method the drift speed at which the mean intensity falls
+    below INTENSITY_LIMIT."""
+    rows, limits = [], []
     for method in methods:
         means = []
         for v in speeds:
@@ -234,42 +267,36 @@ def run_benchmark(quick: bool = False, seed: int = 1, jobs: int = 2,
         text = (f"> {speeds[-1]:g}" if math.isinf(limit) else
                 f"< {speeds[0]:g}" if means[0] < INTENSITY_LIMIT else round(limit, 1))
         limits.append({"method": method, "drift at mean intensity 0.9 (nm/s)": text})
-    for name in cells:
-        for method in methods:
-            extended.append({"condition": name, "method": method,
-                             **_summary(results[(method, name, HEADLINE_NM_PER_S)])})
-    dts = [r["row_dt_s"] for r in results[("kalman", "speed", HEADLINE_NM_PER_S)]] if (
-        "kalman" in methods) else [0.026]
-    dt = float(np.nanmean(dts))
-    know_delta = float(information_radius(Knowledge(photons=PEAK_CPS * dwell_for_snr(),
-                                                    background=(BACKGROUND_CPS + DARK_CPS)
-                                                    * dwell_for_snr())))
-    bound_kw = {"photons": PEAK_CPS * dwell_for_snr(),
-                "background": (BACKGROUND_CPS + DARK_CPS) * dwell_for_snr()}
-    # the bound of runs of this length (the velocity learnt as they go), and the long run's
+    return rows, limits
+
+
+def _bounds(dt: float, duration: float):
+    """The sample radius and the tracking bounds (nm per axis): runs of this length (the
+    velocity learnt as they go), the long run's, and runs of this length blinking 40 % dark."""
+    photons = PEAK_CPS * dwell_for_snr()
+    background = (BACKGROUND_CPS + DARK_CPS) * dwell_for_snr()
+    know_delta = float(information_radius(Knowledge(photons=photons, background=background)))
+    kw = {"photons": photons, "background": background}
     bound = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta,
-                              duration_s=duration, **bound_kw)
-    long_run = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta, **bound_kw)
+                              duration_s=duration, **kw)
+    long_run = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta, **kw)
     bound_blink = tracking_bound_nm(PAPER_SIGMA_UM, WALK_NM_PER_SQRT_S, dt, know_delta,
-                                    on_fraction=0.6, duration_s=duration, **bound_kw)
-    vs_bound = []
+                                    on_fraction=0.6, duration_s=duration, **kw)
+    return know_delta, bound, long_run, bound_blink
+
+
+def _vs_bound(rows: list[dict], methods, bound, long_run) -> list[dict]:
+    """Each method's RMS at the headline speed over the bounds."""
+    out = []
     for method in methods:
         r = next(x for x in rows if x["method"] == method
                  and x["drift (nm/s)"] == HEADLINE_NM_PER_S)
         rms = [r["RMS x (nm)"], r["RMS y (nm)"], r["RMS z (nm)"]]
-        vs_bound.append({"method": method, **{f"RMS {a} / bound": round(v / b, 2)
-                                              for a, v, b in zip("xyz", rms, bound,
-                                                                 strict=True)},
-                         **{f"RMS {a} / long-run bound": round(v / b, 2)
-                            for a, v, b in zip("xyz", rms, long_run, strict=True)}})
-    return {"seed": seed, "quick": quick, "duration_s": duration, "seeds": n_seeds,
-            "methods": list(methods), "dwell_s": round(dwell_for_snr(), 6), "snr": TARGET_SNR,
-            "speeds": list(speeds), "rows": rows, "limits": limits, "extended": extended,
-            "measurement_dt_s": round(dt, 5), "delta": round(know_delta, 3),
-            "bound_nm": [round(float(b), 2) for b in bound],
-            "bound_long_run_nm": [round(float(b), 2) for b in long_run],
-            "bound_blinking_nm": [round(float(b), 2) for b in bound_blink],
-            "vs_bound": vs_bound, "wall_s": round(time.perf_counter() - t0, 1)}
+        out.append({"method": method, **{f"RMS {a} / bound": round(v / b, 2)
+                                         for a, v, b in zip("xyz", rms, bound, strict=True)},
+                    **{f"RMS {a} / long-run bound": round(v / b, 2)
+                       for a, v, b in zip("xyz", rms, long_run, strict=True)}})
+    return out
 
 
 def report_markdown(out: dict, command: str) -> str:
