@@ -208,11 +208,8 @@ def summarise(results: list[dict], budget: int) -> dict:
     n = len(results)
     ok = np.array([r["claimed"] and r["intensity"] >= SUCCESS_LEVEL for r in results])
     false = np.array([r["claimed"] and r["intensity"] < SUCCESS_LEVEL for r in results])
-    m = np.array([r["measurements"] if s else math.inf for r, s in zip(results, ok, strict=True)])
-    t = np.array([r["seconds"] if s else math.inf for r, s in zip(results, ok, strict=True)])
-    q = int(math.ceil(0.95 * n)) - 1
-    fix95 = np.sort(m)[q] if n else math.inf
-    s95 = np.sort(t)[q] if n else math.inf
+    fix95 = _q95_of_successes(results, ok, "measurements")
+    s95 = _q95_of_successes(results, ok, "seconds")
     lo, hi = wilson(int(false.sum()), n)
     return {"n": n, "success": round(float(ok.mean()), 3),
             "false focused": round(float(false.mean()), 3),
@@ -222,6 +219,14 @@ def summarise(results: list[dict], budget: int) -> dict:
             "median measurements": int(np.median([r["measurements"] for r in results])),
             "fallback": round(float(np.mean([r["fallback"] for r in results])), 3),
             "calibration failed": int(sum(r["calibration_failed"] for r in results))}
+
+
+def _q95_of_successes(results: list[dict], ok: np.ndarray, key: str) -> float:
+    """The 95 % quantile over all runs of ``key`` (inf for a run that did not succeed)."""
+    if not results:
+        return math.inf
+    values = np.sort([r[key] if s else math.inf for r, s in zip(results, ok, strict=True)])
+    return values[int(math.ceil(0.95 * len(results))) - 1]
 
 
 def run_benchmark(runs: int = 40, seed: int = 1, jobs: int = 2, cases=CASES,
