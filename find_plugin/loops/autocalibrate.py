@@ -156,7 +156,6 @@ def _scan_axis(stage: Stage, counter: Counter, centre: np.ndarray, i: int, width
                ) -> tuple[PoissonFit, np.ndarray, np.ndarray, int]:
     """Scan axis ``i`` through ``centre`` until the fit is settled (see the module docstring);
     return (fit, positions, rates, number of samples)."""
-    axis = AXES[i]
     lo, hi, _, _ = _limits(stage, i)
     start = float(centre[i])
     xs: list[float] = []
@@ -168,52 +167,84 @@ def _scan_axis(stage: Stage, counter: Counter, centre: np.ndarray, i: int, width
         if not b - a > 0:
             raise _limit_error(stage, i, mid - span * w, mid + span * w, mid, w, span)
         for x in np.linspace(a, b, int(points)):
-            if should_stop is not None and should_stop():
-                raise AutoCalibrationError("auto-calibration stopped", axis=axis)
-            p = centre.copy()
-            p[i] = x
-            _move(stage, p, opts["timeout"], should_stop)
             xs.append(float(x))
-            ys.append(float(counter.rate_cps(dwell)))
-        x_arr, y_arr = np.array(xs), np.array(ys)
-        fit = fit_poisson_gaussian(x_arr, y_arr, background, dwell)
-        c, s = fit.centre, fit.sigma
-        extent = x_arr.max() - x_arr.min()
-        found = (np.isfinite(c) and np.isfinite(s) and fit.amplitude > 0 and s > extent / 40
-                 and abs(c - start) <= span * max(guess, w, s))
-        if found and fit.detection < DETECTION_CHI2 and scan + 1 < opts["max_scans"]:
-            continue  # a weak signal: scan the same line again (the counts add up)
-        if not found or fit.detection < DETECTION_CHI2:
-            raise AutoCalibrationError(
-                f"no emitter found in the {axis} line scan (fit centre {c:.4g} µm, sigma "
-                f"{s:.4g} µm, amplitude {fit.amplitude:.4g} cps)", axis=axis, value=c)
-        left, right = (c - x_arr.min()) / s, (x_arr.max() - c) / s
-        tails = min(left, right) >= opts["tail"]
-        settled = abs(s / w - 1.0) <= opts["tolerance"] and s < 1.9 * extent
-        if tails and settled:
+            ys.append(_rate_at(stage, counter, centre, i, float(x), dwell, opts, should_stop))
+        fit = fit_poisson_gaussian(np.array(xs), np.array(ys), background, dwell)
+        done, mid, w = _next_scan(stage, i, (lo, hi), fit, np.array(xs), start, guess,
+                                  (mid, w), span, opts, last=scan + 1 >= opts["max_scans"])
+        if done:
             break
-        cut_lo = c - opts["tail"] * s < lo + 1e-9
-        cut_hi = c + opts["tail"] * s > hi - 1e-9
-        if settled and (left >= opts["tail"] or cut_lo) and (right >= opts["tail"] or cut_hi):
-            if min(left, right) >= opts["min_tail"]:
-                break  # as far as the limits allow
-            raise _limit_error(stage, i, c - opts["min_tail"] * s, c + opts["min_tail"] * s,
-                               c, s, opts["min_tail"])
-        mid, w = float(np.clip(c, lo, hi)), float(s)
     assert fit is not None
-    x_arr = np.array(xs)
-    left, right = (fit.centre - x_arr.min()) / fit.sigma, (x_arr.max() - fit.centre) / fit.sigma
-    if min(left, right) < opts["min_tail"]:
-        need = opts["min_tail"] * fit.sigma
-        if fit.centre - need < lo or fit.centre + need > hi:
-            raise _limit_error(stage, i, fit.centre - need, fit.centre + need, fit.centre,
-                               fit.sigma, opts["min_tail"])
+    _check_tails(stage, i, (lo, hi), fit, np.array(xs), opts)
+    return fit, np.array(xs), np.array(ys), len(xs)
+
+
+def _rate_at(stage: Stage, counter: Counter, centre: np.ndarray, i: int, x: float,
+             dwell: float, opts: dict, should_stop: Callable[[], bool] | None) -> float:
+    """Move to ``centre`` with axis ``i`` at ``x`` (µm) and count one dwell (counts/s)."""
+    if should_stop is not None and should_stop():
+        raise AutoCalibrationError("auto-calibration stopped", axis=AXES[i])
+    p = centre.copy()
+    p[i] = x
+    _move(stage, p, opts["timeout"], should_stop)
+    return float(counter.rate_cps(dwell))
+
+
+def _next_scan(stage: Stage, i: int, limits: tuple[float, float], fit: PoissonFit,
+               x: np.ndarray, start: float, guess: float, line: tuple[float, float],
+               span: float, opts: dict, last: bool) -> tuple[bool, float, float]:
+    """After a line scan: (settled, the next scan's centre, its width). A weak signal scans the
+    same line again (the counts add up); no emitter, or tails the travel or the box cut off
+    too short, is an AutoCalibrationError."""
+    c, s = fit.centre, fit.sigma
+    if not _emitter_found(fit, AXES[i], x, start, guess, line[1], span, last):
+        return False, line[0], line[1]
+    left, right = (c - x.min()) / s, (x.max() - c) / s
+    settled = abs(s / line[1] - 1.0) <= opts["tolerance"] and s < 1.9 * (x.max() - x.min())
+    if settled and min(left, right) >= opts["tail"]:
+        return True, line[0], line[1]
+    cut_lo = c - opts["tail"] * s < limits[0] + 1e-9
+    cut_hi = c + opts["tail"] * s > limits[1] - 1e-9
+    if settled and (left >= opts["tail"] or cut_lo) and (right >= opts["tail"] or cut_hi):
+        if min(left, right) >= opts["min_tail"]:
+            return True, line[0], line[1]  # as far as the limits allow
+        raise _limit_error(stage, i, c - opts["min_tail"] * s, c + opts["min_tail"] * s,
+                           c, s, opts["min_tail"])
+    return False, float(np.clip(c, *limits)), float(s)
+
+
+def _emitter_found(fit: PoissonFit, axis: str, x: np.ndarray, start: float, guess: float,
+                   width: float, span: float, last: bool) -> bool:
+    """Whether the line scan's fit is an emitter near the start; False for a weak one to scan
+    again (not after the ``last`` scan); AutoCalibrationError when there is none."""
+    c, s = fit.centre, fit.sigma
+    found = (np.isfinite(c) and np.isfinite(s) and fit.amplitude > 0
+             and s > (x.max() - x.min()) / 40 and abs(c - start) <= span * max(guess, width, s))
+    if found and fit.detection < DETECTION_CHI2 and not last:
+        return False
+    if not found or fit.detection < DETECTION_CHI2:
         raise AutoCalibrationError(
-            f"the {axis} profile did not settle in {opts['max_scans']} line scans (sigma "
-            f"{fit.sigma:.4g} µm at {fit.centre:.4f} µm, its tails not reached): give a sigma "
-            f"guess closer to the PSF's (--sigma) or start closer to the emitter",
-            axis=axis, value=fit.centre)
-    return fit, x_arr, np.array(ys), len(xs)
+            f"no emitter found in the {axis} line scan (fit centre {c:.4g} µm, sigma "
+            f"{s:.4g} µm, amplitude {fit.amplitude:.4g} cps)", axis=axis, value=c)
+    return True
+
+
+def _check_tails(stage: Stage, i: int, limits: tuple[float, float], fit: PoissonFit,
+                 x: np.ndarray, opts: dict) -> None:
+    """The final profile must reach ``min_tail`` sigmas on both sides of its centre."""
+    left, right = (fit.centre - x.min()) / fit.sigma, (x.max() - fit.centre) / fit.sigma
+    if min(left, right) >= opts["min_tail"]:
+        return
+    lo, hi = limits
+    need = opts["min_tail"] * fit.sigma
+    if fit.centre - need < lo or fit.centre + need > hi:
+        raise _limit_error(stage, i, fit.centre - need, fit.centre + need, fit.centre,
+                           fit.sigma, opts["min_tail"])
+    raise AutoCalibrationError(
+        f"the {AXES[i]} profile did not settle in {opts['max_scans']} line scans (sigma "
+        f"{fit.sigma:.4g} µm at {fit.centre:.4f} µm, its tails not reached): give a sigma "
+        f"guess closer to the PSF's (--sigma) or start closer to the emitter",
+        axis=AXES[i], value=fit.centre)
 
 
 def _line_fit(fit: PoissonFit) -> LineFit:
