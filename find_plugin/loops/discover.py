@@ -126,23 +126,17 @@ def coarse_scan(
     reached (``complete`` False).
     """
     o = options
-    should_stop, settle_timeout_s, pixel_um = o.should_stop, o.settle_timeout_s, o.pixel_um
+    should_stop, settle_timeout_s = o.should_stop, o.settle_timeout_s
     x0, y0, x1, y1 = o.region_um
     dwell = o.dwell_s
-    shape, x, y = scan_grid(x0, y0, x1, y1, pixel_um)
+    shape, x, y = scan_grid(x0, y0, x1, y1, o.pixel_um)
     pitch = np.array([x[1] - x[0] if x.size > 1 else 0.0, y[1] - y[0] if y.size > 1 else 0.0])
     if shape[0] < 2 or shape[1] < 2:
-        raise ValueError(f"pixel_um {pixel_um!r} is too coarse for the region: at least 2 x 2 "
-                         f"pixels needed, got {shape[1]} x {shape[0]}")
+        raise ValueError(f"pixel_um {o.pixel_um!r} is too coarse for the region: at least 2 x "
+                         f"2 pixels needed, got {shape[1]} x {shape[0]}")
     transit = SafeStage(stage, max_step_um=o.transit_step_um)
     z = float(transit.target_um()[2]) if o.z_um is None else o.z_um
-    lower, upper = transit.travel_lower_um, transit.travel_upper_um
-    for name, value, k in (("X0", x[0], 0), ("X1", x[-1], 0), ("Y0", y[0], 1),
-                           ("Y1", y[-1], 1), ("z", z, 2)):
-        if not lower[k] <= value <= upper[k]:
-            raise ValueError(f"region {name} = {value:.6g} µm is outside the travel "
-                             f"[{lower[k]:g}, {upper[k]:g}] µm")
-    cap = float(np.max(pitch)) * (1.0 + 1e-9)
+    _check_inside_travel(transit, x, y, z)
     safe_counter = SafeCounter(counter, o.max_rate_cps)
     now = o.now()
     ny, nx = shape
@@ -154,29 +148,12 @@ def coarse_scan(
     if not transit.travel_to_um(first, should_stop, settle_timeout_s):
         halt_quietly(transit)
         return CoarseScan(image[:0], x, y[:0], z, dwell, times[:0], now(), 0.0, False)
-    box_lo = np.array([x[0], y[0], z])
-    box_hi = np.array([x[-1], y[-1], z])
-    scan = SafeStage(transit, box_lo, box_hi, cap, safe_position_um=first)
+    scan = SafeStage(transit, first, np.array([x[-1], y[-1], z]),
+                     float(np.max(pitch)) * (1.0 + 1e-9), safe_position_um=first)
     t_start = now()
-    complete = True
-    rows = 0  # rows reached
     try:
-        for j in range(ny):
-            columns = range(nx) if j % 2 == 0 else range(nx - 1, -1, -1)
-            for i in columns:
-                if should_stop() or not scan.travel_to_um((x[i], y[j], z), should_stop,
-                                                          settle_timeout_s):
-                    complete = False
-                    halt_quietly(scan)
-                    break
-                rows = j + 1
-                t = now()
-                image[j, i] = safe_counter.rate_cps(dwell)
-                times[j, i] = 0.5 * (t + now()) - t_start
-            if not complete:
-                break
-            if o.on_line is not None:
-                o.on_line(j, float(y[j]), np.array(image[j]))
+        rows, complete = _scan_rows(scan, safe_counter, o, (x, y, z), image, times, now,
+                                    t_start)
     except BaseException:
         halt_quietly(scan)
         raise
@@ -186,6 +163,39 @@ def coarse_scan(
     log.info("coarse scan of %s µm at z %.3f µm: %d x %d pixels in %.1f s%s",
              [x0, y0, x1, y1], z, nx, ny, duration, "" if complete else " (stopped)")
     return CoarseScan(image, x, y, z, dwell, times, t_start, duration, complete)
+
+
+def _check_inside_travel(stage: SafeStage, x: np.ndarray, y: np.ndarray, z: float) -> None:
+    """ValueError naming the region's edge (or z) outside the stage's travel."""
+    lower, upper = stage.travel_lower_um, stage.travel_upper_um
+    for name, value, k in (("X0", x[0], 0), ("X1", x[-1], 0), ("Y0", y[0], 1),
+                           ("Y1", y[-1], 1), ("z", z, 2)):
+        if not lower[k] <= value <= upper[k]:
+            raise ValueError(f"region {name} = {value:.6g} µm is outside the travel "
+                             f"[{lower[k]:g}, {upper[k]:g}] µm")
+
+
+def _scan_rows(scan: SafeStage, counter: SafeCounter, o: DiscoverOptions, grid: tuple,
+               image: np.ndarray, times: np.ndarray, now: Callable[[], float],
+               t_start: float) -> tuple[int, bool]:
+    """Count every pixel of the grid (x, y, z) row by row, snaking along x, into ``image``
+    (counts/s) and ``times`` (s since ``t_start``); return the rows reached and whether all
+    were scanned (a stop halts the stage)."""
+    x, y, z = grid
+    ny, nx = image.shape
+    for j in range(ny):
+        columns = range(nx) if j % 2 == 0 else range(nx - 1, -1, -1)
+        for k, i in enumerate(columns):
+            if o.should_stop() or not scan.travel_to_um((x[i], y[j], z), o.should_stop,
+                                                        o.settle_timeout_s):
+                halt_quietly(scan)
+                return j + (k > 0), False  # a row begun counts as reached
+            t = now()
+            image[j, i] = counter.rate_cps(o.dwell_s)
+            times[j, i] = 0.5 * (t + now()) - t_start
+        if o.on_line is not None:
+            o.on_line(j, float(y[j]), np.array(image[j]))
+    return ny, True
 
 
 def survey_order(positions_um: np.ndarray, times_s: np.ndarray, band_um: float = 2.0
