@@ -93,7 +93,6 @@ def focus(
     calibration: Calibration,
     method: str | RunParameters = DEFAULT_METHOD,
     options: FocusOptions | None = None,
-    **keywords,
 ) -> FocusOutcome:
     """Focus on the emitter near the stage's current target.
 
@@ -109,10 +108,6 @@ def focus(
 
     Returns a :class:`FocusOutcome`; a run that does not focus ends at the best position seen.
     """
-    if keywords:  # the keyword form loops/survey_emitter.py calls until it takes options
-        method = keywords.pop("parameters", method)
-        keywords["on_row"] = keywords.pop("on_iteration", None)
-        options = FocusOptions(**keywords)
     o = FocusOptions() if options is None else options
     if not isinstance(o, FocusOptions):
         raise TypeError(f"options must be FocusOptions, got {type(o).__name__}")
@@ -181,46 +176,60 @@ class _FocusRun:
         return full and smoothed >= 1.0 - self.zone.eps
 
     def body(self) -> None:
-        cal, loop = self.rig.calibration, self.loop
-        rate0 = loop.measure_centre() if loop.wants_centre else float("nan")
-        self.rates.append(rate0)
-        self.times.append(self.rig.now())
-        self.window.append(float(cal.normalise_rate(rate0)))
-        self._emit([], 0.0, False, Status.START)
+        self._start(self.loop)
         watch = (LossWatch(self.lost_threshold, self.lost_iterations)
                  if self.lost_threshold is not None else None)
         while self.iteration < self.max_iterations:
-            sample_rates, step_um, centre_rate = loop.iterate()
-            self.iteration += 1
-            if not self.fallback:
-                loop = self._check_fit(loop)
-            self.window.append(float(cal.normalise_rate(centre_rate)))
-            in_zone = self._judge(loop.centre_um())
-            # the centre of a model-based method is its estimate: where the run finishes
-            centre = self.best_um.copy() if self._has_estimate() else loop.centre_um()
-            self.trajectory.append(centre)
-            self.rates.append(centre_rate)
-            self.times.append(self.rig.now())
-            if in_zone and self.t_focus < 0 and not self.stop_when_focused:
-                self._mark_t_focus()
-                if loop.wants_centre:  # measured there (an estimate is not, until the end)
-                    self.rig.safe.mark_safe(centre)
-            label = Status.IN_ZONE if in_zone else Status.SEARCHING
-            if watch is not None and watch.add(loop.evidence(sample_rates, centre_rate)):
-                self.status, self.reason = watch.classify()
-                self.ending = Ending.EMITTER
-                label = self.status
-            self._emit(sample_rates, step_um, in_zone, label)
+            in_zone = self._iterate(self.loop, watch)  # self.loop: the fallback's after a conflict
             if self.ending is Ending.EMITTER:
                 return
-            if self.stop_when_focused and self._candidate(in_zone):
-                if self._confirm(final=not loop.wants_centre):
-                    return
-                loop = self.loop  # a centre method goes on from its own centre
+            if (self.stop_when_focused and self._candidate(in_zone)
+                    and self._confirm(final=not self.loop.wants_centre)):
+                return  # else a centre method goes on from its own centre
+        self._after_budget()
+
+    def _start(self, loop) -> None:
+        """The first row: the centre measured at the start (a method that wants it)."""
+        rate0 = loop.measure_centre() if loop.wants_centre else float("nan")
+        self.rates.append(rate0)
+        self.times.append(self.rig.now())
+        self.window.append(float(self.rig.calibration.normalise_rate(rate0)))
+        self._emit([], 0.0, False, Status.START)
+
+    def _iterate(self, loop, watch: LossWatch | None) -> bool:
+        """One iteration of ``loop`` (its fit checked, the fallback taken on a conflict), its
+        row emitted; return whether the focus is in the zone. An emitter lost or bleached ends
+        the run (``ending`` EMITTER)."""
+        sample_rates, step_um, centre_rate = loop.iterate()
+        self.iteration += 1
+        if not self.fallback:
+            loop = self._check_fit(loop)
+        self.window.append(float(self.rig.calibration.normalise_rate(centre_rate)))
+        in_zone = self._judge(loop.centre_um())
+        # the centre of a model-based method is its estimate: where the run finishes
+        centre = self.best_um.copy() if self._has_estimate() else loop.centre_um()
+        self.trajectory.append(centre)
+        self.rates.append(centre_rate)
+        self.times.append(self.rig.now())
+        if in_zone and self.t_focus < 0 and not self.stop_when_focused:
+            self._mark_t_focus()
+            if loop.wants_centre:  # measured there (an estimate is not, until the end)
+                self.rig.safe.mark_safe(centre)
+        label = Status.IN_ZONE if in_zone else Status.SEARCHING
+        if watch is not None and watch.add(loop.evidence(sample_rates, centre_rate)):
+            self.status, self.reason = watch.classify()
+            self.ending = Ending.EMITTER
+            label = self.status
+        self._emit(sample_rates, step_um, in_zone, label)
+        return in_zone
+
+    def _after_budget(self) -> None:
+        """The budget is spent: a fixed number of iterations that reached the zone is the
+        caller's to judge (a survey); a centre method near a peak may still be confirmed;
+        otherwise the run ends at its estimate."""
         if self.t_focus >= 0 and not self.stop_when_focused:
-            self._focused()  # a fixed number of iterations: the caller judges (a survey)
+            self._focused()
         elif self.stop_when_focused and self.best_i >= 1.0 - CANDIDATE_EPS_FACTOR * self.zone.eps:
-            # the budget is spent near a peak (a centre method): the check may still confirm
             self._confirm(max_rounds=CONFIRM_AFTER_BUDGET_ROUNDS)
             return
         self._go_to_estimate()
