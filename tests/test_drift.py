@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from find_plugin.core.drift import DriftTracker, steady_state_prediction_sigma
+from find_plugin.core.survey.drift import DriftTracker, steady_state_prediction_sigma
 
 SIG = np.array([0.12, 0.10, 0.37])  # µm
 V = np.array([0.004, 0.003, 0.002])  # µm/s

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
-from find_plugin.core.drift import DriftTracker
+from find_plugin.core.survey.drift import DriftTracker
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget

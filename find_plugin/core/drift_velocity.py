@@ -3,8 +3,8 @@
 :class:`DriftVelocity` keeps the focus positions (µm) of the last ``window_s`` seconds and
 returns the slope of position against time per axis (µm/s). Tracking uses it to move a re-focus
 on by the drift since the emitter was last seen. Not to be confused with the survey's
-:class:`~find_plugin.core.drift.DriftTracker` (a Kalman filter on the offsets between listed and
-focused positions) nor the simulator's true drift (:class:`find_plugin.sim.drift.Drift`).
+:class:`~find_plugin.core.survey.drift.DriftTracker` (a Kalman filter on the offsets between
+listed and focused positions) nor the simulator's true drift (:class:`find_plugin.sim.drift.Drift`).
 Memory is bounded by the window.
 """
 

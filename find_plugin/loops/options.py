@@ -262,8 +262,8 @@ class SurveyOptions(RunOptions):
     emitters.
 
     Drift following (``follow_drift``): ``drift_tracker`` (None: a new
-    :class:`~find_plugin.core.drift.DriftTracker`), ``listed_times_s`` (name -> the clock time,
-    s, its position was listed, e.g. by a coarse scan; None: all at the survey's start),
+    :class:`~find_plugin.core.survey.drift.DriftTracker`), ``listed_times_s`` (name -> the clock
+    time, s, its position was listed, e.g. by a coarse scan; None: all at the survey's start),
     ``reference_interval_s`` (re-focus the first focused emitter every so many s; None: never).
 
     Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at

@@ -37,10 +37,10 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
-from ..core.drift import DriftTracker
 from ..core.methods import DEFAULT_METHOD
-from ..core.pair_test import WidthPopulation
 from ..core.parameters import RunParameters, resolve_parameters
+from ..core.survey.drift import DriftTracker
+from ..core.survey.pair_fit import WidthPopulation
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget

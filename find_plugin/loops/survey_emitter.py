@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
-from ..core.pair_test import WidthPopulation
 from ..core.parameters import RunParameters
+from ..core.survey.pair_fit import WidthPopulation
 from . import columns as C
 from .focus import focus, retrospective_t_focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal

@@ -1,9 +1,9 @@
 """A survey emitter's shape test on the stage: one emitter, a resolved pair, or a blend.
 
 After the final check has confirmed a focus, :func:`measure_shape` measures rounds of the lateral
-ring of :mod:`find_plugin.core.pair_test` (the centre and eight points at 1.25 calibrated sigmas,
-in the focal plane) and fits one and two emitters to the counts. A single emitter's fitted
-widths teach the survey's :class:`~find_plugin.core.pair_test.WidthPopulation`; a pair is
+ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 1.25 calibrated
+sigmas, in the focal plane) and fits one and two emitters to the counts. A single emitter's fitted
+widths teach the survey's :class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is
 *resolved* when both fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside
 the target zone of the positions the survey records for them, else it is a blend the survey
 must not call focused. A candidate the coarse map flagged as a close pair gets more rounds.
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration, TargetZone
-from ..core.pair_test import (
+from ..core.survey.pair_fit import (
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,

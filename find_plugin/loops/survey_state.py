@@ -1,7 +1,7 @@
 """Drift following for a survey: what the survey learns about the sample drift as it goes.
 
 Each focused emitter measures the offset between where it was listed and where FiND found it;
-:class:`DriftFollower` feeds those offsets to the core :class:`~find_plugin.core.drift.
+:class:`DriftFollower` feeds those offsets to the core :class:`~find_plugin.core.survey.drift.
 DriftTracker` (a Kalman filter of drift offset and velocity per axis, with an outlier gate
 against a wrong emitter or a failed focus) and predicts the correction to add to the next
 emitter's listed position.
@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.drift import DriftTracker, DriftUpdate
+from ..core.survey.drift import DriftTracker, DriftUpdate
 
 
 @dataclass

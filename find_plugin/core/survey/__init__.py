@@ -4,5 +4,8 @@
 - :mod:`.matched_filter`: the matched kernel and its compound-Poisson tail;
 - :mod:`.peak_fit`: one peak (or a crowded few) fitted on the map;
 - :mod:`.discovery`: candidates found on a coarse map;
-- :mod:`.search`: the shell search for a lost start.
+- :mod:`.search`: the shell search for a lost start;
+- :mod:`.drift`: the drift tracker (a Kalman filter on the offsets between listed and focused
+  positions, with the list's common offset);
+- :mod:`.pair_fit`: one emitter or two, the ring fit on the counts of a focused peak.
 """

@@ -1,4 +1,4 @@
-"""The ring test (core/pair_test.py): one emitter or two, on counts it did not make itself.
+"""The ring test (core/survey/pair_fit.py): one emitter or two, on counts it did not make itself.
 
 Statistical claims use fixed seeds; tolerances are binomial from the number of fits.
 """
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from find_plugin.core.pair_test import (
+from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
     WidthPopulation,
     WidthPrior,

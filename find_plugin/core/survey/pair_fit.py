@@ -19,9 +19,9 @@ The widths have a prior: the survey learns them from the emitters it has judged 
 calibration error, which elongates every emitter alike along x or y, is not taken for a pair,
 while a pair, which elongates one emitter along its own axis, is. The likelihood ratio
 drop in chi-square from one emitter to two (with variances that allow for the emitter's
-flicker, which grows with its brightness) decides (:data:`PAIR_THRESHOLD`). When it calls a pair, the two
-fitted centres and their Fisher covariance say whether each member can be located inside its
-target zone (a *resolved* pair) or not.
+flicker, which grows with its brightness) decides (:data:`PAIR_THRESHOLD`). When it calls a
+pair, the two fitted centres and their Fisher covariance say whether each member can be located
+inside its target zone (a *resolved* pair) or not.
 
 Pure numpy/scipy; no hardware.
 """

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _validate
+from .. import _validate
 
 #: Default per-axis measurement noise (µm): a listing error of one PSF sigma (x, y, z).
 DEFAULT_MEASUREMENT_SIGMA_UM = (0.12, 0.10, 0.37)
