@@ -30,7 +30,7 @@ import numpy as np
 from ..core import Calibration, TargetZone
 from ..core.methods import DEFAULT_METHOD, FALLBACK_METHOD
 from ..core.parameters import RunParameters
-from ..core.verification import CONFIRMED
+from ..core.verification import CONFIRMED, FocusCheck
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .confirm import MAX_ROUNDS, confirm_focus
@@ -260,7 +260,8 @@ class _FocusRun:
         per_iteration = loop.focuser.measurements_per_iteration + int(loop.wants_centre)
         left = (self.max_iterations - self.iteration) * per_iteration
         if max_rounds is None:  # what is left of the budget, at least MIN_CONFIRM_ROUNDS
-            max_rounds = min(MAX_ROUNDS, max(MIN_CONFIRM_ROUNDS, left // 7))
+            max_rounds = min(MAX_ROUNDS, max(MIN_CONFIRM_ROUNDS,
+                                              left // FocusCheck.MEASUREMENTS_PER_ROUND))
             if not final:
                 max_rounds = min(max_rounds, CENTRE_METHOD_ROUNDS)
         model = self._has_estimate()

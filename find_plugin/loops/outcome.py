@@ -66,11 +66,6 @@ class Ending(Enum):
     NOT_CONFIRMED = "not confirmed"  # the final check did not confirm the focus
     CALIBRATION = "calibration contradicted"  # the counts contradict the calibration
 
-    @property
-    def hardware_state(self) -> bool:
-        """Get whether the hardware, not the emitter, ended the run (a survey must stop)."""
-        return self in (Ending.SERVO_OFF, Ending.HARDWARE_FAULT)
-
 
 def format_seconds(seconds) -> str:
     """Return a duration for people: "0.52 s", "12.3 s", "1234 s" ("? s" when unknown)."""

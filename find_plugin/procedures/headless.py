@@ -40,7 +40,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TextIO
 
-from pymeasure.experiment import Procedure, Results, unique_filename
+from pymeasure.experiment import Procedure, Results
 
 from .output_files import PREFIX as _PREFIX
 from .output_files import CheckedWorker, create_results, lock_output
@@ -124,33 +124,6 @@ def check_output(output: str | Path) -> None:
     if not os.access(target, os.W_OK | os.X_OK):
         raise OutputError(text, f"no permission to write in {target}",
                           "choose a directory you can write to")
-
-
-def fresh_output_path(output: str | Path, procedure: Procedure | None = None) -> Path:
-    """Return a CSV path that does not exist yet (see :func:`check_output` for the forms).
-
-    A directory gets a unique name from PyMeasure's ``unique_filename`` (it is made when only
-    its last part is missing); an existing file gets ``<stem>_<n><suffix>`` beside it.
-    """
-    check_output(output)
-    path = Path(output)
-    if _is_directory_output(output):
-        if not path.exists():
-            path.mkdir()
-        prefix = _PREFIX.get(type(procedure).__name__, "find_") if procedure else "find_"
-        return Path(unique_filename(str(path), prefix=prefix))
-    if not path.parent.exists():
-        path.parent.mkdir()
-    if not path.suffix:
-        path = path.with_suffix(".csv")
-    if not path.exists():
-        return path
-    n = 1
-    while True:
-        candidate = path.with_name(f"{path.stem}_{n}{path.suffix}")
-        if not candidate.exists():
-            return candidate
-        n += 1
 
 
 def _bar(fraction: float, width: int = 30) -> str:

@@ -119,7 +119,7 @@ def _try_split(f, counts, x, y, bmap, sigma, pitch, half_width, lr_threshold, mi
         return None
     u = np.column_stack([(xg - one[0, 0]) / sigma[0], (yg - one[0, 1]) / sigma[1]])
     cov = (u * w[:, None]).T @ u / w.sum()
-    evals, evecs = np.linalg.eigh(cov)
+    _, evecs = np.linalg.eigh(cov)
     axis = evecs[:, -1] * sigma
     best = None
     for half_sep in (0.75, 1.5):
