@@ -1,9 +1,9 @@
-"""Issue 16, deliverable 4: honest survey rows and reports.
+"""Honest survey rows and reports.
 
 Each emitter's intensity normalised to its own I_max (the trace's) in its row and log line; a
 "Focus time (s)" that is a duration, the moment in "Focused at (s)" (older files still read and
 resumed); header values that are values or words, not sentinels; figures rounded to their
-precision; SNR never inf (``trace_periods=0``, issue 17); the window's survey writes the
+precision; SNR never inf (``trace_periods=0``); the window's survey writes the
 report; ``find-plugin report`` refuses what is not a survey and finds the map beside the CSV.
 """
 
@@ -30,7 +30,7 @@ from find_plugin.reports.reader import read_survey_csv
 
 
 def format_figure(value, digits=3):
-    return _outcome.format_figure(value, digits)  # new in issue 16: looked up when a test runs
+    return _outcome.format_figure(value, digits)  # looked up when a test runs
 
 
 def format_rate(value):
@@ -117,7 +117,7 @@ def test_focus_time_is_a_duration_and_focused_at_the_moment(monkeypatch):
 
 
 def _previous_file(path: Path, n: int = 2) -> Path:
-    """A survey CSV written before issue 16: 'Focus time (s)' held the moment focused."""
+    """An older survey CSV (no 'Focused at (s)'): 'Focus time (s)' held the moment focused."""
     cols = list(C.PREVIOUS_SURVEY_COLUMNS)
     rows = []
     for k in range(n):
@@ -229,7 +229,7 @@ def test_the_report_shows_seconds_to_their_precision(tmp_path):
     assert any(len(v or "") > 5 for label, (_, v) in focus.items() if label.endswith("(s)"))
 
 
-# -- 7. SNR never inf (issue 17) -----------------------------------------------------------------
+# -- 7. SNR never inf -----------------------------------------------------------------------------
 @pytest.mark.parametrize("method", ["ml-placed", "paper"])
 def test_no_trace_gives_no_infinite_snr(monkeypatch, method, tmp_path):
     out, _ = _survey(monkeypatch, method=method, trace_periods=0, n=1)

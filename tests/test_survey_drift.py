@@ -1,4 +1,4 @@
-"""Drift following (issue 12 item 2): the DriftFollower's listing-time algebra and anchor, and a
+"""Drift following: the DriftFollower's listing-time algebra and anchor, and a
 survey of a fast-drifting field through the real drivers and emulators with and without it."""
 
 from __future__ import annotations

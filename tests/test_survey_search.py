@@ -1,4 +1,4 @@
-"""The survey loop (issue 12 items 2-3): both kinds of method, the lost-start search (recovery,
+"""The survey loop: both kinds of method, the lost-start search (recovery,
 cost, bounding box), a hardware fault mid-search, and a resume through the plain survey CSV."""
 
 from __future__ import annotations

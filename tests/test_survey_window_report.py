@@ -1,4 +1,4 @@
-"""Issue 16, deliverable 4: a survey run from the window writes the same HTML report as
+"""A survey run from the window writes the same HTML report as
 ``find-plugin survey`` (``<stem>_report.html`` beside its CSV)."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The end of a track run: the summary and the final position are the tracker's estimate (the
 last row's centre), not the last sample point delta sigma away from it, and the stage is left
-there (issue 18: ``track --method kalman`` reported the last sample)."""
+there (``track --method kalman`` once reported the last sample)."""
 
 from __future__ import annotations
 

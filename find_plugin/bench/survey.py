@@ -1,4 +1,4 @@
-"""``find-plugin bench survey``: unattended surveys on the simulator (issue 12 acceptance).
+"""``find-plugin bench survey``: unattended surveys on the simulator.
 
 Everything runs through the real drivers (E-727 GCS stage, SR400 counter) and the emulators on
 the simulated clock, with the loops a user runs (:func:`~find_plugin.loops.discover.discover`,

@@ -60,11 +60,11 @@ OUTCOME = "Outcome"  # focused / not focused / bleached / lost / not found / err
 I_MAX = "I_max (cps)"
 SNR = "SNR"
 REASON = "Reason"
-# issue 12: time, drift following and lost-start search (older CSVs lack them)
+# time, drift following and lost-start search (older CSVs lack them)
 TIME = "Time (s)"  # survey clock when the emitter's row was complete (s from the survey start)
 DURATION = "Duration (s)"  # time spent on the emitter: transit, search, focus, trace (s)
-# issue 16: how long the focusing took, and when (a file written before had only "Focus time
-# (s)", and it held the moment, not the duration: readers take it as FOCUSED_AT)
+# how long the focusing took, and when (older files have only "Focus time (s)", and it held
+# the moment, not the duration: readers take it as FOCUSED_AT)
 #: seconds the emitter's focus runs took (their start to their final check; a second run after a
 #: search adds its own), not its probe, search, transit or trace
 FOCUS_DURATION = "Focus time (s)"
@@ -103,7 +103,7 @@ SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z,
                   TIME, DURATION, FOCUS_DURATION, FOCUSED_AT, DRIFT_X, DRIFT_Y, DRIFT_Z,
                   DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z, PAIR_EVIDENCE, PAIR, PAIR_SEPARATION,
                   NEIGHBOUR, SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
-#: the survey columns before issue 16 (no INTENSITY_OWN, no FOCUSED_AT; "Focus time (s)" held
+#: the survey columns of older files (no INTENSITY_OWN, no FOCUSED_AT; "Focus time (s)" held
 #: the moment): a file with exactly these is still read, resumed and appended to in its layout
 PREVIOUS_SURVEY_COLUMNS = (
     "Name", "Start x (um)", "Start y (um)", "Start z (um)", "Final x (um)", "Final y (um)",
@@ -137,6 +137,6 @@ META_SCAN_TIME = "Coarse scan time"
 
 
 def legacy_focus_time(header) -> bool:
-    """Return whether the survey file with the column names ``header`` is one written before
-    issue 16, whose "Focus time (s)" is the moment focused (FOCUSED_AT), not a duration."""
+    """Return whether the survey file with the column names ``header`` is an older one (no
+    FOCUSED_AT column), whose "Focus time (s)" is the moment focused, not a duration."""
     return LEGACY_FOCUS_TIME in header and FOCUSED_AT not in header

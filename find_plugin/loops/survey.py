@@ -460,8 +460,8 @@ def read_survey_rows(path: str | Path) -> list[dict]:
 
     '#' header lines are skipped; a final line cut short by a crash (wrong number of fields)
     is ignored. Values stay strings except the numeric survey columns (floats/ints). A file
-    written before a column existed has no key for it (written again, it is NaN); in a file
-    written before issue 16, "Focus time (s)" was the moment focused: it is read as
+    written before a column existed has no key for it (written again, it is NaN); in an older
+    file (no ``Focused at (s)`` column), "Focus time (s)" was the moment focused: it is read as
     ``Focused at (s)`` (and the duration, not recorded then, is absent).
     """
     lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)

@@ -1,8 +1,8 @@
 """Column names, outcome labels and outcome colours of the survey report.
 
 The names are those the loops write (:mod:`find_plugin.loops.columns`, the one set of names;
-importing it loads no PyMeasure). Columns added over time (issue 12: time, drift, search,
-method) may be absent from a CSV: older files lack them. Units sit in parentheses as in the
+importing it loads no PyMeasure). Columns added over time (time, drift, search, method)
+may be absent from a CSV: older files lack them. Units sit in parentheses as in the
 loops' columns.
 """
 
@@ -29,10 +29,10 @@ I_MAX = _L.I_MAX  # counts/s
 SNR = _L.SNR
 REASON = _L.REASON
 
-# -- issue 12 columns, each possibly absent --------------------------------------------------
+# -- columns added later, each possibly absent ----------------------------------------------
 TIME = _L.TIME  # survey clock when the emitter finished (s)
 DURATION = _L.DURATION  # time spent on the emitter (s)
-FOCUSED_AT = _L.FOCUSED_AT  # survey clock when the emitter was focused (s; issue 16)
+FOCUSED_AT = _L.FOCUSED_AT  # survey clock when the emitter was focused (s; newer files)
 FOCUS_DURATION = _L.FOCUS_DURATION  # "Focus time (s)": how long the focusing took (s)
 LEGACY_FOCUS_TIME = _L.LEGACY_FOCUS_TIME  # in older files: the moment focused
 INTENSITY_OWN = _L.INTENSITY_OWN  # intensity at focus over the emitter's own I_max
