@@ -1,4 +1,7 @@
-"""Sample drift relative to the focus: a constant velocity plus a random walk (µm, s).
+"""The simulated sample's true drift relative to the focus: a constant velocity plus a random
+walk (µm, s). It is the truth the simulator moves the emitters by and the benchmarks score
+against; the estimators of drift are in core (:mod:`find_plugin.core.drift_velocity` for
+tracking, :mod:`find_plugin.core.survey.drift` for surveys).
 
 The walk is generated in blocks with periodic checkpoints, so a query at any time is exact and
 memory stays bounded over hours of simulated time.
