@@ -63,6 +63,8 @@ class _Hooked:
             return self.abort_requested or polled()
 
         self.should_stop = timed
+        if getattr(self, "row_hook", None) is not None:  # the worker's emit is set by now
+            self.row_hook(self)
         super().startup()
 
     def max_poll_gap_s(self) -> float:
@@ -196,6 +198,9 @@ def _current_emitter(m) -> int:
 def run(kind: str, tmp_path: Path, arm=None):
     proc = make_procedure(kind, tmp_path)
     proc.arm = arm
+    if isinstance(arm, _RowRecorder):
+        proc.row_hook = arm.wrap
+
     error = None
     try:
         path = run_headless(proc, tmp_path / f"{kind}.csv", progress=False, timeout_s=60)
@@ -209,11 +214,36 @@ def baseline(tmp_path_factory):
     """Fault-free run of each procedure: its command counts (to place the faults) and rows."""
     out = {}
     for kind in ("focus", "track", "survey"):
-        proc, path, error = run(kind, tmp_path_factory.mktemp(kind))
+        seen: dict = {}
+        proc, path, error = run(kind, tmp_path_factory.mktemp(kind), _RowRecorder(seen))
         assert error is None, error
         m = proc.closed_hardware.microscope
         out[kind] = (len(m.stage_emulator.log), len(m.counter_emulator.log), path)
+        out[kind + " rows"] = seen.get("rows", [])
     return out
+
+
+class _RowRecorder:
+    """An ``arm`` hook that records into ``seen["rows"]`` the command counts (stage, counter)
+    at each row the procedure emits (where a survey's emitters begin and end)."""
+
+    def __init__(self, seen: dict) -> None:
+        self.seen, self.hw = seen, None
+
+    def __call__(self, hw) -> None:
+        self.hw = hw
+
+    def wrap(self, proc) -> None:
+        emit = proc.emit  # the worker's
+
+        def counting(topic, record, *args, **kwargs):
+            if topic == "results" and self.hw is not None:
+                m = self.hw.microscope
+                self.seen.setdefault("rows", []).append((len(m.stage_emulator.log),
+                                                         len(m.counter_emulator.log)))
+            return emit(topic, record, *args, **kwargs)
+
+        proc.emit = counting
 
 
 def read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
@@ -231,7 +261,7 @@ def read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
     return frame
 
 
-def check_stage(proc, kind: str, link_alive: bool = True) -> None:
+def check_stage(proc, kind: str, link_alive: bool = True, rows=None) -> None:
     """The stage ended inside travel and box, is not moving, no MOV ever left the box, no
     AutoZero was ever sent, and (link alive) the last motion command was a halt."""
     m = proc.closed_hardware.microscope
@@ -250,8 +280,15 @@ def check_stage(proc, kind: str, link_alive: bool = True) -> None:
     assert targets, "no move at all"
     if kind == "survey":
         coarse = make_scenario("field", 0).coarse_positions_um[:N_SURVEY]
-        lo = np.maximum(coarse.min(axis=0) - SURVEY_BOX_UM, TRAVEL[0])
-        hi = np.minimum(coarse.max(axis=0) + SURVEY_BOX_UM, TRAVEL[1])
+        # each emitter's box is around its corrected start (listed + drift + list offset, as
+        # its row records): allow the largest correction recorded
+        shift = np.zeros(3)
+        if rows is not None and len(rows):
+            corr = (rows[list(C.DRIFT_COLUMNS)].to_numpy(float)
+                    + rows[list(C.LIST_OFFSET_COLUMNS)].to_numpy(float))
+            shift = np.nanmax(np.abs(corr), axis=0) + 1e-6
+        lo = np.maximum(coarse.min(axis=0) - SURVEY_BOX_UM - shift, TRAVEL[0])
+        hi = np.minimum(coarse.max(axis=0) + SURVEY_BOX_UM + shift, TRAVEL[1])
         start = np.asarray(proc.opened_hardware.microscope.scenario.start_um)
         # transit steps are capped too; after a halt the controller's target is where the
         # stage stopped (somewhere along its last move), and the next capped step is measured
@@ -292,8 +329,9 @@ CELLS = [(fault, kind) for fault in FAULTS for kind in ("focus", "track", "surve
 def test_fault_matrix(fault, kind, tmp_path, baseline):
     n_stage, n_counter, _ = baseline[kind]
     k_stage, k_counter = int(0.3 * n_stage), int(0.3 * n_counter)
-    if kind == "survey":  # inside the second emitter's focus
-        k_stage, k_counter = int(0.5 * n_stage), int(0.5 * n_counter)
+    if kind == "survey":  # inside the second emitter's focus: early in its span of commands
+        (s0, c0), (s1, c1) = baseline["survey rows"][:2]
+        k_stage, k_counter = s0 + int(0.25 * (s1 - s0)), c0 + int(0.25 * (c1 - c0))
     arm_fault = FAULTS[fault]
     proc, path, error = run(kind, tmp_path, lambda hw: arm_fault(hw, k_stage, k_counter))
     expected = EXPECTED[fault][kind]
@@ -341,12 +379,13 @@ def test_fault_matrix(fault, kind, tmp_path, baseline):
         if fault != "latched GCS error":
             assert counter.recovered >= 1 and counter.broken is None, counter.events
         assert stage.recovered >= 1 and stage.broken is None, stage.events
-    check_stage(proc, kind, link_alive=fault != "disconnect")
+    check_stage(proc, kind, link_alive=fault != "disconnect", rows=frame)
     assert proc.max_poll_gap_s() < MAX_POLL_GAP_S
 
 
 def test_baseline_runs_are_clean(baseline):
-    for kind, (_, _, path) in baseline.items():
+    for kind in ("focus", "track", "survey"):
+        path = baseline[kind][2]
         proc_cls = {"focus": FocusProcedure, "track": TrackProcedure,
                     "survey": SurveyProcedure}[kind]
         frame = read_csv(path, proc_cls.DATA_COLUMNS)

@@ -77,9 +77,7 @@ LEGACY_FOCUS_TIME = "Focus time (s)"
 #: the intensity at focus (the focus run's last rate above background) as a fraction of the
 #: emitter's own I_max (the trace's), not of the calibration's nominal one; no "(unit)"
 INTENSITY_OWN = "Intensity of own I_max"
-# the estimated drift since the position was listed (µm): start = listed + drift + the list's
-# common offset (its estimate is logged and in the summary; for a scan, the emitters' mean depth
-# off the scan plane)
+# the estimated drift since the position was listed (µm): start = listed + drift + list offset
 DRIFT_X, DRIFT_Y, DRIFT_Z = "Drift x (um)", "Drift y (um)", "Drift z (um)"
 DRIFT_COLUMNS = (DRIFT_X, DRIFT_Y, DRIFT_Z)
 SEARCH_MEASUREMENTS = "Search measurements"  # dwells of the lost-start search (0: no search)
@@ -87,6 +85,11 @@ SEARCH = "Search"  # why a search ran and how it ended ("-": none)
 # MEASUREMENTS ("Measurements", above): dwells at the emitter outside the search and the trace
 METHOD = "Method"  # the focusing method's registered name
 # FALLBACK ("Fallback", above): why the method fell back to the six-point step
+#: the listed positions' common offset the start was corrected by (µm; for a scan, the
+#: emitters' mean depth off the scan plane): start = listed + drift + list offset
+LIST_OFFSET_X, LIST_OFFSET_Y, LIST_OFFSET_Z = ("List offset x (um)", "List offset y (um)",
+                                               "List offset z (um)")
+LIST_OFFSET_COLUMNS = (LIST_OFFSET_X, LIST_OFFSET_Y, LIST_OFFSET_Z)
 #: the estimated drift's standard deviation at the emitter's start (µm)
 DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z = "Drift sd x (um)", "Drift sd y (um)", "Drift sd z (um)"
 DRIFT_SD_COLUMNS = (DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z)
@@ -101,7 +104,8 @@ NEIGHBOUR = "Neighbour"
 SURVEY_COLUMNS = [NAME, START_X, START_Y, START_Z, FINAL_X, FINAL_Y, FINAL_Z,
                   T_FOCUS_MEASUREMENTS, T_FOCUS_S, OUTCOME, I_MAX, SNR, INTENSITY_OWN, REASON,
                   TIME, DURATION, FOCUS_DURATION, FOCUSED_AT, DRIFT_X, DRIFT_Y, DRIFT_Z,
-                  DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z, PAIR_EVIDENCE, PAIR, PAIR_SEPARATION,
+                  DRIFT_SD_X, DRIFT_SD_Y, DRIFT_SD_Z, LIST_OFFSET_X, LIST_OFFSET_Y,
+                  LIST_OFFSET_Z, PAIR_EVIDENCE, PAIR, PAIR_SEPARATION,
                   NEIGHBOUR, SEARCH_MEASUREMENTS, SEARCH, MEASUREMENTS, METHOD, FALLBACK]
 #: the survey columns of older files (no INTENSITY_OWN, no FOCUSED_AT; "Focus time (s)" held
 #: the moment): a file with exactly these is still read, resumed and appended to in its layout

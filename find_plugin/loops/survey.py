@@ -148,7 +148,7 @@ def clean_text(text: str, limit: int = 200) -> str:
 
 def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
          focused_at_s: float, drift_um, drift_sd_um, method: str, neighbour: str = "",
-         pair: str = "") -> dict:
+         pair: str = "", offset_um=(0.0, 0.0, 0.0)) -> dict:
     start, final = target.position, np.asarray(res.final_um, dtype=float)
     drift = np.asarray(drift_um, dtype=float)
     drift_sd = np.asarray(drift_sd_um, dtype=float)
@@ -168,6 +168,7 @@ def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s
             C.DRIFT_X: float(drift[0]), C.DRIFT_Y: float(drift[1]), C.DRIFT_Z: float(drift[2]),
             C.DRIFT_SD_X: float(drift_sd[0]), C.DRIFT_SD_Y: float(drift_sd[1]),
             C.DRIFT_SD_Z: float(drift_sd[2]),
+            **{c: float(v) for c, v in zip(C.LIST_OFFSET_COLUMNS, offset_um, strict=True)},
             C.PAIR_EVIDENCE: float(shape.fit.ratio) if shape is not None and shape.fit
             is not None else math.nan,
             C.PAIR: clean_text(pair) or "-",
@@ -370,7 +371,7 @@ def survey(
                    focused_at_s=focus_time - t0, drift_um=drift, drift_sd_um=drift_sd,
                    method=parameters.method,
                    neighbour=place.neighbour if place and place.kind == "neighbour" else "",
-                   pair=partner)
+                   pair=partner, offset_um=correction - drift)
         rows = [row] + ([_partner_row(row, res, target.name, partner)]
                         if _resolved_pair(res) else [])
         result.rows.extend(rows)

@@ -278,7 +278,13 @@ class _Emitter:
         t_run = self.s.now()
         outcome = self._focus()
         extra = {"fallback": outcome.fallback}
-        if outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS:
+        # a focus the final check did not confirm is traced too: no signal there means the
+        # emitter bleached (or was never there), which the row should say
+        unconfirmed = (outcome.ending is Ending.NOT_CONFIRMED
+                       and self._in_box(outcome.estimate_um if np.all(np.isfinite(
+                           outcome.estimate_um)) else outcome.trajectory_um[-1]))
+        if (outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS
+                and not unconfirmed):
             return self._result(Status.NOT_FOCUSED, outcome.final_um, outcome.reason, **extra)
         s, cal, bg = self.s, self.cal, self.cal.background_cps
         traj, rates = outcome.trajectory_um, outcome.centre_rates_cps
@@ -338,6 +344,9 @@ class _Emitter:
             return self._result(status, here, f"no signal at focus (trace {mean:.4g} counts/s; "
                                 f"background {bg:.4g})", i_max=i_max, snr=snr,
                                 searchable=True, **extra)
+        if unconfirmed:
+            return self._result(Status.NOT_FOCUSED, here, outcome.reason, i_max=i_max, snr=snr,
+                                searchable=True, **extra)
         spent = f"{outcome.iterations} iterations ({outcome.measurements} measurements)"
         if s.wants_centre:
             t_focus, _ = retrospective_t_focus(traj, rates, cal, i_max, s.parameters.eps,
@@ -361,6 +370,12 @@ class _Emitter:
             i_max = float(shape.amplitudes_cps[extra["own_member"]])
         return self._result(Status.FOCUSED, here, "", i_max=i_max, snr=snr, **cost, **extra)
 
+    def _in_box(self, point_um) -> bool:
+        """Whether ``point_um`` lies in the emitter's bounding box (around its start)."""
+        p = np.asarray(point_um, dtype=float)
+        return bool(np.all(np.isfinite(p))
+                    and np.all(np.abs(p - self.start) <= self.s.bounding_box_um))
+
     def _shape(self, outcome: FocusOutcome, final: np.ndarray) -> ShapeVerdict | None:
         """Test the focused peak's shape (None without a width population); stopped raises."""
         if self.population is None:
@@ -368,9 +383,9 @@ class _Emitter:
         sd = np.asarray(outcome.estimate_sd_um, dtype=float)
         z_sd = float(sd[2] / self.cal.sigma_um[2]) if np.isfinite(sd[2]) else 0.25
         verdict = measure_shape(self.transit, self.counter, self.cal, final, self.population,
-                             flagged=self.close_pair, eps=self.s.parameters.eps, z_sd=z_sd,
-                             settle_timeout_s=self.s.settle_timeout_s,
-                             should_stop=self.should_stop)
+                                flagged=self.close_pair, eps=self.s.parameters.eps, z_sd=z_sd,
+                                settle_timeout_s=self.s.settle_timeout_s,
+                                should_stop=self.should_stop, inside=self._in_box)
         if verdict is None:
             raise _Stopped
         self.measurements += verdict.measurements

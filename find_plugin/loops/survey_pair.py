@@ -92,16 +92,21 @@ def _members_p_in_zone(fit: ShapeFit, z_sd: float, eps: float) -> np.ndarray:
 
 def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration, focus_um,
                population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
-               settle_timeout_s: float, should_stop: Callable[[], bool]) -> ShapeVerdict | None:
+               settle_timeout_s: float, should_stop: Callable[[], bool],
+               inside: Callable[[np.ndarray], bool] = lambda p: True) -> ShapeVerdict | None:
     """Measure the ring around ``focus_um`` (µm) and judge the peak; None when stopped.
 
-    ``z_sd``: the focus's normalised z uncertainty (the final check's); the stage ends back at
-    ``focus_um``.
+    ``z_sd``: the focus's normalised z uncertainty (the final check's); ``inside(p)``: whether
+    a point (µm) lies in the emitter's bounding box (a probe outside is not measured, a pair
+    member outside is not located); the stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
     sigma = np.asarray(calibration.sigma_um, dtype=float)
     dwell = calibration.dwell_s
-    one = ring_offsets()
+    sigma_xy = np.array([sigma[0], sigma[1], 0.0])
+    one = [d for d in ring_offsets() if inside(focus + sigma_xy * np.append(d, 0.0))]
+    if len(one) < 7:  # the focus at the box's edge: no ring to judge its shape by
+        return ShapeVerdict("untested", None, 0, 0)
     offsets, counts = [], []
     background = calibration.background_cps
     prior = population.prior()
@@ -147,5 +152,5 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     # two rows claiming "focused" need strong evidence (a false pair makes two false claims);
     # weaker evidence only withholds the claim ("pair (unresolved)")
     located = np.all(p >= MEMBER_PROBABILITY) and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
-    kind = "pair" if located else "blend"
+    kind = "pair" if located and all(inside(m) for m in members) else "blend"
     return ShapeVerdict(kind, fit, measured, rounds, members, fit.pair_amplitudes / dwell, p)
