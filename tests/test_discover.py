@@ -14,7 +14,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.discover import coarse_scan, discover, survey_order
 from find_plugin.loops.emitters import read_emitter_list
-from find_plugin.loops.options import DiscoverOptions
+from find_plugin.loops.options import DiscoverOptions, SurveyOptions
 from find_plugin.loops.safety import DetectorOverload
 from find_plugin.reports.reader import read_candidates, read_map
 from find_plugin.sim.scenarios import field_scenario
@@ -195,8 +195,8 @@ def test_the_report_of_a_real_discovery_and_survey_has_every_figure(tmp_path):
             region_um=REGION, z_um=50.0, pixel_um=PIXEL, dwell_s=3e-3, clock=hw.clock,
             map_path=tmp_path / "map.npz", candidates_path=tmp_path / "cands.csv"))
         csv = SurveyCsv(tmp_path / "survey.csv", metadata={"scan_time_s": res.scan.scan_time_s})
-        out = survey(hw.stage, hw.counter, CAL, res.targets, listed_times_s=res.listed_times_s,
-                     trace_periods=20, clock=hw.clock, on_emitter=csv.write)
+        out = survey(hw.stage, hw.counter, CAL, res.targets, options=SurveyOptions(
+            listed_times_s=res.listed_times_s, trace_periods=20, clock=hw.clock, on_row=csv.write))
     finally:
         hw.close()
     assert len(out.rows) == len(res.targets) == 8

@@ -24,6 +24,7 @@ from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops import outcome as _outcome
 from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import read_survey_rows, survey
 from find_plugin.loops.survey_csv import SurveyCsv
 from find_plugin.reports.reader import read_survey_csv
@@ -62,8 +63,9 @@ def _survey(monkeypatch, method="ml-placed", trace_periods=20, n=2):
         for k in range(n):
             began = hw.clock.now()
             runs.append((began, survey(hw.stage, hw.counter, CAL,
-                                       [EmitterTarget(f"E{k}", tuple(start))], method=method,
-                                       trace_periods=trace_periods, clock=hw.clock)))
+                                       [EmitterTarget(f"E{k}", tuple(start))], method,
+                                       SurveyOptions(trace_periods=trace_periods,
+                                                     clock=hw.clock))))
     finally:
         hw.close()
     out = runs[0][1]

@@ -23,6 +23,7 @@ from find_plugin.cli.commands import (
 from find_plugin.cli.survey_command import add_survey_arguments, run_survey_cli
 from find_plugin.core import PAPER_SIGMA_UM, TargetZone
 from find_plugin.loops import columns as C
+from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import read_survey_rows
 from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.procedures.headless import HeadlessRunError, run_headless
@@ -198,8 +199,8 @@ def test_a_failing_emitter_never_stops_the_survey():
         cal = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
         # search=False: FiND itself starts at EDGE (a search would find nothing there and
         # record "not found" without moving out of the travel)
-        result = survey(hw.stage, hw.counter, cal, [good[0], edge, good[1]],
-                        done_names={"nobody"}, trace_periods=20, clock=hw.clock, search=False)
+        result = survey(hw.stage, hw.counter, cal, [good[0], edge, good[1]], options=SurveyOptions(
+            done_names={"nobody"}, trace_periods=20, clock=hw.clock, search=False))
     finally:
         hw.close()
     outcomes = {r[C.NAME]: (r[C.OUTCOME], r[C.REASON]) for r in result.rows}

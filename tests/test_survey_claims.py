@@ -11,6 +11,7 @@ from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import survey
 from find_plugin.loops.survey_place import ListedPositions, PeakRegistry, judge_place
 from find_plugin.sim.scenarios import field_scenario
@@ -75,8 +76,8 @@ def test_a_neighbours_name_never_gets_its_focus():
                EmitterTarget("B", tuple(EMITTER + SIGMA * [3.0, 0.3, 0.0]))]
     hw = open_hardware(scenario="default", seed=4)
     try:
-        out = survey(hw.stage, hw.counter, CAL, targets, trace_periods=10, clock=hw.clock,
-                     follow_drift=False)
+        out = survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
+            trace_periods=10, clock=hw.clock, follow_drift=False))
     finally:
         hw.close()
     a, b = out.rows
@@ -102,7 +103,8 @@ def test_a_close_pair_is_never_one_focused_emitter():
         try:
             t0 = hw.clock.now()
             out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("P", tuple(mid))],
-                         trace_periods=10, clock=hw.clock, follow_drift=False)
+                         options=SurveyOptions(trace_periods=10, clock=hw.clock,
+                                               follow_drift=False))
             truth = [[hw.microscope.true_emitter_position_um(k, r[C.FOCUSED_AT] + t0)
                       for k in range(2)] for r in out.rows]
         finally:

@@ -13,6 +13,7 @@ from find_plugin.core.survey.drift import DriftTracker
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import survey
 from find_plugin.loops.survey_state import DriftFollower
 from find_plugin.sim.scenarios import field_scenario
@@ -151,9 +152,9 @@ def run(follow: bool, search: bool):
         targets = [EmitterTarget(e.name, tuple(p)) for e, p in
                    zip(scenario.emitters, scenario.coarse_positions_um, strict=True)]
         t0 = hw.clock.now()
-        out = survey(hw.stage, hw.counter, CAL, targets, method="paper", snr=10.0,
-                     follow_drift=follow, search=search,
-                     trace_periods=20, max_iterations=50, n_average=20, clock=hw.clock)
+        out = survey(hw.stage, hw.counter, CAL, targets, "paper", SurveyOptions(
+            snr=10.0, follow_drift=follow, search=search, trace_periods=20, max_iterations=50,
+            n_average=20, clock=hw.clock))
         index = {e.name: k for k, e in enumerate(scenario.emitters)}
         zone = TargetZone(0.1)
         in_zone, err = [], []
@@ -193,8 +194,8 @@ def test_a_reference_emitter_is_refocused_every_interval_and_feeds_the_tracker()
         targets = [EmitterTarget(e.name, tuple(p)) for e, p in
                    zip(scenario.emitters[:6], scenario.coarse_positions_um[:6], strict=True)]
         t0 = hw.clock.now()
-        out = survey(hw.stage, hw.counter, CAL, targets, method="paper", snr=10.0,
-                     trace_periods=20, reference_interval_s=8.0, clock=hw.clock)
+        out = survey(hw.stage, hw.counter, CAL, targets, "paper", SurveyOptions(
+            snr=10.0, trace_periods=20, reference_interval_s=8.0, clock=hw.clock))
         ref = out.rows[0][C.NAME]
         k = [e.name for e in scenario.emitters].index(ref)
         truth = [hw.microscope.true_emitter_position_um(k, c.time_s + t0)

@@ -15,6 +15,7 @@ from find_plugin.core.survey.search import ShellSearch
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.safety import ServoOff
 from find_plugin.loops.survey import done_names_from_csv, read_survey_rows, survey
 from find_plugin.loops.survey_csv import SurveyCsv
@@ -55,8 +56,8 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     hw = open_hardware(scenario="default", seed=2)
     try:
         start = EMITTER + SIGMA * np.array([0.6, -0.6, 0.5])
-        out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(start))],
-                     method=method, snr=None, trace_periods=20, clock=hw.clock)
+        out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(start))], method,
+                     SurveyOptions(snr=None, trace_periods=20, clock=hw.clock))
     finally:
         hw.close()
     (row,), (outcome,) = out.rows, seen
@@ -92,8 +93,8 @@ def test_a_lost_start_is_found_by_the_search_within_the_box():
     start = np.array(displaced([3.0, -2.5, 2.0]))  # 4.4 sigma off: no light at the start
     try:
         out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(start))],
-                     trace_periods=20, bounding_box_um=box, follow_drift=False,
-                     clock=hw.clock)
+                     options=SurveyOptions(trace_periods=20, bounding_box_um=box,
+                                           follow_drift=False, clock=hw.clock))
         moves = np.array([[m["1"], m["2"], m["3"]]
                           for _, m in hw.microscope.stage_emulator.moves_log])
     finally:
@@ -112,10 +113,10 @@ def test_without_the_search_the_same_start_is_not_found():
     hw = open_hardware(scenario="default", seed=2)
     try:
         # the paper's FiND-6 cannot climb from 4 sigma (the default method may)
-        out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", displaced([3.0, -2.5,
-                                                                                2.0]))],
-                     method="paper", snr=10.0, trace_periods=20, follow_drift=False,
-                     search=False, clock=hw.clock)
+        out = survey(hw.stage, hw.counter, CAL,
+                     [EmitterTarget("A", displaced([3.0, -2.5, 2.0]))], "paper", SurveyOptions(
+                         snr=10.0, trace_periods=20, follow_drift=False, search=False,
+                         clock=hw.clock))
     finally:
         hw.close()
     (row,) = out.rows
@@ -127,7 +128,7 @@ def test_a_search_that_finds_nothing_says_so_and_costs_at_most_its_budget():
     hw = open_hardware(scenario="default", seed=2)
     try:
         out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("EMPTY", (30.0, 30.0, 50.0))],
-                     trace_periods=20, search_budget=40, clock=hw.clock)
+                     options=SurveyOptions(trace_periods=20, search_budget=40, clock=hw.clock))
     finally:
         hw.close()
     (row,) = out.rows
@@ -150,8 +151,8 @@ def test_a_hardware_fault_during_the_search_stops_the_survey_without_a_row(monke
                EmitterTarget("NEXT", displaced([0.5, 0.5, 0.5]))]
     try:
         with pytest.raises(ServoOff):
-            survey(hw.stage, hw.counter, CAL, targets, trace_periods=20, on_emitter=rows.append,
-                   clock=hw.clock)
+            survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
+                trace_periods=20, on_row=rows.append, clock=hw.clock))
         n_moves = len(hw.microscope.stage_emulator.moves_log)
         assert hw.stage.target_um() is not None  # the link still answers
     finally:
@@ -170,15 +171,16 @@ def test_a_stopped_survey_resumes_from_its_csv_with_one_row_per_emitter(tmp_path
     hw = open_hardware(scenario=scenario, seed=5)
     try:
         first = SurveyCsv(path, metadata={"scan_time_s": 12.5, "seed": 5})
-        out = survey(hw.stage, hw.counter, CAL, targets, trace_periods=10, clock=hw.clock,
-                     on_emitter=first.write, should_stop=lambda: len(out_rows(path)) >= 2)
+        out = survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
+            trace_periods=10, clock=hw.clock, on_row=first.write,
+            should_stop=lambda: len(out_rows(path)) >= 2))
         assert out.stopped and len(out.rows) == 2
         with path.open("a") as fh:
             fh.write("E9,1.0,2")  # a row cut short by a crash
         again = SurveyCsv(path)
         done = done_names_from_csv(path)
-        out2 = survey(hw.stage, hw.counter, CAL, targets, trace_periods=10, clock=hw.clock,
-                      on_emitter=again.write, done_names=done)
+        out2 = survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
+            trace_periods=10, clock=hw.clock, on_row=again.write, done_names=done))
     finally:
         hw.close()
     assert out2.skipped == 2 and len(out2.rows) == 3
@@ -207,10 +209,12 @@ def out_rows(path):
 ])
 def test_bad_survey_options_are_refused_before_any_motion(kw, name):
     hw = open_hardware(scenario="default", seed=2)
+    kw = dict(kw)
+    method = kw.pop("method", DEFAULT_METHOD)
     try:
         with pytest.raises(ValueError, match=name):
-            survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(EMITTER))],
-                   clock=hw.clock, **kw)
+            survey(hw.stage, hw.counter, CAL, [EmitterTarget("A", tuple(EMITTER))], method,
+                   SurveyOptions(clock=hw.clock, **kw))
         assert hw.microscope.stage_emulator.moves_log == []
     finally:
         hw.close()

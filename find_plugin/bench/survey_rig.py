@@ -11,7 +11,8 @@ import numpy as np
 from ..core import Calibration
 from ..loops.discover import survey_order
 from ..loops.emitters import EmitterTarget
-from ..loops.survey import survey
+from ..loops.options import SurveyOptions
+from ..loops.survey import DEFAULT_METHOD, survey
 from ..loops.survey_csv import SurveyCsv
 from .hardware_runs import Condition, user_knowledge
 
@@ -44,14 +45,14 @@ def open_field(scenario, seed: int):
 
 
 def run_listed_survey(hw, targets, csv_path: Path, metadata: dict, calibration: Calibration,
-                      **kw):
-    """Survey ``targets`` with ``calibration``; return the SurveyOutcome and the survey's start
-    on the clock (s)."""
+                      method: str = DEFAULT_METHOD, **kw):
+    """Survey ``targets`` with ``calibration`` and ``method`` (``kw``: SurveyOptions fields);
+    return the SurveyOutcome and the survey's start on the clock (s)."""
     csv_path.unlink(missing_ok=True)  # a fresh file: SurveyCsv appends to an existing one
     writer = SurveyCsv(csv_path, metadata=metadata)
     t0 = hw.clock.now()  # the survey's own t0: the simulated clock moves only with I/O
-    out = survey(hw.stage, hw.counter, calibration, targets, clock=hw.clock,
-                 on_emitter=writer.write, **{**FOCUS, **kw})
+    out = survey(hw.stage, hw.counter, calibration, targets, method, SurveyOptions(
+        clock=hw.clock, on_row=writer.write, **{**FOCUS, **kw}))
     return out, t0
 
 

@@ -24,13 +24,12 @@ import numpy as np
 from ..core import Calibration
 from ..core.survey.search import ShellSearch, count_threshold
 from ..instruments.interfaces import Stage
+from .options import DEFAULT_SEARCH_RADIUS
 from .rig import FocusError
 from .safety import SafeCounter, SafeStage
 
 log = logging.getLogger(__name__)
 
-#: Default normalised radius searched: starts up to 5 sigma off, with margin.
-DEFAULT_SEARCH_RADIUS = 6.0
 #: Default false-alarm probability of the start probe (one dwell at the start).
 PROBE_FALSE_ALARM = 1e-3
 

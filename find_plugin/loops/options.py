@@ -29,7 +29,8 @@ import numpy as np
 from ..core import PAPER_SIGMA_UM, Calibration
 from ..core.parameters import RunParameters, resolve_parameters
 
-#: The normalised radius (per-axis sigma) a survey's search for a lost start covers.
+#: The default normalised radius (per-axis sigma) a search for a lost start covers: starts up
+#: to 5 sigma off, with margin.
 DEFAULT_SEARCH_RADIUS = 6.0
 #: A coarse scan's default pixel pitch (x, y) µm and dwell per pixel (s).
 DEFAULT_PIXEL_UM = (0.30, 0.25)
@@ -262,8 +263,9 @@ class SurveyOptions(RunOptions):
     emitters.
 
     Drift following (``follow_drift``): ``drift_tracker`` (None: a new
-    :class:`~find_plugin.core.survey.drift.DriftTracker`), ``listed_times_s`` (name -> the clock
-    time, s, its position was listed, e.g. by a coarse scan; None: all at the survey's start),
+    :class:`~find_plugin.core.survey.drift.DriftTracker`), ``listed_times_s`` (name -> the
+    clock time, s, its position was listed, e.g. by a coarse scan; None: all at the survey's
+    start),
     ``reference_interval_s`` (re-focus the first focused emitter every so many s; None: never).
 
     Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at

@@ -29,8 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
-import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,13 +37,12 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.methods import DEFAULT_METHOD
-from ..core.parameters import RunParameters, resolve_parameters
-from ..core.survey.drift import DriftTracker
+from ..core.parameters import RunParameters
 from ..core.survey.pair_fit import WidthPopulation
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
-from .lost_start import DEFAULT_SEARCH_RADIUS
+from .options import SurveyOptions
 from .outcome import (
     Status,
     count_measurements,
@@ -185,61 +183,22 @@ def survey(
     counter: Counter,
     calibration: Calibration,
     targets: Iterable[EmitterTarget],
-    *,
-    method: str = DEFAULT_METHOD,
-    delta=None,
-    learning_rate=None,
-    snr=None,
-    parameters: RunParameters | None = None,
-    eps: float = 0.1,
-    max_iterations: int = 30,
-    bounding_box_um: float = 2.0,
-    max_step_um: float = 0.5,
-    transit_step_um: float = 10.0,
-    max_rate_cps: float = 5e6,
-    trace_periods: int = 100,
-    trace_dwell_s: float | None = None,
-    n_average: int = 10,
-    stop_when_focused: bool | None = None,
-    follow_drift: bool = True,
-    drift_tracker: DriftTracker | None = None,
-    listed_times_s: Mapping[str, float] | None = None,
-    reference_interval_s: float | None = None,
-    search: bool = True,
-    search_radius: float = DEFAULT_SEARCH_RADIUS,
-    search_budget: int | None = None,
-    done_names: Iterable[str] = (),
-    should_stop: Callable[[], bool] = lambda: False,
-    on_emitter: Callable[[dict], object] | None = None,
-    settle_timeout_s: float = 0.5,
-    clock=None,
-    shape_test: bool = True,
+    method: str | RunParameters = DEFAULT_METHOD,
+    options: SurveyOptions | None = None,
 ) -> SurveyOutcome:
-    """Focus on each target not in ``done_names``; call ``on_emitter(row)`` (SURVEY_COLUMNS).
+    """Focus on each target not in ``options.done_names``; call ``options.on_row(row)``
+    (SURVEY_COLUMNS) for each.
 
-    Focusing: ``method`` is a registered focusing method (default: the default method); ``snr``
-    the SNR its parameters are chosen for (None: from the counts the calibration implies; the
-    paper chose FiND-6's for the low end of the expected range, 10), resolved once for every
-    emitter (or given as ``parameters``), the emitters' brightness unknown (the amplitude prior
-    N(1, 1)). ``max_iterations`` counts the paper's iterations of 7 measurements; a method that
-    takes fewer per iteration gets as many measurements. ``stop_when_focused``: end a focus run
-    once in zone (default: no for centre-measuring methods, whose t_focus is the paper's
-    retrospective one over ``max_iterations``; yes for model-based ones). ``trace_periods`` of
-    ``trace_dwell_s`` (default: the calibration's dwell) are recorded at focus (0: estimate
-    I_max and SNR from the last centre rates). Transit moves between emitters go in checked
-    steps of at most ``transit_step_um``.
-
-    Drift following (``follow_drift``): ``drift_tracker`` (default :class:`DriftTracker()`),
-    ``listed_times_s`` (name -> the clock time, s, at which that position was listed, e.g. by a
-    coarse scan; default: all at the survey's start), ``reference_interval_s`` (re-focus the
-    first focused emitter every so many s; None: never; a re-focus counts in the Duration of
-    the emitter it precedes).
-
-    Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at
-    most ``search_budget`` dwells (None: the search's default) inside the bounding box.
-
-    ``clock``: an object with ``now()`` in s (default: time.monotonic); rows' times are s from
-    the survey's start.
+    Focusing: ``method`` is a registered focusing method (default: the default method) or one
+    already resolved (:class:`~find_plugin.core.parameters.RunParameters`); a name is resolved
+    once for every emitter with the options' SNR (None: from the counts the calibration
+    implies; the paper chose FiND-6's for the low end of the expected range, 10), delta, lambda,
+    eps and step cap, the emitters' brightness unknown (the amplitude prior N(1, 1)). The
+    options (:class:`~.options.SurveyOptions`, checked when made) hold the budget, the trace,
+    the drift following (``listed_times_s``: default all at the survey's start; a reference
+    re-focus counts in the Duration of the emitter it precedes), the lost-start search inside
+    the bounding box, the stop predicate and the clock (rows' times are s from the survey's
+    start).
 
     Claims checked (``shape_test``, :mod:`.survey_pair`, :mod:`.survey_place`): a focused peak's
     shape is tested for two emitters (a resolved pair gives a second row, ``<name>.b``; a blend
@@ -247,53 +206,35 @@ def survey(
     start is "neighbour" (the Neighbour column names it), one farther than the drift and the
     listing error explain is "moved off"; neither is ever "focused".
     """
-    if int(trace_periods) < 0:
-        raise ValueError(f"trace_periods must be >= 0, got {trace_periods!r}")
-    if int(n_average) < 1:
-        raise ValueError(f"n_average must be >= 1, got {n_average!r}")
-    trace_dwell = calibration.dwell_s if trace_dwell_s is None else float(trace_dwell_s)
-    if not trace_dwell > 0:
-        raise ValueError(f"trace_dwell_s must be > 0 s, got {trace_dwell_s!r}")
-    if reference_interval_s is not None and not float(reference_interval_s) > 0:
-        raise ValueError(f"reference_interval_s must be > 0 s or None, got "
-                         f"{reference_interval_s!r}")
-    if not (math.isfinite(search_radius) and search_radius > 0):
-        raise ValueError(f"search_radius must be > 0 (normalised), got {search_radius!r}")
-    if search_budget is not None and (int(search_budget) != search_budget
-                                      or search_budget < 1):
-        raise ValueError(f"search_budget must be an integer >= 1 or None, got "
-                         f"{search_budget!r}")
-    times = dict(listed_times_s or {})
-    bad = [name for name, t in times.items() if not math.isfinite(float(t))]
-    if bad:
-        raise ValueError(f"listed_times_s must be finite s, got {times[bad[0]]!r} for "
-                         f"{bad[0]!r}")
-    if parameters is None:
-        parameters = resolve_parameters(calibration, method, snr=snr, delta=delta,
-                                        learning_rate=learning_rate, eps=eps,
-                                        max_step_um=max_step_um, **SURVEY_KNOWLEDGE)
+    o = SurveyOptions() if options is None else options
+    if not isinstance(o, SurveyOptions):
+        raise TypeError(f"options must be SurveyOptions, got {type(o).__name__}")
+    parameters = o.resolve(calibration, method, **SURVEY_KNOWLEDGE)
+    trace_dwell = calibration.dwell_s if o.trace_dwell_s is None else o.trace_dwell_s
+    times, should_stop, on_emitter = o.listed_times_s, o.should_stop, o.on_row
+    reference_interval_s, search_radius = o.reference_interval_s, o.search_radius
     wants_centre = parameters.info.wants_centre
-    now = clock.now if clock is not None else time.monotonic
+    now = o.now()
     settings = EmitterSettings(
-        parameters=parameters, wants_centre=wants_centre, max_iterations=int(max_iterations),
-        bounding_box_um=float(bounding_box_um), max_rate_cps=float(max_rate_cps),
-        trace_periods=int(trace_periods), trace_dwell_s=trace_dwell, n_average=int(n_average),
-        stop_when_focused=(not wants_centre) if stop_when_focused is None
-        else bool(stop_when_focused),
-        search=bool(search), search_radius=float(search_radius), search_budget=search_budget,
-        settle_timeout_s=float(settle_timeout_s), now=now)
+        parameters=parameters, wants_centre=wants_centre, max_iterations=o.max_iterations,
+        bounding_box_um=o.bounding_box_um, max_rate_cps=o.max_rate_cps,
+        trace_periods=o.trace_periods, trace_dwell_s=trace_dwell, n_average=o.n_average,
+        stop_when_focused=(not wants_centre) if o.stop_when_focused is None
+        else o.stop_when_focused,
+        search=o.search, search_radius=search_radius, search_budget=o.search_budget,
+        settle_timeout_s=o.settle_timeout_s, now=now)
     t0 = now()
     t_ref = max(times.values()) if times else t0
-    follower = DriftFollower(drift_tracker, enabled=follow_drift, reference_time_s=t_ref)
-    done = set(done_names)
+    follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift, reference_time_s=t_ref)
+    done = set(o.done_names)
     if not isinstance(targets, Sequence):
         targets = list(targets)
     listed = ListedPositions((t.name, t.position) for t in targets)
     names = {t.name for t in targets}
-    population = WidthPopulation() if shape_test else None
+    population = WidthPopulation() if o.shape_test else None
     peaks = PeakRegistry()
-    transit = SafeStage(stage, max_step_um=transit_step_um)
-    safe_counter = SafeCounter(counter, max_rate_cps)
+    transit = SafeStage(stage, max_step_um=o.transit_step_um)
+    safe_counter = SafeCounter(counter, o.max_rate_cps)
     result = SurveyOutcome(drift=follower)
     for target in targets:
         if target.name in done:

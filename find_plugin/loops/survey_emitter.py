@@ -37,6 +37,7 @@ from ..core.survey.pair_fit import WidthPopulation
 from . import columns as C
 from .focus import focus, retrospective_t_focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal
+from .options import FocusOptions
 from .outcome import Ending, FocusOutcome, Status
 from .safety import (
     DetectorOverload,
@@ -240,12 +241,11 @@ class _Emitter:
         self.run_measurements = {}
         _SURVEY_FOCUS.active = True
         try:
-            outcome = focus(self.transit, self.counter, self.cal, parameters=s.parameters,
-                            max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
-                            max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
-                            lost_threshold=None, should_stop=self.should_stop,
-                            settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now),
-                            on_iteration=self._count)
+            outcome = focus(self.transit, self.counter, self.cal, s.parameters, FocusOptions(
+                max_iterations=s.max_iterations, bounding_box_um=s.bounding_box_um,
+                max_rate_cps=s.max_rate_cps, stop_when_focused=s.stop_when_focused,
+                lost_threshold=None, should_stop=self.should_stop,
+                settle_timeout_s=s.settle_timeout_s, clock=_Clock(s.now), on_row=self._count))
         finally:
             _SURVEY_FOCUS.active = False
         if outcome.fault is not None:

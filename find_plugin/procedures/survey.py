@@ -45,6 +45,7 @@ from ..loops.options import (
     DEFAULT_PIXEL_UM,
     DiscoverOptions,
     RegionError,
+    SurveyOptions,
     check_region,
 )
 from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
@@ -432,21 +433,21 @@ class SurveyProcedure(FindProcedure):
 
         try:
             outcome = survey(self.hardware.stage, self.hardware.counter, self.calibration(),
-                             self.targets, parameters=self.run_parameters(),
-                             max_iterations=int(self.max_iterations),
-                             bounding_box_um=float(self.box_half_size),
-                             transit_step_um=float(self.transit_step),
-                             max_rate_cps=float(self.max_rate),
-                             trace_periods=int(self.trace_periods), done_names=seen,
-                             follow_drift=bool(self.follow_drift),
-                             listed_times_s=self.listed_times_s,
-                             reference_interval_s=(float(self.reference_interval)
-                                                   if self.reference_interval > 0 else None),
-                             search=bool(self.search),
-                             search_budget=(int(self.search_budget)
-                                            if self.search_budget > 0 else None),
-                             should_stop=self.should_stop, on_emitter=on_emitter,
-                             clock=self.clock())
+                             self.targets, self.run_parameters(), SurveyOptions(
+                                 max_iterations=int(self.max_iterations),
+                                 bounding_box_um=float(self.box_half_size),
+                                 transit_step_um=float(self.transit_step),
+                                 max_rate_cps=float(self.max_rate),
+                                 trace_periods=int(self.trace_periods), done_names=seen,
+                                 follow_drift=bool(self.follow_drift),
+                                 listed_times_s=self.listed_times_s,
+                                 reference_interval_s=(float(self.reference_interval)
+                                                       if self.reference_interval > 0 else None),
+                                 search=bool(self.search),
+                                 search_budget=(int(self.search_budget)
+                                                if self.search_budget > 0 else None),
+                                 should_stop=self.should_stop, on_row=on_emitter,
+                                 clock=self.clock()))
         except HARDWARE_FAULTS:
             self.summary_text = (f"survey stopped by a hardware fault: {done} of "
                                  f"{len(self.targets)} emitters done")
