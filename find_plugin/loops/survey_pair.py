@@ -91,9 +91,9 @@ def _members_p_in_zone(fit: ShapeFit, z_sd: float, eps: float) -> np.ndarray:
 
 
 def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration, focus_um,
-               population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
-               settle_timeout_s: float, should_stop: Callable[[], bool],
-               inside: Callable[[np.ndarray], bool] = lambda p: True) -> ShapeVerdict | None:
+                  population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
+                  settle_timeout_s: float, should_stop: Callable[[], bool],
+                  inside: Callable[[np.ndarray], bool] = lambda p: True) -> ShapeVerdict | None:
     """Measure the ring around ``focus_um`` (µm) and judge the peak; None when stopped.
 
     ``z_sd``: the focus's normalised z uncertainty (the final check's); ``inside(p)``: whether
@@ -102,50 +102,19 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     """
     focus = np.asarray(focus_um, dtype=float)
     sigma = np.asarray(calibration.sigma_um, dtype=float)
-    dwell = calibration.dwell_s
     sigma_xy = np.array([sigma[0], sigma[1], 0.0])
     one = [d for d in ring_offsets() if inside(focus + sigma_xy * np.append(d, 0.0))]
     if len(one) < 7:  # the focus at the box's edge: no ring to judge its shape by
         return ShapeVerdict("untested", None, 0, 0)
-    offsets, counts = [], []
-    background = calibration.background_cps
-    prior = population.prior()
-    fit, measured, rounds = None, 0, 0
-    least = FLAGGED_ROUNDS if flagged else MIN_ROUNDS
-    limit = MAX_ROUNDS
-    while rounds < limit:
-        for dxy in one:
-            goal = focus + np.array([dxy[0] * sigma[0], dxy[1] * sigma[1], 0.0])
-            if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
-                return None
-            n = counter.counts(dwell)
-            measured += 1
-            achieved = counter.achieved_dwell_s(dwell)
-            offsets.append(dxy)
-            counts.append(float(n) * dwell / achieved if achieved > 0 else math.nan)
-        rounds += 1
-        if should_stop():
-            return None
-        if rounds < least or (rounds - least) % 2:  # judged every second round
-            continue
-        ok = np.isfinite(counts)
-        fit = fit_shape(np.array(offsets)[ok], np.array(counts)[ok], background * dwell, prior)
-        # clear evidence ends early; a flickering emitter (counts spread well beyond Poisson)
-        # says little per round, so it is measured for all the rounds before it is called single
-        clear_single = fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION
-        if clear_single:
-            break
-        if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both members are located
-            limit = PAIR_ROUNDS
-            if (fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
-                    and np.all(_members_p_in_zone(fit, z_sd, eps) >= MEMBER_PROBABILITY)):
-                break
-    if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+    ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
+    measured = ring.measure(population.prior(), FLAGGED_ROUNDS if flagged else MIN_ROUNDS,
+                            z_sd, eps)
+    if measured is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
         return None
-    assert fit is not None
+    fit, rounds = measured
     if fit.ratio <= PAIR_THRESHOLD:
         population.add(fit.log_width, fit.log_width_sd)
-        return ShapeVerdict("single", fit, measured, rounds)
+        return ShapeVerdict("single", fit, ring.measurements, rounds)
     p = _members_p_in_zone(fit, z_sd, eps)
     members = np.column_stack([focus[:2] + fit.pair_centres * sigma[:2],
                                np.full(2, focus[2])])
@@ -153,4 +122,64 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     # weaker evidence only withholds the claim ("pair (unresolved)")
     located = np.all(p >= MEMBER_PROBABILITY) and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
     kind = "pair" if located and all(inside(m) for m in members) else "blend"
-    return ShapeVerdict(kind, fit, measured, rounds, members, fit.pair_amplitudes / dwell, p)
+    return ShapeVerdict(kind, fit, ring.measurements, rounds, members,
+                        fit.pair_amplitudes / calibration.dwell_s, p)
+
+
+class _Ring:
+    """The ring's rounds around one focus: the probes measured (counts scaled to the asked
+    dwell), the shape fitted every second round from ``least`` on."""
+
+    def __init__(self, transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                 focus: np.ndarray, probes: list, settle_timeout_s: float,
+                 should_stop: Callable[[], bool]) -> None:
+        self.transit, self.counter, self.calibration = transit, counter, calibration
+        self.focus, self.probes = focus, probes
+        self.settle_timeout_s, self.should_stop = settle_timeout_s, should_stop
+        self.offsets: list = []
+        self.counts: list[float] = []
+        self.measurements = 0
+
+    def measure(self, prior, least: int, z_sd: float, eps: float
+                ) -> tuple[ShapeFit, int] | None:
+        """Measure rounds until the verdict is clear or the rounds are spent: (the last fit,
+        rounds), None when stopped."""
+        fit, rounds, limit = None, 0, MAX_ROUNDS
+        while rounds < limit:
+            if not self._round() or self.should_stop():
+                return None
+            rounds += 1
+            if rounds < least or (rounds - least) % 2:  # judged every second round
+                continue
+            fit = self._fit(prior)
+            # clear evidence ends early; a flickering emitter (counts spread well beyond
+            # Poisson) says little per round, so it is measured for all the rounds before it
+            # is called single
+            if fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION:
+                break
+            if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
+                limit = PAIR_ROUNDS
+                if (fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
+                        and np.all(_members_p_in_zone(fit, z_sd, eps) >= MEMBER_PROBABILITY)):
+                    break
+        assert fit is not None
+        return fit, rounds
+
+    def _round(self) -> bool:
+        """Measure every probe once; False when a move was stopped."""
+        sigma, dwell = self.calibration.sigma_um, self.calibration.dwell_s
+        for dxy in self.probes:
+            goal = self.focus + np.array([dxy[0] * sigma[0], dxy[1] * sigma[1], 0.0])
+            if not self.transit.travel_to_um(goal, self.should_stop, self.settle_timeout_s):
+                return False
+            n = self.counter.counts(dwell)
+            self.measurements += 1
+            achieved = self.counter.achieved_dwell_s(dwell)
+            self.offsets.append(dxy)
+            self.counts.append(float(n) * dwell / achieved if achieved > 0 else math.nan)
+        return True
+
+    def _fit(self, prior) -> ShapeFit:
+        ok = np.isfinite(self.counts)
+        return fit_shape(np.array(self.offsets)[ok], np.array(self.counts)[ok],
+                         self.calibration.background_cps * self.calibration.dwell_s, prior)
