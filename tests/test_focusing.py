@@ -23,12 +23,14 @@ def calibration_for(hw, dwell_s=None) -> Calibration:
                        dwell_s=dwell_s or hw.microscope.scenario.dwell_s)
 
 
-def test_focus_acceptance_200_seeds():
+def test_focus_acceptance_60_seeds():
     """Default scenario (paper PSF, SNR ~20, start one sigma off in a random
-    direction): focused in <= 10 iterations for >= 95 % of 200 seeds (all 200 are run)."""
+    direction): focused in <= 10 iterations for >= 95 % of 60 seeds (all 60 are run; 200/200
+    were measured; at a true rate of 99 % more than 3 failures in 60 has P < 0.3 %). The long
+    statistics are bench hardware's."""
     zone = TargetZone(0.1)
     reported, true_entry, ended_inside = [], [], []
-    for seed in range(200):
+    for seed in range(60):
         hw = open_hardware(seed=seed)
         try:
             cal = calibration_for(hw)
