@@ -96,7 +96,7 @@ def test_the_statistics_catch_a_broken_figure_and_pass_an_unchanged_one():
 
 
 # -- bench compare: fix95 with a user's knowledge (vectorised Monte-Carlo) ---------------------
-COMPARE_RUNS = 400
+COMPARE_RUNS = 800
 
 
 def _compare_row(table: dict, label: str, method: str) -> tuple[dict, int]:
