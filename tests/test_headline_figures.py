@@ -259,7 +259,7 @@ def test_survey_headline_discovery(small_fields, tmp_path):
 
 def test_survey_headline_drift_following(small_fields, tmp_path):
     """A listed field surveyed with drift following: the isolated emitters focused (stored:
-    99.4 % of 467 over ~2 simulated hours), and no "focused" claim wrong."""
+    97.9 % of 469 over ~1.3 simulated hours), and no "focused" claim wrong."""
     from find_plugin.bench import survey as bench
 
     ref = next(r for r in stored("survey")["drift"]
