@@ -101,9 +101,7 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     member outside is not located); the stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
-    sigma = np.asarray(calibration.sigma_um, dtype=float)
-    sigma_xy = np.array([sigma[0], sigma[1], 0.0])
-    one = [d for d in ring_offsets() if inside(focus + sigma_xy * np.append(d, 0.0))]
+    one = [d for d in ring_offsets() if inside(_in_plane_um(focus, calibration, d))]
     if len(one) < 7:  # the focus at the box's edge: no ring to judge its shape by
         return ShapeVerdict("untested", None, 0, 0)
     ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
@@ -116,14 +114,26 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
         population.add(fit.log_width, fit.log_width_sd)
         return ShapeVerdict("single", fit, ring.measurements, rounds)
     p = _members_p_in_zone(fit, z_sd, eps)
-    members = np.column_stack([focus[:2] + fit.pair_centres * sigma[:2],
-                               np.full(2, focus[2])])
-    # two rows claiming "focused" need strong evidence (a false pair makes two false claims);
-    # weaker evidence only withholds the claim ("pair (unresolved)")
-    located = np.all(p >= MEMBER_PROBABILITY) and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
-    kind = "pair" if located and all(inside(m) for m in members) else "blend"
-    return ShapeVerdict(kind, fit, ring.measurements, rounds, members,
+    members = _in_plane_um(focus, calibration, fit.pair_centres)
+    located = _located(fit, p) and all(inside(m) for m in members)
+    return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds, members,
                         fit.pair_amplitudes / calibration.dwell_s, p)
+
+
+def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.ndarray:
+    """Positions (µm) at normalised lateral ``offsets`` ((2,) or (n, 2)) from the focus, in
+    its focal plane (the calibration's one conversion)."""
+    xy = np.asarray(offsets, dtype=float)
+    return focus_um + calibration.to_um(np.concatenate([xy, np.zeros(xy.shape[:-1] + (1,))],
+                                                       axis=-1))
+
+
+def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
+    """Whether a pair's two members are located well enough to be two focused rows: each in
+    its zone with P >= MEMBER_PROBABILITY, and strong evidence (a false pair makes two false
+    claims; weaker evidence only withholds the claim, "pair (unresolved)")."""
+    return bool(np.all(p_in_zone >= MEMBER_PROBABILITY)
+                and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD)
 
 
 class _Ring:
@@ -159,17 +169,16 @@ class _Ring:
                 break
             if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
                 limit = PAIR_ROUNDS
-                if (fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD
-                        and np.all(_members_p_in_zone(fit, z_sd, eps) >= MEMBER_PROBABILITY)):
+                if _located(fit, _members_p_in_zone(fit, z_sd, eps)):
                     break
         assert fit is not None
         return fit, rounds
 
     def _round(self) -> bool:
         """Measure every probe once; False when a move was stopped."""
-        sigma, dwell = self.calibration.sigma_um, self.calibration.dwell_s
+        dwell = self.calibration.dwell_s
         for dxy in self.probes:
-            goal = self.focus + np.array([dxy[0] * sigma[0], dxy[1] * sigma[1], 0.0])
+            goal = _in_plane_um(self.focus, self.calibration, dxy)
             if not self.transit.travel_to_um(goal, self.should_stop, self.settle_timeout_s):
                 return False
             n = self.counter.counts(dwell)

@@ -62,8 +62,12 @@ class ListedPositions:
     def __init__(self, listed: Iterable[tuple[str, np.ndarray]]) -> None:
         self._cells: dict[tuple[int, int], list[tuple[str, np.ndarray]]] = {}
         for name, pos in listed:
-            p = np.asarray(pos, dtype=float)
-            self._cells.setdefault(self._cell(p), []).append((name, p))
+            self.add(name, pos)
+
+    def add(self, name: str, position_um) -> None:
+        """Add one named position (µm)."""
+        p = np.asarray(position_um, dtype=float)
+        self._cells.setdefault(self._cell(p), []).append((name, p))
 
     @staticmethod
     def _cell(p: np.ndarray) -> tuple[int, int]:
@@ -136,8 +140,7 @@ class PeakRegistry:
 
     def add(self, name: str, final_um, drift_um) -> None:
         """Record that ``name``'s row ended at ``final_um`` with the drift ``drift_um`` (µm)."""
-        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
-        self._peaks._cells.setdefault(self._peaks._cell(p), []).append((name, p))
+        self._peaks.add(name, np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float))
 
     def same_peak(self, final_um, drift_um, sigma_um) -> str:
         """Return the name of an earlier row that ended on the same peak ("" if none)."""

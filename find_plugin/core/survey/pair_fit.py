@@ -274,7 +274,6 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     # with those variances (f^2 by moments from the one-emitter fit), and the two-emitter
     # fit's chi-square per degree of freedom (>= 1) scales what is left, so flicker is not
     # taken for a pair
-    lam1, _ = _model(theta1, xy, background, 1)
     lam2, _ = _model(theta2, xy, background, 2)
     bright = np.maximum(lam1 - background, 0.0)
     excess = float(np.sum((n - lam1) ** 2 - lam1))
