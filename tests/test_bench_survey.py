@@ -88,7 +88,7 @@ def test_the_command_runs_the_parts_asked_for_and_writes_their_tables(monkeypatc
 
 @pytest.mark.parametrize("parts", ["", "nothing", "drift,bogus"])
 def test_unknown_parts_are_refused_before_anything_runs(parts, tmp_path):
-    with pytest.raises(SystemExit, match="--parts"):
+    with pytest.raises(ValueError, match="--parts"):
         bench.run(parse("--parts", parts, "--output", str(tmp_path)))
     assert list(tmp_path.iterdir()) == []
 

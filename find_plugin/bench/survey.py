@@ -329,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``bench survey`` from parsed arguments."""
     parts = [p.strip() for p in str(args.parts).split(",") if p.strip()]
     if set(parts) - set(PARTS) or not parts:
-        raise SystemExit(f"--parts must name discovery, drift, recovery and/or pairs, got "
+        raise ValueError(f"--parts must name discovery, drift, recovery and/or pairs, got "
                          f"{args.parts!r}")
     out = args.output or Path(tempfile.mkdtemp(prefix="find_bench_survey_"))
     out.mkdir(parents=True, exist_ok=True)
