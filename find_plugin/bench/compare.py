@@ -74,6 +74,7 @@ from .metrics import metrics
 from .montecarlo import random_directions, random_starts, run_focus
 from .noise import GaussianNoise, PoissonNoise
 from .realistic import realistic_trace
+from .report import add_jobs_argument, add_output_arguments, add_seed_argument
 
 R0 = 1.01
 GAUSS_DWELL_S = 10e-3
@@ -282,14 +283,10 @@ def _survey_row(tr: MethodTrace, k: int | None, zone: TargetZone) -> dict:
 # -- main -----------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench compare`` options to ``parser``."""
-    parser.add_argument("--json", metavar="PATH",
-                        help="also write the tables as JSON (default: not written)")
-    parser.add_argument("--markdown", metavar="PATH",
-                        help="also write the markdown here (default: not written)")
-    parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
+    add_output_arguments(parser, "tables")
+    add_seed_argument(parser, 1)
     parser.add_argument("--quick", action="store_true", help="N / 10 everywhere (smoke run)")
-    parser.add_argument("--jobs", type=int, default=2,
-                        help="worker processes (default 2; results do not depend on it)")
+    add_jobs_argument(parser)
 
 
 def _fmt(v, ci=None) -> str:

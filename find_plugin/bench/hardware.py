@@ -42,7 +42,6 @@ import argparse
 import math
 import time
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
@@ -53,7 +52,13 @@ from . import baselines
 from .hardware_runs import Condition, Run, focus_run, photon_condition, raster_run, snr_condition
 from .metrics import quantile_ci, stay_index, wilson
 from .raster import QUDI_DEFAULTS, RasterConfig
-from .report import markdown_table, publish
+from .report import (
+    add_jobs_argument,
+    add_output_arguments,
+    add_seed_argument,
+    markdown_table,
+    publish,
+)
 
 TYPICAL_TAU_S = 5e-3
 SETTLE_TAUS_S = (1e-3, 5e-3, 10e-3)
@@ -380,13 +385,10 @@ def report_markdown(out: dict, command: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench hardware`` options."""
-    parser.add_argument("--json", type=Path,
-                        help="also write the results as JSON here (default: not written)")
-    parser.add_argument("--markdown", type=Path,
-                        help="also write the markdown here (default: not written)")
-    parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
+    add_output_arguments(parser)
+    add_seed_argument(parser, 1)
     parser.add_argument("--quick", action="store_true", help="about N / 10 runs (smoke run)")
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    add_jobs_argument(parser)
     parser.add_argument("--survey", type=int, default=None,
                         help="emitters in the survey table (default 1000, quick 100)")
 

@@ -12,11 +12,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .report import markdown_table, publish
+from .report import add_output_arguments, add_seed_argument, markdown_table, publish
 
 
 def _stack(transport: str, seed: int):
@@ -79,15 +78,12 @@ def measure(transport: str, n: int, seed: int = 0, dwell_s: float = 1e-3) -> dic
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench io`` options."""
-    parser.add_argument("--json", type=Path, metavar="PATH",
-                        help="also write the table as JSON to this path (default: not written)")
+    add_output_arguments(parser, "table")
     parser.add_argument("-n", "--measurements", type=int, default=2000,
                         help="measurements per transport (default 2000)")
     parser.add_argument("--quick", action="store_true",
                         help="200 measurements per transport (a few seconds)")
-    parser.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
-    parser.add_argument("--markdown", type=Path, metavar="PATH",
-                        help="also write the markdown to this path (default: not written)")
+    add_seed_argument(parser, 0, "simulator seed")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -39,7 +38,7 @@ from ..core import (
 )
 from .montecarlo import random_directions, random_starts, run_focus
 from .noise import GaussianNoise
-from .report import markdown_table, publish
+from .report import add_output_arguments, add_seed_argument, markdown_table, publish
 
 EPS = 0.1
 R_EPS = TargetZone(EPS).radius
@@ -225,13 +224,9 @@ def render(payload: dict) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench paper`` options."""
-    parser.add_argument("--json", type=Path,
-                        help="also write the tables as JSON to this path (default: not written)")
-    parser.add_argument("--seed", type=int, default=None,
-                        help="random seed (default: a fresh one, printed)")
+    add_output_arguments(parser, "tables")
+    add_seed_argument(parser, None, "random seed")
     parser.add_argument("--quick", action="store_true", help="divide every N by ten")
-    parser.add_argument("--markdown", type=Path,
-                        help="also write the markdown to this path (default: not written)")
 
 
 def run(args: argparse.Namespace) -> int:

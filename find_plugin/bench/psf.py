@@ -62,7 +62,13 @@ from .hardware_runs import (
 )
 from .metrics import wilson
 from .raster import QUDI_DEFAULTS, raster_refocus
-from .report import markdown_table, publish
+from .report import (
+    add_jobs_argument,
+    add_output_arguments,
+    add_seed_argument,
+    markdown_table,
+    publish,
+)
 
 #: The PSF cases of the table (names of :data:`find_plugin.sim.optics.PSF_PRESETS`).
 CASES = ("gaussian", "air-0.8", "air-0.95", "oil-1.4-water-0um", "oil-1.4-water-10um",
@@ -278,14 +284,11 @@ def to_markdown(out: dict, command: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the benchmark's options."""
-    parser.add_argument("--json", default=None,
-                        help="also write the results as JSON here (default: not written)")
-    parser.add_argument("--markdown", default=None,
-                        help="also write the tables here (default: not written)")
-    parser.add_argument("--seed", type=int, default=1, help="base seed (default 1)")
+    add_output_arguments(parser)
+    add_seed_argument(parser, 1)
     parser.add_argument("--runs", type=int, default=40, help="runs per cell (default 40)")
     parser.add_argument("--quick", action="store_true", help="10 runs per cell (smoke run)")
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    add_jobs_argument(parser)
     parser.add_argument("--cases", default=",".join(CASES),
                         help=f"comma-separated PSF cases (default {','.join(CASES)})")
     parser.add_argument("--methods", default=None,

@@ -71,3 +71,15 @@ def add_output_arguments(parser, what: str = "results") -> None:
                         help=f"also write the {what} as JSON here (default: not written)")
     parser.add_argument("--markdown", type=Path, metavar="PATH",
                         help="also write the markdown here (default: not written)")
+
+
+def add_seed_argument(parser, default: int | None = 1, what: str = "base random seed") -> None:
+    """Add a benchmark's ``--seed N`` (None: a fresh seed, printed)."""
+    shown = "a fresh one, printed" if default is None else str(default)
+    parser.add_argument("--seed", type=int, default=default, help=f"{what} (default {shown})")
+
+
+def add_jobs_argument(parser) -> None:
+    """Add a benchmark's ``--jobs N`` (worker processes; the results do not depend on it)."""
+    parser.add_argument("--jobs", type=int, default=2,
+                        help="worker processes (default 2; the results do not depend on it)")

@@ -55,7 +55,7 @@ from ..loops import columns as C
 from ..loops.discover import discover
 from ..loops.options import DiscoverOptions
 from ..loops.survey import DEFAULT_METHOD
-from .report import markdown_table, publish
+from .report import add_output_arguments, add_seed_argument, markdown_table, publish
 from .survey_pairs import run_pairs
 from .survey_rig import (
     FOCUS,
@@ -305,11 +305,8 @@ def run_recovery(seed: int, out_dir: Path, *, search: bool, quick: bool = False,
 # -- command line ----------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench survey`` options."""
-    parser.add_argument("--json", type=Path,
-                        help="also write the results as JSON to this path (default: not written)")
-    parser.add_argument("--markdown", type=Path,
-                        help="also write the markdown to this path (default: not written)")
-    parser.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
+    add_output_arguments(parser)
+    add_seed_argument(parser, 0, "scenario seed")
     parser.add_argument("--quick", action="store_true",
                         help="small fields and a short drift run (about a minute)")
     parser.add_argument("--method", default=DEFAULT_METHOD,

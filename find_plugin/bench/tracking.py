@@ -34,7 +34,6 @@ import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
@@ -50,7 +49,13 @@ from ..sim.microscope import SimulatedMicroscope
 from ..sim.sample import PAPER_SIGMA_UM, Detector, Emitter, Sample
 from ..sim.scenarios import CENTRE_UM, Scenario
 from .hardware_runs import Condition, user_knowledge
-from .report import markdown_table, publish
+from .report import (
+    add_jobs_argument,
+    add_output_arguments,
+    add_seed_argument,
+    markdown_table,
+    publish,
+)
 
 #: Every registered method runs in the track loop (the focusing-only ones show how soon a method
 #: that assumes a static emitter, or anneals its step, falls behind).
@@ -338,14 +343,11 @@ def report_markdown(out: dict, command: str) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``bench tracking`` options."""
-    parser.add_argument("--json", type=Path,
-                        help="also write the results as JSON here (default: not written)")
-    parser.add_argument("--markdown", type=Path,
-                        help="also write the markdown here (default: not written)")
-    parser.add_argument("--seed", type=int, default=1, help="base random seed (default 1)")
+    add_output_arguments(parser)
+    add_seed_argument(parser, 1)
     parser.add_argument("--quick", action="store_true",
                         help="2 runs of 10 s at every other speed (smoke run)")
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    add_jobs_argument(parser)
     parser.add_argument("--runs", type=int, help="runs per cell (default 8)")
     parser.add_argument("--duration", type=float, help="simulated s per run (default 30)")
     parser.add_argument("--methods", help="comma-separated methods (default: "
