@@ -8,6 +8,10 @@ and :func:`judge_place` compares the final position with
 - the emitter's own corrected start, in units of the start's expected error (the listing error
   and the drift prediction's, per axis): beyond :data:`MOVED_OFF_CHI2` (or, after a lost-start
   search, beyond the search's radius) it is "moved off";
+- after a lost-start search, the survey's searches so far (a
+  :class:`~find_plugin.core.survey.identity.SearchLedger`, kept by :func:`record_search`): a hit
+  that other emitters at the list's density explain as well as the own emitter (P(own) below
+  :data:`MIN_P_OWN_AFTER_SEARCH`) is "moved off" too, however near the start;
 - the other listed positions (corrected by the same drift): ending nearer one of them than the
   own start (in the same units) is "neighbour: <name>", and ending about as near (the
   likelihood ratio of the two below 49) leaves it unknown which of the two it is;
@@ -21,10 +25,13 @@ Positions in µm.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..core.survey.identity import SearchLedger
 
 #: The chi-square (3 degrees of freedom) of the final position's offset from the own start,
 #: over the start's expected error, beyond which a focus is "moved off": P = 1e-6 for a start
@@ -37,6 +44,10 @@ SEARCH_MARGIN = 1.5
 #: exceeds its own by this: a likelihood ratio of 49 (P(own) >= 0.98 between the two);
 #: closer, the row is an unresolved pair of the two names.
 AMBIGUOUS_CHI2 = 7.8
+#: After a lost-start search, the focus is the emitter's own only when the survey's searches
+#: give it at least this probability (:meth:`SearchLedger.p_own`): more than four in five of
+#: their hits within that distance are not explained by other emitters at the list's density.
+MIN_P_OWN_AFTER_SEARCH = 0.8
 #: Lateral grid cell of the listed positions (µm).
 CELL_UM = 2.0
 
@@ -87,14 +98,16 @@ class ListedPositions:
 
 
 def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
-                listed: ListedPositions | None, *, sigma_um, searched_radius: float | None
-                ) -> Place:
+                listed: ListedPositions | None, *, sigma_um, searched_radius: float | None,
+                searches: SearchLedger | None = None) -> Place:
     """Judge where the focus of ``name`` ended.
 
     ``final_um``: the final position; ``start_um``: its corrected start; ``correction_um``: the
     drift correction applied (added to the other listed positions too); ``start_sd_um`` (3,):
     the start's expected error per axis; ``sigma_um``: the calibration's PSF sigmas;
-    ``searched_radius``: the normalised radius of the lost-start search that ran (None: none).
+    ``searched_radius``: the normalised radius of the lost-start search that ran (None: none);
+    ``searches``: the survey's earlier searches (None: a hit within the radius is the own
+    emitter).
     """
     final = np.asarray(final_um, dtype=float)
     start = np.asarray(start_um, dtype=float)
@@ -121,15 +134,53 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
                          f"({math.sqrt(best[1]):.2g} start errors) as its own "
                          f"({math.sqrt(own):.2g}): which of the two is not known")
     if searched_radius is not None:
-        norm = float(np.linalg.norm((final - start) / np.asarray(sigma_um, dtype=float)))
-        if norm <= float(searched_radius) + SEARCH_MARGIN:
-            return Place("own")
-        return Place("moved off", reason=f"ended {norm:.2g} sigma from its start, beyond the "
-                                         f"search's {searched_radius:g} sigma")
+        return _judge_searched(final, start, sigma_um, float(searched_radius), searches)
     if own > MOVED_OFF_CHI2:
         return Place("moved off", reason=f"ended {math.sqrt(own):.2g} start errors from its "
                                          "start: more than drift and listing error explain")
     return Place("own")
+
+
+def _judge_searched(final: np.ndarray, start: np.ndarray, sigma_um, searched_radius: float,
+                    searches: SearchLedger | None) -> Place:
+    """Judge a focus found by a lost-start search: beyond the search's radius it moved off;
+    within it, it is the own emitter unless the survey's searches say another is as likely."""
+    norm = float(np.linalg.norm((final - start) / np.asarray(sigma_um, dtype=float)))
+    if norm > searched_radius + SEARCH_MARGIN:
+        return Place("moved off", reason=f"ended {norm:.2g} sigma from its start, beyond the "
+                                         f"search's {searched_radius:g} sigma")
+    if searches is None:
+        return Place("own")
+    p_own = searches.p_own(norm)
+    if p_own >= MIN_P_OWN_AFTER_SEARCH:
+        return Place("own")
+    return Place("moved off", reason=f"found by the search {norm:.2g} sigma from its start, "
+                                     f"where other emitters of the list's density explain the "
+                                     f"survey's hits ({searches.describe()} so far): P(own) "
+                                     f"{p_own:.2f}")
+
+
+#: What a lost-start search's text (the row's Search column) says when it found nothing:
+#: "... nothing within 6.0 sigma in 120 measurements" (``SearchResult.describe``).
+_NOTHING_WITHIN = re.compile(r"nothing within ([0-9.]+) sigma")
+
+
+def record_search(searches: SearchLedger, search_text: str, search_measurements: int,
+                  final_um, start_um, sigma_um, search_radius: float) -> None:
+    """Record one emitter's lost-start search (if one ran: ``search_measurements`` > 0) in
+    ``searches``: a hit at the distance (normalised) from the corrected start ``start_um`` to
+    where the emitter's focus ended ``final_um`` (µm), or nothing found out to the searched
+    radius its ``search_text`` (the row's Search column) states, else ``search_radius``."""
+    if int(search_measurements) <= 0:
+        return
+    nothing = _NOTHING_WITHIN.search(str(search_text))
+    if nothing is not None:
+        searches.record(False, float(nothing.group(1)))
+        return
+    offset = (np.asarray(final_um, dtype=float) - np.asarray(start_um, dtype=float)) \
+        / np.asarray(sigma_um, dtype=float)
+    distance = float(np.linalg.norm(offset))
+    searches.record(True, distance if math.isfinite(distance) else float(search_radius))
 
 
 class PeakRegistry:
