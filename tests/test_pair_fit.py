@@ -87,7 +87,7 @@ def test_a_pair_one_and_a_half_sigma_apart_is_found_and_located():
         for k in range(2):
             err = min((f.pair_centres[k] - truth[j] for j in range(2)),
                       key=lambda e: float(e @ e))
-            ok &= float(err @ np.linalg.solve(f.pair_covariance[k], err)) < 11.8  # chi2 2, 3 sd
+            ok &= float(err @ np.linalg.solve(f.pair_covariance[k][:2, :2], err)) < 11.8  # chi2 2
         covered += ok
     assert found >= 36 and close >= 32 and covered >= 34
 

@@ -26,6 +26,7 @@ from ..core.survey.pair_fit import (
     ShapeFit,
     WidthPopulation,
     fit_shape,
+    member_design,
     ring_offsets,
 )
 from .safety import SafeCounter, SafeStage
@@ -44,10 +45,14 @@ RESOLVED_EVIDENCE = 2.0
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
 QUIET_DISPERSION = 1.5
-#: The members' unknown depth offset from the blend's focus (normalised z sd): the ring is
-#: measured in one focal plane, and a close pair's members lie within about +-sigma_z / 4 of
-#: their common focus.
+#: The members' unknown depth offset from the blend's focus (normalised z sd, the prior of
+#: the fit, with the focus's own z error): a close pair's members lie within about
+#: +-sigma_z / 4 of their common focus.
 MEMBER_Z_SD = 0.15
+#: Where the rounds after the ring first shows two emitters may probe (normalised): lateral
+#: offsets on a grid of this step within this radius of the focus, in the focal plane and one
+#: axial sigma above and below it (each inside the emitter's box).
+DESIGN_STEP, DESIGN_RADIUS, DESIGN_DEPTHS = 0.25, 2.25, (-1.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -81,13 +86,31 @@ class ShapeVerdict:
         return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
 
 
-def _members_p_in_zone(fit: ShapeFit, z_sd: float, eps: float) -> np.ndarray:
-    """P(each member lies in the zone of its fitted position), in the fitted PSF's sigmas."""
-    w = np.exp(fit.pair_log_width)
-    cov = np.zeros((2, 3, 3))
-    cov[:, :2, :2] = fit.pair_covariance / np.outer(w, w)[None]
-    cov[:, 2, 2] = z_sd**2 + MEMBER_Z_SD**2
+def _members_p_in_zone(fit: ShapeFit, eps: float) -> np.ndarray:
+    """P(each member lies in the zone of its fitted position), in the fitted PSF's sigmas (the
+    depth's uncertainty, the fit's, includes its prior: the focus's z error and the members'
+    spread about it)."""
+    scale = np.concatenate([np.exp(-fit.pair_log_width), [1.0]])
+    cov = fit.pair_covariance * np.outer(scale, scale)[None]
     return np.asarray(TargetZone(eps).probability_inside(np.zeros((2, 3)), cov), dtype=float)
+
+
+def _depth_sd(z_sd: float) -> float:
+    """The fit's prior sd of a member's depth offset from the focal plane (normalised)."""
+    return math.hypot(z_sd, MEMBER_Z_SD)
+
+
+def _design_candidates(focus: np.ndarray, calibration: Calibration,
+                       inside: Callable[[np.ndarray], bool]) -> np.ndarray:
+    """The normalised offsets (c, 3) the member design may choose from, inside the box."""
+    steps = np.arange(-DESIGN_RADIUS, DESIGN_RADIUS + 1e-9, DESIGN_STEP)
+    gx, gy = np.meshgrid(steps, steps)
+    lateral = np.column_stack([gx.ravel(), gy.ravel()])
+    lateral = lateral[np.hypot(lateral[:, 0], lateral[:, 1]) <= DESIGN_RADIUS + 1e-9]
+    grid = np.vstack([np.column_stack([lateral, np.full(len(lateral), z)])
+                      for z in DESIGN_DEPTHS])
+    keep = [inside(focus + calibration.to_um(d)) for d in grid]
+    return grid[np.asarray(keep, dtype=bool)]
 
 
 def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration, focus_um,
@@ -101,20 +124,23 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     member outside is not located); the stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
-    one = [d for d in ring_offsets() if inside(_in_plane_um(focus, calibration, d))]
+    one = [np.append(d, 0.0) for d in ring_offsets()
+           if inside(_in_plane_um(focus, calibration, d))]
     if len(one) < 7:  # the focus at the box's edge: no ring to judge its shape by
         return ShapeVerdict("untested", None, 0, 0)
     ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
+    ring.candidates = _design_candidates(focus, calibration, inside)
     measured = ring.measure(population.prior(), FLAGGED_ROUNDS if flagged else MIN_ROUNDS,
-                            z_sd, eps)
+                            _depth_sd(z_sd), eps)
     if measured is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
         return None
     fit, rounds = measured
     if fit.ratio <= PAIR_THRESHOLD:
         population.add(fit.log_width, fit.log_width_sd)
         return ShapeVerdict("single", fit, ring.measurements, rounds)
-    p = _members_p_in_zone(fit, z_sd, eps)
-    members = _in_plane_um(focus, calibration, fit.pair_centres)
+    p = _members_p_in_zone(fit, eps)
+    members = focus + calibration.to_um(np.column_stack([fit.pair_centres,
+                                                         fit.pair_depths]))
     located = _located(fit, p) and all(inside(m) for m in members)
     return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds, members,
                         fit.pair_amplitudes / calibration.dwell_s, p)
@@ -138,7 +164,9 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
 
 class _Ring:
     """The ring's rounds around one focus: the probes measured (counts scaled to the asked
-    dwell), the shape fitted every second round from ``least`` on."""
+    dwell), the shape fitted every second round from ``least`` on; once the fit shows two
+    emitters, each further round is designed on the last fit to locate its members
+    (:func:`~find_plugin.core.survey.pair_fit.member_design` among ``candidates``) and judged."""
 
     def __init__(self, transit: SafeStage, counter: SafeCounter, calibration: Calibration,
                  focus: np.ndarray, probes: list, settle_timeout_s: float,
@@ -146,22 +174,24 @@ class _Ring:
         self.transit, self.counter, self.calibration = transit, counter, calibration
         self.focus, self.probes = focus, probes
         self.settle_timeout_s, self.should_stop = settle_timeout_s, should_stop
+        self.candidates = np.zeros((0, 3))
         self.offsets: list = []
         self.counts: list[float] = []
         self.measurements = 0
 
-    def measure(self, prior, least: int, z_sd: float, eps: float
+    def measure(self, prior, least: int, depth_sd: float, eps: float
                 ) -> tuple[ShapeFit, int] | None:
         """Measure rounds until the verdict is clear or the rounds are spent: (the last fit,
         rounds), None when stopped."""
-        fit, rounds, limit = None, 0, MAX_ROUNDS
+        fit, rounds, limit, probes = None, 0, MAX_ROUNDS, self.probes
         while rounds < limit:
-            if not self._round() or self.should_stop():
+            if not self._round(probes) or self.should_stop():
                 return None
             rounds += 1
-            if rounds < least or (rounds - least) % 2:  # judged every second round
-                continue
-            fit = self._fit(prior)
+            designed = probes is not self.probes
+            if not designed and (rounds < least or (rounds - least) % 2):
+                continue  # the ring is judged every second round
+            fit = self._fit(prior, depth_sd)
             # clear evidence ends early; a flickering emitter (counts spread well beyond
             # Poisson) says little per round, so it is measured for all the rounds before it
             # is called single
@@ -169,26 +199,37 @@ class _Ring:
                 break
             if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
                 limit = PAIR_ROUNDS
-                if _located(fit, _members_p_in_zone(fit, z_sd, eps)):
+                if _located(fit, _members_p_in_zone(fit, eps)):
                     break
+                probes = self._designed(fit)
+            elif designed:
+                probes = self.probes  # the evidence fell back: the ring again
         assert fit is not None
         return fit, rounds
 
-    def _round(self) -> bool:
+    def _designed(self, fit: ShapeFit) -> list:
+        """The next round's probes: designed to locate the members (the ring without
+        candidates)."""
+        if len(self.candidates) == 0:
+            return self.probes
+        return list(member_design(fit, self.candidates, len(self.probes)))
+
+    def _round(self, probes: list) -> bool:
         """Measure every probe once; False when a move was stopped."""
         dwell = self.calibration.dwell_s
-        for dxy in self.probes:
-            goal = _in_plane_um(self.focus, self.calibration, dxy)
+        for offset in probes:
+            goal = self.focus + self.calibration.to_um(offset)
             if not self.transit.travel_to_um(goal, self.should_stop, self.settle_timeout_s):
                 return False
             n = self.counter.counts(dwell)
             self.measurements += 1
             achieved = self.counter.achieved_dwell_s(dwell)
-            self.offsets.append(dxy)
+            self.offsets.append(offset)
             self.counts.append(float(n) * dwell / achieved if achieved > 0 else math.nan)
         return True
 
-    def _fit(self, prior) -> ShapeFit:
+    def _fit(self, prior, depth_sd: float) -> ShapeFit:
         ok = np.isfinite(self.counts)
         return fit_shape(np.array(self.offsets)[ok], np.array(self.counts)[ok],
-                         self.calibration.background_cps * self.calibration.dwell_s, prior)
+                         self.calibration.background_cps * self.calibration.dwell_s, prior,
+                         depth_sd)

@@ -42,12 +42,17 @@ RING_RADIUS = 1.25
 #: on simulated single emitters with the widths' prior its 99.5 % quantile is 8-10 for 2-4
 #: rounds at 300-1000 counts, see tests/test_pair_test.py).
 PAIR_THRESHOLD = 12.0
+#: The prior sd of an emitter's depth offset from the focal plane the ring is measured in
+#: (normalised), unless the caller states it.
+DEPTH_SD = 0.2
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
 
 #: The fitted centres stay within this normalised distance of the focus (the ring's reach): a
 #: "member" fitted beyond it is the tail of something else, not half of a blend.
 CENTRE_BOUND = 1.4
+#: The fitted depths stay within this normalised distance of the focal plane.
+DEPTH_BOUND = 1.0
 
 _MIN_LOG_AMPLITUDE = -30.0
 
@@ -126,8 +131,10 @@ class ShapeFit:
     with flicker-aware variances, over the two-emitter fit's chi-square per degree of freedom;
     ``single_centre`` (2,), ``single_amplitude``, ``log_width`` (2,) and ``log_width_sd`` (2,):
     the one-emitter fit;
-    ``pair_centres`` (2, 2), ``pair_amplitudes`` (2,) (the brighter first) and
-    ``pair_covariance`` (2, 2, 2) of each centre: the two-emitter fit.
+    ``pair_centres`` (2, 2) (lateral), ``pair_amplitudes`` (2,) (the brighter first) and
+    ``pair_covariance`` (2, 3, 3) of each centre (x, y in calibrated sigmas, then depth): the
+    two-emitter fit, located by quasi-likelihood (counts weighted by Poisson over their
+    flicker-aware variance).
     """
 
     ratio: float
@@ -140,8 +147,17 @@ class ShapeFit:
     pair_covariance: np.ndarray
     pair_log_width: np.ndarray = field(default_factory=lambda: np.zeros(2))
     #: the counts' spread over Poisson's (Pearson chi-square per degree of freedom of the
-    #: two-emitter fit, at least 1): the ratio is divided by it, the covariances multiplied
+    #: two-emitter fit, at least 1)
     dispersion: float = 1.0
+    #: the members' depth offsets from the focal plane (2,) (normalised)
+    pair_depths: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    #: the relative flicker variance f^2 of the counts (var = lambda + f^2 (lambda - b)^2)
+    flicker_sq: float = 0.0
+    #: the expected background counts per dwell the fit used
+    background: float = 0.0
+    #: the pair's fitted parameters and their information (what :func:`member_design` needs)
+    pair_parameters: np.ndarray | None = None
+    pair_information: np.ndarray | None = None
 
     @property
     def separation(self) -> float:
@@ -150,60 +166,84 @@ class ShapeFit:
         return float(np.hypot(*d))
 
 
-def _model(theta: np.ndarray, xy: np.ndarray, background: float, n_emitters: int):
-    """Expected counts (m,) and their Jacobian (m, p) for parameters ``theta``.
+def _model(theta: np.ndarray, xyz: np.ndarray, background: float, n_emitters: int):
+    """Expected counts (m,) and their Jacobian (m, p) for parameters ``theta`` at normalised
+    probe offsets ``xyz`` (m, 3) from the focus (z over the calibrated axial sigma, whose width
+    is taken as known).
 
-    Single: (log A, ux, uy, log wx, log wy); pair: (log A1, log A2, u1x, u1y, u2x, u2y, log wx,
-    log wy).
+    Single: (log A, ux, uy, uz, log wx, log wy); pair: (log A1, log A2, u1x, u1y, u1z, u2x,
+    u2y, u2z, log wx, log wy).
     """
-    logw = theta[-2:]
-    w = np.exp(logw)
-    lam = np.full(xy.shape[0], float(background))
-    jac = np.zeros((xy.shape[0], theta.size))
+    w = np.exp(theta[-2:])
+    lam = np.full(xyz.shape[0], float(background))
+    jac = np.zeros((xyz.shape[0], theta.size))
     for k in range(n_emitters):
-        log_a = theta[k] if n_emitters == 2 else theta[0]
-        ia = k if n_emitters == 2 else 0
-        iu = (2 + 2 * k) if n_emitters == 2 else 1
-        u = theta[iu:iu + 2]
-        z = (xy - u) / w
-        g = np.exp(np.clip(log_a, _MIN_LOG_AMPLITUDE, 30.0) - 0.5 * np.sum(z**2, axis=1))
+        iu = n_emitters + 3 * k
+        lateral = (xyz[:, :2] - theta[iu:iu + 2]) / w
+        depth = xyz[:, 2] - theta[iu + 2]
+        g = np.exp(np.clip(theta[k], _MIN_LOG_AMPLITUDE, 30.0)
+                   - 0.5 * (np.sum(lateral**2, axis=1) + depth**2))
         lam += g
-        jac[:, ia] += g
-        jac[:, iu:iu + 2] += g[:, None] * z / w
-        jac[:, -2:] += g[:, None] * z**2
+        jac[:, k] += g
+        jac[:, iu:iu + 2] += g[:, None] * lateral / w
+        jac[:, iu + 2] += g * depth
+        jac[:, -2:] += g[:, None] * lateral**2
     return lam, jac
 
 
-def _evaluate(theta, xy, counts, background, n_emitters, prior: WidthPrior):
-    """The negative log posterior, its gradient and the Fisher information (one model pass)."""
-    lam, jac = _model(theta, xy, background, n_emitters)
+@dataclass(frozen=True)
+class _Priors:
+    """The fit's Gaussian priors: the lateral widths' and each emitter's depth offset from the
+    focal plane (normalised sd ``depth_sd``)."""
+
+    widths: WidthPrior
+    depth_sd: float
+
+    def penalty(self, theta: np.ndarray, n_emitters: int):
+        """The priors' negative log density, gradient and information for ``theta``."""
+        mean = np.zeros(theta.size)
+        sd = np.full(theta.size, np.inf)
+        mean[-2:], sd[-2:] = self.widths.log_width, self.widths.log_sd
+        sd[[n_emitters + 3 * k + 2 for k in range(n_emitters)]] = self.depth_sd
+        scaled = np.where(np.isfinite(sd), (theta - mean) / sd, 0.0)
+        precision = np.where(np.isfinite(sd), 1.0 / sd**2, 0.0)
+        return 0.5 * float(scaled @ scaled), scaled * np.sqrt(precision), np.diag(precision)
+
+
+def _evaluate(theta, xyz, counts, background, n_emitters, priors: _Priors, weights=None):
+    """The negative log posterior, its gradient and the Fisher information (one model pass).
+
+    ``weights`` (m,): each count's weight in the Poisson likelihood (1: plain Poisson; lambda
+    over the count's variance: the quasi-likelihood of counts spread beyond Poisson)."""
+    lam, jac = _model(theta, xyz, background, n_emitters)
     lam = np.maximum(lam, 1e-12)
-    nll = float(np.sum(lam - counts * np.log(lam)))
-    grad = jac.T @ (1.0 - counts / lam)
-    info = jac.T @ (jac / lam[:, None])
-    dw = (theta[-2:] - prior.log_width) / prior.log_sd
-    nll += 0.5 * float(dw @ dw)
-    grad[-2:] += dw / prior.log_sd
-    info[-2:, -2:] += np.diag(1.0 / prior.log_sd**2)
-    return nll, grad, info
+    wt = np.ones_like(lam) if weights is None else weights
+    nll = float(np.sum(wt * (lam - counts * np.log(lam))))
+    grad = jac.T @ (wt * (1.0 - counts / lam))
+    info = jac.T @ (jac * (wt / lam)[:, None])
+    p_nll, p_grad, p_info = priors.penalty(theta, n_emitters)
+    return nll + p_nll, grad + p_grad, info + p_info
 
 
 def _clip(theta: np.ndarray, n_emitters: int) -> np.ndarray:
-    """Keep the centres inside :data:`CENTRE_BOUND` and the log-widths within +-0.7."""
+    """Keep the centres laterally inside :data:`CENTRE_BOUND`, in depth inside
+    :data:`DEPTH_BOUND`, and the log-widths within +-0.7."""
     out = theta.copy()
-    lo = 2 if n_emitters == 2 else 1
-    out[lo:lo + 2 * n_emitters] = np.clip(out[lo:lo + 2 * n_emitters], -CENTRE_BOUND,
-                                          CENTRE_BOUND)
-    out[:lo] = np.clip(out[:lo], _MIN_LOG_AMPLITUDE, 30.0)
+    for k in range(n_emitters):
+        iu = n_emitters + 3 * k
+        out[iu:iu + 2] = np.clip(out[iu:iu + 2], -CENTRE_BOUND, CENTRE_BOUND)
+        out[iu + 2] = np.clip(out[iu + 2], -DEPTH_BOUND, DEPTH_BOUND)
+    out[:n_emitters] = np.clip(out[:n_emitters], _MIN_LOG_AMPLITUDE, 30.0)
     out[-2:] = np.clip(out[-2:], -0.7, 0.7)
     return out
 
 
-def _minimise(theta0, xy, counts, background, n_emitters, prior, iterations: int = 40):
-    """Levenberg-Marquardt on the Poisson likelihood with Fisher scoring; returns the
-    parameters, the negative log posterior and the Fisher information there."""
+def _minimise(theta0, xyz, counts, background, n_emitters, priors, weights=None,
+              iterations: int = 40):
+    """Levenberg-Marquardt on the (weighted) Poisson likelihood with Fisher scoring; returns
+    the parameters, the negative log posterior and the Fisher information there."""
     theta = _clip(np.asarray(theta0, dtype=float), n_emitters)
-    nll, grad, info = _evaluate(theta, xy, counts, background, n_emitters, prior)
+    nll, grad, info = _evaluate(theta, xyz, counts, background, n_emitters, priors, weights)
     mu = 1e-2
     for _ in range(iterations):
         damped = info + mu * np.diag(np.diag(info) + 1e-9)
@@ -212,7 +252,7 @@ def _minimise(theta0, xy, counts, background, n_emitters, prior, iterations: int
         except np.linalg.LinAlgError:
             break
         trial = _clip(theta + step, n_emitters)
-        f, g, i = _evaluate(trial, xy, counts, background, n_emitters, prior)
+        f, g, i = _evaluate(trial, xyz, counts, background, n_emitters, priors, weights)
         if f < nll:
             converged = nll - f < 1e-3
             theta, nll, grad, info, mu = trial, f, g, i, max(mu / 5.0, 1e-7)
@@ -225,69 +265,144 @@ def _minimise(theta0, xy, counts, background, n_emitters, prior, iterations: int
     return theta, float(nll), info
 
 
-def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = None) -> ShapeFit:
+def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = None,
+              depth_sd: float = DEPTH_SD) -> ShapeFit:
     """Fit one and two emitters to ring counts.
 
-    ``offsets`` (m, 2): the probes' normalised lateral offsets from the focus; ``counts`` (m,):
-    the counts of one dwell at each; ``background``: the expected background counts per dwell.
+    ``offsets`` (m, 2) or (m, 3): the probes' normalised offsets from the focus (lateral over
+    the calibrated lateral sigmas; depth, when given, over the axial one; 0 without); ``counts``
+    (m,): the counts of one dwell at each; ``background``: the expected background counts per
+    dwell; ``depth_sd``: the prior sd of each emitter's depth offset from the focal plane
+    (normalised).
     """
-    xy = np.asarray(offsets, dtype=float).reshape(-1, 2)
+    xyz, n = _checked_probes(offsets, counts, background, depth_sd)
+    priors = _Priors(prior if prior is not None else WidthPrior(np.zeros(2), np.full(2, 0.1)),
+                     float(depth_sd))
+    theta1, info1 = _fit_single(xyz, n, background, priors)
+    theta2 = _fit_pair(theta1, xyz, n, background, priors)
+    lam1, _ = _model(theta1, xyz, background, 1)
+    lam2, _ = _model(theta2, xyz, background, 2)
+    # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
+    # (var = lambda + f^2 (lambda - background)^2): f^2 by moments from the two-emitter fit
+    # (the one-emitter fit's misfit of a pair is no flicker), the evidence the drop in
+    # chi-square with those variances, and the two-emitter fit's chi-square per degree of
+    # freedom (>= 1) scales what is left, so flicker is not taken for a pair
+    f2 = _flicker_sq(n, lam2, background)
+    var = np.maximum(lam2 + f2 * (lam2 - background) ** 2, 1e-12)
+    chi1 = float(np.sum((n - lam1) ** 2 / var))
+    chi2 = float(np.sum((n - lam2) ** 2 / var))
+    # in one focal plane the depths are the prior's alone: no degrees of freedom spent on them
+    fitted = theta2.size - (2 if np.all(xyz[:, 2] == 0) else 0)
+    dof = max(n.size - fitted, 1)
+    spread = max(chi2 / dof, 1.0)
+    poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
+    # the members' positions: the quasi-likelihood refit (each count weighted by lambda over
+    # its variance), its covariance the inverse information times the spread left
+    located, _, info_q = _minimise(theta2, xyz, n, background, 2, priors, lam2 / var)
+    located, cov_q = _brighter_first(located, np.linalg.pinv(info_q) * spread)
+    cov1 = np.linalg.pinv(info1)
+    return ShapeFit(
+        ratio=max(chi1 - chi2, 0.0) / spread, dispersion=poisson,
+        single_centre=theta1[1:3].copy(), single_amplitude=math.exp(theta1[0]),
+        log_width=theta1[-2:].copy(),
+        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[-2:] * poisson, 1e-12)),
+        pair_centres=np.array([located[2:4], located[5:7]]),
+        pair_amplitudes=np.exp(np.clip(located[:2], _MIN_LOG_AMPLITUDE, 30.0)),
+        pair_covariance=np.array([cov_q[2:5, 2:5], cov_q[5:8, 5:8]]),
+        pair_log_width=located[-2:].copy(), pair_depths=located[[4, 7]].copy(),
+        flicker_sq=f2, background=float(background), pair_parameters=located,
+        pair_information=info_q / spread)
+
+
+def _checked_probes(offsets, counts, background: float, depth_sd: float):
+    """The probes as (m, 3) normalised offsets and their counts (m,); bad input raises."""
+    xy = np.asarray(offsets, dtype=float)
+    xy = xy.reshape(-1, xy.shape[-1]) if xy.ndim else xy.reshape(-1, 2)
     n = np.asarray(counts, dtype=float).reshape(-1)
-    if n.size != xy.shape[0] or n.size < 9:
-        raise ValueError(f"need >= 9 counts matching the offsets, got {n.size} for "
-                         f"{xy.shape[0]} offsets")
+    if xy.shape[-1] not in (2, 3) or n.size != xy.shape[0] or n.size < 9:
+        raise ValueError(f"need >= 9 counts matching the offsets ((m, 2) or (m, 3)), got "
+                         f"{n.size} for {xy.shape} offsets")
     if not (math.isfinite(background) and background >= 0):
         raise ValueError(f"background must be >= 0 counts, got {background!r}")
-    prior = prior if prior is not None else WidthPrior(np.zeros(2), np.full(2, 0.1))
-    centre = np.all(np.abs(xy) < 1e-9, axis=1)
+    if not (math.isfinite(depth_sd) and depth_sd > 0):
+        raise ValueError(f"depth_sd must be > 0 (normalised), got {depth_sd!r}")
+    if xy.shape[-1] == 2:
+        xy = np.column_stack([xy, np.zeros(xy.shape[0])])
+    return xy, n
+
+
+def _fit_single(xyz, n, background, priors: _Priors):
+    """The one-emitter fit: its parameters and Fisher information."""
+    centre = np.all(np.abs(xyz) < 1e-9, axis=1)
     peak = max(float(np.mean(n[centre])) if centre.any() else float(n.max()),
                background + 1.0) - background
-    theta1 = np.concatenate([[math.log(max(peak, 1e-3))], [0.0, 0.0], prior.log_width])
-    theta1, nll1, info1 = _minimise(theta1, xy, n, background, 1, prior)
-    cov1 = np.linalg.pinv(info1)
-    a1 = math.exp(theta1[0])
-    # start the pair along the residuals' elongation (their second harmonic on the ring) and
-    # +-45 degrees from it
-    lam1, _ = _model(theta1, xy, background, 1)
-    rel = xy - theta1[1:3]
+    theta = np.concatenate([[math.log(max(peak, 1e-3))], np.zeros(3),
+                            priors.widths.log_width])
+    theta, _, info = _minimise(theta, xyz, n, background, 1, priors)
+    return theta, info
+
+
+def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> np.ndarray:
+    """The two-emitter fit (Poisson), started along the one-emitter fit's residual elongation
+    (their second harmonic around its centre) and +-45 degrees from it."""
+    lam1, _ = _model(theta1, xyz, background, 1)
+    rel = xyz[:, :2] - theta1[1:3]
     angle = np.arctan2(rel[:, 1], rel[:, 0])
     resid = (n - lam1) * (np.hypot(rel[:, 0], rel[:, 1]) > 0.5)
     axis = 0.5 * math.atan2(float(resid @ np.sin(2 * angle)), float(resid @ np.cos(2 * angle)))
+    a1, frac = math.exp(theta1[0]), 0.6
     best = None
     for phi in axis + np.deg2rad([0.0, 45.0, -45.0]):
-        frac = 0.6
-        d = 1.0 * np.array([math.cos(phi), math.sin(phi)])
+        d = np.array([math.cos(phi), math.sin(phi), 0.0])
         th = np.concatenate([[math.log(a1 * frac + 1e-3), math.log(a1 * (1 - frac) + 1e-3)],
-                             theta1[1:3] + d * (1 - frac), theta1[1:3] - d * frac,
-                             theta1[3:5]])
-        x, f, info = _minimise(th, xy, n, background, 2, prior)
+                             theta1[1:4] + d * (1 - frac), theta1[1:4] - d * frac,
+                             theta1[-2:]])
+        x, f, _ = _minimise(th, xyz, n, background, 2, priors)
         if best is None or f < best[1]:
-            best = (x, f, info)
-    theta2, nll2, info2 = best
-    cov2 = np.linalg.pinv(info2)
-    pair_cov = np.array([cov2[2:4, 2:4], cov2[4:6, 4:6]])
-    if theta2[1] > theta2[0]:  # the brighter first
-        theta2 = np.concatenate([theta2[[1, 0]], theta2[4:6], theta2[2:4], theta2[6:]])
-        pair_cov = pair_cov[::-1].copy()
-    # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
-    # (var = lambda + f^2 (lambda - background)^2): the evidence is the drop in chi-square
-    # with those variances (f^2 by moments from the one-emitter fit), and the two-emitter
-    # fit's chi-square per degree of freedom (>= 1) scales what is left, so flicker is not
-    # taken for a pair
-    lam2, _ = _model(theta2, xy, background, 2)
-    bright = np.maximum(lam1 - background, 0.0)
-    excess = float(np.sum((n - lam1) ** 2 - lam1))
-    f2 = max(excess / max(float(np.sum(bright**2)), 1e-12), 0.0)
-    var = np.maximum(lam1 + f2 * bright**2, 1e-12)
-    chi1 = float(np.sum((n - lam1) ** 2 / var))
-    chi2 = float(np.sum((n - lam2) ** 2 / var))
-    dof = max(n.size - theta2.size, 1)
-    dispersion = max(chi2 / dof, 1.0)
-    poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
-    return ShapeFit(
-        ratio=max(chi1 - chi2, 0.0) / dispersion, dispersion=poisson,
-        single_centre=theta1[1:3].copy(), single_amplitude=a1, log_width=theta1[3:5].copy(),
-        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[3:5] * poisson, 1e-12)),
-        pair_centres=np.array([theta2[2:4], theta2[4:6]]),
-        pair_amplitudes=np.exp(np.clip(theta2[:2], _MIN_LOG_AMPLITUDE, 30.0)),
-        pair_covariance=pair_cov * poisson, pair_log_width=theta2[6:8].copy())
+            best = (x, f)
+    return best[0]
+
+
+def _flicker_sq(n, lam, background) -> float:
+    """The relative flicker variance f^2 by moments: the counts' spread beyond Poisson over the
+    squared emitter counts (>= 0)."""
+    bright = np.maximum(lam - background, 0.0)
+    excess = float(np.sum((n - lam) ** 2 - lam))
+    return max(excess / max(float(np.sum(bright**2)), 1e-12), 0.0)
+
+
+def _brighter_first(theta: np.ndarray, cov: np.ndarray):
+    """The pair's parameters and covariance with the brighter member first."""
+    if theta[1] <= theta[0]:
+        return theta, cov
+    order = np.array([1, 0, 5, 6, 7, 2, 3, 4, 8, 9])
+    return theta[order], cov[np.ix_(order, order)]
+
+
+def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
+    """Choose ``points`` probes among ``candidates`` (c, 3) normalised offsets (repeats
+    allowed) that locate the pair's members best: one at a time, each the probe after whose
+    dwell the worse-located member's position variance (the trace of its 3D covariance in the
+    fitted widths) is smallest, by the fitted pair's information with flicker-aware variances.
+    Returns (points, 3) offsets."""
+    cand = np.asarray(candidates, dtype=float).reshape(-1, 3)
+    if cand.shape[0] == 0 or fit.pair_parameters is None or fit.pair_information is None:
+        raise ValueError("member_design needs candidates and a fit with a pair")
+    theta = fit.pair_parameters
+    lam, jac = _model(theta, cand, fit.background, 2)
+    var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1e-12)
+    cov = np.linalg.pinv(fit.pair_information)
+    scale = np.zeros((2, theta.size))
+    w = np.exp(theta[-2:])
+    for k, iu in enumerate((2, 5)):
+        scale[k, iu:iu + 3] = [1 / w[0], 1 / w[1], 1.0]
+    chosen = []
+    for _ in range(int(points)):
+        cj = jac @ cov  # (c, p)
+        denom = var + np.einsum("cp,cp->c", cj, jac)
+        traces = np.array([np.sum(np.diag(cov) * s**2) for s in scale])
+        after = traces[None, :] - ((cj**2) @ (scale**2).T) / denom[:, None]
+        best = int(np.argmin(after.max(axis=1)))
+        chosen.append(cand[best])
+        cov = cov - np.outer(cj[best], cj[best]) / denom[best]
+    return np.array(chosen)
