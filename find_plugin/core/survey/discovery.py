@@ -42,6 +42,20 @@ Detection.
    (one candidate, not flagged): a coarse map cannot tell them apart.
 5. A candidate within ``max(sigma, pixel)`` of the scanned region's border is kept with
    ``edge=True`` (part of its PSF may lie outside the map: the rate and position are less sure).
+
+Memory. A map larger than ``tile_pixels`` is searched in tiles (:mod:`.tiled_search`): blocks of
+at most ``tile_pixels`` pixels, each a core plus a margin of ~20 sigma and the filter's
+half-width, read one at a time (from a memory map, only that block), so the search needs one
+block's arrays whatever the map's size. The whole map's statistics stay the whole map's: the
+null model depends only on the map's shape, the background ``b`` and ``n_pixels``, and is
+computed for the whole map once (per kernel truncation, not per pixel); an estimated background
+is the mean outside the emitter mask over the whole map, summed in streaming passes over the
+tiles (a per-tile background would bias the thresholds of a tile crowded with emitters); the
+split test's threshold counts the whole map's candidates (a second pass). A candidate belongs to
+the tile whose core holds its peak pixel. A map of at most ``tile_pixels`` pixels is one tile
+and gives exactly the whole-map search; on a larger one the candidates are the same, their
+positions within ~0.01 pixel: a refit's neighbours are refitted in raster order with their
+neighbours held fixed, and that chain of crowded neighbours can run past a margin.
 """
 
 from __future__ import annotations
@@ -57,10 +71,11 @@ from .matched_filter import (
     DEFAULT_SIGMA_XY_UM,
     _NullModel,
     _sigma_pair,
-    estimate_background,
+    estimate_background_tiled,
     matched_kernel,
 )
-from .peak_fit import _fit_peak, _refit_crowded, _render, _try_split
+from .tiled_search import _Grid, _Search, _search_tiles, _split_tiles, tile_margin_px
+from .tiles import DEFAULT_TILE_PIXELS, plan_tiles
 
 # -- results ---------------------------------------------------------------------------------
 
@@ -153,6 +168,7 @@ def find_candidates(
     model_error: float = 0.1,
     split: bool = True,
     split_min_sigmas: float = 2.0,
+    tile_pixels: int = DEFAULT_TILE_PIXELS,
 ) -> Discovery:
     """Find emitter candidates in a coarse confocal map (see the module docstring).
 
@@ -160,8 +176,9 @@ def find_candidates(
     ----------
     image_cps
         (ny, nx) count rates in counts/s, ``image_cps[j, i]`` at ``(x_um[i], y_um[j])``
-        (:func:`image_from_scan` builds it from scan order). Rates are turned back into counts,
-        ``round(rate * dwell_s)``, which is exact for a counter's rates.
+        (:func:`image_from_scan` builds it from scan order); a memory map is read one tile at
+        a time. Rates are turned back into counts, ``round(rate * dwell_s)``, which is exact for
+        a counter's rates.
     x_um, y_um
         Increasing, evenly spaced pixel-centre coordinates (µm), at least 2 each.
     dwell_s
@@ -195,12 +212,12 @@ def find_candidates(
         Least separation (normalised) of an accepted split. A PSF wider than ``sigma_um`` is
         fitted by two close components (~0.9 sigma apart for 10 % wider, ~1.3 for 20 %); the
         default 2 keeps a PSF up to ~20 % too wide from being split or flagged.
+    tile_pixels
+        Most pixels searched at once. A larger map is searched in tiles (:mod:`.tiles`) with a
+        margin of :func:`tile_margin_px` pixels, so the memory the search needs is bounded by
+        this, whatever the map's size; a map of at most this many pixels is searched whole.
     """
-    from scipy import ndimage
-
-    image = _validate.finite_array("image_cps", image_cps, (None, None))
-    if np.any(image < 0):
-        raise ValueError("image_cps must be >= 0 (count rates)")
+    image = _rate_map(image_cps, tile_pixels)
     ny, nx = image.shape
     dwell = float(_validate.positive("dwell_s", dwell_s))
     fa = float(_validate.positive("false_alarms_per_map", false_alarms_per_map))
@@ -209,124 +226,40 @@ def find_candidates(
         raise ValueError(f"passes must be an integer >= 1, got {passes!r}")
     model_error = float(_validate.non_negative("model_error", model_error))
     split_min_sigmas = float(_validate.non_negative("split_min_sigmas", split_min_sigmas))
-    m = _Map(np.rint(image * dwell).astype(np.int64), _grid_axis("x_um", x_um, nx),
-             _grid_axis("y_um", y_um, ny), _sigma_pair(sigma_um),
-             float(_validate.positive("fit_half_width_sigmas", fit_half_width_sigmas)))
-    kernel = matched_kernel(m.pitch, m.sigma, weight_levels)
-    estimated = background_cps is None
-    b = (estimate_background(m.counts, kernel) if estimated
-         else float(_validate.non_negative("background_cps", background_cps)) * dwell)
+    grid = _Grid(_grid_axis("x_um", x_um, nx), _grid_axis("y_um", y_um, ny),
+                 _sigma_pair(sigma_um),
+                 float(_validate.positive("fit_half_width_sigmas", fit_half_width_sigmas)))
+    kernel = matched_kernel(grid.pitch, grid.sigma, weight_levels)
+    tiles = plan_tiles((ny, nx), tile_margin_px(grid.pitch, grid.sigma, weight_levels,
+                                                grid.fit_hw), tile_pixels)
 
-    alpha = fa / m.counts.size
-    null = _NullModel(kernel, m.counts.shape, b, alpha)
-    s = ndimage.correlate(m.counts, kernel, mode="constant", cval=0)
-    found = _peak_pass(m, s, null, b)
-    for _ in range(max(0, int(passes) - 1)):
-        more = _residual_pass(m, s, null, b, kernel.astype(float), found, model_error)
-        if not more:
-            break
-        found = m.refit_crowded(found + more, b)
+    def read(block: tuple[slice, slice]) -> np.ndarray:  # counts of one block
+        return np.rint(np.asarray(image[block], dtype=float) * dwell).astype(np.int64)
+
+    estimated = background_cps is None
+    b = (estimate_background_tiled(read, tiles, kernel, (ny, nx)) if estimated
+         else float(_validate.non_negative("background_cps", background_cps)) * dwell)
+    alpha = fa / (ny * nx)
+    null = _NullModel(kernel, (ny, nx), b, alpha)
+    search = _Search(grid, kernel, null, b, int(passes), model_error)
+    found = _search_tiles(search, read, tiles)
     if split and found:
-        found = _split_pairs(m, found, b, null, fa, split_min_sigmas)
+        found = _split_tiles(search, read, tiles, found, fa, split_min_sigmas)
 
     raw = [[f[0], f[1], f[2] / dwell, *f[3:]] for f in found]
-    cands = _candidates(m, _merge_close(raw, m.sigma, min_sep))
+    cands = _candidates(grid, _merge_close(raw, grid.sigma, min_sep))
     return Discovery(
         candidates=tuple(cands), background_cps=b / dwell, background_estimated=estimated,
         threshold_snr=float(null.interior_snr), threshold_counts=null.interior_threshold,
-        pixel_false_alarm=alpha, false_alarms_per_map=fa, n_pixels=int(m.counts.size),
+        pixel_false_alarm=alpha, false_alarms_per_map=fa, n_pixels=int(ny * nx),
     )
 
 
-@dataclass(frozen=True)
-class _Map:
-    """The counts of a map on its pixel grid (µm), the PSF widths and the fit window (sigma)."""
-
-    counts: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    sigma: np.ndarray
-    fit_hw: float
-
-    @property
-    def pitch(self) -> np.ndarray:
-        return np.array([self.x[1] - self.x[0], self.y[1] - self.y[0]])
-
-    def fit(self, j: int, i: int, bmap) -> tuple:
-        """Fit one PSF at pixel (j, i) over the expected counts ``bmap`` without it."""
-        return _fit_peak(self.counts, self.x, self.y, j, i, bmap, self.sigma, self.pitch,
-                         self.fit_hw)
-
-    def render(self, found: list) -> np.ndarray:
-        return _render(found, self.counts.shape, self.x, self.y, self.sigma)
-
-    def refit_crowded(self, found: list, b: float) -> list:
-        """Refit, twice, the candidates with close neighbours (they bias each other's fits)."""
-        for _ in range(2):
-            found = _refit_crowded(found, self.counts, self.x, self.y, b, self.sigma,
-                                   self.pitch, self.fit_hw)
-        return found
-
-
-def _peak_pass(m: _Map, s: np.ndarray, null: _NullModel, b: float) -> list:
-    """Fit the local maxima of the filtered map ``s`` above the threshold: the found rows
-    [x, y, amp_counts, significance, err_x, err_y, j, i, origin]."""
-    snr = null.snr(s)
-    bmap = np.full(m.counts.shape, b)
-    found = []
-    for j, i in _local_maxima(s, s >= null.threshold, m.pitch, m.sigma):
-        xf, yf, amp, err = m.fit(j, i, bmap)
-        found.append([xf, yf, amp, float(snr[j, i]), err[0], err[1], j, i, "peak"])
-    return m.refit_crowded(found, b)
-
-
-def _residual_pass(m: _Map, s: np.ndarray, null: _NullModel, b: float, kf: np.ndarray,
-                   found: list, model_error: float) -> list:
-    """The maxima hidden on the flank of a brighter neighbour: those of the filtered map minus
-    the fitted PSFs, near them, tested against shot noise plus ``model_error`` of their light
-    (new rows, fitted over the others' model)."""
-    from scipy import ndimage
-
-    if not found:
-        return []
-    model = m.render(found)
-    excess = ndimage.correlate(model, kf, mode="constant", cval=0.0)
-    var = (ndimage.correlate(model + b, kf**2, mode="constant", cval=0.0)
-           + (model_error * excess) ** 2)
-    resid = s - b * null.sum_w - excess
-    z2 = resid / np.sqrt(np.maximum(var, 1e-300))
-    near = excess > 0.5 * null.sd  # only where a fitted neighbour matters
-    ok = near & (z2 >= null.interior_snr) & (s >= null.threshold)
-    taken = {(int(f[6]), int(f[7])) for f in found}
-    more = []
-    for j, i in _local_maxima(resid, ok, m.pitch, m.sigma):
-        if (j, i) not in taken:
-            xf, yf, amp, err = m.fit(j, i, b + model)
-            more.append([xf, yf, amp, float(z2[j, i]), err[0], err[1], j, i, "residual"])
-    return more
-
-
-def _split_pairs(m: _Map, found: list, b: float, null: _NullModel, fa: float,
-                 split_min_sigmas: float) -> list:
-    """Unresolved pairs: each peak that two PSFs fit much better than one becomes two rows."""
-    from scipy import stats
-
-    lr_threshold = max(float(stats.chi2.isf(min(0.5, fa / len(found)), 3)),
-                       null.interior_snr**2)
-    model = m.render(found)
-    out = []
-    for f in found:
-        rows = _try_split(f, m.counts, m.x, m.y, b + model - m.render([f]), m.sigma, m.pitch,
-                          m.fit_hw, lr_threshold, split_min_sigmas)
-        out.extend(rows if rows is not None else [f])
-    return out
-
-
-def _candidates(m: _Map, merged: list) -> list[Candidate]:
+def _candidates(grid: _Grid, merged: list) -> list[Candidate]:
     """The merged rows as candidates, flagged near the region's edge, most significant first."""
-    lo = np.array([m.x[0], m.y[0]]) - m.pitch / 2.0
-    hi = np.array([m.x[-1], m.y[-1]]) + m.pitch / 2.0
-    margin = np.maximum(m.sigma, m.pitch)
+    lo = np.array([grid.x[0], grid.y[0]]) - grid.pitch / 2.0
+    hi = np.array([grid.x[-1], grid.y[-1]]) + grid.pitch / 2.0
+    margin = np.maximum(grid.sigma, grid.pitch)
     cands = []
     for row, n_merged, nearest in merged:
         xf, yf, rate, z, ex, ey, j, i, origin = row
@@ -342,6 +275,26 @@ def _candidates(m: _Map, merged: list) -> list[Candidate]:
     return cands
 
 
+def _rate_map(image_cps, tile_pixels: int) -> np.ndarray:
+    """The (ny, nx) rates (counts/s) as an array without copying a memory map, checked finite
+    and >= 0 a band of rows of at most ``tile_pixels`` pixels at a time."""
+    image = image_cps if isinstance(image_cps, np.ndarray) else np.asarray(image_cps, float)
+    if image.ndim != 2:
+        raise ValueError(f"image_cps must have shape NxN, got {image.shape}")
+    ny, nx = image.shape
+    rows = max(1, int(tile_pixels) // max(nx, 1))
+    finite = non_negative = True
+    for j in range(0, max(ny, 1), rows):
+        band = np.asarray(image[j : j + rows], dtype=float)
+        finite = finite and bool(np.all(np.isfinite(band)))
+        non_negative = non_negative and not bool(np.any(band < 0))
+    if not finite:
+        raise ValueError("image_cps must be finite (no NaN or inf)")
+    if not non_negative:
+        raise ValueError("image_cps must be >= 0 (count rates)")
+    return image
+
+
 def _grid_axis(name: str, value, n: int) -> np.ndarray:
     arr = _validate.finite_array(name, value, (None,))
     if arr.shape[0] != n:
@@ -355,44 +308,57 @@ def _grid_axis(name: str, value, n: int) -> np.ndarray:
     return arr
 
 
-def _local_maxima(s: np.ndarray, above: np.ndarray, pitch: np.ndarray,
-                  sigma: np.ndarray) -> list[tuple[int, int]]:
-    """(row, col) of local maxima of ``s`` within ~1 sigma, one per plateau, where ``above``."""
-    from scipy import ndimage
-    hy, hx = np.maximum(1, np.rint(sigma[::-1] / pitch[::-1])).astype(int)
-    yy, xx = np.mgrid[-hy : hy + 1, -hx : hx + 1]
-    footprint = (yy / hy) ** 2 + (xx / hx) ** 2 <= 1.0 + 1e-9
-    footprint[hy - 1 : hy + 2, hx - 1 : hx + 2] = True  # at least the 8 neighbours
-    peak = (s == ndimage.maximum_filter(s, footprint=footprint, mode="constant", cval=-1))
-    peak &= above
-    labels, n = ndimage.label(peak, structure=np.ones((3, 3)))
-    if n == 0:
-        return []
-    out = []
-    for sl, lab in zip(ndimage.find_objects(labels), range(1, n + 1), strict=True):
-        jj, ii = np.nonzero(labels[sl] == lab)
-        k = len(jj) // 2  # a plateau: its middle pixel (in raster order)
-        out.append((int(jj[k] + sl[0].start), int(ii[k] + sl[1].start)))
-    return out
-
-
 def _merge_close(raw: list, sigma: np.ndarray, min_sep: float) -> list:
-    """Greedy merge, strongest first: [(row, n_merged, nearest_sigmas)] of the kept maxima."""
+    """Greedy merge, strongest first: [(row, n_merged, nearest_sigmas)] of the kept maxima.
+
+    Each row goes into the first kept one (in the order kept) closer than ``min_sep``
+    (normalised lateral distance), else it is kept; kept rows are found by cells of side
+    ``min_sep``, so the merge takes a time linear in the number of rows.
+    """
     order = sorted(range(len(raw)), key=lambda k: -raw[k][3])
-    kept: list[list] = []  # [row, n_merged]
+    pos = np.array([r[:2] for r in raw], dtype=float).reshape(-1, 2) / sigma
+    kept: list[int] = []  # indices into raw, in the order kept
+    n_merged: list[int] = []
+    cells: dict[tuple[int, int], list[int]] = {}  # cell -> ranks in kept
     for k in order:
-        p = np.array(raw[k][:2]) / sigma
-        for entry in kept:
-            q = np.array(entry[0][:2]) / sigma
-            if np.hypot(*(p - q)) < min_sep:
-                entry[1] += 1
-                break
+        rank = _first_kept_within(pos, kept, cells, k, min_sep)
+        if rank is None:
+            if min_sep > 0:
+                cells.setdefault(_cell(pos[k], min_sep), []).append(len(kept))
+            kept.append(k)
+            n_merged.append(1)
         else:
-            kept.append([raw[k], 1])
-    pos = np.array([e[0][:2] for e in kept], dtype=float).reshape(-1, 2) / sigma
+            n_merged[rank] += 1
+    nearest = _nearest_other(pos[kept])
+    return [(raw[k], n, d) for k, n, d in zip(kept, n_merged, nearest, strict=True)]
+
+
+def _cell(p: np.ndarray, side: float) -> tuple[int, int]:
+    """The cell of side ``side`` holding the normalised position ``p``."""
+    return int(math.floor(p[0] / side)), int(math.floor(p[1] / side))
+
+
+def _first_kept_within(pos: np.ndarray, kept: list[int], cells: dict, k: int,
+                       min_sep: float) -> int | None:
+    """The first rank in ``kept`` whose row lies closer than ``min_sep`` to row ``k``."""
+    if not min_sep > 0:
+        return None
+    cx, cy = _cell(pos[k], min_sep)
+    near = [r for dx in (-1, 0, 1) for dy in (-1, 0, 1) for r in cells.get((cx + dx, cy + dy), ())]
+    hits = [r for r in near if np.hypot(*(pos[k] - pos[kept[r]])) < min_sep]
+    return min(hits) if hits else None
+
+
+def _nearest_other(pos: np.ndarray) -> list[float]:
+    """Normalised distance from each of ``pos`` (n, 2) to the nearest other (inf if alone)."""
+    from scipy.spatial import cKDTree
+
+    if len(pos) < 2:
+        return [math.inf] * len(pos)
+    tree = cKDTree(pos)
+    guess, _ = tree.query(pos, k=2)
     out = []
-    for a, (row, n_merged) in enumerate(kept):
-        d = np.hypot(*(pos - pos[a]).T)
-        d[a] = np.inf
-        out.append((row, n_merged, float(d.min()) if d.size else math.inf))
+    for a, d in enumerate(guess[:, 1]):  # the same distances as np.hypot, ties included
+        others = [q for q in tree.query_ball_point(pos[a], d * (1 + 1e-9) + 1e-300) if q != a]
+        out.append(float(min(np.hypot(*(pos[others] - pos[a]).T))))
     return out

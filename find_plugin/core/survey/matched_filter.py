@@ -9,15 +9,16 @@ recursion). Positions in µm, rates in counts/s, times in s.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
 from .. import _validate
 from .scan import _pixel_pair
+from .tiles import Tile
 
 #: Lateral PSF widths (sigma_x, sigma_y) in µm measured in the paper (Fig. 3a).
 DEFAULT_SIGMA_XY_UM = (0.12, 0.10)
-
 
 
 # -- the matched filter and its exact null distribution --------------------------------------
@@ -98,10 +99,17 @@ def _sigma_pair(sigma_um) -> np.ndarray:
     return sigma.astype(float)
 
 
-class _NullModel:
-    """Exact background-only thresholds of the filtered map, per kernel truncation."""
+class _Truncation:
+    """How the map's border truncates the kernel at each pixel of a (ny, nx) map.
 
-    def __init__(self, kernel: np.ndarray, shape: tuple[int, int], b: float, alpha: float):
+    Pixels whose kernel loses the same rows and columns to the border share one
+    *configuration*; the tables hold, per (row configuration, column configuration), the
+    histogram of the kept integer weights (``hists``, weights 1..max) and their sums
+    ``sum_w``, ``sum_w2`` (the filtered map of a map of ones, and of the squared kernel).
+    Memory: the tables and one index per row and per column, not the map's size.
+    """
+
+    def __init__(self, kernel: np.ndarray, shape: tuple[int, int]) -> None:
         ny, nx = shape
         ky, kx = (kernel.shape[0] // 2, kernel.shape[1] // 2)
         jj = np.arange(ny)
@@ -109,23 +117,49 @@ class _NullModel:
         # rows/columns of the kernel cut off by the border at each pixel
         top, bottom = np.maximum(0, ky - jj), np.maximum(0, jj + ky - (ny - 1))
         left, right = np.maximum(0, kx - ii), np.maximum(0, ii + kx - (nx - 1))
-        ycut = np.stack([top, bottom], axis=1)
-        xcut = np.stack([left, right], axis=1)
-        yconf, yinv = np.unique(ycut, axis=0, return_inverse=True)
-        xconf, xinv = np.unique(xcut, axis=0, return_inverse=True)
-        yinv, xinv = yinv.ravel(), xinv.ravel()
+        self.yconf, yinv = np.unique(np.stack([top, bottom], axis=1), axis=0,
+                                     return_inverse=True)
+        self.xconf, xinv = np.unique(np.stack([left, right], axis=1), axis=0,
+                                     return_inverse=True)
+        self.yinv, self.xinv = yinv.ravel(), xinv.ravel()
         m = int(kernel.max())
-        hists = np.zeros((len(yconf), len(xconf), m))
-        sum_w = np.zeros((len(yconf), len(xconf)))
-        sum_w2 = np.zeros_like(sum_w)
-        for a, (t, bo) in enumerate(yconf):
-            for c, (le, ri) in enumerate(xconf):
+        self.hists = np.zeros((len(self.yconf), len(self.xconf), m))
+        self.sum_w = np.zeros((len(self.yconf), len(self.xconf)))
+        self.sum_w2 = np.zeros_like(self.sum_w)
+        for a, (t, bo) in enumerate(self.yconf):
+            for c, (le, ri) in enumerate(self.xconf):
                 part = kernel[t : kernel.shape[0] - bo, le : kernel.shape[1] - ri]
-                counts = np.bincount(part.ravel(), minlength=m + 1)[1:]
-                hists[a, c] = counts
-                sum_w[a, c] = part.sum()
-                sum_w2[a, c] = (part.astype(float) ** 2).sum()
-        flat = hists.reshape(-1, m)
+                self.hists[a, c] = np.bincount(part.ravel(), minlength=m + 1)[1:]
+                self.sum_w[a, c] = part.sum()
+                self.sum_w2[a, c] = (part.astype(float) ** 2).sum()
+
+    def at(self, table: np.ndarray, block: tuple[slice, slice]) -> np.ndarray:
+        """Return a per-configuration ``table`` at every pixel of ``block`` (rows, columns)."""
+        return table[self.yinv[block[0]][:, None], self.xinv[block[1]][None, :]]
+
+    def interior(self) -> tuple[int, int]:
+        """Return the configuration of an untruncated kernel, or for a map smaller than the
+        kernel the least truncated one."""
+        rows = np.flatnonzero((self.yconf == 0).all(axis=1))
+        cols = np.flatnonzero((self.xconf == 0).all(axis=1))
+        if rows.size and cols.size:
+            return int(rows[0]), int(cols[0])
+        a, c = np.unravel_index(np.argmax(self.sum_w), self.sum_w.shape)
+        return int(a), int(c)
+
+
+class _NullModel:
+    """Exact background-only thresholds of the filtered map, per kernel truncation.
+
+    ``b`` is the background counts per pixel, ``alpha`` the per-pixel false-alarm probability.
+    The thresholds depend only on the whole map's shape (its border), so they are computed once
+    per configuration (:class:`_Truncation`) and :meth:`part` gives them on any block of it.
+    """
+
+    def __init__(self, kernel: np.ndarray, shape: tuple[int, int], b: float, alpha: float):
+        self.geometry = g = _Truncation(kernel, shape)
+        self.b = b
+        flat = g.hists.reshape(-1, g.hists.shape[-1])
         if b > 0:
             tail = compound_poisson_tail(b * flat)
             ok = tail <= alpha
@@ -133,23 +167,35 @@ class _NullModel:
             thresh = np.argmax(ok, axis=1).astype(np.int64)
         else:
             thresh = np.ones(len(flat), dtype=np.int64)  # no background: any count is a signal
-        thresh = thresh.reshape(len(yconf), len(xconf))
-        self.threshold = thresh[yinv[:, None], xinv[None, :]]
-        self.sum_w = sum_w[yinv[:, None], xinv[None, :]]
-        self.mean = b * self.sum_w
-        self.sd = np.sqrt(b * sum_w2)[yinv[:, None], xinv[None, :]]
-        interior = (np.flatnonzero((yconf == 0).all(axis=1)), np.flatnonzero((xconf == 0).all(1)))
-        if interior[0].size and interior[1].size:
-            a, c = interior[0][0], interior[1][0]
-        else:  # map smaller than the kernel: report the least truncated configuration
-            a, c = np.unravel_index(np.argmax(sum_w), sum_w.shape)
-        self.interior_threshold = int(thresh[a, c])
-        sd0 = math.sqrt(b * sum_w2[a, c])
+        self.thresholds = thresh.reshape(g.sum_w.shape)
+        self.sds = np.sqrt(b * g.sum_w2)
+        a, c = g.interior()
+        self.interior_threshold = int(self.thresholds[a, c])
+        sd0 = math.sqrt(b * g.sum_w2[a, c])
         self.interior_snr = (
-            (self.interior_threshold - b * sum_w[a, c]) / sd0 if sd0 > 0 else math.inf
+            (self.interior_threshold - b * g.sum_w[a, c]) / sd0 if sd0 > 0 else math.inf
         )
 
+    def part(self, block: tuple[slice, slice]) -> _NullPart:
+        """Return the thresholds and the background mean and sd of ``block`` (rows, columns)."""
+        g = self.geometry
+        sum_w = g.at(g.sum_w, block)
+        return _NullPart(g.at(self.thresholds, block), sum_w, self.b * sum_w,
+                         g.at(self.sds, block), self.interior_snr)
+
+
+class _NullPart:
+    """The null model on one block: per pixel the ``threshold`` (counts of the filtered map),
+    ``sum_w`` (the kernel weights inside the map), and the background ``mean`` and ``sd`` of
+    the filtered map; ``interior_snr`` the whole map's interior threshold in sd."""
+
+    def __init__(self, threshold: np.ndarray, sum_w: np.ndarray, mean: np.ndarray,
+                 sd: np.ndarray, interior_snr: float) -> None:
+        self.threshold, self.sum_w, self.mean, self.sd = threshold, sum_w, mean, sd
+        self.interior_snr = interior_snr
+
     def snr(self, s: np.ndarray) -> np.ndarray:
+        """Return the filtered map ``s`` in background sd above the background mean."""
         with np.errstate(divide="ignore", invalid="ignore"):
             z = (s - self.mean) / self.sd
         return np.where(self.sd > 0, z, np.inf)
@@ -168,29 +214,102 @@ def estimate_background(counts, kernel: np.ndarray, mask_snr: float = 3.0,
     ``seed_snr``, dilated twice by the kernel footprint. Emitters are masked out to where their
     light sinks into the noise, while background fluctuations (which rarely reach
     ``seed_snr``) are not, so the estimate is not biased low by masking noise.
+    :func:`estimate_background_tiled` computes the same on a map read block by block.
     """
-    from scipy import ndimage
     counts = np.asarray(counts)
-    w = np.asarray(kernel, dtype=float)
-    s = ndimage.correlate(counts.astype(float), w, mode="constant", cval=0.0)
-    ones = ndimage.correlate(np.ones(counts.shape), w, mode="constant", cval=0.0)
-    ones2 = ndimage.correlate(np.ones(counts.shape), w**2, mode="constant", cval=0.0)
-    footprint = np.pad(w > 0, 1)
-    footprint |= ndimage.binary_dilation(footprint)
-    b = float(np.median(counts)) if np.median(counts) > 0 else float(np.mean(counts))
+    whole = (slice(0, counts.shape[0]), slice(0, counts.shape[1]))
+    return estimate_background_tiled(lambda block: counts[block], [Tile(whole, whole)], kernel,
+                                     counts.shape, mask_snr, seed_snr, iterations)
+
+
+def estimate_background_tiled(read: Callable[[tuple[slice, slice]], np.ndarray],
+                              tiles: list[Tile], kernel: np.ndarray, shape: tuple[int, int],
+                              mask_snr: float = 3.0, seed_snr: float = 6.0,
+                              iterations: int = 20) -> float:
+    """Return :func:`estimate_background` of a (ny, nx) = ``shape`` map of counts per pixel
+    read one tile's block at a time (``read(block)``, :mod:`.tiles`), in streaming passes.
+
+    The background is a statistic of the whole map: each pass sums, over the tiles' cores, the
+    counts and the number of the pixels outside the mask at the current level, and the level
+    is their ratio, exactly as on the whole map. The mask of a core pixel depends only on the
+    pixels within the filter's half-width and twice the mask's dilation of it and on the
+    connected region it belongs to, so a margin wider than those (and than an emitter's masked
+    region) makes it the whole map's mask. The starting level (the median, or the mean when
+    the median is 0) comes from the exact histogram of the counts. Memory: one block.
+    """
+    mask = _BackgroundMask(kernel, _Truncation(kernel, shape), mask_snr, seed_snr)
+    cached = [mask.prepare(read(tiles[0].block))] if len(tiles) == 1 else None
+    n_pixels = int(shape[0]) * int(shape[1])
+    b = _starting_level(read, tiles, n_pixels)
     for _ in range(iterations):
-        z = (s - b * ones) / np.sqrt(np.maximum(b, 1e-12) * ones2)
-        labels, n = ndimage.label(z > mask_snr, structure=np.ones((3, 3)))
-        seeded = np.zeros(n + 1, dtype=bool)
-        seeded[np.unique(labels[z > seed_snr])] = True
-        seeded[0] = False
-        mask = ndimage.binary_dilation(seeded[labels], structure=footprint, iterations=2)
-        keep = ~mask
-        if keep.sum() < 0.25 * counts.size:  # refuse to estimate from a crowded minority
-            keep = ~seeded[labels]
-        new = float(np.mean(counts[keep])) if keep.any() else b
+        sums = np.zeros(4)  # counts and pixels kept, then counts and pixels not seeded
+        for k, tile in enumerate(tiles):
+            counts, s = cached[k] if cached else mask.prepare(read(tile.block))
+            sums += mask.kept_sums(counts, s, tile, b)
+        kept_sum, kept_n = sums[:2] if sums[1] >= 0.25 * n_pixels else sums[2:]
+        new = float(kept_sum) / float(kept_n) if kept_n > 0 else b
         if abs(new - b) <= 1e-5 * max(b, 1e-12):
-            b = new
-            break
+            return new
         b = new
     return b
+
+
+class _BackgroundMask:
+    """The emitter mask of :func:`estimate_background` on one block at a background level."""
+
+    def __init__(self, kernel: np.ndarray, geometry: _Truncation, mask_snr: float,
+                 seed_snr: float) -> None:
+        from scipy import ndimage
+        self.w = np.asarray(kernel, dtype=float)
+        self.geometry = geometry
+        self.mask_snr, self.seed_snr = mask_snr, seed_snr
+        footprint = np.pad(self.w > 0, 1)
+        self.footprint = footprint | ndimage.binary_dilation(footprint)
+
+    def prepare(self, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return a block's counts and its filtered map (zero outside the block)."""
+        from scipy import ndimage
+        counts = np.asarray(counts)
+        return counts, ndimage.correlate(counts.astype(float), self.w, mode="constant",
+                                         cval=0.0)
+
+    def kept_sums(self, counts: np.ndarray, s: np.ndarray, tile: Tile, b: float) -> np.ndarray:
+        """Return, over the tile's core, the sum and the number of the counts outside the mask
+        at level ``b`` (counts per pixel), then those outside the seeded regions alone."""
+        from scipy import ndimage
+        g = self.geometry
+        ones, ones2 = g.at(g.sum_w, tile.block), g.at(g.sum_w2, tile.block)
+        z = (s - b * ones) / np.sqrt(np.maximum(b, 1e-12) * ones2)
+        labels, n = ndimage.label(z > self.mask_snr, structure=np.ones((3, 3)))
+        seeded = np.zeros(n + 1, dtype=bool)
+        seeded[np.unique(labels[z > self.seed_snr])] = True
+        seeded[0] = False
+        in_seeded = seeded[labels]
+        mask = ndimage.binary_dilation(in_seeded, structure=self.footprint, iterations=2)
+        core = tile.core_in_block
+        c = counts[core]
+        keep, unseeded = ~mask[core], ~in_seeded[core]
+        return np.array([np.sum(c[keep], dtype=np.float64), np.count_nonzero(keep),
+                         np.sum(c[unseeded], dtype=np.float64), np.count_nonzero(unseeded)])
+
+
+def _starting_level(read: Callable[[tuple[slice, slice]], np.ndarray], tiles: list[Tile],
+                    n_pixels: int) -> float:
+    """The median of the cores' counts (their exact histogram), or their mean if it is 0."""
+    values = np.zeros(0)
+    number = np.zeros(0, dtype=np.int64)
+    total = 0.0
+    for tile in tiles:
+        core = np.asarray(read(tile.block))[tile.core_in_block]
+        v, c = np.unique(core, return_counts=True)
+        values, inverse = np.unique(np.concatenate([values, v]), return_inverse=True)
+        merged = np.zeros(values.size, dtype=np.int64)
+        np.add.at(merged, inverse.ravel(), np.concatenate([number, c]))
+        number = merged
+        total += float(np.sum(core, dtype=np.float64))
+    rank = np.cumsum(number)
+    half = n_pixels // 2
+    upper = float(values[np.searchsorted(rank, half, side="right")])
+    median = upper if n_pixels % 2 else (
+        float(values[np.searchsorted(rank, half - 1, side="right")]) + upper) / 2.0
+    return median if median > 0 else total / n_pixels
