@@ -10,6 +10,7 @@ import pytest
 
 from find_plugin.core.survey.identity import (
     MIN_LISTED_FOR_DENSITY,
+    WINDOW,
     SearchLedger,
     lateral_density,
     p_other,
@@ -67,7 +68,21 @@ def test_searches_that_mostly_find_light_make_a_hit_the_own_emitter():
         ledger.record(k % 20 != 0, 3.0 + (k % 5) * 0.4 if k % 20 else RADIUS)
     assert ledger.hits == 95 and ledger.searches == 100
     assert ledger.p_own(4.0) > 0.9
-    assert "95 of 100 searches found light" in ledger.describe()
+    assert "10 of the latest 10 searches found light" in ledger.describe()
+
+
+def test_only_the_latest_searches_count():
+    """A survey whose first 40 searches found light and whose latest ten found nothing (its
+    emitters drifted out of reach): a hit now is another emitter's."""
+    ledger = SearchLedger(0.0012)
+    for _ in range(40):
+        ledger.record(True, 3.0)
+    assert ledger.p_own(4.0) > 0.9
+    for _ in range(WINDOW):
+        ledger.record(False, RADIUS)
+    assert ledger.p_own(4.0) == 0.0
+    assert ledger.hits == 40 and ledger.recent_hits == 0
+    assert "0 of the latest 10" in ledger.describe()
 
 
 def test_searches_that_mostly_find_nothing_make_a_hit_another_emitter():

@@ -6,14 +6,22 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.survey.identity import SearchLedger
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.lost_start import SearchResult
 from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import survey
-from find_plugin.loops.survey_place import ListedPositions, PeakRegistry, judge_place
+from find_plugin.loops.survey_place import (
+    ListedPositions,
+    PeakRegistry,
+    judge_place,
+    record_search,
+)
 from find_plugin.sim.scenarios import field_scenario
 
 SIGMA = np.array(PAPER_SIGMA_UM)
@@ -117,3 +125,51 @@ def test_a_close_pair_is_never_one_focused_emitter():
             hits = [[bool(zone.contains((final(r) - t) / SIGMA)) for t in ts]
                     for r, ts in zip(out.rows, truth, strict=True)]
             assert sorted(h.index(True) for h in hits if any(h)) == [0, 1], hits
+
+
+# -- a lost-start search's hit: the own emitter or another ----------------------------------
+def ledger_of(outcomes) -> SearchLedger:
+    """A ledger at the survey field's density (per normalised area) with ``outcomes``:
+    (found, normalised reach) per earlier search."""
+    ledger = SearchLedger(0.0012)
+    for found, reach in outcomes:
+        ledger.record(found, reach)
+    return ledger
+
+
+def test_a_searched_hit_is_another_emitter_when_the_surveys_searches_find_nothing():
+    start = EMITTER + SIGMA * [3.0, 2.0, 0.0]
+    fruitless = ledger_of([(False, 6.0)] * 10)
+    place = judge_place("A", EMITTER, start, np.zeros(3), SIGMA, None, sigma_um=SIGMA,
+                        searched_radius=6.0, searches=fruitless)
+    assert place.kind == "moved off"
+    assert "P(own) 0.00" in place.reason and "0 of the latest 10 searches" in place.reason
+    finding = ledger_of([(True, 3.5)] * 10)
+    assert judge_place("A", EMITTER, start, np.zeros(3), SIGMA, None, sigma_um=SIGMA,
+                       searched_radius=6.0, searches=finding).kind == "own"
+    # beyond the search's reach it moved off whatever the ledger says
+    far = EMITTER + SIGMA * [8.0, 0.0, 0.0]
+    assert judge_place("A", EMITTER, far, np.zeros(3), SIGMA, None, sigma_um=SIGMA,
+                       searched_radius=6.0, searches=finding).kind == "moved off"
+
+
+def test_a_listed_neighbour_still_comes_before_the_ledger():
+    start = EMITTER + SIGMA * [3.0, 0.0, 0.0]
+    listed = ListedPositions([("A", start), ("B", EMITTER + SIGMA * [0.2, 0.0, 0.0])])
+    place = judge_place("A", EMITTER, start, np.zeros(3), SIGMA, listed, sigma_um=SIGMA,
+                        searched_radius=6.0, searches=ledger_of([(True, 3.0)] * 10))
+    assert place.kind == "neighbour" and place.neighbour == "B"
+
+
+def test_every_search_is_recorded_from_its_row():
+    ledger = SearchLedger(0.0012)
+    start = EMITTER + SIGMA * [0.0, 3.0, 0.0]
+    nothing = SearchResult(False, None, None, 507, 0, 5.9).describe()
+    found = SearchResult(True, EMITTER, np.array([0.0, -3.1, 0.0]), 40, 0, 3.0).describe()
+    record_search(ledger, f"no signal at the start: {nothing}", 507, start, start, SIGMA, 6.0)
+    record_search(ledger, f"no signal at the start: {found}", 40, EMITTER, start, SIGMA, 6.0)
+    record_search(ledger, "-", 0, EMITTER, start, SIGMA, 6.0)  # no search ran: not recorded
+    record_search(ledger, f"not focused from the start: {found}", 40, np.full(3, np.nan),
+                  start, SIGMA, 6.0)  # a hit without a final position: at the search's radius
+    assert ledger.found == [False, True, True]
+    assert ledger.reaches == pytest.approx([5.9, 3.0, 6.0])

@@ -10,17 +10,23 @@ and gives an empirical-Bayes probability that a new hit is the own emitter:
 
 - other emitters lie in a thin layer (the sample plane) at the list's lateral density
   ``others_per_sigma2`` (per normalised lateral area: emitters per µm² times sigma_x sigma_y),
-  as a Poisson field; a search that reached normalised radius r without a hit before had the
-  chance ``p_other(r) = 1 - exp(-density * pi * r**2)`` of meeting one (an upper bound: every
-  such emitter is taken as seen, and a normalised ball of radius r as its full lateral disc);
-- of the survey's searches, ``K(r)`` found a hit within r (this one included), and other
-  emitters explain ``E(r) = sum_i p_other(min(r, reach_i))`` of them (``reach_i``: where search
-  i stopped, its hit or its full radius);
-- so P(own | a hit within r) = 1 - E(r) / K(r), clipped to [0, 1].
+  as a Poisson field; a search that reached normalised radius r had the chance
+  ``p_other(r) = 1 - exp(-density * pi * r**2)`` of meeting one before its end (an upper bound:
+  every such emitter is taken as seen, and a normalised ball of radius r as its full lateral
+  disc);
+- of the survey's latest :data:`WINDOW` searches (this one included), ``K`` found light, and
+  other emitters explain ``E = sum_i p_other(reach_i)`` of those hits (``reach_i``: where
+  search i stopped, its hit or its full radius); only the latest, because how far the starts
+  are off changes during a survey (an unfollowed drift carries the emitters out of reach);
+- so P(own | a hit) = 1 - E / K, clipped to [0, 1]: the share of the survey's hits that chance
+  does not explain.
 
 A survey whose searches mostly find something (starts a few sigma off: ``K`` far above ``E``)
 gets a probability near 1; one whose searches mostly find nothing (the emitters are out of
-reach), one near 0 for every hit, however close, because chance alone gives as many.
+reach), one near 0 for every hit, however close, because chance alone gives as many. The hit's
+distance enters only through its reach: the distances of a survey's own emitters are whatever
+its starts' errors make them (a shell 3-5 sigma out, for starts displaced by that much), so
+no distribution of them is assumed.
 
 Everything in normalised units (offsets over the calibration's per-axis PSF sigma).
 """
@@ -32,6 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+#: The searches that count: the survey's latest this many (ten: a regime change, such as the
+#: emitters drifting out of the searches' reach, shows within ten searches; ten searches that
+#: all find light give P(own) >= 0.9 for a hit within the default 6 sigma at the survey field's
+#: density).
+WINDOW = 10
 #: Fewest listed positions from which the list's density is estimated; below it the density
 #: is taken as unknown (0: every hit is the own emitter, as without the ledger).
 MIN_LISTED_FOR_DENSITY = 10
@@ -93,25 +104,31 @@ class SearchLedger:
         """Get the number of recorded searches that found light."""
         return int(sum(self.found))
 
-    def chance_hits(self, radius: float) -> float:
-        """Return how many of the recorded searches other emitters would have ended with a hit
-        within normalised ``radius``."""
+    def chance_hits(self) -> float:
+        """Return how many hits of the latest :data:`WINDOW` searches other emitters explain
+        (E)."""
         d = self.others_per_sigma2
-        return float(sum(p_other(min(radius, r), d) for r in self.reaches))
+        return float(sum(p_other(r, d) for r in self.reaches[-WINDOW:]))
+
+    @property
+    def recent_hits(self) -> int:
+        """Get the number of the latest :data:`WINDOW` searches that found light (K)."""
+        return int(sum(self.found[-WINDOW:]))
 
     def p_own(self, distance: float) -> float:
-        """Return P(own emitter) for a new hit at normalised ``distance`` from its start (this
-        hit counted with the recorded ones): 1 - E(r) / K(r) at r = ``distance``."""
+        """Return P(own emitter) for a new hit at normalised ``distance`` from its start: 1 - E / K
+        over this hit and the latest :data:`WINDOW` - 1 recorded searches."""
         r = float(distance)
         if not math.isfinite(r):
             return 0.0
         if self.others_per_sigma2 <= 0:
             return 1.0
-        hits = 1 + sum(1 for r_i, f in zip(self.reaches, self.found, strict=True)
-                       if f and r_i <= r)
-        expected = self.chance_hits(r) + p_other(r, self.others_per_sigma2)
-        return float(min(1.0, max(0.0, 1.0 - expected / hits)))
+        first = max(0, self.searches - (WINDOW - 1))
+        latest = SearchLedger(self.others_per_sigma2, self.reaches[first:], self.found[first:])
+        expected = latest.chance_hits() + p_other(r, self.others_per_sigma2)
+        return float(min(1.0, max(0.0, 1.0 - expected / (latest.recent_hits + 1))))
 
     def describe(self) -> str:
-        """Return the searches so far for people: "12 of 40 searches found light"."""
-        return f"{self.hits} of {self.searches} searches found light"
+        """Return the latest searches for people: "2 of the latest 10 searches found light"."""
+        n = min(self.searches, WINDOW)
+        return f"{self.recent_hits} of the latest {n} searches found light"
