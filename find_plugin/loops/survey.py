@@ -54,7 +54,7 @@ from .outcome import (
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
-from .survey_place import ListedPositions, PeakRegistry, judge_place
+from .survey_place import ListedPositions, PeakRegistry, Place, judge_place
 from .survey_state import DriftFollower
 
 __all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
@@ -110,20 +110,29 @@ class SurveyOutcome:
     def summary(self) -> str:
         """Return a one-line human summary."""
         parts = ", ".join(f"{n} {k}" for k, n in sorted(self.counts.items()))
+        return (f"survey of {len(self.rows)} emitters{self._ending()}: {parts or 'none'}"
+                f"{self._extra()}")
+
+    def _ending(self) -> str:
+        """How the survey ended, for the summary ("" when it ran to the end of its list)."""
+        if self.error:
+            return f" (stopped by a hardware fault: {self.error})"
+        return " (stopped)" if self.stopped else ""
+
+    def _extra(self) -> str:
+        """The summary's tail: emitters done before, searched, and the focused emitters'
+        median t_focus (measurements and s)."""
         extra = f", {self.skipped} already done" if self.skipped else ""
         searched = sum(1 for r in self.rows if r.get(C.SEARCH_MEASUREMENTS, 0) > 0)
         if searched:
             extra += f", {searched} needed a search"
-        stop = " (stopped)" if self.stopped else ""
-        if self.error:
-            stop = f" (stopped by a hardware fault: {self.error})"
         focused = [r for r in self.rows if r[C.OUTCOME] == Status.FOCUSED
                    and r.get(C.T_FOCUS_MEASUREMENTS, -1) >= 0]
         if focused:
             extra += "; median t_focus " + describe_t_focus(
                 np.median([r[C.T_FOCUS_MEASUREMENTS] for r in focused]),
                 np.median([r.get(C.T_FOCUS_S, math.nan) for r in focused]))
-        return f"survey of {len(self.rows)} emitters{stop}: {parts or 'none'}{extra}"
+        return extra
 
 
 def describe_signal(row: Mapping) -> str:
@@ -147,15 +156,12 @@ def clean_text(text: str, limit: int = 200) -> str:
 def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
          focused_at_s: float, drift_um, drift_sd_um, method: str, neighbour: str = "",
          pair: str = "", offset_um=(0.0, 0.0, 0.0)) -> dict:
-    start, final = target.position, np.asarray(res.final_um, dtype=float)
-    drift = np.asarray(drift_um, dtype=float)
-    drift_sd = np.asarray(drift_sd_um, dtype=float)
+    """The SURVEY_COLUMNS row of ``target``'s result: positions, drift and list offset in µm,
+    times in s from the survey's start, I_max in counts/s."""
     focused = res.status == Status.FOCUSED
-    shape = res.shape
-    paired = shape is not None and shape.kind in ("pair", "blend")
     return {C.NAME: target.name,
-            C.START_X: float(start[0]), C.START_Y: float(start[1]), C.START_Z: float(start[2]),
-            C.FINAL_X: float(final[0]), C.FINAL_Y: float(final[1]), C.FINAL_Z: float(final[2]),
+            **_xyz_cells((C.START_X, C.START_Y, C.START_Z), target.position),
+            **_xyz_cells((C.FINAL_X, C.FINAL_Y, C.FINAL_Z), res.final_um),
             C.T_FOCUS_MEASUREMENTS: int(res.t_focus_measurements) if focused else -1,
             C.T_FOCUS_S: float(res.t_focus_s) if focused else math.nan,
             C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
@@ -163,19 +169,255 @@ def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s
             C.REASON: clean_text(res.reason) or "-",
             C.TIME: float(time_s), C.DURATION: float(duration_s),
             C.FOCUS_DURATION: float(res.focus_s), C.FOCUSED_AT: float(focused_at_s),
-            C.DRIFT_X: float(drift[0]), C.DRIFT_Y: float(drift[1]), C.DRIFT_Z: float(drift[2]),
-            C.DRIFT_SD_X: float(drift_sd[0]), C.DRIFT_SD_Y: float(drift_sd[1]),
-            C.DRIFT_SD_Z: float(drift_sd[2]),
-            **{c: float(v) for c, v in zip(C.LIST_OFFSET_COLUMNS, offset_um, strict=True)},
-            C.PAIR_EVIDENCE: float(shape.fit.ratio) if shape is not None and shape.fit
-            is not None else math.nan,
-            C.PAIR: clean_text(pair) or "-",
-            C.PAIR_SEPARATION: float(shape.fit.separation) if paired and shape.fit is not None
-            else math.nan,
+            **_xyz_cells((C.DRIFT_X, C.DRIFT_Y, C.DRIFT_Z), drift_um),
+            **_xyz_cells((C.DRIFT_SD_X, C.DRIFT_SD_Y, C.DRIFT_SD_Z), drift_sd_um),
+            **_xyz_cells(C.LIST_OFFSET_COLUMNS, offset_um),
+            **_shape_cells(res, pair),
             C.NEIGHBOUR: clean_text(neighbour) or "-",
             C.SEARCH_MEASUREMENTS: int(res.search_measurements),
             C.SEARCH: clean_text(res.search) or "-", C.MEASUREMENTS: int(res.measurements),
             C.METHOD: clean_text(method) or "-", C.FALLBACK: clean_text(res.fallback) or "-"}
+
+
+def _xyz_cells(names: Sequence[str], values) -> dict[str, float]:
+    """The three cells ``names`` of the (3,) ``values`` (µm), as floats."""
+    return {c: float(v) for c, v in zip(names, np.asarray(values, dtype=float), strict=True)}
+
+
+def _shape_cells(res: EmitterResult, pair: str) -> dict:
+    """The pair columns of a row: the shape test's evidence ratio, the partner's name and a
+    pair's or blend's separation (normalised sigmas; NaN when not tested or not a pair)."""
+    shape = res.shape
+    fit = shape.fit if shape is not None else None
+    paired = shape is not None and shape.kind in ("pair", "blend")
+    return {C.PAIR_EVIDENCE: float(fit.ratio) if fit is not None else math.nan,
+            C.PAIR: clean_text(pair) or "-",
+            C.PAIR_SEPARATION: float(fit.separation) if paired and fit is not None
+            else math.nan}
+
+
+@dataclass
+class _Start:
+    """Where one emitter's focus starts from: the clock time it began (s), the time its
+    position was listed (s, None: the survey's reference time), the drift correction added to
+    the listed position, the drift since listing and its sd, and the start's expected error
+    per axis (µm)."""
+
+    time_s: float
+    listed_time_s: float | None
+    correction_um: np.ndarray
+    drift_um: np.ndarray
+    drift_sd_um: np.ndarray
+    start_sd_um: np.ndarray
+
+
+@dataclass
+class _Place:
+    """The verdict on where a focus ended (None: not judged) and the earlier row's name when
+    it is the same peak or an ambiguous neighbour ("" if none)."""
+
+    place: Place | None = None
+    same_as: str = ""
+
+    def kind(self) -> str:
+        """Return the verdict's kind ("" when not judged)."""
+        return self.place.kind if self.place is not None else ""
+
+    def neighbour(self) -> str:
+        """Return the neighbour's name when the focus ended at a neighbour ("" otherwise)."""
+        return self.place.neighbour if self.kind() == "neighbour" else ""
+
+
+#: the statuses a place verdict turns a focused (or unresolved pair) row into
+_PLACE_STATUS = {"neighbour": Status.NEIGHBOUR, "moved off": Status.MOVED_OFF,
+                 "ambiguous": Status.PAIR_UNRESOLVED}
+#: the outcomes whose final positions are peaks a later row may end on again
+_PEAK_STATUSES = (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR)
+
+
+class _SurveyRun:
+    """One :func:`survey`: its settings, drift follower, listing and outcome, and the steps
+    of each emitter (start, focus, place, drift, rows, log)."""
+
+    def __init__(self, stage: Stage, counter: Counter, calibration: Calibration,
+                 targets: Iterable[EmitterTarget], method: str | RunParameters,
+                 o: SurveyOptions) -> None:
+        self.o, self.calibration = o, calibration
+        self.parameters = o.resolve(calibration, method, **SURVEY_KNOWLEDGE)
+        self.now = o.now()
+        self.settings = _emitter_settings(o, calibration, self.parameters, self.now)
+        self.t0 = self.now()
+        times = o.listed_times_s
+        t_ref = max(times.values()) if times else self.t0
+        self.follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift,
+                                      reference_time_s=t_ref)
+        self.done = set(o.done_names)
+        if not isinstance(targets, Sequence):
+            targets = list(targets)
+        self.targets = targets
+        self.listed = ListedPositions((t.name, t.position) for t in targets)
+        self.names = {t.name for t in targets}
+        self.population = WidthPopulation() if o.shape_test else None
+        self.peaks = PeakRegistry()
+        self.transit = SafeStage(stage, max_step_um=o.transit_step_um)
+        self.counter = SafeCounter(counter, o.max_rate_cps)
+        self.result = SurveyOutcome(drift=self.follower)
+
+    def run(self) -> SurveyOutcome:
+        """Survey every target not done yet, until the list ends or the survey is stopped."""
+        for target in self.targets:
+            if target.name in self.done:
+                self.result.skipped += 1
+                continue
+            if self.o.should_stop() or not self._emitter(target):
+                self.result.stopped = True
+                break
+        log.info("%s", self.result.summary())
+        return self.result
+
+    def _emitter(self, target: EmitterTarget) -> bool:
+        """Survey one target and record its rows; False when stopped before its row."""
+        start = self._start(target)
+        res = self._focus(target, start)
+        if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
+            return False
+        t_end = self.now()
+        place = self._judge(target, res, start)
+        self._feed_follower(target, res, place, start.listed_time_s)
+        rows = self._rows(target, res, start, place, t_end)
+        self._record(target, res, rows, start.correction_um)
+        self._log(target, rows[0])
+        if self.o.on_row is not None:
+            for r in rows:
+                self.o.on_row(r)
+        return True
+
+    def _start(self, target: EmitterTarget) -> _Start:
+        """The start of ``target`` before its drift correction is known (no correction)."""
+        t_start = self.now()
+        return _Start(t_start, self.o.listed_times_s.get(target.name), np.zeros(3),
+                      np.zeros(3), np.full(3, np.nan), self.follower.start_sigma_um(t_start))
+
+    def _correct(self, start: _Start) -> None:
+        """Set the drift correction, drift and errors of ``start`` as the follower predicts
+        them now."""
+        t_corr, t_l, f = self.now(), start.listed_time_s, self.follower
+        start.correction_um = f.correction_um(t_corr, t_l)
+        start.drift_um = f.drift_since_listing_um(t_corr, t_l)
+        start.drift_sd_um = f.drift_sd_um(t_corr)
+        start.start_sd_um = f.start_sigma_um(t_corr)
+
+    def _focus(self, target: EmitterTarget, start: _Start) -> EmitterResult | None:
+        """Check the reference when due, correct the start and survey the emitter there; None
+        when stopped. A hardware fault halts the stage and is raised; any other failure is
+        the emitter's (an ERROR result)."""
+        try:
+            if self.follower.reference_due(start.time_s, self.o.reference_interval_s):
+                if not _check_reference(self.transit, self.counter, self.calibration,
+                                        self.settings, self.follower, self.result,
+                                        self.o.should_stop, self.t0):
+                    return None
+            self._correct(start)
+            return survey_emitter(self.transit, self.counter, self.calibration,
+                                  target.position + start.correction_um, self.settings,
+                                  self.o.should_stop, self.population,
+                                  close_pair=target.close_pair)
+        except HARDWARE_FAULTS as exc:
+            log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
+            halt_quietly(self.transit)
+            self.result.stopped, self.result.error = True, str(exc)
+            log.info("%s", self.result.summary())
+            raise
+        except Exception as exc:  # noqa: BLE001 - one emitter's failure never stops the survey
+            log.exception("survey: emitter %s failed", target.name)
+            halt_quietly(self.transit)
+            return EmitterResult(Status.ERROR, self.transit.target_um(),
+                                 reason=f"{type(exc).__name__}: {exc}")
+
+    def _judge(self, target: EmitterTarget, res: EmitterResult, start: _Start) -> _Place:
+        """Judge where a focus (or an unresolved pair) ended: its own emitter, a listed
+        neighbour, moved off, or an earlier row's peak; the verdict changes ``res``'s status
+        and reason."""
+        if res.status not in (Status.FOCUSED, Status.PAIR_UNRESOLVED):
+            return _Place()
+        searched = self.o.search_radius if res.search_measurements > 0 else None
+        place = judge_place(target.name, res.final_um, target.position + start.correction_um,
+                            start.correction_um, start.start_sd_um, self.listed,
+                            sigma_um=self.calibration.sigma_um, searched_radius=searched)
+        if place.kind in _PLACE_STATUS:
+            res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
+            return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
+        earlier = self.peaks.same_peak(res.final_um, start.correction_um,
+                                       self.calibration.sigma_um)
+        if earlier:
+            res.status = Status.PAIR_UNRESOLVED
+            res.reason = f"same peak as {earlier}'s row: two listed emitters under one peak"
+        return _Place(place, earlier)
+
+    def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
+                       listed_time_s: float | None) -> None:
+        """Offer a focused (or moved-off) position's offset to the drift follower; the first
+        focused emitter becomes the reference when references are re-focused."""
+        if not (res.focused or place.kind() == "moved off"):
+            return
+        # a moved-off offset is offered too: the tracker's gate rejects it, or takes it with
+        # others that agree as a jump of the sample
+        update = self.follower.observe(res.focus_time_s, target.position, res.final_um,
+                                       listed_time_s)
+        if update is not None and not update.accepted:
+            log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
+                     np.round(res.final_um - target.position, 3).tolist(), update.status)
+        if self.o.reference_interval_s is not None and self.follower.reference is None:
+            self.follower.set_reference(target.name, res.focus_time_s, res.final_um)
+
+    def _rows(self, target: EmitterTarget, res: EmitterResult, start: _Start, place: _Place,
+              t_end: float) -> list[dict]:
+        """The emitter's row, and its resolved pair partner's when it has one."""
+        pair = _resolved_pair(res)
+        partner = _partner_name(target.name, self.names) if pair else place.same_as
+        row = _row(target, res, time_s=t_end - self.t0, duration_s=t_end - start.time_s,
+                   focused_at_s=res.focus_time_s - self.t0, drift_um=start.drift_um,
+                   drift_sd_um=start.drift_sd_um, method=self.parameters.method,
+                   neighbour=place.neighbour(), pair=partner,
+                   offset_um=start.correction_um - start.drift_um)
+        return [row] + ([_partner_row(row, res, target.name, partner)] if pair else [])
+
+    def _record(self, target: EmitterTarget, res: EmitterResult, rows: list[dict],
+                correction_um: np.ndarray) -> None:
+        """Keep the rows, the peaks they ended on and the target as done."""
+        self.result.rows.extend(rows)
+        if res.status in _PEAK_STATUSES:
+            for r in rows:
+                self.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
+                               correction_um)
+        self.done.add(target.name)
+
+    @staticmethod
+    def _log(target: EmitterTarget, row: Mapping) -> None:
+        """Log the emitter's row in one line for people."""
+        log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
+                 "focus) and %s%s", target.name, row[C.OUTCOME],
+                 describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
+                 describe_signal(row), count_measurements(row[C.MEASUREMENTS]
+                                                          + row[C.SEARCH_MEASUREMENTS]),
+                 format_seconds(row[C.DURATION]),
+                 "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
+
+
+def _emitter_settings(o: SurveyOptions, calibration: Calibration, parameters: RunParameters,
+                      now) -> EmitterSettings:
+    """The settings of every emitter's focus (a trace dwell of None: the calibration's)."""
+    wants_centre = parameters.info.wants_centre
+    return EmitterSettings(
+        parameters=parameters, wants_centre=wants_centre, max_iterations=o.max_iterations,
+        bounding_box_um=o.bounding_box_um, max_rate_cps=o.max_rate_cps,
+        trace_periods=o.trace_periods,
+        trace_dwell_s=calibration.dwell_s if o.trace_dwell_s is None else o.trace_dwell_s,
+        n_average=o.n_average,
+        stop_when_focused=(not wants_centre) if o.stop_when_focused is None
+        else o.stop_when_focused,
+        search=o.search, search_radius=o.search_radius, search_budget=o.search_budget,
+        settle_timeout_s=o.settle_timeout_s, now=now)
 
 
 def survey(
@@ -209,129 +451,7 @@ def survey(
     o = SurveyOptions() if options is None else options
     if not isinstance(o, SurveyOptions):
         raise TypeError(f"options must be SurveyOptions, got {type(o).__name__}")
-    parameters = o.resolve(calibration, method, **SURVEY_KNOWLEDGE)
-    trace_dwell = calibration.dwell_s if o.trace_dwell_s is None else o.trace_dwell_s
-    times, should_stop, on_emitter = o.listed_times_s, o.should_stop, o.on_row
-    reference_interval_s, search_radius = o.reference_interval_s, o.search_radius
-    wants_centre = parameters.info.wants_centre
-    now = o.now()
-    settings = EmitterSettings(
-        parameters=parameters, wants_centre=wants_centre, max_iterations=o.max_iterations,
-        bounding_box_um=o.bounding_box_um, max_rate_cps=o.max_rate_cps,
-        trace_periods=o.trace_periods, trace_dwell_s=trace_dwell, n_average=o.n_average,
-        stop_when_focused=(not wants_centre) if o.stop_when_focused is None
-        else o.stop_when_focused,
-        search=o.search, search_radius=search_radius, search_budget=o.search_budget,
-        settle_timeout_s=o.settle_timeout_s, now=now)
-    t0 = now()
-    t_ref = max(times.values()) if times else t0
-    follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift, reference_time_s=t_ref)
-    done = set(o.done_names)
-    if not isinstance(targets, Sequence):
-        targets = list(targets)
-    listed = ListedPositions((t.name, t.position) for t in targets)
-    names = {t.name for t in targets}
-    population = WidthPopulation() if o.shape_test else None
-    peaks = PeakRegistry()
-    transit = SafeStage(stage, max_step_um=o.transit_step_um)
-    safe_counter = SafeCounter(counter, o.max_rate_cps)
-    result = SurveyOutcome(drift=follower)
-    for target in targets:
-        if target.name in done:
-            result.skipped += 1
-            continue
-        if should_stop():
-            result.stopped = True
-            break
-        t_start = now()
-        listed_time = times.get(target.name)
-        correction = drift = np.zeros(3)
-        drift_sd = np.full(3, np.nan)
-        start_sd = follower.start_sigma_um(t_start)
-        try:
-            if follower.reference_due(t_start, reference_interval_s):
-                if not _check_reference(transit, safe_counter, calibration, settings,
-                                        follower, result, should_stop, t0):
-                    result.stopped = True
-                    break
-            t_corr = now()
-            correction = follower.correction_um(t_corr, listed_time)
-            drift = follower.drift_since_listing_um(t_corr, listed_time)
-            drift_sd = follower.drift_sd_um(t_corr)
-            start_sd = follower.start_sigma_um(t_corr)
-            res = survey_emitter(transit, safe_counter, calibration,
-                                 target.position + correction, settings, should_stop,
-                                 population, close_pair=target.close_pair)
-        except HARDWARE_FAULTS as exc:
-            log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
-            halt_quietly(transit)
-            result.stopped, result.error = True, str(exc)
-            log.info("%s", result.summary())
-            raise
-        except Exception as exc:  # noqa: BLE001 - one emitter's failure never stops the survey
-            log.exception("survey: emitter %s failed", target.name)
-            halt_quietly(transit)
-            res = EmitterResult(Status.ERROR, transit.target_um(),
-                                reason=f"{type(exc).__name__}: {exc}")
-        if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
-            result.stopped = True
-            break
-        t_end = now()
-        focus_time = res.focus_time_s
-        place, same_as = None, ""
-        if res.status in (Status.FOCUSED, Status.PAIR_UNRESOLVED):
-            place = judge_place(target.name, res.final_um, target.position + correction,
-                                correction, start_sd, listed, sigma_um=calibration.sigma_um,
-                                searched_radius=search_radius if res.search_measurements > 0
-                                else None)
-            if place.kind == "neighbour":
-                res.status, res.reason = Status.NEIGHBOUR, place.reason
-            elif place.kind == "moved off":
-                res.status, res.reason = Status.MOVED_OFF, place.reason
-            elif place.kind == "ambiguous":
-                res.status, res.reason = Status.PAIR_UNRESOLVED, place.reason
-                same_as = place.neighbour
-            else:
-                earlier = peaks.same_peak(res.final_um, correction, calibration.sigma_um)
-                if earlier:
-                    res.status = Status.PAIR_UNRESOLVED
-                    res.reason = (f"same peak as {earlier}'s row: two listed emitters under one "
-                                  "peak")
-                    same_as = earlier
-        if res.focused or (place is not None and place.kind == "moved off"):
-            # a moved-off offset is offered too: the tracker's gate rejects it, or takes it
-            # with others that agree as a jump of the sample
-            update = follower.observe(focus_time, target.position, res.final_um, listed_time)
-            if update is not None and not update.accepted:
-                log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
-                         np.round(res.final_um - target.position, 3).tolist(), update.status)
-            if reference_interval_s is not None and follower.reference is None:
-                follower.set_reference(target.name, focus_time, res.final_um)
-        partner = _partner_name(target.name, names) if _resolved_pair(res) else same_as
-        row = _row(target, res, time_s=t_end - t0, duration_s=t_end - t_start,
-                   focused_at_s=focus_time - t0, drift_um=drift, drift_sd_um=drift_sd,
-                   method=parameters.method,
-                   neighbour=place.neighbour if place and place.kind == "neighbour" else "",
-                   pair=partner, offset_um=correction - drift)
-        rows = [row] + ([_partner_row(row, res, target.name, partner)]
-                        if _resolved_pair(res) else [])
-        result.rows.extend(rows)
-        if res.status in (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR):
-            for r in rows:
-                peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]], correction)
-        done.add(target.name)
-        log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
-                 "focus) and %s%s", target.name, row[C.OUTCOME],
-                 describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
-                 describe_signal(row), count_measurements(row[C.MEASUREMENTS]
-                                                          + row[C.SEARCH_MEASUREMENTS]),
-                 format_seconds(row[C.DURATION]),
-                 "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
-        if on_emitter is not None:
-            for r in rows:
-                on_emitter(r)
-    log.info("%s", result.summary())
-    return result
+    return _SurveyRun(stage, counter, calibration, targets, method, o).run()
 
 
 def _resolved_pair(res: EmitterResult) -> bool:
@@ -416,25 +536,29 @@ def read_survey_rows(path: str | Path) -> list[dict]:
     legacy = C.legacy_focus_time(header)
     rows = []
     for ln in data[1:]:
-        if not ln.endswith("\n"):
-            continue  # partial last line
         cells = ln.rstrip("\r\n").split(",")
-        if len(cells) != len(header):
-            continue
+        if not ln.endswith("\n") or len(cells) != len(header):
+            continue  # a partial last line, or a line of another layout
         row: dict = dict(zip(header, cells, strict=True))
         if legacy:
             row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
-        for key in C.SURVEY_COLUMNS:
-            if key in C.SURVEY_TEXT_COLUMNS or key not in row:
-                continue
-            try:
-                value = float(row[key])
-                row[key] = int(value) if key in C.SURVEY_INT_COLUMNS and math.isfinite(
-                    value) else value
-            except ValueError:
-                row[key] = math.nan
-        rows.append(row)
+        rows.append(_typed(row))
     return rows
+
+
+def _typed(row: dict) -> dict:
+    """Turn the numeric survey columns of a row read from a CSV into floats (ints for the
+    integer columns; NaN for a cell that is no number), in place; return ``row``."""
+    for key in C.SURVEY_COLUMNS:
+        if key in C.SURVEY_TEXT_COLUMNS or key not in row:
+            continue
+        try:
+            value = float(row[key])
+        except ValueError:
+            row[key] = math.nan
+            continue
+        row[key] = int(value) if key in C.SURVEY_INT_COLUMNS and math.isfinite(value) else value
+    return row
 
 
 def done_names_from_csv(path: str | Path) -> set[str]:
