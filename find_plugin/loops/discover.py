@@ -231,7 +231,9 @@ def discover(stage: Stage, counter: Counter, calibration: Calibration,
     measured in the map), ``false_alarms_per_map`` and ``min_separation_sigmas``. Candidates
     are named ``<name_prefix><number>`` in survey order (:func:`survey_order` with
     ``band_um``). The map and the candidate list are written to ``map_path`` / ``candidates_path``
-    when given (also for a stopped scan: the map, with NaN where not scanned).
+    when given (also for a stopped scan: the map, with NaN where not scanned). With a
+    ``map_path`` the map is spooled to disk and the search reads it one tile at a time, so
+    neither needs memory of the region's size.
     """
     map_path = options.map_path
     with contextlib.ExitStack() as spool:
@@ -244,15 +246,16 @@ def discover(stage: Stage, counter: Counter, calibration: Calibration,
         result = DiscoveryResult(scan, None)
         if map_path is not None:
             result.map_path = write_map(map_path, scan)
+        if scan.complete:  # read a tile at a time, from the spool's files while they exist
+            result.discovery = find_candidates(
+                scan.image_cps, scan.x_um, scan.y_um, dwell_s=scan.dwell_s,
+                sigma_um=calibration.sigma[:2], background_cps=options.background_cps,
+                false_alarms_per_map=options.false_alarms_per_map,
+                min_separation_sigmas=options.min_separation_sigmas)
     if not scan.complete:
         log.info("discovery: %s", result.summary())
         return result
-    found = find_candidates(scan.image_cps, scan.x_um, scan.y_um, dwell_s=scan.dwell_s,
-                            sigma_um=calibration.sigma[:2],
-                            background_cps=options.background_cps,
-                            false_alarms_per_map=options.false_alarms_per_map,
-                            min_separation_sigmas=options.min_separation_sigmas)
-    result.discovery = found
+    found = result.discovery
     cands = list(found.candidates)
     t_peak = np.array([scan.times_s[c.pixel] for c in cands]) if cands else np.zeros(0)
     order = survey_order(np.array([[c.x_um, c.y_um] for c in cands]).reshape(-1, 2), t_peak,
