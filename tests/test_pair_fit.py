@@ -15,6 +15,7 @@ from find_plugin.core.survey.pair_fit import (
     WidthPopulation,
     WidthPrior,
     fit_shape,
+    member_design,
     ring_offsets,
 )
 
@@ -114,3 +115,60 @@ def test_bad_input_is_refused():
         fit_shape(ring_offsets(), [1, 2, 3], BACKGROUND)
     with pytest.raises(ValueError, match="background"):
         fit_shape(ring_offsets(), np.ones(9), -1.0)
+
+
+def counts_at(rng, offsets, members, amplitudes, flicker=0.0):
+    """Counts at normalised 3D ``offsets`` (m, 3) of emitters at ``members`` (k, 3)."""
+    lam = np.full(len(offsets), BACKGROUND)
+    for a, m in zip(amplitudes, np.asarray(members, dtype=float), strict=True):
+        bright = a * np.exp(-0.5 * np.sum((offsets - m) ** 2, axis=1))
+        lam += bright * np.maximum(1.0 + flicker * rng.standard_normal(len(offsets)), 0.0)
+    return rng.poisson(lam)
+
+
+def _worse_member_trace(fit) -> float:
+    return float(max(np.trace(c) for c in fit.pair_covariance))
+
+
+def test_designed_probes_locate_both_members_better_than_more_rings():
+    """An unequal pair 1.2 sigma apart (1200 and 400 counts, 10 % flicker), one depth 0.3 off:
+    after 4 ring rounds, 4 more rounds designed on the fit leave the worse-located member's
+    variance smaller than 4 more ring rounds in >= 16 of 20 draws (expected ~all)."""
+    rng = np.random.default_rng(12)
+    members = np.array([[0.3, 0.0, 0.0], [-0.9, 0.0, 0.3]])
+    ring = np.column_stack([ring_offsets(), np.zeros(9)])
+    grid = np.array([(x, y, z) for x in np.arange(-2, 2.01, 0.25)
+                     for y in np.arange(-2, 2.01, 0.25) for z in (-1.0, 0.0, 1.0)])
+    better = 0
+    for _ in range(20):
+        first = np.vstack([ring] * 4)
+        n1 = counts_at(rng, first, members, (1200, 400), 0.1)
+        fit = fit_shape(first, n1, BACKGROUND, TIGHT)
+        designed = np.vstack([member_design(fit, grid, 9) for _ in range(4)])
+        traces = []
+        for more in (np.vstack([ring] * 4), designed):
+            off = np.vstack([first, more])
+            counts = np.concatenate([n1, counts_at(rng, more, members, (1200, 400), 0.1)])
+            traces.append(_worse_member_trace(fit_shape(off, counts, BACKGROUND, TIGHT)))
+        better += traces[1] < traces[0]
+    assert better >= 16
+
+
+def test_off_plane_probes_give_each_member_its_depth():
+    """Two members 1.5 sigma apart at depths +0.35 and -0.25 (normalised), probed on a lateral
+    grid in the focal plane and one axial sigma above and below: the fitted depths lie within
+    3 stated sd of the truth in >= 36 of 40 draws, and within 0.15 in most."""
+    rng = np.random.default_rng(21)
+    members = np.array([[0.75, 0.0, 0.35], [-0.75, 0.0, -0.25]])
+    grid = np.array([(x, y, z) for x in (-1.5, -0.75, 0.0, 0.75, 1.5) for y in (-0.75, 0, 0.75)
+                     for z in (-1.0, 0.0, 1.0)])
+    covered = close = 0
+    for _ in range(40):
+        off = np.vstack([grid] * 2)
+        f = fit_shape(off, counts_at(rng, off, members, (900, 700)), BACKGROUND, TIGHT)
+        order = [0, 1] if f.pair_centres[0, 0] > 0 else [1, 0]
+        err = f.pair_depths - members[order, 2]
+        sd = np.sqrt(f.pair_covariance[:, 2, 2])
+        covered += bool(np.all(np.abs(err) < 3 * sd))
+        close += bool(np.all(np.abs(err) < 0.15))
+    assert covered >= 36 and close >= 30

@@ -38,10 +38,10 @@ MEMBER_PROBABILITY = 0.98
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: Rounds at most once the ring shows two emitters: measured on until both are located.
 PAIR_ROUNDS = 14
-#: A pair is recorded as two focused emitters only when its evidence exceeds this many times
-#: the pair threshold (on single flickering emitters the evidence reaches the threshold now
-#: and then; twice it, rarely).
-RESOLVED_EVIDENCE = 2.0
+#: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
+#: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
+#: 1e-4: a false pair makes two false claims).
+RESOLVED_EVIDENCE = 24.0
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
 QUIET_DISPERSION = 1.5
@@ -159,7 +159,7 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
     its zone with P >= MEMBER_PROBABILITY, and strong evidence (a false pair makes two false
     claims; weaker evidence only withholds the claim, "pair (unresolved)")."""
     return bool(np.all(p_in_zone >= MEMBER_PROBABILITY)
-                and fit.ratio > RESOLVED_EVIDENCE * PAIR_THRESHOLD)
+                and fit.ratio > RESOLVED_EVIDENCE)
 
 
 class _Ring:

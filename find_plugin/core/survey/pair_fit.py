@@ -14,12 +14,16 @@ units of the calibration: offsets over the calibrated sigmas, counts per dwell):
 - one emitter: amplitude, lateral centre, lateral widths ``w`` (x, y; 1 = the calibration);
 - two emitters of the same widths: two amplitudes and two lateral centres.
 
-The widths have a prior: the survey learns them from the emitters it has judged single
-(:class:`WidthPopulation`; the calibration's own widths, known to +-10 %, before that), so a
-calibration error, which elongates every emitter alike along x or y, is not taken for a pair,
-while a pair, which elongates one emitter along its own axis, is. The likelihood ratio
-drop in chi-square from one emitter to two (with variances that allow for the emitter's
-flicker, which grows with its brightness) decides (:data:`PAIR_THRESHOLD`). When it calls a
+Each emitter also has a depth offset from the focal plane (prior: the focus's z error and a
+pair's spread; unfitted by in-plane probes, fitted by the designed ones one axial sigma above
+and below, :func:`member_design`). The widths have a prior: the survey learns them from the
+emitters it has judged single (:class:`WidthPopulation`; the calibration's own widths, known to
++-10 %, before that), so a calibration error, which elongates every emitter alike along x or y,
+is not taken for a pair, while a pair, which elongates one emitter along its own axis, is. The
+drop in chi-square from one emitter to two, the priors included (a single emitter widened beyond
+the population's widths pays for it), with variances that allow for the emitter's flicker (which
+grows with its brightness, and is estimated from the same counts: the drop is mapped from its F
+tail to the chi-square scale) decides (:data:`PAIR_THRESHOLD`). When it calls a
 pair, the two fitted centres and their Fisher covariance say whether each member can be located
 inside its target zone (a *resolved* pair) or not.
 
@@ -32,19 +36,24 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
 #: Points on the ring (evenly spaced directions).
 RING_POINTS = 8
 #: The ring's normalised radius (in calibrated sigmas): where a lateral elongation changes the
 #: rate most for its photons.
 RING_RADIUS = 1.25
-#: The evidence above which the ring calls a pair (a likelihood-ratio-like chi-square drop;
-#: on simulated single emitters with the widths' prior its 99.5 % quantile is 8-10 for 2-4
-#: rounds at 300-1000 counts, see tests/test_pair_test.py).
-PAIR_THRESHOLD = 12.0
+#: The evidence above which the ring calls a pair: the drop in chi-square (the priors'
+#: included) from one emitter to two, on the scale of a chi-square of PAIR_DOF degrees of
+#: freedom (whose 99.5 % quantile is 14.9); on simulated single emitters, flickering or not,
+#: 0 of 450 exceed it (tests/test_pair_fit.py checks subsets).
+PAIR_THRESHOLD = 15.0
 #: The prior sd of an emitter's depth offset from the focal plane the ring is measured in
 #: (normalised), unless the caller states it.
 DEPTH_SD = 0.2
+#: The evidence's degrees of freedom under one emitter: what the second emitter adds (its
+#: amplitude and lateral centre, and the split of the first's centre).
+PAIR_DOF = 4
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
 
@@ -287,13 +296,15 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     # (the one-emitter fit's misfit of a pair is no flicker), the evidence the drop in
     # chi-square with those variances, and the two-emitter fit's chi-square per degree of
     # freedom (>= 1) scales what is left, so flicker is not taken for a pair
-    f2 = _flicker_sq(n, lam2, background)
-    var = np.maximum(lam2 + f2 * (lam2 - background) ** 2, 1e-12)
-    chi1 = float(np.sum((n - lam1) ** 2 / var))
-    chi2 = float(np.sum((n - lam2) ** 2 / var))
     # in one focal plane the depths are the prior's alone: no degrees of freedom spent on them
     fitted = theta2.size - (2 if np.all(xyz[:, 2] == 0) else 0)
     dof = max(n.size - fitted, 1)
+    f2 = _flicker_sq(n, lam2, background)
+    var = np.maximum(lam2 + f2 * (lam2 - background) ** 2, 1e-12)
+    # each chi-square with its priors' (a single emitter widened beyond what the population's
+    # widths allow pays for it, as an elongated blend does)
+    chi1 = float(np.sum((n - lam1) ** 2 / var)) + 2.0 * priors.penalty(theta1, 1)[0]
+    chi2 = float(np.sum((n - lam2) ** 2 / var)) + 2.0 * priors.penalty(theta2, 2)[0]
     spread = max(chi2 / dof, 1.0)
     poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
     # the members' positions: the quasi-likelihood refit (each count weighted by lambda over
@@ -302,7 +313,8 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     located, cov_q = _brighter_first(located, np.linalg.pinv(info_q) * spread)
     cov1 = np.linalg.pinv(info1)
     return ShapeFit(
-        ratio=max(chi1 - chi2, 0.0) / spread, dispersion=poisson,
+        ratio=_evidence(max(chi1 - chi2, 0.0) / spread, dof, f2 * (lam2 - background) ** 2 / var),
+        dispersion=poisson,
         single_centre=theta1[1:3].copy(), single_amplitude=math.exp(theta1[0]),
         log_width=theta1[-2:].copy(),
         log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[-2:] * poisson, 1e-12)),
@@ -312,6 +324,19 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
         pair_log_width=located[-2:].copy(), pair_depths=located[[4, 7]].copy(),
         flicker_sq=f2, background=float(background), pair_parameters=located,
         pair_information=info_q / spread)
+
+
+def _evidence(drop: float, dof: int, flicker_share: np.ndarray) -> float:
+    """The chi-square drop on the scale of a known variance (chi-square, ``PAIR_DOF`` degrees of
+    freedom): the flicker's part of the variance (``flicker_share`` per count) is estimated
+    from the same counts, so the drop over it is F-distributed, with the variance's degrees of
+    freedom ``dof`` over the flicker's squared share (Satterthwaite); mapped to the chi-square
+    of the same tail probability."""
+    share = float(np.mean(flicker_share)) if np.size(flicker_share) else 0.0
+    if drop <= 0 or share <= 1e-6:
+        return drop
+    tail = stats.f.logsf(drop / PAIR_DOF, PAIR_DOF, max(dof, 1) / share**2)
+    return float(stats.chi2.isf(math.exp(tail), PAIR_DOF)) if tail > -700 else drop
 
 
 def _checked_probes(offsets, counts, background: float, depth_sd: float):
@@ -363,11 +388,12 @@ def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> np.ndarray:
     return best[0]
 
 
-def _flicker_sq(n, lam, background) -> float:
+def _flicker_sq(n, lam, background, inflation: float = 1.0) -> float:
     """The relative flicker variance f^2 by moments: the counts' spread beyond Poisson over the
-    squared emitter counts (>= 0)."""
+    squared emitter counts (>= 0); ``inflation``: the squared residuals' correction for the
+    parameters fitted (counts over degrees of freedom)."""
     bright = np.maximum(lam - background, 0.0)
-    excess = float(np.sum((n - lam) ** 2 - lam))
+    excess = float(np.sum(inflation * (n - lam) ** 2 - lam))
     return max(excess / max(float(np.sum(bright**2)), 1e-12), 0.0)
 
 
