@@ -172,3 +172,18 @@ def test_off_plane_probes_give_each_member_its_depth():
         covered += bool(np.all(np.abs(err) < 3 * sd))
         close += bool(np.all(np.abs(err) < 0.15))
     assert covered >= 36 and close >= 30
+
+
+def test_a_member_held_at_the_fits_bound_is_not_within_reach():
+    """A bright neighbour 3 sigma off the focus (beyond the centres' bound) with a faint
+    emitter at the focus: the pair fit reaches for the neighbour's tail and holds a member at
+    the bound, which must not count as a located member."""
+    rng = np.random.default_rng(30)
+    off = np.vstack([ring_offsets(2.0)] * 6)
+    off3 = np.column_stack([off, np.zeros(len(off))])
+    counts = counts_at(rng, off3, [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]], (400, 3000))
+    f = fit_shape(off, counts, BACKGROUND, TIGHT)
+    assert np.max(np.abs(f.pair_centres)) > 1.3
+    assert not f.members_within_reach
+    single = fit_shape(*ring_counts(rng, 1500, 4, separation=1.5), BACKGROUND, TIGHT)
+    assert single.members_within_reach

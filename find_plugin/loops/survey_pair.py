@@ -156,9 +156,10 @@ def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.
 
 def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
     """Whether a pair's two members are located well enough to be two focused rows: each in
-    its zone with P >= MEMBER_PROBABILITY, and strong evidence (a false pair makes two false
-    claims; weaker evidence only withholds the claim, "pair (unresolved)")."""
-    return bool(np.all(p_in_zone >= MEMBER_PROBABILITY)
+    its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, and strong evidence (a
+    false pair makes two false claims; weaker evidence only withholds the claim, "pair
+    (unresolved)")."""
+    return bool(np.all(p_in_zone >= MEMBER_PROBABILITY) and fit.members_within_reach
                 and fit.ratio > RESOLVED_EVIDENCE)
 
 

@@ -62,6 +62,8 @@ SINGLE_THRESHOLD = 4.0
 CENTRE_BOUND = 1.4
 #: The fitted depths stay within this normalised distance of the focal plane.
 DEPTH_BOUND = 1.0
+#: A member fitted within this normalised distance of a bound is held by it, not located.
+BOUND_MARGIN = 0.1
 
 _MIN_LOG_AMPLITUDE = -30.0
 
@@ -167,6 +169,15 @@ class ShapeFit:
     #: the pair's fitted parameters and their information (what :func:`member_design` needs)
     pair_parameters: np.ndarray | None = None
     pair_information: np.ndarray | None = None
+
+    @property
+    def members_within_reach(self) -> bool:
+        """Get whether both fitted members lie clear of the fit's bounds (a member at
+        :data:`CENTRE_BOUND` or :data:`DEPTH_BOUND` is held there, its position no estimate:
+        the tail of something farther off)."""
+        lateral = np.abs(self.pair_centres) < CENTRE_BOUND - BOUND_MARGIN
+        depth = np.abs(self.pair_depths) < DEPTH_BOUND - BOUND_MARGIN
+        return bool(np.all(lateral) and np.all(depth))
 
     @property
     def separation(self) -> float:
