@@ -271,7 +271,9 @@ class SurveyOptions(RunOptions):
     Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at
     most ``search_budget`` dwells (None: the search's default). ``done_names``: emitters
     already recorded (skipped: a resume). ``shape_test``: test each focused peak for two
-    emitters (:mod:`.survey_pair`). ``on_row`` gets each SURVEY_COLUMNS row.
+    emitters (:mod:`.survey_pair`). ``on_row`` gets each SURVEY_COLUMNS row; ``keep_rows``:
+    the outcome keeps them too (``SurveyOutcome.rows``; False: its memory does not grow with
+    the rows, the summary's figures are tallied).
     """
 
     max_iterations: int = 30
@@ -289,6 +291,7 @@ class SurveyOptions(RunOptions):
     search_budget: int | None = None
     done_names: Any = ()
     shape_test: bool = True
+    keep_rows: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -305,7 +308,7 @@ class SurveyOptions(RunOptions):
             raise ValueError(f"done_names must be a collection of names, got "
                              f"{self.done_names!r}")
         _set(self, "done_names", frozenset(self.done_names))
-        for name in ("follow_drift", "search", "shape_test"):
+        for name in ("follow_drift", "search", "shape_test", "keep_rows"):
             _set(self, name, bool(getattr(self, name)))
 
 

@@ -29,7 +29,8 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from array import array
+from collections.abc import Container, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,7 +55,8 @@ from .outcome import (
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
-from .survey_place import ListedPositions, PeakRegistry, Place, judge_place
+from .survey_listing import SurveyListing
+from .survey_place import Place, judge_place
 from .survey_state import DriftFollower
 
 __all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
@@ -90,7 +92,12 @@ class ReferenceCheck:
 
 @dataclass
 class SurveyOutcome:
-    """Summary of a :func:`survey` run."""
+    """Summary of a :func:`survey` run.
+
+    ``rows``: every row made, in order, only when the options keep them (``keep_rows``;
+    without, the rows went only to ``on_row``); the summary's figures are tallied as the rows
+    are made (:meth:`add`): the rows made, per outcome, how many needed a search, and each
+    focused row's t_focus (16 bytes per focused row)."""
 
     rows: list[dict] = field(default_factory=list)
     skipped: int = 0
@@ -98,19 +105,35 @@ class SurveyOutcome:
     error: str = ""  # the hardware fault that ended the survey ("" if none)
     reference_checks: list[ReferenceCheck] = field(default_factory=list)
     drift: DriftFollower | None = field(default=None, repr=False)
+    keep_rows: bool = True
+    n_rows: int = 0  # the rows made (kept or not)
+    searched: int = 0  # the rows whose emitter needed a search
+    _counts: dict[str, int] = field(default_factory=dict, repr=False)
+    #: the focused rows' t_focus in measurements and in s
+    _t_focus: array = field(default_factory=lambda: array("d"), repr=False)
+    _t_focus_s: array = field(default_factory=lambda: array("d"), repr=False)
+
+    def add(self, row: dict) -> None:
+        """Tally one row (and keep it with ``keep_rows``)."""
+        if self.keep_rows:
+            self.rows.append(row)
+        self.n_rows += 1
+        self._counts[row[C.OUTCOME]] = self._counts.get(row[C.OUTCOME], 0) + 1
+        if row.get(C.SEARCH_MEASUREMENTS, 0) > 0:
+            self.searched += 1
+        if row[C.OUTCOME] == Status.FOCUSED and row.get(C.T_FOCUS_MEASUREMENTS, -1) >= 0:
+            self._t_focus.append(row[C.T_FOCUS_MEASUREMENTS])
+            self._t_focus_s.append(row.get(C.T_FOCUS_S, math.nan))
 
     @property
     def counts(self) -> dict[str, int]:
-        """Get the number of emitters per outcome."""
-        out: dict[str, int] = {}
-        for row in self.rows:
-            out[row[C.OUTCOME]] = out.get(row[C.OUTCOME], 0) + 1
-        return out
+        """Get the number of rows per outcome."""
+        return dict(self._counts)
 
     def summary(self) -> str:
         """Return a one-line human summary."""
         parts = ", ".join(f"{n} {k}" for k, n in sorted(self.counts.items()))
-        return (f"survey of {len(self.rows)} emitters{self._ending()}: {parts or 'none'}"
+        return (f"survey of {self.n_rows} emitters{self._ending()}: {parts or 'none'}"
                 f"{self._extra()}")
 
     def _ending(self) -> str:
@@ -123,15 +146,11 @@ class SurveyOutcome:
         """The summary's tail: emitters done before, searched, and the focused emitters'
         median t_focus (measurements and s)."""
         extra = f", {self.skipped} already done" if self.skipped else ""
-        searched = sum(1 for r in self.rows if r.get(C.SEARCH_MEASUREMENTS, 0) > 0)
-        if searched:
-            extra += f", {searched} needed a search"
-        focused = [r for r in self.rows if r[C.OUTCOME] == Status.FOCUSED
-                   and r.get(C.T_FOCUS_MEASUREMENTS, -1) >= 0]
-        if focused:
+        if self.searched:
+            extra += f", {self.searched} needed a search"
+        if self._t_focus:
             extra += "; median t_focus " + describe_t_focus(
-                np.median([r[C.T_FOCUS_MEASUREMENTS] for r in focused]),
-                np.median([r.get(C.T_FOCUS_S, math.nan) for r in focused]))
+                np.median(np.asarray(self._t_focus)), np.median(np.asarray(self._t_focus_s)))
         return extra
 
 
@@ -237,7 +256,9 @@ _PEAK_STATUSES = (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR)
 
 class _SurveyRun:
     """One :func:`survey`: its settings, drift follower, listing and outcome, and the steps
-    of each emitter (start, focus, place, drift, rows, log)."""
+    of each emitter (start, focus, place, drift, rows, log). The listing (the targets, their
+    names and positions, the names surveyed and the peaks rows ended on) is on disk
+    (:class:`~.survey_listing.SurveyListing`): :meth:`close` removes it."""
 
     def __init__(self, stage: Stage, counter: Counter, calibration: Calibration,
                  targets: Iterable[EmitterTarget], method: str | RunParameters,
@@ -251,22 +272,24 @@ class _SurveyRun:
         t_ref = max(times.values()) if times else self.t0
         self.follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift,
                                       reference_time_s=t_ref)
-        self.done = set(o.done_names)
-        if not isinstance(targets, Sequence):
-            targets = list(targets)
-        self.targets = targets
-        self.listed = ListedPositions((t.name, t.position) for t in targets)
-        self.names = {t.name for t in targets}
         self.population = WidthPopulation() if o.shape_test else None
-        self.peaks = PeakRegistry()
         self.transit = SafeStage(stage, max_step_um=o.transit_step_um)
         self.counter = SafeCounter(counter, o.max_rate_cps)
-        self.result = SurveyOutcome(drift=self.follower)
+        self.result = SurveyOutcome(drift=self.follower, keep_rows=o.keep_rows)
+        self.listing = SurveyListing(targets)  # streamed in once: every listed position
+
+    def close(self) -> None:
+        """Remove the listing's database."""
+        self.listing.close()
+
+    def _done(self, name: str) -> bool:
+        """Return whether ``name`` was recorded before (a resume) or by this survey."""
+        return name in self.o.done_names or self.listing.surveyed(name)
 
     def run(self) -> SurveyOutcome:
         """Survey every target not done yet, until the list ends or the survey is stopped."""
-        for target in self.targets:
-            if target.name in self.done:
+        for target in self.listing.targets():
+            if self._done(target.name):
                 self.result.skipped += 1
                 continue
             if self.o.should_stop() or not self._emitter(target):
@@ -342,12 +365,12 @@ class _SurveyRun:
             return _Place()
         searched = self.o.search_radius if res.search_measurements > 0 else None
         place = judge_place(target.name, res.final_um, target.position + start.correction_um,
-                            start.correction_um, start.start_sd_um, self.listed,
+                            start.correction_um, start.start_sd_um, self.listing,
                             sigma_um=self.calibration.sigma_um, searched_radius=searched)
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
-        earlier = self.peaks.same_peak(res.final_um, start.correction_um,
+        earlier = self.listing.peaks.same_peak(res.final_um, start.correction_um,
                                        self.calibration.sigma_um)
         if earlier:
             res.status = Status.PAIR_UNRESOLVED
@@ -374,7 +397,7 @@ class _SurveyRun:
               t_end: float) -> list[dict]:
         """The emitter's row, and its resolved pair partner's when it has one."""
         pair = _resolved_pair(res)
-        partner = _partner_name(target.name, self.names) if pair else place.same_as
+        partner = _partner_name(target.name, self.listing) if pair else place.same_as
         row = _row(target, res, time_s=t_end - self.t0, duration_s=t_end - start.time_s,
                    focused_at_s=res.focus_time_s - self.t0, drift_um=start.drift_um,
                    drift_sd_um=start.drift_sd_um, method=self.parameters.method,
@@ -384,13 +407,14 @@ class _SurveyRun:
 
     def _record(self, target: EmitterTarget, res: EmitterResult, rows: list[dict],
                 correction_um: np.ndarray) -> None:
-        """Keep the rows, the peaks they ended on and the target as done."""
-        self.result.rows.extend(rows)
+        """Tally the rows, keep the peaks they ended on and the target as surveyed."""
+        for r in rows:
+            self.result.add(r)
         if res.status in _PEAK_STATUSES:
             for r in rows:
-                self.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
-                               correction_um)
-        self.done.add(target.name)
+                self.listing.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
+                                       correction_um)
+        self.listing.mark_surveyed(target.name)
 
     @staticmethod
     def _log(target: EmitterTarget, row: Mapping) -> None:
@@ -447,18 +471,30 @@ def survey(
     is "pair (unresolved)"), and a focus that ended nearer another listed position than its own
     start is "neighbour" (the Neighbour column names it), one farther than the drift and the
     listing error explain is "moved off"; neither is ever "focused".
+
+    Memory: ``targets`` (any iterable, e.g. a generator reading a file) is read once, streamed
+    into a temporary on-disk database (:class:`~.survey_listing.SurveyListing`, removed when the
+    survey returns or raises) that holds the listed names and positions, the names surveyed and
+    the peaks rows ended on; the survey itself keeps nothing per listed target in memory. Per
+    row made it keeps the row only with ``options.keep_rows`` (the rows go to ``on_row``
+    either way) and 16 bytes per focused row (its t_focus, for the summary's median); the drift
+    follower's and the shape test's own records grow with the emitters they are given.
     """
     o = SurveyOptions() if options is None else options
     if not isinstance(o, SurveyOptions):
         raise TypeError(f"options must be SurveyOptions, got {type(o).__name__}")
-    return _SurveyRun(stage, counter, calibration, targets, method, o).run()
+    run = _SurveyRun(stage, counter, calibration, targets, method, o)
+    try:
+        return run.run()
+    finally:
+        run.close()
 
 
 def _resolved_pair(res: EmitterResult) -> bool:
     return res.focused and res.shape is not None and res.shape.kind == "pair"
 
 
-def _partner_name(name: str, names: set[str]) -> str:
+def _partner_name(name: str, names: Container[str]) -> str:
     """The row name of ``name``'s pair partner: ``name.b`` (``.c``, ... if listed already)."""
     for suffix in "bcdefghijklmnopqrstuvwxyz":
         if f"{name}.{suffix}" not in names:

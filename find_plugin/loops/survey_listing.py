@@ -1,0 +1,231 @@
+"""A survey's list on disk: the listed targets, their positions and the peaks its rows ended on.
+
+A survey needs every listed position before it focuses the first emitter (a focus that ends
+nearer another listed position is that neighbour's), the listed names (a resolved pair's
+partner gets a name no listed emitter has), the names already surveyed, and the peaks earlier
+rows ended on. :class:`SurveyListing` keeps all of them in a private temporary SQLite database
+(stdlib ``sqlite3``), so that the memory a survey holds does not grow with the length of its
+list: the targets are streamed in once and read back in their listed order, a page at a time.
+The positions are indexed on the lateral grid of :class:`~.survey_place.ListedPositions` (a
+B-tree on the cell, then the order added), which answers its lookups in its order and loads a
+long list faster than an R*Tree (200 000 random positions: 2.4 s against 8 s on a loaded
+machine). The database file is made by
+:mod:`tempfile` in the system's temporary directory and removed by :meth:`SurveyListing.close`
+(the listing is a context manager; a listing dropped unclosed is removed when collected, and at
+the latest when the interpreter exits).
+
+The lookups answer as :class:`~.survey_place.ListedPositions` and
+:class:`~.survey_place.PeakRegistry` do, in the same order (lateral grid cell of
+:data:`~.survey_place.CELL_UM`, then the order added), so that a survey's verdicts do not depend
+on where its list is kept.
+
+Positions in µm.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import sqlite3
+import tempfile
+import weakref
+from collections.abc import Iterable, Iterator
+from itertools import islice
+from pathlib import Path
+
+import numpy as np
+
+from .emitters import EmitterTarget
+from .survey_place import CELL_UM, SAME_PEAK
+
+#: Targets streamed into the database per insert, and read back per page.
+BATCH = 2000
+#: The most memory (KiB) SQLite's page cache of the listing may take.
+CACHE_KIB = 2048
+
+_SCHEMA = (
+    "create table target (id integer primary key, cx integer not null, cy integer not null, "
+    "name text not null, x real not null, y real not null, z real not null, "
+    "line integer not null, close_pair integer not null)",
+    "create table peak (id integer primary key, cx integer not null, cy integer not null, "
+    "name text not null, x real not null, y real not null, z real not null)",
+    "create index peak_cell on peak (cx, cy)",
+    "create table surveyed (name text primary key) without rowid",
+)
+#: made after the list is loaded (one sorted build instead of an insert per target)
+_LISTED_INDEXES = ("create index target_cell on target (cx, cy)",
+                   "create index target_name on target (name)")
+
+
+def _remove(directory: str) -> None:
+    shutil.rmtree(directory, ignore_errors=True)
+
+
+class _Positions:
+    """Named positions (µm) in one table of the listing, indexed on the lateral grid of
+    :data:`~.survey_place.CELL_UM` (the columns ``cx``, ``cy``)."""
+
+    def __init__(self, db: sqlite3.Connection, table: str, columns: int) -> None:
+        self._db, self._table = db, table
+        self._insert = f"insert into {table} values (null{', ?' * columns})"
+
+    def insert(self, rows: Iterable[tuple]) -> None:
+        """Insert ``(name, x, y, z, *extra)`` rows (µm), in chunks of :data:`BATCH`."""
+        for chunk in _chunks(rows, BATCH):
+            self._db.executemany(self._insert, [(*_cell(r[1], r[2]), *r) for r in chunk])
+
+    def near(self, p, radius_um: float) -> list[tuple[str, np.ndarray]]:
+        """Return the (name, (3,) position µm) within ``radius_um`` laterally of ``p`` (µm), in
+        the order of :meth:`~.survey_place.ListedPositions.near` (cell by cell, then the order
+        added)."""
+        px, py, r = float(p[0]), float(p[1]), float(radius_um)
+        cx, cy = _cell(px, py)
+        k = int(math.ceil(r / CELL_UM))
+        query = (f"select name, x, y, z from {self._table} where cx = ? and cy between ? and ? "
+                 "order by cy, id")
+        out = []
+        for ix in range(cx - k, cx + k + 1):
+            for name, x, y, z in self._db.execute(query, (ix, cy - k, cy + k)):
+                if math.hypot(x - px, y - py) <= r:
+                    out.append((name, np.array([x, y, z])))
+        return out
+
+
+def _cell(x: float, y: float) -> tuple[int, int]:
+    """The lateral grid cell of (x, y) µm."""
+    return int(math.floor(x / CELL_UM)), int(math.floor(y / CELL_UM))
+
+
+class SurveyPeaks:
+    """The peaks earlier rows of a survey ended on (:class:`~.survey_place.PeakRegistry`'s
+    lookups, kept in the listing's database)."""
+
+    def __init__(self, positions: _Positions) -> None:
+        self._positions = positions
+
+    def add(self, name: str, final_um, drift_um) -> None:
+        """Record that ``name``'s row ended at ``final_um`` with the drift ``drift_um`` (µm)."""
+        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+        self._positions.insert([(name, float(p[0]), float(p[1]), float(p[2]))])
+
+    def same_peak(self, final_um, drift_um, sigma_um) -> str:
+        """Return the name of an earlier row that ended on the same peak ("" if none):
+        nearer than :data:`~.survey_place.SAME_PEAK` calibrated sigmas after the drift."""
+        sigma = np.asarray(sigma_um, dtype=float)
+        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+        best = ("", SAME_PEAK)
+        for name, q in self._positions.near(p, SAME_PEAK * float(sigma[:2].max())):
+            d = float(np.linalg.norm((p - q) / sigma))
+            if d < best[1]:
+                best = (name, d)
+        return best[0]
+
+
+class SurveyListing:
+    """A survey's listed targets in a temporary on-disk database (see the module docstring).
+
+    ``targets`` are streamed in once (any iterable: a list, or a generator reading a file).
+    :meth:`add` and :meth:`near` answer as :class:`~.survey_place.ListedPositions`;
+    :meth:`targets` reads them back in the listed order; :meth:`has_name` tells a listed name;
+    :meth:`mark_surveyed` and :meth:`surveyed` keep the names surveyed so far; :attr:`peaks`
+    the peaks earlier rows ended on. The memory held in Python is a page of :data:`BATCH`
+    targets, whatever the list's length, plus SQLite's page cache (at most :data:`CACHE_KIB`).
+    """
+
+    def __init__(self, targets: Iterable[EmitterTarget] = ()) -> None:
+        self._dir = tempfile.mkdtemp(prefix="find-survey-listing-")
+        self._finalizer = weakref.finalize(self, _remove, self._dir)
+        try:
+            self._db = sqlite3.connect(Path(self._dir) / "listing.sqlite",
+                                       isolation_level=None, check_same_thread=False)
+            self._db.execute("pragma journal_mode = off")
+            self._db.execute("pragma synchronous = off")
+            self._db.execute(f"pragma cache_size = -{CACHE_KIB}")
+            for statement in _SCHEMA:
+                self._db.execute(statement)
+            self._listed = _Positions(self._db, "target", 8)
+            self.peaks = SurveyPeaks(_Positions(self._db, "peak", 6))
+            self.extend(targets)
+            for statement in _LISTED_INDEXES:
+                self._db.execute(statement)
+        except BaseException:
+            self.close()
+            raise
+
+    def extend(self, targets: Iterable[EmitterTarget]) -> None:
+        """Stream ``targets`` in (one transaction), after those listed already."""
+        self._db.execute("begin")
+        try:
+            self._listed.insert((t.name, *map(float, t.position_um), int(t.line),
+                                 int(bool(t.close_pair))) for t in targets)
+        except BaseException:
+            self._db.execute("rollback")
+            raise
+        self._db.execute("commit")
+
+    def add(self, name: str, position_um) -> None:
+        """Add one named position (µm) to the listing."""
+        self.extend([EmitterTarget(name, tuple(float(v) for v in position_um))])
+
+    def near(self, p, radius_um: float) -> list[tuple[str, np.ndarray]]:
+        """Return the listed (name, (3,) position µm) within ``radius_um`` laterally of ``p``."""
+        return self._listed.near(p, radius_um)
+
+    def __len__(self) -> int:
+        """Return the number of listed targets."""
+        return self._db.execute("select count(*) from target").fetchone()[0]
+
+    def targets(self) -> Iterator[EmitterTarget]:
+        """Yield the listed targets in their listed order, one page at a time."""
+        last = 0
+        while True:
+            page = self._db.execute(
+                "select id, name, x, y, z, line, close_pair from target where id > ? "
+                "order by id limit ?", (last, BATCH)).fetchall()
+            if not page:
+                return
+            for _, name, x, y, z, line, close_pair in page:
+                yield EmitterTarget(name, (x, y, z), line, bool(close_pair))
+            last = page[-1][0]
+
+    def has_name(self, name: str) -> bool:
+        """Return whether ``name`` is listed."""
+        return self._db.execute("select 1 from target where name = ? limit 1",
+                                (name,)).fetchone() is not None
+
+    __contains__ = has_name
+
+    def mark_surveyed(self, name: str) -> None:
+        """Record that ``name`` has been surveyed (its rows made)."""
+        self._db.execute("insert or ignore into surveyed values (?)", (name,))
+
+    def surveyed(self, name: str) -> bool:
+        """Return whether ``name`` has been surveyed by this survey."""
+        return self._db.execute("select 1 from surveyed where name = ?",
+                                (name,)).fetchone() is not None
+
+    @property
+    def path(self) -> Path:
+        """Get the directory of the database (removed by :meth:`close`)."""
+        return Path(self._dir)
+
+    def close(self) -> None:
+        """Close the database and remove its file (idempotent)."""
+        db = getattr(self, "_db", None)
+        if db is not None:
+            db.close()
+            self._db = None
+        self._finalizer()
+
+    def __enter__(self) -> SurveyListing:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _chunks(rows: Iterable[tuple], size: int) -> Iterator[list[tuple]]:
+    """Yield lists of at most ``size`` of ``rows``."""
+    it = iter(rows)
+    while chunk := list(islice(it, size)):
+        yield chunk
