@@ -26,6 +26,9 @@ from .tiles import Tile
 #: crowding test of :func:`~.peak_fit._refit_crowded` (6) plus the 2 of its neighbour list.
 _NEIGHBOUR_REACH_SIGMAS = 8.0
 
+#: the rows' origins in the order the whole map's search makes them
+_ORIGINS = ("peak", "residual", "split")
+
 
 def tile_margin_px(pixel_um, sigma_um=DEFAULT_SIGMA_XY_UM, weight_levels: int = 8,
                    fit_half_width_sigmas: float = 2.0) -> tuple[int, int]:
@@ -95,8 +98,6 @@ def _search_tiles(search: _Search, read, tiles: list[Tile]) -> list:
         found.sort(key=lambda f: (_ORIGINS.index(f[8]), f[6], f[7]))
     return found
 
-
-_ORIGINS = ("peak", "residual", "split")
 
 
 def _search_block(search: _Search, m: _Map, tile: Tile) -> list:

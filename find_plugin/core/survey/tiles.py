@@ -11,10 +11,7 @@ margin: the whole map. Pixel indices are (row = y, column = x).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
-
-import numpy as np
 
 #: Pixels in one block (core plus margin) by default: ~2 million, a few hundred MB of work
 #: arrays for the candidate search, whatever the map's size.
@@ -44,11 +41,6 @@ class Tile:
     def owns(self, j: int, i: int) -> bool:
         """Return whether whole-map pixel (j, i) is in this tile's core."""
         rows, cols = self.core
-        return rows.start <= j < rows.stop and cols.start <= i < cols.stop
-
-    def in_block(self, j: int, i: int) -> bool:
-        """Return whether whole-map pixel (j, i) is in this tile's block."""
-        rows, cols = self.block
         return rows.start <= j < rows.stop and cols.start <= i < cols.stop
 
 
@@ -93,9 +85,3 @@ def _core_shape(ny: int, nx: int, my: int, mx: int, tile_pixels: int) -> tuple[i
         raise ValueError(f"tile_pixels {tile_pixels} is too small for a margin of {my} x {mx} "
                          f"pixels: at least {(4 * my + 1) * (4 * mx + 1)} needed")
     return ty, tx
-
-
-def blocks(image: np.ndarray, tiles: list[Tile]) -> Iterator[tuple[Tile, np.ndarray]]:
-    """Yield each tile with its block of ``image`` (a view: a memory map reads only it)."""
-    for tile in tiles:
-        yield tile, image[tile.block]
