@@ -67,7 +67,7 @@ def test_searches_that_mostly_find_light_make_a_hit_the_own_emitter():
     for k in range(100):
         ledger.record(k % 20 != 0, 3.0 + (k % 5) * 0.4 if k % 20 else RADIUS)
     assert ledger.hits == 95 and ledger.searches == 100
-    assert ledger.p_own(4.0) > 0.9
+    assert ledger.p_own(4.0) > 0.85
     assert "10 of the latest 10 searches found light" in ledger.describe()
 
 
@@ -77,7 +77,7 @@ def test_only_the_latest_searches_count():
     ledger = SearchLedger(0.0012)
     for _ in range(40):
         ledger.record(True, 3.0)
-    assert ledger.p_own(4.0) > 0.9
+    assert ledger.p_own(4.0) > 0.85
     for _ in range(WINDOW):
         ledger.record(False, RADIUS)
     assert ledger.p_own(4.0) == 0.0

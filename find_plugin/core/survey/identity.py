@@ -11,9 +11,10 @@ and gives an empirical-Bayes probability that a new hit is the own emitter:
 - other emitters lie in a thin layer (the sample plane) at the list's lateral density
   ``others_per_sigma2`` (per normalised lateral area: emitters per µm² times sigma_x sigma_y),
   as a Poisson field; a search that reached normalised radius r had the chance
-  ``p_other(r) = 1 - exp(-density * pi * r**2)`` of meeting one before its end (an upper bound:
-  every such emitter is taken as seen, and a normalised ball of radius r as its full lateral
-  disc);
+  ``p_other(r + DETECTION_MARGIN)`` of meeting one before its end, where
+  ``p_other(r) = 1 - exp(-density * pi * r**2)`` (its last shell sees emitters up to
+  :data:`DETECTION_MARGIN` beyond it; every such emitter is taken as seen, and a normalised ball
+  as its full lateral disc: an upper bound);
 - of the survey's latest :data:`WINDOW` searches (this one included), ``K`` found light, and
   other emitters explain ``E = sum_i p_other(reach_i)`` of those hits (``reach_i``: where
   search i stopped, its hit or its full radius); only the latest, because how far the starts
@@ -40,9 +41,13 @@ import numpy as np
 
 #: The searches that count: the survey's latest this many (ten: a regime change, such as the
 #: emitters drifting out of the searches' reach, shows within ten searches; ten searches that
-#: all find light give P(own) >= 0.9 for a hit within the default 6 sigma at the survey field's
-#: density).
+#: all found light 4 sigma out give a hit P(own) = 0.87 at the survey field's density, 0.0012
+#: emitters per normalised area).
 WINDOW = 10
+#: How far (normalised) beyond a search's last shell its dwells still see an emitter: at 2
+#: sigma a point gets exp(-2) = 14 % of the peak, for the dimmest emitters of a survey (25
+#: kcps) three times the 1 kcps background in one 10 ms dwell.
+DETECTION_MARGIN = 2.0
 #: Fewest listed positions from which the list's density is estimated; below it the density
 #: is taken as unknown (0: every hit is the own emitter, as without the ledger).
 MIN_LISTED_FOR_DENSITY = 10
@@ -108,7 +113,7 @@ class SearchLedger:
         """Return how many hits of the latest :data:`WINDOW` searches other emitters explain
         (E)."""
         d = self.others_per_sigma2
-        return float(sum(p_other(r, d) for r in self.reaches[-WINDOW:]))
+        return float(sum(p_other(r + DETECTION_MARGIN, d) for r in self.reaches[-WINDOW:]))
 
     @property
     def recent_hits(self) -> int:
@@ -125,7 +130,7 @@ class SearchLedger:
             return 1.0
         first = max(0, self.searches - (WINDOW - 1))
         latest = SearchLedger(self.others_per_sigma2, self.reaches[first:], self.found[first:])
-        expected = latest.chance_hits() + p_other(r, self.others_per_sigma2)
+        expected = latest.chance_hits() + p_other(r + DETECTION_MARGIN, self.others_per_sigma2)
         return float(min(1.0, max(0.0, 1.0 - expected / (latest.recent_hits + 1))))
 
     def describe(self) -> str:
