@@ -34,6 +34,7 @@ def test_the_lists_density_is_estimated_within_its_poisson_error():
         field = poisson_field(rng, density, side)
         tolerance = 4.0 / math.sqrt(len(field))  # four relative standard errors
         assert lateral_density(field) == pytest.approx(density, rel=tolerance)
+    assert lateral_density(iter(field)) == lateral_density(field)  # a stream, read once
 
 
 def test_a_short_or_flat_list_has_no_density():

@@ -35,6 +35,7 @@ Everything in normalised units (offsets over the calibration's per-axis PSF sigm
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,17 +54,20 @@ DETECTION_MARGIN = 2.0
 MIN_LISTED_FOR_DENSITY = 10
 
 
-def lateral_density(positions, minimum: int = MIN_LISTED_FOR_DENSITY) -> float:
-    """Return the lateral density of a list (per normalised lateral area) from its ``(n, 3)``
-    normalised ``positions``: ``(n - 1)`` over the area of their lateral bounding box (the
-    unbiased Poisson estimate), or 0 with fewer than ``minimum`` positions or no area."""
-    p = np.asarray(positions, dtype=float).reshape(-1, 3)
-    p = p[np.all(np.isfinite(p), axis=1)]
-    if len(p) < max(int(minimum), 2):
+def lateral_density(positions: Iterable, minimum: int = MIN_LISTED_FOR_DENSITY) -> float:
+    """Return the lateral density of a list (per normalised lateral area) from its normalised
+    (3,) ``positions`` (any iterable, read once in bounded memory; rows with a non-finite value
+    are skipped): ``(n - 1)`` over the area of their lateral bounding box (the unbiased Poisson
+    estimate), or 0 with fewer than ``minimum`` positions or no area."""
+    n, lo, hi = 0, np.full(2, np.inf), np.full(2, -np.inf)
+    for position in positions:
+        xy = np.asarray(position, dtype=float).reshape(3)[:2]
+        if np.all(np.isfinite(xy)):
+            n, lo, hi = n + 1, np.minimum(lo, xy), np.maximum(hi, xy)
+    if n < max(int(minimum), 2):
         return 0.0
-    span = p[:, :2].max(axis=0) - p[:, :2].min(axis=0)
-    area = float(span[0] * span[1])
-    return (len(p) - 1) / area if area > 0 else 0.0
+    area = float(np.prod(hi - lo))
+    return (n - 1) / area if area > 0 else 0.0
 
 
 def p_other(radius: float, density: float) -> float:
@@ -86,8 +90,9 @@ class SearchLedger:
     found: list[bool] = field(default_factory=list)
 
     @classmethod
-    def for_list(cls, positions) -> SearchLedger:
-        """Return an empty ledger for a survey of the ``(n, 3)`` normalised ``positions``."""
+    def for_list(cls, positions: Iterable) -> SearchLedger:
+        """Return an empty ledger for a survey of the normalised (3,) ``positions`` (any
+        iterable, read once)."""
         return cls(lateral_density(positions))
 
     def record(self, found: bool, reach: float) -> None:
