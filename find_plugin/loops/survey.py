@@ -30,9 +30,8 @@ from __future__ import annotations
 import logging
 import math
 from array import array
-from collections.abc import Container, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -48,15 +47,22 @@ from .outcome import (
     Status,
     count_measurements,
     describe_t_focus,
-    format_figure,
-    format_rate,
     format_seconds,
 )
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
+from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
 from .survey_listing import SurveyListing
 from .survey_place import Place, judge_place
+from .survey_rows import (
+    clean_text,
+    describe_signal,
+    make_row,
+    partner_name,
+    partner_row,
+    resolved_pair,
+)
 from .survey_state import DriftFollower
 
 __all__ = ["HARDWARE_FAULTS", "MIN_TRACE_SIGNIFICANCE", "ReferenceCheck",
@@ -152,67 +158,6 @@ class SurveyOutcome:
             extra += "; median t_focus " + describe_t_focus(
                 np.median(np.asarray(self._t_focus)), np.median(np.asarray(self._t_focus_s)))
         return extra
-
-
-def describe_signal(row: Mapping) -> str:
-    """Return a survey row's signal for people, each figure rounded to its precision and the
-    intensity normalised to the emitter's own I_max (the trace's), not the nominal one:
-    "; I_max 242 kcps, SNR 27.9, intensity at focus 0.98 of its own I_max" ("" without an
-    I_max)."""
-    i_max = row.get(C.I_MAX, math.nan)
-    if format_figure(i_max) == "-":
-        return ""
-    text = f"; I_max {format_rate(i_max)}, SNR {format_figure(row.get(C.SNR))}"
-    own = format_figure(row.get(C.INTENSITY_OWN), 2)
-    return text + (f", intensity at focus {own} of its own I_max" if own != "-" else "")
-
-
-def clean_text(text: str, limit: int = 200) -> str:
-    """Return ``text`` safe for a PyMeasure CSV cell (no commas or newlines, bounded length)."""
-    return " ".join(str(text).replace(",", ";").split())[:limit]
-
-
-def _row(target: EmitterTarget, res: EmitterResult, *, time_s: float, duration_s: float,
-         focused_at_s: float, drift_um, drift_sd_um, method: str, neighbour: str = "",
-         pair: str = "", offset_um=(0.0, 0.0, 0.0)) -> dict:
-    """The SURVEY_COLUMNS row of ``target``'s result: positions, drift and list offset in µm,
-    times in s from the survey's start, I_max in counts/s."""
-    focused = res.status == Status.FOCUSED
-    return {C.NAME: target.name,
-            **_xyz_cells((C.START_X, C.START_Y, C.START_Z), target.position),
-            **_xyz_cells((C.FINAL_X, C.FINAL_Y, C.FINAL_Z), res.final_um),
-            C.T_FOCUS_MEASUREMENTS: int(res.t_focus_measurements) if focused else -1,
-            C.T_FOCUS_S: float(res.t_focus_s) if focused else math.nan,
-            C.OUTCOME: str(res.status), C.I_MAX: float(res.i_max),
-            C.SNR: float(res.snr), C.INTENSITY_OWN: float(res.intensity_own),
-            C.REASON: clean_text(res.reason) or "-",
-            C.TIME: float(time_s), C.DURATION: float(duration_s),
-            C.FOCUS_DURATION: float(res.focus_s), C.FOCUSED_AT: float(focused_at_s),
-            **_xyz_cells((C.DRIFT_X, C.DRIFT_Y, C.DRIFT_Z), drift_um),
-            **_xyz_cells((C.DRIFT_SD_X, C.DRIFT_SD_Y, C.DRIFT_SD_Z), drift_sd_um),
-            **_xyz_cells(C.LIST_OFFSET_COLUMNS, offset_um),
-            **_shape_cells(res, pair),
-            C.NEIGHBOUR: clean_text(neighbour) or "-",
-            C.SEARCH_MEASUREMENTS: int(res.search_measurements),
-            C.SEARCH: clean_text(res.search) or "-", C.MEASUREMENTS: int(res.measurements),
-            C.METHOD: clean_text(method) or "-", C.FALLBACK: clean_text(res.fallback) or "-"}
-
-
-def _xyz_cells(names: Sequence[str], values) -> dict[str, float]:
-    """The three cells ``names`` of the (3,) ``values`` (µm), as floats."""
-    return {c: float(v) for c, v in zip(names, np.asarray(values, dtype=float), strict=True)}
-
-
-def _shape_cells(res: EmitterResult, pair: str) -> dict:
-    """The pair columns of a row: the shape test's evidence ratio, the partner's name and a
-    pair's or blend's separation (normalised sigmas; NaN when not tested or not a pair)."""
-    shape = res.shape
-    fit = shape.fit if shape is not None else None
-    paired = shape is not None and shape.kind in ("pair", "blend")
-    return {C.PAIR_EVIDENCE: float(fit.ratio) if fit is not None else math.nan,
-            C.PAIR: clean_text(pair) or "-",
-            C.PAIR_SEPARATION: float(fit.separation) if paired and fit is not None
-            else math.nan}
 
 
 @dataclass
@@ -396,14 +341,14 @@ class _SurveyRun:
     def _rows(self, target: EmitterTarget, res: EmitterResult, start: _Start, place: _Place,
               t_end: float) -> list[dict]:
         """The emitter's row, and its resolved pair partner's when it has one."""
-        pair = _resolved_pair(res)
-        partner = _partner_name(target.name, self.listing) if pair else place.same_as
-        row = _row(target, res, time_s=t_end - self.t0, duration_s=t_end - start.time_s,
+        pair = resolved_pair(res)
+        partner = partner_name(target.name, self.listing) if pair else place.same_as
+        row = make_row(target, res, time_s=t_end - self.t0, duration_s=t_end - start.time_s,
                    focused_at_s=res.focus_time_s - self.t0, drift_um=start.drift_um,
                    drift_sd_um=start.drift_sd_um, method=self.parameters.method,
                    neighbour=place.neighbour(), pair=partner,
                    offset_um=start.correction_um - start.drift_um)
-        return [row] + ([_partner_row(row, res, target.name, partner)] if pair else [])
+        return [row] + ([partner_row(row, res, target.name, partner)] if pair else [])
 
     def _record(self, target: EmitterTarget, res: EmitterResult, rows: list[dict],
                 correction_um: np.ndarray) -> None:
@@ -490,35 +435,6 @@ def survey(
         run.close()
 
 
-def _resolved_pair(res: EmitterResult) -> bool:
-    return res.focused and res.shape is not None and res.shape.kind == "pair"
-
-
-def _partner_name(name: str, names: Container[str]) -> str:
-    """The row name of ``name``'s pair partner: ``name.b`` (``.c``, ... if listed already)."""
-    for suffix in "bcdefghijklmnopqrstuvwxyz":
-        if f"{name}.{suffix}" not in names:
-            return f"{name}.{suffix}"
-    return f"{name}.pair"
-
-
-def _partner_row(row: dict, res: EmitterResult, name: str, partner: str) -> dict:
-    """The resolved pair partner's row: its fitted position and amplitude (no trace of its own),
-    the same times, drift and costs as the own member's row."""
-    shape = res.shape
-    assert shape is not None and shape.members_um is not None
-    other = 1 - res.own_member
-    pos = shape.members_um[other]
-    out = dict(row)
-    out.update({C.NAME: partner, C.FINAL_X: float(pos[0]), C.FINAL_Y: float(pos[1]),
-                C.FINAL_Z: float(pos[2]), C.I_MAX: float(shape.amplitudes_cps[other]),
-                C.SNR: math.nan, C.INTENSITY_OWN: math.nan, C.PAIR: name,
-                C.REASON: clean_text(f"pair partner of {name} (P in zone "
-                                     f"{shape.p_in_zone[other]:.3f}); I_max is its fitted "
-                                     "amplitude"), C.NEIGHBOUR: "-"})
-    return out
-
-
 def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
                      settings: EmitterSettings, follower: DriftFollower,
                      result: SurveyOutcome, should_stop, t0: float) -> bool:
@@ -550,53 +466,3 @@ def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Cali
     result.reference_checks.append(check)
     log.info("survey: reference %s re-focused (%s, %s)", ref.name, check.outcome, verdict)
     return True
-
-
-# -- resume ---------------------------------------------------------------------------------
-def read_survey_rows(path: str | Path) -> list[dict]:
-    """Return the complete data rows of a survey CSV (PyMeasure Results format) as dicts.
-
-    '#' header lines are skipped; a final line cut short by a crash (wrong number of fields)
-    is ignored. Values stay strings except the numeric survey columns (floats/ints). A file
-    written before a column existed has no key for it (written again, it is NaN); in an older
-    file (no ``Focused at (s)`` column), "Focus time (s)" was the moment focused: it is read as
-    ``Focused at (s)`` (and the duration, not recorded then, is absent).
-    """
-    lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
-    data = [ln for ln in lines if not ln.startswith("#")]
-    if not data:
-        return []
-    header = data[0].rstrip("\r\n").split(",")
-    if C.NAME not in header:
-        raise ValueError(f"{path}: not a survey CSV (no {C.NAME!r} column in {header!r})")
-    legacy = C.legacy_focus_time(header)
-    rows = []
-    for ln in data[1:]:
-        cells = ln.rstrip("\r\n").split(",")
-        if not ln.endswith("\n") or len(cells) != len(header):
-            continue  # a partial last line, or a line of another layout
-        row: dict = dict(zip(header, cells, strict=True))
-        if legacy:
-            row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
-        rows.append(_typed(row))
-    return rows
-
-
-def _typed(row: dict) -> dict:
-    """Turn the numeric survey columns of a row read from a CSV into floats (ints for the
-    integer columns; NaN for a cell that is no number), in place; return ``row``."""
-    for key in C.SURVEY_COLUMNS:
-        if key in C.SURVEY_TEXT_COLUMNS or key not in row:
-            continue
-        try:
-            value = float(row[key])
-        except ValueError:
-            row[key] = math.nan
-            continue
-        row[key] = int(value) if key in C.SURVEY_INT_COLUMNS and math.isfinite(value) else value
-    return row
-
-
-def done_names_from_csv(path: str | Path) -> set[str]:
-    """Return the emitter names already recorded in the survey CSV at ``path``."""
-    return {row[C.NAME] for row in read_survey_rows(path)}

@@ -2,8 +2,8 @@
 line per row), each row written and flushed as it is produced, never truncated.
 
 For scripts and benchmarks that call :func:`~.survey.survey` directly; the procedures write the
-same columns through PyMeasure's Results. :func:`~.survey.read_survey_rows` and
-:func:`~find_plugin.reports.read_survey_csv` read both.
+same columns through PyMeasure's Results. :func:`read_survey_rows` (also importable from
+:mod:`.survey`; a resume's rows) and :func:`~find_plugin.reports.read_survey_csv` read both.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from . import columns as C
-from .survey import clean_text
+from .survey_rows import clean_text
 
 
 def _cell(value: Any) -> str:
@@ -90,3 +90,53 @@ class SurveyCsv:
             fh.flush()
 
     __call__ = write
+
+
+# -- resume ---------------------------------------------------------------------------------
+def read_survey_rows(path: str | Path) -> list[dict]:
+    """Return the complete data rows of a survey CSV (PyMeasure Results format) as dicts.
+
+    '#' header lines are skipped; a final line cut short by a crash (wrong number of fields)
+    is ignored. Values stay strings except the numeric survey columns (floats/ints). A file
+    written before a column existed has no key for it (written again, it is NaN); in an older
+    file (no ``Focused at (s)`` column), "Focus time (s)" was the moment focused: it is read as
+    ``Focused at (s)`` (and the duration, not recorded then, is absent).
+    """
+    lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
+    data = [ln for ln in lines if not ln.startswith("#")]
+    if not data:
+        return []
+    header = data[0].rstrip("\r\n").split(",")
+    if C.NAME not in header:
+        raise ValueError(f"{path}: not a survey CSV (no {C.NAME!r} column in {header!r})")
+    legacy = C.legacy_focus_time(header)
+    rows = []
+    for ln in data[1:]:
+        cells = ln.rstrip("\r\n").split(",")
+        if not ln.endswith("\n") or len(cells) != len(header):
+            continue  # a partial last line, or a line of another layout
+        row: dict = dict(zip(header, cells, strict=True))
+        if legacy:
+            row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
+        rows.append(_typed(row))
+    return rows
+
+
+def _typed(row: dict) -> dict:
+    """Turn the numeric survey columns of a row read from a CSV into floats (ints for the
+    integer columns; NaN for a cell that is no number), in place; return ``row``."""
+    for key in C.SURVEY_COLUMNS:
+        if key in C.SURVEY_TEXT_COLUMNS or key not in row:
+            continue
+        try:
+            value = float(row[key])
+        except ValueError:
+            row[key] = math.nan
+            continue
+        row[key] = int(value) if key in C.SURVEY_INT_COLUMNS and math.isfinite(value) else value
+    return row
+
+
+def done_names_from_csv(path: str | Path) -> set[str]:
+    """Return the emitter names already recorded in the survey CSV at ``path``."""
+    return {row[C.NAME] for row in read_survey_rows(path)}

@@ -447,7 +447,7 @@ class SurveyProcedure(FindProcedure):
                                  search_budget=(int(self.search_budget)
                                                 if self.search_budget > 0 else None),
                                  should_stop=self.should_stop, on_row=on_emitter,
-                                 clock=self.clock()))
+                                 keep_rows=False, clock=self.clock()))
         except HARDWARE_FAULTS:
             self.summary_text = (f"survey stopped by a hardware fault: {done} of "
                                  f"{len(self.targets)} emitters done")
