@@ -16,9 +16,10 @@ and gives an empirical-Bayes probability that a new hit is the own emitter:
   :data:`DETECTION_MARGIN` beyond it; every such emitter is taken as seen, and a normalised ball
   as its full lateral disc: an upper bound);
 - of the survey's latest :data:`WINDOW` searches (this one included), ``K`` found light, and
-  other emitters explain ``E = sum_i p_other(reach_i)`` of those hits (``reach_i``: where
-  search i stopped, its hit or its full radius); only the latest, because how far the starts
-  are off changes during a survey (an unfollowed drift carries the emitters out of reach);
+  other emitters explain ``E = sum_i p_other(reach_i + DETECTION_MARGIN)`` of those hits
+  (``reach_i``: where search i stopped, its hit or its full radius); only the latest, because
+  how far the starts are off changes during a survey (an unfollowed drift carries the
+  emitters out of reach);
 - so P(own | a hit) = 1 - E / K, clipped to [0, 1]: the share of the survey's hits that chance
   does not explain.
 
@@ -57,8 +58,9 @@ MIN_LISTED_FOR_DENSITY = 10
 def lateral_density(positions: Iterable, minimum: int = MIN_LISTED_FOR_DENSITY) -> float:
     """Return the lateral density of a list (per normalised lateral area) from its normalised
     (3,) ``positions`` (any iterable, read once in bounded memory; rows with a non-finite value
-    are skipped): ``(n - 1)`` over the area of their lateral bounding box (the unbiased Poisson
-    estimate), or 0 with fewer than ``minimum`` positions or no area."""
+    are skipped): ``(n - 1)`` over the area of their lateral bounding box (one point fewer: the
+    box's edges sit on the outermost points), or 0 with fewer than ``minimum`` positions or no
+    area."""
     n, lo, hi = 0, np.full(2, np.inf), np.full(2, -np.inf)
     for position in positions:
         xy = np.asarray(position, dtype=float).reshape(3)[:2]
