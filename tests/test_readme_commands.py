@@ -20,6 +20,7 @@ import socket
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -65,48 +66,105 @@ def _port_free(port: int) -> bool:
     return True
 
 
+def _reads_output_of(line: str, earlier: str) -> bool:
+    """Whether ``line`` reads a file that ``earlier`` writes: a ``/tmp/fp/<stem>...`` path of
+    ``line`` (not its own ``--output``) starting with the stem of ``earlier``'s ``--output``."""
+    found = re.search(r"--output (\S+)", earlier)
+    if not found or found.group(1).endswith("/"):
+        return False
+    stem = Path(found.group(1)).stem
+    own = re.search(r"--output (\S+)", line)
+    paths = set(re.findall(re.escape(OUTPUT_PREFIX) + r"/(\S+)", line))
+    if own:
+        paths.discard(own.group(1).removeprefix(OUTPUT_PREFIX + "/"))
+    return any(Path(p).name.startswith(stem) for p in paths)
+
+
+def _chains(lines: list[str]) -> list[list[str]]:
+    """The lines in chains that must run in order (a line after the line whose output it
+    reads); different chains are independent."""
+    chains: list[list[str]] = []
+    for line in lines:
+        for chain in chains:
+            if any(_reads_output_of(line, earlier) for earlier in chain):
+                chain.append(line)
+                break
+        else:
+            chains.append([line])
+    return chains
+
+
+def _run_line(argv: list[str], env: dict, out: Path) -> subprocess.CompletedProcess:
+    """Run one foreground README line (``gui``: alive after 10 s, then terminated)."""
+    if argv[3:4] == ["gui"]:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, env=env)
+        time.sleep(10)
+        alive = proc.poll() is None
+        proc.terminate()
+        try:  # a loaded machine may still be starting the window when the signal comes
+            stdout, stderr = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            stdout, stderr = proc.communicate()
+            return subprocess.CompletedProcess(argv, -9, stdout,
+                                               stderr + "\nnot closed 120 s after SIGTERM")
+        return subprocess.CompletedProcess(argv, 0 if alive else proc.returncode, stdout,
+                                           stderr)
+    return subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env, cwd=out)
+
+
 @pytest.fixture(scope="module")
 def ran(tmp_path_factory) -> dict[str, subprocess.CompletedProcess | str]:
-    """Run every find-plugin line of the README, in order; {line: process or why skipped}."""
+    """Run every find-plugin line of the README: the background ones (``&``) first, then the
+    others, each chain of lines that read an earlier line's output in order and the chains
+    side by side (3 at a time); {line: process or why skipped}."""
     out = tmp_path_factory.mktemp("fp")
     results: dict[str, subprocess.CompletedProcess | str] = {}
     background = []
     env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
+    foreground = []
     try:
         for line in FIND_LINES:
             argv, in_background = _argv(line, out)
-            if in_background:
-                ports = [int(p) for p in re.findall(r"port (\d+)", line)]
-                if not all(_port_free(p) for p in ports):
-                    results[line] = f"ports {ports} are in use here"
-                    continue
-                proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        text=True, env=env)
-                background.append(proc)
-                for _ in ports:
-                    proc.stdout.readline()  # "... emulator listening on 127.0.0.1:PORT"
-                results[line] = "started"
-            elif argv[3:4] == ["gui"]:
-                proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                        text=True, env=env)
-                time.sleep(10)
-                alive = proc.poll() is None
-                proc.terminate()
-                stdout, stderr = proc.communicate(timeout=30)
-                results[line] = subprocess.CompletedProcess(argv, 0 if alive else proc.returncode,
-                                                            stdout, stderr)
-            else:
-                needs = [k for k, v in results.items() if v != "started" and isinstance(v, str)]
-                if "socket://127.0.0.1" in line and needs:
+            if not in_background:
+                foreground.append(line)
+                continue
+            ports = [int(p) for p in re.findall(r"port (\d+)", line)]
+            if not all(_port_free(p) for p in ports):
+                results[line] = f"ports {ports} are in use here"
+                continue
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                    text=True, env=env)
+            background.append(proc)
+            for _ in ports:
+                proc.stdout.readline()  # "... emulator listening on 127.0.0.1:PORT"
+            results[line] = "started"
+        server_failed = any(v != "started" for v in results.values())
+
+        def run_chain(chain: list[str]) -> None:
+            for line in chain:
+                if "socket://127.0.0.1" in line and server_failed:
                     results[line] = "the sim-server line did not start"
                     continue
-                results[line] = subprocess.run(argv, capture_output=True, text=True,
-                                               timeout=600, env=env, cwd=out)
+                results[line] = _run_line(_argv(line, out)[0], env, out)
+
+        with ThreadPoolExecutor(max_workers=3) as pool:
+            for future in [pool.submit(run_chain, c) for c in _chains(foreground)]:
+                future.result()
     finally:
         for proc in background:
             proc.terminate()
             proc.communicate(timeout=30)
     return results
+
+
+def test_the_lines_that_read_an_earlier_output_run_after_it():
+    chains = _chains(FIND_LINES)
+    by_line = {line: chain for chain in chains for line in chain}
+    report = next(line for line in FIND_LINES if line.startswith("find-plugin report"))
+    writer = by_line[report][by_line[report].index(report) - 1]
+    assert "--output" in writer and "survey" in writer
 
 
 def test_the_readme_has_the_commands_it_should():
@@ -159,6 +217,14 @@ def test_install_and_test_lines_name_real_extras():
     for line in installs:
         for group in re.findall(r"\.\[([^\]]*)\]", line):
             assert set(group.split(",")) <= extras, line
+
+
+def test_the_readme_test_command_is_what_ci_runs():
+    """The README's install-and-test line is exactly the one ``.ci/run`` runs (``-q`` aside)."""
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    readme = next(c for c in COMMAND_LINES if c.startswith("python3 -m pytest"))
+    install = next(c for c in COMMAND_LINES if "pip install -e \".[test" in c)
+    assert f"{install.replace('pip install -e', 'pip install -q -e')} && {readme}" in ci
 
 
 def test_the_apt_line_is_what_find_plugin_gui_checks():
