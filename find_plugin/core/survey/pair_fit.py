@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import stats
 
 #: Points on the ring (evenly spaced directions).
 RING_POINTS = 8
@@ -346,6 +345,8 @@ def _evidence(drop: float, dof: int, flicker_share: np.ndarray) -> float:
     share = float(np.mean(flicker_share)) if np.size(flicker_share) else 0.0
     if drop <= 0 or share <= 1e-6:
         return drop
+    from scipy import stats  # here, not at import: a command's --help never loads scipy
+
     tail = stats.f.logsf(drop / PAIR_DOF, PAIR_DOF, max(dof, 1) / share**2)
     return float(stats.chi2.isf(math.exp(tail), PAIR_DOF)) if tail > -700 else drop
 
