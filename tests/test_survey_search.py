@@ -11,7 +11,7 @@ import pytest
 import find_plugin.loops.survey_emitter as survey_emitter
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
 from find_plugin.core.methods import DEFAULT_METHOD
-from find_plugin.core.survey.search import ShellSearch
+from find_plugin.core.survey.lost_start import ShellSearch
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget

@@ -1,4 +1,4 @@
-"""Recover a lost start on hardware: the core :class:`~find_plugin.core.survey.search.ShellSearch`
+"""Recover a lost start on hardware: the core :class:`~find_plugin.core.survey.lost_start.ShellSearch`
 driven through the safety layer.
 
 An emitter whose listed (drift-corrected) start shows no light, or from which FiND could not
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
-from ..core.survey.search import ShellSearch, count_threshold
+from ..core.survey.lost_start import ShellSearch, count_threshold
 from ..instruments.interfaces import Stage
 from .options import DEFAULT_SEARCH_RADIUS
 from .rig import FocusError

@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 from scipy.spatial import cKDTree
 
-from find_plugin.core.survey.search import (
+from find_plugin.core.survey.lost_start import (
     DEFAULT_SPACING,
     ShellSearch,
     count_threshold,
