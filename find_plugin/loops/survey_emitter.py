@@ -9,12 +9,13 @@ Steps (positions in µm, rates in counts/s, times in s):
 4. the emitter position: for a method that measures at its centre (the paper's FiND-6), the
    mean of the last ``n_average`` centre positions (the paper's Methods); for a model-based
    method, its final estimate. Move there (the focus time) and record an intensity trace: I_max
-   = mean rate - background, SNR = mean / std of the raw trace;
-5. judge: no signal in the trace -> bleached or not found; a centre method's t_focus is the
-   paper's retrospective one (with the measured I_max), a model-based method's is the run's own
-   (its posterior reached the zone); either iteration is given as the focus run's measurements
-   up to and including it and the seconds from the run's start (what a user compares across
-   methods: an iteration is seven measurements of FiND-6 and one of ``ml-placed``);
+   = mean rate - background, SNR = mean / std of the raw trace (:mod:`.survey_trace`);
+5. judge (:mod:`.survey_judge`): no signal in the trace -> bleached or not found; a centre
+   method's t_focus is the paper's retrospective one (with the measured I_max), a model-based
+   method's is the run's own (its posterior reached the zone); either iteration is given as the
+   focus run's measurements up to and including it and the seconds from the run's start (what
+   a user compares across methods: an iteration is seven measurements of FiND-6 and one of
+   ``ml-placed``);
 6. when the emitter was not focused and no search ran yet (FiND could not climb from the start),
    search around the start once and, on a hit, focus again from there.
 
@@ -35,7 +36,7 @@ from ..core import Calibration
 from ..core.parameters import RunParameters
 from ..core.survey.pair_fit import WidthPopulation
 from . import columns as C
-from .focus import focus, retrospective_t_focus
+from .focus import focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal
 from .options import FocusOptions
 from .outcome import Ending, FocusOutcome, Status
@@ -47,12 +48,11 @@ from .safety import (
     ServoOff,
     travel_quietly,
 )
+from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth_tracing
 from .survey_pair import ShapeVerdict, measure_shape
+from .survey_trace import MIN_TRACE_SIGNIFICANCE, own_intensity, trace_stats
 
-#: Minimum significance of the trace's signal, (mean - background) / (standard error of the
-#: mean), to count as an emitter. The standard error, not the per-period std, is the right
-#: yardstick: a blinking emitter has a large per-period std but a clearly non-zero mean.
-MIN_TRACE_SIGNIFICANCE = 3.0
+__all__ = ["MIN_TRACE_SIGNIFICANCE", "EmitterResult", "EmitterSettings", "survey_emitter"]
 
 _SURVEY_FOCUS = threading.local()  # .active: this thread runs a survey emitter's focus
 
@@ -261,114 +261,86 @@ class _Emitter:
         """Record the focus run's measurements after iteration ``row[Iteration]``."""
         self.run_measurements[int(row[C.ITERATION])] = int(row[C.MEASUREMENTS])
 
-    def _retrospective_cost(self, outcome: FocusOutcome, t_focus: int) -> dict:
-        """Return the retrospective t_focus, iteration ``t_focus`` of ``outcome``, as the
-        t_focus fields of a result: the run's measurements up to and including that iteration
-        (counted by the run's rows) and the seconds from the run's start (its ``times_s``)."""
-        if t_focus not in self.run_measurements:
-            return {"t_focus": int(t_focus)}
-        times = np.asarray(outcome.times_s, dtype=float)
-        seconds = float(times[t_focus]) if t_focus < times.size else math.nan
-        return {"t_focus": int(t_focus),
-                "t_focus_measurements": int(self.run_measurements[t_focus]),
-                "t_focus_s": seconds}
-
     def _attempt(self, focus_from: np.ndarray) -> EmitterResult:
         """Focus from ``focus_from`` (the stage is there), move to the position, trace, judge."""
         t_run = self.s.now()
         outcome = self._focus()
-        extra = {"fallback": outcome.fallback}
-        # a focus the final check did not confirm is traced too: no signal there means the
-        # emitter bleached (or was never there), which the row should say
-        unconfirmed = (outcome.ending is Ending.NOT_CONFIRMED
-                       and self._in_box(outcome.estimate_um if np.all(np.isfinite(
-                           outcome.estimate_um)) else outcome.trajectory_um[-1]))
-        if (outcome.status != Status.FOCUSED and outcome.ending is not Ending.MAX_ITERATIONS
-                and not unconfirmed):
-            return self._result(Status.NOT_FOCUSED, outcome.final_um, outcome.reason, **extra)
-        s, cal, bg = self.s, self.cal, self.cal.background_cps
-        traj, rates = outcome.trajectory_um, outcome.centre_rates_cps
-        estimate = np.asarray(outcome.estimate_um, dtype=float)
-        if s.wants_centre or not np.all(np.isfinite(estimate)):
-            final = traj[-s.n_average:].mean(axis=0)
-            focus_time = t_run + float(np.mean(outcome.times_s[-s.n_average:]))
-        else:
-            final = estimate
-            focus_time = t_run + float(outcome.times_s[-1])
+        unconfirmed = unconfirmed_in_box(outcome, self._in_box)
+        if not worth_tracing(outcome, unconfirmed):
+            return self._result(Status.NOT_FOCUSED, outcome.final_um, outcome.reason,
+                                fallback=outcome.fallback)
+        final, focus_time = focus_point(outcome, t_run, self.s.wants_centre, self.s.n_average)
+        visit = _Visit()
         try:
-            self.transit.travel_to_um(final, self.should_stop, s.settle_timeout_s)
-            if self.should_stop():
-                raise _Stopped
-            shape = self._shape(outcome, final) if outcome.status == Status.FOCUSED else None
-            extra["shape"] = shape
-            if shape is not None and shape.kind == "pair":
-                own = int(np.argmin(np.linalg.norm(
-                    (shape.members_um - self.start) / np.asarray(cal.sigma_um), axis=1)))
-                extra["own_member"] = own
-                self.transit.travel_to_um(shape.members_um[own], self.should_stop,
-                                          s.settle_timeout_s)
-                if self.should_stop():
-                    raise _Stopped
-            if s.trace_periods > 0:
-                trace = self.counter.trace_cps(s.trace_periods, s.trace_dwell_s)
-            else:
-                finite = rates[np.isfinite(rates)]
-                trace = finite[-s.n_average:]
+            trace = self._visit(outcome, final, visit)
         except ServoOff:
             raise
         except (MotionRefused, DetectorOverload) as exc:
-            if isinstance(exc, DetectorOverload):  # stop counting, back to the start
-                travel_quietly(self.transit, self.start, s.settle_timeout_s)
-            return self._result(Status.NOT_FOCUSED, self.transit.target_um(), str(exc),
-                                **extra)
+            return self._refused(exc, outcome, visit)
         if self.should_stop():
             raise _Stopped
+        return self._judged(outcome, trace, visit, focus_time=focus_time, unconfirmed=unconfirmed)
+
+    def _visit(self, outcome: FocusOutcome, final: np.ndarray, visit: _Visit) -> np.ndarray:
+        """Go to ``final`` (µm), test a focused peak's shape, go to a resolved pair's own member
+        and return the trace (counts/s per period); ``visit`` records the shape test as it goes
+        (what a refused move or an overload reports)."""
+        self._go(final)
+        visit.shape = self._shape(outcome, final) if outcome.status == Status.FOCUSED else None
+        if visit.shape is not None and visit.shape.kind == "pair":
+            visit.own_member = self._own_member(visit.shape)
+            self._go(visit.shape.members_um[visit.own_member])
+        return self._trace(outcome)
+
+    def _go(self, goal_um) -> None:
+        """Travel to ``goal_um`` (µm); a stop raises."""
+        self.transit.travel_to_um(goal_um, self.should_stop, self.s.settle_timeout_s)
+        if self.should_stop():
+            raise _Stopped
+
+    def _own_member(self, shape: ShapeVerdict) -> int:
+        """Return which member of a resolved pair is this emitter: the nearer its start, in
+        PSF sigmas."""
+        scaled = (shape.members_um - self.start) / np.asarray(self.cal.sigma_um)
+        return int(np.argmin(np.linalg.norm(scaled, axis=1)))
+
+    def _trace(self, outcome: FocusOutcome) -> np.ndarray:
+        """Return the intensity trace (counts/s per period): ``trace_periods`` periods counted
+        here, or without them the run's last ``n_average`` finite centre rates."""
+        s = self.s
+        if s.trace_periods > 0:
+            return self.counter.trace_cps(s.trace_periods, s.trace_dwell_s)
+        rates = outcome.centre_rates_cps
+        return rates[np.isfinite(rates)][-s.n_average:]
+
+    def _refused(self, exc: MotionRefused | DetectorOverload, outcome: FocusOutcome,
+                 visit: _Visit) -> EmitterResult:
+        """Return the result of a move refused or an overload on the way to the trace; after an
+        overload, back off to the start (stop counting there)."""
+        if isinstance(exc, DetectorOverload):
+            travel_quietly(self.transit, self.start, self.s.settle_timeout_s)
+        return self._result(Status.NOT_FOCUSED, self.transit.target_um(), str(exc),
+                            fallback=outcome.fallback, **visit.fields())
+
+    def _judged(self, outcome: FocusOutcome, trace: np.ndarray, visit: _Visit, *,
+                focus_time: float, unconfirmed: bool) -> EmitterResult:
+        """Return the result the trace (counts/s) and the focus run give, here."""
         here = self.transit.target_um()
-        extra["focus_time_s"] = focus_time
-        mean = float(np.mean(trace)) if len(trace) else math.nan
-        std = float(np.std(trace, ddof=1)) if len(trace) > 1 else math.nan
-        i_max = mean - bg
-        # SNR = mean / std needs two periods that differ: NaN otherwise (never inf)
-        snr = mean / std if std > 0 and math.isfinite(std) else math.nan
-        focus_rate = float(outcome.final_intensity) * cal.peak_rate_cps
-        extra["intensity_own"] = (focus_rate / i_max if i_max > 0 and math.isfinite(focus_rate)
-                                  else math.nan)
-        sem = std / math.sqrt(len(trace)) if len(trace) > 1 else math.nan
-        significance = i_max / sem if sem > 0 else (math.inf if i_max > 0 else 0.0)
-        if not significance >= MIN_TRACE_SIGNIFICANCE:
-            finite = rates[np.isfinite(rates)]
-            peak_seen = float(np.max(finite)) - bg if finite.size else -math.inf
-            noise = std if std > 0 else math.sqrt(max(mean, 1.0) / s.trace_dwell_s)
-            seen = peak_seen > 5 * noise + MIN_TRACE_SIGNIFICANCE * noise
-            status = Status.BLEACHED if seen else Status.NOT_FOUND
-            return self._result(status, here, f"no signal at focus (trace {mean:.4g} counts/s; "
-                                f"background {bg:.4g})", i_max=i_max, snr=snr,
-                                searchable=True, **extra)
-        if unconfirmed:
-            return self._result(Status.NOT_FOCUSED, here, outcome.reason, i_max=i_max, snr=snr,
-                                searchable=True, **extra)
-        spent = f"{outcome.iterations} iterations ({outcome.measurements} measurements)"
-        if s.wants_centre:
-            t_focus, _ = retrospective_t_focus(traj, rates, cal, i_max, s.parameters.eps,
-                                               s.n_average)
-            cost = self._retrospective_cost(outcome, int(t_focus))
-            why = f"intensity never reached 1 - eps in {spent}"
-        else:  # the run's own t_focus, in its own measurements and seconds
-            t_focus = int(outcome.t_focus)
-            cost = {"t_focus": t_focus, "t_focus_measurements": outcome.t_focus_measurements,
-                    "t_focus_s": outcome.t_focus_s}
-            why = (f"the estimate never reached the target zone with probability >= 0.95 in "
-                   f"{spent}")
-        if t_focus < 0:
-            return self._result(Status.NOT_FOCUSED, here, why, i_max=i_max, snr=snr,
-                                searchable=True, **extra)
-        shape = extra.get("shape")
-        if shape is not None and shape.kind == "blend":
-            return self._result(Status.PAIR_UNRESOLVED, here, shape.describe(), i_max=i_max,
-                                snr=snr, **extra)
-        if shape is not None and shape.kind == "pair":  # the own member's fitted amplitude
-            i_max = float(shape.amplitudes_cps[extra["own_member"]])
-        return self._result(Status.FOCUSED, here, "", i_max=i_max, snr=snr, **cost, **extra)
+        stats = trace_stats(trace, self.cal.background_cps)
+        verdict = judge(outcome, stats, self._judging(), self.run_measurements,
+                        unconfirmed=unconfirmed, shape=visit.shape, own_member=visit.own_member)
+        cost = verdict.cost.fields() if verdict.cost is not None else {}
+        return self._result(
+            verdict.status, here, verdict.reason, i_max=verdict.i_max_cps, snr=stats.snr,
+            searchable=verdict.searchable, fallback=outcome.fallback, focus_time_s=focus_time,
+            intensity_own=own_intensity(outcome.final_intensity, self.cal.peak_rate_cps,
+                                        stats.i_max_cps),
+            **visit.fields(), **cost)
+
+    def _judging(self) -> Judging:
+        """Return what judging this emitter needs of the survey's settings."""
+        s = self.s
+        return Judging(self.cal, s.wants_centre, s.parameters.eps, s.n_average, s.trace_dwell_s)
 
     def _in_box(self, point_um) -> bool:
         """Whether ``point_um`` lies in the emitter's bounding box (around its start)."""
@@ -390,6 +362,18 @@ class _Emitter:
             raise _Stopped
         self.measurements += verdict.measurements
         return verdict
+
+
+@dataclass
+class _Visit:
+    """What the shape test found on the way to the trace (filled in as it goes)."""
+
+    shape: ShapeVerdict | None = None
+    own_member: int = 0  # of a resolved pair's ``shape.members_um``
+
+    def fields(self) -> dict:
+        """Return the visit as an emitter result's shape fields."""
+        return {"shape": self.shape, "own_member": self.own_member}
 
 
 class _Clock:
