@@ -6,7 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from find_plugin.core.survey.discovery import _merge_close, find_candidates, tile_margin_px
+from find_plugin.core.survey.candidates import _merge_close, find_candidates, tile_margin_px
 from find_plugin.core.survey.matched_filter import matched_kernel
 from find_plugin.core.survey.scan import scan_path
 from find_plugin.core.survey.tiles import plan_tiles

@@ -6,7 +6,7 @@ interfaces and safety layer as every other loop: a :class:`~.safety.SafeStage` w
 box is the scanned cells (at the scan plane) and whose step cap is the pixel pitch, so a scan
 never moves by more than one pixel at a time, and a :class:`~.safety.SafeCounter` (a detector
 overload stops the scan, halted). :func:`discover` runs the scan and
-:func:`~find_plugin.core.survey.discovery.find_candidates` on the map (a matched filter with an
+:func:`~find_plugin.core.survey.candidates.find_candidates` on the map (a matched filter with an
 exact shot-noise threshold on the background measured in the map itself; candidates closer than
 ``min_separation_sigmas`` merged and flagged ``close_pair``; candidates cut by the region's edge
 kept and flagged ``edge``), and returns them as emitter targets in survey order, with the time
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import Calibration
-from ..core.survey.discovery import Candidate, Discovery, find_candidates
+from ..core.survey.candidates import Candidate, Discovery, find_candidates
 from ..core.survey.scan import scan_grid
 from ..instruments.interfaces import Counter, Stage
 from ..io.checked import atomic_path, write_atomic

@@ -1,5 +1,5 @@
-"""Recover a lost start on hardware: the core :class:`~find_plugin.core.survey.lost_start.ShellSearch`
-driven through the safety layer.
+"""Recover a lost start on hardware: the core's
+:class:`~find_plugin.core.survey.lost_start.ShellSearch` driven through the safety layer.
 
 An emitter whose listed (drift-corrected) start shows no light, or from which FiND could not
 climb, may still be a few PSF sigmas away. :func:`search_lost_start` measures the shell search's

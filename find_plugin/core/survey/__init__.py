@@ -3,7 +3,8 @@
 - :mod:`.scan`: the coarse scan's path and cost, and its map;
 - :mod:`.matched_filter`: the matched kernel and its compound-Poisson tail;
 - :mod:`.peak_fit`: one peak (or a crowded few) fitted on the map;
-- :mod:`.discovery`: candidates found on a coarse map, :mod:`.tiles` a block of it at a time;
+- :mod:`.candidates`: the candidates on a coarse map (what loops.discover finds), a block of it
+  at a time (:mod:`.tiles`, :mod:`.tiled_search`);
 - :mod:`.lost_start`: the shell search for a lost start (driven by loops.lost_start);
 - :mod:`.identity`: whether a lost-start search's hit is the own emitter (from the survey's
   own search outcomes and the list's density);

@@ -1,5 +1,5 @@
 """Poisson maximum-likelihood fits of PSF peaks in a coarse map (one, two, or with their
-neighbours held fixed), with Cramér-Rao errors; used by :mod:`.discovery`. Positions in µm."""
+neighbours held fixed), with Cramér-Rao errors; used by :mod:`.candidates`. Positions in µm."""
 
 from __future__ import annotations
 

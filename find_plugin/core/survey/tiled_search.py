@@ -1,4 +1,4 @@
-"""The candidate search of :func:`~.discovery.find_candidates`, on one block of a map and on
+"""The candidate search of :func:`~.candidates.find_candidates`, on one block of a map and on
 the whole map tile by tile (:mod:`.tiles`), so that its memory is bounded by one block.
 
 A block is searched as a map of its own, with the whole map's null model (its thresholds per

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import ndimage, stats
 
-from find_plugin.core.survey.discovery import find_candidates
+from find_plugin.core.survey.candidates import find_candidates
 from find_plugin.core.survey.matched_filter import compound_poisson_tail, matched_kernel
 from find_plugin.core.survey.scan import image_from_scan, scan_path
 
