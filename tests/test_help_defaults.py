@@ -145,8 +145,9 @@ def test_the_names_the_help_lists_are_the_registries():
     from find_plugin.sim.optics import DEFAULT_PSF, psf_names
     from find_plugin.sim.scenarios import scenario_names
 
-    builtin = len(K.METHODS)  # in order; then the installed ones, in any order
-    assert K.method_choices()[:builtin] == method_names()[:builtin], "add it to catalogue.py"
+    builtin = len(K.builtin_methods())  # in order; then the installed ones, in any order
+    assert builtin >= 8
+    assert K.method_choices()[:builtin] == method_names()[:builtin]
     assert sorted(K.method_choices()) == sorted(method_names())
     for role in ("stage", "counter"):
         assert sorted(K.scheme_choices(role)) == sorted(schemes(role))

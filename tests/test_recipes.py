@@ -172,3 +172,38 @@ print(backend_for("counter", "tcp-counter://127.0.0.1:9").opener)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["gentle", "find_plugin.core.methods.gentle",
                                    "find_plugin.instruments.tcp_counter:open_counter"]
+
+
+def test_the_in_package_recipes_followed_literally_in_a_copy_of_the_package(tmp_path):
+    """Literally: a copy of the package with the two files added where the recipes put them,
+    ``gentle`` appended to BUILTIN_MODULES and the one register_counter line appended to
+    backends.py, and no other edit; ``--help`` and ``find-plugin methods`` / ``backends`` list
+    both at once."""
+    import shutil
+
+    method, backend = (recipe_files(t) for t in ("Add a focusing method",
+                                                   "Add a counter backend"))
+    copy = tmp_path / "find_plugin"
+    shutil.copytree(ROOT / "find_plugin", copy, ignore=shutil.ignore_patterns("__pycache__"))
+    (copy / "core" / "methods" / "gentle.py").write_text(method["gentle.py"], encoding="utf-8")
+    (copy / "instruments" / "tcp_counter.py").write_text(backend["tcp_counter.py"],
+                                                         encoding="utf-8")
+    registry = copy / "core" / "methods" / "registry.py"
+    text = registry.read_text(encoding="utf-8")
+    listing = re.search(r"^BUILTIN_MODULES = \(([^)]*)\)", text, re.MULTILINE)
+    registry.write_text(text[:listing.end(1)] + ', "gentle"' + text[listing.end(1):],
+                        encoding="utf-8")
+    line = re.search(r"`(register_counter\(\"tcp-counter\".*?\))`\.", RECIPES, re.DOTALL)
+    with open(copy / "instruments" / "backends.py", "a", encoding="utf-8") as fh:
+        fh.write(" ".join(line.group(1).split()) + "\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+
+    def cli(*argv: str) -> str:
+        proc = subprocess.run([sys.executable, "-m", "find_plugin", *argv], capture_output=True,
+                              text=True, env=env, timeout=120, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+
+    help_text = " ".join(cli("focus", "--help").split())
+    assert "gentle" in help_text and "tcp-counter" in help_text
+    assert "gentle" in cli("methods") and "tcp-counter" in cli("backends")

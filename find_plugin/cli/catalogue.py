@@ -4,9 +4,10 @@
 scipy), the PSF presets (``sim``) or the Procedures (PyMeasure's experiment machinery and pint).
 This module holds the names and defaults the help shows; ``tests/test_help_defaults.py``
 checks every one of them against the registries and the Procedures' parameters, so they cannot
-drift. A value typed on the command line is still checked against the real registry when the
-command runs (:func:`registered`), so a newly registered method or PSF works with ``--method``
-at once; only its listing here waits for one line. The argparse types of the job options
+drift. The built-in methods and address schemes are read from the registering modules' sources
+(:func:`builtin_methods`, :func:`builtin_schemes`: a new method module or backend line is listed
+at once, with no edit here). A value typed on the command line is still checked against the
+real registry when the command runs (:func:`registered`). The argparse types of the job options
 (:func:`floats`, :func:`travel_limits`) live here too, for the same reason.
 """
 
@@ -20,14 +21,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-#: The built-in ``core.methods.method_names()`` and the defaults of focus / survey and of track.
-METHODS = ("paper", "tetrahedral", "lock-in", "shot-noise", "ml-6", "ml-4", "ml-placed",
-           "kalman")
+#: The defaults of focus / survey and of track.
 DEFAULT_METHOD = "ml-placed"
 DEFAULT_TRACKING_METHOD = "kalman"
 
-#: The built-in address schemes of ``instruments.backends.schemes(role)``.
-SCHEMES = ("socket", "serial", "visa")
 #: The entry-point groups of other distributions' methods and backends
 #: (``core.methods.registry.ENTRY_POINT_GROUP``, ``instruments.backends.ENTRY_POINT_GROUP``).
 METHOD_GROUP = "find_plugin.methods"
@@ -109,18 +106,65 @@ def _section_names(text: str, group: str) -> list[str]:
     return names
 
 
+_PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def _source(relative: str) -> str:
+    return (_PACKAGE / relative).read_text(encoding="utf-8")
+
+
+@functools.cache
+def builtin_methods() -> tuple[str, ...]:
+    """The built-in methods' names in the registry's order, read from the sources (the
+    modules of ``core/methods/registry.py``'s ``BUILTIN_MODULES``, each name from its
+    ``@register_method("name", ...)``), so that a new method module is listed without an
+    edit here; importing the registry instead (scipy) when the sources are not readable."""
+    try:
+        listing = re.search(r"^BUILTIN_MODULES = \(([^)]*)\)", _source("core/methods/registry.py"),
+                            re.MULTILINE)
+        modules = re.findall(r'"(\w+)"', listing.group(1)) if listing else []
+        names = tuple(name for module in modules for name in re.findall(
+            r'@register_method\(\s*"([^"]+)"', _source(f"core/methods/{module}.py")))
+    except OSError:
+        names = ()
+    if names:
+        return names
+    from ..core.methods import method_names  # pragma: no cover - an install without sources
+
+    return tuple(method_names())  # pragma: no cover
+
+
+@functools.cache
+def builtin_schemes(role: str) -> tuple[str, ...]:
+    """The address schemes ``instruments/backends.py`` registers for ``role`` ("stage",
+    "counter"): its ``BUILTIN_SCHEMES`` and every ``register_<role>("scheme", ...)`` line at
+    the module's top level, read from the source like :func:`builtin_methods`."""
+    try:
+        text = _source("instruments/backends.py")
+    except OSError:  # pragma: no cover - an install without sources
+        from ..instruments.backends import schemes
+
+        return tuple(schemes(role))
+    listing = re.search(r"^BUILTIN_SCHEMES = \(([^)]*)\)", text, re.MULTILINE)
+    found = re.findall(r'"([^"]+)"', listing.group(1)) if listing else []
+    found += re.findall(rf'^register_{role}\(\s*"([^"]+)"', text, re.MULTILINE)
+    return tuple(dict.fromkeys(s.lower() for s in found))
+
+
 def method_choices() -> list[str]:
     """Return the names ``--method`` takes: the built-in methods, then those other installed
     distributions declare (named by their entry points, none of them imported)."""
-    return [*METHODS, *(n for n in _entry_point_names(METHOD_GROUP) if n not in METHODS)]
+    builtin = builtin_methods()
+    return [*builtin, *(n for n in _entry_point_names(METHOD_GROUP) if n not in builtin)]
 
 
 def scheme_choices(role: str) -> list[str]:
     """Return the address schemes of ``role`` ("stage", "counter"): the built-in ones, then
     those other installed distributions declare (entry points ``<role>.<scheme>``)."""
+    builtin = builtin_schemes(role)
     plugins = (name.partition(".")[2] for name in _entry_point_names(BACKEND_GROUP)
                if name.partition(".")[0] == role)
-    return [*SCHEMES, *(s.lower() for s in plugins if s and s.lower() not in SCHEMES)]
+    return [*builtin, *(s.lower() for s in plugins if s and s.lower() not in builtin)]
 
 
 #: What ``--stage`` / ``--counter`` take, before the list of schemes.

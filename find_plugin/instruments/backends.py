@@ -162,7 +162,10 @@ def open_counter(address: str, *, timeout_s: float = DEFAULT_TIMEOUT_S,
                                                wrap_link=wrap_link)
 
 
-for _scheme in ("socket", "serial", "visa"):
+#: The address schemes the E-727 and SR400 drivers open (each for both roles).
+BUILTIN_SCHEMES = ("socket", "serial", "visa")
+
+for _scheme in BUILTIN_SCHEMES:
     register_stage(_scheme, "find_plugin.instruments.gcs_stage:open_gcs_stage",
                    "PI E-727 piezo controller (GCS 2.0)")
     register_counter(_scheme, "find_plugin.instruments.sr400_counter:open_sr400_counter",
