@@ -11,11 +11,10 @@ naming the line number and the field.
 from __future__ import annotations
 
 import csv
-import io
 import math
 import re
-import stat
 import unicodedata
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +47,9 @@ class EmitterTarget:
     #: the coarse map merged two maxima into this candidate (a likely close pair): the survey
     #: tests its shape with more rounds
     close_pair: bool = False
+    #: when its position was listed (s on the survey's clock, e.g. the moment a coarse scan
+    #: passed it; None: at the survey's reference time)
+    listed_time_s: float | None = None
 
     @property
     def position(self) -> np.ndarray:
@@ -56,66 +58,47 @@ class EmitterTarget:
 
 
 def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
-    """Read an emitter list (see the module docstring) from ``path``.
+    """Read an emitter list (see the module docstring) from ``path`` into a list.
 
     ``limits_um``: optional ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) travel range in µm; a
     position outside it is rejected. Raises EmitterListError (no such or unreadable file, not
     UTF-8, binary junk, not CSV, missing column, empty, non-numeric or non-finite value, bad or
-    duplicate name, position outside travel, no emitters).
+    duplicate name, position outside travel, no emitters). The file is read once, through
+    :func:`~.emitter_listing.emitter_listing` (so a pipe can be read again); a survey takes
+    that listing itself and never holds the list in memory.
     """
-    label = str(path)
-    key = _cache_key(path)
-    if key is not None and _LAST_READ.get("key") == key:  # e.g. a pipe, read once already
-        targets = _LAST_READ["targets"]
-        if limits_um is not None:
-            check_in_travel(targets, limits_um, label)
-        return list(targets)
-    try:
-        with open(path, encoding="utf-8-sig", newline="") as fh:  # streamed, line by line
-            targets = _parse_records(_iter_records(_lines(fh, label), label), None, label)
-    except FileNotFoundError:
-        raise EmitterListError(label, 0, "file", "no such file") from None
-    except UnicodeDecodeError as exc:
-        raise EmitterListError(label, 0, "file", f"not UTF-8 text ({exc.reason})") from None
-    except OSError as exc:  # a directory, no permission, an I/O error
-        raise EmitterListError(label, 0, "file",
-                               f"cannot be read ({exc.strerror or exc})") from None
-    key = _cache_key(path)  # after the read: a pipe's times change as it is read
-    if key is not None:
-        _LAST_READ.clear()
-        _LAST_READ.update(key=key, targets=targets)
-    if limits_um is not None:
-        check_in_travel(targets, limits_um, label)
-    return list(targets)
+    from .emitter_listing import emitter_listing  # it builds on this module
+
+    return list(emitter_listing(path, limits_um).targets())
 
 
-#: the last list read (a pipe can be read only once: its later reads are served from here)
-_LAST_READ: dict = {}
-
-
-def _cache_key(path: str | Path) -> tuple | None:
-    """Return what identifies the list at ``path`` as read (None: do not keep it)."""
-    try:
-        st = Path(path).stat()
-    except OSError:
-        return None
-    if not stat.S_ISREG(st.st_mode):  # a pipe: the same one (it cannot be read twice)
-        return (str(path), st.st_dev, st.st_ino, st.st_mode)
-    return (str(path), st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size, st.st_mode)
-
-
-def check_in_travel(targets: list[EmitterTarget], limits_um, label: str) -> None:
+def check_in_travel(targets, limits_um, label: str) -> None:
     """Refuse (EmitterListError naming the line and field) a target outside ``limits_um``
     ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) µm."""
-    lower = np.asarray(limits_um[0], dtype=float).reshape(3)
-    upper = np.asarray(limits_um[1], dtype=float).reshape(3)
+    lower, upper = travel_bounds(limits_um)
     for t in targets:
         for k, axis in enumerate("xyz"):
-            value = t.position_um[k]
-            if not lower[k] <= value <= upper[k]:
-                raise EmitterListError(
-                    label, t.line, f"{axis}_um",
-                    f"{value:g} µm outside the travel [{lower[k]:g}, {upper[k]:g}] µm")
+            problem = travel_problem(t.position_um[k], k, lower, upper)
+            if problem:
+                raise EmitterListError(label, t.line, f"{axis}_um", problem)
+
+
+def travel_bounds(limits_um) -> tuple[np.ndarray, np.ndarray]:
+    """Return the (3,) lower and upper travel limits (µm) of ``limits_um``."""
+    return (np.asarray(limits_um[0], dtype=float).reshape(3),
+            np.asarray(limits_um[1], dtype=float).reshape(3))
+
+
+def travel_problem(value: float, k: int, lower: np.ndarray, upper: np.ndarray) -> str | None:
+    """Return why coordinate ``value`` (µm) of axis ``k`` is outside the travel, or None."""
+    if lower[k] <= value <= upper[k]:
+        return None
+    return f"{value:g} µm outside the travel [{lower[k]:g}, {upper[k]:g}] µm"
+
+
+def duplicate_problem(name: str, first_line: int) -> str:
+    """Return the problem text of ``name`` listed again (first on ``first_line``)."""
+    return f"duplicate name {name!r} (first on line {first_line})"
 
 
 def _lines(fh, label: str):
@@ -169,24 +152,49 @@ def _iter_records(lines, label: str):
 
 def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
                        ) -> list[EmitterTarget]:
-    """Parse emitter-list CSV ``text`` (see :func:`read_emitter_list`)."""
-    if "\x00" in text:
-        raise EmitterListError(label, 0, "file", "contains NUL bytes (not a CSV text file)")
-    records = _iter_records(io.StringIO(text, newline=""), label)
-    return _parse_records(records, limits_um, label)
+    """Parse emitter-list CSV ``text`` (see :func:`read_emitter_list`) into a list."""
+    from .emitter_listing import text_listing  # it builds on this module
+
+    with text_listing(text, limits_um, label) as listing:
+        return list(listing.targets())
 
 
-def _parse_records(records, limits_um, label: str) -> list[EmitterTarget]:
-    """Parse the records (an iterator: the list is streamed, read once)."""
-    first = next(records, None)
-    if first is None:
-        raise EmitterListError(label, 0, "header", "empty file (expected name,x_um,y_um,z_um)")
-    header_line, header = first
-    rows = _Rows(label, header, _column_index(label, header_line, header), limits_um)
-    targets = [rows.target(line, row) for line, row in records]
-    if not targets:
-        raise EmitterListError(label, 0, "rows", "no emitters after the header")
-    return targets
+class EmitterListReader:
+    """The targets of an emitter list's text ``lines``, yielded as they are read (iterate once).
+
+    Each row is validated as it is read (EmitterListError naming the line and field; a position
+    outside ``limits_um``, µm, is refused on its row). Duplicate names are not looked for here
+    (the listing the targets go into refuses them), except on a row whose coordinates are bad:
+    ``earlier_line(name)`` (the line the name was listed on before, or None) makes the duplicate
+    that row's error, as a reader that checks the name first reports it. :attr:`fields` names
+    each axis's column as the header writes it ("x" -> "x_um" or "x"), once it is read.
+    """
+
+    def __init__(self, lines: Iterable[str], label: str, limits_um=None,
+                 earlier_line: Callable[[str], int | None] | None = None) -> None:
+        if isinstance(lines, str):
+            raise TypeError("lines must be an iterable of lines, not one string")
+        self.lines, self.label, self.limits_um = lines, label, limits_um
+        self.earlier_line = earlier_line
+        self.fields: dict[str, str] = {axis: f"{axis}_um" for axis in "xyz"}
+
+    def __iter__(self) -> Iterator[EmitterTarget]:
+        label = self.label
+        records = _iter_records(_lines(self.lines, label), label)
+        first = next(records, None)
+        if first is None:
+            raise EmitterListError(label, 0, "header",
+                                   "empty file (expected name,x_um,y_um,z_um)")
+        header_line, header = first
+        index = _column_index(label, header_line, header)
+        self.fields = {axis: header[index[axis]].strip() for axis in "xyz"}
+        rows = _Rows(label, header, index, self.limits_um, self.earlier_line)
+        empty = True
+        for line, row in records:
+            yield rows.target(line, row)
+            empty = False
+        if empty:
+            raise EmitterListError(label, 0, "rows", "no emitters after the header")
 
 
 def _column_index(label: str, header_line: int, header: list[str]) -> dict[str, int]:
@@ -203,17 +211,15 @@ def _column_index(label: str, header_line: int, header: list[str]) -> dict[str, 
 
 
 class _Rows:
-    """Turns an emitter list's rows into targets: names unique, positions numbers inside the
-    travel ``limits_um`` ((lower, upper) µm per axis, or None)."""
+    """Turns an emitter list's rows into targets: names valid, positions numbers inside the
+    travel ``limits_um`` ((lower, upper) µm per axis, or None); ``earlier_line`` as in
+    :func:`iter_emitter_list`. Holds nothing per row."""
 
-    def __init__(self, label: str, header: list[str], index: dict[str, int],
-                 limits_um) -> None:
+    def __init__(self, label: str, header: list[str], index: dict[str, int], limits_um,
+                 earlier_line: Callable[[str], int | None] | None = None) -> None:
         self.label, self.header, self.index = label, header, index
-        self.lower = self.upper = None
-        if limits_um is not None:
-            self.lower = np.asarray(limits_um[0], dtype=float).reshape(3)
-            self.upper = np.asarray(limits_um[1], dtype=float).reshape(3)
-        self.seen: dict[str, int] = {}
+        self.bounds = None if limits_um is None else travel_bounds(limits_um)
+        self.earlier_line = earlier_line
 
     def _cell(self, line: int, row: list[str], key: str) -> str:
         i = self.index[key]
@@ -222,15 +228,19 @@ class _Rows:
         return row[i].strip()
 
     def target(self, line: int, row: list[str]) -> EmitterTarget:
+        """Return the target of ``row`` (CSV cells) on ``line``; EmitterListError if bad."""
         name = self._cell(line, row, _NAME_FIELD)
         problem = _name_problem(name)
         if problem:
             raise EmitterListError(self.label, line, "name", problem)
-        if name in self.seen:
-            raise EmitterListError(self.label, line, "name",
-                                   f"duplicate name {name!r} (first on line {self.seen[name]})")
-        x, y, z = (self._coordinate(line, row, k, axis) for k, axis in enumerate("xyz"))
-        self.seen[name] = line
+        try:
+            x, y, z = (self._coordinate(line, row, k, axis) for k, axis in enumerate("xyz"))
+        except EmitterListError:
+            first = self.earlier_line(name) if self.earlier_line is not None else None
+            if first is not None:  # the name is the row's first problem
+                raise EmitterListError(self.label, line, "name",
+                                       duplicate_problem(name, first)) from None
+            raise
         return EmitterTarget(name, (x, y, z), line)
 
     def _coordinate(self, line: int, row: list[str], k: int, axis: str) -> float:
@@ -238,10 +248,9 @@ class _Rows:
         value = _number(self._cell(line, row, axis)[:100])
         if isinstance(value, str):
             raise EmitterListError(self.label, line, field_label, value)
-        if self.lower is not None and not self.lower[k] <= value <= self.upper[k]:
-            raise EmitterListError(
-                self.label, line, field_label,
-                f"{value:g} µm outside the travel [{self.lower[k]:g}, {self.upper[k]:g}] µm")
+        problem = None if self.bounds is None else travel_problem(value, k, *self.bounds)
+        if problem:
+            raise EmitterListError(self.label, line, field_label, problem)
         return value
 
 

@@ -24,17 +24,19 @@ Positions in µm.
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import sqlite3
 import tempfile
 import weakref
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from itertools import islice
 from pathlib import Path
 
 import numpy as np
 
+from .columns import NAME
 from .emitters import EmitterTarget
 from .survey_place import CELL_UM, SAME_PEAK
 
@@ -46,15 +48,30 @@ CACHE_KIB = 2048
 _SCHEMA = (
     "create table target (id integer primary key, cx integer not null, cy integer not null, "
     "name text not null, x real not null, y real not null, z real not null, "
-    "line integer not null, close_pair integer not null)",
+    "line integer not null, close_pair integer not null, listed_time real)",
     "create table peak (id integer primary key, cx integer not null, cy integer not null, "
     "name text not null, x real not null, y real not null, z real not null)",
     "create index peak_cell on peak (cx, cy)",
     "create table surveyed (name text primary key) without rowid",
+    "create table resumed (id integer primary key, name text not null unique, row text not null)",
 )
 #: made after the list is loaded (one sorted build instead of an insert per target)
-_LISTED_INDEXES = ("create index target_cell on target (cx, cy)",
-                   "create index target_name on target (name)")
+_CELL_INDEX = "create index target_cell on target (cx, cy)"
+#: the names' index: unique (made before the load: a name listed twice is refused as it comes)
+#: or not (made after it)
+_NAME_INDEX = {True: "create unique index target_name on target (name)",
+               False: "create index target_name on target (name)"}
+#: the per-survey tables (:meth:`SurveyListing.clear_survey`)
+_SURVEY_TABLES = ("surveyed", "peak", "resumed")
+
+
+class DuplicateName(ValueError):
+    """A listing of unique names was given ``name`` again: on ``line``, first on
+    ``first_line`` (the lines the targets came from)."""
+
+    def __init__(self, name: str, line: int, first_line: int) -> None:
+        self.name, self.line, self.first_line = name, line, first_line
+        super().__init__(f"duplicate name {name!r} on line {line} (first on line {first_line})")
 
 
 def _remove(directory: str) -> None:
@@ -70,9 +87,20 @@ class _Positions:
         self._insert = f"insert into {table} values (null{', ?' * columns})"
 
     def insert(self, rows: Iterable[tuple]) -> None:
-        """Insert ``(name, x, y, z, *extra)`` rows (µm), in chunks of :data:`BATCH`."""
-        for chunk in _chunks(rows, BATCH):
-            self._db.executemany(self._insert, [(*_cell(r[1], r[2]), *r) for r in chunk])
+        """Insert ``(name, x, y, z, *extra)`` rows (µm), one at a time as they come (each row
+        is in the table before the next is asked for). A row refused by a unique index
+        raises :class:`_Refused` with that row."""
+        last: list[tuple] = []
+
+        def cells() -> Iterator[tuple]:
+            for r in rows:
+                last[:] = [r]
+                yield (*_cell(r[1], r[2]), *r)
+
+        try:
+            self._db.executemany(self._insert, cells())
+        except sqlite3.IntegrityError:
+            raise _Refused(last[0]) from None
 
     def near(self, p, radius_um: float) -> list[tuple[str, np.ndarray]]:
         """Return the (name, (3,) position µm) within ``radius_um`` laterally of ``p`` (µm), in
@@ -89,6 +117,14 @@ class _Positions:
                 if math.hypot(x - px, y - py) <= r:
                     out.append((name, np.array([x, y, z])))
         return out
+
+
+class _Refused(Exception):
+    """A row a unique index refused (``row``)."""
+
+    def __init__(self, row: tuple) -> None:
+        super().__init__(row[0])
+        self.row = row
 
 
 def _cell(x: float, y: float) -> tuple[int, int]:
@@ -124,15 +160,19 @@ class SurveyPeaks:
 class SurveyListing:
     """A survey's listed targets in a temporary on-disk database (see the module docstring).
 
-    ``targets`` are streamed in once (any iterable: a list, or a generator reading a file).
+    ``targets`` are streamed in once (any iterable: a list, or a generator reading a file:
+    each target is stored before the next is asked for). ``unique_names``: a name listed again
+    raises :class:`DuplicateName` (with both lines) as it comes; without, names may repeat.
     :meth:`add` and :meth:`near` answer as :class:`~.survey_place.ListedPositions`;
     :meth:`targets` reads them back in the listed order; :meth:`has_name` tells a listed name;
-    :meth:`mark_surveyed` and :meth:`surveyed` keep the names surveyed so far; :attr:`peaks`
-    the peaks earlier rows ended on. The memory held in Python is a page of :data:`BATCH`
-    targets, whatever the list's length, plus SQLite's page cache (at most :data:`CACHE_KIB`).
+    :meth:`mark_surveyed` and :meth:`surveyed` keep the names surveyed so far (a resume's
+    too); :meth:`keep_resumed` an earlier run's rows; :attr:`peaks` the peaks earlier rows
+    ended on. The memory held in Python is a page of :data:`BATCH` targets, whatever the
+    list's length, plus SQLite's page cache (at most :data:`CACHE_KIB`).
     """
 
-    def __init__(self, targets: Iterable[EmitterTarget] = ()) -> None:
+    def __init__(self, targets: Iterable[EmitterTarget] = (), *,
+                 unique_names: bool = False) -> None:
         self._dir = tempfile.mkdtemp(prefix="find-survey-listing-")
         self._finalizer = weakref.finalize(self, _remove, self._dir)
         try:
@@ -143,21 +183,33 @@ class SurveyListing:
             self._db.execute(f"pragma cache_size = -{CACHE_KIB}")
             for statement in _SCHEMA:
                 self._db.execute(statement)
-            self._listed = _Positions(self._db, "target", 8)
+            self._listed = _Positions(self._db, "target", 9)
             self.peaks = SurveyPeaks(_Positions(self._db, "peak", 6))
+            if unique_names:
+                self._db.execute(_NAME_INDEX[True])
             self.extend(targets)
-            for statement in _LISTED_INDEXES:
-                self._db.execute(statement)
+            self._db.execute(_CELL_INDEX)
+            if not unique_names:
+                self._db.execute(_NAME_INDEX[False])
         except BaseException:
             self.close()
             raise
 
     def extend(self, targets: Iterable[EmitterTarget]) -> None:
-        """Stream ``targets`` in (one transaction), after those listed already."""
+        """Stream ``targets`` in (one transaction), after those listed already; a name a
+        unique listing has already raises :class:`DuplicateName` (nothing of ``targets``
+        is kept then)."""
         self._db.execute("begin")
         try:
-            self._listed.insert((t.name, *map(float, t.position_um), int(t.line),
-                                 int(bool(t.close_pair))) for t in targets)
+            self._listed.insert(
+                (t.name, *map(float, t.position_um), int(t.line), int(bool(t.close_pair)),
+                 None if t.listed_time_s is None else float(t.listed_time_s))
+                for t in targets)
+        except _Refused as refused:
+            name, line = refused.row[0], refused.row[4]
+            first = self.first_line(name)
+            self._db.execute("rollback")
+            raise DuplicateName(name, line, -1 if first is None else first) from None
         except BaseException:
             self._db.execute("rollback")
             raise
@@ -180,13 +232,30 @@ class SurveyListing:
         last = 0
         while True:
             page = self._db.execute(
-                "select id, name, x, y, z, line, close_pair from target where id > ? "
-                "order by id limit ?", (last, BATCH)).fetchall()
+                f"select id, {_TARGET_COLUMNS} from target where id > ? order by id limit ?",
+                (last, BATCH)).fetchall()
             if not page:
                 return
-            for _, name, x, y, z, line, close_pair in page:
-                yield EmitterTarget(name, (x, y, z), line, bool(close_pair))
+            for row in page:
+                yield _target(row[1:])
             last = page[-1][0]
+
+    def first_outside(self, lower, upper) -> EmitterTarget | None:
+        """Return the first listed target (in listed order) outside the box ``lower`` to
+        ``upper`` ((3,) µm each), or None."""
+        lo = [float(v) for v in lower]
+        hi = [float(v) for v in upper]
+        row = self._db.execute(
+            f"select {_TARGET_COLUMNS} from target where not (x between ? and ? and "
+            "y between ? and ? and z between ? and ?) order by id limit 1",
+            (lo[0], hi[0], lo[1], hi[1], lo[2], hi[2])).fetchone()
+        return None if row is None else _target(row)
+
+    def first_line(self, name: str) -> int | None:
+        """Return the line ``name`` was first listed on (None: not listed)."""
+        row = self._db.execute("select line from target where name = ? order by id limit 1",
+                               (name,)).fetchone()
+        return None if row is None else int(row[0])
 
     def has_name(self, name: str) -> bool:
         """Return whether ``name`` is listed."""
@@ -195,14 +264,64 @@ class SurveyListing:
 
     __contains__ = has_name
 
+    def latest_listed_time_s(self) -> float | None:
+        """Return the latest listing time of a target (s; None: none has one)."""
+        value = self._db.execute("select max(listed_time) from target").fetchone()[0]
+        return None if value is None else float(value)
+
     def mark_surveyed(self, name: str) -> None:
         """Record that ``name`` has been surveyed (its rows made)."""
         self._db.execute("insert or ignore into surveyed values (?)", (name,))
 
     def surveyed(self, name: str) -> bool:
-        """Return whether ``name`` has been surveyed by this survey."""
+        """Return whether ``name`` has been surveyed by this survey (or the run it resumes)."""
         return self._db.execute("select 1 from surveyed where name = ?",
                                 (name,)).fetchone() is not None
+
+    def keep_resumed(self, rows: Iterable[Mapping]) -> None:
+        """Keep an earlier run's rows (dicts of numbers and text, streamed) to copy into a
+        resumed run: the first row of each listed name (the rows of names not listed are
+        dropped), its name marked surveyed."""
+        keep = ("insert or ignore into resumed (name, row) select ?, ? where exists "
+                "(select 1 from target where name = ?)")
+        self._db.execute("begin")
+        try:
+            for chunk in _chunks(((str(r[NAME]), json.dumps(dict(r)), str(r[NAME]))
+                                  for r in rows), BATCH):
+                self._db.executemany(keep, chunk)
+            self._db.execute("insert or ignore into surveyed select name from resumed")
+        except BaseException:
+            self._db.execute("rollback")
+            raise
+        self._db.execute("commit")
+
+    def resumed_rows(self) -> Iterator[dict]:
+        """Yield the rows kept by :meth:`keep_resumed`, in the order they were read."""
+        last = 0
+        while True:
+            page = self._db.execute("select id, row from resumed where id > ? order by id "
+                                    "limit ?", (last, BATCH)).fetchall()
+            if not page:
+                return
+            for _, row in page:
+                yield json.loads(row)
+            last = page[-1][0]
+
+    @property
+    def n_resumed(self) -> int:
+        """Get the number of rows kept by :meth:`keep_resumed`."""
+        return self._db.execute("select count(*) from resumed").fetchone()[0]
+
+    def clear_survey(self) -> None:
+        """Forget what a survey on this listing recorded (surveyed names, peaks, resumed rows):
+        the listing of a file read once serves each run of it."""
+        for table in _SURVEY_TABLES:
+            self._db.execute(f"delete from {table}")
+
+    @property
+    def closed(self) -> bool:
+        """Get whether :meth:`close` has removed the listing."""
+        return getattr(self, "_db", None) is None
 
     @property
     def path(self) -> Path:
@@ -222,6 +341,15 @@ class SurveyListing:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_TARGET_COLUMNS = "name, x, y, z, line, close_pair, listed_time"
+
+
+def _target(row: tuple) -> EmitterTarget:
+    """The target of a ``_TARGET_COLUMNS`` row."""
+    name, x, y, z, line, close_pair, listed_time = row
+    return EmitterTarget(name, (x, y, z), line, bool(close_pair), listed_time)
 
 
 def _chunks(rows: Iterable[tuple], size: int) -> Iterator[list[tuple]]:
