@@ -1,6 +1,6 @@
 """Whose light did a lost-start search find: the emitter's own, or another emitter's?
 
-A lost-start search (:mod:`.search`) looks for light in shells around an emitter's start and
+A lost-start search (:mod:`.lost_start`) looks for light in shells around an emitter's start and
 hands the first confirmed hit to FiND. When the emitter is near its start (a listing error of a
 few sigma) that hit is usually its own; when the start is far off (an unfollowed drift of tens of
 sigma) the emitter is out of reach and any hit is another emitter that happens to lie within the
