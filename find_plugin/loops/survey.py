@@ -206,26 +206,30 @@ class _SurveyRun:
     (:class:`~.survey_listing.SurveyListing`): :meth:`close` removes it."""
 
     def __init__(self, stage: Stage, counter: Counter, calibration: Calibration,
-                 targets: Iterable[EmitterTarget], method: str | RunParameters,
-                 o: SurveyOptions) -> None:
+                 targets: Iterable[EmitterTarget] | SurveyListing,
+                 method: str | RunParameters, o: SurveyOptions) -> None:
         self.o, self.calibration = o, calibration
         self.parameters = o.resolve(calibration, method, **SURVEY_KNOWLEDGE)
         self.now = o.now()
         self.settings = _emitter_settings(o, calibration, self.parameters, self.now)
         self.t0 = self.now()
-        times = o.listed_times_s
-        t_ref = max(times.values()) if times else self.t0
+        # a listing given is the caller's (kept open; its surveyed names count as done)
+        self._owns_listing = not isinstance(targets, SurveyListing)
+        self.listing = SurveyListing(targets) if self._owns_listing else targets
+        latest = [t for t in (self.listing.latest_listed_time_s(),
+                              max(o.listed_times_s.values(), default=None)) if t is not None]
+        t_ref = max(latest) if latest else self.t0
         self.follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift,
                                       reference_time_s=t_ref)
         self.population = WidthPopulation() if o.shape_test else None
         self.transit = SafeStage(stage, max_step_um=o.transit_step_um)
         self.counter = SafeCounter(counter, o.max_rate_cps)
         self.result = SurveyOutcome(drift=self.follower, keep_rows=o.keep_rows)
-        self.listing = SurveyListing(targets)  # streamed in once: every listed position
 
     def close(self) -> None:
-        """Remove the listing's database."""
-        self.listing.close()
+        """Remove the listing's database (unless it is the caller's)."""
+        if self._owns_listing:
+            self.listing.close()
 
     def _done(self, name: str) -> bool:
         """Return whether ``name`` was recorded before (a resume) or by this survey."""
@@ -263,7 +267,9 @@ class _SurveyRun:
     def _start(self, target: EmitterTarget) -> _Start:
         """The start of ``target`` before its drift correction is known (no correction)."""
         t_start = self.now()
-        return _Start(t_start, self.o.listed_times_s.get(target.name), np.zeros(3),
+        listed = (target.listed_time_s if target.listed_time_s is not None
+                  else self.o.listed_times_s.get(target.name))
+        return _Start(t_start, listed, np.zeros(3),
                       np.zeros(3), np.full(3, np.nan), self.follower.start_sigma_um(t_start))
 
     def _correct(self, start: _Start) -> None:
@@ -393,7 +399,7 @@ def survey(
     stage: Stage,
     counter: Counter,
     calibration: Calibration,
-    targets: Iterable[EmitterTarget],
+    targets: Iterable[EmitterTarget] | SurveyListing,
     method: str | RunParameters = DEFAULT_METHOD,
     options: SurveyOptions | None = None,
 ) -> SurveyOutcome:
@@ -419,11 +425,15 @@ def survey(
 
     Memory: ``targets`` (any iterable, e.g. a generator reading a file) is read once, streamed
     into a temporary on-disk database (:class:`~.survey_listing.SurveyListing`, removed when the
-    survey returns or raises) that holds the listed names and positions, the names surveyed and
-    the peaks rows ended on; the survey itself keeps nothing per listed target in memory. Per
-    row made it keeps the row only with ``options.keep_rows`` (the rows go to ``on_row``
-    either way) and 16 bytes per focused row (its t_focus, for the summary's median); the drift
-    follower's and the shape test's own records grow with the emitters they are given.
+    survey returns or raises) that holds the listed names, positions and listing times
+    (:attr:`~.emitters.EmitterTarget.listed_time_s`, before ``options.listed_times_s``), the
+    names surveyed and the peaks rows ended on; the survey itself keeps nothing per listed
+    target in memory. ``targets`` may be such a listing already (e.g.
+    :func:`~.emitter_listing.emitter_listing`'s): it is the caller's, left open, and the names
+    it marks surveyed (a resume's) are skipped. Per row made the survey keeps the row only with
+    ``options.keep_rows`` (the rows go to ``on_row`` either way) and 16 bytes per focused row
+    (its t_focus, for the summary's median); the drift follower keeps a bounded window of its
+    updates and the shape test a rolling window of single emitters' widths.
     """
     o = SurveyOptions() if options is None else options
     if not isinstance(o, SurveyOptions):

@@ -34,6 +34,7 @@ Positions in µm, times in s (on the survey's clock).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +69,10 @@ class DriftFollower:
     off, re-acquired by the tracker's gate as a jump).
     """
 
+    #: the latest tracker verdicts kept (:attr:`updates`): the tracker itself needs none (its
+    #: state, and the last ``readmit_after`` rejections it keeps), the rows record each
+    #: emitter's drift and the log each rejection as they happen; these are for inspection
+    UPDATES_KEPT = 100
     #: how exactly the anchor pins ``A(t_ref) = 0`` (µm)
     ANCHOR_SIGMA_UM = 1e-3
     #: the prior standard deviation (µm, x y z) of the list's common offset ``b``: laterally a
@@ -90,9 +95,15 @@ class DriftFollower:
         if not np.all(np.isfinite(self.focus_sigma_um)) or np.any(self.focus_sigma_um <= 0):
             raise ValueError(f"focus_sigma_um must be > 0 µm, got {focus_sigma_um!r}")
         self.reference: ReferenceEmitter | None = None
-        self.updates: list[DriftUpdate] = []
+        self._updates: deque[DriftUpdate] = deque(maxlen=self.UPDATES_KEPT)
         if anchor and self.enabled and self.tracker.time_s is None:
             self.tracker.update(t_ref, np.zeros(3), sigma_um=self.ANCHOR_SIGMA_UM, direct=True)
+
+    @property
+    def updates(self) -> list[DriftUpdate]:
+        """Get the latest tracker verdicts, oldest first (at most :attr:`UPDATES_KEPT`; the
+        tracker's ``n_accepted``, ``n_rejected`` and ``n_readmitted`` count them all)."""
+        return list(self._updates)
 
     # -- predictions -------------------------------------------------------------------------
     def _now(self, t_s: float) -> float:
@@ -162,7 +173,7 @@ class DriftFollower:
         if not np.all(np.isfinite(offset)):
             ok, offset = False, np.zeros(3)
         update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma_um)
-        self.updates.append(update)
+        self._updates.append(update)
         return update
 
     # -- reference emitter -------------------------------------------------------------------
@@ -201,5 +212,5 @@ class DriftFollower:
             ok, offset, sigma = False, np.zeros(3), None
         update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma,
                                      direct=True)
-        self.updates.append(update)
+        self._updates.append(update)
         return update

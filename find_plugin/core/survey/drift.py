@@ -309,6 +309,7 @@ class DriftTracker:
             self.n_accepted += 1
             return DriftUpdate("accepted", chi2, innov)
         self._pending.append((t, z, r, h))
+        del self._pending[:-self._readmit_after]  # only the latest rejections can agree
         self.n_rejected += 1
         mode = self._pending_agree() if len(self._pending) >= self._readmit_after else None
         if mode is not None:

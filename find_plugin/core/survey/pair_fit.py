@@ -33,6 +33,7 @@ Pure numpy/scipy; no hardware.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -96,17 +97,29 @@ class WidthPopulation:
     the emitters' true spread (the robust spread of the fits minus their own noise), the
     median's uncertainty and ``floor_sd`` (the PSF changes a little across a field). Before
     ``min_emitters`` fits the prior is the calibration's (widths 1, ``calibration_sd``).
+
+    Only the latest ``window`` singles are kept (default :attr:`WINDOW`), so a survey's memory
+    does not grow with its emitters, and the prior follows a PSF that changes slowly across a
+    field.
     """
 
+    #: The singles kept. Enough: the median of 200 fits is uncertain by 1.25 / sqrt(200) =
+    #: 0.09 of their spread (a spread of 0.1 in log-width: 0.009, against ``floor_sd`` 0.03,
+    #: adding 4 % to the prior's sd in quadrature); the spread from their median absolute
+    #: deviation is uncertain by about 8 %. More singles would narrow the prior by less.
+    WINDOW = 200
+
     def __init__(self, *, calibration_sd: float = 0.1, floor_sd: float = 0.03,
-                 min_emitters: int = 3) -> None:
+                 min_emitters: int = 3, window: int = WINDOW) -> None:
         if not (calibration_sd > 0 and floor_sd > 0):
             raise ValueError("calibration_sd and floor_sd must be > 0")
+        if int(window) != window or window < max(int(min_emitters), 1):
+            raise ValueError(f"window must be an integer >= min_emitters, got {window!r}")
         self.calibration_sd = float(calibration_sd)
         self.floor_sd = float(floor_sd)
         self.min_emitters = int(min_emitters)
-        self._fits: list[np.ndarray] = []
-        self._sds: list[np.ndarray] = []
+        self._fits: deque[np.ndarray] = deque(maxlen=int(window))
+        self._sds: deque[np.ndarray] = deque(maxlen=int(window))
 
     def __len__(self) -> int:
         return len(self._fits)
