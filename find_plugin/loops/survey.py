@@ -38,6 +38,7 @@ import numpy as np
 from ..core import Calibration
 from ..core.methods import DEFAULT_METHOD
 from ..core.parameters import RunParameters
+from ..core.survey.identity import SearchLedger
 from ..core.survey.pair_fit import WidthPopulation
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -54,7 +55,7 @@ from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
 from .survey_listing import SurveyListing
-from .survey_place import Place, judge_place
+from .survey_place import Place, judge_place, record_search
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -216,6 +217,8 @@ class _SurveyRun:
         # a listing given is the caller's (kept open; its surveyed names count as done)
         self._owns_listing = not isinstance(targets, SurveyListing)
         self.listing = SurveyListing(targets) if self._owns_listing else targets
+        self.searches = SearchLedger.for_list(  # the list's density, read once from the listing
+            calibration.to_normalised(t.position) for t in self.listing.targets())
         latest = [t for t in (self.listing.latest_listed_time_s(),
                               max(o.listed_times_s.values(), default=None)) if t is not None]
         t_ref = max(latest) if latest else self.t0
@@ -255,6 +258,9 @@ class _SurveyRun:
             return False
         t_end = self.now()
         place = self._judge(target, res, start)
+        record_search(self.searches, res.search, res.search_measurements, res.final_um,
+                      target.position + start.correction_um, self.calibration.sigma_um,
+                      self.o.search_radius)
         self._feed_follower(target, res, place, start.listed_time_s)
         rows = self._rows(target, res, start, place, t_end)
         self._record(target, res, rows, start.correction_um)
@@ -317,7 +323,8 @@ class _SurveyRun:
         searched = self.o.search_radius if res.search_measurements > 0 else None
         place = judge_place(target.name, res.final_um, target.position + start.correction_um,
                             start.correction_um, start.start_sd_um, self.listing,
-                            sigma_um=self.calibration.sigma_um, searched_radius=searched)
+                            sigma_um=self.calibration.sigma_um, searched_radius=searched,
+                            searches=self.searches)
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
