@@ -25,8 +25,10 @@ from ..core.survey.pair_fit import (
     SINGLE_THRESHOLD,
     ShapeFit,
     WidthPopulation,
+    check_points,
     fit_shape,
     member_design,
+    members_check,
     ring_offsets,
 )
 from .safety import SafeCounter, SafeStage
@@ -34,6 +36,9 @@ from .safety import SafeCounter, SafeStage
 #: Both members of a pair are recorded as focused only when each lies in the target zone of
 #: its recorded position with at least this probability (as the final check's 0.98).
 MEMBER_PROBABILITY = 0.98
+#: Rounds of the members' check points a located pair is measured at before its two rows
+#: are claimed (the pair's model must predict counts it was not fitted to).
+CHECK_ROUNDS = 2
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: Rounds at most once the ring shows two emitters: measured on until both are located.
@@ -71,6 +76,8 @@ class ShapeVerdict:
     members_um: np.ndarray | None = None
     amplitudes_cps: np.ndarray | None = None
     p_in_zone: np.ndarray | None = None
+    #: the members' check that refused a located pair: (chi-square, its limit); None if none
+    check_failed: tuple[float, float] | None = None
 
     def describe(self) -> str:
         """Return the verdict for people (one line, no commas)."""
@@ -81,6 +88,10 @@ class ShapeVerdict:
                 f"{f.ratio:.3g} in {self.rounds} ring rounds)")
         if self.kind == "pair":
             return head + "; both located"
+        if self.kind == "blend" and self.check_failed is not None:
+            chi2, limit = self.check_failed
+            return head + (f"; the pair's model missed the counts at its members (chi-square "
+                           f"{chi2:.3g} over {limit:.3g}): the peak is recorded")
         if self.kind == "blend":
             return head + "; not separable: the blend's peak is recorded"
         return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
@@ -142,8 +153,30 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     members = focus + calibration.to_um(np.column_stack([fit.pair_centres,
                                                          fit.pair_depths]))
     located = _located(fit, p) and all(inside(m) for m in members)
+    failed = None
+    if located:  # two focused rows are claimed only where the model predicts fresh counts
+        checked = _check_members(ring, fit, inside)
+        if checked is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+            return None
+        if checked[0] > checked[1]:
+            located, failed = False, checked
     return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds, members,
-                        fit.pair_amplitudes / calibration.dwell_s, p)
+                        fit.pair_amplitudes / calibration.dwell_s, p, failed)
+
+
+def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
+                   ) -> tuple[float, float] | None:
+    """Measure :data:`CHECK_ROUNDS` rounds at the members' check points inside the box and
+    return (chi-square, limit) of :func:`~find_plugin.core.survey.pair_fit.members_check`;
+    None when stopped. Fewer than half the points inside the box: (inf, 0), unchecked."""
+    points = [p for p in check_points(fit) if inside(ring.focus + ring.calibration.to_um(p))]
+    if 2 * len(points) < len(check_points(fit)):
+        return math.inf, 0.0
+    first = len(ring.counts)
+    for _ in range(CHECK_ROUNDS):
+        if not ring._round(points) or ring.should_stop():
+            return None
+    return members_check(fit, np.array(ring.offsets[first:]), np.array(ring.counts[first:]))
 
 
 def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.ndarray:

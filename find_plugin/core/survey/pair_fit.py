@@ -457,3 +457,51 @@ def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
         chosen.append(cand[best])
         cov = cov - np.outer(cj[best], cj[best]) / denom[best]
     return np.array(chosen)
+
+
+#: The members' check (:func:`members_check`) fails a true pair with this probability.
+CHECK_FALSE_ALARM = 1e-3
+_CHECK_Z = 3.0902  # the standard normal's 1 - CHECK_FALSE_ALARM quantile
+
+
+def check_points(fit: ShapeFit) -> np.ndarray:
+    """The normalised offsets (8, 3) from the focus where a resolved pair's model is checked:
+    each member, 1 sigma beyond it on the pair's axis (away from the other member) and 1 sigma
+    to either side of the axis, each in its member's fitted depth. A third emitter, or a single
+    emitter the two-emitter fit split, shows there as counts the model does not predict."""
+    if fit.pair_parameters is None:
+        raise ValueError("check_points needs a fit with a pair")
+    members = np.column_stack([fit.pair_centres, fit.pair_depths])
+    axis = members[1, :2] - members[0, :2]
+    norm = float(np.hypot(*axis))
+    axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0])
+    across = np.array([-axis[1], axis[0]])
+    points = []
+    for member, outward in ((members[0], -axis), (members[1], axis)):
+        for step in (np.zeros(2), outward, across, -across):
+            points.append(member + np.append(step, 0.0))
+    return np.array(points)
+
+
+def members_check(fit: ShapeFit, offsets, counts) -> tuple[float, float]:
+    """Check a resolved pair's model on counts it was not fitted to: return the chi-square of
+    ``counts`` (m,) at normalised ``offsets`` (m, 3) around the pair model's prediction, with
+    the fit's flicker-aware variances (var = lambda + f^2 (lambda - b)^2) plus the
+    prediction's own variance (from the fit's information), and the chi-square
+    (m degrees of freedom) that a true pair exceeds with probability
+    :data:`CHECK_FALSE_ALARM` (Wilson-Hilferty). Non-finite counts are left out."""
+    if fit.pair_parameters is None:
+        raise ValueError("members_check needs a fit with a pair")
+    xyz = np.asarray(offsets, dtype=float).reshape(-1, 3)
+    n = np.asarray(counts, dtype=float).reshape(-1)
+    if xyz.shape[0] != n.size:
+        raise ValueError(f"{xyz.shape[0]} offsets but {n.size} counts")
+    ok = np.isfinite(n)
+    lam, jac = _model(fit.pair_parameters, xyz[ok], fit.background, 2)
+    var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1.0)
+    if fit.pair_information is not None:  # the prediction's own error, from the fit's
+        var = var + np.einsum("mp,pq,mq->m", jac, np.linalg.pinv(fit.pair_information), jac)
+    chi2 = float(np.sum((n[ok] - lam) ** 2 / var))
+    k = max(int(ok.sum()), 1)
+    limit = k * (1.0 - 2.0 / (9.0 * k) + _CHECK_Z * math.sqrt(2.0 / (9.0 * k))) ** 3
+    return chi2, float(limit)
