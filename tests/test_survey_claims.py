@@ -22,7 +22,7 @@ from find_plugin.loops.survey_place import (
     judge_place,
     record_search,
 )
-from find_plugin.sim.scenarios import field_scenario
+from find_plugin.sim.scenarios import field_scenario, scenario_calibration
 
 SIGMA = np.array(PAPER_SIGMA_UM)
 CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
@@ -173,3 +173,32 @@ def test_every_search_is_recorded_from_its_row():
                   start, SIGMA, 6.0)  # a hit without a final position: at the search's radius
     assert ledger.found == [False, True, True]
     assert ledger.reaches == pytest.approx([5.9, 3.0, 6.0])
+
+
+def test_a_focus_that_climbed_to_a_neighbour_is_retried_beside_it():
+    """Two emitters 4 sigma apart; B listed 0.6 of the way towards A, so that its focus climbs
+    to A (a neighbour verdict); the retry from B's start moved 1 sigma away from A's peak ends
+    on B: B's row is focused in B's zone, and says it was retried. Seeds 1 and 5 (the first
+    focus climbs to A in both); B's row is never focused on A."""
+    zone, retried = TargetZone(0.1), 0
+    for seed in (1, 5):
+        scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
+                                  close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
+                                  drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
+                                  peak_range_cps=(180e3, 200e3), snr_range=(400.0, 400.0))
+        a, b = (np.array(e.position_um) for e in scenario.emitters)
+        sigma = np.array(scenario.emitters[1].sigma_um)
+        targets = [EmitterTarget("A", tuple(a)), EmitterTarget("B", tuple(b + 0.6 * (a - b)))]
+        hw = open_hardware(scenario=scenario, seed=seed)
+        try:
+            out = survey(hw.stage, hw.counter, scenario_calibration(scenario), targets,
+                         options=SurveyOptions(trace_periods=10, clock=hw.clock,
+                                               follow_drift=False))
+        finally:
+            hw.close()
+        row = out.rows[1]
+        final = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
+        if row[C.OUTCOME] == "focused":
+            assert zone.contains((final - b) / sigma), seed
+            retried += "retried" in row[C.REASON]
+    assert retried >= 1

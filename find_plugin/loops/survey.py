@@ -194,6 +194,12 @@ class _Place:
 
 
 #: the statuses a place verdict turns a focused (or unresolved pair) row into
+#: A focus that ended at a listed neighbour is retried from the own start moved this many
+#: lateral sigmas away from the neighbour's peak (the climb's basin boundary lies between the
+#: two emitters).
+RETRY_STEP_SIGMAS = 1.0
+
+
 _PLACE_STATUS = {"neighbour": Status.NEIGHBOUR, "moved off": Status.MOVED_OFF,
                  "ambiguous": Status.PAIR_UNRESOLVED}
 #: the outcomes whose final positions are peaks a later row may end on again
@@ -256,8 +262,12 @@ class _SurveyRun:
         res = self._focus(target, start)
         if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
             return False
-        t_end = self.now()
         place = self._judge(target, res, start)
+        if place.kind() == "neighbour":
+            res, place = self._retry_beside(target, res, place, start)
+            if res is None:
+                return False
+        t_end = self.now()
         record_search(self.searches, res.search, res.search_measurements, res.final_um,
                       target.position + start.correction_um, self.calibration.sigma_um,
                       self.o.search_radius)
@@ -334,6 +344,45 @@ class _SurveyRun:
             res.status = Status.PAIR_UNRESOLVED
             res.reason = f"same peak as {earlier}'s row: two listed emitters under one peak"
         return _Place(place, earlier)
+
+    def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
+                      start: _Start) -> tuple[EmitterResult | None, _Place]:
+        """Focus once more when the first focus climbed to a listed neighbour: from the own
+        start moved :data:`RETRY_STEP_SIGMAS` lateral sigmas away from the peak it ended on,
+        without a lost-start search. The retry's result when it ends at the own emitter (its
+        measurements include the first focus's), else the first's; (None, place) when stopped."""
+        begin = target.position + start.correction_um
+        away = self.calibration.to_normalised(begin - first.final_um)[:2]
+        norm = float(np.hypot(*away))
+        if not norm > 0:
+            return first, place
+        step = np.append(RETRY_STEP_SIGMAS * away / norm, 0.0)
+        quick = EmitterSettings(**{**self.settings.__dict__, "search": False})
+        try:
+            res = survey_emitter(self.transit, self.counter, self.calibration,
+                                 begin + self.calibration.to_um(step), quick,
+                                 self.o.should_stop, self.population,
+                                 close_pair=target.close_pair)
+        except HARDWARE_FAULTS:
+            raise
+        except Exception:  # noqa: BLE001 - a failed retry leaves the first verdict
+            log.exception("survey: emitter %s: the retry beside the neighbour failed",
+                          target.name)
+            halt_quietly(self.transit)
+            return first, place
+        if res is None:
+            return None, place
+        again = self._judge(target, res, start)
+        if res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS:
+            first.measurements += res.measurements
+            return first, place
+        res.measurements += first.measurements
+        res.search_measurements += first.search_measurements
+        res.reason = clean_text(f"retried {RETRY_STEP_SIGMAS:g} sigma away from the neighbour "
+                                f"{place.neighbour()} the first focus climbed to")
+        log.info("survey: %s: the first focus ended at the neighbour %s; the retry beside it "
+                 "is the own emitter", target.name, place.neighbour())
+        return res, again
 
     def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
                        listed_time_s: float | None) -> None:
