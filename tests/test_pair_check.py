@@ -13,12 +13,12 @@ import pytest
 
 from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
-    WidthPrior,
     check_points,
     fit_shape,
     members_check,
     ring_offsets,
 )
+from find_plugin.core.survey.widths import WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms
 TIGHT = WidthPrior(np.zeros(2), np.full(2, 0.03))

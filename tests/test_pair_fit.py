@@ -12,12 +12,11 @@ import pytest
 
 from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
-    WidthPopulation,
-    WidthPrior,
     fit_shape,
     member_design,
     ring_offsets,
 )
+from find_plugin.core.survey.widths import WidthPopulation, WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms
 

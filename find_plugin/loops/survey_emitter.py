@@ -34,7 +34,7 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.parameters import RunParameters
-from ..core.survey.pair_fit import WidthPopulation
+from ..core.survey.widths import WidthPopulation
 from . import columns as C
 from .focus import focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal

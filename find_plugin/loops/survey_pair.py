@@ -24,13 +24,13 @@ from ..core.survey.pair_fit import (
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
-    WidthPopulation,
     check_points,
     fit_shape,
     member_design,
     members_check,
     ring_offsets,
 )
+from ..core.survey.widths import WidthPopulation
 from .safety import SafeCounter, SafeStage
 
 #: Both members of a pair are recorded as focused only when each lies in the target zone of
