@@ -10,5 +10,6 @@
   own search outcomes and the list's density);
 - :mod:`.drift`: the drift tracker (a Kalman filter on the offsets between listed and focused
   positions, with the list's common offset);
-- :mod:`.pair_fit`: one emitter or two, the ring fit on the counts of a focused peak.
+- :mod:`.pair_fit`: one emitter or two, the ring fit on the counts of a focused peak, and the
+  members' check of a resolved pair; :mod:`.widths`: the lateral widths its prior learns.
 """
