@@ -5,24 +5,14 @@ import math
 import numpy as np
 import pytest
 from scipy import ndimage, stats
+from synthetic_maps import BG, SIG, render
 
 from find_plugin.core.survey.candidates import find_candidates
 from find_plugin.core.survey.matched_filter import compound_poisson_tail, matched_kernel
 from find_plugin.core.survey.scan import image_from_scan, scan_path
 
-SIG = np.array([0.12, 0.10])
-BG = 1100.0
 #: For tests that count candidates exactly: a noise detection anywhere is then a 1e-4 event.
 TIGHT = 1e-4
-
-
-def render(x, y, emitters, bg=BG):
-    """Rate map (counts/s): background plus Gaussian emitters (x, y, peak rate above bg)."""
-    xx, yy = np.meshgrid(x, y)
-    img = np.full(xx.shape, bg)
-    for ex, ey, a in emitters:
-        img += a * np.exp(-0.5 * (((xx - ex) / SIG[0]) ** 2 + ((yy - ey) / SIG[1]) ** 2))
-    return img
 
 
 def find_tight(img, x, y, dwell, **kwargs):

@@ -5,29 +5,19 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from synthetic_maps import BG, SIG, render
 
 from find_plugin.core.survey.candidates import _merge_close, find_candidates, tile_margin_px
 from find_plugin.core.survey.matched_filter import matched_kernel
 from find_plugin.core.survey.scan import scan_path
 from find_plugin.core.survey.tiles import plan_tiles
 
-SIG = np.array([0.12, 0.10])
-BG = 1100.0
 PIXEL = (0.3, 0.25)  # the survey's coarse pixels (µm): sigma ~0.4 pixel
 DWELL = 3e-3
 #: blocks of 80 x 80 pixels: with the 17-pixel margin of these pixels, cores of 46 x 46
 SEAM_TILE_PIXELS = 80 * 80
 #: the emitters :func:`seam_map` places on and across the seams
 SEAM_EMITTERS = 13
-
-
-def render(x, y, emitters, bg=BG):
-    """Rate map (counts/s): background plus Gaussian emitters (x, y, peak rate above bg)."""
-    xx, yy = np.meshgrid(x, y)
-    img = np.full(xx.shape, bg)
-    for ex, ey, a in emitters:
-        img += a * np.exp(-0.5 * (((xx - ex) / SIG[0]) ** 2 + ((yy - ey) / SIG[1]) ** 2))
-    return img
 
 
 def seam_map(seed):
