@@ -54,7 +54,7 @@ from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
 from .survey_listing import SurveyListing
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import Place, judge_place, record_search
+from .survey_place import Place, judge_place, pair_explains_neighbour, record_search
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -257,6 +257,9 @@ class _SurveyRun:
                             start.correction_um, start.start_sd_um, self.listing,
                             sigma_um=self.calibration.sigma_um, searched_radius=searched,
                             searches=self.searches)
+        if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
+                                                               start):
+            place = Place("own")  # the two listed names are the pair's two members
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
@@ -266,6 +269,22 @@ class _SurveyRun:
             res.status = Status.PAIR_UNRESOLVED
             res.reason = f"same peak as {earlier}'s row: two listed emitters under one peak"
         return _Place(place, earlier)
+
+    def _pair_explains(self, target: EmitterTarget, res: EmitterResult, neighbour: str,
+                       start: _Start) -> bool:
+        """Whether a resolved pair's members are the own start's and the listed ``neighbour``'s
+        emitters (:func:`~.survey_place.pair_explains_neighbour`)."""
+        if not resolved_pair(res):
+            return False
+        assert res.shape is not None and res.shape.members_um is not None
+        members, corr = res.shape.members_um, start.correction_um
+        reach = float(np.linalg.norm(members[0] - members[1])) + 4.0 * float(
+            np.max(np.maximum(start.start_sd_um, self.calibration.sigma_um)))
+        listed = [q for name, q in self.listing.near(res.final_um - corr, reach)
+                  if name == neighbour]
+        return bool(listed) and pair_explains_neighbour(
+            members, res.own_member, target.position + corr, listed[0] + corr,
+            start.start_sd_um, self.calibration.sigma_um)
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
@@ -324,15 +343,26 @@ class _SurveyRun:
 
     def _rows(self, target: EmitterTarget, res: EmitterResult, start: _Start, place: _Place,
               t_end: float) -> list[dict]:
-        """The emitter's row, and its resolved pair partner's when it has one."""
+        """The emitter's row, and its resolved pair partner's when it has one (not when the
+        partner lies on the peak of an earlier row, which names it already: the Pair column
+        then names that row)."""
         pair = resolved_pair(res)
-        partner = partner_name(target.name, self.listing) if pair else place.same_as
+        named = self._partner_peak(res, start.correction_um) if pair else ""
+        pair = pair and not named
+        partner = named or (partner_name(target.name, self.listing) if pair else place.same_as)
         row = make_row(target, res, time_s=t_end - self.t0, duration_s=t_end - start.time_s,
                    focused_at_s=res.focus_time_s - self.t0, drift_um=start.drift_um,
                    drift_sd_um=start.drift_sd_um, method=self.parameters.method,
                    neighbour=place.neighbour(), pair=partner,
                    offset_um=start.correction_um - start.drift_um)
         return [row] + ([partner_row(row, res, target.name, partner)] if pair else [])
+
+    def _partner_peak(self, res: EmitterResult, correction_um: np.ndarray) -> str:
+        """The earlier row whose peak a resolved pair's partner member lies on ("" if none):
+        that row is the partner, a second row would claim the same emitter twice."""
+        assert res.shape is not None and res.shape.members_um is not None
+        other = res.shape.members_um[1 - res.own_member]
+        return self.listing.peaks.same_peak(other, correction_um, self.calibration.sigma_um)
 
     def _record(self, target: EmitterTarget, res: EmitterResult, rows: list[dict],
                 correction_um: np.ndarray) -> None:

@@ -58,9 +58,12 @@ PAIR_DOF = 4
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
 
-#: The fitted centres stay within this normalised distance of the focus (the ring's reach): a
-#: "member" fitted beyond it is the tail of something else, not half of a blend.
-CENTRE_BOUND = 1.4
+#: The fitted centres stay within this normalised distance of the focus (per lateral axis): a
+#: pair up to 2 sigma apart makes one peak, which a focus climbs to near its brighter member,
+#: so the dimmer one lies up to about 2 sigma from the focus (the designed rounds probe out to
+#: 2.25, the members' check 1 sigma beyond each member); a "member" fitted farther is the tail
+#: of something else, not half of a blend.
+CENTRE_BOUND = 2.4
 #: The fitted depths stay within this normalised distance of the focal plane.
 DEPTH_BOUND = 1.0
 #: A member fitted within this normalised distance of a bound is held by it, not located.

@@ -1,0 +1,138 @@
+"""Close pairs 1-2 lateral sigmas apart in a survey: both members located and named, each by
+one row only (loops/survey_pair.py ``measure_shape`` on a simulated stage and counter, and
+loops/survey.py's rows on the simulator).
+
+A focus on a pair up to 2 sigma apart climbs to its one peak, near the brighter member: the
+dimmer one then lies up to about 2 sigma from the focus. The shape test must locate it there
+(not hold it at the edge of the ring's reach and give up on a blend), and a member an earlier
+row already named must not be claimed by a second row. Fixed seeds; the tolerances are
+binomial over the cases of each test.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.survey.widths import WidthPopulation
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
+from find_plugin.loops.survey import survey
+from find_plugin.loops.survey_pair import measure_shape
+from find_plugin.sim.scenarios import field_scenario
+
+SIGMA = np.array(PAPER_SIGMA_UM)  # µm
+CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+ZONE = TargetZone(0.1)
+
+
+class _Pair:
+    """A stage and counter over two Gaussian emitters ((3,) µm, counts/s) on the calibration's
+    background: Poisson counts at wherever the stage was last sent."""
+
+    def __init__(self, rng: np.random.Generator, emitters) -> None:
+        self.rng, self.emitters, self.at = rng, emitters, np.zeros(3)
+
+    def rate_cps(self, p) -> float:
+        return CAL.background_cps + sum(a * float(np.exp(-0.5 * np.sum(((p - q) / SIGMA) ** 2)))
+                                        for q, a in self.emitters)
+
+    def travel_to_um(self, goal, should_stop=None, settle_timeout_s=None) -> bool:
+        self.at = np.asarray(goal, dtype=float)
+        return True
+
+    def counts(self, dwell_s: float) -> int:
+        return int(self.rng.poisson(self.rate_cps(self.at) * dwell_s))
+
+    def achieved_dwell_s(self, dwell_s: float) -> float:
+        return dwell_s
+
+
+def _peak(scene: _Pair, start: np.ndarray) -> np.ndarray:
+    """The pair's one maximum (µm) from ``start``, by a fine hill climb (a confirmed focus)."""
+    p = start.copy()
+    for step in (0.2, 0.05, 0.01):
+        moved = True
+        while moved:
+            moved = False
+            for d in np.vstack([np.eye(3), -np.eye(3)]) * step * SIGMA:
+                if scene.rate_cps(p + d) > scene.rate_cps(p):
+                    p, moved = p + d, True
+    return p
+
+
+def _shape_case(seed: int, separation: float, ratio: float):
+    """The shape test on a pair ``separation`` sigmas apart, the brighter ``ratio`` times the
+    dimmer, focused at its peak: (the verdict, the members' true positions µm)."""
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    bright = np.array([50.0, 50.0, 50.0])
+    dim = bright + SIGMA * [separation * np.cos(angle), separation * np.sin(angle),
+                            rng.uniform(-0.25, 0.25)]
+    total = 250e3
+    scene = _Pair(rng, [(bright, total * ratio / (1 + ratio)), (dim, total / (1 + ratio))])
+    focus = _peak(scene, bright) + rng.normal(0.0, 0.05, 3) * SIGMA
+    widths = WidthPopulation()
+    for _ in range(5):  # the survey has judged singles of the calibration's widths
+        widths.add(np.zeros(2), np.full(2, 0.03))
+    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
+                            settle_timeout_s=1.0, should_stop=lambda: False)
+    return verdict, (bright, dim)
+
+
+def _members_right(verdict, truth) -> bool:
+    """Each fitted member in the target zone of a different true member."""
+    hits = [[bool(ZONE.contains((m - t) / SIGMA)) for t in truth] for m in verdict.members_um]
+    return (hits[0][0] and hits[1][1]) or (hits[0][1] and hits[1][0])
+
+
+def test_the_dimmer_member_2_sigma_from_the_focus_is_located():
+    """30 pairs 1.8-2 sigma apart, the brighter 3 times the dimmer (the focus ends near it, the
+    dimmer member ~2 sigma off): each must be located as a pair with both members in their
+    zones in >= 24 of 30 (measured 29; held at a 1.4-sigma bound: 6). A wrong location is a
+    false claim: at most 1 of 30."""
+    cases = [_shape_case(seed, 1.8 + 0.2 * seed / 30, 3.0) for seed in range(30)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    right = sum(_members_right(v, t) for v, t in located)
+    assert right >= 24, [v.kind for v, _ in cases]
+    assert len(located) - right <= 1
+
+
+def test_a_pair_1_sigma_apart_is_still_located():
+    """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located in >= 16."""
+    cases = [_shape_case(100 + seed, 1.2, 1.5) for seed in range(20)]
+    right = sum(v.kind == "pair" and _members_right(v, t) for v, t in cases)
+    assert right >= 16
+
+
+def _pair_survey(seed: int, order: tuple[int, int]):
+    """Survey a steady pair 1.9 sigma apart listed twice, once on each member (the candidates
+    a coarse map gives a pair that far apart), in ``order``: the rows and the true members."""
+    scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
+                              close_pair_fraction=1.0, close_pair_sigmas=(1.9, 1.9),
+                              drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
+                              peak_range_cps=(150e3, 200e3), snr_range=(400.0, 400.0))
+    pos = np.array([e.position_um for e in scenario.emitters])
+    targets = [EmitterTarget(f"C{k}", tuple(pos[k] + SIGMA * [0.2, -0.1, 0.1])) for k in order]
+    hw = open_hardware(scenario=scenario, seed=seed)
+    try:
+        out = survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
+            trace_periods=10, clock=hw.clock, follow_drift=False))
+    finally:
+        hw.close()
+    return out.rows, pos
+
+
+def test_two_listed_members_of_a_pair_are_each_claimed_by_one_row():
+    """Both members focused and named, and no member claimed by two focused rows, whichever
+    candidate comes first (two seeds, both orders)."""
+    for seed, order in ((1, (0, 1)), (2, (1, 0))):
+        rows, pos = _pair_survey(seed, order)
+        claims = [[k for k in range(2) if ZONE.contains((np.array(
+            [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]]) - pos[k]) / SIGMA)]
+            for r in rows if r[C.OUTCOME] == "focused"]
+        on = [k for c in claims for k in c]
+        assert sorted(on) == [0, 1], [(r[C.NAME], r[C.OUTCOME], r[C.PAIR]) for r in rows]
+        assert all(len(c) == 1 for c in claims)
