@@ -91,8 +91,8 @@ def _members_right(verdict, truth) -> bool:
 def test_the_dimmer_member_2_sigma_from_the_focus_is_located():
     """30 pairs 1.8-2 sigma apart, the brighter 3 times the dimmer (the focus ends near it, the
     dimmer member ~2 sigma off): each must be located as a pair with both members in their
-    zones in >= 24 of 30 (measured 29; held at a 1.4-sigma bound: 6). A wrong location is a
-    false claim: at most 1 of 30."""
+    zones in >= 24 of 30 (measured 30 of 30; with the fit's centres bounded at 1.4 sigma, 6:
+    the other 24 were blends). A wrong location is a false claim: at most 1 of 30."""
     cases = [_shape_case(seed, 1.8 + 0.2 * seed / 30, 3.0) for seed in range(30)]
     located = [(v, t) for v, t in cases if v.kind == "pair"]
     right = sum(_members_right(v, t) for v, t in located)
@@ -101,7 +101,8 @@ def test_the_dimmer_member_2_sigma_from_the_focus_is_located():
 
 
 def test_a_pair_1_sigma_apart_is_still_located():
-    """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located in >= 16."""
+    """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
+    members in their zones in >= 16 (measured 20)."""
     cases = [_shape_case(100 + seed, 1.2, 1.5) for seed in range(20)]
     right = sum(v.kind == "pair" and _members_right(v, t) for v, t in cases)
     assert right >= 16
