@@ -52,8 +52,11 @@ RESOLVED_EVIDENCE = 24.0
 QUIET_DISPERSION = 1.5
 #: The members' unknown depth offset from the blend's focus (normalised z sd, the prior of
 #: the fit, with the focus's own z error): a close pair's members lie within about
-#: +-sigma_z / 4 of their common focus.
-MEMBER_Z_SD = 0.15
+#: +-sigma_z / 2 of each other, and the focus ends near the brighter one, so the dimmer one
+#: may lie up to sigma_z / 2 from it (sd 0.3 covers that; at 0.15 the dimmer member's depth
+#: was pulled to the focus's and 2 of 281 simulated pairs 1-2 sigma apart were claimed with a
+#: member outside its zone, at 0.3 none of 284).
+MEMBER_Z_SD = 0.3
 #: Where the rounds after the ring first shows two emitters may probe (normalised): lateral
 #: offsets on a grid of this step within this radius of the focus, in the focal plane and one
 #: axial sigma above and below it (each inside the emitter's box).
