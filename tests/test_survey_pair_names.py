@@ -137,3 +137,16 @@ def test_two_listed_members_of_a_pair_are_each_claimed_by_one_row():
         on = [k for c in claims for k in c]
         assert sorted(on) == [0, 1], [(r[C.NAME], r[C.OUTCOME], r[C.PAIR]) for r in rows]
         assert all(len(c) == 1 for c in claims)
+
+
+def test_a_resolved_pair_is_counted_once_whichever_rows_name_it():
+    """bench survey's count: a pair's two rows naming each other, or one row naming an earlier
+    row on its partner's peak, is one resolved pair; an unresolved row's Pair is none."""
+    from find_plugin.bench.survey_pairs import resolved_pairs
+
+    def row(name, pair, outcome="focused"):
+        return {C.NAME: name, C.PAIR: pair, C.OUTCOME: outcome}
+
+    rows = [row("A", "A.b"), row("A.b", "A"), row("B", "-"), row("C", "B"),
+            row("D", "E", "pair (unresolved)")]
+    assert resolved_pairs(rows) == 2

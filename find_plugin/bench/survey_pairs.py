@@ -64,8 +64,7 @@ def run_pairs(seed: int, out_dir: Path, *, quick: bool = False, method: str = DE
                 "pairs": len(scenario.close_pairs), "candidates": len(found.targets),
                 **by_sep, **over_claim(rows, claimed, correct),
                 "pair rows": sum(r[C.OUTCOME] == "pair (unresolved)" for r in rows),
-                "resolved pairs": sum(1 for r in rows if r[C.PAIR] != "-"
-                                      and r[C.OUTCOME] == "focused") // 2,
+                "resolved pairs": resolved_pairs(rows),
                 "wall (s)": time.monotonic() - wall}
     finally:
         hw.close()
@@ -100,6 +99,13 @@ def rate(k: int, n: int) -> str:
         return "0/0"
     lo, hi = wilson(k, n)
     return f"{k}/{n} ({100 * lo:.0f}-{100 * hi:.0f} %)"
+
+
+def resolved_pairs(rows) -> int:
+    """The pairs a focused row names a partner of (its row, or an earlier row on the partner's
+    peak), each counted once."""
+    return len({frozenset((r[C.NAME], r[C.PAIR])) for r in rows
+                if r[C.OUTCOME] == "focused" and r[C.PAIR] != "-"})
 
 
 def _both_named(zones: list, a: int, b: int) -> bool:
