@@ -74,8 +74,9 @@ def _describe_survey(procedure: Procedure, row: dict | None) -> str | None:
 
 def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> int:
     """Run a headless survey; an existing survey CSV as ``--output`` is resumed (with the
-    numbered files earlier resumes of it wrote) into a new numbered file."""
-    from ..loops.emitters import read_emitter_list
+    numbered files earlier resumes of it wrote) into a new numbered file. The emitter list is
+    read once, into an on-disk listing: memory does not grow with its length."""
+    from ..loops.emitter_listing import emitter_listing
     import_experiment()
     from ..procedures.survey import SurveyProcedure
 
@@ -105,9 +106,12 @@ def run_survey_cli(args: argparse.Namespace, stream: TextIO | None = None) -> in
         kw["resume_from"] = str(output)
 
     def check() -> None:
+        """Read the list once, streaming, into its on-disk listing (kept for the procedure:
+        a pipe is read only here), each row checked against ``--travel``: before any output
+        file is made."""
         travel = travel_limits(args.travel) if args.travel is not None else None
         if args.emitters:
-            read_emitter_list(args.emitters, travel)
+            emitter_listing(args.emitters, travel)
 
     def on_start(procedure: Procedure, path: Path) -> None:
         if not procedure.resumed_files:

@@ -6,6 +6,12 @@ starting with ``#`` are skipped. Numbers are plain decimals (``12.5``, ``-3``, `
 at most 100 characters without commas, double quotes or control characters and do not start with
 ``#`` (they go unquoted into PyMeasure CSV rows). Every problem raises :class:`EmitterListError`
 naming the line number and the field.
+
+:class:`EmitterListReader` validates the rows as they are read, holding nothing per row; a
+survey streams them into its on-disk listing (:mod:`.emitter_listing`, which refuses a name
+listed twice), so its memory does not grow with the list's length. :func:`read_emitter_list`
+and :func:`parse_emitter_list` return the list as a Python list, for the short lists of
+scripts and windows.
 """
 
 from __future__ import annotations
@@ -13,7 +19,6 @@ from __future__ import annotations
 import csv
 import math
 import re
-import unicodedata
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +29,8 @@ _AXIS_FIELDS = {"x": ("x_um", "x"), "y": ("y_um", "y"), "z": ("z_um", "z")}
 _NAME_FIELD = "name"
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 MAX_NAME_LENGTH = 100
+#: the control characters (Unicode category Cc: U+0000-U+001F and U+007F-U+009F)
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
 
 
 class EmitterListError(ValueError):
@@ -115,7 +122,7 @@ def _name_problem(name: str) -> str | None:
         return f"name longer than {MAX_NAME_LENGTH} characters"
     if "," in name or '"' in name:
         return f"name {name!r} contains a comma or a double quote"
-    if any(unicodedata.category(c) == "Cc" for c in name):
+    if _CONTROL.search(name):
         return f"name {name!r} contains a control character"
     if name.startswith("#"):
         return f"name {name!r} starts with '#' (a comment in CSV files)"
@@ -213,45 +220,55 @@ def _column_index(label: str, header_line: int, header: list[str]) -> dict[str, 
 class _Rows:
     """Turns an emitter list's rows into targets: names valid, positions numbers inside the
     travel ``limits_um`` ((lower, upper) µm per axis, or None); ``earlier_line`` as in
-    :func:`iter_emitter_list`. Holds nothing per row."""
+    :class:`EmitterListReader`. Holds nothing per row."""
 
     def __init__(self, label: str, header: list[str], index: dict[str, int], limits_um,
                  earlier_line: Callable[[str], int | None] | None = None) -> None:
-        self.label, self.header, self.index = label, header, index
-        self.bounds = None if limits_um is None else travel_bounds(limits_um)
+        self.label, self.header, self.name_index = label, header, index[_NAME_FIELD]
+        self.bounds = bounds = None if limits_um is None else travel_bounds(limits_um)
+        #: per axis: its number, column, column label and travel (lower, upper) µm
+        self.axes = [(k, index[axis], header[index[axis]].strip(),
+                      (-math.inf, math.inf) if bounds is None
+                      else (float(bounds[0][k]), float(bounds[1][k])))
+                     for k, axis in enumerate("xyz")]
         self.earlier_line = earlier_line
 
-    def _cell(self, line: int, row: list[str], key: str) -> str:
-        i = self.index[key]
-        if i >= len(row) or not row[i].strip():
+    def _cell(self, line: int, row: list[str], i: int) -> str:
+        """The stripped cell ``i`` of ``row``; EmitterListError when it is empty."""
+        cell = row[i].strip() if i < len(row) else ""
+        if not cell:
             raise EmitterListError(self.label, line, self.header[i].strip(), "empty value")
-        return row[i].strip()
+        return cell
 
     def target(self, line: int, row: list[str]) -> EmitterTarget:
         """Return the target of ``row`` (CSV cells) on ``line``; EmitterListError if bad."""
-        name = self._cell(line, row, _NAME_FIELD)
+        name = self._cell(line, row, self.name_index)
         problem = _name_problem(name)
         if problem:
             raise EmitterListError(self.label, line, "name", problem)
         try:
-            x, y, z = (self._coordinate(line, row, k, axis) for k, axis in enumerate("xyz"))
+            position = tuple([self._coordinate(line, row, *axis) for axis in self.axes])
         except EmitterListError:
             first = self.earlier_line(name) if self.earlier_line is not None else None
             if first is not None:  # the name is the row's first problem
                 raise EmitterListError(self.label, line, "name",
                                        duplicate_problem(name, first)) from None
             raise
-        return EmitterTarget(name, (x, y, z), line)
+        return EmitterTarget(name, position, line)
 
-    def _coordinate(self, line: int, row: list[str], k: int, axis: str) -> float:
-        field_label = self.header[self.index[axis]].strip()
-        value = _number(self._cell(line, row, axis)[:100])
+    def _coordinate(self, line: int, row: list[str], k: int, i: int, field_label: str,
+                    travel: tuple[float, float]) -> float:
+        """Coordinate ``k`` (µm) from cell ``i``: a finite number inside ``travel``."""
+        raw = self._cell(line, row, i)[:100]
+        value = float(raw) if _NUMBER.fullmatch(raw) else math.nan
+        if travel[0] <= value <= travel[1]:  # the common case: a number inside the travel
+            return value
+        value = _number(raw)
         if isinstance(value, str):
             raise EmitterListError(self.label, line, field_label, value)
-        problem = None if self.bounds is None else travel_problem(value, k, *self.bounds)
-        if problem:
-            raise EmitterListError(self.label, line, field_label, problem)
-        return value
+        assert self.bounds is not None  # a finite number outside a travel
+        raise EmitterListError(self.label, line, field_label,
+                               travel_problem(value, k, *self.bounds))
 
 
 def write_emitter_list(path: str | Path, targets: list[EmitterTarget]) -> Path:

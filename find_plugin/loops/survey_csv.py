@@ -9,7 +9,7 @@ same columns through PyMeasure's Results. :func:`read_survey_rows` (also importa
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -102,24 +102,35 @@ def read_survey_rows(path: str | Path) -> list[dict]:
     file (no ``Focused at (s)`` column), "Focus time (s)" was the moment focused: it is read as
     ``Focused at (s)`` (and the duration, not recorded then, is absent).
     """
-    lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines(keepends=True)
-    data = [ln for ln in lines if not ln.startswith("#")]
-    if not data:
-        return []
-    header = data[0].rstrip("\r\n").split(",")
-    if C.NAME not in header:
-        raise ValueError(f"{path}: not a survey CSV (no {C.NAME!r} column in {header!r})")
-    legacy = C.legacy_focus_time(header)
-    rows = []
-    for ln in data[1:]:
-        cells = ln.rstrip("\r\n").split(",")
-        if not ln.endswith("\n") or len(cells) != len(header):
-            continue  # a partial last line, or a line of another layout
-        row: dict = dict(zip(header, cells, strict=True))
-        if legacy:
-            row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
-        rows.append(_typed(row))
-    return rows
+    return list(iter_survey_rows(path))
+
+
+def iter_survey_rows(path: str | Path) -> Iterator[dict]:
+    """Yield the rows :func:`read_survey_rows` returns, reading the file line by line (a
+    ValueError for a file that is not a survey CSV when its column line is read)."""
+    with open(path, encoding="utf-8", errors="replace") as fh:  # line ends as read_text's
+        data = (ln for ln in _lines(fh) if not ln.startswith("#"))
+        first = next(data, None)
+        if first is None:
+            return
+        header = first.rstrip("\r\n").split(",")
+        if C.NAME not in header:
+            raise ValueError(f"{path}: not a survey CSV (no {C.NAME!r} column in {header!r})")
+        legacy = C.legacy_focus_time(header)
+        for ln in data:
+            cells = ln.rstrip("\r\n").split(",")
+            if not ln.endswith("\n") or len(cells) != len(header):
+                continue  # a partial last line, or a line of another layout
+            row: dict = dict(zip(header, cells, strict=True))
+            if legacy:
+                row[C.FOCUSED_AT] = row.pop(C.LEGACY_FOCUS_TIME)
+            yield _typed(row)
+
+
+def _lines(fh) -> Iterator[str]:
+    """Yield the lines of ``fh`` split as str.splitlines(keepends=True) splits them."""
+    for chunk in fh:
+        yield from chunk.splitlines(keepends=True)
 
 
 def _typed(row: dict) -> dict:

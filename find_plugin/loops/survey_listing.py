@@ -236,9 +236,10 @@ class SurveyListing:
                 (last, BATCH)).fetchall()
             if not page:
                 return
+            last = page[-1][0]
             for row in page:
                 yield _target(row[1:])
-            last = page[-1][0]
+            page = row = None  # not held while the next page is read: one page at a time
 
     def first_outside(self, lower, upper) -> EmitterTarget | None:
         """Return the first listed target (in listed order) outside the box ``lower`` to
@@ -303,9 +304,10 @@ class SurveyListing:
                                     "limit ?", (last, BATCH)).fetchall()
             if not page:
                 return
+            last = page[-1][0]
             for _, row in page:
                 yield json.loads(row)
-            last = page[-1][0]
+            page = row = None  # not held while the next page is read
 
     @property
     def n_resumed(self) -> int:

@@ -15,14 +15,21 @@ next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names a
 this run's CSV and those emitters are skipped, so the new file holds exactly one row per
 emitter. Every listed position is checked against the opened stage's travel in ``prepare()``,
 before the CSV is made.
+
+Memory: the list is read once, streaming, into an on-disk
+:class:`~find_plugin.loops.survey_listing.SurveyListing`
+(:func:`~find_plugin.loops.emitter_listing.emitter_listing`, which keeps it for the later reads
+of the same file: a pipe works), and so are the rows a resume copies; the procedure holds
+nothing per listed target or resumed row in memory (:attr:`SurveyProcedure.targets` and
+:attr:`SurveyProcedure.previous_rows` read them back from the listing).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import re
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 from pymeasure.experiment import (
@@ -39,7 +46,8 @@ from ..core.survey.scan import scan_cost
 from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
 from ..loops.discover import discover
-from ..loops.emitters import EmitterTarget, parse_emitter_list, read_emitter_list
+from ..loops.emitter_listing import emitter_listing, text_listing
+from ..loops.emitters import EmitterTarget
 from ..loops.options import (
     DEFAULT_DWELL_S,
     DEFAULT_PIXEL_UM,
@@ -48,51 +56,16 @@ from ..loops.options import (
     SurveyOptions,
     check_region,
 )
-from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, read_survey_rows, survey
+from ..loops.survey import HARDWARE_FAULTS, SURVEY_KNOWLEDGE, survey
+from ..loops.survey_csv import iter_survey_rows
+from ..loops.survey_listing import SurveyListing
 from .base import SCENARIOS, FindProcedure
 from .resume_check import ResumeMismatch, check_resumable
+from .survey_resume import iter_resume_rows, resume_family
+from .survey_resume import read_resume_rows as read_resume_rows  # importable from here
 from .validation import AutoFloatParameter, AutoIntegerParameter, ParameterError
 
 log = logging.getLogger(__name__)
-
-
-def resume_family(path: str | Path) -> list[Path]:
-    """Return ``path`` and its numbered siblings ``<stem>_<n><suffix>`` (the files earlier
-    resumes of the same output wrote), in order of ``n``."""
-    path = Path(path)
-    pattern = re.compile(re.escape(path.stem) + r"_(\d+)" + re.escape(path.suffix))
-    try:
-        entries = list(path.parent.iterdir())
-    except OSError:
-        entries = []
-    numbered = sorted((int(m.group(1)), p) for p in entries
-                      if (m := pattern.fullmatch(p.name)) and p.is_file())
-    return [path] + [p for _, p in numbered]
-
-
-def read_resume_rows(paths: list[Path]) -> list[dict]:
-    """Return the complete survey rows of ``paths``, one per emitter name (the first seen).
-
-    The first path must be a survey CSV (ValueError otherwise); a sibling that is not one is
-    skipped with a warning. So a survey killed twice and rerun on the same output continues
-    from all the work done, whichever file holds it.
-    """
-    rows: list[dict] = []
-    seen: set[str] = set()
-    for k, path in enumerate(paths):
-        try:
-            found = read_survey_rows(path)
-        except (OSError, ValueError, UnicodeError) as exc:
-            if k == 0:
-                raise ParameterError("resume_from", "Resume from", str(path),
-                                     f"a survey CSV ({exc})") from None
-            log.warning("not resuming from %s: %s", path, exc)
-            continue
-        for row in found:
-            if row[C.NAME] not in seen:
-                seen.add(row[C.NAME])
-                rows.append(row)
-    return rows
 
 
 #: the default limit of a region scan's estimated time (h)
@@ -182,14 +155,15 @@ class SurveyProcedure(FindProcedure):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.targets: list[EmitterTarget] = []
-        self.previous_rows: list[dict] = []
+        #: the listed targets on disk (prepare(); after a region's scan, execute()), with the
+        #: rows a resume copies: nothing per listed target or resumed row in memory
+        self.listing: SurveyListing | None = None
+        self._own_listing: SurveyListing | None = None  # made here: closed at shutdown
         self.generated_list: Path | None = None
         self.resumed_files: list[Path] = []
         self._generated_text: str | None = None
         self.summary_text = "survey not run"
         self.region_um: tuple[float, float, float, float] | None = None
-        self.listed_times_s: dict[str, float] | None = None
         self.map_path: Path | None = None
         self.candidates_path: Path | None = None
         self.discovery = None
@@ -207,9 +181,7 @@ class SurveyProcedure(FindProcedure):
             self.region_um = region
             self._check_scan_cost()
         elif listed:
-            parse_check = read_emitter_list(listed)  # EmitterListError: line and field
-            if not parse_check:  # pragma: no cover - read_emitter_list refuses empty lists
-                raise ParameterError("emitter_file", "Emitter list", listed, "a non-empty list")
+            emitter_listing(listed)  # read once (EmitterListError: line and field), kept
         elif str(self.stage_address).strip().lower() != "simulated":
             raise ParameterError("emitter_file", "Emitter list", listed,
                                  "an emitter list CSV or a region (required on real hardware)")
@@ -220,15 +192,30 @@ class SurveyProcedure(FindProcedure):
                 raise ParameterError("resume_from", "Resume from", previous,
                                      "an existing survey CSV (no such file)")
             try:
-                read_survey_rows(path)
+                next(iter_survey_rows(path), None)  # its column line
             except (ValueError, UnicodeError) as exc:
                 raise ParameterError("resume_from", "Resume from", previous,
                                      f"a survey CSV ({exc})") from None
 
+    @property
+    def targets(self) -> Iterator[EmitterTarget]:
+        """Get the listed targets in their order, read from the listing (none without one)."""
+        return self.listing.targets() if self._has_listing() else iter(())
+
+    @property
+    def previous_rows(self) -> Iterator[dict]:
+        """Get the rows a resume copies (one per listed name), read from the listing."""
+        return self.listing.resumed_rows() if self._has_listing() else iter(())
+
+    def _has_listing(self) -> bool:
+        """Return whether the listing is there to read (made, and not removed at shutdown)."""
+        return self.listing is not None and not self.listing.closed
+
     def _prepare_more(self) -> None:
-        """Read the rows to resume (the named CSV and its numbered siblings) and the emitter
-        list (or the simulated field's), every position checked against the opened stage's
-        travel: EmitterListError naming the line and field, before any file is made."""
+        """Read the emitter list (or the simulated field's) into the listing, every position
+        checked against the opened stage's travel (EmitterListError naming the line and field),
+        and the rows to resume (the named CSV and its numbered siblings) into it, before any
+        file is made."""
         assert self.hardware is not None
         previous = str(self.resume_from).strip()
         self.resumed_files = resume_family(previous) if previous else []
@@ -240,39 +227,57 @@ class SurveyProcedure(FindProcedure):
                                      f"a CSV of this same survey, but {exc.why}; resume with "
                                      "the options it was run with, or write to another "
                                      "output") from None
-        self.previous_rows = read_resume_rows(self.resumed_files)
+        self.listing = self._read_listing()
+        if self.listing is None:  # found by the coarse scan in execute(), after the header
+            self.emitters_total, self.emitters_done_before = "those the coarse scan finds", 0
+            return
+        self.listing.clear_survey()  # a list read before serves this run afresh
+        self.listing.keep_resumed(iter_resume_rows(self.resumed_files))
+        self.emitters_total = len(self.listing)
+        self.emitters_done_before = self.listing.n_resumed
+
+    def _read_listing(self) -> SurveyListing | None:
+        """Return the listing of the emitter list, of an earlier run's candidates (a resumed
+        region survey), of the simulated field, or None (a region to scan first)."""
+        assert self.hardware is not None
         listed = str(self.emitter_file).strip()
         if self.region_um is not None:
             self._check_region()
-            earlier = self._earlier_candidates()
-            if earlier is not None:  # a resumed region survey: the earlier run's candidates
-                self.targets = read_emitter_list(earlier, self.travel_um)
-                self.emitter_list_used = str(earlier)
-                self.candidates_path = earlier
-                earlier_map = earlier.with_name(earlier.name.replace("_candidates.csv",
-                                                                     "_map.npz"))
-                self.map_path = earlier_map if earlier_map.is_file() else None
-            else:
-                self.targets = []  # found by the coarse scan in execute(), after the header
-                self.emitter_list_used = "the coarse scan's candidates (<stem>_candidates.csv)"
-                self.coarse_scan = ("runs after this header (its summary is in the log); "
-                                    "the background it measures on the map "
-                                    "replaces Background used")
-        elif listed:
-            self.targets = read_emitter_list(listed, self.travel_um)
+            return self._earlier_candidates_listing()
+        if listed:
+            listing = emitter_listing(listed, self.travel_um)
             self.emitter_list_used = listed
-        else:
-            if self.hardware.microscope is None:
-                raise ParameterError("emitter_file", "Emitter list", listed,
-                                     "an emitter list CSV (required on real hardware)")
-            self._generated_text = self.hardware.microscope.scenario.emitter_list_csv()
-            self.targets = parse_emitter_list(self._generated_text, self.travel_um,
-                                              "<simulated field>")
-        names = {t.name for t in self.targets}
-        self.previous_rows = [r for r in self.previous_rows if r[C.NAME] in names]
-        self.emitters_total = (len(self.targets) if self.targets or self.region_um is None
-                               else "those the coarse scan finds")
-        self.emitters_done_before = len(self.previous_rows)
+            return listing
+        if self.hardware.microscope is None:
+            raise ParameterError("emitter_file", "Emitter list", listed,
+                                 "an emitter list CSV (required on real hardware)")
+        self._generated_text = self.hardware.microscope.scenario.emitter_list_csv()
+        return self._own(text_listing(self._generated_text, self.travel_um,
+                                      "<simulated field>"))
+
+    def _earlier_candidates_listing(self) -> SurveyListing | None:
+        """Return the listing of the candidates an earlier run of this (resumed) region survey
+        wrote, with its map; None when there are none (the region is scanned)."""
+        earlier = self._earlier_candidates()
+        if earlier is None:
+            self.emitter_list_used = "the coarse scan's candidates (<stem>_candidates.csv)"
+            self.coarse_scan = ("runs after this header (its summary is in the log); "
+                                "the background it measures on the map "
+                                "replaces Background used")
+            return None
+        listing = emitter_listing(earlier, self.travel_um)
+        self.emitter_list_used = str(earlier)
+        self.candidates_path = earlier
+        earlier_map = earlier.with_name(earlier.name.replace("_candidates.csv", "_map.npz"))
+        self.map_path = earlier_map if earlier_map.is_file() else None
+        return listing
+
+    def _own(self, listing: SurveyListing) -> SurveyListing:
+        """Keep ``listing`` as one this procedure made (closed at shutdown); return it."""
+        if self._own_listing is not None:
+            self._own_listing.close()
+        self._own_listing = listing
+        return listing
 
     def calibration_sources(self) -> tuple[Calibration, dict[str, str]]:
         """Return the calibration (FindProcedure.calibration_sources), with the background
@@ -371,8 +376,10 @@ class SurveyProcedure(FindProcedure):
         log.info("SurveyProcedure: %s", found.summary())
         if found.stopped:
             return False
-        self.targets = list(found.targets)
-        self.listed_times_s = dict(found.listed_times_s)
+        times = found.listed_times_s
+        self.listing = self._own(SurveyListing(
+            (dataclasses.replace(t, listed_time_s=times.get(t.name)) for t in found.targets),
+            unique_names=True))
         if found.discovery is not None and found.discovery.background_estimated:
             # the background measured on the map replaces the assumed one for the focusing
             assumed = self.calibration().background_cps
@@ -380,7 +387,7 @@ class SurveyProcedure(FindProcedure):
             self._run_parameters = None
             log.info("SurveyProcedure: background %.4g cps measured on the coarse map (was "
                      "%.4g cps)", self.measured_background_cps, assumed)
-        self.emitters_total = len(self.targets)
+        self.emitters_total = len(self.listing)
         self.emitter_list_used = str(self.candidates_path)
         return True
 
@@ -409,18 +416,16 @@ class SurveyProcedure(FindProcedure):
     def execute(self) -> None:
         """Copy the resumed rows, then run survey.survey() on the remaining emitters."""
         assert self.hardware is not None
-        if self.region_um is not None and not self.targets:
+        if self.region_um is not None and self.listing is None:
             if not self._discover():
                 self.summary_text = f"survey stopped during the coarse scan ({self.coarse_scan})"
                 self._safe_um = self.hardware.stage.target_um()
                 return
-        total = max(len(self.targets), 1)
+        listing = self.listing
+        assert listing is not None
+        total = max(len(listing), 1)
         done = 0
-        seen: set[str] = set()
-        for row in self.previous_rows:
-            if row[C.NAME] in seen:
-                continue
-            seen.add(row[C.NAME])
+        for row in listing.resumed_rows():  # one per name; their names are marked surveyed
             self.emit("results", row)
             done += 1
         self.emit("progress", 100.0 * done / total)
@@ -433,24 +438,10 @@ class SurveyProcedure(FindProcedure):
 
         try:
             outcome = survey(self.hardware.stage, self.hardware.counter, self.calibration(),
-                             self.targets, self.run_parameters(), SurveyOptions(
-                                 max_iterations=int(self.max_iterations),
-                                 bounding_box_um=float(self.box_half_size),
-                                 transit_step_um=float(self.transit_step),
-                                 max_rate_cps=float(self.max_rate),
-                                 trace_periods=int(self.trace_periods), done_names=seen,
-                                 follow_drift=bool(self.follow_drift),
-                                 listed_times_s=self.listed_times_s,
-                                 reference_interval_s=(float(self.reference_interval)
-                                                       if self.reference_interval > 0 else None),
-                                 search=bool(self.search),
-                                 search_budget=(int(self.search_budget)
-                                                if self.search_budget > 0 else None),
-                                 should_stop=self.should_stop, on_row=on_emitter,
-                                 keep_rows=False, clock=self.clock()))
+                             listing, self.run_parameters(), self._options(on_emitter))
         except HARDWARE_FAULTS:
             self.summary_text = (f"survey stopped by a hardware fault: {done} of "
-                                 f"{len(self.targets)} emitters done")
+                                 f"{len(listing)} emitters done")
             raise
         self.outcome = outcome
         self.summary_text = outcome.summary()
@@ -458,3 +449,24 @@ class SurveyProcedure(FindProcedure):
         self._safe_um = self.hardware.stage.target_um()
         self._completed = True
         log.info("SurveyProcedure: %s", self.summary_text)
+
+    def _options(self, on_row) -> SurveyOptions:
+        """The survey's options from the parameters (rows to ``on_row``, not kept)."""
+        return SurveyOptions(
+            max_iterations=int(self.max_iterations), bounding_box_um=float(self.box_half_size),
+            transit_step_um=float(self.transit_step), max_rate_cps=float(self.max_rate),
+            trace_periods=int(self.trace_periods), follow_drift=bool(self.follow_drift),
+            reference_interval_s=(float(self.reference_interval)
+                                  if self.reference_interval > 0 else None),
+            search=bool(self.search),
+            search_budget=int(self.search_budget) if self.search_budget > 0 else None,
+            should_stop=self.should_stop, on_row=on_row, keep_rows=False, clock=self.clock())
+
+    def shutdown(self) -> None:
+        """Halt, go back unless completed and close the hardware (FindProcedure.shutdown);
+        remove the listing this procedure made (a list file's stays for its later reads)."""
+        try:
+            super().shutdown()
+        finally:
+            if self._own_listing is not None:
+                self._own_listing.close()
