@@ -51,7 +51,8 @@ def wilson(k: int, n: int) -> tuple[float, float]:
     p = k / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+    # clipped to [0, 1]: at k = 0 or n the rounding would leave -1e-17 ("-0 %" in a table)
+    return max(centre - half, 0.0), min(centre + half, 1.0)
 
 
 def metrics(trace: MethodTrace, dwell_s: float, settle_s: float = SETTLE_S,
