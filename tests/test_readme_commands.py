@@ -280,8 +280,10 @@ def _flags(parser) -> set[str]:
 
 
 def test_every_flag_the_readme_names_exists():
+    """Every ``--flag`` of the README is find-plugin's (the test line's pytest flags aside)."""
     known = set().union(*(_flags(p) for p in PARSERS.values()))
-    named = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", README))
+    text = "\n".join(line for line in README.splitlines() if "python3 -m pytest" not in line)
+    named = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", text))
     assert named - known == set()
 
 
