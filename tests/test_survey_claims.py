@@ -175,12 +175,24 @@ def test_every_search_is_recorded_from_its_row():
     assert ledger.reaches == pytest.approx([5.9, 3.0, 6.0])
 
 
-def test_a_focus_that_climbed_to_a_neighbour_is_retried_beside_it():
+def test_only_a_neighbour_beyond_doubt_is_decisive():
+    """A focus that ended at a neighbour far from its own start is the neighbour's beyond
+    doubt (the survey retries it beside the neighbour); one merely nearer the neighbour than
+    its start is not (a retry would leave an own emitter it may have found)."""
+    far = judge(EMITTER, EMITTER + SIGMA * [3.5, 0.0, 0.0],
+                [("B", EMITTER + SIGMA * [0.1, 0.0, 0.0])])
+    near = judge(EMITTER, EMITTER + SIGMA * [1.2, 0.0, 0.0],
+                 [("B", EMITTER + SIGMA * [0.1, 0.0, 0.0])])
+    assert far.kind == near.kind == "neighbour"
+    assert far.decisive_neighbour and far.margin_chi2 > 7.8
+    assert not near.decisive_neighbour and near.margin_chi2 < 7.8
+
+
+def test_a_focus_that_climbed_to_a_neighbour_never_claims_it():
     """Two emitters 4 sigma apart; B listed 0.6 of the way towards A, so that its focus climbs
-    to A (a neighbour verdict); the retry from B's start moved 1 sigma away from A's peak ends
-    on B: B's row is focused in B's zone, and says it was retried. Seeds 1 and 5 (the first
-    focus climbs to A in both); B's row is never focused on A."""
-    zone, retried = TargetZone(0.1), 0
+    to A (seeds 1 and 5): B's row is never focused on A (focused only in B's own zone, after a
+    retry beside A or not)."""
+    zone = TargetZone(0.1)
     for seed in (1, 5):
         scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
                                   close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
@@ -200,5 +212,3 @@ def test_a_focus_that_climbed_to_a_neighbour_is_retried_beside_it():
         final = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
         if row[C.OUTCOME] == "focused":
             assert zone.contains((final - b) / sigma), seed
-            retried += "retried" in row[C.REASON]
-    assert retried >= 1

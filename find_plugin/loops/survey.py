@@ -115,13 +115,12 @@ class _Place:
         return self.place.neighbour if self.kind() == "neighbour" else ""
 
 
-#: the statuses a place verdict turns a focused (or unresolved pair) row into
-#: A focus that ended at a listed neighbour is retried from the own start moved this many
-#: lateral sigmas away from the neighbour's peak (the climb's basin boundary lies between the
-#: two emitters).
+#: A focus that ended at a listed neighbour beyond doubt is retried from the own start moved
+#: this many lateral sigmas away from the neighbour's peak (the climb's basin boundary lies
+#: between the two emitters).
 RETRY_STEP_SIGMAS = 1.0
 
-
+#: the statuses a place verdict turns a focused (or unresolved pair) row into
 _PLACE_STATUS = {"neighbour": Status.NEIGHBOUR, "moved off": Status.MOVED_OFF,
                  "ambiguous": Status.PAIR_UNRESOLVED}
 #: the outcomes whose final positions are peaks a later row may end on again
@@ -185,7 +184,7 @@ class _SurveyRun:
         if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
             return False
         place = self._judge(target, res, start)
-        if place.kind() == "neighbour":
+        if place.place is not None and place.place.decisive_neighbour:
             res, place = self._retry_beside(target, res, place, start)
             if res is None:
                 return False
@@ -288,7 +287,8 @@ class _SurveyRun:
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
-        """Focus once more when the first focus climbed to a listed neighbour: from the own
+        """Focus once more when the first focus climbed to a listed neighbour beyond doubt
+        (:attr:`~.survey_place.Place.decisive_neighbour`): from the own
         start moved :data:`RETRY_STEP_SIGMAS` lateral sigmas away from the peak it ended on,
         without a lost-start search. The retry's result when it ends at the own emitter (its
         measurements include the first focus's), else the first's; (None, place) when stopped."""

@@ -60,11 +60,20 @@ SAME_PEAK = 0.9
 @dataclass(frozen=True)
 class Place:
     """The verdict: ``kind`` "own", "neighbour" (``neighbour``: its name), "ambiguous" (as near
-    the listed ``neighbour``) or "moved off"; ``reason`` for people."""
+    the listed ``neighbour``) or "moved off"; ``reason`` for people; ``margin_chi2``: for a
+    neighbour, how much nearer it is than the own start (chi-square in start errors; above
+    :data:`AMBIGUOUS_CHI2` the focus is the neighbour's with a likelihood ratio > 49)."""
 
     kind: str
     neighbour: str = ""
     reason: str = ""
+    margin_chi2: float = math.inf
+
+    @property
+    def decisive_neighbour(self) -> bool:
+        """Whether the focus ended at the listed neighbour beyond doubt (likelihood ratio > 49
+        against the own start), not merely nearer it."""
+        return self.kind == "neighbour" and self.margin_chi2 > AMBIGUOUS_CHI2
 
 
 class ListedPositions:
@@ -127,7 +136,7 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
         if best is not None and best[1] < own:
             return Place("neighbour", best[0],
                          f"ended nearer {best[0]}'s listed position ({math.sqrt(best[1]):.2g} "
-                         f"start errors) than its own ({math.sqrt(own):.2g})")
+                         f"start errors) than its own ({math.sqrt(own):.2g})", own - best[1])
         if best is not None:
             return Place("ambiguous", best[0],
                          f"ended almost as near {best[0]}'s listed position "
