@@ -151,21 +151,43 @@ _RUNNING = r"""
 import json, logging, sys
 logging.basicConfig(level=logging.INFO)
 from pymeasure.display.Qt import QtWidgets
-from find_plugin.gui.windows import TrackWindow, _exec_until_signal
+from find_plugin.gui.windows import TrackWindow, _SignalsClose
 from find_plugin.procedures.track import TrackProcedure
 
-app = QtWidgets.QApplication(sys.argv[:1])
-window = TrackWindow(None, directory=sys.argv[3], enable_file_input=False)
-window.show()
-procedure = TrackProcedure()
-procedure.set_parameters({"stage_address": sys.argv[1], "counter_address": sys.argv[2],
-                          "duration": 100000.0, "seed": 1})
-experiment = window.queue(procedure=procedure)
-code = _exec_until_signal(app)
+with _SignalsClose() as signals:
+    app = QtWidgets.QApplication(sys.argv[:1])
+    window = TrackWindow(None, directory=sys.argv[3], enable_file_input=False)
+    window.show()
+    procedure = TrackProcedure()
+    procedure.set_parameters({"stage_address": sys.argv[1], "counter_address": sys.argv[2],
+                              "duration": 100000.0, "seed": 1})
+    experiment = window.queue(procedure=procedure)
+    code = signals.exec(app)
 print(json.dumps({"code": code, "status": int(experiment.procedure.status),
                   "csv": experiment.data_filename}), flush=True)
 sys.exit(code)
 """
+
+
+#: A SIGTERM that comes while the window is being made (before the event loop runs).
+_EARLY = r"""
+import os, signal, sys
+from pymeasure.display.Qt import QtWidgets
+from find_plugin.gui.windows import FocusWindow, _SignalsClose
+
+with _SignalsClose() as signals:
+    app = QtWidgets.QApplication(sys.argv[:1])
+    os.kill(os.getpid(), signal.SIGTERM)
+    window = FocusWindow()
+    window.show()
+    sys.exit(signals.exec(app))
+"""
+
+
+def test_a_stop_signal_while_the_window_is_made_is_not_lost():
+    proc = subprocess.run([sys.executable, "-c", _EARLY], env=_env(), capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 130, proc.stderr[-2000:]
 
 
 def test_ctrl_c_aborts_the_running_procedure_keeping_its_rows(tmp_path):

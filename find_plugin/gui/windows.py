@@ -456,42 +456,69 @@ WINDOWS: dict[str, type[FindWindow]] = {
 def main(kind: str = "focus", argv: Sequence[str] | None = None) -> int:
     """Open the window of ``kind`` ("focus", "track" or "survey") and run the Qt application.
 
-    Returns the application's exit code.
+    Returns the application's exit code; Ctrl-C, SIGTERM and SIGHUP close the application
+    cleanly (exit code 130, the command line's "interrupted") instead of raising inside a Qt
+    callback, also when they come while the window is still being made.
     """
     if kind not in WINDOWS:
         raise ValueError(f"kind must be one of {sorted(WINDOWS)}, got {kind!r}")
-    app = QtWidgets.QApplication.instance()
-    if app is None:
-        app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
-    window = WINDOWS[kind]()
-    window.show()
-    return _exec_until_signal(app)
+    with _SignalsClose() as signals:
+        app = QtWidgets.QApplication.instance()
+        if app is None:
+            app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
+        window = WINDOWS[kind]()
+        window.show()
+        return signals.exec(app)
 
 
-def _exec_until_signal(app) -> int:
-    """Run the Qt event loop; Ctrl-C, SIGTERM and SIGHUP close the application cleanly (exit
-    code 130, the command line's "interrupted") instead of raising inside a Qt callback.
+class _SignalsClose:
+    """While active, SIGINT, SIGTERM and SIGHUP (main thread only) are recorded and close the
+    application: at once when its event loop runs, else when it starts (a signal that came
+    while the window was being made is not lost).
 
-    Python sees a signal only when it runs, so a timer hands it control every 200 ms."""
-    import signal
-    import threading
+    Python sees a signal only when it runs, so a timer hands it control every 200 ms; the
+    timer also closes the application for a signal that came before its loop ran."""
 
-    def stop(signum, frame) -> None:
-        log.info("signal %s: closing the window", signum)
-        app.closeAllWindows()  # each FindWindow aborts its run and waits for it
-        app.exit(130)
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self._saved: dict = {}
 
-    saved = {}
-    if threading.current_thread() is threading.main_thread():
-        for name in ("SIGINT", "SIGTERM", "SIGHUP"):
-            if hasattr(signal, name):
-                saved[name] = signal.signal(getattr(signal, name), stop)
-    timer = QtCore.QTimer()
-    timer.timeout.connect(lambda: None)
-    timer.start(200)
-    try:
-        return int(app.exec())
-    finally:
-        timer.stop()
-        for name, handler in saved.items():
+    def __enter__(self) -> _SignalsClose:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+                if hasattr(signal, name):
+                    self._saved[name] = signal.signal(getattr(signal, name), self._stop)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for name, handler in self._saved.items():
             signal.signal(getattr(signal, name), handler)
+
+    def _stop(self, signum, frame) -> None:
+        self.received.append(int(signum))
+        self._close(QtWidgets.QApplication.instance())
+
+    def _close(self, app) -> None:
+        if app is not None and self.received:
+            log.info("signal %s: closing the window", self.received[0])
+            app.closeAllWindows()  # each FindWindow aborts its run and waits for it
+            app.exit(130)
+
+    def exec(self, app) -> int:
+        """Run ``app``'s event loop until it ends or a signal closes it; its exit code."""
+        if self.received:  # came while the window was being made
+            self._close(app)
+            return 130
+        timer = QtCore.QTimer()
+        timer.timeout.connect(lambda: self._close(app))
+        timer.start(200)
+        try:
+            code = int(app.exec())
+        finally:
+            timer.stop()
+        return 130 if self.received else code
