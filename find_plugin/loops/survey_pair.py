@@ -41,10 +41,11 @@ MEMBER_PROBABILITY = 0.98
 CHECK_ROUNDS = 2
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
-#: Rounds at most once the ring shows two emitters: measured on until both are located (a
-#: dim member ~2 sigma from the focus on a bright one was still at P(in zone) 0.6-0.93 after
-#: 14 rounds in bench survey's pairs part; the rounds stop as soon as both are located).
-PAIR_ROUNDS = 24
+#: Rounds at most once the ring shows two emitters: measured on until both are located. (24
+#: located more pairs in bench survey's pairs part, seed 7101: 41 of 57 >= 1 sigma named
+#: against 37, but with 4 false claims against 1: stopping at the first round that says
+#: "located" has more chances to stop on a wrong fit.)
+PAIR_ROUNDS = 14
 #: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
 #: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
 #: 1e-4: a false pair makes two false claims).
