@@ -13,7 +13,7 @@ from find_plugin.core import PAPER_SIGMA_UM, Calibration
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
 from find_plugin.loops.discover import coarse_scan, discover, survey_order
-from find_plugin.loops.emitters import read_emitter_list
+from find_plugin.loops.emitter_listing import read_emitter_list
 from find_plugin.loops.options import DiscoverOptions, SurveyOptions
 from find_plugin.loops.safety import DetectorOverload
 from find_plugin.reports.reader import read_candidates, read_map

@@ -4,11 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from find_plugin.loops.emitters import (
-    EmitterListError,
-    read_emitter_list,
-    write_emitter_list,
-)
+from find_plugin.loops.emitter_listing import read_emitter_list
+from find_plugin.loops.emitters import EmitterListError, write_emitter_list
 
 LIMITS = ((0.0, 0.0, 0.0), (100.0, 100.0, 100.0))
 

@@ -18,12 +18,8 @@ from hypothesis import strategies as st
 
 from find_plugin.instruments.pi_gcs import GCSError, PIGCSController
 from find_plugin.instruments.sr400 import MAX_COUNTS, SR400, CounterError, Status
-from find_plugin.loops.emitters import (
-    MAX_NAME_LENGTH,
-    EmitterListError,
-    parse_emitter_list,
-    read_emitter_list,
-)
+from find_plugin.loops.emitter_listing import parse_emitter_list, read_emitter_list
+from find_plugin.loops.emitters import MAX_NAME_LENGTH, EmitterListError
 from find_plugin.sim.adapter import EmulatorAdapter
 from find_plugin.sim.emulator import ByteEmulator
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from find_plugin.loops import columns as C
-from find_plugin.loops.emitters import read_emitter_list
+from find_plugin.loops.emitter_listing import read_emitter_list
 from find_plugin.loops.survey import read_survey_rows
 from find_plugin.procedures.survey import SurveyProcedure, parse_region
 from find_plugin.sim.scenarios import make_scenario

@@ -20,7 +20,8 @@ from find_plugin.cli.commands import (
 )
 from find_plugin.cli.survey_command import add_survey_arguments, run_survey_cli
 from find_plugin.hardware import HardwareError
-from find_plugin.loops.emitters import EmitterListError, read_emitter_list
+from find_plugin.loops.emitter_listing import read_emitter_list
+from find_plugin.loops.emitters import EmitterListError
 from find_plugin.procedures.focus import FocusProcedure
 from find_plugin.procedures.headless import run_headless
 from find_plugin.procedures.survey import SurveyProcedure

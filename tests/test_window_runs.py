@@ -151,10 +151,11 @@ _RUNNING = r"""
 import json, logging, sys
 logging.basicConfig(level=logging.INFO)
 from pymeasure.display.Qt import QtWidgets
-from find_plugin.gui.windows import TrackWindow, _SignalsClose
+from find_plugin.gui.signals import SignalsClose
+from find_plugin.gui.windows import TrackWindow
 from find_plugin.procedures.track import TrackProcedure
 
-with _SignalsClose() as signals:
+with SignalsClose() as signals:
     app = QtWidgets.QApplication(sys.argv[:1])
     window = TrackWindow(None, directory=sys.argv[3], enable_file_input=False)
     window.show()
@@ -173,9 +174,10 @@ sys.exit(code)
 _EARLY = r"""
 import os, signal, sys
 from pymeasure.display.Qt import QtWidgets
-from find_plugin.gui.windows import FocusWindow, _SignalsClose
+from find_plugin.gui.signals import SignalsClose
+from find_plugin.gui.windows import FocusWindow
 
-with _SignalsClose() as signals:
+with SignalsClose() as signals:
     app = QtWidgets.QApplication(sys.argv[:1])
     os.kill(os.getpid(), signal.SIGTERM)
     window = FocusWindow()

@@ -47,6 +47,7 @@ from ..procedures.output_files import claim_results
 from .checked_manager import install_checked_manager
 from .plots import FocusTab, TrackTab
 from .results_tab import ResultsTab
+from .signals import SignalsClose
 from .survey_tab import SurveyTab
 
 log = logging.getLogger(__name__)
@@ -301,7 +302,7 @@ class FocusWindow(FindWindow):
         and field, or the parameter). Returns the queued procedures. A run that fails does not
         stall the rest (see :meth:`_continue_after_failure`).
         """
-        from ..loops.emitters import read_emitter_list
+        from ..loops.emitter_listing import read_emitter_list
 
         if limits_um is None:
             limits_um = self.stage_travel_um()
@@ -462,63 +463,10 @@ def main(kind: str = "focus", argv: Sequence[str] | None = None) -> int:
     """
     if kind not in WINDOWS:
         raise ValueError(f"kind must be one of {sorted(WINDOWS)}, got {kind!r}")
-    with _SignalsClose() as signals:
+    with SignalsClose() as signals:
         app = QtWidgets.QApplication.instance()
         if app is None:
             app = QtWidgets.QApplication(list(argv) if argv is not None else sys.argv[:1])
         window = WINDOWS[kind]()
         window.show()
         return signals.exec(app)
-
-
-class _SignalsClose:
-    """While active, SIGINT, SIGTERM and SIGHUP (main thread only) are recorded and close the
-    application: at once when its event loop runs, else when it starts (a signal that came
-    while the window was being made is not lost).
-
-    Python sees a signal only when it runs, so a timer hands it control every 200 ms; the
-    timer also closes the application for a signal that came before its loop ran."""
-
-    def __init__(self) -> None:
-        self.received: list[int] = []
-        self._saved: dict = {}
-
-    def __enter__(self) -> _SignalsClose:
-        import signal
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for name in ("SIGINT", "SIGTERM", "SIGHUP"):
-                if hasattr(signal, name):
-                    self._saved[name] = signal.signal(getattr(signal, name), self._stop)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        import signal
-
-        for name, handler in self._saved.items():
-            signal.signal(getattr(signal, name), handler)
-
-    def _stop(self, signum, frame) -> None:
-        self.received.append(int(signum))
-        self._close(QtWidgets.QApplication.instance())
-
-    def _close(self, app) -> None:
-        if app is not None and self.received:
-            log.info("signal %s: closing the window", self.received[0])
-            app.closeAllWindows()  # each FindWindow aborts its run and waits for it
-            app.exit(130)
-
-    def exec(self, app) -> int:
-        """Run ``app``'s event loop until it ends or a signal closes it; its exit code."""
-        if self.received:  # came while the window was being made
-            self._close(app)
-            return 130
-        timer = QtCore.QTimer()
-        timer.timeout.connect(lambda: self._close(app))
-        timer.start(200)
-        try:
-            code = int(app.exec())
-        finally:
-            timer.stop()
-        return 130 if self.received else code

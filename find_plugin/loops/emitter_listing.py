@@ -27,6 +27,7 @@ from pathlib import Path
 from .emitters import (
     EmitterListError,
     EmitterListReader,
+    EmitterTarget,
     duplicate_problem,
     travel_bounds,
     travel_problem,
@@ -136,3 +137,23 @@ def _cache_key(path: str | Path) -> tuple | None:
     if not stat.S_ISREG(st.st_mode):  # a pipe: the same one (it cannot be read twice)
         return (str(path), st.st_dev, st.st_ino, st.st_mode)
     return (str(path), st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size, st.st_mode)
+
+
+def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
+    """Read an emitter list (see the module docstring) from ``path`` into a list.
+
+    ``limits_um``: optional ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) travel range in µm; a
+    position outside it is rejected. Raises EmitterListError (no such or unreadable file, not
+    UTF-8, binary junk, not CSV, missing column, empty, non-numeric or non-finite value, bad or
+    duplicate name, position outside travel, no emitters). The file is read once, through
+    :func:`emitter_listing` (so a pipe can be read again); a survey takes
+    that listing itself and never holds the list in memory.
+    """
+    return list(emitter_listing(path, limits_um).targets())
+
+
+def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
+                       ) -> list[EmitterTarget]:
+    """Parse emitter-list CSV ``text`` (see :func:`read_emitter_list`) into a list."""
+    with text_listing(text, limits_um, label) as listing:
+        return list(listing.targets())

@@ -9,9 +9,9 @@ naming the line number and the field.
 
 :class:`EmitterListReader` validates the rows as they are read, holding nothing per row; a
 survey streams them into its on-disk listing (:mod:`.emitter_listing`, which refuses a name
-listed twice), so its memory does not grow with the list's length. :func:`read_emitter_list`
-and :func:`parse_emitter_list` return the list as a Python list, for the short lists of
-scripts and windows.
+listed twice), so its memory does not grow with the list's length. Its
+:func:`~.emitter_listing.read_emitter_list` and :func:`~.emitter_listing.parse_emitter_list`
+return the list as a Python list, for the short lists of scripts and windows.
 """
 
 from __future__ import annotations
@@ -62,21 +62,6 @@ class EmitterTarget:
     def position(self) -> np.ndarray:
         """Get the (3,) position in µm."""
         return np.array(self.position_um, dtype=float)
-
-
-def read_emitter_list(path: str | Path, limits_um=None) -> list[EmitterTarget]:
-    """Read an emitter list (see the module docstring) from ``path`` into a list.
-
-    ``limits_um``: optional ((x_lo, y_lo, z_lo), (x_hi, y_hi, z_hi)) travel range in µm; a
-    position outside it is rejected. Raises EmitterListError (no such or unreadable file, not
-    UTF-8, binary junk, not CSV, missing column, empty, non-numeric or non-finite value, bad or
-    duplicate name, position outside travel, no emitters). The file is read once, through
-    :func:`~.emitter_listing.emitter_listing` (so a pipe can be read again); a survey takes
-    that listing itself and never holds the list in memory.
-    """
-    from .emitter_listing import emitter_listing  # it builds on this module
-
-    return list(emitter_listing(path, limits_um).targets())
 
 
 def check_in_travel(targets, limits_um, label: str) -> None:
@@ -155,15 +140,6 @@ def _iter_records(lines, label: str):
         line = reader.line_num
         if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#"):
             yield line, row
-
-
-def parse_emitter_list(text: str, limits_um=None, label: str = "<emitter list>"
-                       ) -> list[EmitterTarget]:
-    """Parse emitter-list CSV ``text`` (see :func:`read_emitter_list`) into a list."""
-    from .emitter_listing import text_listing  # it builds on this module
-
-    with text_listing(text, limits_um, label) as listing:
-        return list(listing.targets())
 
 
 class EmitterListReader:
