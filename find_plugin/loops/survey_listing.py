@@ -38,7 +38,7 @@ import numpy as np
 
 from .columns import NAME
 from .emitters import EmitterTarget
-from .survey_place import CELL_UM, SAME_PEAK
+from .survey_place import CELL_UM, same_peak_in
 
 #: Targets streamed into the database per insert, and read back per page.
 BATCH = 2000
@@ -147,14 +147,7 @@ class SurveyPeaks:
     def same_peak(self, final_um, drift_um, sigma_um) -> str:
         """Return the name of an earlier row that ended on the same peak ("" if none):
         nearer than :data:`~.survey_place.SAME_PEAK` calibrated sigmas after the drift."""
-        sigma = np.asarray(sigma_um, dtype=float)
-        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
-        best = ("", SAME_PEAK)
-        for name, q in self._positions.near(p, SAME_PEAK * float(sigma[:2].max())):
-            d = float(np.linalg.norm((p - q) / sigma))
-            if d < best[1]:
-                best = (name, d)
-        return best[0]
+        return same_peak_in(self._positions, final_um, drift_um, sigma_um)
 
 
 class SurveyListing:

@@ -223,11 +223,18 @@ class PeakRegistry:
 
     def same_peak(self, final_um, drift_um, sigma_um) -> str:
         """Return the name of an earlier row that ended on the same peak ("" if none)."""
-        sigma = np.asarray(sigma_um, dtype=float)
-        p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
-        best = ("", SAME_PEAK)
-        for name, q in self._peaks.near(p, SAME_PEAK * float(sigma[:2].max())):
-            d = float(np.linalg.norm((p - q) / sigma))
-            if d < best[1]:
-                best = (name, d)
-        return best[0]
+        return same_peak_in(self._peaks, final_um, drift_um, sigma_um)
+
+
+def same_peak_in(peaks, final_um, drift_um, sigma_um) -> str:
+    """The name of the peak of ``peaks`` (anything with ``near(p, radius_um)``: positions
+    without their drift, µm) that a row ending at ``final_um`` with the drift ``drift_um`` is
+    on: the nearest within :data:`SAME_PEAK` calibrated sigmas ("" if none)."""
+    sigma = np.asarray(sigma_um, dtype=float)
+    p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+    best = ("", SAME_PEAK)
+    for name, q in peaks.near(p, SAME_PEAK * float(sigma[:2].max())):
+        d = float(np.linalg.norm((p - q) / sigma))
+        if d < best[1]:
+            best = (name, d)
+    return best[0]
