@@ -40,8 +40,8 @@ BENCHMARKS = {
              "faults (~4 min; --emitters N for fewer)"),
     "hardware": ("find_plugin.bench.hardware:cli", "methods through the real drivers and "
                  "emulators, told only what a user knows (~24 min)"),
-    "survey": ("find_plugin.bench.survey:cli", "discovery, drift following and lost-start "
-               "recovery of an unattended survey (~10 min)"),
+    "survey": ("find_plugin.bench.survey:cli", "discovery, drift following, lost-start "
+               "recovery and close pairs of an unattended survey (~60 min)"),
     "psf": ("find_plugin.bench.psf:cli", "is \"focused\" right on realistic (vectorial) "
             "confocal PSFs: every focusing method through the real drivers (~2 h, estimated from a "
             "sample; --quick ~30 min)"),
