@@ -72,8 +72,9 @@ class DriftUpdate:
         return self.status in ("accepted", "readmitted")
 
 
-def _per_axis(name: str, value) -> np.ndarray:
-    arr = _validate.positive(name, value)
+def _per_axis(name: str, value, check=_validate.positive) -> np.ndarray:
+    """``value`` (a scalar or (x, y, z)) as a (3,) float array, each checked by ``check``."""
+    arr = check(name, value)
     if arr.ndim == 0:
         arr = np.full(3, float(arr))
     if arr.shape != (3,):
@@ -82,12 +83,7 @@ def _per_axis(name: str, value) -> np.ndarray:
 
 
 def _per_axis_nonneg(name: str, value) -> np.ndarray:
-    arr = _validate.non_negative(name, value)
-    if arr.ndim == 0:
-        arr = np.full(3, float(arr))
-    if arr.shape != (3,):
-        raise ValueError(f"{name} must be a scalar or (x, y, z), got {value!r}")
-    return arr.astype(float)
+    return _per_axis(name, value, _validate.non_negative)
 
 
 def _transition(dt: float, q_d: np.ndarray, q_v: np.ndarray, n: int = 2
