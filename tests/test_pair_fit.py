@@ -12,6 +12,7 @@ import pytest
 
 from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
+    RING_RADIUS,
     fit_shape,
     member_design,
     ring_offsets,
@@ -44,7 +45,7 @@ TIGHT = WidthPrior(np.zeros(2), np.full(2, 0.03))
 def test_the_ring_is_the_centre_then_evenly_spaced_points():
     off = ring_offsets()
     assert off.shape == (9, 2) and np.all(off[0] == 0)
-    assert np.allclose(np.hypot(*off[1:].T), 1.25)
+    assert np.allclose(np.hypot(*off[1:].T), RING_RADIUS)
     with pytest.raises(ValueError, match="radius"):
         ring_offsets(0.0)
 

@@ -32,19 +32,24 @@ class _Pair:
     """A stage and counter over two Gaussian emitters ((3,) µm, counts/s) on the calibration's
     background: Poisson counts at wherever the stage was last sent."""
 
-    def __init__(self, rng: np.random.Generator, emitters) -> None:
-        self.rng, self.emitters, self.at = rng, emitters, np.zeros(3)
+    def __init__(self, rng: np.random.Generator, emitters, flicker: float = 0.0) -> None:
+        self.rng, self.emitters, self.at, self.flicker = rng, emitters, np.zeros(3), flicker
 
-    def rate_cps(self, p) -> float:
-        return CAL.background_cps + sum(a * float(np.exp(-0.5 * np.sum(((p - q) / SIGMA) ** 2)))
-                                        for q, a in self.emitters)
+    def rate_cps(self, p, flickering: bool = False) -> float:
+        """The mean rate at ``p`` (µm); ``flickering``: each emitter's brightness drawn once
+        (relative sd ``flicker``), as in one dwell."""
+        def gain() -> float:
+            return max(1.0 + self.flicker * self.rng.standard_normal(), 0.0) if flickering else 1.0
+        return CAL.background_cps + sum(
+            a * gain() * float(np.exp(-0.5 * np.sum(((p - q) / SIGMA) ** 2)))
+            for q, a in self.emitters)
 
     def travel_to_um(self, goal, should_stop=None, settle_timeout_s=None) -> bool:
         self.at = np.asarray(goal, dtype=float)
         return True
 
     def counts(self, dwell_s: float) -> int:
-        return int(self.rng.poisson(self.rate_cps(self.at) * dwell_s))
+        return int(self.rng.poisson(self.rate_cps(self.at, self.flicker > 0) * dwell_s))
 
     def achieved_dwell_s(self, dwell_s: float) -> float:
         return dwell_s
@@ -63,21 +68,26 @@ def _peak(scene: _Pair, start: np.ndarray) -> np.ndarray:
     return p
 
 
-def _shape_case(seed: int, separation: float, ratio: float):
+def _shape_case(seed: int, separation: float, ratio: float, *, flicker: float = 0.0,
+                calibration: Calibration = CAL):
     """The shape test on a pair ``separation`` sigmas apart, the brighter ``ratio`` times the
-    dimmer, focused at its peak: (the verdict, the members' true positions µm)."""
+    dimmer, focused at its peak: (the verdict, the members' true positions µm). ``flicker``:
+    each emitter's relative brightness sd per dwell; ``calibration``: what the survey knows
+    (the truth: PAPER_SIGMA_UM)."""
     rng = np.random.default_rng(seed)
     angle = rng.uniform(0.0, 2.0 * np.pi)
     bright = np.array([50.0, 50.0, 50.0])
     dim = bright + SIGMA * [separation * np.cos(angle), separation * np.sin(angle),
                             rng.uniform(-0.25, 0.25)]
     total = 250e3
-    scene = _Pair(rng, [(bright, total * ratio / (1 + ratio)), (dim, total / (1 + ratio))])
+    scene = _Pair(rng, [(bright, total * ratio / (1 + ratio)), (dim, total / (1 + ratio))],
+                  flicker)
     focus = _peak(scene, bright) + rng.normal(0.0, 0.05, 3) * SIGMA
     widths = WidthPopulation()
     for _ in range(5):  # the survey has judged singles of the calibration's widths
         widths.add(np.zeros(2), np.full(2, 0.03))
-    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
+    verdict = measure_shape(scene, scene, calibration, focus, widths, flagged=False, eps=0.1,
+                            z_sd=0.1,
                             settle_timeout_s=1.0, should_stop=lambda: False)
     return verdict, (bright, dim)
 
@@ -98,6 +108,38 @@ def test_the_dimmer_member_2_sigma_from_the_focus_is_located():
     right = sum(_members_right(v, t) for v, t in located)
     assert right >= 24, [v.kind for v, _ in cases]
     assert len(located) - right <= 1
+
+
+def test_a_dim_member_is_not_misplaced_by_flicker_and_a_wrong_axial_sigma():
+    """16 pairs 1.3-1.6 sigma apart, the brighter 6 times the dimmer, 10 % flicker per dwell,
+    the calibration's axial sigma 6 % too wide (a user's is known to +-10 %): a located pair's
+    members must both lie in their zones (none wrong: in 150 such simulated cases 0 of 75
+    located were; before the profile test along the pair's axis and the refit on the members'
+    check counts, 9 of 61), and a third at least must be located (measured about half)."""
+    wide = Calibration(sigma_um=tuple(SIGMA * [1.0, 1.0, 1.06]), peak_rate_cps=200e3,
+                       background_cps=1100.0, dwell_s=10e-3)
+    cases = [_shape_case(300 + seed, 1.3 + 0.3 * seed / 16, 6.0, flicker=0.1, calibration=wide)
+             for seed in range(16)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    assert all(_members_right(v, t) for v, t in located), [
+        (v.fit.separation, v.p_in_zone) for v, t in located if not _members_right(v, t)]
+    assert len(located) >= 5, [v.kind for v, _ in cases]
+
+
+def test_an_emitter_beside_a_neighbour_is_located_not_called_a_blend():
+    """12 emitters with a neighbour 2.8-3.4 sigma off (as bright, or twice as bright), focused
+    on their own peak, which the neighbour's tail pulls aside: the ring, 2 sigma out, sees the
+    neighbour. The emitter must be located beside it (its fitted position in its own zone) in
+    >= 8 of 12 (measured 12), never recorded anywhere else, and never called a blend more than
+    twice (before, every one was a "pair (unresolved)": an isolated emitter lost)."""
+    cases = [_shape_case(500 + seed, 2.8 + 0.6 * seed / 12, 1.0 if seed % 2 else 0.5)
+             for seed in range(12)]
+    beside = [(v, t) for v, t in cases if v.kind == "beside"]
+    right = [bool(ZONE.contains((v.members_um[v.near_member] - t[0]) / SIGMA))
+             for v, t in beside]
+    assert all(right), [v.describe() for v, _ in beside]
+    assert len(beside) >= 8, [v.kind for v, _ in cases]
+    assert sum(v.kind == "blend" for v, _ in cases) <= 2
 
 
 def test_a_pair_1_sigma_apart_is_still_located():

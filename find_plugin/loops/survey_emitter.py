@@ -290,6 +290,8 @@ class _Emitter:
         if visit.shape is not None and visit.shape.kind == "pair":
             visit.own_member = self._own_member(visit.shape)
             self._go(visit.shape.members_um[visit.own_member])
+        elif visit.shape is not None and visit.shape.kind == "beside":  # the neighbour's tail
+            self._go(visit.shape.members_um[visit.shape.near_member])  # fitted: its position
         return self._trace(outcome)
 
     def _go(self, goal_um) -> None:

@@ -140,7 +140,8 @@ def judge(outcome: FocusOutcome, stats: TraceStats, judging: Judging,
 
     In order: no signal in the trace -> bleached or not found; an unconfirmed focus, or one
     never in the zone -> not focused; a blend -> pair (unresolved); else focused, with the own
-    member's fitted amplitude as I_max for a resolved pair. All but the last two may be cured
+    member's fitted amplitude as I_max for a resolved pair (and the shape test's words as the
+    reason for an emitter located beside a neighbour). All but the last two may be cured
     by a search around the start.
     """
     cal = judging.calibration
@@ -159,4 +160,6 @@ def judge(outcome: FocusOutcome, stats: TraceStats, judging: Judging,
         return Judgement(Status.PAIR_UNRESOLVED, shape.describe(), i_max)
     if shape is not None and shape.kind == "pair":
         i_max = float(shape.amplitudes_cps[own_member])
+    if shape is not None and shape.kind == "beside":
+        return Judgement(Status.FOCUSED, shape.describe(), i_max, cost=cost)
     return Judgement(Status.FOCUSED, "", i_max, cost=cost)

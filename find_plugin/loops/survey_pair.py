@@ -1,7 +1,8 @@
-"""A survey emitter's shape test on the stage: one emitter, a resolved pair, or a blend.
+"""A survey emitter's shape test on the stage: one emitter, a resolved pair, one emitter beside
+a neighbour, or a blend.
 
 After the final check has confirmed a focus, :func:`measure_shape` measures rounds of the lateral
-ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 1.25 calibrated
+ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 2 calibrated
 sigmas, in the focal plane) and fits one and two emitters to the counts. A single emitter's fitted
 widths teach the survey's :class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is
 *resolved* when both fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside
@@ -21,6 +22,9 @@ import numpy as np
 
 from ..core import Calibration, TargetZone
 from ..core.survey.pair_fit import (
+    BOUND_MARGIN,
+    CENTRE_BOUND,
+    DEPTH_BOUND,
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
@@ -45,11 +49,22 @@ MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: located more pairs in bench survey's pairs part, seed 7101: 41 of 57 >= 1 sigma named
 #: against 37, but with 4 false claims against 1: stopping at the first round that says
 #: "located" has more chances to stop on a wrong fit.)
-PAIR_ROUNDS = 14
+PAIR_ROUNDS = 24
 #: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
 #: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
 #: 1e-4: a false pair makes two false claims).
 RESOLVED_EVIDENCE = 24.0
+#: A located pair's fit must beat its best rival configuration (:attr:`ShapeFit.rival_chi2`)
+#: by this chi-square: a likelihood ratio of 100.
+RIVAL_CHI2 = 9.2
+#: Neither member of a located pair may lie a zone's radius off along the pair's axis at a
+#: chi-square rise below this (:attr:`ShapeFit.profile_chi2`; chi-square, 1 degree of
+#: freedom: 5.4 is its 98 % quantile, as :data:`MEMBER_PROBABILITY`).
+PROFILE_CHI2 = 5.4
+#: Two emitters at least this far apart (lateral, fitted widths) make two peaks (the sum of
+#: two equal Gaussians has two maxima beyond 2 sigma): the fit's far member is then a
+#: neighbour of the focused emitter, not half of a blend ("beside").
+SEPARATE_PEAK = 2.2
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
 QUIET_DISPERSION = 1.5
@@ -71,8 +86,10 @@ class ShapeVerdict:
     """What the shape test found.
 
     ``kind``: "single", "pair" (resolved: ``members_um`` (2, 3) µm, the brighter first, their
-    ``amplitudes_cps`` (2,) and ``p_in_zone`` (2,)) or "blend" (two emitters that cannot be
-    located apart); ``fit``: the last fit; ``measurements``: dwells spent.
+    ``amplitudes_cps`` (2,) and ``p_in_zone`` (2,)), "beside" (one emitter located, member
+    ``near_member``, and a neighbour far enough off to be a peak of its own, whose tail the fit
+    took into account) or "blend" (two emitters that cannot be located apart); ``fit``: the
+    last fit; ``measurements``: dwells spent.
     """
 
     kind: str
@@ -84,6 +101,8 @@ class ShapeVerdict:
     p_in_zone: np.ndarray | None = None
     #: the members' check that refused a located pair: (chi-square, its limit); None if none
     check_failed: tuple[float, float] | None = None
+    #: "beside": which of ``members_um`` is the focused emitter (the other is a neighbour)
+    near_member: int = 0
 
     def describe(self) -> str:
         """Return the verdict for people (one line, no commas)."""
@@ -94,6 +113,10 @@ class ShapeVerdict:
                 f"{f.ratio:.3g} in {self.rounds} ring rounds)")
         if self.kind == "pair":
             return head + "; both located"
+        if self.kind == "beside":
+            return (f"one emitter and a neighbour {f.separation:.2g} sigma beside it (likelihood "
+                    f"ratio {f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted "
+                    "position is recorded")
         if self.kind == "blend" and self.check_failed is not None:
             chi2, limit = self.check_failed
             return head + (f"; the pair's model missed the counts at its members (chi-square "
@@ -103,13 +126,28 @@ class ShapeVerdict:
         return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
 
 
+#: Fixed standard normal draws (n, 3) for :func:`_members_p_in_zone` (deterministic).
+_ZONE_DRAWS = np.random.default_rng(20261220).standard_normal((8192, 3))
+
+
 def _members_p_in_zone(fit: ShapeFit, eps: float) -> np.ndarray:
     """P(each member lies in the zone of its fitted position), in the fitted PSF's sigmas (the
     depth's uncertainty, the fit's, includes its prior: the focus's z error and the members'
-    spread about it)."""
-    scale = np.concatenate([np.exp(-fit.pair_log_width), [1.0]])
+    spread about it). Exact for the covariance's shape (by fixed normal draws): a dim member's
+    error is long along the pair's axis, and the isotropic approximation of the focus's zone
+    (trace / 3 per axis) overstates P for it (P 0.986 for sds 0.2, 0.13, 0.05 normalised where
+    0.95 is true)."""
+    scale = np.exp(-np.append(fit.pair_log_width, fit.pair_log_axial))
     cov = fit.pair_covariance * np.outer(scale, scale)[None]
-    return np.asarray(TargetZone(eps).probability_inside(np.zeros((2, 3)), cov), dtype=float)
+    radius = TargetZone(eps).radius
+    out = np.zeros(2)
+    for k in range(2):
+        vals, vecs = np.linalg.eigh(0.5 * (cov[k] + cov[k].T))
+        if not np.all(np.isfinite(vals)):
+            continue
+        x = (_ZONE_DRAWS * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+        out[k] = float(np.mean(np.einsum("ni,ni->n", x, x) <= radius**2))
+    return out
 
 
 def _depth_sd(z_sd: float) -> float:
@@ -147,6 +185,7 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
         return ShapeVerdict("untested", None, 0, 0)
     ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
     ring.candidates = _design_candidates(focus, calibration, inside)
+    ring.inside = inside
     measured = ring.measure(population.prior(), FLAGGED_ROUNDS if flagged else MIN_ROUNDS,
                             _depth_sd(z_sd), eps)
     if measured is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
@@ -166,8 +205,55 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
             return None
         if checked[0] > checked[1]:
             located, failed = False, checked
+        else:  # and where all the counts, the fresh ones too, still locate both members
+            fit, p, members = _refit(ring, population, z_sd, eps, focus, calibration)
+            located = _located(fit, p) and all(inside(m) for m in members)
+    near = None if located or failed is not None else _beside(fit, p, members, inside)
+    if near is not None:  # confirmed on fresh counts, as a located pair is
+        for _ in range(CHECK_ROUNDS):
+            if not ring._round(ring._designed(fit)) or should_stop():
+                return None
+        if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+            return None
+        fit, p, members = _refit(ring, population, z_sd, eps, focus, calibration)
+        near = _beside(fit, p, members, inside)
+    amplitudes = fit.pair_amplitudes / calibration.dwell_s
+    if near is not None:
+        return ShapeVerdict("beside", fit, ring.measurements, rounds, members, amplitudes, p,
+                            near_member=near)
     return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds, members,
-                        fit.pair_amplitudes / calibration.dwell_s, p, failed)
+                        amplitudes, p, failed)
+
+
+def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
+            inside: Callable[[np.ndarray], bool]) -> int | None:
+    """The member of an unlocated two-emitter fit that is the focused emitter, when the other is
+    a neighbour with a peak of its own (at least :data:`SEPARATE_PEAK` fitted widths away, or
+    held at the fit's bound: the tail of something farther) and the near one is located as a
+    pair's member must be (in its zone with P >= MEMBER_PROBABILITY, clear of the bounds, no
+    rival configuration, its profile along the axis); None otherwise."""
+    w = np.exp(fit.pair_log_width)
+    lateral = fit.pair_centres / w
+    k = int(np.argmin(np.hypot(lateral[:, 0], lateral[:, 1])))
+    reach = (np.all(np.abs(fit.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN)
+             and abs(float(fit.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN)
+    held = not np.all(np.abs(fit.pair_centres[1 - k]) < CENTRE_BOUND - BOUND_MARGIN)
+    apart = fit.separation >= SEPARATE_PEAK or held
+    if not (apart and reach and p_in_zone[k] >= MEMBER_PROBABILITY and inside(members_um[k])
+            and fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2):
+        return None
+    return k if fit.profile_chi2(k) > PROFILE_CHI2 else None
+
+
+def _refit(ring: _Ring, population: WidthPopulation, z_sd: float, eps: float,
+           focus: np.ndarray, calibration: Calibration):
+    """Fit the shape again on all of the ring's counts (the members' check's included): the
+    fit, its members' P(in zone) and their positions (µm). A pair located on the round that
+    first said so is there partly by chance (the rounds stop when it does); the check's fresh
+    counts confirm it or not."""
+    fit = ring._fit(population.prior(), _depth_sd(z_sd))
+    members = focus + calibration.to_um(np.column_stack([fit.pair_centres, fit.pair_depths]))
+    return fit, _members_p_in_zone(fit, eps), members
 
 
 def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
@@ -199,7 +285,8 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
     (unresolved)")."""
     return bool(np.all(p_in_zone >= MEMBER_PROBABILITY) and fit.members_within_reach
-                and fit.ratio > RESOLVED_EVIDENCE)
+                and fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2
+                and fit.profile_chi2() > PROFILE_CHI2)
 
 
 class _Ring:
@@ -215,6 +302,7 @@ class _Ring:
         self.focus, self.probes = focus, probes
         self.settle_timeout_s, self.should_stop = settle_timeout_s, should_stop
         self.candidates = np.zeros((0, 3))
+        self.inside: Callable[[np.ndarray], bool] = lambda p: True
         self.offsets: list = []
         self.counts: list[float] = []
         self.measurements = 0
@@ -238,14 +326,21 @@ class _Ring:
             if fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION:
                 break
             if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
-                limit = PAIR_ROUNDS
-                if _located(fit, _members_p_in_zone(fit, eps)):
+                limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
+                p = _members_p_in_zone(fit, eps)
+                if _located(fit, p) or _beside(fit, p, self._members_um(fit),
+                                               self.inside) is not None:
                     break
                 probes = self._designed(fit)
             elif designed:
                 probes = self.probes  # the evidence fell back: the ring again
         assert fit is not None
         return fit, rounds
+
+    def _members_um(self, fit: ShapeFit) -> np.ndarray:
+        """The fit's two members' positions (2, 3) in µm."""
+        return self.focus + self.calibration.to_um(np.column_stack([fit.pair_centres,
+                                                                    fit.pair_depths]))
 
     def _designed(self, fit: ShapeFit) -> list:
         """The next round's probes: designed to locate the members (the ring without

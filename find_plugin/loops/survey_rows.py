@@ -71,7 +71,7 @@ def _shape_cells(res: EmitterResult, pair: str) -> dict:
     pair's or blend's separation (normalised sigmas; NaN when not tested or not a pair)."""
     shape = res.shape
     fit = shape.fit if shape is not None else None
-    paired = shape is not None and shape.kind in ("pair", "blend")
+    paired = shape is not None and shape.kind in ("pair", "blend", "beside")
     return {C.PAIR_EVIDENCE: float(fit.ratio) if fit is not None else math.nan,
             C.PAIR: clean_text(pair) or "-",
             C.PAIR_SEPARATION: float(fit.separation) if paired and fit is not None

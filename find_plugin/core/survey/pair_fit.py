@@ -41,9 +41,14 @@ from .widths import WidthPrior
 
 #: Points on the ring (evenly spaced directions).
 RING_POINTS = 8
-#: The ring's normalised radius (in calibrated sigmas): where a lateral elongation changes the
-#: rate most for its photons.
-RING_RADIUS = 1.25
+#: The ring's normalised radius (in calibrated sigmas). A width change dw changes the rate at
+#: radius r by r^2 dw / w relative to it: for shot noise the width's information per dwell,
+#: r^4 exp(-r^2 / 2), peaks at r = 2; for an emitter's flicker (relative noise per dwell) it
+#: grows with r as long as the counts exceed 1 / flicker^2; and a dim member beside a bright
+#: one is a larger share of the rate out there. At 1.25 (before) a 7 : 1 pair 1.1 sigma apart
+#: at 10 % flicker gave a median evidence of 5 in 8 rounds, at 2.0 18 (synthetic counts,
+#: single emitters unchanged at ~1).
+RING_RADIUS = 2.0
 #: The evidence above which the ring calls a pair: the drop in chi-square (the priors'
 #: included) from one emitter to two, on the scale of a chi-square of PAIR_DOF degrees of
 #: freedom (whose 99.5 % quantile is 14.9); on simulated single emitters, flickering or not,
@@ -64,6 +69,12 @@ SINGLE_THRESHOLD = 4.0
 #: 2.25, the members' check 1 sigma beyond each member); a "member" fitted farther is the tail
 #: of something else, not half of a blend.
 CENTRE_BOUND = 2.4
+#: The prior sd of the axial PSF width's log (the calibration's axial sigma is known to about
+#: +-10 %): the designed rounds probe one axial sigma above and below the focal plane, where a
+#: 6 % error in that sigma changes the rate by 6 %, which a fit that took the width as known
+#: put into its members' positions (in simulated pairs 1-2 sigma apart with the axial sigma
+#: 6 % off, 9 of 61 located pairs had a member outside its zone, 2 of 78 with it right).
+AXIAL_WIDTH_SD = 0.1
 #: The fitted depths stay within this normalised distance of the focal plane.
 DEPTH_BOUND = 1.0
 #: A member fitted within this normalised distance of a bound is held by it, not located.
@@ -107,6 +118,8 @@ class ShapeFit:
     pair_amplitudes: np.ndarray
     pair_covariance: np.ndarray
     pair_log_width: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    #: the two-emitter fit's log axial width (over the calibration's)
+    pair_log_axial: float = 0.0
     #: the counts' spread over Poisson's (Pearson chi-square per degree of freedom of the
     #: two-emitter fit, at least 1)
     dispersion: float = 1.0
@@ -119,6 +132,30 @@ class ShapeFit:
     #: the pair's fitted parameters and their information (what :func:`member_design` needs)
     pair_parameters: np.ndarray | None = None
     pair_information: np.ndarray | None = None
+    #: how much worse the best rival configuration of the two-emitter fit is (twice the
+    #: negative log likelihood's difference over the dispersion: a chi-square; inf when every
+    #: start ended in the same configuration). Low: the counts do not tell the two apart, and
+    #: the members' covariance, which describes one optimum, says nothing of the other.
+    rival_chi2: float = math.inf
+    #: what :meth:`profile_chi2` refits (the probes, counts, background, priors, weights, the
+    #: located fit's negative log likelihood and spread)
+    _profile_data: tuple | None = field(default=None, repr=False, compare=False)
+
+    def profile_chi2(self, member: int | None = None) -> float:
+        """Return the least chi-square (the quasi-likelihood's, over the spread) at which
+        ``member`` (0: the brighter, 1; None: either) can lie :data:`PROFILE_STEP` from its
+        fitted position along the pair's axis, the rest refitted (inf without the fit's data):
+        the members' position error where the Fisher covariance is too hopeful (a dim member's
+        amplitude trades against its distance, a curved valley). Four refits for both members:
+        asked for only when the rest says "located"."""
+        if self._profile_data is None or self.pair_parameters is None:
+            return math.inf
+        xyz, n, background, priors, weights, nll, spread = self._profile_data
+        # the weights follow the fit's probe order; the parameters are brighter first, which
+        # changes nothing of the likelihood
+        members = (0, 1) if member is None else (int(member),)
+        return _profile_chi2(self.pair_parameters, nll, (xyz, n, background, priors, weights),
+                             spread, members)
 
     @property
     def members_within_reach(self) -> bool:
@@ -141,29 +178,31 @@ def _model(theta: np.ndarray, xyz: np.ndarray, background: float, n_emitters: in
     probe offsets ``xyz`` (m, 3) from the focus (z over the calibrated axial sigma, whose width
     is taken as known).
 
-    Single: (log A, ux, uy, uz, log wx, log wy); pair: (log A1, log A2, u1x, u1y, u1z, u2x,
-    u2y, u2z, log wx, log wy).
+    Single: (log A, ux, uy, uz, log wx, log wy, log wz); pair: (log A1, log A2, u1x, u1y, u1z,
+    u2x, u2y, u2z, log wx, log wy, log wz).
     """
-    w = np.exp(theta[-2:])
+    w, wz = np.exp(theta[-3:-1]), math.exp(theta[-1])
     lam = np.full(xyz.shape[0], float(background))
     jac = np.zeros((xyz.shape[0], theta.size))
     for k in range(n_emitters):
         iu = n_emitters + 3 * k
         lateral = (xyz[:, :2] - theta[iu:iu + 2]) / w
-        depth = xyz[:, 2] - theta[iu + 2]
+        depth = (xyz[:, 2] - theta[iu + 2]) / wz
         g = np.exp(np.clip(theta[k], _MIN_LOG_AMPLITUDE, 30.0)
                    - 0.5 * (np.sum(lateral**2, axis=1) + depth**2))
         lam += g
         jac[:, k] += g
         jac[:, iu:iu + 2] += g[:, None] * lateral / w
-        jac[:, iu + 2] += g * depth
-        jac[:, -2:] += g[:, None] * lateral**2
+        jac[:, iu + 2] += g * depth / wz
+        jac[:, -3:-1] += g[:, None] * lateral**2
+        jac[:, -1] += g * depth**2
     return lam, jac
 
 
 @dataclass(frozen=True)
 class _Priors:
-    """The fit's Gaussian priors: the lateral widths' and each emitter's depth offset from the
+    """The fit's Gaussian priors: the lateral widths', the axial width's
+    (:data:`AXIAL_WIDTH_SD` about the calibration's) and each emitter's depth offset from the
     focal plane (normalised sd ``depth_sd``)."""
 
     widths: WidthPrior
@@ -173,7 +212,8 @@ class _Priors:
         """The priors' negative log density, gradient and information for ``theta``."""
         mean = np.zeros(theta.size)
         sd = np.full(theta.size, np.inf)
-        mean[-2:], sd[-2:] = self.widths.log_width, self.widths.log_sd
+        mean[-3:-1], sd[-3:-1] = self.widths.log_width, self.widths.log_sd
+        sd[-1] = AXIAL_WIDTH_SD
         sd[[n_emitters + 3 * k + 2 for k in range(n_emitters)]] = self.depth_sd
         scaled = np.where(np.isfinite(sd), (theta - mean) / sd, 0.0)
         precision = np.where(np.isfinite(sd), 1.0 / sd**2, 0.0)
@@ -197,28 +237,32 @@ def _evaluate(theta, xyz, counts, background, n_emitters, priors: _Priors, weigh
 
 def _clip(theta: np.ndarray, n_emitters: int) -> np.ndarray:
     """Keep the centres laterally inside :data:`CENTRE_BOUND`, in depth inside
-    :data:`DEPTH_BOUND`, and the log-widths within +-0.7."""
+    :data:`DEPTH_BOUND`, the lateral log-widths within +-0.7 and the axial one within +-0.5."""
     out = theta.copy()
     for k in range(n_emitters):
         iu = n_emitters + 3 * k
         out[iu:iu + 2] = np.clip(out[iu:iu + 2], -CENTRE_BOUND, CENTRE_BOUND)
         out[iu + 2] = np.clip(out[iu + 2], -DEPTH_BOUND, DEPTH_BOUND)
     out[:n_emitters] = np.clip(out[:n_emitters], _MIN_LOG_AMPLITUDE, 30.0)
-    out[-2:] = np.clip(out[-2:], -0.7, 0.7)
+    out[-3:-1] = np.clip(out[-3:-1], -0.7, 0.7)
+    out[-1] = float(np.clip(out[-1], -0.5, 0.5))
     return out
 
 
 def _minimise(theta0, xyz, counts, background, n_emitters, priors, weights=None,
-              iterations: int = 40):
+              iterations: int = 40, free: np.ndarray | None = None):
     """Levenberg-Marquardt on the (weighted) Poisson likelihood with Fisher scoring; returns
-    the parameters, the negative log posterior and the Fisher information there."""
+    the parameters, the negative log posterior and the Fisher information there. ``free``: a
+    mask of the parameters fitted (the others stay at ``theta0``; default all)."""
     theta = _clip(np.asarray(theta0, dtype=float), n_emitters)
     nll, grad, info = _evaluate(theta, xyz, counts, background, n_emitters, priors, weights)
+    fit = np.ones(theta.size, dtype=bool) if free is None else np.asarray(free, dtype=bool)
     mu = 1e-2
     for _ in range(iterations):
-        damped = info + mu * np.diag(np.diag(info) + 1e-9)
+        damped = info[np.ix_(fit, fit)] + mu * np.diag(np.diag(info)[fit] + 1e-9)
+        step = np.zeros(theta.size)
         try:
-            step = np.linalg.solve(damped, -grad)
+            step[fit] = np.linalg.solve(damped, -grad[fit])
         except np.linalg.LinAlgError:
             break
         trial = _clip(theta + step, n_emitters)
@@ -249,7 +293,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     priors = _Priors(prior if prior is not None else WidthPrior(np.zeros(2), np.full(2, 0.1)),
                      float(depth_sd))
     theta1, info1 = _fit_single(xyz, n, background, priors)
-    theta2 = _fit_pair(theta1, xyz, n, background, priors)
+    theta2, rival_gap = _fit_pair(theta1, xyz, n, background, priors)
     lam1, _ = _model(theta1, xyz, background, 1)
     lam2, _ = _model(theta2, xyz, background, 2)
     # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
@@ -257,8 +301,9 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     # (the one-emitter fit's misfit of a pair is no flicker), the evidence the drop in
     # chi-square with those variances, and the two-emitter fit's chi-square per degree of
     # freedom (>= 1) scales what is left, so flicker is not taken for a pair
-    # in one focal plane the depths are the prior's alone: no degrees of freedom spent on them
-    fitted = theta2.size - (2 if np.all(xyz[:, 2] == 0) else 0)
+    # in one focal plane the depths and the axial width are the priors' alone: no degrees of
+    # freedom spent on them
+    fitted = theta2.size - (3 if np.all(xyz[:, 2] == 0) else 0)
     dof = max(n.size - fitted, 1)
     f2 = _flicker_sq(n, lam2, background)
     var = np.maximum(lam2 + f2 * (lam2 - background) ** 2, 1e-12)
@@ -270,21 +315,24 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
     # the members' positions: the quasi-likelihood refit (each count weighted by lambda over
     # its variance), its covariance the inverse information times the spread left
-    located, _, info_q = _minimise(theta2, xyz, n, background, 2, priors, lam2 / var)
+    located, nll_q, info_q = _minimise(theta2, xyz, n, background, 2, priors, lam2 / var)
     located, cov_q = _brighter_first(located, np.linalg.pinv(info_q) * spread)
     cov1 = np.linalg.pinv(info1)
     return ShapeFit(
         ratio=_evidence(max(chi1 - chi2, 0.0) / spread, dof, f2 * (lam2 - background) ** 2 / var),
         dispersion=poisson,
         single_centre=theta1[1:3].copy(), single_amplitude=math.exp(theta1[0]),
-        log_width=theta1[-2:].copy(),
-        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[-2:] * poisson, 1e-12)),
+        log_width=theta1[-3:-1].copy(),
+        log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[-3:-1] * poisson, 1e-12)),
         pair_centres=np.array([located[2:4], located[5:7]]),
         pair_amplitudes=np.exp(np.clip(located[:2], _MIN_LOG_AMPLITUDE, 30.0)),
         pair_covariance=np.array([cov_q[2:5, 2:5], cov_q[5:8, 5:8]]),
-        pair_log_width=located[-2:].copy(), pair_depths=located[[4, 7]].copy(),
+        pair_log_width=located[-3:-1].copy(), pair_log_axial=float(located[-1]),
+        pair_depths=located[[4, 7]].copy(),
         flicker_sq=f2, background=float(background), pair_parameters=located,
-        pair_information=info_q / spread)
+        pair_information=info_q / spread,
+        rival_chi2=2.0 * rival_gap / poisson if math.isfinite(rival_gap) else math.inf,
+        _profile_data=(xyz, n, float(background), priors, lam2 / var, nll_q, spread))
 
 
 def _evidence(drop: float, dof: int, flicker_share: np.ndarray) -> float:
@@ -325,30 +373,102 @@ def _fit_single(xyz, n, background, priors: _Priors):
     peak = max(float(np.mean(n[centre])) if centre.any() else float(n.max()),
                background + 1.0) - background
     theta = np.concatenate([[math.log(max(peak, 1e-3))], np.zeros(3),
-                            priors.widths.log_width])
+                            priors.widths.log_width, [0.0]])
     theta, _, info = _minimise(theta, xyz, n, background, 1, priors)
     return theta, info
 
 
-def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> np.ndarray:
-    """The two-emitter fit (Poisson), started along the one-emitter fit's residual elongation
-    (their second harmonic around its centre) and +-45 degrees from it."""
+#: The two-emitter fit's starts: (the brighter member's share of the amplitude, the starting
+#: separation in calibrated sigmas), each along the one-emitter fit's residual elongation and
+#: +-45 degrees from it, an unequal pair's dimmer member on either side (the elongation has
+#: no sign). A bright member with a dim one far out and two near-equal members
+#: close together make similar blends (the amplitudes trade against the separation): each kind
+#: gets its own start, so a fit does not stop in the wrong one.
+PAIR_STARTS = ((0.6, 1.0), (0.85, 1.6))
+#: Iterations of each start before the best ones are fitted to convergence, and how many.
+START_ITERATIONS, REFINED_STARTS = 8, 3
+#: Two optima of the two-emitter fit are different configurations when a member of one lies
+#: farther than this (normalised) from the nearer member of the other: a target zone's
+#: diameter (radius 0.46 at eps = 0.1).
+RIVAL_DISTANCE = 0.9
+
+
+def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> tuple[np.ndarray, float]:
+    """The two-emitter fit (Poisson) from :data:`PAIR_STARTS`; returns the best optimum and
+    the negative log posterior by which the best *rival* optimum (a different configuration,
+    :data:`RIVAL_DISTANCE`) is worse (inf: none found)."""
     lam1, _ = _model(theta1, xyz, background, 1)
     rel = xyz[:, :2] - theta1[1:3]
     angle = np.arctan2(rel[:, 1], rel[:, 0])
     resid = (n - lam1) * (np.hypot(rel[:, 0], rel[:, 1]) > 0.5)
     axis = 0.5 * math.atan2(float(resid @ np.sin(2 * angle)), float(resid @ np.cos(2 * angle)))
-    a1, frac = math.exp(theta1[0]), 0.6
-    best = None
-    for phi in axis + np.deg2rad([0.0, 45.0, -45.0]):
-        d = np.array([math.cos(phi), math.sin(phi), 0.0])
-        th = np.concatenate([[math.log(a1 * frac + 1e-3), math.log(a1 * (1 - frac) + 1e-3)],
-                             theta1[1:4] + d * (1 - frac), theta1[1:4] - d * frac,
-                             theta1[-2:]])
-        x, f, _ = _minimise(th, xyz, n, background, 2, priors)
-        if best is None or f < best[1]:
-            best = (x, f)
-    return best[0]
+    a1 = math.exp(theta1[0])
+    optima = []
+    for frac, sep in PAIR_STARTS:
+        # an equal split is its own mirror image; an unequal one is started on both sides
+        turns = [0.0, 45.0, -45.0] + ([180.0, 225.0, 135.0] if frac > 0.7 else [])
+        for phi in axis + np.deg2rad(turns):
+            d = sep * np.array([math.cos(phi), math.sin(phi), 0.0])
+            th = np.concatenate([[math.log(a1 * frac + 1e-3), math.log(a1 * (1 - frac) + 1e-3)],
+                                 theta1[1:4] + d * (1 - frac), theta1[1:4] - d * frac,
+                                 theta1[-3:]])
+            x, f, _ = _minimise(th, xyz, n, background, 2, priors, iterations=START_ITERATIONS)
+            optima.append((f, x))
+    # the starts run a few iterations each; the best, and the best of the different
+    # configurations, are then fitted to convergence
+    optima.sort(key=lambda o: o[0])
+    refined = sorted((_minimise(x, xyz, n, background, 2, priors)[:2]
+                      for _, x in optima[:REFINED_STARTS]), key=lambda o: o[1])
+    best, best_f = refined[0]
+    rival = next((f for x, f in refined[1:] if _different(best, x)), None)
+    if rival is None:  # the best different quick start, refined
+        other = next((x for _, x in optima[REFINED_STARTS:] if _different(best, x)), None)
+        if other is not None:
+            x, f = _minimise(other, xyz, n, background, 2, priors)[:2]
+            rival = f if _different(best, x) else None
+    return best, (max(rival - best_f, 0.0) if rival is not None else math.inf)
+
+
+#: How far along the pair's axis (normalised, in the fitted widths) :func:`_profile_chi2`
+#: moves each member: the target zone's radius at eps = 0.1.
+PROFILE_STEP = 0.46
+
+
+def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
+                  members=(0, 1)) -> float:
+    """The least chi-square rise (twice the weighted negative log likelihood's, over
+    ``spread``) when one of ``members`` of the fitted pair ``theta`` (brighter first) is held
+    :data:`PROFILE_STEP` fitted widths from its position, inward or outward along the pair's
+    axis, and everything else is refitted. ``data``: (probes, counts, background, priors,
+    weights) of the fit."""
+    xyz, n, background, priors, weights = data
+    w = np.exp(theta[-3:-1])
+    axis = (theta[5:7] - theta[2:4]) / w
+    norm = float(np.hypot(*axis))
+    axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0])
+    least = math.inf
+    for iu in (2 + 3 * int(k) for k in members):
+        free = np.ones(theta.size, dtype=bool)
+        free[iu:iu + 2] = False
+        for sign in (1.0, -1.0):
+            held = theta.copy()
+            held[iu:iu + 2] = theta[iu:iu + 2] + sign * PROFILE_STEP * axis * w
+            _, f, _ = _minimise(held, xyz, n, background, 2, priors, weights, free=free)
+            least = min(least, 2.0 * (f - nll) / spread)
+    return max(least, 0.0)
+
+
+def _members(theta: np.ndarray) -> np.ndarray:
+    """A pair's two members' normalised positions (2, 3) from its parameters."""
+    return np.array([theta[2:5], theta[5:8]])
+
+
+def _different(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two pair optima are different configurations (:data:`RIVAL_DISTANCE`): a member
+    of one far from both members of the other."""
+    ma, mb = _members(a), _members(b)
+    d = np.linalg.norm(ma[:, None, :] - mb[None, :, :], axis=2)
+    return bool(max(d.min(axis=1).max(), d.min(axis=0).max()) > RIVAL_DISTANCE)
 
 
 def _flicker_sq(n, lam, background, inflation: float = 1.0) -> float:
@@ -364,7 +484,7 @@ def _brighter_first(theta: np.ndarray, cov: np.ndarray):
     """The pair's parameters and covariance with the brighter member first."""
     if theta[1] <= theta[0]:
         return theta, cov
-    order = np.array([1, 0, 5, 6, 7, 2, 3, 4, 8, 9])
+    order = np.array([1, 0, 5, 6, 7, 2, 3, 4, 8, 9, 10])
     return theta[order], cov[np.ix_(order, order)]
 
 
@@ -382,9 +502,9 @@ def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
     var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1e-12)
     cov = np.linalg.pinv(fit.pair_information)
     scale = np.zeros((2, theta.size))
-    w = np.exp(theta[-2:])
+    w = np.exp(theta[-3:])
     for k, iu in enumerate((2, 5)):
-        scale[k, iu:iu + 3] = [1 / w[0], 1 / w[1], 1.0]
+        scale[k, iu:iu + 3] = 1.0 / w
     chosen = []
     for _ in range(int(points)):
         cj = jac @ cov  # (c, p)
