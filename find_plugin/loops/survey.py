@@ -51,10 +51,22 @@ from .outcome import (
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
 from .survey_csv import done_names_from_csv, read_survey_rows
-from .survey_emitter import MIN_TRACE_SIGNIFICANCE, EmitterResult, EmitterSettings, survey_emitter
+from .survey_emitter import (
+    MIN_TRACE_SIGNIFICANCE,
+    EmitterResult,
+    EmitterSettings,
+    emitter_settings,
+    survey_emitter,
+)
 from .survey_listing import SurveyListing
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import Place, judge_place, pair_explains_neighbour, record_search
+from .survey_place import (
+    Place,
+    judge_place,
+    pair_explains_neighbour,
+    pair_member_place,
+    record_search,
+)
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -139,7 +151,7 @@ class _SurveyRun:
         self.o, self.calibration = o, calibration
         self.parameters = o.resolve(calibration, method, **SURVEY_KNOWLEDGE)
         self.now = o.now()
-        self.settings = _emitter_settings(o, calibration, self.parameters, self.now)
+        self.settings = emitter_settings(o, calibration, self.parameters, self.now)
         self.t0 = self.now()
         # a listing given is the caller's (kept open; its surveyed names count as done)
         self._owns_listing = not isinstance(targets, SurveyListing)
@@ -259,6 +271,8 @@ class _SurveyRun:
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members
+        elif place.kind == "own" and resolved_pair(res):
+            place = self._pair_assigned(target, res, start) or place
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
@@ -284,6 +298,19 @@ class _SurveyRun:
         return bool(listed) and pair_explains_neighbour(
             members, res.own_member, target.position + corr, listed[0] + corr,
             start.start_sd_um, self.calibration.sigma_um)
+
+    def _pair_assigned(self, target: EmitterTarget, res: EmitterResult,
+                       start: _Start) -> Place | None:
+        """The verdict on a resolved pair whose other member lies where a listed neighbour may
+        be (:func:`~.survey_place.pair_member_place`; None: the row's member is its own)."""
+        assert res.shape is not None and res.shape.members_um is not None
+        members, corr = res.shape.members_um, start.correction_um
+        sd = np.maximum(start.start_sd_um, self.calibration.sigma_um)
+        reach = float(np.linalg.norm(members[0] - members[1])) + 4.0 * float(np.max(sd))
+        near = [(name, q + corr) for name, q in
+                self.listing.near(members[1 - res.own_member] - corr, reach)]
+        return pair_member_place(target.name, members, res.own_member, target.position + corr,
+                                 near, start.start_sd_um, self.calibration.sigma_um)
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
@@ -385,22 +412,6 @@ class _SurveyRun:
                                                           + row[C.SEARCH_MEASUREMENTS]),
                  format_seconds(row[C.DURATION]),
                  "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
-
-
-def _emitter_settings(o: SurveyOptions, calibration: Calibration, parameters: RunParameters,
-                      now) -> EmitterSettings:
-    """The settings of every emitter's focus (a trace dwell of None: the calibration's)."""
-    wants_centre = parameters.info.wants_centre
-    return EmitterSettings(
-        parameters=parameters, wants_centre=wants_centre, max_iterations=o.max_iterations,
-        bounding_box_um=o.bounding_box_um, max_rate_cps=o.max_rate_cps,
-        trace_periods=o.trace_periods,
-        trace_dwell_s=calibration.dwell_s if o.trace_dwell_s is None else o.trace_dwell_s,
-        n_average=o.n_average,
-        stop_when_focused=(not wants_centre) if o.stop_when_focused is None
-        else o.stop_when_focused,
-        search=o.search, search_radius=o.search_radius, search_budget=o.search_budget,
-        settle_timeout_s=o.settle_timeout_s, now=now)
 
 
 def survey(

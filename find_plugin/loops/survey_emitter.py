@@ -38,7 +38,7 @@ from ..core.survey.widths import WidthPopulation
 from . import columns as C
 from .focus import focus
 from .lost_start import SearchResult, search_lost_start, start_has_signal
-from .options import FocusOptions
+from .options import FocusOptions, SurveyOptions
 from .outcome import Ending, FocusOutcome, Status
 from .safety import (
     DetectorOverload,
@@ -52,7 +52,8 @@ from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth
 from .survey_pair import ShapeVerdict, measure_shape
 from .survey_trace import MIN_TRACE_SIGNIFICANCE, own_intensity, trace_stats
 
-__all__ = ["MIN_TRACE_SIGNIFICANCE", "EmitterResult", "EmitterSettings", "survey_emitter"]
+__all__ = ["MIN_TRACE_SIGNIFICANCE", "EmitterResult", "EmitterSettings", "emitter_settings",
+           "survey_emitter"]
 
 _SURVEY_FOCUS = threading.local()  # .active: this thread runs a survey emitter's focus
 
@@ -383,3 +384,19 @@ class _Clock:
 
     def __init__(self, now: Callable[[], float]) -> None:
         self.now = now
+
+
+def emitter_settings(o: SurveyOptions, calibration: Calibration, parameters: RunParameters,
+                      now) -> EmitterSettings:
+    """The settings of every emitter's focus (a trace dwell of None: the calibration's)."""
+    wants_centre = parameters.info.wants_centre
+    return EmitterSettings(
+        parameters=parameters, wants_centre=wants_centre, max_iterations=o.max_iterations,
+        bounding_box_um=o.bounding_box_um, max_rate_cps=o.max_rate_cps,
+        trace_periods=o.trace_periods,
+        trace_dwell_s=calibration.dwell_s if o.trace_dwell_s is None else o.trace_dwell_s,
+        n_average=o.n_average,
+        stop_when_focused=(not wants_centre) if o.stop_when_focused is None
+        else o.stop_when_focused,
+        search=o.search, search_radius=o.search_radius, search_budget=o.search_budget,
+        settle_timeout_s=o.settle_timeout_s, now=now)

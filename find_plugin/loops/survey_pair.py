@@ -65,6 +65,10 @@ PROFILE_CHI2 = 5.4
 #: two equal Gaussians has two maxima beyond 2 sigma): the fit's far member is then a
 #: neighbour of the focused emitter, not half of a blend ("beside").
 SEPARATE_PEAK = 2.2
+#: A ring that looks single at :data:`MAX_ROUNDS` with evidence above this (a chi-square of 4
+#: degrees of freedom exceeds 8 with P 0.09) is measured up to ``SUGGESTIVE_ROUNDS`` rounds: a
+#: dim member beside a bright flickering one shows only slowly.
+SUGGESTIVE_EVIDENCE, SUGGESTIVE_ROUNDS = 8.0, 14
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
 QUIET_DISPERSION = 1.5
@@ -186,43 +190,76 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
     ring.candidates = _design_candidates(focus, calibration, inside)
     ring.inside = inside
+    judging = _PairJudging(ring, population, z_sd, eps)
     measured = ring.measure(population.prior(), FLAGGED_ROUNDS if flagged else MIN_ROUNDS,
-                            _depth_sd(z_sd), eps)
-    if measured is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+                            judging.depth_sd, eps)
+    if measured is None or not ring.back():
         return None
     fit, rounds = measured
     if fit.ratio <= PAIR_THRESHOLD:
         population.add(fit.log_width, fit.log_width_sd)
         return ShapeVerdict("single", fit, ring.measurements, rounds)
-    p = _members_p_in_zone(fit, eps)
-    members = focus + calibration.to_um(np.column_stack([fit.pair_centres,
-                                                         fit.pair_depths]))
-    located = _located(fit, p) and all(inside(m) for m in members)
-    failed = None
-    if located:  # two focused rows are claimed only where the model predicts fresh counts
-        checked = _check_members(ring, fit, inside)
-        if checked is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+    verdict = judging.pair(fit, rounds)
+    if verdict is None or verdict.kind != "blend" or verdict.check_failed is not None:
+        return verdict
+    near = _beside(fit, verdict.p_in_zone, verdict.members_um, inside)
+    if near is None:
+        return verdict
+    for _ in range(CHECK_ROUNDS):  # confirmed on fresh counts, as a located pair is
+        if not ring._round(ring._designed(fit)) or should_stop():
             return None
-        if checked[0] > checked[1]:
-            located, failed = False, checked
-        else:  # and where all the counts, the fresh ones too, still locate both members
-            fit, p, members = _refit(ring, population, z_sd, eps, focus, calibration)
-            located = _located(fit, p) and all(inside(m) for m in members)
-    near = None if located or failed is not None else _beside(fit, p, members, inside)
-    if near is not None:  # confirmed on fresh counts, as a located pair is
-        for _ in range(CHECK_ROUNDS):
-            if not ring._round(ring._designed(fit)) or should_stop():
-                return None
-        if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
-            return None
-        fit, p, members = _refit(ring, population, z_sd, eps, focus, calibration)
-        near = _beside(fit, p, members, inside)
-    amplitudes = fit.pair_amplitudes / calibration.dwell_s
+    if not ring.back():
+        return None
+    fit, p, members = judging.refit()
+    near = _beside(fit, p, members, inside)
     if near is not None:
-        return ShapeVerdict("beside", fit, ring.measurements, rounds, members, amplitudes, p,
-                            near_member=near)
-    return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds, members,
-                        amplitudes, p, failed)
+        return ShapeVerdict("beside", fit, ring.measurements, rounds, members,
+                            fit.pair_amplitudes / calibration.dwell_s, p, near_member=near)
+    if ring.rounds >= PAIR_ROUNDS:
+        return ShapeVerdict("blend", fit, ring.measurements, rounds, members,
+                            fit.pair_amplitudes / calibration.dwell_s, p)
+    # not confirmed beside a neighbour: a pair after all? its rounds left, then judged so
+    measured = ring.measure(population.prior(), MIN_ROUNDS, judging.depth_sd, eps, beside=False)
+    if measured is None or not ring.back():
+        return None
+    return judging.pair(*measured)
+
+
+class _PairJudging:
+    """Judging a ring's two-emitter fit as a located pair or a blend (the members' check and
+    the refit on its fresh counts included)."""
+
+    def __init__(self, ring: _Ring, population: WidthPopulation, z_sd: float, eps: float):
+        self.ring, self.population, self.eps = ring, population, eps
+        self.depth_sd = _depth_sd(z_sd)
+
+    def refit(self):
+        """Fit the shape again on all of the ring's counts (the members' check's included):
+        the fit, its members' P(in zone) and their positions (µm). A pair located on the round
+        that first said so is there partly by chance (the rounds stop when it does); fresh
+        counts confirm it or not."""
+        fit = self.ring._fit(self.population.prior(), self.depth_sd)
+        return fit, _members_p_in_zone(fit, self.eps), self.ring._members_um(fit)
+
+    def pair(self, fit: ShapeFit, rounds: int) -> ShapeVerdict | None:
+        """The verdict on ``fit``: "pair" when both members are located, inside the box, the
+        pair's model predicts the members' check counts and the refit with them still
+        locates both; else "blend". None when stopped."""
+        ring = self.ring
+        p, members = _members_p_in_zone(fit, self.eps), ring._members_um(fit)
+        located = _located(fit, p) and all(ring.inside(m) for m in members)
+        failed = None
+        if located:  # two focused rows are claimed only where the model predicts fresh counts
+            checked = _check_members(ring, fit, ring.inside)
+            if checked is None or not ring.back():
+                return None
+            if checked[0] > checked[1]:
+                located, failed = False, checked
+            else:  # and where all the counts, the fresh ones too, still locate both members
+                fit, p, members = self.refit()
+                located = _located(fit, p) and all(ring.inside(m) for m in members)
+        return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
+                            members, fit.pair_amplitudes / ring.calibration.dwell_s, p, failed)
 
 
 def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
@@ -243,17 +280,6 @@ def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
             and fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2):
         return None
     return k if fit.profile_chi2(k) > PROFILE_CHI2 else None
-
-
-def _refit(ring: _Ring, population: WidthPopulation, z_sd: float, eps: float,
-           focus: np.ndarray, calibration: Calibration):
-    """Fit the shape again on all of the ring's counts (the members' check's included): the
-    fit, its members' P(in zone) and their positions (µm). A pair located on the round that
-    first said so is there partly by chance (the rounds stop when it does); the check's fresh
-    counts confirm it or not."""
-    fit = ring._fit(population.prior(), _depth_sd(z_sd))
-    members = focus + calibration.to_um(np.column_stack([fit.pair_centres, fit.pair_depths]))
-    return fit, _members_p_in_zone(fit, eps), members
 
 
 def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
@@ -303,15 +329,21 @@ class _Ring:
         self.settle_timeout_s, self.should_stop = settle_timeout_s, should_stop
         self.candidates = np.zeros((0, 3))
         self.inside: Callable[[np.ndarray], bool] = lambda p: True
+        self.rounds, self.limit = 0, MAX_ROUNDS  # measured so far, and at most
         self.offsets: list = []
         self.counts: list[float] = []
         self.measurements = 0
 
-    def measure(self, prior, least: int, depth_sd: float, eps: float
-                ) -> tuple[ShapeFit, int] | None:
+    def measure(self, prior, least: int, depth_sd: float, eps: float, *,
+                beside: bool = True) -> tuple[ShapeFit, int] | None:
         """Measure rounds until the verdict is clear or the rounds are spent: (the last fit,
-        rounds), None when stopped."""
-        fit, rounds, limit, probes = None, 0, MAX_ROUNDS, self.probes
+        rounds), None when stopped. ``beside``: a fit that locates the focused emitter beside
+        a neighbour ends the rounds too. Called again (``beside`` False) it measures on from
+        where it stopped."""
+        fit, rounds, limit, probes = None, self.rounds, self.limit, self.probes
+        if rounds:  # measuring on: the pair rounds again, designed on the last fit
+            fit = self._fit(prior, depth_sd)
+            probes = self._designed(fit)
         while rounds < limit:
             if not self._round(probes) or self.should_stop():
                 return None
@@ -328,14 +360,21 @@ class _Ring:
             if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
                 limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
                 p = _members_p_in_zone(fit, eps)
-                if _located(fit, p) or _beside(fit, p, self._members_um(fit),
-                                               self.inside) is not None:
+                if _located(fit, p) or (beside and _beside(fit, p, self._members_um(fit),
+                                                           self.inside) is not None):
                     break
                 probes = self._designed(fit)
             elif designed:
                 probes = self.probes  # the evidence fell back: the ring again
+            elif rounds >= limit and fit.ratio > SUGGESTIVE_EVIDENCE:
+                limit = max(limit, SUGGESTIVE_ROUNDS)  # a hint of a pair: more ring rounds
         assert fit is not None
+        self.rounds, self.limit = rounds, limit
         return fit, rounds
+
+    def back(self) -> bool:
+        """Travel back to the focus; False when stopped."""
+        return self.transit.travel_to_um(self.focus, self.should_stop, self.settle_timeout_s)
 
     def _members_um(self, fit: ShapeFit) -> np.ndarray:
         """The fit's two members' positions (2, 3) in µm."""
