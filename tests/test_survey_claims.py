@@ -20,7 +20,6 @@ from find_plugin.loops.survey_place import (
     ListedPositions,
     PeakRegistry,
     judge_place,
-    pair_member_place,
     record_search,
 )
 from find_plugin.sim.scenarios import field_scenario, scenario_calibration
@@ -57,22 +56,6 @@ def test_about_as_near_two_listed_positions_is_not_known():
     start = EMITTER + SIGMA * [0.6, 0.0, 0.0]
     place = judge(EMITTER, start, [("B", EMITTER - SIGMA * [0.7, 0.0, 0.0])])
     assert place.kind == "ambiguous" and place.neighbour == "B"
-
-
-def test_a_pairs_members_are_named_only_when_which_is_whose_is_clear():
-    """A resolved pair 0.9 sigma apart, the row for the member nearer its start (3 sigma off):
-    a listed neighbour right on that member makes the swapped assignment the likelier, and
-    the row names neither; two good candidates, one on each member, are named as listed."""
-    members = np.array([EMITTER, EMITTER + SIGMA * [0.9, 0.0, 0.0]])
-    unclear = pair_member_place("A", members, 0, EMITTER + SIGMA * [0.3, 3.0, 0.0],
-                                [("B", EMITTER)], SIGMA, SIGMA)
-    assert unclear is not None and unclear.kind == "ambiguous" and unclear.neighbour == "B"
-    assert "A's and B's" in unclear.reason
-    clear = pair_member_place("A", members, 0, EMITTER + SIGMA * [-0.2, 0.1, 0.0],
-                              [("B", members[1] + SIGMA * [0.2, 0.0, 0.0]), ("A", EMITTER)],
-                              SIGMA, SIGMA)
-    assert clear is None
-    assert pair_member_place("A", members, 0, EMITTER, [], SIGMA, SIGMA) is None
 
 
 def test_far_beyond_the_start_error_is_moved_off_unless_a_search_went_there():

@@ -134,10 +134,11 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
         visible = scanned_emitters(scope, scan, n)
         focused = np.zeros(n, dtype=bool)
         on_some = 0
+        candidate_names = {t.name for t in found.targets}
         for row in rows:
             hit = zones_of(scope, row[C.FOCUSED_AT] + t0, final_um(row))
             focused[hit] = True
-            on_some += bool(hit)
+            on_some += bool(hit) and row[C.NAME] in candidate_names  # a partner row: no candidate
         pairs = {k for pair in scenario.close_pairs for k in pair}
         alone = isolated(scenario)
         claimed, correct = claims(scope, rows, t0, None)

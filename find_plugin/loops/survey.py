@@ -64,7 +64,6 @@ from .survey_place import (
     Place,
     judge_place,
     pair_explains_neighbour,
-    pair_member_place,
     record_search,
 )
 from .survey_rows import (
@@ -271,8 +270,6 @@ class _SurveyRun:
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members
-        elif place.kind == "own" and resolved_pair(res):
-            place = self._pair_assigned(target, res, start) or place
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
@@ -298,19 +295,6 @@ class _SurveyRun:
         return bool(listed) and pair_explains_neighbour(
             members, res.own_member, target.position + corr, listed[0] + corr,
             start.start_sd_um, self.calibration.sigma_um)
-
-    def _pair_assigned(self, target: EmitterTarget, res: EmitterResult,
-                       start: _Start) -> Place | None:
-        """The verdict on a resolved pair whose other member lies where a listed neighbour may
-        be (:func:`~.survey_place.pair_member_place`; None: the row's member is its own)."""
-        assert res.shape is not None and res.shape.members_um is not None
-        members, corr = res.shape.members_um, start.correction_um
-        sd = np.maximum(start.start_sd_um, self.calibration.sigma_um)
-        reach = float(np.linalg.norm(members[0] - members[1])) + 4.0 * float(np.max(sd))
-        near = [(name, q + corr) for name, q in
-                self.listing.near(members[1 - res.own_member] - corr, reach)]
-        return pair_member_place(target.name, members, res.own_member, target.position + corr,
-                                 near, start.start_sd_um, self.calibration.sigma_um)
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:

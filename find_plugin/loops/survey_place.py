@@ -158,16 +158,6 @@ def pair_explains_neighbour(members_um, own_member: int, start_um, neighbour_um,
     (their summed chi-squares in start errors, ``start_sd_um`` at least ``sigma_um``, lower
     than the swapped assignment's). Then each listed name has its own emitter, and the row is
     its own member's, not an unknown one of the two."""
-    return assignment_margin(members_um, own_member, start_um, neighbour_um, start_sd_um,
-                             sigma_um) > 0
-
-
-def assignment_margin(members_um, own_member: int, start_um, neighbour_um, start_sd_um,
-                      sigma_um) -> float:
-    """How much better (chi-square in start errors, ``start_sd_um`` at least ``sigma_um``) a
-    resolved pair's members fit the own start ``start_um`` and a listed neighbour's position
-    ``neighbour_um`` as the row assigns them (own member to the own start) than swapped;
-    below :data:`AMBIGUOUS_CHI2` which member is whose is not known (all µm)."""
     members = np.asarray(members_um, dtype=float)
     sd = np.maximum(np.asarray(start_sd_um, dtype=float), np.asarray(sigma_um, dtype=float))
     own, other = members[own_member], members[1 - own_member]
@@ -175,29 +165,8 @@ def assignment_margin(members_um, own_member: int, start_um, neighbour_um, start
     def chi2(a, b) -> float:
         return float(np.sum(((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) / sd) ** 2))
 
-    return (chi2(own, neighbour_um) + chi2(other, start_um)
-            - chi2(own, start_um) - chi2(other, neighbour_um))
-
-
-def pair_member_place(name: str, members_um, own_member: int, start_um, neighbours,
-                      start_sd_um, sigma_um) -> Place | None:
-    """Judge a resolved pair whose row is for ``own_member`` of ``members_um`` (2, 3) (µm),
-    the nearer the own start ``start_um``: "ambiguous" when one of the listed ``neighbours``
-    ((name, position µm) with the drift correction, ``name``'s own excluded) and the own start
-    fit the two members better swapped (:func:`assignment_margin` below 0: the own member is
-    likelier the neighbour's emitter, so which is whose is not known and neither is named),
-    else None. (Not below :data:`AMBIGUOUS_CHI2`: with the listing error taken as one PSF sigma,
-    two good candidates of a pair 1.5 sigma apart would never be told apart.)"""
-    for other, q in neighbours:
-        if other == name:
-            continue
-        margin = assignment_margin(members_um, own_member, start_um, q, start_sd_um, sigma_um)
-        if margin < 0:
-            return Place("ambiguous", other,
-                         f"a pair whose members are {name}'s and {other}'s listed emitters but "
-                         f"which is which is not known (the two fit the listing better swapped: "
-                         f"chi-square {-margin:.2g} less)")
-    return None
+    return chi2(own, start_um) + chi2(other, neighbour_um) \
+        < chi2(own, neighbour_um) + chi2(other, start_um)
 
 
 def _judge_searched(final: np.ndarray, start: np.ndarray, sigma_um, searched_radius: float,

@@ -520,6 +520,12 @@ def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
 #: The members' check (:func:`members_check`) fails a true pair with this probability.
 CHECK_FALSE_ALARM = 1e-3
 _CHECK_Z = 3.0902  # the standard normal's 1 - CHECK_FALSE_ALARM quantile
+#: The prediction's own variance (from the fit's information) is taken this many times over:
+#: a dim member's position error is longer-tailed than the information says (the amplitude
+#: trades against the distance), and a small error in it changes the counts predicted a
+#: member's sigma beyond it much. At 1, 4 of 29 simulated true pairs 1.2-2 sigma apart failed
+#: the check with the axial sigma 6 % off (designed: 1e-3).
+PREDICTION_INFLATION = 4.0
 
 
 def check_points(fit: ShapeFit) -> np.ndarray:
@@ -545,7 +551,8 @@ def members_check(fit: ShapeFit, offsets, counts) -> tuple[float, float]:
     """Check a resolved pair's model on counts it was not fitted to: return the chi-square of
     ``counts`` (m,) at normalised ``offsets`` (m, 3) around the pair model's prediction, with
     the fit's flicker-aware variances (var = lambda + f^2 (lambda - b)^2) plus the
-    prediction's own variance (from the fit's information), and the chi-square
+    prediction's own variance (from the fit's information, :data:`PREDICTION_INFLATION` times),
+    and the chi-square
     (m degrees of freedom) that a true pair exceeds with probability
     :data:`CHECK_FALSE_ALARM` (Wilson-Hilferty). Non-finite counts are left out."""
     if fit.pair_parameters is None:
@@ -558,7 +565,8 @@ def members_check(fit: ShapeFit, offsets, counts) -> tuple[float, float]:
     lam, jac = _model(fit.pair_parameters, xyz[ok], fit.background, 2)
     var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1.0)
     if fit.pair_information is not None:  # the prediction's own error, from the fit's
-        var = var + np.einsum("mp,pq,mq->m", jac, np.linalg.pinv(fit.pair_information), jac)
+        var = var + PREDICTION_INFLATION * np.einsum("mp,pq,mq->m", jac,
+                                                     np.linalg.pinv(fit.pair_information), jac)
     chi2 = float(np.sum((n[ok] - lam) ** 2 / var))
     k = max(int(ok.sum()), 1)
     limit = k * (1.0 - 2.0 / (9.0 * k) + _CHECK_Z * math.sqrt(2.0 / (9.0 * k))) ** 3
