@@ -133,12 +133,7 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
             nearest_of[target.name] = int(np.argmin(d))
         visible = scanned_emitters(scope, scan, n)
         focused = np.zeros(n, dtype=bool)
-        on_some = 0
-        candidate_names = {t.name for t in found.targets}
-        for row in rows:
-            hit = zones_of(scope, row[C.FOCUSED_AT] + t0, final_um(row))
-            focused[hit] = True
-            on_some += bool(hit) and row[C.NAME] in candidate_names  # a partner row: no candidate
+        on_some = _mark_focused(scope, rows, t0, focused, {t.name for t in found.targets})
         pairs = {k for pair in scenario.close_pairs for k in pair}
         alone = isolated(scenario)
         claimed, correct = claims(scope, rows, t0, None)
@@ -176,6 +171,17 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
         }
     finally:
         hw.close()
+
+
+def _mark_focused(scope, rows, t0: float, focused: np.ndarray, candidates: set[str]) -> int:
+    """Mark in ``focused`` every emitter in whose target zone a row ended; return how many of
+    the candidates' own rows ended in some zone (a pair partner's row is no candidate's)."""
+    on_some = 0
+    for row in rows:
+        hit = zones_of(scope, row[C.FOCUSED_AT] + t0, final_um(row))
+        focused[hit] = True
+        on_some += bool(hit) and row[C.NAME] in candidates
+    return on_some
 
 
 # -- drift -----------------------------------------------------------------------------------

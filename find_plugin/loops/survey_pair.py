@@ -203,27 +203,9 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     verdict = judging.pair(fit, rounds)
     if verdict is None or verdict.kind != "blend" or verdict.check_failed is not None:
         return verdict
-    near = _beside(fit, verdict.p_in_zone, verdict.members_um, inside)
-    if near is None:
+    if _beside(fit, verdict.p_in_zone, verdict.members_um, inside) is None:
         return verdict
-    for _ in range(CHECK_ROUNDS):  # confirmed on fresh counts, as a located pair is
-        if not ring._round(ring._designed(fit)) or should_stop():
-            return None
-    if not ring.back():
-        return None
-    fit, p, members = judging.refit()
-    near = _beside(fit, p, members, inside)
-    if near is not None:
-        return ShapeVerdict("beside", fit, ring.measurements, rounds, members,
-                            fit.pair_amplitudes / calibration.dwell_s, p, near_member=near)
-    if ring.rounds >= PAIR_ROUNDS:
-        return ShapeVerdict("blend", fit, ring.measurements, rounds, members,
-                            fit.pair_amplitudes / calibration.dwell_s, p)
-    # not confirmed beside a neighbour: a pair after all? its rounds left, then judged so
-    measured = ring.measure(population.prior(), MIN_ROUNDS, judging.depth_sd, eps, beside=False)
-    if measured is None or not ring.back():
-        return None
-    return judging.pair(*measured)
+    return judging.beside(fit, rounds)
 
 
 class _PairJudging:
@@ -241,6 +223,31 @@ class _PairJudging:
         counts confirm it or not."""
         fit = self.ring._fit(self.population.prior(), self.depth_sd)
         return fit, _members_p_in_zone(fit, self.eps), self.ring._members_um(fit)
+
+    def beside(self, fit: ShapeFit, rounds: int) -> ShapeVerdict | None:
+        """The verdict on a fit that locates the focused emitter beside a neighbour: confirmed
+        on :data:`CHECK_ROUNDS` fresh rounds (as a located pair is), "beside"; else the
+        rounds a pair has left, then judged as one ("pair" or "blend"). None when stopped."""
+        ring = self.ring
+        for _ in range(CHECK_ROUNDS):
+            if not ring._round(ring._designed(fit)) or ring.should_stop():
+                return None
+        if not ring.back():
+            return None
+        fit, p, members = self.refit()
+        near = _beside(fit, p, members, ring.inside)
+        amplitudes = fit.pair_amplitudes / ring.calibration.dwell_s
+        if near is not None:
+            return ShapeVerdict("beside", fit, ring.measurements, rounds, members, amplitudes,
+                                p, near_member=near)
+        if ring.rounds >= PAIR_ROUNDS:
+            return ShapeVerdict("blend", fit, ring.measurements, rounds, members, amplitudes, p)
+        # not confirmed beside a neighbour: a pair after all? its rounds left, judged so
+        measured = ring.measure(self.population.prior(), MIN_ROUNDS, self.depth_sd, self.eps,
+                                beside=False)
+        if measured is None or not ring.back():
+            return None
+        return self.pair(*measured)
 
     def pair(self, fit: ShapeFit, rounds: int) -> ShapeVerdict | None:
         """The verdict on ``fit``: "pair" when both members are located, inside the box, the
@@ -341,11 +348,11 @@ class _Ring:
         rounds), None when stopped. ``beside``: a fit that locates the focused emitter beside
         a neighbour ends the rounds too. Called again (``beside`` False) it measures on from
         where it stopped."""
-        fit, rounds, limit, probes = None, self.rounds, self.limit, self.probes
+        fit, rounds, probes = None, self.rounds, self.probes
         if rounds:  # measuring on: the pair rounds again, designed on the last fit
             fit = self._fit(prior, depth_sd)
             probes = self._designed(fit)
-        while rounds < limit:
+        while rounds < self.limit:
             if not self._round(probes) or self.should_stop():
                 return None
             rounds += 1
@@ -353,25 +360,34 @@ class _Ring:
             if not designed and (rounds < least or (rounds - least) % 2):
                 continue  # the ring is judged every second round
             fit = self._fit(prior, depth_sd)
-            # clear evidence ends early; a flickering emitter (counts spread well beyond
-            # Poisson) says little per round, so it is measured for all the rounds before it
-            # is called single
-            if fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION:
+            probes = self._next_probes(fit, rounds, designed, eps, beside)
+            if probes is None:
                 break
-            if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
-                limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
-                p = _members_p_in_zone(fit, eps)
-                if _located(fit, p) or (beside and _beside(fit, p, self._members_um(fit),
-                                                           self.inside) is not None):
-                    break
-                probes = self._designed(fit)
-            elif designed:
-                probes = self.probes  # the evidence fell back: the ring again
-            elif rounds >= limit and fit.ratio > SUGGESTIVE_EVIDENCE:
-                limit = max(limit, SUGGESTIVE_ROUNDS)  # a hint of a pair: more ring rounds
         assert fit is not None
-        self.rounds, self.limit = rounds, limit
+        self.rounds = rounds
         return fit, rounds
+
+    def _next_probes(self, fit: ShapeFit, rounds: int, designed: bool, eps: float,
+                     beside: bool) -> list | None:
+        """The next round's probes after ``fit`` (None: the verdict is clear), raising the
+        rounds' limit where the fit asks for more."""
+        # clear evidence ends early; a flickering emitter (counts spread well beyond Poisson)
+        # says little per round, so it is measured for all the rounds before it is called
+        # single
+        if fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION:
+            return None
+        if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
+            self.limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
+            p = _members_p_in_zone(fit, eps)
+            if _located(fit, p) or (beside and _beside(fit, p, self._members_um(fit),
+                                                       self.inside) is not None):
+                return None
+            return self._designed(fit)
+        if designed:
+            return self.probes  # the evidence fell back: the ring again
+        if rounds >= self.limit and fit.ratio > SUGGESTIVE_EVIDENCE:
+            self.limit = max(self.limit, SUGGESTIVE_ROUNDS)  # a hint of a pair: more rounds
+        return self.probes
 
     def back(self) -> bool:
         """Travel back to the focus; False when stopped."""
