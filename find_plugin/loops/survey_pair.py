@@ -226,8 +226,9 @@ class _PairJudging:
 
     def beside(self, fit: ShapeFit, rounds: int) -> ShapeVerdict | None:
         """The verdict on a fit that locates the focused emitter beside a neighbour: confirmed
-        on :data:`CHECK_ROUNDS` fresh rounds (as a located pair is), "beside"; else the
-        rounds a pair has left, then judged as one ("pair" or "blend"). None when stopped."""
+        on :data:`CHECK_ROUNDS` fresh rounds and the members' check (as a located pair is),
+        "beside"; else the rounds a pair has left, then judged as one ("pair" or "blend").
+        None when stopped."""
         ring = self.ring
         for _ in range(CHECK_ROUNDS):
             if not ring._round(ring._designed(fit)) or ring.should_stop():
@@ -236,6 +237,11 @@ class _PairJudging:
             return None
         fit, p, members = self.refit()
         near = _beside(fit, p, members, ring.inside)
+        if near is not None:  # and the model predicts the counts at both members' check points
+            checked = _check_members(ring, fit, ring.inside)
+            if checked is None or not ring.back():
+                return None
+            near = near if checked[0] <= checked[1] else None
         amplitudes = fit.pair_amplitudes / ring.calibration.dwell_s
         if near is not None:
             return ShapeVerdict("beside", fit, ring.measurements, rounds, members, amplitudes,
