@@ -13,11 +13,10 @@ import pytest
 
 from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
-    check_points,
     fit_shape,
-    members_check,
     ring_offsets,
 )
+from find_plugin.core.survey.pair_probes import check_points, members_check
 from find_plugin.core.survey.widths import WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms

@@ -14,9 +14,9 @@ from find_plugin.core.survey.pair_fit import (
     PAIR_THRESHOLD,
     RING_RADIUS,
     fit_shape,
-    member_design,
     ring_offsets,
 )
+from find_plugin.core.survey.pair_probes import member_design
 from find_plugin.core.survey.widths import WidthPopulation, WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms

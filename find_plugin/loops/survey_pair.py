@@ -28,12 +28,10 @@ from ..core.survey.pair_fit import (
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
-    check_points,
     fit_shape,
-    member_design,
-    members_check,
     ring_offsets,
 )
+from ..core.survey.pair_probes import check_points, member_design, members_check
 from ..core.survey.widths import WidthPopulation
 from .safety import SafeCounter, SafeStage
 

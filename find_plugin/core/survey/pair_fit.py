@@ -16,7 +16,7 @@ units of the calibration: offsets over the calibrated sigmas, counts per dwell):
 
 Each emitter also has a depth offset from the focal plane (prior: the focus's z error and a
 pair's spread; unfitted by in-plane probes, fitted by the designed ones one axial sigma above
-and below, :func:`member_design`). The widths have a prior: the survey learns them from the
+and below, :func:`~.pair_probes.member_design`). The widths have a prior: the survey learns them from the
 emitters it has judged single (:class:`WidthPopulation`; the calibration's own widths, known to
 +-10 %, before that), so a calibration error, which elongates every emitter alike along x or y,
 is not taken for a pair, while a pair, which elongates one emitter along its own axis, is. The
@@ -129,7 +129,7 @@ class ShapeFit:
     flicker_sq: float = 0.0
     #: the expected background counts per dwell the fit used
     background: float = 0.0
-    #: the pair's fitted parameters and their information (what :func:`member_design` needs)
+    #: the pair's fitted parameters and their information (what :func:`~.pair_probes.member_design` needs)
     pair_parameters: np.ndarray | None = None
     pair_information: np.ndarray | None = None
     #: how much worse the best rival configuration of the two-emitter fit is (twice the
@@ -171,6 +171,14 @@ class ShapeFit:
         """Get the pair's lateral separation in PSF sigmas (the fitted widths)."""
         d = (self.pair_centres[0] - self.pair_centres[1]) / np.exp(self.pair_log_width)
         return float(np.hypot(*d))
+
+
+def expected_counts(theta: np.ndarray, xyz: np.ndarray, background: float,
+                    n_emitters: int):
+    """Expected counts (m,) and their Jacobian (m, p) of the one- or two-emitter model
+    (``n_emitters``) with parameters ``theta`` at normalised probe offsets ``xyz`` (m, 3) (the
+    layout of :func:`_model`)."""
+    return _model(theta, xyz, background, n_emitters)
 
 
 def _model(theta: np.ndarray, xyz: np.ndarray, background: float, n_emitters: int):
@@ -486,88 +494,3 @@ def _brighter_first(theta: np.ndarray, cov: np.ndarray):
         return theta, cov
     order = np.array([1, 0, 5, 6, 7, 2, 3, 4, 8, 9, 10])
     return theta[order], cov[np.ix_(order, order)]
-
-
-def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
-    """Choose ``points`` probes among ``candidates`` (c, 3) normalised offsets (repeats
-    allowed) that locate the pair's members best: one at a time, each the probe after whose
-    dwell the worse-located member's position variance (the trace of its 3D covariance in the
-    fitted widths) is smallest, by the fitted pair's information with flicker-aware variances.
-    Returns (points, 3) offsets."""
-    cand = np.asarray(candidates, dtype=float).reshape(-1, 3)
-    if cand.shape[0] == 0 or fit.pair_parameters is None or fit.pair_information is None:
-        raise ValueError("member_design needs candidates and a fit with a pair")
-    theta = fit.pair_parameters
-    lam, jac = _model(theta, cand, fit.background, 2)
-    var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1e-12)
-    cov = np.linalg.pinv(fit.pair_information)
-    scale = np.zeros((2, theta.size))
-    w = np.exp(theta[-3:])
-    for k, iu in enumerate((2, 5)):
-        scale[k, iu:iu + 3] = 1.0 / w
-    chosen = []
-    for _ in range(int(points)):
-        cj = jac @ cov  # (c, p)
-        denom = var + np.einsum("cp,cp->c", cj, jac)
-        traces = np.array([np.sum(np.diag(cov) * s**2) for s in scale])
-        after = traces[None, :] - ((cj**2) @ (scale**2).T) / denom[:, None]
-        best = int(np.argmin(after.max(axis=1)))
-        chosen.append(cand[best])
-        cov = cov - np.outer(cj[best], cj[best]) / denom[best]
-    return np.array(chosen)
-
-
-#: The members' check (:func:`members_check`) fails a true pair with this probability.
-CHECK_FALSE_ALARM = 1e-3
-_CHECK_Z = 3.0902  # the standard normal's 1 - CHECK_FALSE_ALARM quantile
-#: The prediction's own variance (from the fit's information) is taken this many times over:
-#: a dim member's position error is longer-tailed than the information says (the amplitude
-#: trades against the distance), and a small error in it changes the counts predicted a
-#: member's sigma beyond it much. At 1, 4 of 29 simulated true pairs 1.2-2 sigma apart failed
-#: the check with the axial sigma 6 % off (designed: 1e-3).
-PREDICTION_INFLATION = 4.0
-
-
-def check_points(fit: ShapeFit) -> np.ndarray:
-    """The normalised offsets (8, 3) from the focus where a resolved pair's model is checked:
-    each member, 1 sigma beyond it on the pair's axis (away from the other member) and 1 sigma
-    to either side of the axis, each in its member's fitted depth. A third emitter, or a single
-    emitter the two-emitter fit split, shows there as counts the model does not predict."""
-    if fit.pair_parameters is None:
-        raise ValueError("check_points needs a fit with a pair")
-    members = np.column_stack([fit.pair_centres, fit.pair_depths])
-    axis = members[1, :2] - members[0, :2]
-    norm = float(np.hypot(*axis))
-    axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0])
-    across = np.array([-axis[1], axis[0]])
-    points = []
-    for member, outward in ((members[0], -axis), (members[1], axis)):
-        for step in (np.zeros(2), outward, across, -across):
-            points.append(member + np.append(step, 0.0))
-    return np.array(points)
-
-
-def members_check(fit: ShapeFit, offsets, counts) -> tuple[float, float]:
-    """Check a resolved pair's model on counts it was not fitted to: return the chi-square of
-    ``counts`` (m,) at normalised ``offsets`` (m, 3) around the pair model's prediction, with
-    the fit's flicker-aware variances (var = lambda + f^2 (lambda - b)^2) plus the
-    prediction's own variance (from the fit's information, :data:`PREDICTION_INFLATION` times),
-    and the chi-square
-    (m degrees of freedom) that a true pair exceeds with probability
-    :data:`CHECK_FALSE_ALARM` (Wilson-Hilferty). Non-finite counts are left out."""
-    if fit.pair_parameters is None:
-        raise ValueError("members_check needs a fit with a pair")
-    xyz = np.asarray(offsets, dtype=float).reshape(-1, 3)
-    n = np.asarray(counts, dtype=float).reshape(-1)
-    if xyz.shape[0] != n.size:
-        raise ValueError(f"{xyz.shape[0]} offsets but {n.size} counts")
-    ok = np.isfinite(n)
-    lam, jac = _model(fit.pair_parameters, xyz[ok], fit.background, 2)
-    var = np.maximum(lam + fit.flicker_sq * (lam - fit.background) ** 2, 1.0)
-    if fit.pair_information is not None:  # the prediction's own error, from the fit's
-        var = var + PREDICTION_INFLATION * np.einsum("mp,pq,mq->m", jac,
-                                                     np.linalg.pinv(fit.pair_information), jac)
-    chi2 = float(np.sum((n[ok] - lam) ** 2 / var))
-    k = max(int(ok.sum()), 1)
-    limit = k * (1.0 - 2.0 / (9.0 * k) + _CHECK_Z * math.sqrt(2.0 / (9.0 * k))) ** 3
-    return chi2, float(limit)
