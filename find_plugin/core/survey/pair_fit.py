@@ -16,10 +16,11 @@ units of the calibration: offsets over the calibrated sigmas, counts per dwell):
 
 Each emitter also has a depth offset from the focal plane (prior: the focus's z error and a
 pair's spread; unfitted by in-plane probes, fitted by the designed ones one axial sigma above
-and below, :func:`~.pair_probes.member_design`). The widths have a prior: the survey learns them from the
-emitters it has judged single (:class:`WidthPopulation`; the calibration's own widths, known to
-+-10 %, before that), so a calibration error, which elongates every emitter alike along x or y,
-is not taken for a pair, while a pair, which elongates one emitter along its own axis, is. The
+and below, :func:`~.pair_probes.member_design`). The widths have a prior: the survey learns
+them from the emitters it has judged single (:class:`WidthPopulation`; the calibration's own
+widths, known to +-10 %, before that), so a calibration error, which elongates every emitter
+alike along x or y, is not taken for a pair, while a pair, which elongates one emitter along
+its own axis, is. The
 drop in chi-square from one emitter to two, the priors included (a single emitter widened beyond
 the population's widths pays for it), with variances that allow for the emitter's flicker (which
 grows with its brightness, and is estimated from the same counts: the drop is mapped from its F
@@ -129,7 +130,8 @@ class ShapeFit:
     flicker_sq: float = 0.0
     #: the expected background counts per dwell the fit used
     background: float = 0.0
-    #: the pair's fitted parameters and their information (what :func:`~.pair_probes.member_design` needs)
+    #: the pair's fitted parameters and their information (what
+    #: :func:`~.pair_probes.member_design` needs)
     pair_parameters: np.ndarray | None = None
     pair_information: np.ndarray | None = None
     #: how much worse the best rival configuration of the two-emitter fit is (twice the
