@@ -17,6 +17,9 @@ from ._special import ncx2_3_cdf
 from .psf import gaussian_psf
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(5)
+#: Fixed standard normal draws (n, 3) for :meth:`TargetZone.probability_inside_exact`: the
+#: result is deterministic, to about +-0.002 near P = 0.98.
+_ZONE_DRAWS = np.random.default_rng(20261220).standard_normal((8192, 3))
 
 
 @dataclass(frozen=True)
@@ -77,10 +80,26 @@ class TargetZone:
         the zone radius in the calibrated units is then r_eps f and the probability is
         averaged over f (5-point Gauss-Legendre).
         """
-        var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)
+        var = np.maximum(np.einsum("nii->n", covariance) / 3.0, 1e-300)  # (isotropic)
         nc = np.einsum("ni,ni->n", offset, offset) / var
         if sigma_spread <= 0:
             return ncx2_3_cdf(self.radius**2 / var, nc)
         f = 1.0 + float(sigma_spread) * _GL_NODES
         p = ncx2_3_cdf((self.radius * f[:, None]) ** 2 / var[None, :], nc[None, :])
         return 0.5 * np.einsum("k,kn->n", _GL_WEIGHTS, p)
+
+    def probability_inside_exact(self, covariance: np.ndarray) -> np.ndarray:
+        """Return, per estimate, P(the point estimated lies in the zone around it) for the
+        error's full covariance ``covariance`` (N, 3, 3) (normalised), not its isotropic
+        approximation: an error long on one axis leaves the zone more often than trace / 3 on
+        every axis says (sds 0.2, 0.13, 0.05: 0.95, where the approximation gives 0.986). By
+        fixed normal draws; a non-finite covariance gives 0."""
+        cov = np.asarray(covariance, dtype=float).reshape(-1, 3, 3)
+        out = np.zeros(cov.shape[0])
+        for k, c in enumerate(cov):
+            if not np.all(np.isfinite(c)):
+                continue
+            vals, vecs = np.linalg.eigh(0.5 * (c + c.T))
+            x = (_ZONE_DRAWS * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+            out[k] = float(np.mean(np.einsum("ni,ni->n", x, x) <= self.radius**2))
+        return out

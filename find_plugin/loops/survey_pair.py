@@ -22,9 +22,6 @@ import numpy as np
 
 from ..core import Calibration, TargetZone
 from ..core.survey.pair_fit import (
-    BOUND_MARGIN,
-    CENTRE_BOUND,
-    DEPTH_BOUND,
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
@@ -129,28 +126,14 @@ class ShapeVerdict:
         return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
 
 
-#: Fixed standard normal draws (n, 3) for :func:`_members_p_in_zone` (deterministic).
-_ZONE_DRAWS = np.random.default_rng(20261220).standard_normal((8192, 3))
-
-
 def _members_p_in_zone(fit: ShapeFit, eps: float) -> np.ndarray:
     """P(each member lies in the zone of its fitted position), in the fitted PSF's sigmas (the
     depth's uncertainty, the fit's, includes its prior: the focus's z error and the members'
-    spread about it). Exact for the covariance's shape (by fixed normal draws): a dim member's
-    error is long along the pair's axis, and the isotropic approximation of the focus's zone
-    (trace / 3 per axis) overstates P for it (P 0.986 for sds 0.2, 0.13, 0.05 normalised where
-    0.95 is true)."""
+    spread about it). Exact for the covariance's shape: a dim member's error is long along
+    the pair's axis (:meth:`~find_plugin.core.TargetZone.probability_inside_exact`)."""
     scale = np.exp(-np.append(fit.pair_log_width, fit.pair_log_axial))
     cov = fit.pair_covariance * np.outer(scale, scale)[None]
-    radius = TargetZone(eps).radius
-    out = np.zeros(2)
-    for k in range(2):
-        vals, vecs = np.linalg.eigh(0.5 * (cov[k] + cov[k].T))
-        if not np.all(np.isfinite(vals)):
-            continue
-        x = (_ZONE_DRAWS * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
-        out[k] = float(np.mean(np.einsum("ni,ni->n", x, x) <= radius**2))
-    return out
+    return TargetZone(eps).probability_inside_exact(cov)
 
 
 def _depth_sd(z_sd: float) -> float:
@@ -201,7 +184,7 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     verdict = judging.pair(fit, rounds)
     if verdict is None or verdict.kind != "blend" or verdict.check_failed is not None:
         return verdict
-    if _beside(fit, verdict.p_in_zone, verdict.members_um, inside) is None:
+    if _beside(fit, verdict.p_in_zone, verdict.members_um, inside, eps) is None:
         return verdict
     return judging.beside(fit, rounds)
 
@@ -234,7 +217,7 @@ class _PairJudging:
         if not ring.back():
             return None
         fit, p, members = self.refit()
-        near = _beside(fit, p, members, ring.inside)
+        near = _beside(fit, p, members, ring.inside, self.eps)
         if near is not None:  # and the model predicts the counts at both members' check points
             checked = _check_members(ring, fit, ring.inside)
             if checked is None or not ring.back():
@@ -259,7 +242,7 @@ class _PairJudging:
         locates both; else "blend". None when stopped."""
         ring = self.ring
         p, members = _members_p_in_zone(fit, self.eps), ring._members_um(fit)
-        located = _located(fit, p) and all(ring.inside(m) for m in members)
+        located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
         failed = None
         if located:  # two focused rows are claimed only where the model predicts fresh counts
             checked = _check_members(ring, fit, ring.inside)
@@ -269,29 +252,25 @@ class _PairJudging:
                 located, failed = False, checked
             else:  # and where all the counts, the fresh ones too, still locate both members
                 fit, p, members = self.refit()
-                located = _located(fit, p) and all(ring.inside(m) for m in members)
+                located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
         return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
                             members, fit.pair_amplitudes / ring.calibration.dwell_s, p, failed)
 
 
 def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
-            inside: Callable[[np.ndarray], bool]) -> int | None:
+            inside: Callable[[np.ndarray], bool], eps: float) -> int | None:
     """The member of an unlocated two-emitter fit that is the focused emitter, when the other is
     a neighbour with a peak of its own (at least :data:`SEPARATE_PEAK` fitted widths away, or
     held at the fit's bound: the tail of something farther) and the near one is located as a
     pair's member must be (in its zone with P >= MEMBER_PROBABILITY, clear of the bounds, no
     rival configuration, its profile along the axis); None otherwise."""
-    w = np.exp(fit.pair_log_width)
-    lateral = fit.pair_centres / w
+    lateral = fit.pair_centres / np.exp(fit.pair_log_width)
     k = int(np.argmin(np.hypot(lateral[:, 0], lateral[:, 1])))
-    reach = (np.all(np.abs(fit.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN)
-             and abs(float(fit.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN)
-    held = not np.all(np.abs(fit.pair_centres[1 - k]) < CENTRE_BOUND - BOUND_MARGIN)
-    apart = fit.separation >= SEPARATE_PEAK or held
-    if not (apart and reach and p_in_zone[k] >= MEMBER_PROBABILITY and inside(members_um[k])
-            and fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2):
+    apart = fit.separation >= SEPARATE_PEAK or not fit.member_within_reach(1 - k)
+    if not (apart and inside(members_um[k]) and _trusted(fit)
+            and _member_located(fit, p_in_zone, k, eps)):
         return None
-    return k if fit.profile_chi2(k) > PROFILE_CHI2 else None
+    return k
 
 
 def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
@@ -317,14 +296,26 @@ def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.
                                                        axis=-1))
 
 
-def _located(fit: ShapeFit, p_in_zone: np.ndarray) -> bool:
+def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float) -> bool:
     """Whether a pair's two members are located well enough to be two focused rows: each in
     its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, and strong evidence (a
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
     (unresolved)")."""
-    return bool(np.all(p_in_zone >= MEMBER_PROBABILITY) and fit.members_within_reach
-                and fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2
-                and fit.profile_chi2() > PROFILE_CHI2)
+    return _trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
+
+
+def _trusted(fit: ShapeFit) -> bool:
+    """Whether a two-emitter fit may place members at all: strong evidence (a false pair makes
+    two false claims) and no rival configuration nearly as good."""
+    return fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2
+
+
+def _member_located(fit: ShapeFit, p_in_zone: np.ndarray, k: int, eps: float) -> bool:
+    """Whether member ``k`` of the fit is located: in its zone with P >= MEMBER_PROBABILITY,
+    clear of the fit's bounds, and not a zone's radius off along the pair's axis at a
+    chi-square below :data:`PROFILE_CHI2` (the profile, asked for last: it refits)."""
+    return bool(p_in_zone[k] >= MEMBER_PROBABILITY and fit.member_within_reach(k)
+                and fit.profile_chi2(k, TargetZone(eps).radius) > PROFILE_CHI2)
 
 
 class _Ring:
@@ -383,8 +374,8 @@ class _Ring:
         if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
             self.limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
             p = _members_p_in_zone(fit, eps)
-            if _located(fit, p) or (beside and _beside(fit, p, self._members_um(fit),
-                                                       self.inside) is not None):
+            if _located(fit, p, eps) or (beside and _beside(fit, p, self._members_um(fit),
+                                                            self.inside, eps) is not None):
                 return None
             return self._designed(fit)
         if designed:

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..zone import TargetZone
 from .widths import WidthPrior
 
 #: Points on the ring (evenly spaced directions).
@@ -143,12 +144,13 @@ class ShapeFit:
     #: located fit's negative log likelihood and spread)
     _profile_data: tuple | None = field(default=None, repr=False, compare=False)
 
-    def profile_chi2(self, member: int | None = None) -> float:
+    def profile_chi2(self, member: int | None = None, step: float | None = None) -> float:
         """Return the least chi-square (the quasi-likelihood's, over the spread) at which
-        ``member`` (0: the brighter, 1; None: either) can lie :data:`PROFILE_STEP` from its
-        fitted position along the pair's axis, the rest refitted (inf without the fit's data):
+        ``member`` (0: the brighter, 1; None: either) can lie ``step`` (normalised, in the
+        fitted widths; None: the target zone's radius at eps = 0.1) from its fitted position
+        along the pair's axis, the rest refitted (inf without the fit's data):
         the members' position error where the Fisher covariance is too hopeful (a dim member's
-        amplitude trades against its distance, a curved valley). Four refits for both members:
+        amplitude trades against its distance, a curved valley). Two refits per member:
         asked for only when the rest says "located"."""
         if self._profile_data is None or self.pair_parameters is None:
             return math.inf
@@ -157,16 +159,22 @@ class ShapeFit:
         # changes nothing of the likelihood
         members = (0, 1) if member is None else (int(member),)
         return _profile_chi2(self.pair_parameters, nll, (xyz, n, background, priors, weights),
-                             spread, members)
+                             spread, members,
+                             TargetZone().radius if step is None else float(step))
+
+    def member_within_reach(self, k: int) -> bool:
+        """Return whether member ``k`` (0: the brighter) lies clear of the fit's bounds (see
+        :attr:`members_within_reach`)."""
+        lateral = np.abs(self.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN
+        depth = abs(float(self.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN
+        return bool(np.all(lateral) and depth)
 
     @property
     def members_within_reach(self) -> bool:
         """Get whether both fitted members lie clear of the fit's bounds (a member at
         :data:`CENTRE_BOUND` or :data:`DEPTH_BOUND` is held there, its position no estimate:
         the tail of something farther off)."""
-        lateral = np.abs(self.pair_centres) < CENTRE_BOUND - BOUND_MARGIN
-        depth = np.abs(self.pair_depths) < DEPTH_BOUND - BOUND_MARGIN
-        return bool(np.all(lateral) and np.all(depth))
+        return self.member_within_reach(0) and self.member_within_reach(1)
 
     @property
     def separation(self) -> float:
@@ -177,13 +185,6 @@ class ShapeFit:
 
 def expected_counts(theta: np.ndarray, xyz: np.ndarray, background: float,
                     n_emitters: int):
-    """Expected counts (m,) and their Jacobian (m, p) of the one- or two-emitter model
-    (``n_emitters``) with parameters ``theta`` at normalised probe offsets ``xyz`` (m, 3) (the
-    layout of :func:`_model`)."""
-    return _model(theta, xyz, background, n_emitters)
-
-
-def _model(theta: np.ndarray, xyz: np.ndarray, background: float, n_emitters: int):
     """Expected counts (m,) and their Jacobian (m, p) for parameters ``theta`` at normalised
     probe offsets ``xyz`` (m, 3) from the focus (z over the calibrated axial sigma, whose width
     is taken as known).
@@ -235,7 +236,7 @@ def _evaluate(theta, xyz, counts, background, n_emitters, priors: _Priors, weigh
 
     ``weights`` (m,): each count's weight in the Poisson likelihood (1: plain Poisson; lambda
     over the count's variance: the quasi-likelihood of counts spread beyond Poisson)."""
-    lam, jac = _model(theta, xyz, background, n_emitters)
+    lam, jac = expected_counts(theta, xyz, background, n_emitters)
     lam = np.maximum(lam, 1e-12)
     wt = np.ones_like(lam) if weights is None else weights
     nll = float(np.sum(wt * (lam - counts * np.log(lam))))
@@ -304,8 +305,8 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
                      float(depth_sd))
     theta1, info1 = _fit_single(xyz, n, background, priors)
     theta2, rival_gap = _fit_pair(theta1, xyz, n, background, priors)
-    lam1, _ = _model(theta1, xyz, background, 1)
-    lam2, _ = _model(theta2, xyz, background, 2)
+    lam1, _ = expected_counts(theta1, xyz, background, 1)
+    lam2, _ = expected_counts(theta2, xyz, background, 2)
     # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
     # (var = lambda + f^2 (lambda - background)^2): f^2 by moments from the two-emitter fit
     # (the one-emitter fit's misfit of a pair is no flicker), the evidence the drop in
@@ -407,7 +408,7 @@ def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> tuple[np.ndarray, 
     """The two-emitter fit (Poisson) from :data:`PAIR_STARTS`; returns the best optimum and
     the negative log posterior by which the best *rival* optimum (a different configuration,
     :data:`RIVAL_DISTANCE`) is worse (inf: none found)."""
-    lam1, _ = _model(theta1, xyz, background, 1)
+    lam1, _ = expected_counts(theta1, xyz, background, 1)
     rel = xyz[:, :2] - theta1[1:3]
     angle = np.arctan2(rel[:, 1], rel[:, 0])
     resid = (n - lam1) * (np.hypot(rel[:, 0], rel[:, 1]) > 0.5)
@@ -439,16 +440,11 @@ def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> tuple[np.ndarray, 
     return best, (max(rival - best_f, 0.0) if rival is not None else math.inf)
 
 
-#: How far along the pair's axis (normalised, in the fitted widths) :func:`_profile_chi2`
-#: moves each member: the target zone's radius at eps = 0.1.
-PROFILE_STEP = 0.46
-
-
 def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
-                  members=(0, 1)) -> float:
+                  members, step: float) -> float:
     """The least chi-square rise (twice the weighted negative log likelihood's, over
     ``spread``) when one of ``members`` of the fitted pair ``theta`` (brighter first) is held
-    :data:`PROFILE_STEP` fitted widths from its position, inward or outward along the pair's
+    ``step`` fitted widths from its position, inward or outward along the pair's
     axis, and everything else is refitted. ``data``: (probes, counts, background, priors,
     weights) of the fit."""
     xyz, n, background, priors, weights = data
@@ -462,7 +458,7 @@ def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
         free[iu:iu + 2] = False
         for sign in (1.0, -1.0):
             held = theta.copy()
-            held[iu:iu + 2] = theta[iu:iu + 2] + sign * PROFILE_STEP * axis * w
+            held[iu:iu + 2] = theta[iu:iu + 2] + sign * step * axis * w
             _, f, _ = _minimise(held, xyz, n, background, 2, priors, weights, free=free)
             least = min(least, 2.0 * (f - nll) / spread)
     return max(least, 0.0)
