@@ -2,11 +2,12 @@
 a neighbour, or a blend.
 
 After the final check has confirmed a focus, :func:`measure_shape` measures rounds of the lateral
-ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 2 calibrated
-sigmas, in the focal plane) and fits one and two emitters to the counts. A single emitter's fitted
-widths teach the survey's :class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is
-*resolved* when both fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside
-the target zone of the positions the survey records for them, else it is a blend the survey
+ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 1.25
+calibrated sigmas, in the focal plane) and fits one and two emitters to the counts. A single
+emitter's fitted widths teach the survey's
+:class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is *resolved* when both
+fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside the target zone of
+the positions the survey records for them, else it is a blend the survey
 must not call focused. A candidate the coarse map flagged as a close pair gets more rounds.
 
 Positions in µm, rates in counts/s, times in s.
@@ -114,9 +115,10 @@ class ShapeVerdict:
         if self.kind == "pair":
             return head + "; both located"
         if self.kind == "beside":
-            return (f"one emitter and a neighbour {f.separation:.2g} sigma beside it (likelihood "
-                    f"ratio {f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted "
-                    "position is recorded")
+            return (f"one emitter located and light {f.separation:.2g} sigma beside it fitted as "
+                    f"a second emitter (a neighbour or the PSF's own tail; likelihood ratio "
+                    f"{f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted position "
+                    "is recorded")
         if self.kind == "blend" and self.check_failed is not None:
             chi2, limit = self.check_failed
             return head + (f"; the pair's model missed the counts at its members (chi-square "

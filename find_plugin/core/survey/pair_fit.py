@@ -43,14 +43,14 @@ from .widths import WidthPrior
 
 #: Points on the ring (evenly spaced directions).
 RING_POINTS = 8
-#: The ring's normalised radius (in calibrated sigmas). A width change dw changes the rate at
-#: radius r by r^2 dw / w relative to it: for shot noise the width's information per dwell,
-#: r^4 exp(-r^2 / 2), peaks at r = 2; for an emitter's flicker (relative noise per dwell) it
-#: grows with r as long as the counts exceed 1 / flicker^2; and a dim member beside a bright
-#: one is a larger share of the rate out there. At 1.25 (before) a 7 : 1 pair 1.1 sigma apart
-#: at 10 % flicker gave a median evidence of 5 in 8 rounds, at 2.0 18 (synthetic counts,
-#: single emitters unchanged at ~1).
-RING_RADIUS = 2.0
+#: The ring's normalised radius (in calibrated sigmas). Farther out a lateral elongation
+#: changes the rate more (by r^2 dw / w, relatively) and a dim member beside a bright one is a
+#: larger share of the rate, so a ring at 2 sigma named more pairs in a Gaussian field (bench
+#: survey's pairs part, seeds 5531 / 7707: 47 / 49 named against 45 / 45 at 1.25); but there
+#: the PSF's own tail is least Gaussian: under a strongly aberrated PSF (air 0.95, cover glass
+#: +40 µm, simulated) the 2 sigma ring made a phantom pair (1 false claim in each of 2 fields
+#: of ~75 isolated emitters) and more unresolved singles, the 1.25 one none.
+RING_RADIUS = 1.25
 #: The evidence above which the ring calls a pair: the drop in chi-square (the priors'
 #: included) from one emitter to two, on the scale of a chi-square of PAIR_DOF degrees of
 #: freedom (whose 99.5 % quantile is 14.9); on simulated single emitters, flickering or not,
