@@ -1,0 +1,61 @@
+"""A listed survey of 80 emitters under a vectorial (aberrated) PSF: its outcomes and false claims
+against the truth (the table in benchmarks/survey_pairs_shape.md).
+
+Run: ``python benchmarks/survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv``, for example
+``python benchmarks/survey_aberrated.py air-0.95-cover+40um 32 /tmp/aberrated.csv`` (about
+2 min). The calibration is the PSF's fitted sigmas scaled by 1.05 / 0.95 / 1.06 (a user's, off
+by a few %); the truth (each emitter's peak and the fitted sigma's zone) is used for scoring
+only. Positions in µm.
+"""
+
+from __future__ import annotations
+
+import collections
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from find_plugin.bench.survey_rig import listed_targets, open_field, run_listed_survey
+from find_plugin.core import Calibration, TargetZone
+from find_plugin.loops import columns as C
+from find_plugin.sim.scenarios import field_scenario, scenario_calibration, with_psf
+
+
+def main(psf: str, seed: int, out: Path) -> str:
+    """Survey the field of ``seed`` under ``psf`` into ``out``; return the summary line."""
+    scenario = field_scenario(seed, n_emitters=80, region_um=((30.0, 60.0), (30.0, 60.0)),
+                              close_pair_fraction=0.0, drift_nm_per_s=0.0,
+                              random_walk_nm_per_sqrt_s=0.0)
+    scenario = with_psf(scenario, psf)
+    base = scenario_calibration(scenario)
+    cal = Calibration(sigma_um=tuple(np.asarray(base.sigma_um) * [1.05, 0.95, 1.06]),
+                      peak_rate_cps=base.peak_rate_cps, background_cps=base.background_cps,
+                      dwell_s=0.01)
+    peaks = (np.array([e.position_um for e in scenario.emitters])
+             + np.asarray(scenario.psf.peak_offset_um))
+    sigma = np.array([e.sigma_um for e in scenario.emitters])
+    starts = peaks + sigma * np.random.default_rng(seed + 7).normal(0.0, 0.7, peaks.shape)
+    hw = open_field(scenario, seed)
+    try:
+        done, _ = run_listed_survey(hw, listed_targets(scenario, starts), out, {"psf": psf},
+                                    cal, follow_drift=False, trace_periods=100)
+    finally:
+        hw.close()
+    index = {e.name: k for k, e in enumerate(scenario.emitters)}
+    zone = TargetZone(0.1)
+    correct = false = 0
+    for r in done.rows:
+        if r[C.OUTCOME] != "focused":
+            continue
+        u = (np.array([r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]]) - peaks) / sigma
+        k = index.get(r[C.NAME])  # a pair partner's row: any emitter's zone
+        good = bool(zone.contains(u[k])) if k is not None else bool(np.any(zone.contains(u)))
+        correct += good
+        false += not good
+    outcomes = dict(collections.Counter(r[C.OUTCOME] for r in done.rows))
+    return f"{psf} seed {seed}: {outcomes}; focused correct {correct}, false claims {false}"
+
+
+if __name__ == "__main__":
+    print(main(sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])))
