@@ -162,6 +162,31 @@ def test_ml_step_with_poisson_weights_converges():
     assert ZONE.contains(runs.offsets[-1]).mean() >= 0.97  # 48 measurements (fix95 ~ 21)
 
 
+def test_ml_step_measures_an_emitters_flicker_near_its_peak():
+    """Poisson counts (700 photons at the peak) whose brightness fluctuates by 17.5 % per
+    sample: after 40 samples the fitted step's ``flicker`` is that within its sampling error
+    (~ sqrt(2 / n) relative on the variance, n the samples near the peak); a steady emitter's
+    is near 0; a step that assumes its noise model has none."""
+    n, photons = 600, 700.0
+    rng = np.random.default_rng(8)
+    starts = rng.normal(0.0, 0.3, (n, 3))
+    for flicker in (0.175, 0.0):
+        m = make_method("ml-placed", Knowledge(photons=photons, background=0.0,
+                                               amplitude_sd=1.0))
+        f = Focuser(starts, delta=m.delta, stencil=m.stencil, rule=m.rule)
+        for _ in range(40):  # one sample per iteration
+            x = f.ask()
+            lam = photons * gaussian_psf(x) * np.maximum(
+                0.0, 1.0 + flicker * rng.standard_normal(x.shape[:2]))
+            f.tell(rng.poisson(lam) / photons)
+        est, k = m.flicker, m.flicker_samples
+        assert np.median(k) >= 10
+        tolerance = 3.0 * flicker * math.sqrt(2.0 / np.median(k)) / math.sqrt(n) + 0.02
+        assert abs(np.sqrt(np.mean(est**2)) - flicker) <= max(tolerance, 0.03)
+    assert make_method("ml-placed", Knowledge(photons=photons, background=0.0)).flicker is not None
+    assert MaximumLikelihoodStep(snr=5.0).flicker is None
+
+
 def test_ml_step_validation():
     with pytest.raises(ValueError, match="exactly one"):
         MaximumLikelihoodStep()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.survey.drift import DriftTracker
 from find_plugin.core.survey.widths import WidthPopulation
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
@@ -153,7 +154,8 @@ def test_a_pair_1_sigma_apart_is_still_located():
 
 def _pair_survey(seed: int, order: tuple[int, int]):
     """Survey a steady pair 1.9 sigma apart listed twice, once on each member (the candidates
-    a coarse map gives a pair that far apart), in ``order``: the rows and the true members."""
+    a coarse map gives a pair that far apart, their precision stated: 0.3 sigma), in
+    ``order``: the rows and the true members."""
     scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
                               close_pair_fraction=1.0, close_pair_sigmas=(1.9, 1.9),
                               drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
@@ -163,7 +165,8 @@ def _pair_survey(seed: int, order: tuple[int, int]):
     hw = open_hardware(scenario=scenario, seed=seed)
     try:
         out = survey(hw.stage, hw.counter, CAL, targets, options=SurveyOptions(
-            trace_periods=10, clock=hw.clock, follow_drift=False))
+            trace_periods=10, clock=hw.clock, follow_drift=False,
+            drift_tracker=DriftTracker(measurement_sigma_um=0.3 * SIGMA)))
     finally:
         hw.close()
     return out.rows, pos

@@ -80,7 +80,7 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
         assert outcome.t_focus >= 0
         assert row[C.T_FOCUS_MEASUREMENTS] == outcome.t_focus_measurements > 0
         assert row[C.T_FOCUS_S] == outcome.t_focus_s > 0
-        assert row[C.MEASUREMENTS] < 7 * outcome.iterations  # no centre measurements
+        assert outcome.measurements < 7 * outcome.iterations  # no centre measurements
 
 
 def displaced(u_norm) -> tuple:

@@ -39,11 +39,18 @@ def binomial_ceiling(p: float, n: int) -> float:
     return p + 3.0 * math.sqrt(p * (1 - p) / n)
 
 
-def test_a_noiseless_offset_is_polished_onto_the_peak_in_one_round():
+def test_a_noiseless_offset_is_polished_onto_the_peak_once_the_noise_is_known():
+    """One round cannot tell the emitter's flicker: a second must (FLICKER_MIN_DOF), unless
+    the method measured it in as many samples."""
     start = np.array([[0.3, -0.2, 0.25]])
     check = FocusCheck(start, photons=1e9, background=0.0)
     check.tell(gaussian(check.ask()))
-    assert check.verdict[0] == CONFIRMED and check.rounds[0] == 1
+    assert check.verdict[0] == PENDING and check.moves[0] == 0
+    check.tell(gaussian(check.ask()))
+    assert check.verdict[0] == CONFIRMED and check.rounds[0] == 2
+    told = FocusCheck(start, photons=1e9, background=0.0, flicker=0.0, flicker_samples=7)
+    told.tell(gaussian(told.ask()))
+    assert told.verdict[0] == CONFIRMED and told.rounds[0] == 1
     # the balance artanh(r) / h is exact for a Gaussian: the polish lands on the peak
     np.testing.assert_allclose(check.position[0], 0.0, atol=1e-6)
     assert check.centre[0] == pytest.approx(gaussian(start)[0])
@@ -79,6 +86,42 @@ def test_false_confirmations_stay_under_one_percent_at_snr_5(psf):
     assert confirmed.mean() >= 0.95
     # the check's own probability of the zone is honest: confirmed foci are in it
     assert np.mean(true[confirmed] >= 0.9) >= 0.98
+
+
+def flickering_rounds(check: FocusCheck, rng, photons: float, flicker: float) -> None:
+    """Drive ``check`` until decided with Poisson counts of a Gaussian whose brightness
+    fluctuates by ``flicker`` (relative sd) in every dwell, on no background."""
+    while np.any(check.verdict == PENDING):
+        lam = photons * gaussian(check.ask()) * np.maximum(
+            0.0, 1.0 + flicker * rng.standard_normal(check.ask().shape[:2]))
+        check.tell(rng.poisson(lam) / photons)
+
+
+@pytest.mark.parametrize("method_samples", [0, 12], ids=["model-free", "method-told"])
+def test_a_flickering_emitter_is_not_confirmed_beyond_what_the_counts_show(method_samples):
+    """700 photons at the peak, brightness flicker 17.5 % per dwell (an emitter of SNR 5.7 in
+    the survey field): one round's counting variance says sd 0.035 sigma per axis, the balance
+    really scatters 0.13. The confirmed foci are in the zone as often as the check claims;
+    with the method's flicker estimate (12 samples, as the survey's focus has) it may confirm
+    from one round. A check confirming on one round's counting variance missed ~1 % here."""
+    rng = np.random.default_rng(33)
+    n, photons, flicker = 4000, 700.0, 0.175
+    start = rng.normal(0.0, 0.12, (n, 3))
+    prior = np.broadcast_to(np.diag([0.12**2 + 0.1**2] * 2 + [0.12**2 + 0.25**2]), (n, 3, 3))
+    estimate = flicker * np.sqrt(rng.chisquare(max(method_samples, 1), n) / max(method_samples, 1))
+    check = FocusCheck(start, photons=photons, background=0.0, prior_covariance=prior,
+                       probability=0.98, max_rounds=12, flicker=estimate,
+                       flicker_samples=method_samples)
+    flickering_rounds(check, rng, photons, flicker)
+    confirmed = check.verdict == CONFIRMED
+    outside = np.linalg.norm(check.position, axis=1) > math.sqrt(0.2)
+    assert confirmed.mean() >= 0.97
+    # claimed P >= 0.98 per focus: at most 2 % outside (three binomial sds at n)
+    assert np.mean(outside[confirmed]) <= binomial_ceiling(0.02, n)
+    # and honest on average: the claimed P's complement bounds the misses (a check that took
+    # one round's counting variance claimed 6e-6 and missed 0.8 %)
+    claimed_miss = float(np.mean(1.0 - check.p_in_zone[confirmed]))
+    assert np.mean(outside[confirmed]) <= binomial_ceiling(claimed_miss, int(confirmed.sum()))
 
 
 def test_a_background_far_above_the_calibrated_one_contradicts_the_calibration():

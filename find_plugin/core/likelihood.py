@@ -21,6 +21,8 @@ from .zone import TargetZone
 
 #: The range the measured noise dispersion phi is kept in.
 DISPERSION_BOUNDS = (0.2, 25.0)
+#: :attr:`MaximumLikelihoodStep.flicker` is measured where the fit is >= this of its peak.
+FLICKER_MIN_MODEL = 0.25
 #: :meth:`MaximumLikelihoodStep.fit_conflict`: samples before the fit is judged (three of the
 #: paper's iterations) and the amplitude z-score that counts as a conflict.
 CONFLICT_MIN_SAMPLES = 21
@@ -118,6 +120,9 @@ class MaximumLikelihoodStep:
         self.amplitude = np.ones(self.n_runs)
         self.phi = np.ones(self.n_runs)
         self.phi_raw = np.ones(self.n_runs)  # chi^2 / dof of the last fit, without the prior
+        # the last fit's samples near the peak, their residuals' excess and the model's squares
+        self._flicker_n, self._flicker_excess = np.zeros(self.n_runs), np.zeros(self.n_runs)
+        self._flicker_norm = np.ones(self.n_runs)
 
     # buffers grow by doubling so that appending stays O(total samples)
     def _append(self, samples: np.ndarray, values: np.ndarray) -> None:
@@ -161,6 +166,11 @@ class MaximumLikelihoodStep:
         phi = (self.noise_prior_dof + chi2) / (self.noise_prior_dof + dof)
         self.phi = np.clip(phi, *DISPERSION_BOUNDS)
         self.phi_raw = np.clip(chi2 / np.maximum(dof, 1.0), *DISPERSION_BOUNDS)
+        near = model >= FLICKER_MIN_MODEL * np.maximum(a, 1e-9)  # the peak's region
+        self._flicker_n = near.sum(axis=1).astype(float)
+        excess = (model - s) ** 2 - self._model_var(model)
+        self._flicker_excess = np.einsum("nm,nm->n", near, excess)
+        self._flicker_norm = np.einsum("nm,nm->n", near, model**2)
 
     def _fit(self, theta: np.ndarray, x: np.ndarray, s: np.ndarray, iterations: int
              ) -> np.ndarray:
@@ -231,6 +241,22 @@ class MaximumLikelihoodStep:
         move = self.estimate - position
         length = np.linalg.norm(move, axis=1, keepdims=True)
         return move * np.minimum(1.0, self.max_step / np.maximum(length, 1e-300))
+
+    @property
+    def flicker(self) -> np.ndarray | None:
+        """Get, per run (N,), the relative brightness noise per sample beyond the noise model
+        (flicker, technical noise: variance ``flicker**2 model**2`` on top of the model's), by
+        moments from the last fit's :attr:`flicker_samples` residuals where the model is
+        >= :data:`FLICKER_MIN_MODEL` of its peak; None without ``noise_prior_dof``."""
+        if self.noise_prior_dof is None:
+            return None
+        f2 = self._flicker_excess / np.maximum(self._flicker_norm, 1e-300)
+        return np.sqrt(np.clip(f2, 0.0, 1.0))
+
+    @property
+    def flicker_samples(self) -> np.ndarray:
+        """Get, per run (N,), how many samples :attr:`flicker` rests on."""
+        return self._flicker_n.copy()
 
     def fisher(self) -> np.ndarray:
         """Return the (N, 3, 3) position information of all samples so far at the estimate

@@ -66,6 +66,11 @@ class RuleCapabilities(Protocol):
     decide_probability: float
     #: per run, whether the rule has seen enough to decide at all (e.g. a full sample cycle).
     can_decide: bool | np.ndarray
+    #: (N,) the emitter's relative brightness noise per sample beyond the noise model (flicker,
+    #: technical noise) that the counts showed (None: the rule assumes its noise model), and
+    #: (N,) how many samples it rests on.
+    flicker: np.ndarray | None
+    flicker_samples: np.ndarray
 
     def covariance(self) -> np.ndarray:
         """Return the (N, 3, 3) posterior covariance of ``estimate``."""
@@ -78,7 +83,7 @@ class RuleCapabilities(Protocol):
 #: lacks one (None: "the method has no such thing").
 CAPABILITIES = {"estimate": None, "amplitude": None, "fit_amplitude": False,
                 "sigma_spread": 0.0, "decide_probability": None, "can_decide": True,
-                "covariance": None, "fit_conflict": None}
+                "covariance": None, "fit_conflict": None, "flicker": None, "flicker_samples": 0}
 
 
 class GradientStep:

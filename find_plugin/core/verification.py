@@ -69,6 +69,10 @@ PEAK_Z = 3.0
 #: rounds pooled before one is judged.
 CONTRADICTION_Z = 3.0
 CONTRADICTION_ROUNDS = 3
+#: Samples that must tell the emitter's flicker (the method's near the peak and the rounds'
+#: scatter, :meth:`FocusCheck.flicker_variance`) before a focus is confirmed: one round's 7
+#: values beyond the first; a method that measured it in as many needs no second round.
+FLICKER_MIN_DOF = 7
 
 
 class FocusCheck:
@@ -91,6 +95,11 @@ class FocusCheck:
         peak_sd: the calibrated I_max is known to +-peak_sd (relative); a peak farther than
             :data:`PEAK_Z` of them from it contradicts the calibration (None: the emitter's
             brightness is not known, as in a survey).
+        flicker, flicker_samples: (N,) or scalars, the emitter's relative brightness noise per
+            measurement beyond the noise model (intensity flicker, technical noise) as a
+            model-based method measured it in its counts, and from how many samples (default
+            none). See :meth:`flicker_variance`: the rounds measure it too, and no focus is
+            confirmed before :data:`FLICKER_MIN_DOF` samples tell it.
     """
 
     MEASUREMENTS_PER_ROUND = 7
@@ -99,7 +108,8 @@ class FocusCheck:
                  background=0.0, eps: float = 0.1, sigma_spread: float = 0.1,
                  probability: float = 0.99, prior_covariance=None, amplitude=None,
                  max_rounds: int = 4, max_move: float = 0.5,
-                 peak_sd: float | None = None) -> None:
+                 peak_sd: float | None = None, flicker=None,
+                 flicker_samples=None) -> None:
         self.position = np.array(position, dtype=float, ndmin=2)
         if self.position.ndim != 2 or self.position.shape[1] != 3:
             raise ValueError(f"position must be (N, 3), got shape {self.position.shape}")
@@ -122,7 +132,13 @@ class FocusCheck:
             raise ValueError(f"prior_covariance must be ({n}, 3, 3), got {self.prior.shape}")
         self.amplitude = (np.ones(n) if amplitude is None
                           else np.broadcast_to(np.asarray(amplitude, float), (n,)).copy())
+        self.flicker = (np.zeros(n) if flicker is None else np.broadcast_to(
+            _validate.non_negative("flicker", flicker).astype(float), (n,)).copy())
+        self.flicker_samples = (np.zeros(n) if flicker_samples is None else np.broadcast_to(
+            _validate.non_negative("flicker_samples", flicker_samples).astype(float),
+            (n,)).copy())
         self.verdict = np.full(n, PENDING)
+        self._flicker_dof = np.zeros(n)  # the samples the latest flicker estimate rests on
         self.reason = [""] * n
         self.contradicted = np.zeros(n, dtype=bool)  # the counts contradict the calibration
         self.rounds = np.zeros(n, dtype=int)  # rounds measured (dark ones included)
@@ -159,11 +175,34 @@ class FocusCheck:
         return self.position[:, None, :] + self.offsets[None]
 
     def _variance(self, values: np.ndarray) -> np.ndarray:
+        """The noise model's variance of normalised ``values`` (N, 7) or (1, 7)."""
         model = np.maximum(values, 0.0)
         if self.photons is None:
             return measurement_variance(model, snr=_column(self.snr))
         return measurement_variance(model, photons=_column(self.photons),
                                     background=_column(self.background))
+
+    def flicker_variance(self, n: int, mean: np.ndarray, model_var: np.ndarray
+                         ) -> tuple[float, float]:
+        """Return run ``n``'s relative brightness variance beyond the noise model and the
+        samples it rests on: the method's ``flicker`` (``flicker_samples`` of them) pooled with
+        the rounds' own (7 (k - 1) from k rounds: each value's scatter beyond ``model_var``
+        over its squared ``mean``), taken at its one-sigma upper bound for that many samples
+        (chi-square, Wilson-Hilferty), so that a few samples' lucky calm does not confirm a
+        flickering emitter's focus too confidently."""
+        k = self._k[n]
+        f2 = self.flicker[n] ** 2 * self.flicker_samples[n]
+        dof = self.flicker_samples[n]
+        if k >= 2:
+            scatter = np.maximum(self._sq[n] / k - mean**2, 0.0) * k / (k - 1)
+            f2 += float(np.sum((scatter - model_var) / np.maximum(mean**2, 1e-6))) * (k - 1)
+            dof += 7.0 * (k - 1)
+        if dof <= 0:
+            return 0.0, 0.0
+        f2 = max(f2 / dof, 0.0)
+        wh = 1.0 - 2.0 / (9.0 * dof)
+        lower = max(dof * (wh - math.sqrt(2.0 / (9.0 * dof))) ** 3, 1e-9)
+        return min(f2 * dof / lower, 1.0), float(dof)
 
     def tell(self, values) -> np.ndarray:
         """Add one round's (N, 7) normalised intensities (in :attr:`ask` order) and return the
@@ -191,11 +230,10 @@ class FocusCheck:
         """Return (mean, variance of the mean) of the 7 intensities pooled at the position."""
         k = self._k[n]
         mean = self._sum[n] / k
-        var = np.broadcast_to(self._variance(mean[None, :]), (1, 7))[0].astype(float)
-        if k >= 2:  # the rounds' own scatter (an emitter's flicker) when it is the larger
-            scatter = np.maximum(self._sq[n] / k - mean**2, 0.0) * k / (k - 1)
-            var = np.maximum(var, scatter)
-        return mean, var / k
+        var = np.atleast_2d(self._variance(mean[None, :]))
+        var = np.broadcast_to(var[n] if var.shape[0] > 1 else var[0], (7,)).astype(float)
+        f2, self._flicker_dof[n] = self.flicker_variance(n, mean, var)
+        return mean, (var + f2 * mean**2) / k
 
     def _judge(self, n: int) -> None:
         mean, var = self._pooled(n)
@@ -219,10 +257,13 @@ class FocusCheck:
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
         z = np.abs(d) / np.sqrt(var_d)
         far = (z > SIGNIFICANT_Z) & (np.abs(d) > LINEAR_RANGE * h)
-        if p >= self.probability and peak and not np.any(far):
+        told = self._flicker_dof[n] >= FLICKER_MIN_DOF  # the noise is known well enough
+        if p >= self.probability and peak and not np.any(far) and told:
             self.verdict[n] = CONFIRMED
             self.position[n] += est  # the short polish onto the peak the probes show
-        elif np.any(z > SIGNIFICANT_Z):  # a step onto the balance point, measured afresh there
+        elif np.any(far) or (told and np.any(z > SIGNIFICANT_Z)):
+            # a step onto the balance point, measured afresh there (a short one only once the
+            # noise is known: until then a round's offset may be the emitter's flicker)
             self._step(n, np.where(z > SIGNIFICANT_Z, d, 0.0))
 
     def _with_prior(self, n: int, d: np.ndarray, var_d: np.ndarray

@@ -58,6 +58,7 @@ class Confirmation:
 
 
 def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float = 1.0,
+                  flicker: float = 0.0, flicker_samples: float = 0.0,
                   max_rounds: int = MAX_ROUNDS, probability: float | None = None,
                   on_round: Callable[[FocusCheck, np.ndarray, np.ndarray], object] | None
                   = None) -> Confirmation:
@@ -66,9 +67,11 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
     ``prior_covariance``: (3, 3) the method's posterior covariance of the candidate
     (normalised), widened here by :data:`MISSPECIFICATION_SD`; None for a model-free method.
     ``probability``: to confirm (default :data:`CONFIRM_PROBABILITY`).
-    ``amplitude``: the emitter's expected peak (normalised). ``on_round(check, positions_um,
-    rates_cps)`` is called after every round. Raises what ``loop.measure_at`` raises (stop,
-    motion refused, ...).
+    ``amplitude``: the emitter's expected peak (normalised). ``flicker``: the emitter's
+    relative brightness noise per measurement beyond the noise model, as a model-based method
+    measured it in ``flicker_samples`` samples (none for one that assumes its noise model).
+    ``on_round(check, positions_um, rates_cps)`` is called after every round. Raises what
+    ``loop.measure_at`` raises (stop, motion refused, ...).
     """
     rig = loop.rig
     cal = rig.calibration
@@ -84,6 +87,8 @@ def confirm_focus(loop, candidate_um, *, prior_covariance=None, amplitude: float
                        PROBE_RADIUS, **knowledge.noise_kw(), eps=knowledge.eps,
                        sigma_spread=knowledge.sigma_spread, probability=probability,
                        prior_covariance=prior, amplitude=float(amplitude),
+                       flicker=max(0.0, float(flicker)),
+                       flicker_samples=max(0.0, float(flicker_samples)),
                        max_rounds=int(max_rounds),
                        peak_sd=(None if knowledge.amplitude_sd >= UNKNOWN_AMPLITUDE_SD
                                 else knowledge.amplitude_sd))

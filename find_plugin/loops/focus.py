@@ -249,6 +249,16 @@ class _FocusRun:
         full = len(self.window) == self.window.maxlen
         return full and float(np.mean(self.window)) >= 1.0 - CANDIDATE_EPS_FACTOR * self.zone.eps
 
+    def _flicker(self) -> dict:
+        """The emitter's relative brightness noise the method measured in its counts beyond
+        its noise model, and in how many samples (none when it assumes its model): the final
+        check pools it with its rounds' own."""
+        method = self.loop.method
+        if method.flicker is None:
+            return {}
+        return {"flicker": float(np.atleast_1d(method.flicker)[0]),
+                "flicker_samples": float(np.atleast_1d(method.flicker_samples)[0])}
+
     def _confirm(self, max_rounds: int | None = None, final: bool = True) -> bool:
         """Check the candidate focus with measurements (:func:`~.confirm.confirm_focus`) and
         return whether the run ends: it is "focused" only when the check confirms it (and
@@ -287,6 +297,7 @@ class _FocusRun:
 
         found = confirm_focus(loop, candidate, prior_covariance=None if post is None
                               else post[1][0], amplitude=max(amplitude, 0.05),
+                              **(self._flicker() if model else {}),
                               max_rounds=max_rounds, on_round=on_round)
         self.best_um = found.position_um.copy()
         self.window.clear()

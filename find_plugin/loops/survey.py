@@ -59,13 +59,9 @@ from .survey_emitter import (
     survey_emitter,
 )
 from .survey_listing import SurveyListing
+from .survey_naming import StartErrors, member_place, pair_names_both, place_sd_um
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import (
-    Place,
-    judge_place,
-    pair_explains_neighbour,
-    record_search,
-)
+from .survey_place import Place, judge_place, record_search
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -163,6 +159,7 @@ class _SurveyRun:
         self.follower = DriftFollower(o.drift_tracker, enabled=o.follow_drift,
                                       reference_time_s=t_ref)
         self.population = WidthPopulation() if o.shape_test else None
+        self.start_errors = StartErrors()  # the list's precision, as its rows measure it
         self.transit = SafeStage(stage, max_step_um=o.transit_step_um)
         self.counter = SafeCounter(counter, o.max_rate_cps)
         self.result = SurveyOutcome(drift=self.follower, keep_rows=o.keep_rows)
@@ -200,6 +197,9 @@ class _SurveyRun:
             if res is None:
                 return False
         t_end = self.now()
+        if res.focused and place.kind() == "own":
+            self.start_errors.record((res.final_um - target.position - start.correction_um)
+                                     / np.asarray(self.calibration.sigma_um))
         record_search(self.searches, res.search, res.search_measurements, res.final_um,
                       target.position + start.correction_um, self.calibration.sigma_um,
                       self.o.search_radius)
@@ -263,13 +263,17 @@ class _SurveyRun:
         if res.status not in (Status.FOCUSED, Status.PAIR_UNRESOLVED):
             return _Place()
         searched = self.o.search_radius if res.search_measurements > 0 else None
+        sigma = self.calibration.sigma_um
         place = judge_place(target.name, res.final_um, target.position + start.correction_um,
-                            start.correction_um, start.start_sd_um, self.listing,
-                            sigma_um=self.calibration.sigma_um, searched_radius=searched,
+                            start.correction_um,
+                            place_sd_um(start.start_sd_um, sigma, self.start_errors),
+                            self.listing, sigma_um=sigma, searched_radius=searched,
                             searches=self.searches)
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members
+        elif place.kind == "own":
+            place = self._member_place(target, res, start) or place
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")
@@ -280,21 +284,22 @@ class _SurveyRun:
             res.reason = f"same peak as {earlier}'s row: two listed emitters under one peak"
         return _Place(place, earlier)
 
+    def _member_place(self, target: EmitterTarget, res: EmitterResult, start: _Start
+                      ) -> Place | None:
+        """:func:`~.survey_naming.member_place` for this survey's listing and errors."""
+        if not resolved_pair(res):
+            return None
+        return member_place(target.name, target.position + start.correction_um, res.shape,
+                            res.own_member, start.correction_um, start.start_sd_um,
+                            self.listing, self.calibration.sigma_um, self.start_errors)
+
     def _pair_explains(self, target: EmitterTarget, res: EmitterResult, neighbour: str,
                        start: _Start) -> bool:
-        """Whether a resolved pair's members are the own start's and the listed ``neighbour``'s
-        emitters (:func:`~.survey_place.pair_explains_neighbour`)."""
-        if not resolved_pair(res):
-            return False
-        assert res.shape is not None and res.shape.members_um is not None
-        members, corr = res.shape.members_um, start.correction_um
-        reach = float(np.linalg.norm(members[0] - members[1])) + 4.0 * float(
-            np.max(np.maximum(start.start_sd_um, self.calibration.sigma_um)))
-        listed = [q for name, q in self.listing.near(res.final_um - corr, reach)
-                  if name == neighbour]
-        return bool(listed) and pair_explains_neighbour(
-            members, res.own_member, target.position + corr, listed[0] + corr,
-            start.start_sd_um, self.calibration.sigma_um)
+        """:func:`~.survey_naming.pair_names_both` for this survey's listing and errors."""
+        return resolved_pair(res) and pair_names_both(
+            target.position + start.correction_um, res.shape, res.own_member, neighbour,
+            start.correction_um, start.start_sd_um, self.listing, self.calibration.sigma_um,
+            self.start_errors)
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:

@@ -151,21 +151,23 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
 
 
 def pair_explains_neighbour(members_um, own_member: int, start_um, neighbour_um,
-                            start_sd_um, sigma_um) -> bool:
+                            start_sd_um, sigma_um=None, margin: float = 0.0) -> bool:
     """Whether a resolved pair's two members (``members_um`` (2, 3) µm, ``own_member`` the one
     the row is for) explain an "ambiguous" verdict's two listed positions: the own member
     belongs to the own start ``start_um`` and the other to the neighbour's ``neighbour_um``
-    (their summed chi-squares in start errors, ``start_sd_um`` at least ``sigma_um``, lower
-    than the swapped assignment's). Then each listed name has its own emitter, and the row is
-    its own member's, not an unknown one of the two."""
+    (their summed chi-squares in start errors ``start_sd_um``, at least ``sigma_um`` when
+    given, lower than the swapped assignment's by ``margin``). Then each listed name has its
+    own emitter, and the row is its own member's, not an unknown one of the two."""
     members = np.asarray(members_um, dtype=float)
-    sd = np.maximum(np.asarray(start_sd_um, dtype=float), np.asarray(sigma_um, dtype=float))
+    sd = np.asarray(start_sd_um, dtype=float)
+    if sigma_um is not None:
+        sd = np.maximum(sd, np.asarray(sigma_um, dtype=float))
     own, other = members[own_member], members[1 - own_member]
 
     def chi2(a, b) -> float:
         return float(np.sum(((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) / sd) ** 2))
 
-    return chi2(own, start_um) + chi2(other, neighbour_um) \
+    return chi2(own, start_um) + chi2(other, neighbour_um) + float(margin) \
         < chi2(own, neighbour_um) + chi2(other, start_um)
 
 

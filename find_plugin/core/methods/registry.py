@@ -116,6 +116,18 @@ class Method:
         return self._capability("amplitude")
 
     @property
+    def flicker(self) -> np.ndarray | None:
+        """Get the (N,) relative brightness noise per sample beyond the noise model (flicker,
+        technical noise) a model-based method measured in its counts, or None (it assumes its
+        noise model)."""
+        return self._capability("flicker")
+
+    @property
+    def flicker_samples(self) -> np.ndarray | int:
+        """Get the (N,) samples :attr:`flicker` rests on (0 without it)."""
+        return self._capability("flicker_samples")
+
+    @property
     def fits_amplitude(self) -> bool:
         """Get whether the rule fits the amplitude (False: the calibrated I_max is known)."""
         return bool(self._capability("fit_amplitude"))

@@ -1,0 +1,154 @@
+"""Which listed name a survey row may carry when its start error is large or two emitters lie
+close: the list's precision as the survey measures it, and a resolved pair's own member.
+
+A list's stated start error (the drift tracker's listing error, one PSF sigma by default) can
+be far from the truth: a list from another session may be several sigma off, a fine scan's
+candidates a third of a sigma. :class:`StartErrors` keeps the offsets between the corrected
+starts and the foci of the latest rows that ended at their own emitter and gives their RMS per
+axis: the list's precision, measured.
+
+- Judging where a focus ended (own, neighbour, ambiguous, moved off) takes the larger of the
+  stated and the measured error (:func:`place_sd_um`): a list worse than stated makes a
+  neighbour's listed position as plausible as the own one sooner, never later.
+- Naming a resolved pair's members takes the measured one when there is one, else the stated
+  one (:func:`naming_sd_um`): a pair 1.5 sigma apart is named from candidates a third of a
+  sigma off, and not from starts 4 sigma off (nor, before ten rows measured the list, from a
+  list stated one sigma precise). The own member (the one nearer the start) is the
+  emitter's only when the other is farther by :data:`~.survey_place.AMBIGUOUS_CHI2` in those
+  errors (a likelihood ratio of 49), or when no other listed name could be the other member
+  (:func:`rival_name`): otherwise which of the two carries the name is not known.
+
+Positions in µm; the errors' RMS in normalised units (calibrated PSF sigmas).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Iterable
+
+import numpy as np
+
+from .survey_place import AMBIGUOUS_CHI2, MOVED_OFF_CHI2, Place, pair_explains_neighbour
+
+#: The latest rows at their own emitter whose start offsets measure the list's precision, and
+#: the fewest from which it is taken as measured.
+START_ERROR_WINDOW = 30
+MIN_START_ERRORS = 10
+
+
+class StartErrors:
+    """The normalised (3,) offsets focus minus corrected start of a survey's latest rows that
+    ended at their own emitter (at most :data:`START_ERROR_WINDOW`)."""
+
+    def __init__(self) -> None:
+        self._offsets: deque[np.ndarray] = deque(maxlen=START_ERROR_WINDOW)
+
+    def record(self, offset: np.ndarray) -> None:
+        """Record one row's normalised offset (non-finite ones are skipped)."""
+        u = np.asarray(offset, dtype=float).reshape(3)
+        if np.all(np.isfinite(u)):
+            self._offsets.append(u)
+
+    def __len__(self) -> int:
+        return len(self._offsets)
+
+    def rms(self) -> np.ndarray | None:
+        """Return the (3,) RMS offset per axis (normalised), None below
+        :data:`MIN_START_ERRORS` rows."""
+        if len(self._offsets) < MIN_START_ERRORS:
+            return None
+        return np.sqrt(np.mean(np.square(np.array(self._offsets)), axis=0))
+
+
+def place_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
+    """The start error (µm, per axis) a focus's place is judged in: the stated one, at least
+    one PSF sigma, or the measured one when larger."""
+    sigma = np.asarray(sigma_um, dtype=float)
+    sd = np.maximum(np.asarray(start_sd_um, dtype=float), sigma)
+    rms = errors.rms()
+    return sd if rms is None else np.maximum(sd, rms * sigma)
+
+
+def naming_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
+    """The start error (µm, per axis) a pair's members are named in: the measured one, or
+    without it the stated one (the drift tracker's listing error, one sigma unless a list's
+    precision is given), at least a tenth of a PSF sigma."""
+    sigma = np.asarray(sigma_um, dtype=float)
+    rms = errors.rms()
+    sd = np.asarray(start_sd_um, dtype=float) if rms is None else rms * sigma
+    return np.maximum(sd, 0.1 * sigma)
+
+
+def _chi2(a, b, sd: np.ndarray) -> float:
+    return float(np.sum(((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) / sd) ** 2))
+
+
+def own_member_margin(members_um, own_member: int, start_um, sd_um) -> float:
+    """Return how much farther (chi-square in start errors ``sd_um``) the other member of a
+    resolved pair (``members_um`` (2, 3) µm) lies from the start than the own one."""
+    members = np.asarray(members_um, dtype=float)
+    sd = np.asarray(sd_um, dtype=float)
+    return _chi2(members[1 - own_member], start_um, sd) - _chi2(members[own_member], start_um,
+                                                                 sd)
+
+
+def rival_name(members_um, own_member: int, name: str,
+               listed: Iterable[tuple[str, np.ndarray]], correction_um, sd_um) -> str:
+    """Return the nearest other listed name (``listed``: (name, listed position µm), the
+    correction ``correction_um`` added) whose position could be the pair's other member: within
+    :data:`~.survey_place.MOVED_OFF_CHI2` of it in start errors ``sd_um`` ("" if none)."""
+    other = np.asarray(members_um, dtype=float)[1 - own_member]
+    corr = np.asarray(correction_um, dtype=float)
+    sd = np.asarray(sd_um, dtype=float)
+    best = ("", MOVED_OFF_CHI2)
+    for listed_name, q in listed:
+        d = _chi2(other, np.asarray(q, dtype=float) + corr, sd)
+        if listed_name != name and d < best[1]:
+            best = (listed_name, d)
+    return best[0]
+
+
+def member_named(members_um, own_member: int, start_um, sd_um) -> bool:
+    """Whether the own member is the start's beyond doubt: the other farther by
+    :data:`~.survey_place.AMBIGUOUS_CHI2` (a likelihood ratio of 49)."""
+    return own_member_margin(members_um, own_member, start_um, sd_um) >= AMBIGUOUS_CHI2
+
+
+def member_place(name: str, start_um, shape, own_member: int, correction_um, start_sd_um,
+                 listing, sigma_um, errors: StartErrors) -> Place | None:
+    """An "ambiguous" verdict for ``name``'s resolved pair (``shape``: its ShapeVerdict, the
+    row for member ``own_member``) whose own member is not the corrected start ``start_um``'s
+    beyond doubt (:func:`member_named`, in :func:`naming_sd_um`) while another listed name of
+    ``listing`` (``near(p, radius_um)``) could be the other member (:func:`rival_name`, in
+    :func:`place_sd_um`); None otherwise."""
+    members = shape.members_um
+    if member_named(members, own_member, start_um, naming_sd_um(start_sd_um, sigma_um, errors)):
+        return None
+    sd = place_sd_um(start_sd_um, sigma_um, errors)
+    corr = np.asarray(correction_um, dtype=float)
+    reach = float(np.linalg.norm(members[0] - members[1])) + 6.0 * float(np.max(sd))
+    rival = rival_name(members, own_member, name, listing.near(members[1 - own_member] - corr,
+                                                               reach), corr, sd)
+    if not rival:
+        return None
+    return Place("ambiguous", rival,
+                 f"a pair of emitters {shape.fit.separation:.2g} sigma apart whose members "
+                 f"its start does not tell apart, and {rival} is listed near the other: which "
+                 f"of the two is {name} is not known")
+
+
+def pair_names_both(start_um, shape, own_member: int, neighbour: str, correction_um,
+                    start_sd_um, listing, sigma_um, errors: StartErrors) -> bool:
+    """Whether a resolved pair's members (``shape``, the row for ``own_member``) are the own
+    start's and the listed ``neighbour``'s emitters beyond doubt:
+    :func:`~.survey_place.pair_explains_neighbour` with a margin of
+    :data:`~.survey_place.AMBIGUOUS_CHI2` in the errors the members are named in
+    (:func:`naming_sd_um`)."""
+    members = shape.members_um
+    corr = np.asarray(correction_um, dtype=float)
+    sd = place_sd_um(start_sd_um, sigma_um, errors)
+    reach = float(np.linalg.norm(members[0] - members[1])) + 6.0 * float(np.max(sd))
+    listed = [q for n, q in listing.near(members[1 - own_member] - corr, reach) if n == neighbour]
+    return bool(listed) and pair_explains_neighbour(
+        members, own_member, start_um, listed[0] + corr,
+        naming_sd_um(start_sd_um, sigma_um, errors), margin=AMBIGUOUS_CHI2)
