@@ -212,3 +212,43 @@ def test_a_reference_emitter_is_refocused_every_interval_and_feeds_the_tracker()
     # each re-focus found the reference where it had drifted to
     for c, p in zip(checks, truth, strict=True):
         assert np.linalg.norm((c.final_um - p) / SIGMA) < 1.0
+
+
+def drift_coverage(stated, rejected: list | None = None) -> float:
+    """% of (emitter, axis-all) drift statements within 3 stated sd of the truth: a scan lists
+    40 candidates over 270 s (t_ref = 270 s), the survey focuses them in scan order (the
+    earliest listed first: the velocity's share of the correction is largest while it is least
+    known) from t = 280 s, 8 s apart, on a linear drift of (3, -2, 1) nm/s with listing errors
+    of 0.5 sigma per axis; 100 runs. ``stated(follower, t, t_l)``: the sd the survey states;
+    ``rejected`` collects each run's offsets the tracker's gate rejected."""
+    v = np.array([3e-3, -2e-3, 1e-3])
+    inside = n = 0
+    for rep in range(100):
+        rng = np.random.default_rng([rep, 23])
+        f = DriftFollower(reference_time_s=270.0)
+        for k in range(40):
+            t_l, t = 270.0 * k / 39, 280.0 + 8.0 * k
+            est, sd = f.drift_since_listing_um(t, t_l), stated(f, t, t_l)
+            if k >= 3:  # once the first offsets gave a velocity
+                n += 1
+                inside += bool(np.all(np.abs(est - v * (t - t_l)) <= 3.0 * sd))
+            listed = rng.uniform(0.0, 50.0, 3)
+            f.observe(t, listed, listed + v * (t - t_l) + rng.normal(0.0, 0.5 * SIGMA), t_l)
+        if rejected is not None:
+            rejected.append(f.tracker.n_rejected)
+    return 100.0 * inside / n
+
+
+def test_the_drift_since_listing_states_its_velocitys_share_of_the_error():
+    """An offset measures A(t) - A(t_l), A(t_l) = v (t_l - t_ref): linear in the tracker's
+    state, so the first offsets (listed 270 s before t_ref: 0.8 µm of drift in x) pass its gate
+    (taking them as d(t) alone with v = 0 rejected them, and the corrections were 3 sd off
+    until a readmission) and the statement's sd includes the velocity's share. Within 3 sd on
+    all three axes (99.2 % for a normal error) in >= 98.7 % of 3700 statements (three binomial
+    sds below); the drift's sd alone stated less (99.3 %; 71 % before the lag was in the
+    tracker's model)."""
+    rejected: list = []
+    honest = drift_coverage(lambda f, t, t_l: f.drift_since_listing_sd_um(t, t_l), rejected)
+    assert honest >= 98.7
+    assert np.mean(rejected) < 0.1
+    assert drift_coverage(lambda f, t, t_l: f.drift_sd_um(t)) < honest

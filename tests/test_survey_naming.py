@@ -19,7 +19,7 @@ from find_plugin.loops.survey_naming import (
     member_place,
     naming_sd_um,
     pair_names_both,
-    place_sd_um,
+    rival_sd_um,
 )
 from find_plugin.loops.survey_place import ListedPositions
 
@@ -54,11 +54,11 @@ def test_the_lists_precision_is_measured_only_from_enough_rows():
     np.testing.assert_allclose(np.sqrt(np.mean(many.rms() ** 2)), 2.0, rtol=0.25)
 
 
-def test_a_list_worse_than_stated_widens_the_place_never_narrows_it():
+def test_a_list_worse_than_stated_widens_the_rivals_reach_never_narrows_it():
     stated = SIGMA * 1.0
-    np.testing.assert_allclose(place_sd_um(stated, SIGMA, StartErrors()), stated)
-    np.testing.assert_allclose(place_sd_um(stated, SIGMA, errors(0.3)), stated)
-    assert np.all(place_sd_um(stated, SIGMA, errors(2.3)) > 1.8 * SIGMA)
+    np.testing.assert_allclose(rival_sd_um(stated, SIGMA, StartErrors()), stated)
+    np.testing.assert_allclose(rival_sd_um(stated, SIGMA, errors(0.3)), stated)
+    assert np.all(rival_sd_um(stated, SIGMA, errors(2.3)) > 1.8 * SIGMA)
     # naming takes the measured precision either way, at least 0.1 sigma
     assert np.all(naming_sd_um(stated, SIGMA, errors(0.3)) < 0.5 * SIGMA)
     np.testing.assert_allclose(naming_sd_um(stated, SIGMA, StartErrors()), stated)

@@ -59,7 +59,7 @@ from .survey_emitter import (
     survey_emitter,
 )
 from .survey_listing import SurveyListing
-from .survey_naming import StartErrors, member_place, pair_names_both, place_sd_um
+from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
 from .survey_place import Place, judge_place, record_search
 from .survey_rows import (
@@ -226,7 +226,7 @@ class _SurveyRun:
         t_corr, t_l, f = self.now(), start.listed_time_s, self.follower
         start.correction_um = f.correction_um(t_corr, t_l)
         start.drift_um = f.drift_since_listing_um(t_corr, t_l)
-        start.drift_sd_um = f.drift_sd_um(t_corr)
+        start.drift_sd_um = f.drift_since_listing_sd_um(t_corr, t_l)
         start.start_sd_um = f.start_sigma_um(t_corr)
 
     def _focus(self, target: EmitterTarget, start: _Start) -> EmitterResult | None:
@@ -263,11 +263,9 @@ class _SurveyRun:
         if res.status not in (Status.FOCUSED, Status.PAIR_UNRESOLVED):
             return _Place()
         searched = self.o.search_radius if res.search_measurements > 0 else None
-        sigma = self.calibration.sigma_um
         place = judge_place(target.name, res.final_um, target.position + start.correction_um,
-                            start.correction_um,
-                            place_sd_um(start.start_sd_um, sigma, self.start_errors),
-                            self.listing, sigma_um=sigma, searched_radius=searched,
+                            start.correction_um, start.start_sd_um, self.listing,
+                            sigma_um=self.calibration.sigma_um, searched_radius=searched,
                             searches=self.searches)
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):

@@ -7,9 +7,12 @@ candidates a third of a sigma. :class:`StartErrors` keeps the offsets between th
 starts and the foci of the latest rows that ended at their own emitter and gives their RMS per
 axis: the list's precision, measured.
 
-- Judging where a focus ended (own, neighbour, ambiguous, moved off) takes the larger of the
-  stated and the measured error (:func:`place_sd_um`): a list worse than stated makes a
-  neighbour's listed position as plausible as the own one sooner, never later.
+- Whether another listed name could be a pair's other member (:func:`rival_name`) takes the
+  larger of the stated and the measured error (:func:`rival_sd_um`): a list worse than stated
+  puts a rival in reach sooner, never later. (Where a focus ended, own, neighbour or
+  ambiguous, is judged in the stated error, :func:`~.survey_place.judge_place`: a Gaussian
+  of the measured RMS has far heavier tails than starts displaced 3-5 sigma, and made 21 of
+  150 right rows "ambiguous" in ``bench survey``'s recovery part, seed 4417, against 6.)
 - Naming a resolved pair's members takes the measured one when there is one, else the stated
   one (:func:`naming_sd_um`): a pair 1.5 sigma apart is named from candidates a third of a
   sigma off, and not from starts 4 sigma off (nor, before ten rows measured the list, from a
@@ -60,9 +63,9 @@ class StartErrors:
         return np.sqrt(np.mean(np.square(np.array(self._offsets)), axis=0))
 
 
-def place_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
-    """The start error (µm, per axis) a focus's place is judged in: the stated one, at least
-    one PSF sigma, or the measured one when larger."""
+def rival_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
+    """The start error (µm, per axis) a rival listed name is looked for in: the stated one, at
+    least one PSF sigma, or the measured one when larger."""
     sigma = np.asarray(sigma_um, dtype=float)
     sd = np.maximum(np.asarray(start_sd_um, dtype=float), sigma)
     rms = errors.rms()
@@ -120,11 +123,11 @@ def member_place(name: str, start_um, shape, own_member: int, correction_um, sta
     row for member ``own_member``) whose own member is not the corrected start ``start_um``'s
     beyond doubt (:func:`member_named`, in :func:`naming_sd_um`) while another listed name of
     ``listing`` (``near(p, radius_um)``) could be the other member (:func:`rival_name`, in
-    :func:`place_sd_um`); None otherwise."""
+    :func:`rival_sd_um`); None otherwise."""
     members = shape.members_um
     if member_named(members, own_member, start_um, naming_sd_um(start_sd_um, sigma_um, errors)):
         return None
-    sd = place_sd_um(start_sd_um, sigma_um, errors)
+    sd = rival_sd_um(start_sd_um, sigma_um, errors)
     corr = np.asarray(correction_um, dtype=float)
     reach = float(np.linalg.norm(members[0] - members[1])) + 6.0 * float(np.max(sd))
     rival = rival_name(members, own_member, name, listing.near(members[1 - own_member] - corr,
@@ -146,7 +149,7 @@ def pair_names_both(start_um, shape, own_member: int, neighbour: str, correction
     (:func:`naming_sd_um`)."""
     members = shape.members_um
     corr = np.asarray(correction_um, dtype=float)
-    sd = place_sd_um(start_sd_um, sigma_um, errors)
+    sd = rival_sd_um(start_sd_um, sigma_um, errors)
     reach = float(np.linalg.norm(members[0] - members[1])) + 6.0 * float(np.max(sd))
     listed = [q for n, q in listing.near(members[1 - own_member] - corr, reach) if n == neighbour]
     return bool(listed) and pair_explains_neighbour(

@@ -11,9 +11,11 @@ candidate at its own time ``t_l`` (the drift during a 40 x 40 µm scan is over a
 follower tracks the drift ``A(t)`` accumulated since the reference time ``t_ref`` (the latest
 listing time: the end of the scan, or the survey's start for a list without times), so a
 candidate listed at ``t_l`` is offset at time ``t`` by ``A(t) - A(t_l)``, with ``A(t_l)``
-taken as ``v * (t_l - t_ref)`` from the estimated velocity ``v`` (the random walk over a scan's
-few minutes is a few tens of nm). A measured offset ``f - p`` is therefore fed to the tracker as
-``f - p + A(t_l)``, and the correction for a start is ``A(t) - A(t_l)``.
+taken as ``v * (t_l - t_ref)``, ``v`` the drift velocity (the random walk over a scan's few
+minutes is a few tens of nm). A measured offset ``f - p`` is therefore a measurement of
+``A(t) - v (t_l - t_ref)`` (the tracker's ``lag_s``: linear in its state, so that the velocity's
+error is in the covariance, not taken as known), and the correction for a start is
+``A(t) - A(t_l)`` from the estimates, with the standard deviation of that difference.
 
 Drift, not depth: the listed positions share an offset ``b`` from where the emitters are (a
 coarse scan lists every emitter at the scan plane's z, the emitters sit at their own depths
@@ -118,6 +120,12 @@ class DriftFollower:
             return np.zeros(3)
         return self.tracker.velocity_um_per_s * (float(listed_time_s) - self.reference_time_s)
 
+    def _lag_s(self, listed_time_s: float | None) -> float:
+        """``t_l - t_ref`` (s; 0 for ``None``: listed at the reference time)."""
+        if listed_time_s is None or not math.isfinite(float(listed_time_s)):
+            return 0.0
+        return float(listed_time_s) - self.reference_time_s
+
     def drift_um(self, t_s: float) -> np.ndarray:
         """Return the estimated drift ``A(t)`` (µm) since the reference time."""
         if self.tracker.time_s is None:
@@ -138,6 +146,19 @@ class DriftFollower:
         if not self.enabled or self.tracker.time_s is None:
             return np.full(3, np.nan)
         return self.tracker.prediction_sigma_um(self._now(t_s))
+
+    def drift_since_listing_sd_um(self, t_s: float, listed_time_s: float | None = None
+                                  ) -> np.ndarray:
+        """Return the (3,) standard deviation (µm) of :meth:`drift_since_listing_um`: the
+        drift ``A(t)`` and ``A(t_l) = v (t_l - t_ref)`` share the state's errors, so its
+        variance is ``P_dd - 2 tau P_dv + tau^2 P_vv`` with ``tau = t_l - t_ref`` (NaN when not
+        enabled)."""
+        if not self.enabled or self.tracker.time_s is None:
+            return np.full(3, np.nan)
+        cov = self.tracker.covariance(self._now(t_s))
+        tau = self._lag_s(listed_time_s)
+        var = cov[:, 0, 0] - 2.0 * tau * cov[:, 0, 1] + tau**2 * cov[:, 1, 1]
+        return np.sqrt(np.maximum(var, 0.0))
 
     @property
     def list_offset_um(self) -> np.ndarray:
@@ -168,11 +189,11 @@ class DriftFollower:
         when drift following is off."""
         if not self.enabled:
             return None
-        offset = (np.asarray(focused_um, dtype=float) - np.asarray(listed_um, dtype=float)
-                  + self.drift_at_listing_um(listed_time_s))
+        offset = np.asarray(focused_um, dtype=float) - np.asarray(listed_um, dtype=float)
         if not np.all(np.isfinite(offset)):
             ok, offset = False, np.zeros(3)
-        update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma_um)
+        update = self.tracker.update(self._now(t_s), offset, ok=ok, sigma_um=sigma_um,
+                                     lag_s=self._lag_s(listed_time_s))
         self._updates.append(update)
         return update
 

@@ -222,10 +222,12 @@ class DriftTracker:
         """Get the (3,) standard deviation of the list offset (µm; zeros without)."""
         return np.sqrt(self._p[:, 2, 2]) if self._n == 3 else np.zeros(3)
 
-    def _h(self, listed: bool) -> np.ndarray:
-        """The measurement row: a listed emitter's offset is d + b, a direct one d."""
+    def _h(self, listed: bool, lag_s: float = 0.0) -> np.ndarray:
+        """The measurement row: a listed emitter's offset is d + b, a direct one d; listed
+        ``lag_s`` from the drift's reference time, d - v lag (the drift since its listing)."""
         h = np.zeros(self._n)
         h[0] = 1.0
+        h[1] = -float(lag_s)
         if listed and self._n == 3:
             h[2] = 1.0
         return h
@@ -280,21 +282,26 @@ class DriftTracker:
 
     # -- measurements ----------------------------------------------------------------------
     def update(self, t_s: float, offset_um, *, ok: bool = True, sigma_um=None,
-               direct: bool = False) -> DriftUpdate:
+               direct: bool = False, lag_s: float = 0.0) -> DriftUpdate:
         """Take the offset ``f - p`` (µm, (3,)) measured at time ``t_s`` (s).
 
         ``ok=False`` records a focus that reported failure: nothing is learnt from it.
         ``sigma_um`` overrides ``measurement_sigma_um`` for this measurement (scalar or (3,)).
         ``direct``: the offset measures the drift itself, not a listed position's offset (an
-        anchor, a reference emitter; without a list offset the two are the same). Times must not
-        decrease.
+        anchor, a reference emitter; without a list offset the two are the same). ``lag_s``:
+        the position was listed this long after the drift's reference time (s; negative:
+        before), so the offset measures the drift since then, ``d(t) - v lag`` (the drift
+        being linear over the lag). Times must not decrease.
         """
         t = self._check_time(t_s)
         z = _validate.finite_array("offset_um", offset_um, (3,))
         r = self._r if sigma_um is None else _per_axis("sigma_um", sigma_um) ** 2
         if not ok:
             return DriftUpdate("ignored", math.nan, np.full(3, math.nan))
-        h = self._h(not direct)
+        lag = float(lag_s)
+        if not math.isfinite(lag):
+            raise ValueError(f"lag_s must be finite, got {lag_s!r}")
+        h = self._h(not direct, lag)
         x, p = self._propagate(t)
         innov = z - x @ h
         s = np.einsum("i,aij,j->a", h, p, h) + r
@@ -337,10 +344,12 @@ class DriftTracker:
         from scipy import stats
         recent = self._pending[-self._readmit_after :]
         ts = np.array([t for t, _, _, _ in recent])
+        lags = np.array([-h[1] for _, _, _, h in recent])  # a listed position's lag
         zs = np.array([z for _, z, _, _ in recent])
         w = 1.0 / np.array([r for _, _, r, _ in recent])
         dt = ts - ts[-1]
-        shifted = zs - self._x[:, 1] * dt[:, None]
+        # each offset is d(t_i) - v lag_i (+ b): with the estimated v, an offset at t_i
+        shifted = zs - self._x[:, 1] * (dt - lags)[:, None]
         mean = np.sum(shifted * w, axis=0) / np.sum(w, axis=0)
         chi2 = float(np.sum((shifted - mean) ** 2 * w))
         n = len(recent)
@@ -349,8 +358,8 @@ class DriftTracker:
         if n < 3 or np.ptp(ts) <= 0:
             return None
         chi2 = 0.0
-        for k in range(3):  # weighted straight-line fit per axis
-            a = np.column_stack([np.ones(n), dt]) * np.sqrt(w[:, k])[:, None]
+        for k in range(3):  # weighted straight-line fit per axis (slope v over t_i - lag_i)
+            a = np.column_stack([np.ones(n), dt - lags]) * np.sqrt(w[:, k])[:, None]
             coef, *_ = np.linalg.lstsq(a, zs[:, k] * np.sqrt(w[:, k]), rcond=None)
             chi2 += float(np.sum((a @ coef - zs[:, k] * np.sqrt(w[:, k])) ** 2))
         if chi2 <= float(stats.chi2.ppf(self._gate_probability, 3 * (n - 2))):
@@ -368,13 +377,13 @@ class DriftTracker:
         self._pending.clear()
         x = self._x.copy()
         t0, z0, _, h0 = recent[0]
-        x[:, 0] = z0 - (x[:, 2] * h0[2] if self._n == 3 else 0.0)  # the list offset kept
         p = self._p.copy()
         p[:, 0, 0] = self._prior[:, 0, 0]
         p[:, 0, 1:] = p[:, 1:, 0] = 0.0
         if mode == "velocity":
             x[:, 1] = 0.0
             p[:, 1, 1] = self._prior[:, 1, 1]
+        x[:, 0] = z0 - x[:, 1:] @ h0[1:]  # the velocity and the list offset kept
         self._x, self._p, self._t = x, p, t0
         for t, z, r, h in recent:
             xp, pp = self._propagate(t)
