@@ -49,9 +49,11 @@ def test_the_lists_precision_is_measured_only_from_enough_rows():
     for u in draws:
         many.record(u)
     many.record([np.nan, 0.0, 0.0])  # skipped
-    assert len(many) == 30  # only the latest are kept, and their RMS is the precision
-    np.testing.assert_allclose(many.rms(), np.sqrt(np.mean(draws[-30:] ** 2, axis=0)))
-    np.testing.assert_allclose(np.sqrt(np.mean(many.rms() ** 2)), 2.0, rtol=0.25)
+    assert len(many) == 30  # only the latest are kept, and their RMS is the precision, at its
+    # one-sigma upper bound for 30 rows (x 1.16)
+    rms = np.sqrt(np.mean(draws[-30:] ** 2, axis=0))
+    np.testing.assert_allclose(many.rms(), rms * 1.16, rtol=0.01)
+    np.testing.assert_allclose(np.sqrt(np.mean(rms**2)), 2.0, rtol=0.25)
 
 
 def test_a_list_worse_than_stated_widens_the_rivals_reach_never_narrows_it():
@@ -107,3 +109,19 @@ def test_precise_candidates_name_both_members_of_a_pair(separation):
     far = ListedPositions([("C1", w1), ("C2", w2)])
     assert not pair_names_both(w1, shape([E1, e2]), 0, "C2", np.zeros(3), SIGMA, far, SIGMA,
                                errors(2.5))
+
+
+def test_a_pair_met_among_the_first_rows_of_a_far_off_list_is_not_named():
+    """Seed 7788's 8th row: a pair 1.9 sigma apart, each start 3.4 sigma off and nearer the
+    other member. From the stated one-sigma error the margin (chi-square 8.7) named the wrong
+    member; four rows 3-5 sigma off already tell the list is worse."""
+    e2 = E1 + SIGMA * [-1.94, 0.44, 0.51]
+    start = E1 + SIGMA * [-3.2, 1.14, -0.46]
+    listing = ListedPositions([("E60", start), ("E70", e2 + SIGMA * [2.0, -2.5, 1.0])])
+    assert member_named([E1, e2], 1, start, SIGMA)  # the stated error alone names it
+    four = StartErrors()
+    for u in ([3.1, -1.2, 2.0], [-2.5, 2.9, 0.4], [1.0, 3.3, -2.6], [-3.6, -0.8, 1.9]):
+        four.record(np.array(u) / np.sqrt(1.5))  # |u| 3-5 sigma: ~2.3 sigma per axis
+    place = member_place("E60", start, shape([E1, e2]), 1, np.zeros(3), SIGMA, listing, SIGMA,
+                         four)
+    assert place is not None and place.neighbour == "E70"

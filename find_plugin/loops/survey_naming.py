@@ -26,6 +26,7 @@ Positions in µm; the errors' RMS in normalised units (calibrated PSF sigmas).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Iterable
 
@@ -34,9 +35,11 @@ import numpy as np
 from .survey_place import AMBIGUOUS_CHI2, MOVED_OFF_CHI2, Place, pair_explains_neighbour
 
 #: The latest rows at their own emitter whose start offsets measure the list's precision, and
-#: the fewest from which it is taken as measured.
+#: the fewest from which it is taken as measured (at its one-sigma upper bound for so few: a
+#: pair met among a survey's first ten rows is named from three of them, not from the stated
+#: error; ``bench survey`` recovery, seed 7788, its 8th row).
 START_ERROR_WINDOW = 30
-MIN_START_ERRORS = 10
+MIN_START_ERRORS = 3
 
 
 class StartErrors:
@@ -56,11 +59,16 @@ class StartErrors:
         return len(self._offsets)
 
     def rms(self) -> np.ndarray | None:
-        """Return the (3,) RMS offset per axis (normalised), None below
-        :data:`MIN_START_ERRORS` rows."""
-        if len(self._offsets) < MIN_START_ERRORS:
+        """Return the (3,) RMS offset per axis (normalised) at its one-sigma upper bound for
+        the n rows it rests on (the mean square over the chi-square's 16 % quantile over n,
+        Wilson-Hilferty: x 1.56 at n = 4, 1.16 at 30), None below :data:`MIN_START_ERRORS`
+        rows."""
+        n = len(self._offsets)
+        if n < MIN_START_ERRORS:
             return None
-        return np.sqrt(np.mean(np.square(np.array(self._offsets)), axis=0))
+        wh = 1.0 - 2.0 / (9.0 * n)
+        lower = n * (wh - math.sqrt(2.0 / (9.0 * n))) ** 3
+        return np.sqrt(np.mean(np.square(np.array(self._offsets)), axis=0) * n / lower)
 
 
 def rival_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
