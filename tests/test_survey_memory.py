@@ -72,8 +72,13 @@ def test_the_listings_peaks_answer_as_the_peak_registry():
         assert sum(bool(f) for f in found) > 100  # the lookups were really tested
 
 
-def test_the_listing_is_removed_after_use_and_when_reading_the_list_fails():
+def test_the_listing_is_removed_after_use_and_when_reading_the_list_fails(monkeypatch,
+                                                                          tmp_path):
+    # a temporary directory of its own: another survey on the machine (a benchmark beside the
+    # suite) makes and removes listings in the system's meanwhile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     before = listings()
+    assert before == set()
     with SurveyListing(random_targets(10, seed=1)) as listing:
         assert listing.path.name in listings() - before
         listing.mark_surveyed("T1")
