@@ -10,8 +10,9 @@ that need no PSF model beyond "a smooth peak":
   stencil, whose force vanishes at the maximum of any smooth peak);
 - per axis, the balance r_j = (s+ - s-) / (s+ + s-) gives the remaining offset
   d_j = artanh(r_j) / h (exact for a Gaussian of any amplitude, and zero exactly where the two
-  probes balance for any peak), with its noise from the counting statistics (and from the
-  rounds' own scatter once there are several);
+  probes balance for any peak), with its noise from the counting statistics and the emitter's
+  brightness flicker (a model-based method's estimate pooled with the rounds' own scatter, at
+  its upper bound; nothing is confirmed before :data:`FLICKER_MIN_DOF` samples tell it);
 - the prior: the method's own posterior N(0, C) of the offset (a model-based method; its
   estimate is p) is combined with the balance only while the two agree (a Mahalanobis test at
   :data:`CONSISTENCY_P`); when they disagree the model is taken to be wrong, p moves by the
