@@ -25,7 +25,11 @@ peak:
 - ``false focused``: claimed "focused" but truly < 0.9 (of all runs; goal <= 1 %);
 - ``fix95`` / ``s95``: the measurements (simulated seconds) after which 95 % of the runs have
   succeeded (``>budget`` when fewer than 95 % do);
-- ``fallback``: runs in which a model-based method fell back to FiND-6.
+- ``fallback``: runs in which a model-based method fell back to FiND-6;
+- ``calibration failed``: runs the product refused before focusing, claiming nothing: the
+  auto-calibration failed, or the SNR a method that needs one was told is above what the
+  calibration's I_max and background allow (an auto-calibration that found a peak far
+  dimmer than the real one: the command line exits 2 there with that message).
 """
 
 from __future__ import annotations
@@ -174,7 +178,12 @@ def one_run(case: str, snr: float, method: str, how: str, seed: int) -> dict:
             final = raster_refocus(safe, hw.counter, cal, QUDI_DEFAULTS)
             claimed, measurements, fallback = True, QUDI_DEFAULTS.measurements, False
         else:
-            params = _parameters(cal, method, condition.snr * rng.uniform(0.7, 1.3))
+            try:
+                params = _parameters(cal, method, condition.snr * rng.uniform(0.7, 1.3))
+            except ValueError:  # the SNR told contradicts the calibration: the product refuses
+                return dict(claimed=False, intensity=float("nan"), measurements=0,
+                            seconds=float(hw.clock.now() - t0), fallback=False,
+                            calibration_failed=True)
             out = focus(hw.stage, hw.counter, cal, params, FocusOptions(
                 max_measurements=condition.budget, bounding_box_um=BOX_UM, lost_threshold=None,
                 clock=hw.clock))
