@@ -103,10 +103,22 @@ class CheckedManager(Manager):
         worker = CheckedWorker(experiment.results, port=self.port, log_level=self.log_level)
         worker.is_last = lambda: not self.experiments.has_next()
         monitor = Monitor(worker.monitor_queue)
+        ended = [False]
+
+        def once(handle) -> None:
+            """A run ends once: its first end signal is handled; a second one (an abort
+            returning after the run had failed already) finds the worker gone and is dropped."""
+            if ended[0]:
+                log.debug("a second end signal of a run ignored")
+                return
+            ended[0] = True
+            handle()
+
         for signal, slot in ((monitor.worker_running, self._running),
-                             (monitor.worker_failed, self._failed),
-                             (monitor.worker_abort_returned, self._abort_returned),
-                             (monitor.worker_finished, self._finish),
+                             (monitor.worker_failed, lambda *_: once(self._failed)),
+                             (monitor.worker_abort_returned,
+                              lambda *_: once(self._abort_returned)),
+                             (monitor.worker_finished, lambda *_: once(self._finish)),
                              (monitor.progress, self._update_progress),
                              (monitor.status, self._update_status),
                              (monitor.log, self._update_log)):
