@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from find_plugin.core._special import chi2_3_ppf, ncx2_3_cdf, norm_sf
+from find_plugin.core._special import chi2_3_ppf, ncx2_3_cdf, norm_sf, variance_upper_factor
 
 
 def test_ncx2_3_cdf_matches_scipy_everywhere():
@@ -35,3 +35,10 @@ def test_chi2_3_ppf_refuses_a_probability_outside_0_1():
     for p in (0.0, 1.0, -0.1):
         with pytest.raises(ValueError):
             chi2_3_ppf(p)
+
+
+@pytest.mark.parametrize("dof", [3, 4, 7, 12, 30, 200])
+def test_variance_upper_factor_is_the_chi2_one_sigma_bound(dof):
+    """n / chi2_n(0.1587): against scipy's quantile within 2 % (Wilson-Hilferty)."""
+    exact = dof / stats.chi2.ppf(stats.norm.cdf(-1.0), dof)
+    assert float(variance_upper_factor(dof)) == pytest.approx(exact, rel=0.02)

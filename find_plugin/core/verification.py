@@ -37,7 +37,7 @@ import math
 import numpy as np
 
 from . import _validate
-from ._special import chi2_3_ppf
+from ._special import chi2_3_ppf, variance_upper_factor
 from .likelihood import measurement_variance
 from .zone import TargetZone
 
@@ -200,10 +200,8 @@ class FocusCheck:
             dof += 7.0 * (k - 1)
         if dof <= 0:
             return 0.0, 0.0
-        f2 = max(f2 / dof, 0.0)
-        wh = 1.0 - 2.0 / (9.0 * dof)
-        lower = max(dof * (wh - math.sqrt(2.0 / (9.0 * dof))) ** 3, 1e-9)
-        return min(f2 * dof / lower, 1.0), float(dof)
+        f2 = max(f2 / dof, 0.0) * float(variance_upper_factor(dof))
+        return min(f2, 1.0), float(dof)
 
     def tell(self, values) -> np.ndarray:
         """Add one round's (N, 7) normalised intensities (in :attr:`ask` order) and return the

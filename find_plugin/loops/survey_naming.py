@@ -26,13 +26,19 @@ Positions in µm; the errors' RMS in normalised units (calibrated PSF sigmas).
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Iterable
 
 import numpy as np
 
-from .survey_place import AMBIGUOUS_CHI2, MOVED_OFF_CHI2, Place, pair_explains_neighbour
+from ..core._special import variance_upper_factor
+from .survey_place import (
+    AMBIGUOUS_CHI2,
+    MOVED_OFF_CHI2,
+    Place,
+    pair_explains_neighbour,
+    start_chi2,
+)
 
 #: The latest rows at their own emitter whose start offsets measure the list's precision, and
 #: the fewest from which it is taken as measured (at its one-sigma upper bound for so few: a
@@ -66,9 +72,8 @@ class StartErrors:
         n = len(self._offsets)
         if n < MIN_START_ERRORS:
             return None
-        wh = 1.0 - 2.0 / (9.0 * n)
-        lower = n * (wh - math.sqrt(2.0 / (9.0 * n))) ** 3
-        return np.sqrt(np.mean(np.square(np.array(self._offsets)), axis=0) * n / lower)
+        mean_square = np.mean(np.square(np.array(self._offsets)), axis=0)
+        return np.sqrt(mean_square * variance_upper_factor(n))
 
 
 def rival_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
@@ -90,17 +95,13 @@ def naming_sd_um(start_sd_um, sigma_um, errors: StartErrors) -> np.ndarray:
     return np.maximum(sd, 0.1 * sigma)
 
 
-def _chi2(a, b, sd: np.ndarray) -> float:
-    return float(np.sum(((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) / sd) ** 2))
-
-
 def own_member_margin(members_um, own_member: int, start_um, sd_um) -> float:
     """Return how much farther (chi-square in start errors ``sd_um``) the other member of a
     resolved pair (``members_um`` (2, 3) µm) lies from the start than the own one."""
     members = np.asarray(members_um, dtype=float)
     sd = np.asarray(sd_um, dtype=float)
-    return _chi2(members[1 - own_member], start_um, sd) - _chi2(members[own_member], start_um,
-                                                                 sd)
+    far = start_chi2(members[1 - own_member], start_um, sd)
+    return far - start_chi2(members[own_member], start_um, sd)
 
 
 def rival_name(members_um, own_member: int, name: str,
@@ -113,7 +114,7 @@ def rival_name(members_um, own_member: int, name: str,
     sd = np.asarray(sd_um, dtype=float)
     best = ("", MOVED_OFF_CHI2)
     for listed_name, q in listed:
-        d = _chi2(other, np.asarray(q, dtype=float) + corr, sd)
+        d = start_chi2(other, np.asarray(q, dtype=float) + corr, sd)
         if listed_name != name and d < best[1]:
             best = (listed_name, d)
     return best[0]

@@ -150,6 +150,13 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
     return Place("own")
 
 
+def start_chi2(a_um, b_um, sd_um) -> float:
+    """Return the chi-square of the offset between two positions (µm) in start errors
+    ``sd_um`` (per axis)."""
+    return float(np.sum(((np.asarray(a_um, dtype=float) - np.asarray(b_um, dtype=float))
+                         / np.asarray(sd_um, dtype=float)) ** 2))
+
+
 def pair_explains_neighbour(members_um, own_member: int, start_um, neighbour_um,
                             start_sd_um, sigma_um=None, margin: float = 0.0) -> bool:
     """Whether a resolved pair's two members (``members_um`` (2, 3) µm, ``own_member`` the one
@@ -163,12 +170,8 @@ def pair_explains_neighbour(members_um, own_member: int, start_um, neighbour_um,
     if sigma_um is not None:
         sd = np.maximum(sd, np.asarray(sigma_um, dtype=float))
     own, other = members[own_member], members[1 - own_member]
-
-    def chi2(a, b) -> float:
-        return float(np.sum(((np.asarray(a, dtype=float) - np.asarray(b, dtype=float)) / sd) ** 2))
-
-    return chi2(own, start_um) + chi2(other, neighbour_um) + float(margin) \
-        < chi2(own, neighbour_um) + chi2(other, start_um)
+    return start_chi2(own, start_um, sd) + start_chi2(other, neighbour_um, sd) + float(margin) \
+        < start_chi2(own, neighbour_um, sd) + start_chi2(other, start_um, sd)
 
 
 def _judge_searched(final: np.ndarray, start: np.ndarray, sigma_um, searched_radius: float,

@@ -116,9 +116,7 @@ class DriftFollower:
     def drift_at_listing_um(self, listed_time_s: float | None) -> np.ndarray:
         """Return ``A(t_l)`` (µm): the drift accumulated from the reference time to the listing
         time, from the estimated velocity (zero for ``None``: listed at the reference time)."""
-        if listed_time_s is None or not math.isfinite(float(listed_time_s)):
-            return np.zeros(3)
-        return self.tracker.velocity_um_per_s * (float(listed_time_s) - self.reference_time_s)
+        return self.tracker.velocity_um_per_s * self._lag_s(listed_time_s)
 
     def _lag_s(self, listed_time_s: float | None) -> float:
         """``t_l - t_ref`` (s; 0 for ``None``: listed at the reference time)."""
