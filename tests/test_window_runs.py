@@ -94,6 +94,34 @@ def test_a_failed_write_stops_a_window_run_with_one_line(qtbot, tmp_path, monkey
     assert not lock_path_for(path).exists()
 
 
+
+def test_a_second_end_signal_of_a_run_is_dropped(qtbot, tmp_path, monkeypatch):
+    """A run ends once. An abort that returns after its run had failed already (seen under
+    load: the worker's last status crossing the abort) sends the run's Monitor a second end
+    signal; PyMeasure's clean-up then met no worker and raised in the slot. The second end
+    must be dropped: the window handled the run's end once, and runs the next one."""
+    window = _window(qtbot, tmp_path)
+    manager = window.manager
+    monitors: list = []
+    manager.running.connect(lambda e: monitors.append(manager._monitor))
+    ends: list[str] = []
+    for name in ("failed", "abort_returned", "finished"):
+        getattr(manager, name).connect(lambda e, name=name: ends.append(name))
+    monkeypatch.setattr(checked, "_open_append", lambda path: _FillingFile(path, 2))
+    with qtbot.waitSignal(manager.failed, timeout=RUN_TIMEOUT_MS):
+        window.queue(procedure=_procedure())
+    monkeypatch.undo()
+    assert len(monitors) == 1 and ends == ["failed"]
+    monitors[0].worker_abort_returned.emit()  # the late ends of the same run
+    monitors[0].worker_finished.emit()
+    qtbot.wait(100)
+    assert ends == ["failed"]
+    with qtbot.waitSignal(manager.finished, timeout=RUN_TIMEOUT_MS) as blocker:
+        window.queue(procedure=_procedure())
+    assert blocker.args[0].procedure.status == FocusProcedure.FINISHED
+    assert ends == ["failed", "finished"]
+    assert not lock_path_for(blocker.args[0].data_filename).exists()
+
 # -- signals: subprocesses on Qt's offscreen platform ------------------------------------------
 def _env() -> dict:
     return {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
