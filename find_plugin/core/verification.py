@@ -139,7 +139,6 @@ class FocusCheck:
             _validate.non_negative("flicker_samples", flicker_samples).astype(float),
             (n,)).copy())
         self.verdict = np.full(n, PENDING)
-        self._flicker_dof = np.zeros(n)  # the samples the latest flicker estimate rests on
         self.reason = [""] * n
         self.contradicted = np.zeros(n, dtype=bool)  # the counts contradict the calibration
         self.rounds = np.zeros(n, dtype=int)  # rounds measured (dark ones included)
@@ -225,17 +224,18 @@ class FocusCheck:
             self.reason[n] = self._why_not(n)
         return self.verdict.copy()
 
-    def _pooled(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        """Return (mean, variance of the mean) of the 7 intensities pooled at the position."""
+    def _pooled(self, n: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (mean, variance of the mean) of the 7 intensities pooled at the position,
+        and the samples the flicker in that variance rests on."""
         k = self._k[n]
         mean = self._sum[n] / k
         var = np.atleast_2d(self._variance(mean[None, :]))
         var = np.broadcast_to(var[n] if var.shape[0] > 1 else var[0], (7,)).astype(float)
-        f2, self._flicker_dof[n] = self.flicker_variance(n, mean, var)
-        return mean, (var + f2 * mean**2) / k
+        f2, dof = self.flicker_variance(n, mean, var)
+        return mean, (var + f2 * mean**2) / k, dof
 
     def _judge(self, n: int) -> None:
-        mean, var = self._pooled(n)
+        mean, var, flicker_dof = self._pooled(n)
         h = self.radius
         c, plus, minus = mean[0], mean[1::2], mean[2::2]
         d, var_d = _balance(plus, minus, var[1::2], var[2::2], h)
@@ -256,7 +256,7 @@ class FocusCheck:
         peak = bool(np.all(height > -SIGNIFICANT_Z * np.sqrt(var_height))) and height.sum() > 0
         z = np.abs(d) / np.sqrt(var_d)
         far = (z > SIGNIFICANT_Z) & (np.abs(d) > LINEAR_RANGE * h)
-        told = self._flicker_dof[n] >= FLICKER_MIN_DOF  # the noise is known well enough
+        told = flicker_dof >= FLICKER_MIN_DOF  # the noise is known well enough
         if p >= self.probability and peak and not np.any(far) and told:
             self.verdict[n] = CONFIRMED
             self.position[n] += est  # the short polish onto the peak the probes show
