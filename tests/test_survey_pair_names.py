@@ -144,6 +144,18 @@ def test_an_emitter_beside_a_neighbour_is_located_not_called_a_blend():
     assert len(beside) >= 5, [v.kind for v, _ in cases]
 
 
+def test_a_dim_member_on_the_ring_is_located_by_rounds_designed_on_the_hint():
+    """24 pairs 1.2 sigma apart, 3.5 : 1, 15 % flicker per dwell: the dimmer member lies on the
+    ring, whose one-emitter fit takes up much of its light, so the ring's evidence grows
+    slowly. Once it hints at a pair the rounds are designed on the hint: both members located
+    and right in >= 10 of 24 (measured 13; the ring alone, 4: P(>= 10 of 24) is 1 % at that
+    rate), none wrong."""
+    cases = [_shape_case(2000 + seed, 1.21, 3.5, flicker=0.15) for seed in range(24)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    right = sum(_members_right(v, t) for v, t in located)
+    assert right == len(located), [v.describe() for v, _ in located]
+    assert right >= 10, [v.kind for v, _ in cases]
+
 def test_a_pair_1_sigma_apart_is_still_located():
     """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
     members in their zones in >= 16 (measured 20)."""

@@ -62,9 +62,14 @@ PROFILE_CHI2 = 5.4
 #: fit's far member is then a neighbour of the focused emitter, not half of a blend
 #: ("beside"). (At 2.2, 3 of 40 simulated pairs 1.2-2 sigma apart were taken for one.)
 SEPARATE_PEAK = 2.5
-#: A ring that looks single at :data:`MAX_ROUNDS` with evidence above this (a chi-square of 4
-#: degrees of freedom exceeds 8 with P 0.09) is measured up to ``SUGGESTIVE_ROUNDS`` rounds: a
-#: dim member beside a bright flickering one shows only slowly.
+#: A ring whose evidence is above this (a chi-square of 4 degrees of freedom exceeds 8 with P
+#: 0.09) but not yet a pair's is measured on in rounds designed on its two-emitter fit (where
+#: one and two emitters differ most, as a pair's are) and up to ``SUGGESTIVE_ROUNDS`` rounds: a
+#: dim member beside a bright one, flickering or not, shows only slowly in the ring, whose
+#: points pass over it (a member 1.2 sigma from the focus lies on the ring and the one-emitter
+#: fit's shift and widths take up much of its light). In simulated pairs 1.1-1.4 sigma apart,
+#: 3.5-7 : 1, 39 of 64 were located with the ring alone, 49 with the designed rounds; 24
+#: single emitters (2 % or 20 % flicker) stayed single with both.
 SUGGESTIVE_EVIDENCE, SUGGESTIVE_ROUNDS = 8.0, 14
 #: Below this dispersion (the counts' spread over Poisson's) a low ratio after the minimum
 #: rounds is called single at once.
@@ -380,11 +385,11 @@ class _Ring:
                                                             self.inside, eps) is not None):
                 return None
             return self._designed(fit)
-        if designed:
-            return self.probes  # the evidence fell back: the ring again
-        if rounds >= self.limit and fit.ratio > SUGGESTIVE_EVIDENCE:
-            self.limit = max(self.limit, SUGGESTIVE_ROUNDS)  # a hint of a pair: more rounds
-        return self.probes
+        if fit.ratio > SUGGESTIVE_EVIDENCE:  # a hint of a pair: more rounds, designed on it
+            if rounds >= self.limit:
+                self.limit = max(self.limit, SUGGESTIVE_ROUNDS)
+            return self._designed(fit)
+        return self.probes  # (after designed rounds: the evidence fell back, the ring again)
 
     def back(self) -> bool:
         """Travel back to the focus; False when stopped."""
