@@ -122,6 +122,10 @@ class _Place:
         return self.place.neighbour if self.kind() == "neighbour" else ""
 
 
+#: The listed neighbours a shape test keeps its designed probes clear of lie within this many
+#: lateral sigmas of the target (its probes reach ~3.3 sigma from the focus; a neighbour's
+#: light beyond 3.5 sigma more is below 0.2 %).
+NEIGHBOUR_REACH = 7.0
 #: A focus that ended at a listed neighbour beyond doubt is retried from the own start moved
 #: this many lateral sigmas away from the neighbour's peak (the climb's basin boundary lies
 #: between the two emitters).
@@ -243,7 +247,8 @@ class _SurveyRun:
             return survey_emitter(self.transit, self.counter, self.calibration,
                                   target.position + start.correction_um, self.settings,
                                   self.o.should_stop, self.population,
-                                  close_pair=target.close_pair)
+                                  close_pair=target.close_pair,
+                                  neighbours_um=self._neighbours_um(target, start))
         except HARDWARE_FAULTS as exc:
             log.error("survey stopped at emitter %s by a hardware fault: %s", target.name, exc)
             halt_quietly(self.transit)
@@ -255,6 +260,14 @@ class _SurveyRun:
             halt_quietly(self.transit)
             return EmitterResult(Status.ERROR, self.transit.target_um(),
                                  reason=f"{type(exc).__name__}: {exc}")
+
+    def _neighbours_um(self, target: EmitterTarget, start: _Start) -> np.ndarray:
+        """The other listed emitters within :data:`NEIGHBOUR_REACH` lateral sigmas of the
+        target (µm, corrected as its start is): the light its shape test keeps clear of."""
+        reach = NEIGHBOUR_REACH * float(np.max(self.calibration.sigma_um[:2]))
+        near = [q for name, q in self.listing.near(target.position, reach)
+                if name != target.name]
+        return np.array(near, dtype=float).reshape(-1, 3) + start.correction_um
 
     def _judge(self, target: EmitterTarget, res: EmitterResult, start: _Start) -> _Place:
         """Judge where a focus (or an unresolved pair) ended: its own emitter, a listed

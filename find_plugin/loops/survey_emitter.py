@@ -140,18 +140,21 @@ class _Stopped(Exception):
 
 def survey_emitter(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
                    start_um, settings: EmitterSettings, should_stop: Callable[[], bool],
-                   population: WidthPopulation | None = None, *, close_pair: bool = False
-                   ) -> EmitterResult | None:
+                   population: WidthPopulation | None = None, *, close_pair: bool = False,
+                   neighbours_um=None) -> EmitterResult | None:
     """Do one emitter from ``start_um`` (µm, the corrected start); None when stopped before
     its result was complete (a resume redoes it).
 
     ``population``: the survey's lateral PSF widths learnt so far; with it, a focused peak's
     shape is tested (one emitter, a resolved pair or a blend, :mod:`.survey_pair`) and a single
-    emitter's widths are added to it. ``close_pair``: the coarse map flagged the candidate.
+    emitter's widths are added to it. ``close_pair``: the coarse map flagged the candidate;
+    ``neighbours_um`` (k, 3): the other listed emitters near the start (µm, corrected as the
+    start is), whose light the shape test's designed probes keep clear of.
     """
     emitter = _Emitter(transit, counter, calibration, np.asarray(start_um, dtype=float),
                        settings, should_stop)
     emitter.population, emitter.close_pair = population, bool(close_pair)
+    emitter.neighbours_um = neighbours_um
     try:
         return emitter.run()
     except _Stopped:
@@ -173,6 +176,7 @@ class _Emitter:
         self.focus_s = math.nan  # seconds the focus runs took
         self.population: WidthPopulation | None = None
         self.close_pair = False
+        self.neighbours_um = None  # the other listed emitters near the start (µm)
 
     def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
         sm = self.searched.measurements if self.searched is not None else 0
@@ -360,7 +364,8 @@ class _Emitter:
         verdict = measure_shape(self.transit, self.counter, self.cal, final, self.population,
                                 flagged=self.close_pair, eps=self.s.parameters.eps, z_sd=z_sd,
                                 settle_timeout_s=self.s.settle_timeout_s,
-                                should_stop=self.should_stop, inside=self._in_box)
+                                should_stop=self.should_stop, inside=self._in_box,
+                                neighbours_um=self.neighbours_um)
         if verdict is None:
             raise _Stopped
         self.measurements += verdict.measurements

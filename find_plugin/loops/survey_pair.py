@@ -81,6 +81,15 @@ QUIET_DISPERSION = 1.5
 #: was pulled to the focus's and 2 of 281 simulated pairs 1-2 sigma apart were claimed with a
 #: member outside its zone, at 0.3 none of 284).
 MEMBER_Z_SD = 0.3
+#: A designed or check probe is left out where a listed neighbour that is neither member of
+#: the fit (none within ``NEIGHBOUR_IS_MEMBER``, normalised, of either) lies less far from it
+#: than this, in squared normalised distance beyond the nearer member's: there the neighbour
+#: adds exp(-12.4 / 2) = 0.2 % of a member's light per its brightness ratio (2 % from one 10
+#: times brighter), which the two-emitter model would take as its members'. (A neighbour 194
+#: kcps 3.9 sigma beyond one member of a 1.2 sigma pair pushed that member 0.2-0.5 sigma
+#: outward along the axis in 4 of 12 simulated rounds, with a stated sd of 0.04: a false
+#: claim in bench survey's pairs part, seed 7707.)
+NEIGHBOUR_CHI2, NEIGHBOUR_IS_MEMBER = 12.4, 1.0
 #: Where the rounds after the ring first shows two emitters may probe (normalised): lateral
 #: offsets on a grid of this step within this radius of the focus, in the focal plane and one
 #: axial sigma above and below it (each inside the emitter's box).
@@ -164,12 +173,15 @@ def _design_candidates(focus: np.ndarray, calibration: Calibration,
 def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration, focus_um,
                   population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
                   settle_timeout_s: float, should_stop: Callable[[], bool],
-                  inside: Callable[[np.ndarray], bool] = lambda p: True) -> ShapeVerdict | None:
+                  inside: Callable[[np.ndarray], bool] = lambda p: True,
+                  neighbours_um=None) -> ShapeVerdict | None:
     """Measure the ring around ``focus_um`` (µm) and judge the peak; None when stopped.
 
     ``z_sd``: the focus's normalised z uncertainty (the final check's); ``inside(p)``: whether
     a point (µm) lies in the emitter's bounding box (a probe outside is not measured, a pair
-    member outside is not located); the stage ends back at ``focus_um``.
+    member outside is not located); ``neighbours_um`` (k, 3): the other listed emitters'
+    positions near the focus (µm, drift-corrected), whose light the designed and check probes
+    keep clear of (:data:`NEIGHBOUR_CHI2`); the stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
     one = [np.append(d, 0.0) for d in ring_offsets()
@@ -179,6 +191,9 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     ring = _Ring(transit, counter, calibration, focus, one, settle_timeout_s, should_stop)
     ring.candidates = _design_candidates(focus, calibration, inside)
     ring.inside = inside
+    if neighbours_um is not None and len(neighbours_um):
+        ring.neighbours = calibration.to_normalised(
+            np.asarray(neighbours_um, dtype=float).reshape(-1, 3) - focus)
     judging = _PairJudging(ring, population, z_sd, eps)
     measured = ring.measure(population.prior(), FLAGGED_ROUNDS if flagged else MIN_ROUNDS,
                             judging.depth_sd, eps)
@@ -285,7 +300,8 @@ def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bo
     """Measure :data:`CHECK_ROUNDS` rounds at the members' check points inside the box and
     return (chi-square, limit) of :func:`~find_plugin.core.survey.pair_fit.members_check`;
     None when stopped. Fewer than half the points inside the box: (inf, 0), unchecked."""
-    points = [p for p in check_points(fit) if inside(ring.focus + ring.calibration.to_um(p))]
+    points = [p for p in ring.clear_of_neighbours(fit, check_points(fit))
+              if inside(ring.focus + ring.calibration.to_um(p))]
     if 2 * len(points) < len(check_points(fit)):
         return math.inf, 0.0
     first = len(ring.counts)
@@ -339,6 +355,7 @@ class _Ring:
         self.settle_timeout_s, self.should_stop = settle_timeout_s, should_stop
         self.candidates = np.zeros((0, 3))
         self.inside: Callable[[np.ndarray], bool] = lambda p: True
+        self.neighbours = np.zeros((0, 3))  # other listed emitters (normalised, from the focus)
         self.rounds, self.limit = 0, MAX_ROUNDS  # measured so far, and at most
         self.offsets: list = []
         self.counts: list[float] = []
@@ -403,9 +420,25 @@ class _Ring:
     def _designed(self, fit: ShapeFit) -> list:
         """The next round's probes: designed to locate the members (the ring without
         candidates)."""
-        if len(self.candidates) == 0:
+        candidates = self.clear_of_neighbours(fit, self.candidates)
+        if len(candidates) == 0:
             return self.probes
-        return list(member_design(fit, self.candidates, len(self.probes)))
+        return list(member_design(fit, candidates, len(self.probes)))
+
+    def clear_of_neighbours(self, fit: ShapeFit, offsets) -> np.ndarray:
+        """The normalised ``offsets`` (m, 3) where no listed neighbour other than the fit's
+        members adds light the fit would take as theirs (:data:`NEIGHBOUR_CHI2`)."""
+        offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
+        if len(self.neighbours) == 0 or len(offsets) == 0:
+            return offsets
+        members = np.column_stack([fit.pair_centres, fit.pair_depths])
+        to_member = np.linalg.norm(self.neighbours[:, None, :] - members[None], axis=2)
+        third = self.neighbours[to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER]
+        if len(third) == 0:
+            return offsets
+        near_member = np.min(np.sum((offsets[:, None, :] - members[None]) ** 2, axis=2), axis=1)
+        near_third = np.min(np.sum((offsets[:, None, :] - third[None]) ** 2, axis=2), axis=1)
+        return offsets[near_third - near_member >= NEIGHBOUR_CHI2]
 
     def _round(self, probes: list) -> bool:
         """Measure every probe once; False when a move was stopped."""
