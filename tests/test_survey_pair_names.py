@@ -156,6 +156,42 @@ def test_a_dim_member_on_the_ring_is_located_by_rounds_designed_on_the_hint():
     assert right == len(located), [v.describe() for v, _ in located]
     assert right >= 10, [v.kind for v, _ in cases]
 
+def _pair_beside_a_third(seed: int, listed: bool):
+    """The shape test on an equal pair 1.15 sigma apart (0.4 axial sigma in depth), a third
+    emitter twice as bright 3.9 sigma beyond one member on the pair's axis: (the verdict, the
+    members). ``listed``: the survey passes the three listed positions (0.3 sigma off)."""
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.array([np.cos(angle), np.sin(angle), 0.0])
+    a = np.array([50.0, 50.0, 50.0])
+    b = a + SIGMA * (1.15 * axis + [0.0, 0.0, 0.4])
+    third = a - SIGMA * 3.9 * axis
+    scene = _Pair(rng, [(a, 100e3), (b, 100e3), (third, 200e3)], 0.05)
+    focus = _peak(scene, (a + b) / 2) + rng.normal(0.0, 0.05, 3) * SIGMA
+    widths = WidthPopulation()
+    for _ in range(5):
+        widths.add(np.zeros(2), np.full(2, 0.03))
+    listing = np.array([third, a, b]) + SIGMA * rng.normal(0.0, 0.3, (3, 3)) if listed else None
+    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
+                            settle_timeout_s=1.0, should_stop=lambda: False,
+                            neighbours_um=listing)
+    return verdict, (a, b)
+
+
+def test_a_listed_third_emitter_does_not_push_a_pair_member_off():
+    """A third emitter's tail at the designed probes beyond a member is light the two-emitter
+    model takes as that member's: without the listing, 8 of the 12 located pairs had a member
+    outside its zone, stated P >= 0.98 (a false claim each). With the third emitter listed,
+    the probes keep clear of its light: none wrong (measured 12 of 12 located and right), and
+    at least 10 of 12 located."""
+    blind = [_pair_beside_a_third(700 + seed, False) for seed in range(12)]
+    wrong = sum(v.kind == "pair" and not _members_right(v, t) for v, t in blind)
+    assert wrong >= 3  # the hazard the listing guards against
+    cases = [_pair_beside_a_third(700 + seed, True) for seed in range(12)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]
+    assert len(located) >= 10, [v.kind for v, _ in cases]
+
 def test_a_pair_1_sigma_apart_is_still_located():
     """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
     members in their zones in >= 16 (measured 20)."""
