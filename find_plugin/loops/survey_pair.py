@@ -82,8 +82,10 @@ QUIET_DISPERSION = 1.5
 #: member outside its zone, at 0.3 none of 284).
 MEMBER_Z_SD = 0.3
 #: A designed or check probe is left out where a listed neighbour that is neither member of
-#: the fit (none within ``NEIGHBOUR_IS_MEMBER``, normalised, of either) lies less far from it
-#: than this, in squared normalised distance beyond the nearer member's: there the neighbour
+#: the fit (none within ``NEIGHBOUR_IS_MEMBER`` lateral sigmas of either) lies less far from
+#: it than this, in squared lateral sigmas beyond the nearer member's (lateral: a listed depth
+#: is the scan's plane, not the emitter's; ignoring a depth apart only overstates the
+#: neighbour's light): there the neighbour
 #: adds exp(-12.4 / 2) = 0.2 % of a member's light per its brightness ratio (2 % from one 10
 #: times brighter), which the two-emitter model would take as its members'. (A neighbour 194
 #: kcps 3.9 sigma beyond one member of a 1.2 sigma pair pushed that member 0.2-0.5 sigma
@@ -431,13 +433,15 @@ class _Ring:
         offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
         if len(self.neighbours) == 0 or len(offsets) == 0:
             return offsets
-        members = np.column_stack([fit.pair_centres, fit.pair_depths])
-        to_member = np.linalg.norm(self.neighbours[:, None, :] - members[None], axis=2)
-        third = self.neighbours[to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER]
+        # lateral distances: a listed depth is a scan's plane, not the emitter's
+        members, listed = fit.pair_centres, self.neighbours[:, :2]
+        to_member = np.linalg.norm(listed[:, None, :] - members[None], axis=2)
+        third = listed[to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER]
         if len(third) == 0:
             return offsets
-        near_member = np.min(np.sum((offsets[:, None, :] - members[None]) ** 2, axis=2), axis=1)
-        near_third = np.min(np.sum((offsets[:, None, :] - third[None]) ** 2, axis=2), axis=1)
+        lateral = offsets[:, None, :2]
+        near_member = np.min(np.sum((lateral - members[None]) ** 2, axis=2), axis=1)
+        near_third = np.min(np.sum((lateral - third[None]) ** 2, axis=2), axis=1)
         return offsets[near_third - near_member >= NEIGHBOUR_CHI2]
 
     def _round(self, probes: list) -> bool:
