@@ -23,6 +23,7 @@ import numpy as np
 
 from ..core import Calibration, TargetZone
 from ..core.survey.pair_fit import (
+    CENTRE_BOUND,
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
@@ -82,7 +83,10 @@ QUIET_DISPERSION = 1.5
 #: member outside its zone, at 0.3 none of 284).
 MEMBER_Z_SD = 0.3
 #: A designed or check probe is left out where a listed neighbour that is neither member of
-#: the fit (none within ``NEIGHBOUR_IS_MEMBER`` lateral sigmas of either) lies less far from
+#: the fit (none within ``NEIGHBOUR_IS_MEMBER`` lateral sigmas of either, and beyond the
+#: members' reach, :data:`~find_plugin.core.survey.pair_fit.CENTRE_BOUND`: a pair's listed
+#: partner the fit has not placed yet is no third emitter; taken for one, it cost 4 of 28
+#: pairs 1.5-2 sigma apart on bench survey's pairs part, seed 7788) lies less far from
 #: it than this, in squared lateral sigmas beyond the nearer member's (lateral: a listed depth
 #: is the scan's plane, not the emitter's; ignoring a depth apart only overstates the
 #: neighbour's light): there the neighbour
@@ -433,10 +437,13 @@ class _Ring:
         offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
         if len(self.neighbours) == 0 or len(offsets) == 0:
             return offsets
-        # lateral distances: a listed depth is a scan's plane, not the emitter's
+        # lateral distances: a listed depth is a scan's plane, not the emitter's; a listed
+        # position the fit's members can reach may be one of them (the fit may not have
+        # placed it yet): never a third emitter
         members, listed = fit.pair_centres, self.neighbours[:, :2]
         to_member = np.linalg.norm(listed[:, None, :] - members[None], axis=2)
-        third = listed[to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER]
+        reach = np.max(np.abs(listed), axis=1) > CENTRE_BOUND
+        third = listed[(to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER) & reach]
         if len(third) == 0:
             return offsets
         lateral = offsets[:, None, :2]
