@@ -16,7 +16,7 @@ from find_plugin.core.survey.pair_fit import (
     fit_shape,
     ring_offsets,
 )
-from find_plugin.core.survey.pair_probes import check_points, members_check
+from find_plugin.core.survey.pair_probes import check_points, clear_of_third, members_check
 from find_plugin.core.survey.widths import WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms
@@ -88,3 +88,18 @@ def test_bad_input_is_refused():
     fit = fit_shape(off, counts, BACKGROUND, TIGHT)
     with pytest.raises(ValueError, match="3 offsets but 2 counts"):
         members_check(fit, np.zeros((3, 3)), np.zeros(2))
+
+
+def test_probes_are_kept_clear_of_a_listed_third_emitter_only():
+    """Probes every 0.25 sigma on a line from the focus through a member at (1, 0) toward a
+    listing at (4.5, 0): the listing is a third emitter (beyond the members' reach, no member),
+    so the probes beyond x = 0.98 are left out (there it lies less than 12.4 squared sigmas
+    farther than the member: 19.25 - 7 x < 12.4). A listed partner within reach, or a listing
+    at a member, cuts nothing; nor does an empty listing."""
+    probes = np.column_stack([np.linspace(-2.0, 2.25, 18), np.zeros(18), np.zeros(18)])
+    members = np.array([[1.0, 0.0], [-0.2, 0.0]])
+    kept = clear_of_third(probes, members, [[4.5, 0.0]])
+    assert np.allclose(kept[:, 0], np.arange(-2.0, 0.76, 0.25))
+    assert np.all(kept[:, 1:] == 0.0)
+    for listed in ([[2.0, 0.3]], [[1.1, 0.0], [-0.2, 0.1]], np.zeros((0, 2))):
+        assert len(clear_of_third(probes, members, listed)) == len(probes)

@@ -141,7 +141,7 @@ class _Stopped(Exception):
 def survey_emitter(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
                    start_um, settings: EmitterSettings, should_stop: Callable[[], bool],
                    population: WidthPopulation | None = None, *, close_pair: bool = False,
-                   neighbours_um=None) -> EmitterResult | None:
+                   neighbours_um: np.ndarray | None = None) -> EmitterResult | None:
     """Do one emitter from ``start_um`` (µm, the corrected start); None when stopped before
     its result was complete (a resume redoes it).
 
@@ -176,7 +176,7 @@ class _Emitter:
         self.focus_s = math.nan  # seconds the focus runs took
         self.population: WidthPopulation | None = None
         self.close_pair = False
-        self.neighbours_um = None  # the other listed emitters near the start (µm)
+        self.neighbours_um: np.ndarray | None = None  # other listed emitters near (µm)
 
     def _result(self, status: Status, final_um, reason: str = "", **kw) -> EmitterResult:
         sm = self.searched.measurements if self.searched is not None else 0

@@ -23,14 +23,18 @@ import numpy as np
 
 from ..core import Calibration, TargetZone
 from ..core.survey.pair_fit import (
-    CENTRE_BOUND,
     PAIR_THRESHOLD,
     SINGLE_THRESHOLD,
     ShapeFit,
     fit_shape,
     ring_offsets,
 )
-from ..core.survey.pair_probes import check_points, member_design, members_check
+from ..core.survey.pair_probes import (
+    check_points,
+    clear_of_third,
+    member_design,
+    members_check,
+)
 from ..core.survey.widths import WidthPopulation
 from .safety import SafeCounter, SafeStage
 
@@ -82,20 +86,6 @@ QUIET_DISPERSION = 1.5
 #: was pulled to the focus's and 2 of 281 simulated pairs 1-2 sigma apart were claimed with a
 #: member outside its zone, at 0.3 none of 284).
 MEMBER_Z_SD = 0.3
-#: A designed or check probe is left out where a listed neighbour that is neither member of
-#: the fit (none within ``NEIGHBOUR_IS_MEMBER`` lateral sigmas of either, and beyond the
-#: members' reach, :data:`~find_plugin.core.survey.pair_fit.CENTRE_BOUND`: a pair's listed
-#: partner the fit has not placed yet is no third emitter; taken for one, it cost 4 of 28
-#: pairs 1.5-2 sigma apart on bench survey's pairs part, seed 7788) lies less far from
-#: it than this, in squared lateral sigmas beyond the nearer member's (lateral: a listed depth
-#: is the scan's plane, not the emitter's; ignoring a depth apart only overstates the
-#: neighbour's light): there the neighbour
-#: adds exp(-12.4 / 2) = 0.2 % of a member's light per its brightness ratio (2 % from one 10
-#: times brighter), which the two-emitter model would take as its members'. (A neighbour 194
-#: kcps 3.9 sigma beyond one member of a 1.2 sigma pair pushed that member 0.2-0.5 sigma
-#: outward along the axis in 4 of 12 simulated rounds, with a stated sd of 0.04: a false
-#: claim in bench survey's pairs part, seed 7707.)
-NEIGHBOUR_CHI2, NEIGHBOUR_IS_MEMBER = 12.4, 1.0
 #: Where the rounds after the ring first shows two emitters may probe (normalised): lateral
 #: offsets on a grid of this step within this radius of the focus, in the focal plane and one
 #: axial sigma above and below it (each inside the emitter's box).
@@ -180,14 +170,15 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
                   population: WidthPopulation, *, flagged: bool, eps: float, z_sd: float,
                   settle_timeout_s: float, should_stop: Callable[[], bool],
                   inside: Callable[[np.ndarray], bool] = lambda p: True,
-                  neighbours_um=None) -> ShapeVerdict | None:
+                  neighbours_um: np.ndarray | None = None) -> ShapeVerdict | None:
     """Measure the ring around ``focus_um`` (µm) and judge the peak; None when stopped.
 
     ``z_sd``: the focus's normalised z uncertainty (the final check's); ``inside(p)``: whether
     a point (µm) lies in the emitter's bounding box (a probe outside is not measured, a pair
     member outside is not located); ``neighbours_um`` (k, 3): the other listed emitters'
     positions near the focus (µm, drift-corrected), whose light the designed and check probes
-    keep clear of (:data:`NEIGHBOUR_CHI2`); the stage ends back at ``focus_um``.
+    keep clear of (:func:`~find_plugin.core.survey.pair_probes.clear_of_third`); the
+    stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
     one = [np.append(d, 0.0) for d in ring_offsets()
@@ -432,24 +423,9 @@ class _Ring:
         return list(member_design(fit, candidates, len(self.probes)))
 
     def clear_of_neighbours(self, fit: ShapeFit, offsets) -> np.ndarray:
-        """The normalised ``offsets`` (m, 3) where no listed neighbour other than the fit's
-        members adds light the fit would take as theirs (:data:`NEIGHBOUR_CHI2`)."""
-        offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
-        if len(self.neighbours) == 0 or len(offsets) == 0:
-            return offsets
-        # lateral distances: a listed depth is a scan's plane, not the emitter's; a listed
-        # position the fit's members can reach may be one of them (the fit may not have
-        # placed it yet): never a third emitter
-        members, listed = fit.pair_centres, self.neighbours[:, :2]
-        to_member = np.linalg.norm(listed[:, None, :] - members[None], axis=2)
-        reach = np.max(np.abs(listed), axis=1) > CENTRE_BOUND
-        third = listed[(to_member.min(axis=1) > NEIGHBOUR_IS_MEMBER) & reach]
-        if len(third) == 0:
-            return offsets
-        lateral = offsets[:, None, :2]
-        near_member = np.min(np.sum((lateral - members[None]) ** 2, axis=2), axis=1)
-        near_third = np.min(np.sum((lateral - third[None]) ** 2, axis=2), axis=1)
-        return offsets[near_third - near_member >= NEIGHBOUR_CHI2]
+        """The normalised ``offsets`` (m, 3) clear of the listed neighbours' light
+        (:func:`~find_plugin.core.survey.pair_probes.clear_of_third`)."""
+        return clear_of_third(offsets, fit.pair_centres, self.neighbours[:, :2])
 
     def _round(self, probes: list) -> bool:
         """Measure every probe once; False when a move was stopped."""

@@ -2,7 +2,9 @@
 
 - :func:`member_design`: the designed probes that locate a fitted pair's members best;
 - :func:`check_points` and :func:`members_check`: the points at and beyond each member where a
-  located pair's model must predict counts it was not fitted to, and that test.
+  located pair's model must predict counts it was not fitted to, and that test;
+- :func:`clear_of_third`: the probes where no listed third emitter adds light the two-emitter
+  model would take as its members'.
 
 Normalised units of the calibration (offsets over the calibrated sigmas), counts per dwell; the
 fits are :mod:`.pair_fit`'s. Pure numpy; no hardware.
@@ -14,7 +16,18 @@ import math
 
 import numpy as np
 
-from .pair_fit import ShapeFit, expected_counts
+from .pair_fit import CENTRE_BOUND, ShapeFit, expected_counts
+
+#: A probe is left out where a listed third emitter lies less far from it than this, in
+#: squared lateral sigmas beyond the nearer member's: there a third emitter adds
+#: exp(-12.4 / 2) = 0.2 % of a member's light per its brightness ratio (2 % from one 10 times
+#: brighter), which the two-emitter model takes as its members'. (A 194 kcps neighbour 3.9
+#: sigma beyond one member of an equal pair 1.2 sigma apart pushed that member 0.2-0.5 sigma
+#: outward in 4 of 12 simulated shape tests, with a stated sd of 0.04: a false claim in bench
+#: survey's pairs part, seed 7707.)
+THIRD_CHI2 = 12.4
+#: A listed position within this many lateral sigmas of a fitted member is that member.
+LISTED_IS_MEMBER = 1.0
 
 
 def member_design(fit: ShapeFit, candidates, points: int) -> np.ndarray:
@@ -100,3 +113,30 @@ def members_check(fit: ShapeFit, offsets, counts) -> tuple[float, float]:
     k = max(int(ok.sum()), 1)
     limit = k * (1.0 - 2.0 / (9.0 * k) + _CHECK_Z * math.sqrt(2.0 / (9.0 * k))) ** 3
     return chi2, float(limit)
+
+
+def clear_of_third(offsets, members_xy, listed_xy) -> np.ndarray:
+    """Return the normalised probe ``offsets`` (m, 3) where no listed third emitter adds light
+    the pair model would take as its members' (:data:`THIRD_CHI2`).
+
+    ``members_xy`` (2, 2): the fitted members' lateral offsets; ``listed_xy`` (k, 2): the other
+    listed emitters' lateral offsets from the focus (lateral: a listed depth is a scan's plane,
+    not the emitter's, and leaving a depth apart out only overstates a neighbour's light). A
+    listed position is a third emitter only when it is no member (:data:`LISTED_IS_MEMBER`) and
+    beyond the members' reach (:data:`~.pair_fit.CENTRE_BOUND` per axis): a pair's listed
+    partner the fit has not placed yet is none (taken for one, it cost 4 of 28 pairs 1.5-2
+    sigma apart in bench survey's pairs part, seed 7788)."""
+    offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)
+    members = np.asarray(members_xy, dtype=float).reshape(2, 2)
+    listed = np.asarray(listed_xy, dtype=float).reshape(-1, 2)
+    if len(listed) == 0 or len(offsets) == 0:
+        return offsets
+    to_member = np.linalg.norm(listed[:, None, :] - members[None], axis=2).min(axis=1)
+    beyond_reach = np.max(np.abs(listed), axis=1) > CENTRE_BOUND
+    third = listed[(to_member > LISTED_IS_MEMBER) & beyond_reach]
+    if len(third) == 0:
+        return offsets
+    lateral = offsets[:, None, :2]
+    near_member = np.min(np.sum((lateral - members[None]) ** 2, axis=2), axis=1)
+    near_third = np.min(np.sum((lateral - third[None]) ** 2, axis=2), axis=1)
+    return offsets[near_third - near_member >= THIRD_CHI2]
