@@ -212,3 +212,33 @@ def test_a_focus_that_climbed_to_a_neighbour_never_claims_it():
         final = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
         if row[C.OUTCOME] == "focused":
             assert zone.contains((final - b) / sigma), seed
+
+
+def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
+    """Two emitters 3.5 sigma apart; B listed 0.6 of the way towards A (1.4 sigma from A, 2.1
+    from B), so that its first focus climbs to A, nearer A's listing but not beyond doubt (a
+    chi-square margin of ~2, not 7.8): the retry from B's start moved away from A's peak
+    focuses B itself in at least 2 of 3 seeds (without it 1 of 3: a "neighbour" row), and B's
+    row is never focused off its own zone."""
+    zone = TargetZone(0.1)
+    own = 0
+    for seed in (0, 1, 2):
+        scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
+                                  close_pair_fraction=1.0, close_pair_sigmas=(3.5, 3.5),
+                                  drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
+                                  peak_range_cps=(200e3, 200e3), snr_range=(400.0, 400.0))
+        a, b = (np.array(e.position_um) for e in scenario.emitters)
+        sigma = np.array(scenario.emitters[1].sigma_um)
+        targets = [EmitterTarget("A", tuple(a)), EmitterTarget("B", tuple(b + 0.6 * (a - b)))]
+        hw = open_hardware(scenario=scenario, seed=seed)
+        try:
+            out = survey(hw.stage, hw.counter, scenario_calibration(scenario), targets,
+                         options=SurveyOptions(trace_periods=10, clock=hw.clock,
+                                               follow_drift=False))
+        finally:
+            hw.close()
+        row = next(r for r in out.rows if r[C.NAME] == "B")
+        if row[C.OUTCOME] == "focused":
+            assert zone.contains((final(row) - b) / sigma), seed
+            own += 1
+    assert own >= 2

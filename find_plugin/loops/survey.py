@@ -61,7 +61,7 @@ from .survey_emitter import (
 from .survey_listing import SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import Place, judge_place, record_search
+from .survey_place import SAME_PEAK, Place, judge_place, record_search
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -126,7 +126,7 @@ class _Place:
 #: lateral sigmas of the target (its probes reach ~3.3 sigma from the focus; a neighbour's
 #: light beyond 3.5 sigma more is below 0.2 %).
 NEIGHBOUR_REACH = 7.0
-#: A focus that ended at a listed neighbour beyond doubt is retried from the own start moved
+#: A focus that ended at a listed neighbour is retried from the own start moved
 #: this many lateral sigmas away from the neighbour's peak (the climb's basin boundary lies
 #: between the two emitters).
 RETRY_STEP_SIGMAS = 1.0
@@ -196,7 +196,7 @@ class _SurveyRun:
         if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
             return False
         place = self._judge(target, res, start)
-        if place.place is not None and place.place.decisive_neighbour:
+        if place.kind() == "neighbour":
             res, place = self._retry_beside(target, res, place, start)
             if res is None:
                 return False
@@ -314,11 +314,14 @@ class _SurveyRun:
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
-        """Focus once more when the first focus climbed to a listed neighbour beyond doubt
-        (:attr:`~.survey_place.Place.decisive_neighbour`): from the own
+        """Focus once more when the first focus climbed to a listed neighbour: from the own
         start moved :data:`RETRY_STEP_SIGMAS` lateral sigmas away from the peak it ended on,
-        without a lost-start search. The retry's result when it ends at the own emitter (its
-        measurements include the first focus's), else the first's; (None, place) when stopped."""
+        without a lost-start search. The retry is taken when it is focused and judged the own
+        emitter's and, unless the first ended at the neighbour beyond doubt
+        (:attr:`~.survey_place.Place.decisive_neighbour`), when it also ended on another peak
+        than the first: a first focus merely nearer a neighbour may have been the own emitter,
+        drifted, and a retry back on its peak is no new evidence. Its measurements include the
+        first focus's; otherwise the first is kept; (None, place) when stopped."""
         begin = target.position + start.correction_um
         away = self.calibration.to_normalised(begin - first.final_um)[:2]
         norm = float(np.hypot(*away))
@@ -330,7 +333,8 @@ class _SurveyRun:
             res = survey_emitter(self.transit, self.counter, self.calibration,
                                  begin + self.calibration.to_um(step), quick,
                                  self.o.should_stop, self.population,
-                                 close_pair=target.close_pair)
+                                 close_pair=target.close_pair,
+                                 neighbours_um=self._neighbours_um(target, start))
         except HARDWARE_FAULTS:
             raise
         except Exception:  # noqa: BLE001 - a failed retry leaves the first verdict
@@ -341,7 +345,8 @@ class _SurveyRun:
         if res is None:
             return None, place
         again = self._judge(target, res, start)
-        if res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS:
+        elsewhere = place.place.decisive_neighbour or self._apart(res, first)
+        if res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS or not elsewhere:
             first.measurements += res.measurements
             return first, place
         res.measurements += first.measurements
@@ -351,6 +356,12 @@ class _SurveyRun:
         log.info("survey: %s: the first focus ended at the neighbour %s; the retry beside it "
                  "is the own emitter", target.name, place.neighbour())
         return res, again
+
+    def _apart(self, res: EmitterResult, first: EmitterResult) -> bool:
+        """Whether ``res`` ended on another peak than ``first`` (farther than
+        :data:`~.survey_place.SAME_PEAK` calibrated sigmas)."""
+        offset = self.calibration.to_normalised(res.final_um - first.final_um)
+        return bool(np.linalg.norm(offset) > SAME_PEAK)
 
     def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
                        listed_time_s: float | None) -> None:
