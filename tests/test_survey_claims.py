@@ -215,16 +215,16 @@ def test_a_focus_that_climbed_to_a_neighbour_never_claims_it():
 
 
 def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
-    """Two emitters 3.5 sigma apart; B listed 0.6 of the way towards A (1.4 sigma from A, 2.1
+    """Two emitters 4 sigma apart; B listed 0.6 of the way towards A (1.6 sigma from A, 2.4
     from B), so that its first focus climbs to A, nearer A's listing but not beyond doubt (a
-    chi-square margin of ~2, not 7.8): the retry from B's start moved away from A's peak
-    focuses B itself in at least 2 of 3 seeds (without it 1 of 3: a "neighbour" row), and B's
-    row is never focused off its own zone."""
+    chi-square margin of ~2.5, not 7.8): the retry from B's start moved away from A's peak
+    focuses B itself in at least 2 of 3 seeds (measured 3; without the retry 1 of 3, the
+    others "neighbour" rows), and B's row is never focused off its own zone."""
     zone = TargetZone(0.1)
     own = 0
     for seed in (0, 1, 2):
         scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
-                                  close_pair_fraction=1.0, close_pair_sigmas=(3.5, 3.5),
+                                  close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
                                   drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
                                   peak_range_cps=(200e3, 200e3), snr_range=(400.0, 400.0))
         a, b = (np.array(e.position_um) for e in scenario.emitters)

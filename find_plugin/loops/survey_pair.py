@@ -238,9 +238,7 @@ class _PairJudging:
         fit, p, members = self.refit()
         near = _beside(fit, p, members, ring.inside, self.eps)
         if near is not None:  # and the model predicts the counts at both members' check points
-            far = 1 - near  # a neighbour held at the fit's bound is not where the model has it
-            checked = _check_members(ring, fit, ring.inside, (0, 1) if fit.member_within_reach(
-                far) else (near,))
+            checked = _check_members(ring, fit, ring.inside)
             if checked is None or not ring.back():
                 return None
             near = near if checked[0] <= checked[1] else None
@@ -294,16 +292,14 @@ def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
     return k
 
 
-def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool],
-                   members: tuple[int, ...] = (0, 1)) -> tuple[float, float] | None:
-    """Measure :data:`CHECK_ROUNDS` rounds at the check points of ``members`` (both by
-    default) inside the box and return (chi-square, limit) of
-    :func:`~find_plugin.core.survey.pair_fit.members_check`; None when stopped. Fewer than half
-    the points inside the box: (inf, 0), unchecked."""
-    every = check_points(fit, members)
-    points = [p for p in ring.clear_of_neighbours(fit, every)
+def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
+                   ) -> tuple[float, float] | None:
+    """Measure :data:`CHECK_ROUNDS` rounds at the members' check points inside the box and
+    return (chi-square, limit) of :func:`~find_plugin.core.survey.pair_fit.members_check`;
+    None when stopped. Fewer than half the points inside the box: (inf, 0), unchecked."""
+    points = [p for p in ring.clear_of_neighbours(fit, check_points(fit))
               if inside(ring.focus + ring.calibration.to_um(p))]
-    if 2 * len(points) < len(every):
+    if 2 * len(points) < len(check_points(fit)):
         return math.inf, 0.0
     first = len(ring.counts)
     for _ in range(CHECK_ROUNDS):

@@ -70,27 +70,22 @@ _CHECK_Z = 3.0902  # the standard normal's 1 - CHECK_FALSE_ALARM quantile
 PREDICTION_INFLATION = 4.0
 
 
-def check_points(fit: ShapeFit, members: tuple[int, ...] = (0, 1)) -> np.ndarray:
-    """The normalised offsets (4 per member, 3) from the focus where a resolved pair's model is
-    checked: each of ``members`` (both by default), 1 sigma beyond it on the pair's axis (away
-    from the other member) and 1 sigma to either side of the axis, each in its member's fitted
-    depth. A third emitter, or a single emitter the two-emitter fit split, shows there as
-    counts the model does not predict. (A neighbour held at the fit's bound, the tail of
-    something farther, is no located member: its model is wrong there by construction, and
-    only the focused member is checked.)"""
+def check_points(fit: ShapeFit) -> np.ndarray:
+    """The normalised offsets (8, 3) from the focus where a resolved pair's model is checked:
+    each member, 1 sigma beyond it on the pair's axis (away from the other member) and 1 sigma
+    to either side of the axis, each in its member's fitted depth. A third emitter, or a single
+    emitter the two-emitter fit split, shows there as counts the model does not predict."""
     if fit.pair_parameters is None:
         raise ValueError("check_points needs a fit with a pair")
-    centres = np.column_stack([fit.pair_centres, fit.pair_depths])
-    axis = centres[1, :2] - centres[0, :2]
+    members = np.column_stack([fit.pair_centres, fit.pair_depths])
+    axis = members[1, :2] - members[0, :2]
     norm = float(np.hypot(*axis))
     axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0])
     across = np.array([-axis[1], axis[0]])
     points = []
-    for k, outward in ((0, -axis), (1, axis)):
-        if k not in members:
-            continue
+    for member, outward in ((members[0], -axis), (members[1], axis)):
         for step in (np.zeros(2), outward, across, -across):
-            points.append(centres[k] + np.append(step, 0.0))
+            points.append(member + np.append(step, 0.0))
     return np.array(points)
 
 
