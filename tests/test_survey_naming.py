@@ -18,6 +18,7 @@ from find_plugin.loops.survey_naming import (
     member_named,
     member_place,
     naming_sd_um,
+    own_member,
     pair_names_both,
     rival_sd_um,
 )
@@ -125,3 +126,22 @@ def test_a_pair_met_among_the_first_rows_of_a_far_off_list_is_not_named():
     place = member_place("E60", start, shape([E1, e2]), 1, np.zeros(3), SIGMA, listing, SIGMA,
                          four)
     assert place is not None and place.neighbour == "E70"
+
+
+def test_a_start_nearer_a_listed_neighbours_member_is_the_other_members():
+    """The drift part's E190 (seed 7788): its start 1.3 sigma from the bright member of a
+    resolved pair 2.1 sigma apart (laterally), which is a listed neighbour's emitter (listed
+    0.3 sigma off it); the dim member, 2 sigma from the start, is E190's. Nearest the start
+    alone picks the neighbour's emitter; matched to the listing, the dim member."""
+    bright, dim = E1, E1 + SIGMA * [-1.2, -1.7, 0.6]
+    start = E1 + SIGMA * [-0.6, 0.1, 1.2]
+    listed_bright = (bright + SIGMA * [0.2, 0.2, 0.0])[None]
+    assert own_member([bright, dim], start, None, SIGMA) == 0
+    assert own_member([bright, dim], start, listed_bright, SIGMA) == 1
+    # a listing beyond two sigmas of either member is no member's: the nearer the start
+    assert own_member([bright, dim], start, (bright + SIGMA * [3.0, 0.0, 0.0])[None],
+                      SIGMA) == 0
+    # a pair listed as two candidates: each row takes the member of its own candidate
+    s1, s2 = bright + SIGMA * [0.2, -0.1, 0.0], dim + SIGMA * [-0.1, 0.2, 0.0]
+    assert own_member([bright, dim], s1, s2[None], SIGMA) == 0
+    assert own_member([bright, dim], s2, s1[None], SIGMA) == 1

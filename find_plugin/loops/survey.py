@@ -283,8 +283,11 @@ class _SurveyRun:
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members
-        elif place.kind == "own":
-            place = self._member_place(target, res, start) or place
+        elif place.kind == "own":  # unless the rival's listing is the other member's
+            member = self._member_place(target, res, start)
+            if member is not None and not self._pair_explains(target, res, member.neighbour,
+                                                              start):
+                place = member
         if place.kind in _PLACE_STATUS:
             res.status, res.reason = _PLACE_STATUS[place.kind], place.reason
             return _Place(place, place.neighbour if place.kind == "ambiguous" else "")

@@ -49,6 +49,7 @@ from .safety import (
     travel_quietly,
 )
 from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth_tracing
+from .survey_naming import own_member
 from .survey_pair import ShapeVerdict, measure_shape
 from .survey_trace import MIN_TRACE_SIGNIFICANCE, own_intensity, trace_stats
 
@@ -56,7 +57,6 @@ __all__ = ["MIN_TRACE_SIGNIFICANCE", "EmitterResult", "EmitterSettings", "emitte
            "survey_emitter"]
 
 _SURVEY_FOCUS = threading.local()  # .active: this thread runs a survey emitter's focus
-
 
 class _SurveyFocusSummary(logging.Filter):
     """A survey emitter's focus run logs its summary at DEBUG, not INFO: that summary's
@@ -306,10 +306,10 @@ class _Emitter:
             raise _Stopped
 
     def _own_member(self, shape: ShapeVerdict) -> int:
-        """Return which member of a resolved pair is this emitter: the nearer its start, in
-        PSF sigmas."""
-        scaled = (shape.members_um - self.start) / np.asarray(self.cal.sigma_um)
-        return int(np.argmin(np.linalg.norm(scaled, axis=1)))
+        """Return which member of a resolved pair is this emitter: the one its start is matched
+        to when each member is matched to a listed position, its start or another listed
+        emitter (:func:`own_member`)."""
+        return own_member(shape.members_um, self.start, self.neighbours_um, self.cal.sigma_um)
 
     def _trace(self, outcome: FocusOutcome) -> np.ndarray:
         """Return the intensity trace (counts/s per period): ``trace_periods`` periods counted

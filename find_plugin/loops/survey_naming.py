@@ -21,6 +21,10 @@ axis: the list's precision, measured.
   errors (a likelihood ratio of 49), or when no other listed name could be the other member
   (:func:`rival_name`): otherwise which of the two carries the name is not known.
 
+Which member of a resolved pair a start is (:func:`own_member`) matches each member to a listed
+position, the start or another listed emitter: a focus that climbed to a bright listed
+neighbour and located the dim own emitter beside it is the dim one's.
+
 Positions in µm; the errors' RMS in normalised units (calibrated PSF sigmas).
 """
 
@@ -164,3 +168,27 @@ def pair_names_both(start_um, shape, own_member: int, neighbour: str, correction
     return bool(listed) and pair_explains_neighbour(
         members, own_member, start_um, listed[0] + corr,
         naming_sd_um(start_sd_um, sigma_um, errors), margin=AMBIGUOUS_CHI2)
+
+
+#: A listed neighbour farther than this from a pair's member (lateral, calibrated sigmas,
+#: squared) is no listing of it: the member is unlisted, at this cost (a scan's candidate lies
+#: within a third of a sigma of its emitter, a list's entry within about one and a half).
+UNLISTED_CHI2 = 4.0
+
+
+def own_member(members_um, start_um, neighbours_um, sigma_um) -> int:
+    """Which member (0 or 1) of a resolved pair (``members_um`` (2, 3) µm) the start
+    ``start_um`` is: the one matched to it when the other is matched to the nearest listed
+    neighbour (``neighbours_um`` (k, 3) µm, or None) or left unlisted (:data:`UNLISTED_CHI2`),
+    the summed squared distances (calibrated sigmas ``sigma_um``) least. Without a listed
+    neighbour near either member: the nearer the start. (A focus that climbed to a bright
+    listed neighbour and found the dim own emitter beside it is the dim one's.)"""
+    sigma = np.asarray(sigma_um, dtype=float)
+    members = np.asarray(members_um, dtype=float)
+    to_start = np.sum(((members - np.asarray(start_um, dtype=float)) / sigma) ** 2, axis=1)
+    listed = np.full(2, UNLISTED_CHI2)
+    if neighbours_um is not None and len(neighbours_um):
+        nb = np.asarray(neighbours_um, dtype=float).reshape(-1, 3)
+        lateral = (members[:, None, :2] - nb[None, :, :2]) / sigma[:2]
+        listed = np.minimum(np.sum(lateral**2, axis=2).min(axis=1), UNLISTED_CHI2)
+    return int(np.argmin(to_start + listed[::-1]))
