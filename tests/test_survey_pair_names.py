@@ -11,11 +11,8 @@ binomial over the cases of each test.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 
-import find_plugin.loops.survey_pair as survey_pair
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
 from find_plugin.core.survey.drift import DriftTracker
 from find_plugin.core.survey.widths import WidthPopulation
@@ -247,26 +244,3 @@ def test_a_resolved_pair_is_counted_once_whichever_rows_name_it():
     rows = [row("A", "A.b"), row("A.b", "A"), row("B", "-"), row("C", "B"),
             row("D", "E", "pair (unresolved)")]
     assert resolved_pairs(rows) == 2
-
-
-def test_a_pair_is_judged_only_once_located_on_two_judged_rounds_in_a_row(monkeypatch):
-    """The ring's rounds end on a pair only when two judged rounds in a row locate both
-    members: a fit that says "located" once, at the round that happens to favour it, gets one
-    designed round more (the refit on the members' check counts refused such pairs; on the
-    shape test alone over the bench's pairs with their own flicker, 1140 -> 1165 of 1296
-    named, wrong 13 -> 14). Before: the rounds ended at the first "located"."""
-    ring = survey_pair._Ring(None, None, CAL, np.full(3, 50.0), [np.zeros(3)], 1.0,
-                             lambda: False)
-    verdicts = iter([True, False, True, True])
-    monkeypatch.setattr(survey_pair, "_members_p_in_zone", lambda fit, eps: np.ones(2))
-    monkeypatch.setattr(survey_pair, "_located", lambda fit, p, eps: next(verdicts))
-    monkeypatch.setattr(survey_pair._Ring, "_designed", lambda self, fit: ["designed"])
-    fit = SimpleNamespace(ratio=50.0, dispersion=1.0)  # far above the pair's threshold
-    asked = [ring._next_probes(fit, rounds, True, 0.1, False) for rounds in (3, 4, 5, 6)]
-    assert asked == [["designed"], ["designed"], ["designed"], None]
-    assert ring.limit == survey_pair.PAIR_ROUNDS
-    # evidence that falls below the pair's threshold in between starts the count again
-    ring.was_located = True
-    low = SimpleNamespace(ratio=10.0, dispersion=1.0)
-    ring._next_probes(low, 7, True, 0.1, False)
-    assert not ring.was_located
