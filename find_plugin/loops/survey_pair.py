@@ -46,12 +46,7 @@ MEMBER_PROBABILITY = 0.98
 CHECK_ROUNDS = 2
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
-#: Rounds at most once the ring shows two emitters: measured on until both are located on two
-#: judged rounds in a row, the second on one more designed round. (Stopping at the first fit
-#: that says "located" stops where chance favours it; the refit on the members' check counts
-#: then refused a true pair's dim member by its profile: on the shape test alone over the
-#: bench's pairs >= 1 sigma of four fields, their emitters' own flicker, 1296 runs: 1140 named,
-#: 13 wrong, 59 blends; on two rounds in a row 1165, 14 wrong, 37 blends, 13 % more dwells.) (24
+#: Rounds at most once the ring shows two emitters: measured on until both are located. (24
 #: located more pairs in bench survey's pairs part, seed 7101: 41 of 57 >= 1 sigma named
 #: against 37, but with 4 false claims against 1: stopping at the first round that says
 #: "located" has more chances to stop on a wrong fit.)
@@ -359,7 +354,6 @@ class _Ring:
         self.inside: Callable[[np.ndarray], bool] = lambda p: True
         self.neighbours = np.zeros((0, 3))  # other listed emitters (normalised, from the focus)
         self.rounds, self.limit = 0, MAX_ROUNDS  # measured so far, and at most
-        self.was_located = False  # the last judged fit located the pair (or the one beside)
         self.offsets: list = []
         self.counts: list[float] = []
         self.measurements = 0
@@ -398,14 +392,13 @@ class _Ring:
         # single
         if fit.ratio < SINGLE_THRESHOLD and fit.dispersion < QUIET_DISPERSION:
             return None
-        if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located on
-            self.limit = PAIR_ROUNDS  # two judged rounds in a row (or the focused one beside)
+        if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
+            self.limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
             p = _members_p_in_zone(fit, eps)
-            located = _located(fit, p, eps) or (beside and _beside(
-                fit, p, self._members_um(fit), self.inside, eps) is not None)
-            twice, self.was_located = located and self.was_located, located
-            return None if twice else self._designed(fit)
-        self.was_located = False
+            if _located(fit, p, eps) or (beside and _beside(fit, p, self._members_um(fit),
+                                                            self.inside, eps) is not None):
+                return None
+            return self._designed(fit)
         if fit.ratio > SUGGESTIVE_EVIDENCE:  # a hint of a pair: more rounds, designed on it
             if rounds >= self.limit:
                 self.limit = max(self.limit, SUGGESTIVE_ROUNDS)
