@@ -61,7 +61,8 @@ from .survey_emitter import (
 from .survey_listing import SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import SAME_PEAK, Place, judge_place, record_search
+from .survey_place import Place, judge_place, record_search
+from .survey_retry import RETRY_STEP_SIGMAS, on_another_peak, retry_start_um, worth_retrying
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -126,10 +127,6 @@ class _Place:
 #: lateral sigmas of the target (its probes reach ~3.3 sigma from the focus; a neighbour's
 #: light beyond 3.5 sigma more is below 0.2 %).
 NEIGHBOUR_REACH = 7.0
-#: A focus that ended at a listed neighbour is retried from the own start moved
-#: this many lateral sigmas away from the neighbour's peak (the climb's basin boundary lies
-#: between the two emitters).
-RETRY_STEP_SIGMAS = 1.0
 
 #: the statuses a place verdict turns a focused (or unresolved pair) row into
 _PLACE_STATUS = {"neighbour": Status.NEIGHBOUR, "moved off": Status.MOVED_OFF,
@@ -196,7 +193,8 @@ class _SurveyRun:
         if res is None:  # stopped mid-emitter: not recorded, a resume redoes it
             return False
         place = self._judge(target, res, start)
-        if place.kind() == "neighbour":
+        if place.kind() == "neighbour" and worth_retrying(place.place, start.start_sd_um,
+                                                          self.calibration):
             res, place = self._retry_beside(target, res, place, start)
             if res is None:
                 return False
@@ -317,24 +315,19 @@ class _SurveyRun:
 
     def _retry_beside(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
-        """Focus once more when the first focus climbed to a listed neighbour: from the own
-        start moved :data:`RETRY_STEP_SIGMAS` lateral sigmas away from the peak it ended on,
-        without a lost-start search. The retry is taken when it is focused and judged the own
-        emitter's and, unless the first ended at the neighbour beyond doubt
-        (:attr:`~.survey_place.Place.decisive_neighbour`), when it also ended on another peak
-        than the first: a first focus merely nearer a neighbour may have been the own emitter,
-        drifted, and a retry back on its peak is no new evidence. Its measurements include the
-        first focus's; otherwise the first is kept; (None, place) when stopped."""
+        """Focus once more when the first focus climbed to a listed neighbour
+        (:mod:`.survey_retry`: from the own start moved away from that peak), without a
+        lost-start search. The retry is taken when it is focused, judged the own emitter's and,
+        unless the first ended at the neighbour beyond doubt, on another peak than the first
+        (a first focus merely nearer may have been the own emitter, drifted). Its measurements
+        include the first focus's; otherwise the first is kept; (None, place) when stopped."""
         begin = target.position + start.correction_um
-        away = self.calibration.to_normalised(begin - first.final_um)[:2]
-        norm = float(np.hypot(*away))
-        if not norm > 0:
+        retry_from = retry_start_um(begin, first.final_um, self.calibration)
+        if retry_from is None:
             return first, place
-        step = np.append(RETRY_STEP_SIGMAS * away / norm, 0.0)
         quick = EmitterSettings(**{**self.settings.__dict__, "search": False})
         try:
-            res = survey_emitter(self.transit, self.counter, self.calibration,
-                                 begin + self.calibration.to_um(step), quick,
+            res = survey_emitter(self.transit, self.counter, self.calibration, retry_from, quick,
                                  self.o.should_stop, self.population,
                                  close_pair=target.close_pair,
                                  neighbours_um=self._neighbours_um(target, start))
@@ -348,7 +341,8 @@ class _SurveyRun:
         if res is None:
             return None, place
         again = self._judge(target, res, start)
-        elsewhere = place.place.decisive_neighbour or self._apart(res, first)
+        elsewhere = place.place.decisive_neighbour or on_another_peak(
+            res.final_um, first.final_um, self.calibration)
         if res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS or not elsewhere:
             first.measurements += res.measurements
             return first, place
@@ -359,12 +353,6 @@ class _SurveyRun:
         log.info("survey: %s: the first focus ended at the neighbour %s; the retry beside it "
                  "is the own emitter", target.name, place.neighbour())
         return res, again
-
-    def _apart(self, res: EmitterResult, first: EmitterResult) -> bool:
-        """Whether ``res`` ended on another peak than ``first`` (farther than
-        :data:`~.survey_place.SAME_PEAK` calibrated sigmas)."""
-        offset = self.calibration.to_normalised(res.final_um - first.final_um)
-        return bool(np.linalg.norm(offset) > SAME_PEAK)
 
     def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
                        listed_time_s: float | None) -> None:
