@@ -188,30 +188,35 @@ def test_only_a_neighbour_beyond_doubt_is_decisive():
     assert not near.decisive_neighbour and near.margin_chi2 < 7.8
 
 
+def _b_listed_towards_a(seed: int, peak_range_cps: tuple[float, float]):
+    """Survey two emitters 4 sigma apart, A listed at itself and B 0.6 of the way towards A
+    (1.6 sigma from A, 2.4 from B), drift-free: (B's row, B's true position µm, its sigmas)."""
+    scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
+                              close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
+                              drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
+                              peak_range_cps=peak_range_cps, snr_range=(400.0, 400.0))
+    a, b = (np.array(e.position_um) for e in scenario.emitters)
+    targets = [EmitterTarget("A", tuple(a)), EmitterTarget("B", tuple(b + 0.6 * (a - b)))]
+    hw = open_hardware(scenario=scenario, seed=seed)
+    try:
+        out = survey(hw.stage, hw.counter, scenario_calibration(scenario), targets,
+                     options=SurveyOptions(trace_periods=10, clock=hw.clock,
+                                           follow_drift=False))
+    finally:
+        hw.close()
+    row = next(r for r in out.rows if r[C.NAME] == "B")
+    return row, b, np.array(scenario.emitters[1].sigma_um)
+
+
 def test_a_focus_that_climbed_to_a_neighbour_never_claims_it():
     """Two emitters 4 sigma apart; B listed 0.6 of the way towards A, so that its focus climbs
     to A (seeds 1 and 5): B's row is never focused on A (focused only in B's own zone, after a
     retry beside A or not)."""
     zone = TargetZone(0.1)
     for seed in (1, 5):
-        scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
-                                  close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
-                                  drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
-                                  peak_range_cps=(180e3, 200e3), snr_range=(400.0, 400.0))
-        a, b = (np.array(e.position_um) for e in scenario.emitters)
-        sigma = np.array(scenario.emitters[1].sigma_um)
-        targets = [EmitterTarget("A", tuple(a)), EmitterTarget("B", tuple(b + 0.6 * (a - b)))]
-        hw = open_hardware(scenario=scenario, seed=seed)
-        try:
-            out = survey(hw.stage, hw.counter, scenario_calibration(scenario), targets,
-                         options=SurveyOptions(trace_periods=10, clock=hw.clock,
-                                               follow_drift=False))
-        finally:
-            hw.close()
-        row = out.rows[1]
-        final = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
+        row, b, sigma = _b_listed_towards_a(seed, (180e3, 200e3))
         if row[C.OUTCOME] == "focused":
-            assert zone.contains((final - b) / sigma), seed
+            assert zone.contains((final(row) - b) / sigma), seed
 
 
 def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
@@ -223,21 +228,7 @@ def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
     zone = TargetZone(0.1)
     own = 0
     for seed in (0, 1, 2):
-        scenario = field_scenario(seed, n_emitters=2, region_um=((49.0, 51.0), (49.0, 51.0)),
-                                  close_pair_fraction=1.0, close_pair_sigmas=(4.0, 4.0),
-                                  drift_nm_per_s=0.0, random_walk_nm_per_sqrt_s=0.0,
-                                  peak_range_cps=(200e3, 200e3), snr_range=(400.0, 400.0))
-        a, b = (np.array(e.position_um) for e in scenario.emitters)
-        sigma = np.array(scenario.emitters[1].sigma_um)
-        targets = [EmitterTarget("A", tuple(a)), EmitterTarget("B", tuple(b + 0.6 * (a - b)))]
-        hw = open_hardware(scenario=scenario, seed=seed)
-        try:
-            out = survey(hw.stage, hw.counter, scenario_calibration(scenario), targets,
-                         options=SurveyOptions(trace_periods=10, clock=hw.clock,
-                                               follow_drift=False))
-        finally:
-            hw.close()
-        row = next(r for r in out.rows if r[C.NAME] == "B")
+        row, b, sigma = _b_listed_towards_a(seed, (200e3, 200e3))
         if row[C.OUTCOME] == "focused":
             assert zone.contains((final(row) - b) / sigma), seed
             own += 1
