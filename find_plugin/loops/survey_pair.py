@@ -62,6 +62,12 @@ RIVAL_CHI2 = 9.2
 #: chi-square rise below this (:attr:`ShapeFit.profile_chi2`; chi-square, 1 degree of
 #: freedom: 5.4 is its 98 % quantile, as :data:`MEMBER_PROBABILITY`).
 PROFILE_CHI2 = 5.4
+#: Neither a located pair nor an emitter located beside a neighbour is claimed when the
+#: counts show a third emitter under the two beyond this evidence
+#: (:meth:`ShapeFit.third_emitter_evidence`, on the scale of the pair's
+#: :data:`~find_plugin.core.survey.pair_fit.PAIR_THRESHOLD`): a close pair beside a third
+#: emitter fits as two emitters with one member at the pair's blend, in neither member's zone.
+TRIPLE_EVIDENCE = 15.0
 #: Two emitters at least this far apart (lateral, fitted widths) make two peaks (the sum of
 #: two equal Gaussians has two maxima beyond 2 sigma; the margin is for the fit's error): the
 #: fit's far member is then a neighbour of the focused emitter, not half of a blend
@@ -287,7 +293,7 @@ def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
     k = int(np.argmin(np.hypot(lateral[:, 0], lateral[:, 1])))
     apart = fit.separation >= SEPARATE_PEAK or not fit.member_within_reach(1 - k)
     if not (apart and inside(members_um[k]) and _trusted(fit)
-            and _member_located(fit, p_in_zone, k, eps)):
+            and _member_located(fit, p_in_zone, k, eps) and _two_only(fit)):
         return None
     return k
 
@@ -321,7 +327,14 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float) -> bool:
     its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, and strong evidence (a
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
     (unresolved)")."""
-    return _trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
+    return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
+            and _two_only(fit))
+
+
+def _two_only(fit: ShapeFit) -> bool:
+    """Whether the counts show no third emitter under the fit's two (:data:`TRIPLE_EVIDENCE`;
+    asked for last: it refits)."""
+    return fit.third_emitter_evidence() <= TRIPLE_EVIDENCE
 
 
 def _trusted(fit: ShapeFit) -> bool:
