@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -120,6 +120,8 @@ class ShapeVerdict:
     check_failed: tuple[float, float] | None = None
     #: "beside": which of ``members_um`` is the focused emitter (the other is a neighbour)
     near_member: int = 0
+    #: where the shape was measured (µm): the confirmed focus the ring was centred on
+    focus_um: np.ndarray | None = None
 
     def describe(self) -> str:
         """Return the verdict for people (one line, no commas)."""
@@ -187,6 +189,17 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     stage ends back at ``focus_um``.
     """
     focus = np.asarray(focus_um, dtype=float)
+    verdict = _measure_shape(transit, counter, calibration, focus, population, flagged, eps,
+                             z_sd, settle_timeout_s, should_stop, inside, neighbours_um)
+    return None if verdict is None else replace(verdict, focus_um=focus.copy())
+
+
+def _measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                   focus: np.ndarray, population: WidthPopulation, flagged: bool, eps: float,
+                   z_sd: float, settle_timeout_s: float, should_stop: Callable[[], bool],
+                   inside: Callable[[np.ndarray], bool],
+                   neighbours_um: np.ndarray | None) -> ShapeVerdict | None:
+    """:func:`measure_shape`'s rounds and verdict (``focus`` µm)."""
     one = [np.append(d, 0.0) for d in ring_offsets()
            if inside(_in_plane_um(focus, calibration, d))]
     if len(one) < 7:  # the focus at the box's edge: no ring to judge its shape by

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import Calibration
+from .survey_pair import ShapeVerdict
 from .survey_place import SAME_PEAK, Place
 
 #: The retry starts from the own start moved this many lateral sigmas away from the peak the
@@ -47,3 +48,18 @@ def on_another_peak(final_um, first_final_um, calibration: Calibration) -> bool:
     offset = calibration.to_normalised(np.asarray(final_um, dtype=float)
                                        - np.asarray(first_final_um, dtype=float))
     return bool(np.linalg.norm(offset) > SAME_PEAK)
+
+
+def refused_peak_again(first: ShapeVerdict | None, retry: ShapeVerdict | None,
+                       calibration: Calibration) -> bool:
+    """Whether the retry's shape test measured the peak whose shape the first focus's refused
+    (a "blend": not separable, or a third emitter under the two) again, its ring centred
+    within :data:`~.survey_place.SAME_PEAK` calibrated sigmas of the first's. Such a retry is
+    no new evidence: a second test of the same crowd until one passes is multiple testing
+    (bench survey's pairs part, seed 5531: a dim pair beside a bright emitter refused at the
+    first focus, then claimed as one emitter at the pair's blend by the retry)."""
+    if first is None or retry is None or first.kind != "blend":
+        return False
+    if first.focus_um is None or retry.focus_um is None:
+        return False
+    return not on_another_peak(retry.focus_um, first.focus_um, calibration)
