@@ -187,3 +187,39 @@ def test_a_member_held_at_the_fits_bound_is_not_within_reach():
     assert not f.members_within_reach
     single = fit_shape(*ring_counts(rng, 1500, 4, separation=1.5), BACKGROUND, TIGHT)
     assert single.members_within_reach
+
+
+def _third_evidence(rng, members, amplitudes) -> float:
+    """The third-emitter evidence after 4 ring rounds and 4 rounds designed on their fit
+    (5 % flicker) of emitters at normalised ``members``."""
+    ring = np.column_stack([ring_offsets(), np.zeros(9)])
+    grid = np.array([(x, y, z) for x in np.arange(-2, 2.01, 0.25)
+                     for y in np.arange(-2, 2.01, 0.25) for z in (-1.0, 0.0, 1.0)])
+    first = np.vstack([ring] * 4)
+    n1 = counts_at(rng, first, members, amplitudes, 0.05)
+    more = np.vstack([member_design(fit_shape(first, n1, BACKGROUND, TIGHT), grid, 9)] * 4)
+    offsets = np.vstack([first, more])
+    counts = np.concatenate([n1, counts_at(rng, more, members, amplitudes, 0.05)])
+    return fit_shape(offsets, counts, BACKGROUND, TIGHT).third_emitter_evidence()
+
+
+def test_a_third_emitter_under_a_pair_shows_as_evidence_two_do_not():
+    """24 pairs 1.2-2 sigma apart (1000 and 600 counts) against 24 triples (an equal pair
+    1.2 sigma apart, 700 counts each, and a third of 1000 counts 2 sigma from its middle, 60-120
+    degrees off its axis, where the two-emitter fit puts one member at the pair's blend): the
+    evidence for a third emitter exceeds the pair's threshold (15, a chi-square of 4 degrees
+    of freedom beyond it with P 0.005) for at most 1 pair (measured 0, the largest 8.2) and at
+    least 20 triples (measured 24, the least 20.8)."""
+    rng = np.random.default_rng(31)
+    pairs, triples = [], []
+    for _ in range(24):
+        a = rng.uniform(0.0, np.pi)
+        axis = np.array([np.cos(a), np.sin(a), 0.0])
+        s = rng.uniform(1.2, 2.0)
+        pairs.append(_third_evidence(rng, [0.4 * s * axis, -0.6 * s * axis + [0, 0, 0.2]],
+                                     (1000, 600)))
+        phi = a + np.deg2rad(rng.uniform(60.0, 120.0))
+        third = 2.0 * np.array([np.cos(phi), np.sin(phi), 0.0])
+        triples.append(_third_evidence(rng, [0.6 * axis, -0.6 * axis, third], (700, 700, 1000)))
+    assert sum(e > PAIR_THRESHOLD for e in pairs) <= 1, np.round(pairs, 1)
+    assert sum(e > PAIR_THRESHOLD for e in triples) >= 20, np.round(triples, 1)

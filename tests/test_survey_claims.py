@@ -16,12 +16,14 @@ from find_plugin.loops.emitters import EmitterTarget
 from find_plugin.loops.lost_start import SearchResult
 from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import survey
+from find_plugin.loops.survey_pair import ShapeVerdict
 from find_plugin.loops.survey_place import (
     ListedPositions,
     PeakRegistry,
     judge_place,
     record_search,
 )
+from find_plugin.loops.survey_retry import refused_peak_again
 from find_plugin.sim.scenarios import field_scenario, scenario_calibration
 
 SIGMA = np.array(PAPER_SIGMA_UM)
@@ -233,3 +235,18 @@ def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
             assert zone.contains((final(row) - b) / sigma), seed
             own += 1
     assert own >= 2
+
+
+def test_a_retry_on_the_peak_the_first_shape_test_refused_is_no_new_evidence():
+    """A retry whose ring was centred on the peak whose shape the first focus's test refused
+    (a blend) tests the same crowd again: it is not taken. Elsewhere, or after a first test
+    that refused nothing, or with no shape test, it may be."""
+    def verdict(kind, at_sigmas):
+        return ShapeVerdict(kind, None, 0, 0, focus_um=EMITTER + SIGMA * np.asarray(at_sigmas))
+    blend = verdict("blend", [0.0, 0.0, 0.0])
+    assert refused_peak_again(blend, verdict("pair", [0.5, 0.3, 0.2]), CAL)
+    assert not refused_peak_again(blend, verdict("pair", [1.5, 0.0, 0.0]), CAL)
+    assert not refused_peak_again(verdict("single", [0.0, 0.0, 0.0]),
+                                  verdict("pair", [0.1, 0.0, 0.0]), CAL)
+    assert not refused_peak_again(None, verdict("pair", [0.1, 0.0, 0.0]), CAL)
+    assert not refused_peak_again(blend, None, CAL)

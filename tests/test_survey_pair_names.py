@@ -18,6 +18,7 @@ from find_plugin.core.survey.drift import DriftTracker
 from find_plugin.core.survey.widths import WidthPopulation
 from find_plugin.hardware import open_hardware
 from find_plugin.loops import columns as C
+from find_plugin.loops import survey_pair
 from find_plugin.loops.emitters import EmitterTarget
 from find_plugin.loops.options import SurveyOptions
 from find_plugin.loops.survey import survey
@@ -191,6 +192,54 @@ def test_a_listed_third_emitter_does_not_push_a_pair_member_off():
     located = [(v, t) for v, t in cases if v.kind == "pair"]
     assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]
     assert len(located) >= 10, [v.kind for v, _ in cases]
+
+def _pair_beside_a_close_third(seed: int):
+    """The shape test on an equal pair 1.2 sigma apart (0.2 axial sigma in depth) with a third
+    emitter 1.5 times as bright 2 sigma from the pair's middle, 60-120 degrees off its axis,
+    the survey's listing (0.3 sigma off) holding the blend and the third: (the verdict, the
+    three emitters, the focus)."""
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.array([np.cos(angle), np.sin(angle), 0.0])
+    across = np.array([-axis[1], axis[0], 0.0])
+    middle = np.array([50.0, 50.0, 50.0])
+    a = middle - SIGMA * 0.6 * axis
+    b = middle + SIGMA * (0.6 * axis + [0.0, 0.0, 0.2])
+    phi = np.deg2rad(rng.uniform(60.0, 120.0))
+    third = middle + SIGMA * 2.0 * (np.cos(phi) * axis + np.sin(phi) * across)
+    scene = _Pair(rng, [(a, 100e3), (b, 100e3), (third, 150e3)], 0.05)
+    focus = _peak(scene, middle) + rng.normal(0.0, 0.05, 3) * SIGMA
+    widths = WidthPopulation()
+    for _ in range(5):
+        widths.add(np.zeros(2), np.full(2, 0.03))
+    listing = np.array([middle, third]) + SIGMA * rng.normal(0.0, 0.3, (2, 3))
+    listing = listing[np.linalg.norm((listing - focus) / SIGMA, axis=1) > 0.9]  # not its own
+    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
+                            settle_timeout_s=1.0, should_stop=lambda: False,
+                            neighbours_um=listing)
+    return verdict, (a, b, third), focus
+
+
+def _false_claims(verdict, emitters, focus) -> int:
+    """The positions a verdict would record as focused that lie in no emitter's zone."""
+    claims = {"pair": lambda: list(verdict.members_um),
+              "beside": lambda: [verdict.members_um[verdict.near_member]],
+              "single": lambda: [focus]}.get(verdict.kind, lambda: [])()
+    return sum(not any(ZONE.contains((c - e) / SIGMA) for e in emitters) for c in claims)
+
+
+def test_a_pair_beside_a_close_third_emitter_is_not_claimed_at_its_blend(monkeypatch):
+    """Two emitters fit a close pair beside a third with one member at the pair's blend, in
+    neither member's zone, stated P(in zone) 1: without the third-emitter test 6 of 6 such
+    "pairs" made a false claim (asserted >= 4, the hazard). With it, at most 1 of 8 (measured
+    1: the rest are blends, "pair (unresolved)")."""
+    monkeypatch.setattr(survey_pair, "TRIPLE_EVIDENCE", np.inf)
+    blind = sum(_false_claims(*_pair_beside_a_close_third(900 + seed)) for seed in range(6))
+    assert blind >= 4
+    monkeypatch.undo()
+    cases = [_pair_beside_a_close_third(900 + seed) for seed in range(8)]
+    assert sum(_false_claims(*case) for case in cases) <= 1, [v.describe() for v, _, _ in cases]
+
 
 def test_a_pair_1_sigma_apart_is_still_located():
     """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
