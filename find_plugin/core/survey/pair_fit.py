@@ -480,45 +480,28 @@ def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
 
 
 #: The three-emitter fit's starts: each member of the pair split in two, this far apart
-#: (normalised), along each of ``TRIPLE_ANGLES`` (degrees; the split has no sign); and a third
-#: emitter of half a member's amplitude ``TRIPLE_BEYOND`` (normalised) beyond each member, on
-#: the pair's axis (away from the other) and to either side of it (where the members' check
-#: looks: light from beyond a member that the two-emitter fit gave the member).
-TRIPLE_SPLIT, TRIPLE_ANGLES, TRIPLE_BEYOND = 0.8, (0.0, 45.0, 90.0, 135.0), 1.2
-
-
-def _triple_starts(theta2: np.ndarray) -> list[np.ndarray]:
-    """The three-emitter fit's starts from the pair ``theta2`` (brighter first):
-    (log A1, log A2, log A3, three centres, the widths)."""
-    log_a, members, widths = theta2[:2], _members(theta2), theta2[-3:]
-    axis = members[1, :2] - members[0, :2]
-    norm = float(np.hypot(*axis))
-    axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0])
-    across = np.array([-axis[1], axis[0]])
-    starts = []
-    for k in (0, 1):
-        other, half = 1 - k, log_a[k] - math.log(2.0)
-        for phi in np.deg2rad(TRIPLE_ANGLES):
-            d = 0.5 * TRIPLE_SPLIT * np.array([math.cos(phi), math.sin(phi), 0.0])
-            starts.append(np.concatenate([[half, half, log_a[other]], members[k] + d,
-                                          members[k] - d, members[other], widths]))
-        outward = axis if k == 1 else -axis
-        for step in (outward, across, -across):
-            third = members[k] + np.append(TRIPLE_BEYOND * step, 0.0)
-            starts.append(np.concatenate([log_a, [half], members[0], members[1], third,
-                                          widths]))
-    return starts
+#: (normalised), along each of ``TRIPLE_ANGLES`` (degrees; the split has no sign).
+TRIPLE_SPLIT, TRIPLE_ANGLES = 0.8, (0.0, 45.0, 90.0, 135.0)
 
 
 def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, background: float,
                     priors: _Priors) -> float:
     """The evidence for three emitters over the pair ``theta2`` (brighter first): the
-    three-emitter fit from :func:`_triple_starts`, the drop in chi-square with flicker-aware
-    variances from the three-emitter fit, over its spread, mapped as :func:`_evidence` maps
-    the pair's."""
-    optima = sorted((_minimise(th, xyz, n, background, 3, priors,
-                               iterations=START_ITERATIONS)[:2]
-                     for th in _triple_starts(theta2)), key=lambda o: o[1])
+    three-emitter fit started from each member split in two (:data:`TRIPLE_SPLIT`,
+    :data:`TRIPLE_ANGLES`), the drop in chi-square with flicker-aware variances from the
+    three-emitter fit, over its spread, mapped as :func:`_evidence` maps the pair's."""
+    log_a, members, widths = theta2[:2], _members(theta2), theta2[-3:]
+    optima = []
+    for k in (0, 1):
+        for phi in np.deg2rad(TRIPLE_ANGLES):
+            d = 0.5 * TRIPLE_SPLIT * np.array([math.cos(phi), math.sin(phi), 0.0])
+            half = log_a[k] - math.log(2.0)
+            other = 1 - k
+            th = np.concatenate([[half, half, log_a[other]], members[k] + d, members[k] - d,
+                                 members[other], widths])
+            optima.append(_minimise(th, xyz, n, background, 3, priors,
+                                    iterations=START_ITERATIONS)[:2])
+    optima.sort(key=lambda o: o[1])
     theta3 = min((_minimise(x, xyz, n, background, 3, priors)[:2]
                   for x, _ in optima[:REFINED_STARTS]), key=lambda o: o[1])[0]
     theta2 = _minimise(theta2, xyz, n, background, 2, priors)[0]
