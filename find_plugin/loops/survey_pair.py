@@ -122,6 +122,9 @@ class ShapeVerdict:
     near_member: int = 0
     #: where the shape was measured (µm): the confirmed focus the ring was centred on
     focus_um: np.ndarray | None = None
+    #: "blend": the evidence for a third emitter that refused members located otherwise
+    #: (NaN: refused for something else)
+    third_evidence: float = math.nan
 
     def describe(self) -> str:
         """Return the verdict for people (one line, no commas)."""
@@ -137,6 +140,9 @@ class ShapeVerdict:
                     f"a second emitter (a neighbour or the PSF's own tail; likelihood ratio "
                     f"{f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted position "
                     "is recorded")
+        if self.kind == "blend" and math.isfinite(self.third_evidence):
+            return head + (f"; the counts show a third emitter under the two (evidence "
+                           f"{self.third_evidence:.3g}): the peak is recorded")
         if self.kind == "blend" and self.check_failed is not None:
             chi2, limit = self.check_failed
             return head + (f"; the pair's model missed the counts at its members (chi-square "
@@ -191,7 +197,13 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     focus = np.asarray(focus_um, dtype=float)
     verdict = _measure_shape(transit, counter, calibration, focus, population, flagged, eps,
                              z_sd, settle_timeout_s, should_stop, inside, neighbours_um)
-    return None if verdict is None else replace(verdict, focus_um=focus.copy())
+    if verdict is None:
+        return None
+    fit = verdict.fit
+    crowded = (verdict.kind == "blend" and fit is not None and fit.third_emitter_tested
+               and not _two_only(fit))
+    return replace(verdict, focus_um=focus.copy(),
+                   third_evidence=fit.third_emitter_evidence() if crowded else math.nan)
 
 
 def _measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration,

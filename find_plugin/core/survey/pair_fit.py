@@ -177,6 +177,12 @@ class ShapeFit:
             self._third.append(_third_evidence(self.pair_parameters, xyz, n, background, priors))
         return self._third[0]
 
+    @property
+    def third_emitter_tested(self) -> bool:
+        """Get whether :meth:`third_emitter_evidence` has been asked of this fit (it is asked
+        last, once everything else locates the members)."""
+        return bool(self._third)
+
     def member_within_reach(self, k: int) -> bool:
         """Return whether member ``k`` (0: the brighter) lies clear of the fit's bounds (see
         :attr:`members_within_reach`)."""
