@@ -7,8 +7,9 @@ calibrated sigmas, in the focal plane) and fits one and two emitters to the coun
 emitter's fitted widths teach the survey's
 :class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is *resolved* when both
 fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside the target zone of
-the positions the survey records for them, else it is a blend the survey
-must not call focused. A candidate the coarse map flagged as a close pair gets more rounds.
+the positions the survey records for them and the counts show no third emitter under the two,
+else it is a blend the survey must not call focused. A candidate the coarse map flagged as a
+close pair gets more rounds.
 
 Positions in µm, rates in counts/s, times in s.
 """

@@ -26,7 +26,9 @@ the population's widths pays for it), with variances that allow for the emitter'
 grows with its brightness, and is estimated from the same counts: the drop is mapped from its F
 tail to the chi-square scale) decides (:data:`PAIR_THRESHOLD`). When it calls a
 pair, the two fitted centres and their Fisher covariance say whether each member can be located
-inside its target zone (a *resolved* pair) or not.
+inside its target zone (a *resolved* pair) or not. A three-emitter fit against the two
+(:meth:`ShapeFit.third_emitter_evidence`) tells a pair from a close pair beside a third emitter,
+which two emitters fit with one member at the close pair's blend.
 
 Pure numpy/scipy; no hardware.
 """
