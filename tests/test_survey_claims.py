@@ -237,16 +237,20 @@ def test_a_focus_merely_nearer_a_neighbour_is_retried_beside_it():
     assert own >= 2
 
 
-def test_a_retry_on_the_peak_the_first_shape_test_refused_is_no_new_evidence():
-    """A retry whose ring was centred on the peak whose shape the first focus's test refused
-    (a blend) tests the same crowd again: it is not taken. Elsewhere, or after a first test
-    that refused nothing, or with no shape test, it may be."""
-    def verdict(kind, at_sigmas):
-        return ShapeVerdict(kind, None, 0, 0, focus_um=EMITTER + SIGMA * np.asarray(at_sigmas))
-    blend = verdict("blend", [0.0, 0.0, 0.0])
-    assert refused_peak_again(blend, verdict("pair", [0.5, 0.3, 0.2]), CAL)
-    assert not refused_peak_again(blend, verdict("pair", [1.5, 0.0, 0.0]), CAL)
+def test_a_retry_on_a_peak_refused_for_a_third_emitter_is_no_new_evidence():
+    """A retry whose ring was centred on the peak where the first focus's counts showed a third
+    emitter under two tests the same crowd again: it is not taken. Elsewhere, after a blend
+    refused for something else (the members' check: the retry may locate a dim member the
+    first missed), after a first test that refused nothing, or with no shape test, it may be."""
+    def verdict(kind, at_sigmas, third=math.nan):
+        return ShapeVerdict(kind, None, 0, 0, focus_um=EMITTER + SIGMA * np.asarray(at_sigmas),
+                            third_evidence=third)
+    crowded = verdict("blend", [0.0, 0.0, 0.0], third=16.9)
+    assert refused_peak_again(crowded, verdict("pair", [0.5, 0.3, 0.2]), CAL)
+    assert not refused_peak_again(crowded, verdict("pair", [1.5, 0.0, 0.0]), CAL)
+    assert not refused_peak_again(verdict("blend", [0.0, 0.0, 0.0]),
+                                  verdict("pair", [0.1, 0.0, 0.0]), CAL)
     assert not refused_peak_again(verdict("single", [0.0, 0.0, 0.0]),
                                   verdict("pair", [0.1, 0.0, 0.0]), CAL)
     assert not refused_peak_again(None, verdict("pair", [0.1, 0.0, 0.0]), CAL)
-    assert not refused_peak_again(blend, None, CAL)
+    assert not refused_peak_again(crowded, None, CAL)

@@ -324,7 +324,7 @@ class _SurveyRun:
         """Focus once more when the first focus climbed to a listed neighbour
         (:mod:`.survey_retry`: from the own start moved away from that peak), without a
         lost-start search. The retry is taken when it is focused, judged the own emitter's, not
-        measured on a peak whose shape the first refused
+        measured on the peak where the first's counts showed a third emitter
         (:func:`~.survey_retry.refused_peak_again`) and, unless the first ended at the
         neighbour beyond doubt, on another peak than the first (a first focus merely nearer may
         have been the own emitter, drifted). Its measurements include the first focus's;

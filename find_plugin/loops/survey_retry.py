@@ -5,6 +5,8 @@ calibration's sigmas; :mod:`.survey` runs the focus and judges it. Positions in 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..core import Calibration
@@ -52,13 +54,18 @@ def on_another_peak(final_um, first_final_um, calibration: Calibration) -> bool:
 
 def refused_peak_again(first: ShapeVerdict | None, retry: ShapeVerdict | None,
                        calibration: Calibration) -> bool:
-    """Whether the retry's shape test measured the peak whose shape the first focus's refused
-    (a "blend": not separable, or a third emitter under the two) again, its ring centred
-    within :data:`~.survey_place.SAME_PEAK` calibrated sigmas of the first's. Such a retry is
-    no new evidence: a second test of the same crowd until one passes is multiple testing
-    (bench survey's pairs part, seed 5531: a dim pair beside a bright emitter refused at the
-    first focus, then claimed as one emitter at the pair's blend by the retry)."""
+    """Whether the retry's shape test measured again the peak where the first focus's counts
+    showed a third emitter under two (a "blend" refused for a third emitter), its ring
+    centred within :data:`~.survey_place.SAME_PEAK` calibrated sigmas of the first's. Such a
+    retry is no new evidence: the crowd is the same, and testing it again until a test passes
+    is multiple testing (bench survey's pairs part, seed 5531: a dim pair beside a bright
+    emitter refused at the first focus, then claimed as one emitter at the pair's blend by the
+    retry). A peak refused for anything else may be retried: a dim emitter beside a bright one
+    whose members' check missed by a little at the first focus was located, right, by the
+    retry (discovery, seed 5821, E137)."""
     if first is None or retry is None or first.kind != "blend":
+        return False
+    if not math.isfinite(first.third_evidence):
         return False
     if first.focus_um is None or retry.focus_um is None:
         return False
