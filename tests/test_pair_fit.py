@@ -17,6 +17,7 @@ from find_plugin.core.survey.pair_fit import (
     ring_offsets,
 )
 from find_plugin.core.survey.pair_probes import member_design
+from find_plugin.core.survey.triple_fit import third_emitter_evidence
 from find_plugin.core.survey.widths import WidthPopulation, WidthPrior
 
 BACKGROUND = 11.0  # counts per dwell: 1.1 kcps at 10 ms
@@ -200,7 +201,7 @@ def _third_evidence(rng, members, amplitudes) -> float:
     more = np.vstack([member_design(fit_shape(first, n1, BACKGROUND, TIGHT), grid, 9)] * 4)
     offsets = np.vstack([first, more])
     counts = np.concatenate([n1, counts_at(rng, more, members, amplitudes, 0.05)])
-    return fit_shape(offsets, counts, BACKGROUND, TIGHT).third_emitter_evidence()
+    return third_emitter_evidence(fit_shape(offsets, counts, BACKGROUND, TIGHT))
 
 
 def test_a_third_emitter_under_a_pair_shows_as_evidence_two_do_not():

@@ -62,13 +62,7 @@ from .survey_listing import SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
 from .survey_place import Place, judge_place, record_search
-from .survey_retry import (
-    RETRY_STEP_SIGMAS,
-    on_another_peak,
-    refused_peak_again,
-    retry_start_um,
-    worth_retrying,
-)
+from .survey_retry import RETRY_STEP_SIGMAS, new_evidence, retry_start_um, worth_retrying
 from .survey_rows import (
     clean_text,
     describe_signal,
@@ -323,12 +317,9 @@ class _SurveyRun:
                       start: _Start) -> tuple[EmitterResult | None, _Place]:
         """Focus once more when the first focus climbed to a listed neighbour
         (:mod:`.survey_retry`: from the own start moved away from that peak), without a
-        lost-start search. The retry is taken when it is focused, judged the own emitter's, not
-        measured on the peak where the first's counts showed a third emitter
-        (:func:`~.survey_retry.refused_peak_again`) and, unless the first ended at the
-        neighbour beyond doubt, on another peak than the first (a first focus merely nearer may
-        have been the own emitter, drifted). Its measurements include the first focus's;
-        otherwise the first is kept; (None, place) when stopped."""
+        lost-start search. The retry is taken when it is focused, judged the own emitter's and
+        new evidence (:func:`~.survey_retry.new_evidence`). Its measurements include the first
+        focus's; otherwise the first is kept; (None, place) when stopped."""
         begin = target.position + start.correction_um
         retry_from = retry_start_um(begin, first.final_um, self.calibration)
         if retry_from is None:
@@ -349,11 +340,9 @@ class _SurveyRun:
         if res is None:
             return None, place
         again = self._judge(target, res, start)
-        elsewhere = place.place.decisive_neighbour or on_another_peak(
-            res.final_um, first.final_um, self.calibration)
-        refused = refused_peak_again(first.shape, res.shape, self.calibration)
-        if (res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS or not elsewhere
-                or refused):
+        new = new_evidence(first.final_um, first.shape, res.final_um, res.shape,
+                           place.place.decisive_neighbour, self.calibration)
+        if res.status is not Status.FOCUSED or again.kind() in _PLACE_STATUS or not new:
             first.measurements += res.measurements
             return first, place
         res.measurements += first.measurements

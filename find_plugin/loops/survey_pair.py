@@ -36,6 +36,7 @@ from ..core.survey.pair_probes import (
     member_design,
     members_check,
 )
+from ..core.survey.triple_fit import third_emitter_evidence, third_emitter_tested
 from ..core.survey.widths import WidthPopulation
 from .safety import SafeCounter, SafeStage
 
@@ -65,7 +66,7 @@ RIVAL_CHI2 = 9.2
 PROFILE_CHI2 = 5.4
 #: Neither a located pair nor an emitter located beside a neighbour is claimed when the
 #: counts show a third emitter under the two beyond this evidence
-#: (:meth:`ShapeFit.third_emitter_evidence`, on the scale of the pair's
+#: (:func:`~find_plugin.core.survey.triple_fit.third_emitter_evidence`, on the scale of the pair's
 #: :data:`~find_plugin.core.survey.pair_fit.PAIR_THRESHOLD`): a close pair beside a third
 #: emitter fits as two emitters with one member at the pair's blend, in neither member's zone.
 TRIPLE_EVIDENCE = 15.0
@@ -201,10 +202,10 @@ def measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     if verdict is None:
         return None
     fit = verdict.fit
-    crowded = (verdict.kind == "blend" and fit is not None and fit.third_emitter_tested
+    crowded = (verdict.kind == "blend" and fit is not None and third_emitter_tested(fit)
                and not _two_only(fit))
     return replace(verdict, focus_um=focus.copy(),
-                   third_evidence=fit.third_emitter_evidence() if crowded else math.nan)
+                   third_evidence=third_emitter_evidence(fit) if crowded else math.nan)
 
 
 def _measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
@@ -360,7 +361,7 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float) -> bool:
 def _two_only(fit: ShapeFit) -> bool:
     """Whether the counts show no third emitter under the fit's two (:data:`TRIPLE_EVIDENCE`;
     asked for last: it refits)."""
-    return fit.third_emitter_evidence() <= TRIPLE_EVIDENCE
+    return third_emitter_evidence(fit) <= TRIPLE_EVIDENCE
 
 
 def _trusted(fit: ShapeFit) -> bool:

@@ -70,3 +70,15 @@ def refused_peak_again(first: ShapeVerdict | None, retry: ShapeVerdict | None,
     if first.focus_um is None or retry.focus_um is None:
         return False
     return not on_another_peak(retry.focus_um, first.focus_um, calibration)
+
+
+def new_evidence(first_final_um, first_shape: ShapeVerdict | None, final_um,
+                 shape: ShapeVerdict | None, decisive: bool, calibration: Calibration) -> bool:
+    """Whether a retry (ended at ``final_um`` µm, its shape test ``shape``) is new evidence
+    after the first focus: not measured on the peak where the first's counts showed a third
+    emitter (:func:`refused_peak_again`) and, unless the first ended at the neighbour beyond
+    doubt (``decisive``), on another peak than the first (:func:`on_another_peak`: a first
+    focus merely nearer may have been the own emitter, drifted)."""
+    if refused_peak_again(first_shape, shape, calibration):
+        return False
+    return decisive or on_another_peak(final_um, first_final_um, calibration)

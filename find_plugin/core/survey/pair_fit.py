@@ -27,7 +27,7 @@ grows with its brightness, and is estimated from the same counts: the drop is ma
 tail to the chi-square scale) decides (:data:`PAIR_THRESHOLD`). When it calls a
 pair, the two fitted centres and their Fisher covariance say whether each member can be located
 inside its target zone (a *resolved* pair) or not. A three-emitter fit against the two
-(:meth:`ShapeFit.third_emitter_evidence`) tells a pair from a close pair beside a third emitter,
+(:func:`~.triple_fit.third_emitter_evidence`) tells a pair from a close pair beside a third emitter,
 which two emitters fit with one member at the close pair's blend.
 
 Pure numpy/scipy; no hardware.
@@ -145,7 +145,8 @@ class ShapeFit:
     #: what :meth:`profile_chi2` refits (the probes, counts, background, priors, weights, the
     #: located fit's negative log likelihood and spread)
     _profile_data: tuple | None = field(default=None, repr=False, compare=False)
-    #: what :meth:`third_emitter_evidence` found (asked again of the same fit, not refitted)
+    #: what :func:`~.triple_fit.third_emitter_evidence` found (asked again of the same fit,
+    #: not refitted)
     _third: list = field(default_factory=list, repr=False, compare=False)
 
     def profile_chi2(self, member: int | None = None, step: float | None = None) -> float:
@@ -165,25 +166,6 @@ class ShapeFit:
         return _profile_chi2(self.pair_parameters, nll, (xyz, n, background, priors, weights),
                              spread, members,
                              TargetZone().radius if step is None else float(step))
-
-    def third_emitter_evidence(self) -> float:
-        """Return the evidence for a third emitter under the two (0 without the fit's data):
-        the drop in chi-square from two emitters to three, on the scale of
-        :data:`PAIR_THRESHOLD` as :attr:`ratio` is from one to two (:func:`_third_evidence`).
-        A pair beside a third emitter fits as two emitters with one member at the blend of
-        two, which lies in neither's zone. One refit per start: asked for last."""
-        if self._profile_data is None or self.pair_parameters is None:
-            return 0.0
-        if not self._third:
-            xyz, n, background, priors = self._profile_data[:4]
-            self._third.append(_third_evidence(self.pair_parameters, xyz, n, background, priors))
-        return self._third[0]
-
-    @property
-    def third_emitter_tested(self) -> bool:
-        """Get whether :meth:`third_emitter_evidence` has been asked of this fit (it is asked
-        last, once everything else locates the members)."""
-        return bool(self._third)
 
     def member_within_reach(self, k: int) -> bool:
         """Return whether member ``k`` (0: the brighter) lies clear of the fit's bounds (see
@@ -485,44 +467,6 @@ def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
             _, f, _ = _minimise(held, xyz, n, background, 2, priors, weights, free=free)
             least = min(least, 2.0 * (f - nll) / spread)
     return max(least, 0.0)
-
-
-#: The three-emitter fit's starts: each member of the pair split in two, this far apart
-#: (normalised), along each of ``TRIPLE_ANGLES`` (degrees; the split has no sign).
-TRIPLE_SPLIT, TRIPLE_ANGLES = 0.8, (0.0, 45.0, 90.0, 135.0)
-
-
-def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, background: float,
-                    priors: _Priors) -> float:
-    """The evidence for three emitters over the pair ``theta2`` (brighter first): the
-    three-emitter fit started from each member split in two (:data:`TRIPLE_SPLIT`,
-    :data:`TRIPLE_ANGLES`), the drop in chi-square with flicker-aware variances from the
-    three-emitter fit, over its spread, mapped as :func:`_evidence` maps the pair's."""
-    log_a, members, widths = theta2[:2], _members(theta2), theta2[-3:]
-    optima = []
-    for k in (0, 1):
-        for phi in np.deg2rad(TRIPLE_ANGLES):
-            d = 0.5 * TRIPLE_SPLIT * np.array([math.cos(phi), math.sin(phi), 0.0])
-            half = log_a[k] - math.log(2.0)
-            other = 1 - k
-            th = np.concatenate([[half, half, log_a[other]], members[k] + d, members[k] - d,
-                                 members[other], widths])
-            optima.append(_minimise(th, xyz, n, background, 3, priors,
-                                    iterations=START_ITERATIONS)[:2])
-    optima.sort(key=lambda o: o[1])
-    theta3 = min((_minimise(x, xyz, n, background, 3, priors)[:2]
-                  for x, _ in optima[:REFINED_STARTS]), key=lambda o: o[1])[0]
-    theta2 = _minimise(theta2, xyz, n, background, 2, priors)[0]
-    lam2, _ = expected_counts(theta2, xyz, background, 2)
-    lam3, _ = expected_counts(theta3, xyz, background, 3)
-    fitted = theta3.size - (4 if np.all(xyz[:, 2] == 0) else 0)
-    dof = max(n.size - fitted, 1)
-    f2 = _flicker_sq(n, lam3, background)
-    var = np.maximum(lam3 + f2 * (lam3 - background) ** 2, 1e-12)
-    chi2 = float(np.sum((n - lam2) ** 2 / var)) + 2.0 * priors.penalty(theta2, 2)[0]
-    chi3 = float(np.sum((n - lam3) ** 2 / var)) + 2.0 * priors.penalty(theta3, 3)[0]
-    spread = max(chi3 / dof, 1.0)
-    return _evidence(max(chi2 - chi3, 0.0) / spread, dof, f2 * (lam3 - background) ** 2 / var)
 
 
 def _members(theta: np.ndarray) -> np.ndarray:
