@@ -351,9 +351,9 @@ def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.
 
 def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float) -> bool:
     """Whether a pair's two members are located well enough to be two focused rows: each in
-    its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, and strong evidence (a
+    its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, strong evidence (a
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
-    (unresolved)")."""
+    (unresolved)") and no third emitter under the two."""
     return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
             and _two_only(fit))
 
