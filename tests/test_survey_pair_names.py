@@ -70,6 +70,17 @@ def _peak(scene: _Pair, start: np.ndarray) -> np.ndarray:
     return p
 
 
+def _judged(scene: _Pair, focus: np.ndarray, calibration: Calibration = CAL, listing=None):
+    """The shape test at ``focus`` (µm) on ``scene``, after the survey has judged singles of
+    the calibration's widths; ``listing``: the other listed positions (µm) or None."""
+    widths = WidthPopulation()
+    for _ in range(5):
+        widths.add(np.zeros(2), np.full(2, 0.03))
+    return measure_shape(scene, scene, calibration, focus, widths, flagged=False, eps=0.1,
+                         z_sd=0.1, settle_timeout_s=1.0, should_stop=lambda: False,
+                         neighbours_um=listing)
+
+
 def _shape_case(seed: int, separation: float, ratio: float, *, flicker: float = 0.0,
                 calibration: Calibration = CAL):
     """The shape test on a pair ``separation`` sigmas apart, the brighter ``ratio`` times the
@@ -85,13 +96,7 @@ def _shape_case(seed: int, separation: float, ratio: float, *, flicker: float = 
     scene = _Pair(rng, [(bright, total * ratio / (1 + ratio)), (dim, total / (1 + ratio))],
                   flicker)
     focus = _peak(scene, bright) + rng.normal(0.0, 0.05, 3) * SIGMA
-    widths = WidthPopulation()
-    for _ in range(5):  # the survey has judged singles of the calibration's widths
-        widths.add(np.zeros(2), np.full(2, 0.03))
-    verdict = measure_shape(scene, scene, calibration, focus, widths, flagged=False, eps=0.1,
-                            z_sd=0.1,
-                            settle_timeout_s=1.0, should_stop=lambda: False)
-    return verdict, (bright, dim)
+    return _judged(scene, focus, calibration), (bright, dim)
 
 
 def _members_right(verdict, truth) -> bool:
@@ -169,14 +174,8 @@ def _pair_beside_a_third(seed: int, listed: bool):
     third = a - SIGMA * 3.9 * axis
     scene = _Pair(rng, [(a, 100e3), (b, 100e3), (third, 200e3)], 0.05)
     focus = _peak(scene, (a + b) / 2) + rng.normal(0.0, 0.05, 3) * SIGMA
-    widths = WidthPopulation()
-    for _ in range(5):
-        widths.add(np.zeros(2), np.full(2, 0.03))
     listing = np.array([third, a, b]) + SIGMA * rng.normal(0.0, 0.3, (3, 3)) if listed else None
-    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
-                            settle_timeout_s=1.0, should_stop=lambda: False,
-                            neighbours_um=listing)
-    return verdict, (a, b)
+    return _judged(scene, focus, listing=listing), (a, b)
 
 
 def test_a_listed_third_emitter_does_not_push_a_pair_member_off():
@@ -209,15 +208,9 @@ def _pair_beside_a_close_third(seed: int):
     third = middle + SIGMA * 2.0 * (np.cos(phi) * axis + np.sin(phi) * across)
     scene = _Pair(rng, [(a, 100e3), (b, 100e3), (third, 150e3)], 0.05)
     focus = _peak(scene, middle) + rng.normal(0.0, 0.05, 3) * SIGMA
-    widths = WidthPopulation()
-    for _ in range(5):
-        widths.add(np.zeros(2), np.full(2, 0.03))
     listing = np.array([middle, third]) + SIGMA * rng.normal(0.0, 0.3, (2, 3))
     listing = listing[np.linalg.norm((listing - focus) / SIGMA, axis=1) > 0.9]  # not its own
-    verdict = measure_shape(scene, scene, CAL, focus, widths, flagged=False, eps=0.1, z_sd=0.1,
-                            settle_timeout_s=1.0, should_stop=lambda: False,
-                            neighbours_um=listing)
-    return verdict, (a, b, third), focus
+    return _judged(scene, focus, listing=listing), (a, b, third), focus
 
 
 def _false_claims(verdict, emitters, focus) -> int:

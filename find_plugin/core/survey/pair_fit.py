@@ -26,9 +26,8 @@ the population's widths pays for it), with variances that allow for the emitter'
 grows with its brightness, and is estimated from the same counts: the drop is mapped from its F
 tail to the chi-square scale) decides (:data:`PAIR_THRESHOLD`). When it calls a
 pair, the two fitted centres and their Fisher covariance say whether each member can be located
-inside its target zone (a *resolved* pair) or not. A three-emitter fit against the two
-(:func:`~.triple_fit.third_emitter_evidence`) tells a pair from a close pair beside a third emitter,
-which two emitters fit with one member at the close pair's blend.
+inside its target zone (a *resolved* pair) or not; :mod:`.triple_fit` asks whether a third
+emitter hides under the two.
 
 Pure numpy/scipy; no hardware.
 """
@@ -145,8 +144,7 @@ class ShapeFit:
     #: what :meth:`profile_chi2` refits (the probes, counts, background, priors, weights, the
     #: located fit's negative log likelihood and spread)
     _profile_data: tuple | None = field(default=None, repr=False, compare=False)
-    #: what :func:`~.triple_fit.third_emitter_evidence` found (asked again of the same fit,
-    #: not refitted)
+    #: what :func:`~.triple_fit.third_emitter_evidence` found (asked again: not refitted)
     _third: list = field(default_factory=list, repr=False, compare=False)
 
     def profile_chi2(self, member: int | None = None, step: float | None = None) -> float:
@@ -310,24 +308,8 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
                      float(depth_sd))
     theta1, info1 = _fit_single(xyz, n, background, priors)
     theta2, rival_gap = _fit_pair(theta1, xyz, n, background, priors)
-    lam1, _ = expected_counts(theta1, xyz, background, 1)
-    lam2, _ = expected_counts(theta2, xyz, background, 2)
-    # an emitter's flicker spreads its counts beyond Poisson in proportion to its brightness
-    # (var = lambda + f^2 (lambda - background)^2): f^2 by moments from the two-emitter fit
-    # (the one-emitter fit's misfit of a pair is no flicker), the evidence the drop in
-    # chi-square with those variances, and the two-emitter fit's chi-square per degree of
-    # freedom (>= 1) scales what is left, so flicker is not taken for a pair
-    # in one focal plane the depths and the axial width are the priors' alone: no degrees of
-    # freedom spent on them
-    fitted = theta2.size - (3 if np.all(xyz[:, 2] == 0) else 0)
-    dof = max(n.size - fitted, 1)
-    f2 = _flicker_sq(n, lam2, background)
-    var = np.maximum(lam2 + f2 * (lam2 - background) ** 2, 1e-12)
-    # each chi-square with its priors' (a single emitter widened beyond what the population's
-    # widths allow pays for it, as an elongated blend does)
-    chi1 = float(np.sum((n - lam1) ** 2 / var)) + 2.0 * priors.penalty(theta1, 1)[0]
-    chi2 = float(np.sum((n - lam2) ** 2 / var)) + 2.0 * priors.penalty(theta2, 2)[0]
-    spread = max(chi2 / dof, 1.0)
+    ratio, lam2, var, f2, spread, dof = _nested_drop(xyz, n, background, priors, (theta1, 1),
+                                                     (theta2, 2))
     poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
     # the members' positions: the quasi-likelihood refit (each count weighted by lambda over
     # its variance), its covariance the inverse information times the spread left
@@ -335,7 +317,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     located, cov_q = _brighter_first(located, np.linalg.pinv(info_q) * spread)
     cov1 = np.linalg.pinv(info1)
     return ShapeFit(
-        ratio=_evidence(max(chi1 - chi2, 0.0) / spread, dof, f2 * (lam2 - background) ** 2 / var),
+        ratio=ratio,
         dispersion=poisson,
         single_centre=theta1[1:3].copy(), single_amplitude=math.exp(theta1[0]),
         log_width=theta1[-3:-1].copy(),
@@ -349,6 +331,25 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
         pair_information=info_q / spread,
         rival_chi2=2.0 * rival_gap / poisson if math.isfinite(rival_gap) else math.inf,
         _profile_data=(xyz, n, float(background), priors, lam2 / var, nll_q, spread))
+
+
+def _nested_drop(xyz, n, background: float, priors: _Priors, small: tuple, large: tuple):
+    """The evidence for ``large`` over ``small`` ((parameters, emitters) each) on the counts
+    ``n``, and the larger fit's counts, variances, f^2, spread and degrees of freedom. Flicker
+    (var = lambda + f^2 (lambda - b)^2, f^2 from the larger fit) and the larger fit's spread
+    (>= 1) scale the drop; each chi-square has its priors' (a widened single emitter pays, as a
+    blend does). In one focal plane the depths and the axial width are the priors' alone."""
+    (theta_s, k_s), (theta_l, k_l) = small, large
+    lam_s, _ = expected_counts(theta_s, xyz, background, k_s)
+    lam_l, _ = expected_counts(theta_l, xyz, background, k_l)
+    dof = max(n.size - theta_l.size + (k_l + 1 if np.all(xyz[:, 2] == 0) else 0), 1)
+    f2 = _flicker_sq(n, lam_l, background)
+    var = np.maximum(lam_l + f2 * (lam_l - background) ** 2, 1e-12)
+    chi_s = float(np.sum((n - lam_s) ** 2 / var)) + 2.0 * priors.penalty(theta_s, k_s)[0]
+    chi_l = float(np.sum((n - lam_l) ** 2 / var)) + 2.0 * priors.penalty(theta_l, k_l)[0]
+    spread = max(chi_l / dof, 1.0)
+    drop = max(chi_s - chi_l, 0.0) / spread
+    return _evidence(drop, dof, f2 * (lam_l - background) ** 2 / var), lam_l, var, f2, spread, dof
 
 
 def _evidence(drop: float, dof: int, flicker_share: np.ndarray) -> float:

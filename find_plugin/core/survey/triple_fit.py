@@ -22,12 +22,10 @@ from .pair_fit import (
     REFINED_STARTS,
     START_ITERATIONS,
     ShapeFit,
-    _evidence,
-    _flicker_sq,
     _members,
     _minimise,
+    _nested_drop,
     _Priors,
-    expected_counts,
 )
 
 
@@ -60,7 +58,7 @@ def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, backgrou
     """The evidence for three emitters over the pair ``theta2`` (brighter first): the
     three-emitter fit started from each member split in two (:data:`TRIPLE_SPLIT`,
     :data:`TRIPLE_ANGLES`), the drop in chi-square with flicker-aware variances from the
-    three-emitter fit, over its spread, mapped as :func:`_evidence` maps the pair's."""
+    three-emitter fit, over its spread (:func:`~.pair_fit._nested_drop`, as the pair's)."""
     log_a, members, widths = theta2[:2], _members(theta2), theta2[-3:]
     optima = []
     for k in (0, 1):
@@ -76,13 +74,4 @@ def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, backgrou
     theta3 = min((_minimise(x, xyz, n, background, 3, priors)[:2]
                   for x, _ in optima[:REFINED_STARTS]), key=lambda o: o[1])[0]
     theta2 = _minimise(theta2, xyz, n, background, 2, priors)[0]
-    lam2, _ = expected_counts(theta2, xyz, background, 2)
-    lam3, _ = expected_counts(theta3, xyz, background, 3)
-    fitted = theta3.size - (4 if np.all(xyz[:, 2] == 0) else 0)
-    dof = max(n.size - fitted, 1)
-    f2 = _flicker_sq(n, lam3, background)
-    var = np.maximum(lam3 + f2 * (lam3 - background) ** 2, 1e-12)
-    chi2 = float(np.sum((n - lam2) ** 2 / var)) + 2.0 * priors.penalty(theta2, 2)[0]
-    chi3 = float(np.sum((n - lam3) ** 2 / var)) + 2.0 * priors.penalty(theta3, 3)[0]
-    spread = max(chi3 / dof, 1.0)
-    return _evidence(max(chi2 - chi3, 0.0) / spread, dof, f2 * (lam3 - background) ** 2 / var)
+    return _nested_drop(xyz, n, background, priors, (theta2, 2), (theta3, 3))[0]
