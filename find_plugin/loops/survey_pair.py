@@ -288,10 +288,11 @@ class _PairJudging:
             return None
         return self.pair(*measured)
 
-    def pair(self, fit: ShapeFit, rounds: int) -> ShapeVerdict | None:
+    def pair(self, fit: ShapeFit, rounds: int, *, again: bool = True) -> ShapeVerdict | None:
         """The verdict on ``fit``: "pair" when both members are located, inside the box, the
         pair's model predicts the members' check counts and the refit with them still
-        locates both; else "blend". None when stopped."""
+        locates both; else "blend". A refit that no longer locates both (``again``) is
+        measured on in the pair's rounds left and judged once more. None when stopped."""
         ring = self.ring
         p, members = _members_p_in_zone(fit, self.eps), ring._members_um(fit)
         located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
@@ -305,6 +306,12 @@ class _PairJudging:
             else:  # and where all the counts, the fresh ones too, still locate both members
                 fit, p, members = self.refit()
                 located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
+                if not located and again and ring.rounds < PAIR_ROUNDS:
+                    measured = ring.measure(self.population.prior(), MIN_ROUNDS,
+                                            self.depth_sd, self.eps, beside=False)
+                    if measured is None or not ring.back():
+                        return None
+                    return self.pair(*measured, again=False)
         return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
                             members, fit.pair_amplitudes / ring.calibration.dwell_s, p, failed)
 
