@@ -234,6 +234,33 @@ def test_a_pair_beside_a_close_third_emitter_is_not_claimed_at_its_blend(monkeyp
     assert sum(_false_claims(*case) for case in cases) <= 1, [v.describe() for v, _, _ in cases]
 
 
+def _dim_member_case(seed: int):
+    """The shape test on a dim member (25-50 kcps) 1-1.6 sigma beside a bright one (80-240
+    kcps), 5 % flicker, focused at the peak: (the verdict, the members' true positions µm)."""
+    rng = np.random.default_rng(seed)
+    separation, angle = rng.uniform(1.0, 1.6), rng.uniform(0.0, 2.0 * np.pi)
+    bright = np.array([50.0, 50.0, 50.0])
+    dim = bright + SIGMA * [separation * np.cos(angle), separation * np.sin(angle),
+                            rng.uniform(-0.25, 0.25)]
+    scene = _Pair(rng, [(bright, rng.uniform(80e3, 240e3)), (dim, rng.uniform(25e3, 50e3))],
+                  0.05)
+    focus = _peak(scene, bright) + rng.normal(0.0, 0.05, 3) * SIGMA
+    return _judged(scene, focus), (bright, dim)
+
+
+def test_a_pair_the_refit_no_longer_locates_is_measured_on_not_given_up():
+    """40 dim members beside bright ones: the rounds stop at the first fit that locates both,
+    which chance favours, so the refit on the members' check counts often loses the dim
+    member's profile by a little. Measured on in the pair's rounds left and judged once more:
+    both located and right in >= 32 of 40 (measured 34; judged once, 29: 6 blends), none
+    wrong."""
+    cases = [_dim_member_case(3000 + seed) for seed in range(40)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    right = sum(_members_right(v, t) for v, t in located)
+    assert right == len(located), [v.describe() for v, _ in located]
+    assert right >= 32, [v.kind for v, _ in cases]
+
+
 def test_a_pair_1_sigma_apart_is_still_located():
     """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
     members in their zones in >= 16 (measured 20)."""
