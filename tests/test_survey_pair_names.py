@@ -11,6 +11,9 @@ binomial over the cases of each test.
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
 
 from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
@@ -313,3 +316,16 @@ def test_a_resolved_pair_is_counted_once_whichever_rows_name_it():
     rows = [row("A", "A.b"), row("A.b", "A"), row("B", "-"), row("C", "B"),
             row("D", "E", "pair (unresolved)")]
     assert resolved_pairs(rows) == 2
+
+
+def test_a_pair_refused_unchecked_says_so_not_that_its_model_missed():
+    """A located pair whose members' check points lie mostly outside the box or in a listed
+    neighbour's light is refused unchecked ((inf, 0)): its reason says that, not that the
+    model missed counts it never measured."""
+    verdict, _ = _shape_case(100, 1.6, 1.5)
+    assert verdict.kind == "pair"
+    unchecked = replace(verdict, kind="blend", check_failed=(math.inf, 0.0))
+    assert "too few of its members' check points" in unchecked.describe()
+    assert "missed" not in unchecked.describe()
+    missed = replace(verdict, kind="blend", check_failed=(52.0, 39.4))
+    assert "missed the counts at its members (chi-square 52 over 39.4)" in missed.describe()

@@ -145,6 +145,10 @@ class ShapeVerdict:
         if self.kind == "blend" and math.isfinite(self.third_evidence):
             return head + (f"; the counts show a third emitter under the two (evidence "
                            f"{self.third_evidence:.3g}): the peak is recorded")
+        if self.kind == "blend" and self.check_failed is not None and not self.check_failed[1]:
+            return head + ("; too few of its members' check points lie inside the box and clear "
+                           "of listed neighbours' light to check the pair's model: the peak is "
+                           "recorded")
         if self.kind == "blend" and self.check_failed is not None:
             chi2, limit = self.check_failed
             return head + (f"; the pair's model missed the counts at its members (chi-square "
