@@ -65,6 +65,7 @@ DEPTH_SD = 0.2
 PAIR_DOF = 4
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
+
 #: The fitted centres stay within this normalised distance of the focus (per lateral axis): a
 #: pair up to 2 sigma apart makes one peak, which a focus climbs to near its brighter member,
 #: so the dimmer one lies up to about 2 sigma from the focus (the designed rounds probe out to
@@ -77,9 +78,8 @@ CENTRE_BOUND = 2.4
 #: put into its members' positions (in simulated pairs 1-2 sigma apart with the axial sigma
 #: 6 % off, 9 of 61 located pairs had a member outside its zone, 2 of 78 with it right).
 AXIAL_WIDTH_SD = 0.1
-#: The fitted depths stay within this normalised distance of the focal plane (at 1, a neighbour
-#: 1.2-2 axial sigmas deeper was held there, its model wrong: 11 of 30 emitters lost as blends).
-DEPTH_BOUND = 2.0
+#: The fitted depths stay within this normalised distance of the focal plane.
+DEPTH_BOUND = 1.0
 #: A member fitted within this normalised distance of a bound is held by it, not located.
 BOUND_MARGIN = 0.1
 
