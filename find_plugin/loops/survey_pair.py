@@ -118,7 +118,8 @@ class ShapeVerdict:
     members_um: np.ndarray | None = None
     amplitudes_cps: np.ndarray | None = None
     p_in_zone: np.ndarray | None = None
-    #: the members' check that refused a located pair: (chi-square, its limit); None if none
+    #: the members' check that refused a located pair: (chi-square, its limit), (inf, 0) when
+    #: too few check points could be measured; None if none
     check_failed: tuple[float, float] | None = None
     #: "beside": which of ``members_um`` is the focused emitter (the other is a neighbour)
     near_member: int = 0
@@ -285,12 +286,16 @@ class _PairJudging:
                                 p, near_member=near)
         if ring.rounds >= PAIR_ROUNDS:
             return ShapeVerdict("blend", fit, ring.measurements, rounds, members, amplitudes, p)
-        # not confirmed beside a neighbour: a pair after all? its rounds left, judged so
-        measured = ring.measure(self.population.prior(), MIN_ROUNDS, self.depth_sd, self.eps,
-                                beside=False)
-        if measured is None or not ring.back():
+        return self._measured_on()  # not beside a neighbour: a pair after all?
+
+    def _measured_on(self, *, again: bool = True) -> ShapeVerdict | None:
+        """The pair's rounds left, measured from where the ring stopped, and their last fit
+        judged as a pair (:meth:`pair`); None when stopped."""
+        measured = self.ring.measure(self.population.prior(), MIN_ROUNDS, self.depth_sd,
+                                     self.eps, beside=False)
+        if measured is None or not self.ring.back():
             return None
-        return self.pair(*measured)
+        return self.pair(*measured, again=again)
 
     def pair(self, fit: ShapeFit, rounds: int, *, again: bool = True) -> ShapeVerdict | None:
         """The verdict on ``fit``: "pair" when both members are located, inside the box, the
@@ -311,11 +316,7 @@ class _PairJudging:
                 fit, p, members = self.refit()
                 located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
                 if not located and again and ring.rounds < PAIR_ROUNDS:
-                    measured = ring.measure(self.population.prior(), MIN_ROUNDS,
-                                            self.depth_sd, self.eps, beside=False)
-                    if measured is None or not ring.back():
-                        return None
-                    return self.pair(*measured, again=False)
+                    return self._measured_on(again=False)
         return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
                             members, fit.pair_amplitudes / ring.calibration.dwell_s, p, failed)
 
