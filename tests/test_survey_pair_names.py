@@ -264,6 +264,44 @@ def test_a_pair_the_refit_no_longer_locates_is_measured_on_not_given_up():
     assert right >= 32, [v.kind for v, _ in cases]
 
 
+def _deeper_neighbour_case(seed: int):
+    """The shape test on an emitter (40-200 kcps) with a neighbour 0.5-1.5 times as bright
+    1.8-2.4 lateral sigmas off and 1.2-2 axial sigmas deeper or shallower (a drop-cast field's
+    chance neighbour), 5 % flicker, both listed (0.3 sigma off): (the verdict, the emitters,
+    the focus)."""
+    rng = np.random.default_rng(seed)
+    own = np.array([50.0, 50.0, 50.0])
+    d, phi = rng.uniform(1.8, 2.4), rng.uniform(0.0, 2.0 * np.pi)
+    depth = rng.choice([-1.0, 1.0]) * rng.uniform(1.2, 2.0)
+    other = own + SIGMA * [d * np.cos(phi), d * np.sin(phi), depth]
+    a = rng.uniform(40e3, 200e3)
+    scene = _Pair(rng, [(own, a), (other, a * rng.uniform(0.5, 1.5))], 0.05)
+    focus = _peak(scene, own) + rng.normal(0.0, 0.05, 3) * SIGMA
+    listing = np.array([own, other]) + SIGMA * rng.normal(0.0, 0.3, (2, 3)) * [1, 1, 0]
+    listing = listing[np.linalg.norm((listing - focus) / SIGMA, axis=1) > 0.9]  # not its own
+    return _judged(scene, focus, listing=listing), (own, other), focus
+
+
+def _own_located(verdict, own, focus) -> bool:
+    """Whether the verdict records a position in the own emitter's zone."""
+    at = {"pair": lambda: list(verdict.members_um),
+          "beside": lambda: [verdict.members_um[verdict.near_member]],
+          "single": lambda: [focus]}.get(verdict.kind, lambda: [])()
+    return any(ZONE.contains((p - own) / SIGMA) for p in at)
+
+
+def test_an_emitter_beside_a_deeper_neighbour_is_located():
+    """20 emitters with a neighbour 1.8-2.4 lateral sigmas off and 1.2-2 axial sigmas apart in
+    depth: with the fitted depths bounded at 1 axial sigma the neighbour was held at the
+    bound, its model wrong, and the counts' misfit (a "third emitter") refused the own emitter:
+    12 of 20 located (8 blends). Bounded at 2: >= 16 of 20 (measured 18), no position
+    recorded in no emitter's zone."""
+    cases = [_deeper_neighbour_case(1200 + seed) for seed in range(20)]
+    assert sum(_false_claims(v, emitters, focus) for v, emitters, focus in cases) == 0
+    located = sum(_own_located(v, emitters[0], focus) for v, emitters, focus in cases)
+    assert located >= 16, [v.describe() for v, _, _ in cases]
+
+
 def test_a_pair_1_sigma_apart_is_still_located():
     """20 pairs 1.2 sigma apart of 1.5 : 1 (the focus between them): located with both
     members in their zones in >= 16 (measured 20)."""

@@ -40,6 +40,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..zone import TargetZone
+from .emitter_model import (
+    BOUND_MARGIN,
+    CENTRE_BOUND,
+    MIN_LOG_AMPLITUDE,
+    Priors,
+    depth_bound,
+    expected_counts,
+    minimise,
+)
 from .widths import WidthPrior
 
 #: Points on the ring (evenly spaced directions).
@@ -66,24 +75,6 @@ PAIR_DOF = 4
 #: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
 SINGLE_THRESHOLD = 4.0
 
-#: The fitted centres stay within this normalised distance of the focus (per lateral axis): a
-#: pair up to 2 sigma apart makes one peak, which a focus climbs to near its brighter member,
-#: so the dimmer one lies up to about 2 sigma from the focus (the designed rounds probe out to
-#: 2.25, the members' check 1 sigma beyond each member); a "member" fitted farther is the tail
-#: of something else, not half of a blend.
-CENTRE_BOUND = 2.4
-#: The prior sd of the axial PSF width's log (the calibration's axial sigma is known to about
-#: +-10 %): the designed rounds probe one axial sigma above and below the focal plane, where a
-#: 6 % error in that sigma changes the rate by 6 %, which a fit that took the width as known
-#: put into its members' positions (in simulated pairs 1-2 sigma apart with the axial sigma
-#: 6 % off, 9 of 61 located pairs had a member outside its zone, 2 of 78 with it right).
-AXIAL_WIDTH_SD = 0.1
-#: The fitted depths stay within this normalised distance of the focal plane.
-DEPTH_BOUND = 1.0
-#: A member fitted within this normalised distance of a bound is held by it, not located.
-BOUND_MARGIN = 0.1
-
-_MIN_LOG_AMPLITUDE = -30.0
 
 
 def ring_offsets(radius: float = RING_RADIUS, points: int = RING_POINTS) -> np.ndarray:
@@ -169,14 +160,15 @@ class ShapeFit:
         """Return whether member ``k`` (0: the brighter) lies clear of the fit's bounds (see
         :attr:`members_within_reach`)."""
         lateral = np.abs(self.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN
-        depth = abs(float(self.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN
+        bound = depth_bound(float(np.hypot(*self.pair_centres[k])))
+        depth = abs(float(self.pair_depths[k])) < bound - BOUND_MARGIN
         return bool(np.all(lateral) and depth)
 
     @property
     def members_within_reach(self) -> bool:
         """Get whether both fitted members lie clear of the fit's bounds (a member at
-        :data:`CENTRE_BOUND` or :data:`DEPTH_BOUND` is held there, its position no estimate:
-        the tail of something farther off)."""
+        :data:`~.emitter_model.CENTRE_BOUND` or :func:`~.emitter_model.depth_bound` is held
+        there, its position no estimate: the tail of something farther off)."""
         return self.member_within_reach(0) and self.member_within_reach(1)
 
     @property
@@ -184,113 +176,6 @@ class ShapeFit:
         """Get the pair's lateral separation in PSF sigmas (the fitted widths)."""
         d = (self.pair_centres[0] - self.pair_centres[1]) / np.exp(self.pair_log_width)
         return float(np.hypot(*d))
-
-
-def expected_counts(theta: np.ndarray, xyz: np.ndarray, background: float,
-                    n_emitters: int):
-    """Expected counts (m,) and their Jacobian (m, p) for parameters ``theta`` at normalised
-    probe offsets ``xyz`` (m, 3) from the focus (z over the calibrated axial sigma, whose width
-    is taken as known).
-
-    Single: (log A, ux, uy, uz, log wx, log wy, log wz); pair: (log A1, log A2, u1x, u1y, u1z,
-    u2x, u2y, u2z, log wx, log wy, log wz).
-    """
-    w, wz = np.exp(theta[-3:-1]), math.exp(theta[-1])
-    lam = np.full(xyz.shape[0], float(background))
-    jac = np.zeros((xyz.shape[0], theta.size))
-    for k in range(n_emitters):
-        iu = n_emitters + 3 * k
-        lateral = (xyz[:, :2] - theta[iu:iu + 2]) / w
-        depth = (xyz[:, 2] - theta[iu + 2]) / wz
-        g = np.exp(np.clip(theta[k], _MIN_LOG_AMPLITUDE, 30.0)
-                   - 0.5 * (np.sum(lateral**2, axis=1) + depth**2))
-        lam += g
-        jac[:, k] += g
-        jac[:, iu:iu + 2] += g[:, None] * lateral / w
-        jac[:, iu + 2] += g * depth / wz
-        jac[:, -3:-1] += g[:, None] * lateral**2
-        jac[:, -1] += g * depth**2
-    return lam, jac
-
-
-@dataclass(frozen=True)
-class _Priors:
-    """The fit's Gaussian priors: the lateral widths', the axial width's
-    (:data:`AXIAL_WIDTH_SD` about the calibration's) and each emitter's depth offset from the
-    focal plane (normalised sd ``depth_sd``)."""
-
-    widths: WidthPrior
-    depth_sd: float
-
-    def penalty(self, theta: np.ndarray, n_emitters: int):
-        """The priors' negative log density, gradient and information for ``theta``."""
-        mean = np.zeros(theta.size)
-        sd = np.full(theta.size, np.inf)
-        mean[-3:-1], sd[-3:-1] = self.widths.log_width, self.widths.log_sd
-        sd[-1] = AXIAL_WIDTH_SD
-        sd[[n_emitters + 3 * k + 2 for k in range(n_emitters)]] = self.depth_sd
-        scaled = np.where(np.isfinite(sd), (theta - mean) / sd, 0.0)
-        precision = np.where(np.isfinite(sd), 1.0 / sd**2, 0.0)
-        return 0.5 * float(scaled @ scaled), scaled * np.sqrt(precision), np.diag(precision)
-
-
-def _evaluate(theta, xyz, counts, background, n_emitters, priors: _Priors, weights=None):
-    """The negative log posterior, its gradient and the Fisher information (one model pass).
-
-    ``weights`` (m,): each count's weight in the Poisson likelihood (1: plain Poisson; lambda
-    over the count's variance: the quasi-likelihood of counts spread beyond Poisson)."""
-    lam, jac = expected_counts(theta, xyz, background, n_emitters)
-    lam = np.maximum(lam, 1e-12)
-    wt = np.ones_like(lam) if weights is None else weights
-    nll = float(np.sum(wt * (lam - counts * np.log(lam))))
-    grad = jac.T @ (wt * (1.0 - counts / lam))
-    info = jac.T @ (jac * (wt / lam)[:, None])
-    p_nll, p_grad, p_info = priors.penalty(theta, n_emitters)
-    return nll + p_nll, grad + p_grad, info + p_info
-
-
-def _clip(theta: np.ndarray, n_emitters: int) -> np.ndarray:
-    """Keep the centres laterally inside :data:`CENTRE_BOUND`, in depth inside
-    :data:`DEPTH_BOUND`, the lateral log-widths within +-0.7 and the axial one within +-0.5."""
-    out = theta.copy()
-    for k in range(n_emitters):
-        iu = n_emitters + 3 * k
-        out[iu:iu + 2] = np.clip(out[iu:iu + 2], -CENTRE_BOUND, CENTRE_BOUND)
-        out[iu + 2] = np.clip(out[iu + 2], -DEPTH_BOUND, DEPTH_BOUND)
-    out[:n_emitters] = np.clip(out[:n_emitters], _MIN_LOG_AMPLITUDE, 30.0)
-    out[-3:-1] = np.clip(out[-3:-1], -0.7, 0.7)
-    out[-1] = float(np.clip(out[-1], -0.5, 0.5))
-    return out
-
-
-def _minimise(theta0, xyz, counts, background, n_emitters, priors, weights=None,
-              iterations: int = 40, free: np.ndarray | None = None):
-    """Levenberg-Marquardt on the (weighted) Poisson likelihood with Fisher scoring; returns
-    the parameters, the negative log posterior and the Fisher information there. ``free``: a
-    mask of the parameters fitted (the others stay at ``theta0``; default all)."""
-    theta = _clip(np.asarray(theta0, dtype=float), n_emitters)
-    nll, grad, info = _evaluate(theta, xyz, counts, background, n_emitters, priors, weights)
-    fit = np.ones(theta.size, dtype=bool) if free is None else np.asarray(free, dtype=bool)
-    mu = 1e-2
-    for _ in range(iterations):
-        damped = info[np.ix_(fit, fit)] + mu * np.diag(np.diag(info)[fit] + 1e-9)
-        step = np.zeros(theta.size)
-        try:
-            step[fit] = np.linalg.solve(damped, -grad[fit])
-        except np.linalg.LinAlgError:
-            break
-        trial = _clip(theta + step, n_emitters)
-        f, g, i = _evaluate(trial, xyz, counts, background, n_emitters, priors, weights)
-        if f < nll:
-            converged = nll - f < 1e-3
-            theta, nll, grad, info, mu = trial, f, g, i, max(mu / 5.0, 1e-7)
-            if converged:
-                break
-        else:
-            mu *= 5.0
-            if mu > 1e6:
-                break
-    return theta, float(nll), info
 
 
 def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = None,
@@ -304,7 +189,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     (normalised).
     """
     xyz, n = _checked_probes(offsets, counts, background, depth_sd)
-    priors = _Priors(prior if prior is not None else WidthPrior(np.zeros(2), np.full(2, 0.1)),
+    priors = Priors(prior if prior is not None else WidthPrior(np.zeros(2), np.full(2, 0.1)),
                      float(depth_sd))
     theta1, info1 = _fit_single(xyz, n, background, priors)
     theta2, rival_gap = _fit_pair(theta1, xyz, n, background, priors)
@@ -313,7 +198,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
     poisson = max(float(np.sum((n - lam2) ** 2 / np.maximum(lam2, 1e-12))) / dof, 1.0)
     # the members' positions: the quasi-likelihood refit (each count weighted by lambda over
     # its variance), its covariance the inverse information times the spread left
-    located, nll_q, info_q = _minimise(theta2, xyz, n, background, 2, priors, lam2 / var)
+    located, nll_q, info_q = minimise(theta2, xyz, n, background, 2, priors, lam2 / var)
     located, cov_q = _brighter_first(located, np.linalg.pinv(info_q) * spread)
     cov1 = np.linalg.pinv(info1)
     return ShapeFit(
@@ -323,7 +208,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
         log_width=theta1[-3:-1].copy(),
         log_width_sd=np.sqrt(np.maximum(np.diag(cov1)[-3:-1] * poisson, 1e-12)),
         pair_centres=np.array([located[2:4], located[5:7]]),
-        pair_amplitudes=np.exp(np.clip(located[:2], _MIN_LOG_AMPLITUDE, 30.0)),
+        pair_amplitudes=np.exp(np.clip(located[:2], MIN_LOG_AMPLITUDE, 30.0)),
         pair_covariance=np.array([cov_q[2:5, 2:5], cov_q[5:8, 5:8]]),
         pair_log_width=located[-3:-1].copy(), pair_log_axial=float(located[-1]),
         pair_depths=located[[4, 7]].copy(),
@@ -333,7 +218,7 @@ def fit_shape(offsets, counts, background: float, prior: WidthPrior | None = Non
         _profile_data=(xyz, n, float(background), priors, lam2 / var, nll_q, spread))
 
 
-def _nested_drop(xyz, n, background: float, priors: _Priors, small: tuple, large: tuple):
+def _nested_drop(xyz, n, background: float, priors: Priors, small: tuple, large: tuple):
     """The evidence for ``large`` over ``small`` ((parameters, emitters) each) on the counts
     ``n``, and the larger fit's counts, variances, f^2, spread and degrees of freedom. Flicker
     (var = lambda + f^2 (lambda - b)^2, f^2 from the larger fit) and the larger fit's spread
@@ -384,14 +269,14 @@ def _checked_probes(offsets, counts, background: float, depth_sd: float):
     return xy, n
 
 
-def _fit_single(xyz, n, background, priors: _Priors):
+def _fit_single(xyz, n, background, priors: Priors):
     """The one-emitter fit: its parameters and Fisher information."""
     centre = np.all(np.abs(xyz) < 1e-9, axis=1)
     peak = max(float(np.mean(n[centre])) if centre.any() else float(n.max()),
                background + 1.0) - background
     theta = np.concatenate([[math.log(max(peak, 1e-3))], np.zeros(3),
                             priors.widths.log_width, [0.0]])
-    theta, _, info = _minimise(theta, xyz, n, background, 1, priors)
+    theta, _, info = minimise(theta, xyz, n, background, 1, priors)
     return theta, info
 
 
@@ -410,7 +295,7 @@ START_ITERATIONS, REFINED_STARTS = 8, 3
 RIVAL_DISTANCE = 0.9
 
 
-def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> tuple[np.ndarray, float]:
+def _fit_pair(theta1, xyz, n, background, priors: Priors) -> tuple[np.ndarray, float]:
     """The two-emitter fit (Poisson) from :data:`PAIR_STARTS`; returns the best optimum and
     the negative log posterior by which the best *rival* optimum (a different configuration,
     :data:`RIVAL_DISTANCE`) is worse (inf: none found)."""
@@ -429,19 +314,19 @@ def _fit_pair(theta1, xyz, n, background, priors: _Priors) -> tuple[np.ndarray, 
             th = np.concatenate([[math.log(a1 * frac + 1e-3), math.log(a1 * (1 - frac) + 1e-3)],
                                  theta1[1:4] + d * (1 - frac), theta1[1:4] - d * frac,
                                  theta1[-3:]])
-            x, f, _ = _minimise(th, xyz, n, background, 2, priors, iterations=START_ITERATIONS)
+            x, f, _ = minimise(th, xyz, n, background, 2, priors, iterations=START_ITERATIONS)
             optima.append((f, x))
     # the starts run a few iterations each; the best, and the best of the different
     # configurations, are then fitted to convergence
     optima.sort(key=lambda o: o[0])
-    refined = sorted((_minimise(x, xyz, n, background, 2, priors)[:2]
+    refined = sorted((minimise(x, xyz, n, background, 2, priors)[:2]
                       for _, x in optima[:REFINED_STARTS]), key=lambda o: o[1])
     best, best_f = refined[0]
     rival = next((f for x, f in refined[1:] if _different(best, x)), None)
     if rival is None:  # the best different quick start, refined
         other = next((x for _, x in optima[REFINED_STARTS:] if _different(best, x)), None)
         if other is not None:
-            x, f = _minimise(other, xyz, n, background, 2, priors)[:2]
+            x, f = minimise(other, xyz, n, background, 2, priors)[:2]
             rival = f if _different(best, x) else None
     return best, (max(rival - best_f, 0.0) if rival is not None else math.inf)
 
@@ -465,7 +350,7 @@ def _profile_chi2(theta: np.ndarray, nll: float, data: tuple, spread: float,
         for sign in (1.0, -1.0):
             held = theta.copy()
             held[iu:iu + 2] = theta[iu:iu + 2] + sign * step * axis * w
-            _, f, _ = _minimise(held, xyz, n, background, 2, priors, weights, free=free)
+            _, f, _ = minimise(held, xyz, n, background, 2, priors, weights, free=free)
             least = min(least, 2.0 * (f - nll) / spread)
     return max(least, 0.0)
 

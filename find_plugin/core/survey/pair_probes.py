@@ -16,7 +16,8 @@ import math
 
 import numpy as np
 
-from .pair_fit import CENTRE_BOUND, ShapeFit, expected_counts
+from .emitter_model import CENTRE_BOUND, expected_counts
+from .pair_fit import ShapeFit
 
 #: A probe is left out where a listed third emitter lies less far from it than this, in
 #: squared lateral sigmas beyond the nearer member's: there a third emitter adds
@@ -123,7 +124,7 @@ def clear_of_third(offsets, members_xy, listed_xy) -> np.ndarray:
     listed emitters' lateral offsets from the focus (lateral: a listed depth is a scan's plane,
     not the emitter's, and leaving a depth apart out only overstates a neighbour's light). A
     listed position is a third emitter only when it is no member (:data:`LISTED_IS_MEMBER`) and
-    beyond the members' reach (:data:`~.pair_fit.CENTRE_BOUND` per axis): a pair's listed
+    beyond the members' reach (:data:`~.emitter_model.CENTRE_BOUND` per axis): a pair's listed
     partner the fit has not placed yet is none (taken for one, it cost 4 of 28 pairs 1.5-2
     sigma apart in bench survey's pairs part, seed 7788)."""
     offsets = np.asarray(offsets, dtype=float).reshape(-1, 3)

@@ -18,14 +18,13 @@ import math
 import numpy as np
 
 # the ring fit's own machinery, shared within this package
+from .emitter_model import Priors, minimise
 from .pair_fit import (
     REFINED_STARTS,
     START_ITERATIONS,
     ShapeFit,
     _members,
-    _minimise,
     _nested_drop,
-    _Priors,
 )
 
 
@@ -54,7 +53,7 @@ TRIPLE_SPLIT, TRIPLE_ANGLES = 0.8, (0.0, 45.0, 90.0, 135.0)
 
 
 def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, background: float,
-                    priors: _Priors) -> float:
+                    priors: Priors) -> float:
     """The evidence for three emitters over the pair ``theta2`` (brighter first): the
     three-emitter fit started from each member split in two (:data:`TRIPLE_SPLIT`,
     :data:`TRIPLE_ANGLES`), the drop in chi-square with flicker-aware variances from the
@@ -68,10 +67,10 @@ def _third_evidence(theta2: np.ndarray, xyz: np.ndarray, n: np.ndarray, backgrou
             other = 1 - k
             th = np.concatenate([[half, half, log_a[other]], members[k] + d, members[k] - d,
                                  members[other], widths])
-            optima.append(_minimise(th, xyz, n, background, 3, priors,
+            optima.append(minimise(th, xyz, n, background, 3, priors,
                                     iterations=START_ITERATIONS)[:2])
     optima.sort(key=lambda o: o[1])
-    theta3 = min((_minimise(x, xyz, n, background, 3, priors)[:2]
+    theta3 = min((minimise(x, xyz, n, background, 3, priors)[:2]
                   for x, _ in optima[:REFINED_STARTS]), key=lambda o: o[1])[0]
-    theta2 = _minimise(theta2, xyz, n, background, 2, priors)[0]
+    theta2 = minimise(theta2, xyz, n, background, 2, priors)[0]
     return _nested_drop(xyz, n, background, priors, (theta2, 2), (theta3, 3))[0]
