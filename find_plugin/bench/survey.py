@@ -111,7 +111,8 @@ def run_discovery(seed: int, out_dir: Path, *, quick: bool = False, method: str 
         done, t0 = run_listed_survey(hw, found.targets, out_dir / "discovery_survey.csv",
                                      {"scan_time_s": scan.scan_time_s, "method": method,
                                       "seed": seed}, calibration, method=method,
-                                     listed_times_s=found.listed_times_s, trace_periods=100)
+                                     listed_times_s=found.listed_times_s, trace_periods=100,
+                                     queue_beside=True)
         rows = done.rows
         n = len(scenario.emitters)
         listed = [(t.position[:2], found.listed_times_s[t.name]) for t in found.targets]

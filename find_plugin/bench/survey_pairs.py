@@ -55,7 +55,8 @@ def run_pairs(seed: int, out_dir: Path, *, quick: bool = False, method: str = DE
         done, t0 = run_listed_survey(hw, found.targets, out_dir / "pairs_survey.csv",
                                      {"method": method, "seed": seed}, user_calibration(seed),
                                      method=method, listed_times_s=found.listed_times_s,
-                                     follow_drift=False, trace_periods=100)
+                                     follow_drift=False, trace_periods=100,
+                                     queue_beside=True)
         rows = done.rows
         claimed, correct = claims(scope, rows, t0, None)
         zones = [(r, zones_of(scope, r[C.FOCUSED_AT] + t0, final_um(r))) for r in rows]

@@ -271,7 +271,9 @@ class SurveyOptions(RunOptions):
     Lost starts (``search``): a shell search of normalised radius ``search_radius`` with at
     most ``search_budget`` dwells (None: the search's default). ``done_names``: emitters
     already recorded (skipped: a resume). ``shape_test``: test each focused peak for two
-    emitters (:mod:`.survey_pair`). ``on_row`` gets each SURVEY_COLUMNS row; ``keep_rows``:
+    emitters (:mod:`.survey_pair`); ``queue_beside``: a neighbour it locates beside a focused
+    emitter, where no target is listed, is queued as a target of its own (a scan's list:
+    :mod:`.survey_beside`). ``on_row`` gets each SURVEY_COLUMNS row; ``keep_rows``:
     the outcome keeps them too (``SurveyOutcome.rows``; False: its memory does not grow with
     the rows, the summary's figures are tallied).
     """
@@ -291,6 +293,7 @@ class SurveyOptions(RunOptions):
     search_budget: int | None = None
     done_names: Any = ()
     shape_test: bool = True
+    queue_beside: bool = False
     keep_rows: bool = True
 
     def __post_init__(self) -> None:
@@ -308,7 +311,7 @@ class SurveyOptions(RunOptions):
             raise ValueError(f"done_names must be a collection of names, got "
                              f"{self.done_names!r}")
         _set(self, "done_names", frozenset(self.done_names))
-        for name in ("follow_drift", "search", "shape_test", "keep_rows"):
+        for name in ("follow_drift", "search", "shape_test", "queue_beside", "keep_rows"):
             _set(self, name, bool(getattr(self, name)))
 
 

@@ -13,7 +13,8 @@ bleached (signal seen while focusing, none in the trace) / error (with the reaso
 Drift following (:mod:`.survey_state`): the offset between each focused and listed position
 measures the sample drift; a robust tracker (outliers such as a wrong emitter are gated out)
 predicts the correction added to the next emitter's start, and each row records the correction
-applied. Optionally a reference emitter is re-focused every ``reference_interval_s``.
+applied. Optionally a reference emitter is re-focused every ``reference_interval_s``. An
+unlisted neighbour a focus's shape test locates is queued after the list (:mod:`.survey_beside`).
 
 A failure of one emitter never stops the survey; a detector overload (a too bright emitter)
 ends that emitter ("not focused", reason "detector overload ...") after going back to its start.
@@ -42,14 +43,10 @@ from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
 from .options import SurveyOptions
-from .outcome import (
-    Status,
-    count_measurements,
-    describe_t_focus,
-    format_seconds,
-)
+from .outcome import Status, count_measurements, describe_t_focus, format_seconds
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
+from .survey_beside import beside_target
 from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import (
     MIN_TRACE_SIGNIFICANCE,
@@ -208,6 +205,10 @@ class _SurveyRun:
         self._feed_follower(target, res, place, start.listed_time_s)
         rows = self._rows(target, res, start, place, t_end)
         self._record(target, res, rows, start.correction_um)
+        if self.o.queue_beside and res.focused and place.kind() == "own":  # a scan's list
+            self.listing.extend(beside_target(target.name, res.shape, start.listed_time_s,
+                                              start.correction_um, self.listing,
+                                              self.calibration.sigma_um, self.transit))
         self._log(target, rows[0])
         if self.o.on_row is not None:
             for r in rows:

@@ -433,8 +433,8 @@ class SurveyProcedure(FindProcedure):
         def on_emitter(row: dict) -> None:
             nonlocal done
             done += 1
-            self.emit("results", row)
-            self.emit("progress", float(100.0 * done / total))
+            self.emit("results", row)  # (the listing grows by the neighbours queued)
+            self.emit("progress", min(100.0, 100.0 * done / max(len(listing), total)))
 
         try:
             outcome = survey(self.hardware.stage, self.hardware.counter, self.calibration(),
@@ -458,7 +458,7 @@ class SurveyProcedure(FindProcedure):
             trace_periods=int(self.trace_periods), follow_drift=bool(self.follow_drift),
             reference_interval_s=(float(self.reference_interval)
                                   if self.reference_interval > 0 else None),
-            search=bool(self.search),
+            search=bool(self.search), queue_beside=self.region_um is not None,
             search_budget=int(self.search_budget) if self.search_budget > 0 else None,
             should_stop=self.should_stop, on_row=on_row, keep_rows=False, clock=self.clock())
 

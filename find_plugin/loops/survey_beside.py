@@ -1,0 +1,81 @@
+"""An emitter a scan's list missed, found beside a focused one, queued as a target of its own.
+
+A coarse scan merges two emitters into one candidate when their peaks lie close in the map (two
+lateral sigmas apart and one of them an axial sigma or more out of the scan's plane: the map sees
+one blurred spot). The survey focuses the candidate on one of the two; its shape test
+(:mod:`.survey_pair`) then locates the focused emitter *beside* a second one (verdict "beside"),
+whose position the fit estimates (or, held at the fit's bound, a start towards it). When no
+listed target and no earlier row's peak lies there, that second emitter is nobody's:
+:func:`beside_target` makes it a target, named ``<candidate>.n``, listed where the fit put it
+in the candidate's frame (the candidate's listed time, its drift correction taken off). The
+survey focuses it after the list like any other: its own focus, check, shape test and naming,
+so that a focus which climbs back to the candidate's peak ends as the candidate's neighbour or
+"same peak as" its row, never a second claim.
+
+Only for a list from a scan (:attr:`~.options.SurveyOptions.queue_beside`): a user's list names
+what the user wants measured. Positions in µm, times in s.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .emitters import EmitterTarget
+from .survey_listing import SurveyListing
+
+log = logging.getLogger(__name__)
+
+#: A fitted neighbour within this many lateral sigmas of a listed target is that target.
+LISTED_REACH = 1.5
+#: The neighbour's fitted amplitude must be at least this share of the focused emitter's: a
+#: dimmer "neighbour" is more likely the PSF's own non-Gaussian tail than an emitter.
+MIN_SHARE = 0.25
+#: The suffix of a queued target's name (after the candidate's).
+SUFFIX = ".n"
+
+
+def beside_target(name: str, shape, listed_time_s: float | None, correction_um,
+                  listing: SurveyListing, sigma_um, stage=None) -> list[EmitterTarget]:
+    """The target to queue (none or one) for the neighbour of a "beside" ``shape`` verdict of
+    emitter ``name``.
+
+    ``shape``: the :class:`~.survey_pair.ShapeVerdict` (or None); ``listed_time_s``: when
+    ``name``'s position was listed (s; None: at the survey's reference time) and
+    ``correction_um`` its start's drift correction (the listing's positions plus it are where
+    the emitters are now): the queued target is listed in the same frame, at the same time
+    (its start, peaks and neighbours then compare with theirs);
+    ``sigma_um``: the calibration's sigmas; ``stage``: a
+    :class:`~.safety.SafeStage` whose travel the target must lie in (None: no limits). A
+    queued target's own neighbours are not queued (one generation)."""
+    if shape is None or shape.kind != "beside" or shape.members_um is None or SUFFIX in name:
+        return []
+    other = 1 - int(shape.near_member)
+    amplitudes = np.asarray(shape.amplitudes_cps, dtype=float)
+    if not amplitudes[other] >= MIN_SHARE * amplitudes[shape.near_member]:
+        return []
+    at = np.asarray(shape.members_um[other], dtype=float)
+    if not np.all(np.isfinite(at)) or (stage is not None and not (
+            np.all(at >= stage.travel_lower_um) and np.all(at <= stage.travel_upper_um))):
+        return []
+    as_listed = at - np.asarray(correction_um, dtype=float)
+    reach = LISTED_REACH * float(np.max(np.asarray(sigma_um, dtype=float)[:2]))
+    if any(listed != name for listed, _ in listing.near(as_listed, reach)):
+        return []  # listed already: that target's own row
+    if listing.peaks.same_peak(at, correction_um, sigma_um):
+        return []  # an earlier row ended on it
+    found = EmitterTarget(_free_name(name, listing), tuple(float(v) for v in as_listed),
+                          listed_time_s=listed_time_s)
+    log.info("survey: %s: an unlisted emitter located beside it, queued as %s at %s µm", name,
+             found.name, np.round(at, 3).tolist())
+    return [found]
+
+
+def _free_name(name: str, listing: SurveyListing) -> str:
+    """``<name>.n``, or ``<name>.n2``, ... when listed already."""
+    for k in range(1, 100):
+        candidate = f"{name}{SUFFIX}{k if k > 1 else ''}"
+        if not listing.has_name(candidate):
+            return candidate
+    return f"{name}{SUFFIX}{id(listing)}"

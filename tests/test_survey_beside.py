@@ -1,0 +1,119 @@
+"""A neighbour a scan's list missed, located beside a focused emitter by its shape test, is
+queued and focused as a target of its own (loops/survey_beside.py, loops/survey.py's queue on
+the simulator: real drivers over the emulators).
+
+The case is a coarse scan's merged candidate: two emitters about two lateral sigmas apart, one
+of them 1.3-1.8 axial sigmas out of the other's plane, listed once. Fixed seeds; the tolerances
+are binomial over the cases.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.survey.drift import DriftTracker
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
+from find_plugin.loops.survey import survey
+from find_plugin.sim.sample import Detector, Emitter, Sample
+from find_plugin.sim.scenarios import Scenario
+
+SIGMA = np.array(PAPER_SIGMA_UM)  # µm
+CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+ZONE = TargetZone(0.1)
+
+
+def _scene(seed: int) -> Scenario:
+    """Two steady emitters (120-200 kcps): E0 at (50, 50, 50) µm and E1 2.6-3 lateral sigmas
+    off, 0.5-1.5 axial sigmas deeper or shallower (its own peak, which the list missed)."""
+    rng = np.random.default_rng(seed)
+    own = np.array([50.0, 50.0, 50.0])
+    d, phi = rng.uniform(2.6, 3.0), rng.uniform(0.0, 2.0 * np.pi)
+    depth = rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.5)
+    other = own + SIGMA * [d * np.cos(phi), d * np.sin(phi), depth]
+    emitters = [Emitter(own, float(rng.uniform(120e3, 200e3)), PAPER_SIGMA_UM, name="E0"),
+                Emitter(other, float(rng.uniform(120e3, 200e3)), PAPER_SIGMA_UM, name="E1")]
+    sample = Sample(emitters, 1000.0, Detector(dark_cps=100.0), None, seed=seed)
+    return Scenario(name="beside", seed=seed, sample=sample, emitters=emitters,
+                    start_um=own.copy(), dwell_s=10e-3, description="an emitter beside another")
+
+
+def _survey(seed: int, queue: bool):
+    """Survey the scene's one listed candidate (0.2 sigma off E0): the rows and the truth."""
+    scenario = _scene(seed)
+    own = scenario.emitters[0].position_um
+    hw = open_hardware(scenario=scenario, seed=seed)
+    try:
+        out = survey(hw.stage, hw.counter, CAL,
+                     [EmitterTarget("C0", tuple(own + SIGMA * [0.2, -0.1, 0.1]))],
+                     options=SurveyOptions(trace_periods=10, clock=hw.clock, follow_drift=False,
+                                           queue_beside=queue,
+                                           drift_tracker=DriftTracker(
+                                               measurement_sigma_um=0.3 * SIGMA)))
+    finally:
+        hw.close()
+    return out.rows, np.array([e.position_um for e in scenario.emitters])
+
+
+def _zones(row, truth) -> list[int]:
+    at = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]], dtype=float)
+    return [k for k in range(len(truth)) if ZONE.contains((at - truth[k]) / SIGMA)]
+
+
+def test_a_neighbour_the_list_missed_is_queued_and_focused():
+    """8 scenes: a queued ``C0.n`` row that ends on E1 (focused, or a pair it cannot separate
+    from E0) in >= 3 (measured 5: 3 focused, 2 unresolved); C0's row first; every focused row
+    in the zone of its own emitter, no emitter claimed twice."""
+    on_e1 = 0
+    for seed in range(8):
+        rows, truth = _survey(40 + seed, queue=True)
+        assert [r[C.NAME] for r in rows][:1] == ["C0"]
+        claimed = [_zones(r, truth) for r in rows if r[C.OUTCOME] == "focused"]
+        assert all(len(z) == 1 for z in claimed), (seed, rows)
+        assert len({z[0] for z in claimed}) == len(claimed)  # never one emitter twice
+        on_e1 += any(r[C.NAME] == "C0.n" and _zones(r, truth) == [1] for r in rows)
+    assert on_e1 >= 3
+
+
+def test_a_users_list_gets_no_rows_it_did_not_list():
+    """Without ``queue_beside`` (a user's list) the light beside C0 is not queued: one row."""
+    rows, _ = _survey(40, queue=False)
+    assert [r[C.NAME] for r in rows] == ["C0"]
+
+
+def _verdict(members_um, amplitudes_cps, kind: str = "beside"):
+    from find_plugin.loops.survey_pair import ShapeVerdict
+
+    return ShapeVerdict(kind, None, 0, 0, members_um=np.asarray(members_um, dtype=float),
+                        amplitudes_cps=np.asarray(amplitudes_cps, dtype=float), near_member=0)
+
+
+class _Travel:
+    travel_lower_um, travel_upper_um = np.zeros(3), np.full(3, 100.0)
+
+
+def test_the_queued_target_is_listed_in_the_candidates_frame_and_only_when_nobodys():
+    """beside_target: the neighbour (µm, where it is now) minus the candidate's drift
+    correction, at the candidate's listed time; nothing for a listed or dim neighbour, another
+    verdict, a queued target's own neighbour or a position outside the travel."""
+    from find_plugin.loops.survey_beside import beside_target
+    from find_plugin.loops.survey_listing import SurveyListing
+
+    own, other = np.array([50.0, 50.0, 50.0]), np.array([50.3, 50.0, 50.5])
+    drift = np.array([1.0, -0.5, 0.2])
+    with SurveyListing([EmitterTarget("C0", tuple(own - drift)),
+                        EmitterTarget("C9", (60.0, 60.0, 50.0))]) as listing:
+        args = (12.5, drift, listing, PAPER_SIGMA_UM, _Travel())
+        [queued] = beside_target("C0", _verdict([own, other], [100e3, 60e3]), *args)
+        assert queued.name == "C0.n" and queued.listed_time_s == 12.5
+        np.testing.assert_allclose(queued.position, other - drift)
+        assert beside_target("C0", _verdict([own, other], [100e3, 20e3]), *args) == []
+        assert beside_target("C0", _verdict([own, other], [100e3, 60e3], "pair"), *args) == []
+        assert beside_target("C0.n", _verdict([own, other], [100e3, 60e3]), *args) == []
+        far = [own, [50.0, 50.0, 101.0]]
+        assert beside_target("C0", _verdict(far, [100e3, 60e3]), *args) == []
+        listing.extend([queued])
+        assert beside_target("C0", _verdict([own, other], [100e3, 60e3]), *args) == []
