@@ -1,7 +1,8 @@
 """A listed survey of 80 emitters under a vectorial (aberrated) PSF: its outcomes and false claims
 against the truth (the table in benchmarks/survey_pairs_shape.md).
 
-Run: ``python benchmarks/survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv``, for example
+Run: ``python benchmarks/survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv [--queue-beside]``
+(the last: queue unlisted neighbours as a region survey does), for example
 ``python benchmarks/survey_aberrated.py air-0.95-cover+40um 32 /tmp/aberrated.csv`` (about
 2 min). The calibration is the PSF's fitted sigmas scaled by 1.05 / 0.95 / 1.06 (a user's, off
 by a few %); the truth (each emitter's peak and the fitted sigma's zone) is used for scoring
@@ -22,8 +23,10 @@ from find_plugin.loops import columns as C
 from find_plugin.sim.scenarios import field_scenario, scenario_calibration, with_psf
 
 
-def main(psf: str, seed: int, out: Path) -> str:
-    """Survey the field of ``seed`` under ``psf`` into ``out``; return the summary line."""
+def main(psf: str, seed: int, out: Path, queue_beside: bool = False) -> str:
+    """Survey the field of ``seed`` under ``psf`` into ``out``; return the summary line.
+    ``queue_beside``: queue the unlisted neighbours the shape test locates (as a region
+    survey does; the non-Gaussian tail of an aberrated PSF may pass for one)."""
     scenario = field_scenario(seed, n_emitters=80, region_um=((30.0, 60.0), (30.0, 60.0)),
                               close_pair_fraction=0.0, drift_nm_per_s=0.0,
                               random_walk_nm_per_sqrt_s=0.0)
@@ -39,23 +42,31 @@ def main(psf: str, seed: int, out: Path) -> str:
     hw = open_field(scenario, seed)
     try:
         done, _ = run_listed_survey(hw, listed_targets(scenario, starts), out, {"psf": psf},
-                                    cal, follow_drift=False, trace_periods=100)
+                                    cal, follow_drift=False, trace_periods=100,
+                                    queue_beside=queue_beside)
     finally:
         hw.close()
     index = {e.name: k for k, e in enumerate(scenario.emitters)}
     zone = TargetZone(0.1)
     correct = false = 0
+    taken: set[int] = set()
     for r in done.rows:
         if r[C.OUTCOME] != "focused":
             continue
         u = (np.array([r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]]) - peaks) / sigma
-        k = index.get(r[C.NAME])  # a pair partner's row: any emitter's zone
-        good = bool(zone.contains(u[k])) if k is not None else bool(np.any(zone.contains(u)))
-        correct += good
-        false += not good
+        k = index.get(r[C.NAME])  # a pair partner's or queued row: an emitter no row claims
+        hit = ([k] if zone.contains(u[k]) else []) if k is not None else [
+            j for j in np.flatnonzero(zone.contains(u)) if j not in taken]
+        taken.update(hit[:1])
+        correct += bool(hit)
+        false += not hit
     outcomes = dict(collections.Counter(r[C.OUTCOME] for r in done.rows))
-    return f"{psf} seed {seed}: {outcomes}; focused correct {correct}, false claims {false}"
+    queued = sum(".n" in r[C.NAME] for r in done.rows)
+    return (f"{psf} seed {seed}: {outcomes}; focused correct {correct}, false claims {false}"
+            + (f"; {queued} rows of queued neighbours" if queue_beside else ""))
 
 
 if __name__ == "__main__":
-    print(main(sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])))
+    if len(sys.argv) not in (4, 5) or sys.argv[4:] not in ([], ["--queue-beside"]):
+        sys.exit("usage: survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv [--queue-beside]")
+    print(main(sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), sys.argv[4:] != []))
