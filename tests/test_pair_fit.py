@@ -224,3 +224,18 @@ def test_a_third_emitter_under_a_pair_shows_as_evidence_two_do_not():
         triples.append(_third_evidence(rng, [0.6 * axis, -0.6 * axis, third], (700, 700, 1000)))
     assert sum(e > PAIR_THRESHOLD for e in pairs) <= 1, np.round(pairs, 1)
     assert sum(e > PAIR_THRESHOLD for e in triples) >= 20, np.round(triples, 1)
+
+
+def test_the_depth_bound_widens_only_beyond_a_close_pairs_reach():
+    """A member within 1.5 lateral sigmas of the focus is held within 1 axial sigma of the
+    plane (a close pair's members lie within half an axial sigma; a non-Gaussian axial profile
+    fitted deeper there makes a phantom member); from 2 sigmas on within 2 (a chance
+    neighbour's depth is any); a fit's parameters are clipped to it."""
+    from find_plugin.core.survey.emitter_model import clip_parameters, depth_bound
+
+    assert depth_bound(0.0) == depth_bound(1.5) == 1.0
+    assert depth_bound(2.0) == depth_bound(3.0) == 2.0
+    assert 1.0 < depth_bound(1.75) < 2.0
+    theta = np.array([0.0, 0.0, 0.3, 0.0, 1.8, 2.2, 0.0, 1.8, 0.0, 0.0, 0.0])
+    clipped = clip_parameters(theta, 2)
+    assert clipped[4] == 1.0 and clipped[7] == 1.8
