@@ -43,9 +43,9 @@ from ..zone import TargetZone
 from .emitter_model import (
     BOUND_MARGIN,
     CENTRE_BOUND,
+    DEPTH_BOUND,
     MIN_LOG_AMPLITUDE,
     Priors,
-    depth_bound,
     expected_counts,
     minimise,
 )
@@ -158,17 +158,22 @@ class ShapeFit:
 
     def member_within_reach(self, k: int) -> bool:
         """Return whether member ``k`` (0: the brighter) lies clear of the fit's bounds (see
-        :attr:`members_within_reach`)."""
+        :attr:`members_within_reach`) and within a close pair's depths: a member fitted deeper
+        than :data:`~.emitter_model.DEPTH_BOUND` (beyond a close pair's reach, where
+        :func:`~.emitter_model.depth_bound` lets it) is a chance neighbour whose depth the
+        close pair's prior pulls towards the plane (a neighbour 1.7 axial sigmas deep fitted at
+        1.1 with P(in zone) 1.000 was a false claim): its light is modelled, it is not
+        located."""
         lateral = np.abs(self.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN
-        bound = depth_bound(float(np.hypot(*self.pair_centres[k])))
-        depth = abs(float(self.pair_depths[k])) < bound - BOUND_MARGIN
+        depth = abs(float(self.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN
         return bool(np.all(lateral) and depth)
 
     @property
     def members_within_reach(self) -> bool:
         """Get whether both fitted members lie clear of the fit's bounds (a member at
         :data:`~.emitter_model.CENTRE_BOUND` or :func:`~.emitter_model.depth_bound` is held
-        there, its position no estimate: the tail of something farther off)."""
+        there, its position no estimate: the tail of something farther off; one deeper than
+        a close pair's members is not located either)."""
         return self.member_within_reach(0) and self.member_within_reach(1)
 
     @property
