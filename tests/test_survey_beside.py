@@ -117,3 +117,25 @@ def test_the_queued_target_is_listed_in_the_candidates_frame_and_only_when_nobod
         assert beside_target("C0", _verdict(far, [100e3, 60e3]), *args) == []
         listing.extend([queued])
         assert beside_target("C0", _verdict([own, other], [100e3, 60e3]), *args) == []
+
+
+def test_a_queued_target_names_the_candidate_it_was_found_beside():
+    """queued_from: ``C097.n`` / ``C097.n2`` come from C097, whose listing is then no rival
+    for their focus (its row has ended on its own peak); other names from none."""
+    from find_plugin.loops.survey_beside import queued_from
+    from find_plugin.loops.survey_listing import SurveyListing
+    from find_plugin.loops.survey_place import judge_place
+
+    assert queued_from("C097.n") == "C097" and queued_from("C097.n2") == "C097"
+    assert queued_from("C097") == queued_from("C097.b") == queued_from(".n") == ""
+    # a merged candidate listed between the two emitters: the queued focus on the second one
+    # is nearer its own start, but not by the margin a rival listing asks for
+    own, second = np.array([50.0, 50.0, 50.0]), np.array([50.3, 50.0, 50.0])
+    with SurveyListing([EmitterTarget("C097", tuple(0.5 * (own + second))),
+                        EmitterTarget("C097.n", tuple(second))]) as listing:
+        def judged(explained: str) -> str:
+            return judge_place("C097.n", second + [0.02, 0.0, 0.0], second, np.zeros(3),
+                               np.full(3, 0.01), listing, sigma_um=PAPER_SIGMA_UM,
+                               searched_radius=None, explained=explained).kind
+        assert judged("") == "ambiguous"
+        assert judged(queued_from("C097.n")) == "own"

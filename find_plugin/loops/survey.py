@@ -46,7 +46,7 @@ from .options import SurveyOptions
 from .outcome import Status, count_measurements, describe_t_focus, format_seconds
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
-from .survey_beside import beside_target
+from .survey_beside import beside_target, queued_from
 from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import (
     MIN_TRACE_SIGNIFICANCE,
@@ -278,7 +278,8 @@ class _SurveyRun:
         place = judge_place(target.name, res.final_um, target.position + start.correction_um,
                             start.correction_um, start.start_sd_um, self.listing,
                             sigma_um=self.calibration.sigma_um, searched_radius=searched,
-                            searches=self.searches)
+                            searches=self.searches,
+                            explained=queued_from(target.name) if self.o.queue_beside else "")
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members

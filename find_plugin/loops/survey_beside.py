@@ -72,6 +72,15 @@ def beside_target(name: str, shape, listed_time_s: float | None, correction_um,
     return [found]
 
 
+def queued_from(name: str) -> str:
+    """The candidate a queued target ``<candidate>.n`` (``.n2``, ...) was found beside ("" for
+    any other name). That candidate's row has ended on its own peak, which explains its listed
+    position: a queued focus is judged against that peak, not the listing (which a merged
+    candidate has between the two emitters)."""
+    head, dot, tail = name.rpartition(SUFFIX)
+    return head if dot and head and (tail == "" or tail.isdigit()) else ""
+
+
 def _free_name(name: str, listing: SurveyListing) -> str:
     """``<name>.n``, or ``<name>.n2``, ... when listed already."""
     for k in range(1, 100):

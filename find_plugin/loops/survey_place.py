@@ -108,7 +108,7 @@ class ListedPositions:
 
 def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
                 listed: ListedPositions | None, *, sigma_um, searched_radius: float | None,
-                searches: SearchLedger | None = None) -> Place:
+                searches: SearchLedger | None = None, explained: str = "") -> Place:
     """Judge where the focus of ``name`` ended.
 
     ``final_um``: the final position; ``start_um``: its corrected start; ``correction_um``: the
@@ -116,7 +116,8 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
     the start's expected error per axis; ``sigma_um``: the calibration's PSF sigmas;
     ``searched_radius``: the normalised radius of the lost-start search that ran (None: none);
     ``searches``: the survey's earlier searches (None: a hit within the radius is the own
-    emitter).
+    emitter); ``explained``: a listed name that is no rival (its row has ended on its own
+    peak, which the caller checks as an earlier row's; "" for none).
     """
     final = np.asarray(final_um, dtype=float)
     start = np.asarray(start_um, dtype=float)
@@ -128,7 +129,7 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
         reach = 2.0 * float(np.linalg.norm(final[:2] - start[:2])) + 3.0 * float(np.max(sd[:2]))
         best = None
         for other, q in listed.near(final - corr, reach):
-            if other == name:
+            if other in (name, explained):
                 continue
             d = float(np.sum(((final - q - corr) / sd) ** 2))
             if d < own + AMBIGUOUS_CHI2 and (best is None or d < best[1]):
