@@ -295,7 +295,7 @@ def test_an_emitter_beside_a_deeper_neighbour_is_located():
     depth: with the fitted depths bounded at 1 axial sigma the neighbour was held at the
     bound, its model wrong, and the counts' misfit (a "third emitter") refused the own emitter:
     12 of 20 located (8 blends). Bounded at 2 beyond 2 lateral sigmas from the focus
-    (``emitter_model.depth_bound``): >= 16 of 20 (measured 19; 55 of 60 over seeds 1200-1259,
+    (``emitter_model.depth_bound``): >= 16 of 20 (measured 19; 54 of 60 over seeds 1200-1259,
     41 at 1), no position recorded in no emitter's zone."""
     cases = [_deeper_neighbour_case(1200 + seed) for seed in range(20)]
     assert sum(_false_claims(v, emitters, focus) for v, emitters, focus in cases) == 0
