@@ -67,6 +67,13 @@ def main(psf: str, seed: int, out: Path, queue_beside: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) not in (4, 5) or sys.argv[4:] not in ([], ["--queue-beside"]):
-        sys.exit("usage: survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv [--queue-beside]")
-    print(main(sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), sys.argv[4:] != []))
+    if (len(sys.argv) not in (4, 5) or sys.argv[4:] not in ([], ["--queue-beside"])
+            or not sys.argv[2].isdigit()):
+        print("usage: survey_aberrated.py PSF_PRESET FIELD_SEED OUT.csv [--queue-beside] "
+              "(FIELD_SEED a whole number)", file=sys.stderr)
+        sys.exit(2)
+    try:
+        print(main(sys.argv[1], int(sys.argv[2]), Path(sys.argv[3]), sys.argv[4:] != []))
+    except ValueError as exc:  # an unknown PSF preset: one line, nothing written
+        print(f"survey_aberrated.py: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -92,7 +92,9 @@ def _verdict(members_um, amplitudes_cps, kind: str = "beside"):
 
 
 class _Travel:
-    travel_lower_um, travel_upper_um = np.zeros(3), np.full(3, 100.0)
+    @staticmethod
+    def limits_um():
+        return np.zeros(3), np.full(3, 100.0)
 
 
 def test_the_queued_target_is_listed_in_the_candidates_frame_and_only_when_nobodys():

@@ -47,7 +47,8 @@ def beside_target(name: str, shape, listed_time_s: float | None, correction_um,
     the emitters are now): the queued target is listed in the same frame, at the same time
     (its start, peaks and neighbours then compare with theirs);
     ``sigma_um``: the calibration's sigmas; ``stage``: a
-    :class:`~.safety.SafeStage` whose travel the target must lie in (None: no limits). A
+    :class:`~.safety.SafeStage` whose allowed region (:meth:`~.safety.SafeStage.limits_um`)
+    the target must lie in (None: no limits). A
     queued target's own neighbours are not queued (one generation)."""
     if shape is None or shape.kind != "beside" or shape.members_um is None or SUFFIX in name:
         return []
@@ -56,8 +57,8 @@ def beside_target(name: str, shape, listed_time_s: float | None, correction_um,
     if not amplitudes[other] >= MIN_SHARE * amplitudes[shape.near_member]:
         return []
     at = np.asarray(shape.members_um[other], dtype=float)
-    if not np.all(np.isfinite(at)) or (stage is not None and not (
-            np.all(at >= stage.travel_lower_um) and np.all(at <= stage.travel_upper_um))):
+    lower, upper = stage.limits_um() if stage is not None else (-np.inf, np.inf)
+    if not (np.all(np.isfinite(at)) and np.all(at >= lower) and np.all(at <= upper)):
         return []
     as_listed = at - np.asarray(correction_um, dtype=float)
     reach = LISTED_REACH * float(np.max(np.asarray(sigma_um, dtype=float)[:2]))
@@ -83,8 +84,7 @@ def queued_from(name: str) -> str:
 
 def _free_name(name: str, listing: SurveyListing) -> str:
     """``<name>.n``, or ``<name>.n2``, ... when listed already."""
-    for k in range(1, 100):
-        candidate = f"{name}{SUFFIX}{k if k > 1 else ''}"
-        if not listing.has_name(candidate):
-            return candidate
-    return f"{name}{SUFFIX}{id(listing)}"
+    k = 1
+    while f"{name}{SUFFIX}{k if k > 1 else ''}" in listing:
+        k += 1
+    return f"{name}{SUFFIX}{k if k > 1 else ''}"
