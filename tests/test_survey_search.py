@@ -53,6 +53,14 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     """A centre-measuring method ends at the mean of its last centre positions with the
     paper's retrospective t_focus; a model-based one at its estimate with its own t_focus."""
     seen = spy_focus(monkeypatch)
+    axial = []
+    real_axial = survey_emitter.measure_axial
+
+    def spy_axial(*args, **kwargs):
+        axial.append(real_axial(*args, **kwargs))
+        return axial[-1]
+
+    monkeypatch.setattr(survey_emitter, "measure_axial", spy_axial)
     hw = open_hardware(scenario="default", seed=2)
     try:
         start = EMITTER + SIGMA * np.array([0.6, -0.6, 0.5])
@@ -63,8 +71,11 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     (row,), (outcome,) = out.rows, seen
     assert row[C.OUTCOME] == "focused" and in_zone(row) and row[C.METHOD] == method
     assert row[C.SEARCH_MEASUREMENTS] == 0 and row[C.SEARCH] == "-"
-    # the focus, the start probe and the shape test's rounds of the ring (centre + 8)
-    ring = row[C.MEASUREMENTS] - outcome.measurements - 1
+    # the focus, the start probe, the shape test's rounds of the ring (centre + 8) and the
+    # axial test's rounds of two probes (one emitter: at least two rounds)
+    ((profile, spent),) = axial
+    assert spent == 2 * profile.measured >= 4 and profile.single and not profile.blend
+    ring = row[C.MEASUREMENTS] - outcome.measurements - 1 - spent
     assert ring % 9 == 0 and 2 <= ring // 9 <= 14 and math.isfinite(row[C.PAIR_EVIDENCE])
     if method == "paper":
         assert np.allclose(final(row), outcome.trajectory_um[-10:].mean(axis=0), atol=1e-9)

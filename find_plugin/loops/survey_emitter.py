@@ -34,6 +34,7 @@ import numpy as np
 
 from ..core import Calibration
 from ..core.parameters import RunParameters
+from ..core.survey.axial_profile import AxialProfile
 from ..core.survey.widths import WidthPopulation
 from . import columns as C
 from .focus import focus
@@ -48,6 +49,7 @@ from .safety import (
     ServoOff,
     travel_quietly,
 )
+from .survey_axial import measure_axial
 from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth_tracing
 from .survey_naming import own_member
 from .survey_pair import ShapeVerdict, measure_shape
@@ -127,6 +129,8 @@ class EmitterResult:
     #: ``own_member`` (0 or 1) of ``shape.members_um``
     shape: ShapeVerdict | None = None
     own_member: int = 0
+    #: the axial test's profile of a peak the shape test found one emitter's (None: not tested)
+    axial: AxialProfile | None = None
 
     @property
     def focused(self) -> bool:
@@ -297,7 +301,24 @@ class _Emitter:
             self._go(visit.shape.members_um[visit.own_member])
         elif visit.shape is not None and visit.shape.kind == "beside":  # the neighbour's tail
             self._go(visit.shape.members_um[visit.shape.near_member])  # fitted: its position
-        return self._trace(outcome)
+        trace = self._trace(outcome)
+        if visit.shape is not None and visit.shape.kind in ("single", "beside"):
+            visit.axial = self._axial(trace)
+        return trace
+
+    def _axial(self, trace: np.ndarray) -> AxialProfile | None:
+        """Test the one emitter's peak along z where the trace was recorded (None: a probe
+        outside the box); stopped raises."""
+        measured = measure_axial(self.transit, self.counter, self.cal, self.transit.target_um(),
+                                 trace if self.s.trace_periods > 0 else np.zeros(0),
+                                 self.s.trace_dwell_s, inside=self._in_box,
+                                 settle_timeout_s=self.s.settle_timeout_s,
+                                 should_stop=self.should_stop)
+        if measured is None:
+            raise _Stopped
+        profile, spent = measured
+        self.measurements += spent
+        return profile
 
     def _go(self, goal_um) -> None:
         """Travel to ``goal_um`` (µm); a stop raises."""
@@ -335,7 +356,8 @@ class _Emitter:
         here = self.transit.target_um()
         stats = trace_stats(trace, self.cal.background_cps)
         verdict = judge(outcome, stats, self._judging(), self.run_measurements,
-                        unconfirmed=unconfirmed, shape=visit.shape, own_member=visit.own_member)
+                        unconfirmed=unconfirmed, shape=visit.shape, own_member=visit.own_member,
+                        axial=visit.axial)
         cost = verdict.cost.fields() if verdict.cost is not None else {}
         return self._result(
             verdict.status, here, verdict.reason, i_max=verdict.i_max_cps, snr=stats.snr,
@@ -378,10 +400,11 @@ class _Visit:
 
     shape: ShapeVerdict | None = None
     own_member: int = 0  # of a resolved pair's ``shape.members_um``
+    axial: AxialProfile | None = None
 
     def fields(self) -> dict:
         """Return the visit as an emitter result's shape fields."""
-        return {"shape": self.shape, "own_member": self.own_member}
+        return {"shape": self.shape, "own_member": self.own_member, "axial": self.axial}
 
 
 class _Clock:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core import Calibration
+from ..core.survey.axial_profile import AxialProfile
 from .focus import retrospective_t_focus
 from .outcome import Ending, FocusOutcome, Status
 from .survey_pair import ShapeVerdict
@@ -135,11 +136,13 @@ def never_in_zone_reason(outcome: FocusOutcome, wants_centre: bool) -> str:
 
 def judge(outcome: FocusOutcome, stats: TraceStats, judging: Judging,
           run_measurements: Mapping[int, int], *, unconfirmed: bool,
-          shape: ShapeVerdict | None, own_member: int) -> Judgement:
+          shape: ShapeVerdict | None, own_member: int,
+          axial: AxialProfile | None = None) -> Judgement:
     """Return the row's judgement of a traced focus run.
 
     In order: no signal in the trace -> bleached or not found; an unconfirmed focus, or one
-    never in the zone -> not focused; a blend -> pair (unresolved); else focused, with the own
+    never in the zone -> not focused; a blend (in the ring, or along z: ``axial``) -> pair
+    (unresolved); else focused, with the own
     member's fitted amplitude as I_max for a resolved pair (and the shape test's words as the
     reason for an emitter located beside a neighbour). All but the last two may be cured
     by a search around the start.
@@ -158,6 +161,8 @@ def judge(outcome: FocusOutcome, stats: TraceStats, judging: Judging,
                          i_max, True)
     if shape is not None and shape.kind == "blend":
         return Judgement(Status.PAIR_UNRESOLVED, shape.describe(), i_max)
+    if axial is not None and axial.blend:
+        return Judgement(Status.PAIR_UNRESOLVED, axial.describe(), i_max)
     if shape is not None and shape.kind == "pair":
         i_max = float(shape.amplitudes_cps[own_member])
     if shape is not None and shape.kind == "beside":

@@ -1,0 +1,70 @@
+"""A survey emitter's axial test on the stage: is the focused peak one emitter along z, or two
+emitters at different depths that the lateral ring took for one
+(:mod:`find_plugin.core.survey.axial_profile`)?
+
+After the shape test has found one emitter (or one beside a neighbour) and the trace has been
+recorded at the focus, :func:`measure_axial` measures rounds of two probes, one calibrated
+axial sigma above and below the focus, until the axial height says "one emitter" or "blend" or
+the rounds are spent, and returns the stage to the focus. The trace gives the centre's rate and
+the emitter's flicker; without one, :data:`CENTRE_DWELLS` dwells at the focus do.
+
+Positions in µm, rates in counts/s, times in s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..core import Calibration
+from ..core.survey.axial_profile import (
+    PROBE_Z,
+    AxialProfile,
+    axial_profile,
+    centre_from_trace,
+)
+from .safety import SafeCounter, SafeStage
+
+#: Dwells at the focus that stand for the trace when none was recorded.
+CENTRE_DWELLS = 20
+
+
+def measure_axial(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
+                  focus_um, trace_cps: np.ndarray, trace_dwell_s: float, *,
+                  inside: Callable[[np.ndarray], bool], settle_timeout_s: float,
+                  should_stop: Callable[[], bool]) -> tuple[AxialProfile | None, int] | None:
+    """Measure the axial test around ``focus_um`` (µm); return (the profile, dwells spent),
+    the profile None when a probe lies outside the emitter's box (``inside``), or None when
+    stopped. ``trace_cps``: the trace recorded at the focus (counts/s per period of
+    ``trace_dwell_s``); the stage ends back at ``focus_um``."""
+    focus = np.asarray(focus_um, dtype=float)
+    dz = np.array([0.0, 0.0, PROBE_Z * float(calibration.sigma_um[2])])
+    points = (focus + dz, focus - dz)
+    if not all(inside(p) for p in points):
+        return None, 0
+    dwell = calibration.dwell_s
+    background = calibration.background_cps * dwell
+    spent = 0
+    trace = np.asarray(trace_cps, dtype=float)
+    if trace.size < CENTRE_DWELLS:
+        trace = np.array([counter.rate_cps(dwell) for _ in range(CENTRE_DWELLS)])
+        trace_dwell_s, spent = dwell, CENTRE_DWELLS
+    centre = centre_from_trace(trace * trace_dwell_s, dwell / trace_dwell_s, background)
+    rounds: list[list[float]] = []
+    while True:
+        row = []
+        for goal in points:
+            if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
+                return None
+            n = counter.counts(dwell)
+            achieved = counter.achieved_dwell_s(dwell)
+            spent += 1
+            row.append(float(n) * dwell / achieved if achieved > 0 else np.nan)
+        rounds.append(row)
+        profile = axial_profile(np.array(rounds), centre, background)
+        if profile.decided or should_stop():
+            break
+    if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+        return None
+    return profile, spent

@@ -1,0 +1,162 @@
+"""The axial test of a focused peak (core.survey.axial_profile; loops.survey_axial through the
+real drivers and emulators): one emitter along z, or two at different depths."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from find_plugin.core import PAPER_SIGMA_UM, Calibration, TargetZone
+from find_plugin.core.survey.axial_profile import (
+    HEIGHT_FLOOR,
+    MAX_ROUNDS,
+    MIN_ROUNDS,
+    Centre,
+    axial_profile,
+    centre_from_trace,
+)
+from find_plugin.core.survey.drift import DriftTracker
+from find_plugin.hardware import open_hardware
+from find_plugin.loops import columns as C
+from find_plugin.loops.emitters import EmitterTarget
+from find_plugin.loops.options import SurveyOptions
+from find_plugin.loops.survey import survey
+from find_plugin.sim.sample import Detector, Emitter, Sample
+from find_plugin.sim.scenarios import Scenario
+
+BACKGROUND = 11.0  # counts per 10 ms dwell
+SIGMA = np.array(PAPER_SIGMA_UM)
+
+
+def _judged(rng, peak_counts: float, probe_level: float, flicker: float):
+    """One emitter's test as the survey runs it: a 100-dwell trace at the centre, then rounds
+    of the two probes (each at ``probe_level`` of the centre) until decided."""
+    def counts(level, size):
+        bright = np.clip(1.0 + flicker * rng.standard_normal(size), 0.0, None)
+        return rng.poisson(peak_counts * level * bright + BACKGROUND)
+
+    centre = centre_from_trace(counts(1.0, 100), 1.0, BACKGROUND)
+    rounds = []
+    while True:
+        rounds.append(counts(probe_level, 2))
+        profile = axial_profile(np.array(rounds), centre, BACKGROUND)
+        if profile.decided:
+            return profile
+
+
+def test_a_single_emitter_is_not_taken_for_a_blend_at_any_brightness_flicker_or_calibration():
+    """600 single emitters, 25-250 kcps, flicker 0-20 % per dwell (the survey fields' SNR 5-50),
+    the axial sigma calibrated 10 % too small to 10 % too large: the probes measure
+    exp(-1 / (2 g^2)) of the centre, g the true sigma over the calibrated. None flagged in
+    18000 such draws while the test was built; 3 in 600 would be a false-flag rate of 0.5 %
+    (the survey's 99 % goal has no room for it)."""
+    rng = np.random.default_rng(20261221)
+    flags = rounds = 0
+    for _ in range(600):
+        g = rng.uniform(0.9, 1.1)
+        profile = _judged(rng, float(np.exp(rng.uniform(np.log(250), np.log(2500)))),
+                          math.exp(-0.5 / g**2), rng.uniform(0.0, 0.2))
+        flags += profile.blend
+        rounds += profile.measured
+        assert MIN_ROUNDS <= profile.measured <= MAX_ROUNDS
+    assert flags <= 2
+    assert rounds / 600 < 4.0  # most are decided in the first rounds
+
+
+@pytest.mark.parametrize("height", [0.13, 0.21])
+def test_a_blend_flatter_along_z_is_flagged(height):
+    """Two emitters at different depths whose maximum lies outside the brighter one's zone have
+    an axial height of 0.03-0.24 (C212 of bench survey's pairs seed 2026: 0.13; C018 of seed
+    9001: 0.21). Flicker <= 10 % per dwell, 60-160 kcps: flagged in >= 85 % of 200 (measured
+    while building: 100 % at 0.13, 86-100 % at 0.21)."""
+    rng = np.random.default_rng(7)
+    flagged = sum(_judged(rng, float(rng.uniform(600, 1600)), 1.0 - height,
+                          rng.uniform(0.0, 0.1)).blend for _ in range(200))
+    assert flagged >= (0.95 if height < 0.2 else 0.85) * 200
+
+
+def test_the_noiseless_height_of_a_gaussian_and_of_no_signal():
+    """A Gaussian at its calibrated sigma: 1 - exp(-1/2); no signal at the centre: no height,
+    decided at once (nothing to judge), never a blend."""
+    centre = Centre(1000.0 + BACKGROUND, 0.0, 0.0)
+    level = 1000.0 * math.exp(-0.5) + BACKGROUND
+    profile = axial_profile([[level, level]] * 2, centre, BACKGROUND)
+    assert profile.height == pytest.approx(1.0 - math.exp(-0.5), abs=1e-12)
+    assert profile.single and not profile.blend and profile.decided
+    dark = axial_profile([[BACKGROUND, BACKGROUND]], Centre(BACKGROUND, 1.0, 0.0), BACKGROUND)
+    assert math.isnan(dark.height) and dark.decided and not dark.blend
+    assert HEIGHT_FLOOR < 0.34  # below a single emitter's height at a calibration 10 % off
+
+
+def test_the_trace_tells_the_flicker_at_its_upper_bound():
+    """A 100-dwell trace of a 15 % flicker: the centre's counts, the variance of their mean and
+    the flicker (its one-sigma upper bound: above the truth in most draws, within 40 %)."""
+    rng = np.random.default_rng(3)
+    above = 0
+    for _ in range(200):
+        n = rng.poisson(1000.0 * np.clip(1 + 0.15 * rng.standard_normal(100), 0, None)
+                        + BACKGROUND)
+        c = centre_from_trace(n, 1.0, BACKGROUND)
+        assert c.counts == pytest.approx(n.mean())
+        assert c.counts_var == pytest.approx(n.var(ddof=1) / 100)
+        assert 0.5 * 0.15**2 < c.flicker_sq < 1.4**2 * 0.15**2
+        above += c.flicker_sq > 0.15**2
+    assert above >= 0.7 * 200
+    # a trace at half the probe dwell: counts per probe dwell
+    half = centre_from_trace(np.full(100, 500.0), 2.0, BACKGROUND)
+    assert half.counts == pytest.approx(1000.0) and half.flicker_sq == 0.0
+
+
+CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
+ZONE = TargetZone(0.1)
+
+
+def _scene(seed: int, depth: float) -> Scenario:
+    """One emitter at (50, 50, 50) µm, 120-220 kcps, and with ``depth`` > 0 a second one 0.8
+    times as bright up to 0.8 lateral sigmas off and ``depth`` axial sigmas above or below."""
+    rng = np.random.default_rng(seed)
+    own = np.array([50.0, 50.0, 50.0])
+    a = rng.uniform(120e3, 220e3)
+    phi, lateral = rng.uniform(0, 2 * np.pi), rng.uniform(0.0, 0.8)
+    emitters = [Emitter(own, a, PAPER_SIGMA_UM, name="E0")]
+    if depth > 0:
+        off = [lateral * np.cos(phi), lateral * np.sin(phi), depth * rng.choice([-1, 1])]
+        emitters.append(Emitter(own + SIGMA * off, 0.8 * a, PAPER_SIGMA_UM, name="E1"))
+    sample = Sample(emitters, 1000.0, Detector(dark_cps=100.0), None, seed=seed)
+    return Scenario(name="axial", seed=seed, sample=sample, emitters=emitters,
+                    start_um=own.copy(), dwell_s=10e-3, description="")
+
+
+def _surveyed(seed: int, depth: float) -> tuple[dict, list[int]]:
+    """Survey the scene's listed emitter; return its row and the emitters in whose zone the
+    row ended."""
+    scene = _scene(seed, depth)
+    pos = np.array([e.position_um for e in scene.emitters])
+    hw = open_hardware(scenario=scene, seed=seed)
+    try:
+        listed = tuple(pos[0] + SIGMA * [0.3, -0.2, 0.3])
+        out = survey(hw.stage, hw.counter, CAL, [EmitterTarget("C0", listed)],
+                     options=SurveyOptions(trace_periods=100, clock=hw.clock, follow_drift=False,
+                                           drift_tracker=DriftTracker(
+                                               measurement_sigma_um=0.3 * SIGMA)))
+    finally:
+        hw.close()
+    row = out.rows[0]
+    at = np.array([row[C.FINAL_X], row[C.FINAL_Y], row[C.FINAL_Z]])
+    return row, [k for k in range(len(pos)) if ZONE.contains((at - pos[k]) / SIGMA)]
+
+
+def test_an_axial_blend_is_recorded_as_an_unresolved_pair_and_a_single_as_focused():
+    """Through survey() on the emulators: two emitters 1.9 axial sigmas apart (0.8 : 1) make a
+    peak the ring takes for one emitter; 3 such scenes are each recorded "pair (unresolved)"
+    with the axial test's reason (12 of 12 while building, seeds 100-111, none "focused"
+    outside a zone) and 3 single emitters "focused" in their zone (12 of 12)."""
+    for seed in (100, 103, 105):
+        row, zones = _surveyed(seed, 1.9)
+        assert row[C.OUTCOME] == "pair (unresolved)", (seed, row[C.REASON])
+        assert "flatter along z" in row[C.REASON]
+    for seed in (100, 101, 102):
+        row, zones = _surveyed(seed, 0.0)
+        assert row[C.OUTCOME] == "focused" and zones == [0], (seed, row[C.REASON])
