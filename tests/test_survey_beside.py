@@ -85,7 +85,7 @@ def test_a_users_list_gets_no_rows_it_did_not_list():
 
 
 def _verdict(members_um, amplitudes_cps, kind: str = "beside"):
-    from find_plugin.loops.survey_pair import ShapeVerdict
+    from find_plugin.loops.shape_verdict import ShapeVerdict
 
     return ShapeVerdict(kind, None, 0, 0, members_um=np.asarray(members_um, dtype=float),
                         amplitudes_cps=np.asarray(amplitudes_cps, dtype=float), near_member=0)

@@ -15,8 +15,8 @@ from find_plugin.loops import columns as C
 from find_plugin.loops.emitters import EmitterTarget
 from find_plugin.loops.lost_start import SearchResult
 from find_plugin.loops.options import SurveyOptions
+from find_plugin.loops.shape_verdict import ShapeVerdict
 from find_plugin.loops.survey import survey
-from find_plugin.loops.survey_pair import ShapeVerdict
 from find_plugin.loops.survey_place import (
     ListedPositions,
     PeakRegistry,

@@ -7,6 +7,7 @@ import pytest
 
 from find_plugin.core import Calibration
 from find_plugin.loops.outcome import Ending, FocusOutcome, Status
+from find_plugin.loops.shape_verdict import ShapeVerdict
 from find_plugin.loops.survey_judge import (
     FocusCost,
     Judging,
@@ -18,7 +19,6 @@ from find_plugin.loops.survey_judge import (
     unconfirmed_in_box,
     worth_tracing,
 )
-from find_plugin.loops.survey_pair import ShapeVerdict
 from find_plugin.loops.survey_trace import trace_stats
 
 CAL = Calibration(sigma_um=(0.1, 0.1, 0.3), peak_rate_cps=1e5, background_cps=1e3,

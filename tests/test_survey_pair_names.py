@@ -237,6 +237,42 @@ def test_a_pair_beside_a_close_third_emitter_is_not_claimed_at_its_blend(monkeyp
     assert sum(_false_claims(*case) for case in cases) <= 1, [v.describe() for v, _, _ in cases]
 
 
+def _crowd_case(seed: int):
+    """The shape test on a crowd: a pair 0.8-1 sigma apart (90-120 and 60-90 kcps, 0.4 axial
+    sigma apart in depth) with a third emitter (100-140 kcps) 2.6-3.2 sigma from the pair's
+    middle and 1.5-2 axial sigmas deeper or shallower, unlisted (a region survey's merged
+    candidate), 5 % flicker, focused at the blend's peak: (the verdict, the three emitters, the
+    focus)."""
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.array([np.cos(angle), np.sin(angle), 0.0])
+    across = np.array([-axis[1], axis[0], 0.0])
+    middle, half = np.array([50.0, 50.0, 50.0]), rng.uniform(0.8, 1.0) / 2
+    a = middle + SIGMA * (-half * axis + [0.0, 0.0, 0.2])
+    b = middle + SIGMA * (half * axis - [0.0, 0.0, 0.2])
+    phi, d = np.deg2rad(rng.uniform(0.0, 360.0)), rng.uniform(2.6, 3.2)
+    depth = rng.choice([-1.0, 1.0]) * rng.uniform(1.5, 2.0)
+    third = middle + SIGMA * (d * (np.cos(phi) * axis + np.sin(phi) * across) + [0, 0, depth])
+    amplitudes = rng.uniform(90e3, 120e3), rng.uniform(60e3, 90e3), rng.uniform(100e3, 140e3)
+    scene = _Pair(rng, list(zip((a, b, third), amplitudes, strict=True)), 0.05)
+    focus = _peak(scene, middle) + rng.normal(0.0, 0.05, 3) * SIGMA
+    return _judged(scene, focus), (a, b, third), focus
+
+
+def test_a_crowd_hinted_at_is_measured_on_before_its_blend_is_claimed(monkeypatch):
+    """A close pair beside a third emitter fits as one emitter (at the pair's blend, in neither
+    member's zone) beside a neighbour, with a third emitter's evidence below the refusal's: 4
+    of 60 such crowds (seeds 0-59) made a false claim, 6.9-13.5, 3 of them among the seeds
+    here (asserted: at least 2). Measured on while the evidence hints at a crowd (above 5,
+    the neighbour clear of the fit's bounds), 1 of 60 (the neighbour held at a bound); none
+    here. A single emitter beside a deeper neighbour: 49 of 60 located either way."""
+    seeds = (5, 20, 29)
+    monkeypatch.setattr(survey_pair, "CROWD_HINT", np.inf)
+    assert sum(_false_claims(*_crowd_case(seed)) for seed in seeds) >= 2
+    monkeypatch.undo()
+    assert sum(_false_claims(*_crowd_case(seed)) for seed in seeds) == 0
+
+
 def _dim_member_case(seed: int):
     """The shape test on a dim member (25-50 kcps) 1-1.6 sigma beside a bright one (80-240
     kcps), 5 % flicker, focused at the peak: (the verdict, the members' true positions µm)."""

@@ -49,10 +49,11 @@ from .safety import (
     ServoOff,
     travel_quietly,
 )
+from .shape_verdict import ShapeVerdict
 from .survey_axial import measure_axial
 from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth_tracing
 from .survey_naming import own_member
-from .survey_pair import ShapeVerdict, measure_shape
+from .survey_pair import measure_shape
 from .survey_trace import MIN_TRACE_SIGNIFICANCE, own_intensity, trace_stats
 
 __all__ = ["MIN_TRACE_SIGNIFICANCE", "EmitterResult", "EmitterSettings", "emitter_settings",

@@ -22,7 +22,7 @@ from ..core import Calibration
 from ..core.survey.axial_profile import AxialProfile
 from .focus import retrospective_t_focus
 from .outcome import Ending, FocusOutcome, Status
-from .survey_pair import ShapeVerdict
+from .shape_verdict import ShapeVerdict
 from .survey_trace import TraceStats, no_signal_reason, no_signal_status
 
 

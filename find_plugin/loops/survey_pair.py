@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from ..core.survey.pair_probes import (
 from ..core.survey.triple_fit import third_emitter_evidence, third_emitter_tested
 from ..core.survey.widths import WidthPopulation
 from .safety import SafeCounter, SafeStage
+from .shape_verdict import ShapeVerdict
 
 #: Both members of a pair are recorded as focused only when each lies in the target zone of
 #: its recorded position with at least this probability (as the final check's 0.98).
@@ -70,6 +71,13 @@ PROFILE_CHI2 = 5.4
 #: :data:`~find_plugin.core.survey.pair_fit.PAIR_THRESHOLD`): a close pair beside a third
 #: emitter fits as two emitters with one member at the pair's blend, in neither member's zone.
 TRIPLE_EVIDENCE = 15.0
+#: An emitter located beside a neighbour whose counts hint at a third emitter (evidence above
+#: this, but not yet :data:`TRIPLE_EVIDENCE`) is measured ``CROWD_ROUNDS`` designed rounds more
+#: and judged again: a crowd's evidence grows with the counts, chance's does not. (Beside a
+#: pair 0.8-1 sigma apart with a third emitter 2.6-3.2 sigma off, 4 of 60 simulated crowds
+#: claimed the pair's blend with evidence 6.9-13.5.) Not for a neighbour held at the fit's
+#: bounds, whose misfit grows with the counts too.
+CROWD_HINT, CROWD_ROUNDS = 5.0, 6
 #: Two emitters at least this far apart (lateral, fitted widths) make two peaks (the sum of
 #: two equal Gaussians has two maxima beyond 2 sigma; the margin is for the fit's error): the
 #: fit's far member is then a neighbour of the focused emitter, not half of a blend
@@ -98,65 +106,6 @@ MEMBER_Z_SD = 0.3
 #: offsets on a grid of this step within this radius of the focus, in the focal plane and one
 #: axial sigma above and below it (each inside the emitter's box).
 DESIGN_STEP, DESIGN_RADIUS, DESIGN_DEPTHS = 0.25, 2.25, (-1.0, 0.0, 1.0)
-
-
-@dataclass(frozen=True)
-class ShapeVerdict:
-    """What the shape test found.
-
-    ``kind``: "single", "pair" (resolved: ``members_um`` (2, 3) µm, the brighter first, their
-    ``amplitudes_cps`` (2,) and ``p_in_zone`` (2,)), "beside" (one emitter located, member
-    ``near_member``, and a neighbour far enough off to be a peak of its own, whose tail the fit
-    took into account) or "blend" (two emitters that cannot be located apart); ``fit``: the
-    last fit; ``measurements``: dwells spent.
-    """
-
-    kind: str
-    fit: ShapeFit | None
-    measurements: int
-    rounds: int
-    members_um: np.ndarray | None = None
-    amplitudes_cps: np.ndarray | None = None
-    p_in_zone: np.ndarray | None = None
-    #: the members' check that refused a located pair: (chi-square, its limit), (inf, 0) when
-    #: too few check points could be measured; None if none
-    check_failed: tuple[float, float] | None = None
-    #: "beside": which of ``members_um`` is the focused emitter (the other is a neighbour)
-    near_member: int = 0
-    #: where the shape was measured (µm): the confirmed focus the ring was centred on
-    focus_um: np.ndarray | None = None
-    #: "blend": the evidence for a third emitter that refused members located otherwise
-    #: (NaN: refused for something else)
-    third_evidence: float = math.nan
-
-    def describe(self) -> str:
-        """Return the verdict for people (one line, no commas)."""
-        if self.fit is None:
-            return "shape not tested"
-        f = self.fit
-        head = (f"two emitters {f.separation:.2g} sigma apart (likelihood ratio "
-                f"{f.ratio:.3g} in {self.rounds} ring rounds)")
-        if self.kind == "pair":
-            return head + "; both located"
-        if self.kind == "beside":
-            return (f"one emitter located and light {f.separation:.2g} sigma beside it fitted as "
-                    f"a second emitter (a neighbour or the PSF's own tail; likelihood ratio "
-                    f"{f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted position "
-                    "is recorded")
-        if self.kind == "blend" and math.isfinite(self.third_evidence):
-            return head + (f"; the counts show a third emitter under the two (evidence "
-                           f"{self.third_evidence:.3g}): the peak is recorded")
-        if self.kind == "blend" and self.check_failed is not None and not self.check_failed[1]:
-            return head + ("; too few of its members' check points lie inside the box and clear "
-                           "of listed neighbours' light to check the pair's model: the peak is "
-                           "recorded")
-        if self.kind == "blend" and self.check_failed is not None:
-            chi2, limit = self.check_failed
-            return head + (f"; the pair's model missed the counts at its members (chi-square "
-                           f"{chi2:.3g} over {limit:.3g}): the peak is recorded")
-        if self.kind == "blend":
-            return head + "; not separable: the blend's peak is recorded"
-        return f"one emitter (likelihood ratio {f.ratio:.2g} in {self.rounds} ring rounds)"
 
 
 def _members_p_in_zone(fit: ShapeFit, eps: float) -> np.ndarray:
@@ -275,6 +224,15 @@ class _PairJudging:
             return None
         fit, p, members = self.refit()
         near = _beside(fit, p, members, ring.inside, self.eps)
+        if (near is not None and fit.member_clear_of_bounds(1 - near)
+                and third_emitter_evidence(fit) > CROWD_HINT):
+            for _ in range(CROWD_ROUNDS):  # a hint of a third emitter: a crowd, or chance?
+                if not ring._round(ring._designed(fit)) or ring.should_stop():
+                    return None
+            if not ring.back():
+                return None
+            fit, p, members = self.refit()
+            near = _beside(fit, p, members, ring.inside, self.eps)
         if near is not None:  # and the model predicts the counts at both members' check points
             checked = _check_members(ring, fit, ring.inside)
             if checked is None or not ring.back():

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from ..core import Calibration
-from .survey_pair import ShapeVerdict
+from .shape_verdict import ShapeVerdict
 from .survey_place import SAME_PEAK, Place
 
 #: The retry starts from the own start moved this many lateral sigmas away from the peak the

@@ -46,6 +46,7 @@ from .emitter_model import (
     DEPTH_BOUND,
     MIN_LOG_AMPLITUDE,
     Priors,
+    depth_bound,
     expected_counts,
     minimise,
 )
@@ -167,6 +168,15 @@ class ShapeFit:
         lateral = np.abs(self.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN
         depth = abs(float(self.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN
         return bool(np.all(lateral) and depth)
+
+    def member_clear_of_bounds(self, k: int) -> bool:
+        """Return whether member ``k`` lies clear of the fit's lateral and depth bounds, at any
+        depth the bounds let it (its position an estimate, not a bound holding the tail of
+        something farther; :meth:`member_within_reach` asks a close pair's depth besides)."""
+        centre = self.pair_centres[k]
+        bound = depth_bound(float(np.hypot(*centre))) - BOUND_MARGIN
+        return bool(np.all(np.abs(centre) < CENTRE_BOUND - BOUND_MARGIN)
+                    and abs(float(self.pair_depths[k])) < bound)
 
     @property
     def members_within_reach(self) -> bool:
