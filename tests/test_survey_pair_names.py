@@ -264,8 +264,9 @@ def test_a_crowd_hinted_at_is_measured_on_before_its_blend_is_claimed(monkeypatc
     member's zone) beside a neighbour, with a third emitter's evidence below the refusal's: 4
     of 60 such crowds (seeds 0-59) made a false claim, 6.9-13.5, 3 of them among the seeds
     here (asserted: at least 2). Measured on while the evidence hints at a crowd (above 5,
-    the neighbour clear of the fit's bounds), 1 of 60 (the neighbour held at a bound); none
-    here. A single emitter beside a deeper neighbour: 49 of 60 located either way."""
+    the neighbour within the fit's lateral reach), 1 of 60 (the neighbour held at the lateral
+    bound); none here. The cost: a single emitter beside a deeper neighbour (seeds 1200-1259)
+    is located in 46 of 60 against 49."""
     seeds = (5, 20, 29)
     monkeypatch.setattr(survey_pair, "CROWD_HINT", np.inf)
     assert sum(_false_claims(*_crowd_case(seed)) for seed in seeds) >= 2

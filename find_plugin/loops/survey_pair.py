@@ -75,8 +75,9 @@ TRIPLE_EVIDENCE = 15.0
 #: this, but not yet :data:`TRIPLE_EVIDENCE`) is measured ``CROWD_ROUNDS`` designed rounds more
 #: and judged again: a crowd's evidence grows with the counts, chance's does not. (Beside a
 #: pair 0.8-1 sigma apart with a third emitter 2.6-3.2 sigma off, 4 of 60 simulated crowds
-#: claimed the pair's blend with evidence 6.9-13.5.) Not for a neighbour held at the fit's
-#: bounds, whose misfit grows with the counts too.
+#: claimed the pair's blend with evidence 6.9-13.5, 1 with the rounds; 46 of 60 emitters
+#: beside a deeper neighbour were located against 49.) Not for a neighbour held at the fit's
+#: lateral bound (the tail of something farther), whose misfit grows with the counts too.
 CROWD_HINT, CROWD_ROUNDS = 5.0, 6
 #: Two emitters at least this far apart (lateral, fitted widths) make two peaks (the sum of
 #: two equal Gaussians has two maxima beyond 2 sigma; the margin is for the fit's error): the
@@ -224,7 +225,7 @@ class _PairJudging:
             return None
         fit, p, members = self.refit()
         near = _beside(fit, p, members, ring.inside, self.eps)
-        if (near is not None and fit.member_clear_of_bounds(1 - near)
+        if (near is not None and fit.member_within_lateral_reach(1 - near)
                 and third_emitter_evidence(fit) > CROWD_HINT):
             for _ in range(CROWD_ROUNDS):  # a hint of a third emitter: a crowd, or chance?
                 if not ring._round(ring._designed(fit)) or ring.should_stop():

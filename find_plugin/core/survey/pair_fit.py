@@ -46,7 +46,6 @@ from .emitter_model import (
     DEPTH_BOUND,
     MIN_LOG_AMPLITUDE,
     Priors,
-    depth_bound,
     expected_counts,
     minimise,
 )
@@ -169,14 +168,11 @@ class ShapeFit:
         depth = abs(float(self.pair_depths[k])) < DEPTH_BOUND - BOUND_MARGIN
         return bool(np.all(lateral) and depth)
 
-    def member_clear_of_bounds(self, k: int) -> bool:
-        """Return whether member ``k`` lies clear of the fit's lateral and depth bounds, at any
-        depth the bounds let it (its position an estimate, not a bound holding the tail of
-        something farther; :meth:`member_within_reach` asks a close pair's depth besides)."""
-        centre = self.pair_centres[k]
-        bound = depth_bound(float(np.hypot(*centre))) - BOUND_MARGIN
-        return bool(np.all(np.abs(centre) < CENTRE_BOUND - BOUND_MARGIN)
-                    and abs(float(self.pair_depths[k])) < bound)
+    def member_within_lateral_reach(self, k: int) -> bool:
+        """Return whether member ``k`` lies clear of the fit's lateral bound
+        (:data:`~.emitter_model.CENTRE_BOUND`), at whatever depth: not the tail of something
+        farther off held at the bound, whose misfit grows with the counts."""
+        return bool(np.all(np.abs(self.pair_centres[k]) < CENTRE_BOUND - BOUND_MARGIN))
 
     @property
     def members_within_reach(self) -> bool:
