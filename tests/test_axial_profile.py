@@ -160,3 +160,67 @@ def test_an_axial_blend_is_recorded_as_an_unresolved_pair_and_a_single_as_focuse
     for seed in (100, 101, 102):
         row, zones = _surveyed(seed, 0.0)
         assert row[C.OUTCOME] == "focused" and zones == [0], (seed, row[C.REASON])
+
+
+class _Stage:
+    """A stage that records where it was sent (µm); ``stop_after`` travels, then it stops."""
+
+    def __init__(self, stop_after: int = 10**9) -> None:
+        self.visits: list[np.ndarray] = []
+        self.stop_after = stop_after
+
+    def travel_to_um(self, goal, should_stop, settle_timeout_s) -> bool:
+        if len(self.visits) >= self.stop_after:
+            return False
+        self.visits.append(np.asarray(goal, dtype=float).copy())
+        return True
+
+
+class _Counter:
+    """Counts of one Gaussian emitter at the focus (1000 counts per dwell over the background)
+    wherever ``stage`` was last sent."""
+
+    def __init__(self, stage: _Stage, focus: np.ndarray) -> None:
+        self.stage, self.focus, self.rng = stage, focus, np.random.default_rng(1)
+
+    def _mean(self, dwell: float) -> float:
+        at = self.stage.visits[-1] if self.stage.visits else self.focus
+        u = (at - self.focus) / SIGMA
+        return (1000.0 * math.exp(-0.5 * float(u @ u)) + BACKGROUND) * dwell / 0.01
+
+    def counts(self, dwell: float) -> int:
+        return int(self.rng.poisson(self._mean(dwell)))
+
+    def rate_cps(self, dwell: float) -> float:
+        return self.counts(dwell) / dwell
+
+    def achieved_dwell_s(self, dwell: float) -> float:
+        return dwell
+
+
+def test_measure_axial_probes_above_and_below_and_returns_to_the_focus():
+    """The probes one calibrated axial sigma above and below the focus, two dwells a round,
+    without a trace 20 dwells at the focus first; the stage ends at the focus. A probe outside
+    the emitter's box: untested (no dwell); a stop: None."""
+    from find_plugin.loops.survey_axial import CENTRE_DWELLS, measure_axial
+
+    cal = Calibration(sigma_um=tuple(SIGMA), peak_rate_cps=100e3, background_cps=1100.0,
+                      dwell_s=10e-3)
+    focus = np.array([50.0, 50.0, 50.0])
+    stage = _Stage()
+    profile, spent = measure_axial(stage, _Counter(stage, focus), cal, focus, np.zeros(0), 0.01,
+                                   inside=lambda p: True, settle_timeout_s=1.0,
+                                   should_stop=lambda: False)
+    assert profile.single and spent == CENTRE_DWELLS + 2 * profile.measured
+    dz = np.array([0.0, 0.0, SIGMA[2]])
+    assert np.allclose(stage.visits[0], focus + dz) and np.allclose(stage.visits[1], focus - dz)
+    assert np.allclose(stage.visits[-1], focus) and len(stage.visits) == 2 * profile.measured + 1
+    assert profile.height == pytest.approx(1 - math.exp(-0.5), abs=0.05)
+    outside = measure_axial(_Stage(), _Counter(_Stage(), focus), cal, focus, np.zeros(0), 0.01,
+                            inside=lambda p: p[2] < focus[2] + 0.1, settle_timeout_s=1.0,
+                            should_stop=lambda: False)
+    assert outside == (None, 0)
+    stopped = _Stage(stop_after=1)
+    assert measure_axial(stopped, _Counter(stopped, focus), cal, focus, np.zeros(0), 0.01,
+                         inside=lambda p: True, settle_timeout_s=1.0,
+                         should_stop=lambda: True) is None
