@@ -77,8 +77,11 @@ TRIPLE_EVIDENCE = 15.0
 #: pair 0.8-1 sigma apart with a third emitter 2.6-3.2 sigma off, 4 of 60 simulated crowds
 #: claimed the pair's blend with evidence 6.9-13.5, 1 with the rounds; 46 of 60 emitters
 #: beside a deeper neighbour were located against 49.) Not for a neighbour held at the fit's
-#: lateral bound (the tail of something farther), whose misfit grows with the counts too.
-CROWD_HINT, CROWD_ROUNDS = 5.0, 6
+#: lateral bound or farther than ``CROWD_REACH`` fitted widths (beyond the designed probes'
+#: reach, seen in its tail only), whose misfit grows with the counts too (an emitter beside a
+#: neighbour 3.3 sigma off, measured on, was refused as a blend in bench survey's discovery,
+#: seed 3141).
+CROWD_HINT, CROWD_ROUNDS, CROWD_REACH = 5.0, 6, 3.0
 #: Two emitters at least this far apart (lateral, fitted widths) make two peaks (the sum of
 #: two equal Gaussians has two maxima beyond 2 sigma; the margin is for the fit's error): the
 #: fit's far member is then a neighbour of the focused emitter, not half of a blend
@@ -226,7 +229,7 @@ class _PairJudging:
         fit, p, members = self.refit()
         near = _beside(fit, p, members, ring.inside, self.eps)
         if (near is not None and fit.member_within_lateral_reach(1 - near)
-                and third_emitter_evidence(fit) > CROWD_HINT):
+                and fit.separation < CROWD_REACH and third_emitter_evidence(fit) > CROWD_HINT):
             for _ in range(CROWD_ROUNDS):  # a hint of a third emitter: a crowd, or chance?
                 if not ring._round(ring._designed(fit)) or ring.should_stop():
                     return None
