@@ -11,5 +11,6 @@
 - :mod:`.drift`: the drift tracker (a Kalman filter on the offsets between listed and focused
   positions, with the list's common offset);
 - :mod:`.pair_fit`: one emitter or two, the ring fit on the counts of a focused peak, and the
-  members' check of a resolved pair; :mod:`.widths`: the lateral widths its prior learns.
+  members' check of a resolved pair; :mod:`.widths`: the lateral widths its prior learns;
+- :mod:`.axial_profile`: one emitter along z or two at different depths (the axial height).
 """
