@@ -35,17 +35,22 @@ def in_zone(row, truth=EMITTER) -> bool:
     return bool(TargetZone(0.1).contains((final(row) - truth) / SIGMA))
 
 
-def spy_focus(monkeypatch) -> list:
-    """Record every FocusOutcome the survey gets."""
+def spy_on(monkeypatch, name: str) -> list:
+    """Record everything ``survey_emitter.<name>`` returns to the survey."""
     seen = []
-    real = survey_emitter.focus
+    real = getattr(survey_emitter, name)
 
     def spy(*args, **kwargs):
         seen.append(real(*args, **kwargs))
         return seen[-1]
 
-    monkeypatch.setattr(survey_emitter, "focus", spy)
+    monkeypatch.setattr(survey_emitter, name, spy)
     return seen
+
+
+def spy_focus(monkeypatch) -> list:
+    """Record every FocusOutcome the survey gets."""
+    return spy_on(monkeypatch, "focus")
 
 
 @pytest.mark.parametrize("method", ["paper", "ml-placed"])
@@ -53,14 +58,7 @@ def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypa
     """A centre-measuring method ends at the mean of its last centre positions with the
     paper's retrospective t_focus; a model-based one at its estimate with its own t_focus."""
     seen = spy_focus(monkeypatch)
-    axial = []
-    real_axial = survey_emitter.measure_axial
-
-    def spy_axial(*args, **kwargs):
-        axial.append(real_axial(*args, **kwargs))
-        return axial[-1]
-
-    monkeypatch.setattr(survey_emitter, "measure_axial", spy_axial)
+    axial = spy_on(monkeypatch, "measure_axial")
     hw = open_hardware(scenario="default", seed=2)
     try:
         start = EMITTER + SIGMA * np.array([0.6, -0.6, 0.5])

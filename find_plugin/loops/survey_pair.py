@@ -221,21 +221,17 @@ class _PairJudging:
         "beside"; else the rounds a pair has left, then judged as one ("pair" or "blend").
         None when stopped."""
         ring = self.ring
-        for _ in range(CHECK_ROUNDS):
-            if not ring._round(ring._designed(fit)) or ring.should_stop():
-                return None
-        if not ring.back():
+        refitted = self._designed_rounds(fit, CHECK_ROUNDS)
+        if refitted is None:
             return None
-        fit, p, members = self.refit()
+        fit, p, members = refitted
         near = _beside(fit, p, members, ring.inside, self.eps)
         if (near is not None and fit.member_within_lateral_reach(1 - near)
                 and fit.separation < CROWD_REACH and third_emitter_evidence(fit) > CROWD_HINT):
-            for _ in range(CROWD_ROUNDS):  # a hint of a third emitter: a crowd, or chance?
-                if not ring._round(ring._designed(fit)) or ring.should_stop():
-                    return None
-            if not ring.back():
+            refitted = self._designed_rounds(fit, CROWD_ROUNDS)  # a crowd, or chance?
+            if refitted is None:
                 return None
-            fit, p, members = self.refit()
+            fit, p, members = refitted
             near = _beside(fit, p, members, ring.inside, self.eps)
         if near is not None:  # and the model predicts the counts at both members' check points
             checked = _check_members(ring, fit, ring.inside)
@@ -249,6 +245,15 @@ class _PairJudging:
         if ring.rounds >= PAIR_ROUNDS:
             return ShapeVerdict("blend", fit, ring.measurements, rounds, members, amplitudes, p)
         return self._measured_on()  # not beside a neighbour: a pair after all?
+
+    def _designed_rounds(self, fit: ShapeFit, rounds: int):
+        """Measure ``rounds`` rounds designed on ``fit``, travel back to the focus and return
+        :meth:`refit`; None when stopped."""
+        ring = self.ring
+        for _ in range(rounds):
+            if not ring._round(ring._designed(fit)) or ring.should_stop():
+                return None
+        return self.refit() if ring.back() else None
 
     def _measured_on(self, *, again: bool = True) -> ShapeVerdict | None:
         """The pair's rounds left, measured from where the ring stopped, and their last fit
