@@ -224,3 +224,30 @@ def test_measure_axial_probes_above_and_below_and_returns_to_the_focus():
     assert measure_axial(stopped, _Counter(stopped, focus), cal, focus, np.zeros(0), 0.01,
                          inside=lambda p: True, settle_timeout_s=1.0,
                          should_stop=lambda: True) is None
+
+
+def test_a_probe_counts_one_dwell_scaled_to_the_dwell_asked_for():
+    """``count_at`` (the ring's and the axial test's probe): the counts of a short dwell are
+    scaled up to the dwell asked for, a dwell the counter did not achieve gives NaN, a stopped
+    move None (and no dwell)."""
+    from find_plugin.loops.probe import count_at
+
+    class Short:
+        def __init__(self, achieved: float) -> None:
+            self.achieved, self.dwells = achieved, 0
+
+        def counts(self, dwell: float) -> int:
+            self.dwells += 1
+            return 500
+
+        def achieved_dwell_s(self, dwell: float) -> float:
+            return self.achieved
+
+    stage, goal = _Stage(), np.array([50.0, 50.0, 50.2])
+    kw = {"should_stop": lambda: False, "settle_timeout_s": 1.0}
+    assert count_at(stage, Short(5e-3), goal, 10e-3, **kw) == pytest.approx(1000.0)
+    assert np.allclose(stage.visits[-1], goal)
+    assert math.isnan(count_at(stage, Short(0.0), goal, 10e-3, **kw))
+    counter = Short(10e-3)
+    assert count_at(_Stage(stop_after=0), counter, goal, 10e-3, **kw) is None
+    assert counter.dwells == 0

@@ -24,6 +24,7 @@ from ..core.survey.axial_profile import (
     axial_profile,
     centre_from_trace,
 )
+from .probe import count_at
 from .safety import SafeCounter, SafeStage
 
 #: Dwells at the focus that stand for the trace when none was recorded.
@@ -55,12 +56,12 @@ def measure_axial(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     while True:
         row = []
         for goal in points:
-            if not transit.travel_to_um(goal, should_stop, settle_timeout_s):
+            counts = count_at(transit, counter, goal, dwell, should_stop=should_stop,
+                              settle_timeout_s=settle_timeout_s)
+            if counts is None:
                 return None
-            n = counter.counts(dwell)
-            achieved = counter.achieved_dwell_s(dwell)
             spent += 1
-            row.append(float(n) * dwell / achieved if achieved > 0 else np.nan)
+            row.append(counts)
         rounds.append(row)
         profile = axial_profile(np.array(rounds), centre, background)
         if profile.decided or should_stop():

@@ -38,6 +38,7 @@ from ..core.survey.pair_probes import (
 )
 from ..core.survey.triple_fit import third_emitter_evidence, third_emitter_tested
 from ..core.survey.widths import WidthPopulation
+from .probe import count_at
 from .safety import SafeCounter, SafeStage
 from .shape_verdict import ShapeVerdict
 
@@ -450,14 +451,15 @@ class _Ring:
         """Measure every probe once; False when a move was stopped."""
         dwell = self.calibration.dwell_s
         for offset in probes:
-            goal = self.focus + self.calibration.to_um(offset)
-            if not self.transit.travel_to_um(goal, self.should_stop, self.settle_timeout_s):
+            counts = count_at(self.transit, self.counter,
+                              self.focus + self.calibration.to_um(offset), dwell,
+                              should_stop=self.should_stop,
+                              settle_timeout_s=self.settle_timeout_s)
+            if counts is None:
                 return False
-            n = self.counter.counts(dwell)
             self.measurements += 1
-            achieved = self.counter.achieved_dwell_s(dwell)
             self.offsets.append(offset)
-            self.counts.append(float(n) * dwell / achieved if achieved > 0 else math.nan)
+            self.counts.append(counts)
         return True
 
     def _fit(self, prior, depth_sd: float) -> ShapeFit:
