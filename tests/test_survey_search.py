@@ -48,16 +48,11 @@ def spy_on(monkeypatch, name: str) -> list:
     return seen
 
 
-def spy_focus(monkeypatch) -> list:
-    """Record every FocusOutcome the survey gets."""
-    return spy_on(monkeypatch, "focus")
-
-
 @pytest.mark.parametrize("method", ["paper", "ml-placed"])
 def test_both_kinds_of_method_give_their_own_final_position_and_t_focus(monkeypatch, method):
     """A centre-measuring method ends at the mean of its last centre positions with the
     paper's retrospective t_focus; a model-based one at its estimate with its own t_focus."""
-    seen = spy_focus(monkeypatch)
+    seen = spy_on(monkeypatch, "focus")
     axial = spy_on(monkeypatch, "measure_axial")
     hw = open_hardware(scenario="default", seed=2)
     try:
