@@ -50,11 +50,15 @@ MEMBER_PROBABILITY = 0.98
 CHECK_ROUNDS = 2
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
-#: Rounds at most once the ring shows two emitters: measured on until both are located. (24
-#: located more pairs in bench survey's pairs part, seed 7101: 41 of 57 >= 1 sigma named
-#: against 37, but with 4 false claims against 1: stopping at the first round that says
-#: "located" has more chances to stop on a wrong fit.)
-PAIR_ROUNDS = 24
+#: Rounds at most once the ring shows two emitters: measured on until both are located. A
+#: flickering pair's dimmer member is located slowly: in simulated pairs 1-1.5 sigma apart,
+#: 3-8 : 1, 10-15 % flicker, 40 rounds located 82 of 200 (right) against 66 with 24, the
+#: blends left 20 -> 4, none wrong with either; 0.6-1 sigma apart, 20 of 43 against 17, none
+#: wrong. (Before the members' check and the refit on its counts, more rounds had located
+#: more pairs with more false claims, bench survey's pairs part, seed 7101: each round that
+#: says "located" is a chance to stop on a wrong fit, which the check's fresh counts now
+#: refuse.)
+PAIR_ROUNDS = 40
 #: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
 #: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
 #: 1e-4: a false pair makes two false claims).
