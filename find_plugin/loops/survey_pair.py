@@ -59,6 +59,13 @@ MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: says "located" is a chance to stop on a wrong fit, which the check's fresh counts now
 #: refuse.)
 PAIR_ROUNDS = 40
+#: A pair first located after this many rounds is judged on stricter limits
+#: (:data:`LATE_TRIPLE_EVIDENCE`, :data:`LATE_PROFILE_CHI2`): it has been judged on every round
+#: since the ring first showed two emitters, and each look is a chance for noise to pass a
+#: marginal limit once (a sequential test's limits rise with its looks). (With 40 rounds and
+#: the first limits alone, bench survey's discovery, seed 2026, claimed a false pair partner
+#: located at round 39, its third-emitter evidence 12.2 and its profile 5.9.)
+LATE_ROUNDS = 24
 #: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
 #: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
 #: 1e-4: a false pair makes two false claims).
@@ -76,6 +83,9 @@ PROFILE_CHI2 = 5.4
 #: :data:`~find_plugin.core.survey.pair_fit.PAIR_THRESHOLD`): a close pair beside a third
 #: emitter fits as two emitters with one member at the pair's blend, in neither member's zone.
 TRIPLE_EVIDENCE = 15.0
+#: :data:`TRIPLE_EVIDENCE` and :data:`PROFILE_CHI2` for a pair located after
+#: :data:`LATE_ROUNDS` rounds (7.9: the 99.5 % quantile of a chi-square of 1 degree of freedom).
+LATE_TRIPLE_EVIDENCE, LATE_PROFILE_CHI2 = 10.0, 7.9
 #: An emitter located beside a neighbour whose counts hint at a third emitter (evidence above
 #: this, but not yet :data:`TRIPLE_EVIDENCE`) is measured ``CROWD_ROUNDS`` designed rounds more
 #: and judged again: a crowd's evidence grows with the counts, chance's does not. (Beside a
@@ -199,7 +209,7 @@ def _measure_shape(transit: SafeStage, counter: SafeCounter, calibration: Calibr
     verdict = judging.pair(fit, rounds)
     if verdict is None or verdict.kind != "blend" or verdict.check_failed is not None:
         return verdict
-    if _beside(fit, verdict.p_in_zone, verdict.members_um, inside, eps) is None:
+    if _beside(fit, verdict.p_in_zone, verdict.members_um, inside, eps, _late(ring.rounds)) is None:
         return verdict
     return judging.beside(fit, rounds)
 
@@ -230,14 +240,15 @@ class _PairJudging:
         if refitted is None:
             return None
         fit, p, members = refitted
-        near = _beside(fit, p, members, ring.inside, self.eps)
+        late = _late(ring.rounds)
+        near = _beside(fit, p, members, ring.inside, self.eps, late)
         if (near is not None and fit.member_within_lateral_reach(1 - near)
                 and fit.separation < CROWD_REACH and third_emitter_evidence(fit) > CROWD_HINT):
             refitted = self._designed_rounds(fit, CROWD_ROUNDS)  # a crowd, or chance?
             if refitted is None:
                 return None
             fit, p, members = refitted
-            near = _beside(fit, p, members, ring.inside, self.eps)
+            near = _beside(fit, p, members, ring.inside, self.eps, late)
         if near is not None:  # and the model predicts the counts at both members' check points
             checked = _check_members(ring, fit, ring.inside)
             if checked is None or not ring.back():
@@ -276,7 +287,8 @@ class _PairJudging:
         measured on in the pair's rounds left and judged once more. None when stopped."""
         ring = self.ring
         p, members = _members_p_in_zone(fit, self.eps), ring._members_um(fit)
-        located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
+        late = _late(ring.rounds)
+        located = _located(fit, p, self.eps, late) and all(ring.inside(m) for m in members)
         failed = None
         if located:  # two focused rows are claimed only where the model predicts fresh counts
             checked = _check_members(ring, fit, ring.inside)
@@ -286,7 +298,8 @@ class _PairJudging:
                 located, failed = False, checked
             else:  # and where all the counts, the fresh ones too, still locate both members
                 fit, p, members = self.refit()
-                located = _located(fit, p, self.eps) and all(ring.inside(m) for m in members)
+                located = (_located(fit, p, self.eps, late)
+                           and all(ring.inside(m) for m in members))
                 if not located and again and ring.rounds < PAIR_ROUNDS:
                     return self._measured_on(again=False)
         return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
@@ -294,19 +307,26 @@ class _PairJudging:
 
 
 def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
-            inside: Callable[[np.ndarray], bool], eps: float) -> int | None:
+            inside: Callable[[np.ndarray], bool], eps: float, late: bool = False) -> int | None:
     """The member of an unlocated two-emitter fit that is the focused emitter, when the other is
     a neighbour with a peak of its own (at least :data:`SEPARATE_PEAK` fitted widths away, or
     held at the fit's bound: the tail of something farther) and the near one is located as a
     pair's member must be (in its zone with P >= MEMBER_PROBABILITY, clear of the bounds, no
-    rival configuration, its profile along the axis); None otherwise."""
+    rival configuration, its profile along the axis; ``late``: on the limits of a pair located
+    late); None otherwise."""
     lateral = fit.pair_centres / np.exp(fit.pair_log_width)
     k = int(np.argmin(np.hypot(lateral[:, 0], lateral[:, 1])))
     apart = fit.separation >= SEPARATE_PEAK or not fit.member_within_reach(1 - k)
     if not (apart and inside(members_um[k]) and _trusted(fit)
-            and _member_located(fit, p_in_zone, k, eps) and _two_only(fit)):
+            and _member_located(fit, p_in_zone, k, eps, late) and _two_only(fit, late)):
         return None
     return k
+
+
+def _late(rounds: int) -> bool:
+    """Whether a pair judged after ``rounds`` ring rounds is judged on the late limits
+    (:data:`LATE_ROUNDS`)."""
+    return rounds > LATE_ROUNDS
 
 
 def _check_members(ring: _Ring, fit: ShapeFit, inside: Callable[[np.ndarray], bool]
@@ -333,19 +353,19 @@ def _in_plane_um(focus_um: np.ndarray, calibration: Calibration, offsets) -> np.
                                                        axis=-1))
 
 
-def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float) -> bool:
+def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float, late: bool = False) -> bool:
     """Whether a pair's two members are located well enough to be two focused rows: each in
     its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, strong evidence (a
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
     (unresolved)") and no third emitter under the two."""
-    return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
-            and _two_only(fit))
+    return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps, late) for k in (0, 1))
+            and _two_only(fit, late))
 
 
-def _two_only(fit: ShapeFit) -> bool:
-    """Whether the counts show no third emitter under the fit's two (:data:`TRIPLE_EVIDENCE`;
-    asked for last: it refits)."""
-    return third_emitter_evidence(fit) <= TRIPLE_EVIDENCE
+def _two_only(fit: ShapeFit, late: bool = False) -> bool:
+    """Whether the counts show no third emitter under the fit's two (:data:`TRIPLE_EVIDENCE`,
+    ``late``: :data:`LATE_TRIPLE_EVIDENCE`; asked for last: it refits)."""
+    return third_emitter_evidence(fit) <= (LATE_TRIPLE_EVIDENCE if late else TRIPLE_EVIDENCE)
 
 
 def _trusted(fit: ShapeFit) -> bool:
@@ -354,12 +374,15 @@ def _trusted(fit: ShapeFit) -> bool:
     return fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2
 
 
-def _member_located(fit: ShapeFit, p_in_zone: np.ndarray, k: int, eps: float) -> bool:
+def _member_located(fit: ShapeFit, p_in_zone: np.ndarray, k: int, eps: float,
+                    late: bool = False) -> bool:
     """Whether member ``k`` of the fit is located: in its zone with P >= MEMBER_PROBABILITY,
     clear of the fit's bounds, and not a zone's radius off along the pair's axis at a
-    chi-square below :data:`PROFILE_CHI2` (the profile, asked for last: it refits)."""
+    chi-square below :data:`PROFILE_CHI2` (``late``: :data:`LATE_PROFILE_CHI2`; the profile,
+    asked for last: it refits)."""
+    limit = LATE_PROFILE_CHI2 if late else PROFILE_CHI2
     return bool(p_in_zone[k] >= MEMBER_PROBABILITY and fit.member_within_reach(k)
-                and fit.profile_chi2(k, TargetZone(eps).radius) > PROFILE_CHI2)
+                and fit.profile_chi2(k, TargetZone(eps).radius) > limit)
 
 
 class _Ring:
@@ -419,8 +442,9 @@ class _Ring:
         if fit.ratio > PAIR_THRESHOLD:  # a pair: measure on until both are located
             self.limit = PAIR_ROUNDS  # (or the focused one beside a neighbour)
             p = _members_p_in_zone(fit, eps)
-            if _located(fit, p, eps) or (beside and _beside(fit, p, self._members_um(fit),
-                                                            self.inside, eps) is not None):
+            late = _late(rounds)
+            if _located(fit, p, eps, late) or (beside and _beside(
+                    fit, p, self._members_um(fit), self.inside, eps, late) is not None):
                 return None
             return self._designed(fit)
         if fit.ratio > SUGGESTIVE_EVIDENCE:  # a hint of a pair: more rounds, designed on it
