@@ -165,6 +165,20 @@ def test_a_dim_member_on_the_ring_is_located_by_rounds_designed_on_the_hint():
     assert right == len(located), [v.describe() for v, _ in located]
     assert right >= 10, [v.kind for v, _ in cases]
 
+
+def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
+    """24 pairs 1.3 sigma apart, 5 : 1, 15 % flicker per dwell: the dimmer member is located
+    slowly, so a pair the ring has shown is measured up to ``PAIR_ROUNDS`` (40) rounds. None
+    located wrong (each round that says "located" is a chance to stop on a wrong fit), and at
+    most 2 left a blend (measured 1, 8 located; with 24 rounds 4 blends, 5 located: over 200
+    simulated pairs 1-1.5 sigma apart, 3-8 : 1, 10-15 % flicker, blends 10 % -> 2 %, so 3 or
+    more of 24 has P 0.01 at the new rate)."""
+    cases = [_shape_case(4200 + seed, 1.3, 5.0, flicker=0.15) for seed in range(24)]
+    located = [(v, t) for v, t in cases if v.kind == "pair"]
+    assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]
+    assert sum(v.kind == "blend" for v, _ in cases) <= 2, [v.describe() for v, _ in cases]
+
+
 def _pair_beside_a_third(seed: int, listed: bool):
     """The shape test on an equal pair 1.15 sigma apart (0.4 axial sigma in depth), a third
     emitter twice as bright 3.9 sigma beyond one member on the pair's axis: (the verdict, the
