@@ -168,11 +168,12 @@ def test_a_dim_member_on_the_ring_is_located_by_rounds_designed_on_the_hint():
 
 def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
     """24 pairs 1.3 sigma apart, 5 : 1, 15 % flicker per dwell: the dimmer member is located
-    slowly, so a pair the ring has shown is measured up to ``PAIR_ROUNDS`` (40) rounds, those
-    after ``LATE_ROUNDS`` (24) on stricter limits. None located wrong (each round that says
-    "located" is a chance to stop on a wrong fit), and at most 4 left a blend (measured 1, 8
-    located; over 240 simulated pairs 1-1.5 sigma apart, 3-8 : 1, 10-15 % flicker, 17 blends,
-    7 %: 5 or more of 24 has P 0.006 at that rate)."""
+    slowly, so a pair the ring has shown is measured up to ``PAIR_ROUNDS`` (40) rounds (after
+    ``LATE_ROUNDS``, 24, on a stricter third-emitter limit). None located wrong (each round
+    that says "located" is a chance to stop on a wrong fit), and at most 2 left a blend
+    (measured 1, 8 located; with 24 rounds 4 blends, 5 located: over 240 simulated pairs 1-1.5
+    sigma apart, 3-8 : 1, 10-15 % flicker, blends 10 % -> 2 %, so 3 or more of 24 has P 0.01
+    at the new rate)."""
     cases = [_shape_case(4200 + seed, 1.3, 5.0, flicker=0.15) for seed in range(24)]
     located = [(v, t) for v, t in cases if v.kind == "pair"]
     assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]
@@ -181,14 +182,14 @@ def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
 
 def test_a_pair_located_late_is_judged_on_the_late_limits(monkeypatch):
     """Every verdict that locates members (a pair, an emitter beside a neighbour) asks the
-    late limits once the ring has measured more than ``LATE_ROUNDS`` rounds: with every round
-    late and a profile no fit can pass, 8 clean pairs 1.5 sigma apart (3 : 1) that the first
-    limits locate are each left a blend."""
+    late limit once the ring has measured more than ``LATE_ROUNDS`` rounds: with every round
+    late and a third-emitter limit no fit can pass, 8 clean pairs 1.5 sigma apart (3 : 1) that
+    the first limits locate are each left a blend."""
     cases = [(1.5, 3.0, seed) for seed in range(8)]
     first = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
     assert first.count("pair") >= 7, first
     monkeypatch.setattr(survey_pair, "LATE_ROUNDS", 0)
-    monkeypatch.setattr(survey_pair, "LATE_PROFILE_CHI2", np.inf)
+    monkeypatch.setattr(survey_pair, "LATE_TRIPLE_EVIDENCE", -1.0)
     late = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
     assert late.count("pair") == 0 and "beside" not in late, late
 

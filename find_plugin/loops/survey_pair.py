@@ -59,12 +59,15 @@ MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: says "located" is a chance to stop on a wrong fit, which the check's fresh counts now
 #: refuse.)
 PAIR_ROUNDS = 40
-#: A pair first located after this many rounds is judged on stricter limits
-#: (:data:`LATE_TRIPLE_EVIDENCE`, :data:`LATE_PROFILE_CHI2`): it has been judged on every round
-#: since the ring first showed two emitters, and each look is a chance for noise to pass a
-#: marginal limit once (a sequential test's limits rise with its looks). (With 40 rounds and
-#: the first limits alone, bench survey's discovery, seed 2026, claimed a false pair partner
-#: located at round 39, its third-emitter evidence 12.2 and its profile 5.9.)
+#: A pair first located after this many rounds is claimed only when the counts show no hint
+#: of a third emitter (:data:`LATE_TRIPLE_EVIDENCE`): it has been judged on every round since
+#: the ring first showed two emitters, and each look is a chance for a crowd's fit to pass a
+#: marginal limit once. (With 40 rounds and the first limits alone, bench survey's discovery,
+#: seed 2026, claimed a false pair partner located at round 39, beside a third emitter 2.8
+#: sigma off, its third-emitter evidence 12.2. Of 200 simulated flickering pairs 1-1.5 sigma
+#: apart, 3-8 : 1, the 10 located after round 24 were all right, with evidence 0-2.2; their
+#: profiles were 5.7-7.8, just past :data:`PROFILE_CHI2`, as every sequential test's
+#: statistic is when it stops, so a stricter profile would refuse them all.)
 LATE_ROUNDS = 24
 #: A pair is recorded as two focused emitters only when its evidence exceeds this (a single
 #: emitter's evidence, about chi-square with 4 degrees of freedom, exceeds it with probability
@@ -83,9 +86,9 @@ PROFILE_CHI2 = 5.4
 #: :data:`~find_plugin.core.survey.pair_fit.PAIR_THRESHOLD`): a close pair beside a third
 #: emitter fits as two emitters with one member at the pair's blend, in neither member's zone.
 TRIPLE_EVIDENCE = 15.0
-#: :data:`TRIPLE_EVIDENCE` and :data:`PROFILE_CHI2` for a pair located after
-#: :data:`LATE_ROUNDS` rounds (7.9: the 99.5 % quantile of a chi-square of 1 degree of freedom).
-LATE_TRIPLE_EVIDENCE, LATE_PROFILE_CHI2 = 10.0, 7.9
+#: :data:`TRIPLE_EVIDENCE` for a pair located after :data:`LATE_ROUNDS` rounds: no more than
+#: a hint (twice :data:`CROWD_HINT`).
+LATE_TRIPLE_EVIDENCE = 10.0
 #: An emitter located beside a neighbour whose counts hint at a third emitter (evidence above
 #: this, but not yet :data:`TRIPLE_EVIDENCE`) is measured ``CROWD_ROUNDS`` designed rounds more
 #: and judged again: a crowd's evidence grows with the counts, chance's does not. (Beside a
@@ -312,13 +315,13 @@ def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
     a neighbour with a peak of its own (at least :data:`SEPARATE_PEAK` fitted widths away, or
     held at the fit's bound: the tail of something farther) and the near one is located as a
     pair's member must be (in its zone with P >= MEMBER_PROBABILITY, clear of the bounds, no
-    rival configuration, its profile along the axis; ``late``: on the limits of a pair located
-    late); None otherwise."""
+    rival configuration, its profile along the axis; no third emitter, ``late``: on the limit of
+    a pair located late); None otherwise."""
     lateral = fit.pair_centres / np.exp(fit.pair_log_width)
     k = int(np.argmin(np.hypot(lateral[:, 0], lateral[:, 1])))
     apart = fit.separation >= SEPARATE_PEAK or not fit.member_within_reach(1 - k)
     if not (apart and inside(members_um[k]) and _trusted(fit)
-            and _member_located(fit, p_in_zone, k, eps, late) and _two_only(fit, late)):
+            and _member_located(fit, p_in_zone, k, eps) and _two_only(fit, late)):
         return None
     return k
 
@@ -358,7 +361,7 @@ def _located(fit: ShapeFit, p_in_zone: np.ndarray, eps: float, late: bool = Fals
     its zone with P >= MEMBER_PROBABILITY, clear of the fit's bounds, strong evidence (a
     false pair makes two false claims; weaker evidence only withholds the claim, "pair
     (unresolved)") and no third emitter under the two."""
-    return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps, late) for k in (0, 1))
+    return (_trusted(fit) and all(_member_located(fit, p_in_zone, k, eps) for k in (0, 1))
             and _two_only(fit, late))
 
 
@@ -374,15 +377,12 @@ def _trusted(fit: ShapeFit) -> bool:
     return fit.ratio > RESOLVED_EVIDENCE and fit.rival_chi2 > RIVAL_CHI2
 
 
-def _member_located(fit: ShapeFit, p_in_zone: np.ndarray, k: int, eps: float,
-                    late: bool = False) -> bool:
+def _member_located(fit: ShapeFit, p_in_zone: np.ndarray, k: int, eps: float) -> bool:
     """Whether member ``k`` of the fit is located: in its zone with P >= MEMBER_PROBABILITY,
     clear of the fit's bounds, and not a zone's radius off along the pair's axis at a
-    chi-square below :data:`PROFILE_CHI2` (``late``: :data:`LATE_PROFILE_CHI2`; the profile,
-    asked for last: it refits)."""
-    limit = LATE_PROFILE_CHI2 if late else PROFILE_CHI2
+    chi-square below :data:`PROFILE_CHI2` (the profile, asked for last: it refits)."""
     return bool(p_in_zone[k] >= MEMBER_PROBABILITY and fit.member_within_reach(k)
-                and fit.profile_chi2(k, TargetZone(eps).radius) > limit)
+                and fit.profile_chi2(k, TargetZone(eps).radius) > PROFILE_CHI2)
 
 
 class _Ring:
