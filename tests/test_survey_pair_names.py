@@ -172,8 +172,8 @@ def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
     ``LATE_ROUNDS``, 24, on a stricter third-emitter limit). None located wrong (each round
     that says "located" is a chance to stop on a wrong fit), and at most 2 left a blend
     (measured 1, 8 located; with 24 rounds 4 blends, 5 located: over 240 simulated pairs 1-1.5
-    sigma apart, 3-8 : 1, 10-15 % flicker, blends 10 % -> 2 %, so 3 or more of 24 has P 0.01
-    at the new rate)."""
+    sigma apart, 3-8 : 1, 10-15 % flicker, blends 25 -> 6, so 3 or more of 24 has P 0.02 at
+    the new rate)."""
     cases = [_shape_case(4200 + seed, 1.3, 5.0, flicker=0.15) for seed in range(24)]
     located = [(v, t) for v, t in cases if v.kind == "pair"]
     assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]

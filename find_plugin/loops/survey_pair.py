@@ -51,10 +51,10 @@ CHECK_ROUNDS = 2
 #: Rounds of the ring: at least (a flagged close pair: ``FLAGGED_ROUNDS``), at most.
 MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: Rounds at most once the ring shows two emitters: measured on until both are located. A
-#: flickering pair's dimmer member is located slowly: in simulated pairs 1-1.5 sigma apart,
-#: 3-8 : 1, 10-15 % flicker, 40 rounds located 82 of 200 (right) against 66 with 24, the
-#: blends left 20 -> 4, none wrong with either; 0.6-1 sigma apart, 20 of 43 against 17, none
-#: wrong. (Before the members' check and the refit on its counts, more rounds had located
+#: flickering pair's dimmer member is located slowly: in 240 simulated pairs 1-1.5 sigma
+#: apart, 3-8 : 1, 10-15 % flicker, 40 rounds (with :data:`LATE_ROUNDS`' limit) located 100
+#: (right) against 81 with 24, the blends left 25 -> 6, none wrong with either; 0.6-1 sigma
+#: apart, 27 of 54 against 24, none wrong. (Before the members' check and the refit on its counts, more rounds had located
 #: more pairs with more false claims, bench survey's pairs part, seed 7101: each round that
 #: says "located" is a chance to stop on a wrong fit, which the check's fresh counts now
 #: refuse.)
@@ -64,8 +64,8 @@ PAIR_ROUNDS = 40
 #: the ring first showed two emitters, and each look is a chance for a crowd's fit to pass a
 #: marginal limit once. (With 40 rounds and the first limits alone, bench survey's discovery,
 #: seed 2026, claimed a false pair partner located at round 39, beside a third emitter 2.8
-#: sigma off, its third-emitter evidence 12.2. Of 200 simulated flickering pairs 1-1.5 sigma
-#: apart, 3-8 : 1, the 10 located after round 24 were all right, with evidence 0-2.2; their
+#: sigma off, its third-emitter evidence 12.2. Of 168 simulated flickering pairs 1-1.5 sigma
+#: apart, 3-8 : 1, the 11 located after round 24 were all right, with evidence 0-2.4; their
 #: profiles were 5.7-7.8, just past :data:`PROFILE_CHI2`, as every sequential test's
 #: statistic is when it stops, so a stricter profile would refuse them all.)
 LATE_ROUNDS = 24
