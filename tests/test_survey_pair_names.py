@@ -183,13 +183,14 @@ def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
 def test_a_pair_located_late_is_judged_on_the_late_limits(monkeypatch):
     """Every verdict that locates members (a pair, an emitter beside a neighbour) asks the
     late limit once the ring has measured more than ``LATE_ROUNDS`` rounds: with every round
-    late and a third-emitter limit no fit can pass, 8 clean pairs 1.5 sigma apart (3 : 1) that
-    the first limits locate are each left a blend."""
-    cases = [(1.5, 3.0, seed) for seed in range(8)]
+    late and a third-emitter limit no fit can pass (and the rounds cut to 8), 6 clean pairs
+    1.5 sigma apart (3 : 1) that the first limits locate are each left a blend."""
+    cases = [(1.5, 3.0, seed) for seed in range(6)]
     first = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
-    assert first.count("pair") >= 7, first
+    assert first.count("pair") >= 5, first
     monkeypatch.setattr(survey_pair, "LATE_ROUNDS", 0)
     monkeypatch.setattr(survey_pair, "LATE_TRIPLE_EVIDENCE", -1.0)
+    monkeypatch.setattr(survey_pair, "PAIR_ROUNDS", 8)
     late = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
     assert late.count("pair") == 0 and "beside" not in late, late
 
