@@ -87,6 +87,21 @@ def test_should_stop_ends_the_run_within_one_sample_point():
     np.testing.assert_allclose(out.final_um, start, atol=1e-9)
 
 
+def test_a_peak_beyond_the_box_is_not_reported_as_no_emitter():
+    """The emitter 1 µm above the start (2.7 axial sigmas), a box of +-0.5 µm: the samples see
+    its light, so when the model's estimate leaves the box the run says the peak may lie
+    beyond it, and what to try, not "no emitter there" (a dark start, below, still does)."""
+    hw = open_hardware(seed=2, stage_start_um=(50.0, 50.0, 49.0))
+    try:
+        out = focus(hw.stage, hw.counter, calibration_for(hw), options=FocusOptions(
+            clock=hw.clock, bounding_box_um=0.5))
+    finally:
+        hw.close()
+    assert out.status == "not found", out.reason
+    assert "no emitter there" not in out.reason and "beyond the box" in out.reason, out.reason
+    assert "widen the bounding box" in out.reason
+
+
 def test_dark_position_reports_not_found_and_returns_to_the_best_position():
     hw = open_hardware(seed=2, stage_start_um=(47.0, 47.0, 50.0))  # 3 µm away: no signal
     try:

@@ -179,9 +179,10 @@ def test_no_move_outside_the_box_reaches_the_emulator():
         out = focus(hw.stage, hw.counter, cal, options=FocusOptions(
             bounding_box_um=0.05, clock=hw.clock))
         # refused (FiND-6), or, for a method that measures a sample outside the box at the
-        # box's edge, ended without an emitter in reach
+        # box's edge, ended with the emitter's peak out of reach
         assert (out.status == "not focused" and "motion refused" in out.reason) or (
-            out.status == "not found" and "no emitter there" in out.reason)
+            out.status == "not found" and ("no emitter there" in out.reason
+                                           or "beyond the box" in out.reason)), out.reason
         logged = hw.microscope.stage_emulator.moves_log
         axes = hw.microscope.axis_map
         for _, targets in logged:

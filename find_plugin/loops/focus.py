@@ -23,6 +23,7 @@ In-zone decision (hardware cannot see the emitter), then the final check:
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 
 import numpy as np
@@ -37,7 +38,7 @@ from .confirm import MAX_ROUNDS, confirm_focus
 from .loss import PAPER_ITERATION_MEASUREMENTS, LossWatch
 from .options import FocusOptions
 from .outcome import Ending, FocusOutcome, Status
-from .rig import FindLoop, Halt, guarded, make_rig
+from .rig import EstimateOutside, FindLoop, Halt, guarded, make_rig
 from .safety import MotionRefused, travel_quietly
 
 log = logging.getLogger(__name__)
@@ -56,6 +57,12 @@ CENTRE_METHOD_ROUNDS = 4
 MIN_CONFIRM_ROUNDS = 4
 #: Rounds of the final check after a spent budget that ended near a peak (a centre method).
 CONFIRM_AFTER_BUDGET_ROUNDS = 3
+#: A sample this many Poisson sds of one dwell above the background (and at least twice it)
+#: saw an emitter's light: a model-based estimate that leaves the box after it does not mean
+#: "no emitter there" but a peak beyond the box (under an aberrated PSF, air 0.95 with cover
+#: glass +40 µm, simulated, 12 of ~400 survey starts; the six-point step from their brightest
+#: sample climbed to the box's z edge in each).
+LIGHT_SD = 6.0
 
 
 def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
@@ -147,6 +154,7 @@ class _FocusRun:
         self.t_focus_measurements, self.t_focus_s = -1, float("nan")
         self.confirmation = None  # the final check's Confirmation (None: no check ran)
         self.fallback = ""  # why the run fell back to the six-point step ("": it did not)
+        self.peak_cps = -math.inf  # the brightest sample so far (counts/s)
         self.status, self.ending, self.reason = Status.NOT_FOCUSED, Ending.MAX_ITERATIONS, \
             "max iterations"
 
@@ -200,7 +208,12 @@ class _FocusRun:
         """One iteration of ``loop`` (its fit checked, the fallback taken on a conflict), its
         row emitted; return whether the focus is in the zone. An emitter lost or bleached ends
         the run (``ending`` EMITTER)."""
-        sample_rates, step_um, centre_rate = loop.iterate()
+        try:
+            sample_rates, step_um, centre_rate = loop.iterate()
+        except EstimateOutside as exc:
+            raise self._outside(exc) from exc.__cause__
+        if len(sample_rates) and np.any(np.isfinite(sample_rates)):
+            self.peak_cps = max(self.peak_cps, float(np.nanmax(sample_rates)))
         self.iteration += 1
         if not self.fallback:
             loop = self._check_fit(loop)
@@ -222,6 +235,19 @@ class _FocusRun:
             label = self.status
         self._emit(sample_rates, step_um, in_zone, label)
         return in_zone
+
+    def _outside(self, exc: EstimateOutside) -> EstimateOutside:
+        """The error an estimate that left the box ends the run with: "no emitter there" only
+        when no sample saw light (:data:`LIGHT_SD`), else a peak beyond the box, and what to
+        try."""
+        cal = self.rig.calibration
+        b = cal.background_cps
+        if not self.peak_cps > b + max(LIGHT_SD * math.sqrt(b / cal.dwell_s), b):
+            return exc
+        where = str(exc).split(": no emitter there")[0]
+        return EstimateOutside(f"{where}, though a sample saw {self.peak_cps / 1e3:.3g} kcps: "
+                               f"the emitter's peak may lie beyond the box (widen the bounding "
+                               f"box, or check the start's depth)")
 
     def _after_budget(self) -> None:
         """The budget is spent: a fixed number of iterations that reached the zone is the
