@@ -54,10 +54,10 @@ MIN_ROUNDS, FLAGGED_ROUNDS, MAX_ROUNDS = 2, 4, 8
 #: flickering pair's dimmer member is located slowly: in 240 simulated pairs 1-1.5 sigma
 #: apart, 3-8 : 1, 10-15 % flicker, 40 rounds (with :data:`LATE_ROUNDS`' limit) located 100
 #: (right) against 81 with 24, the blends left 25 -> 6, none wrong with either; 0.6-1 sigma
-#: apart, 27 of 54 against 24, none wrong. (Before the members' check and the refit on its counts, more rounds had located
-#: more pairs with more false claims, bench survey's pairs part, seed 7101: each round that
-#: says "located" is a chance to stop on a wrong fit, which the check's fresh counts now
-#: refuse.)
+#: apart, 27 of 54 against 24, none wrong. (Before the members' check and the refit on its
+#: counts, more rounds had located more pairs with more false claims, bench survey's pairs
+#: part, seed 7101: each round that says "located" is a chance to stop on a wrong fit, which
+#: the check's fresh counts now refuse.)
 PAIR_ROUNDS = 40
 #: A pair first located after this many rounds is claimed only when the counts show no hint
 #: of a third emitter (:data:`LATE_TRIPLE_EVIDENCE`): it has been judged on every round since
