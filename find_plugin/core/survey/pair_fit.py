@@ -72,8 +72,13 @@ DEPTH_SD = 0.2
 #: The evidence's degrees of freedom under one emitter: what the second emitter adds (its
 #: amplitude and lateral centre, and the split of the first's centre).
 PAIR_DOF = 4
-#: Below this likelihood ratio after the minimum rounds, the peak is called single at once.
-SINGLE_THRESHOLD = 4.0
+#: Below this likelihood ratio after the minimum rounds, the peak is called single at once
+#: (when its counts are quiet). A dim member 1-1.9 sigma beside a bright one shows only
+#: slowly: at 4, 4 quiet pairs of bench survey's pair fields were called single after two
+#: rounds with evidence 2.6-3.9; at 2, in 200 simulated quiet pairs 1-1.9 sigma apart, 3-8 : 1,
+#: 189 were located against 183, none more wrong, for 13 more ring dwells per quiet single
+#: (38.5 against 25.7: a chi-square of 4 degrees of freedom exceeds 2 with P 0.74).
+SINGLE_THRESHOLD = 2.0
 
 
 
