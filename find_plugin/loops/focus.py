@@ -31,6 +31,7 @@ import numpy as np
 from ..core import Calibration, TargetZone
 from ..core.methods import DEFAULT_METHOD, FALLBACK_METHOD
 from ..core.parameters import RunParameters
+from ..core.survey.lost_start import count_threshold
 from ..core.verification import CONFIRMED, FocusCheck
 from ..instruments.interfaces import Counter, Stage
 from . import columns as C
@@ -57,12 +58,12 @@ CENTRE_METHOD_ROUNDS = 4
 MIN_CONFIRM_ROUNDS = 4
 #: Rounds of the final check after a spent budget that ended near a peak (a centre method).
 CONFIRM_AFTER_BUDGET_ROUNDS = 3
-#: A sample this many Poisson sds of one dwell above the background (and at least twice it)
-#: saw an emitter's light: a model-based estimate that leaves the box after it does not mean
-#: "no emitter there" but a peak beyond the box (under an aberrated PSF, air 0.95 with cover
-#: glass +40 µm, simulated, 12 of ~400 survey starts; the six-point step from their brightest
-#: sample climbed to the box's z edge in each).
-LIGHT_SD = 6.0
+#: A sample whose counts background alone reaches with at most this (exact Poisson)
+#: probability saw an emitter's light: a model-based estimate that leaves the box after it
+#: does not mean "no emitter there" but a peak beyond the box (under an aberrated PSF, air 0.95
+#: with cover glass +40 µm, simulated, 12 of ~400 survey starts; the six-point step from their
+#: brightest sample climbed to the box's z edge in each).
+LIGHT_FALSE_ALARM = 1e-6
 
 
 def row(iteration: int, elapsed_s: float, centre_um, rate_cps: float, intensity: float,
@@ -238,16 +239,14 @@ class _FocusRun:
 
     def _outside(self, exc: EstimateOutside) -> EstimateOutside:
         """The error an estimate that left the box ends the run with: "no emitter there" only
-        when no sample saw light (:data:`LIGHT_SD`), else a peak beyond the box, and what to
-        try."""
+        when no sample saw light (:data:`LIGHT_FALSE_ALARM`), else a peak beyond the box."""
         cal = self.rig.calibration
-        b = cal.background_cps
-        if not self.peak_cps > b + max(LIGHT_SD * math.sqrt(b / cal.dwell_s), b):
+        if not math.isfinite(self.peak_cps):
             return exc
-        where = str(exc).split(": no emitter there")[0]
-        return EstimateOutside(f"{where}, though a sample saw {self.peak_cps / 1e3:.3g} kcps: "
-                               f"the emitter's peak may lie beyond the box (widen the bounding "
-                               f"box, or check the start's depth)")
+        counts = round(self.peak_cps * cal.dwell_s)
+        if counts < count_threshold(cal.background_cps * cal.dwell_s, LIGHT_FALSE_ALARM):
+            return exc
+        return EstimateOutside(exc.where, seen_cps=self.peak_cps)
 
     def _after_budget(self) -> None:
         """The budget is spent: a fixed number of iterations that reached the zone is the

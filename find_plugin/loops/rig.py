@@ -44,8 +44,21 @@ class Stopped(Exception):
 
 
 class EstimateOutside(Exception):
-    """A model-based method's estimate of the emitter left the bounding box or the travel: no
-    emitter in the region the run may search."""
+    """A model-based method's estimate of the emitter left the bounding box or the travel.
+
+    ``where``: the limit and the estimate's coordinate (for people); ``seen_cps``: the
+    brightest sample's rate (counts/s) when a sample saw an emitter's light, so the peak may lie
+    beyond the box; None when none did: no emitter in the region the run may search."""
+
+    def __init__(self, where: str, seen_cps: float | None = None) -> None:
+        self.where, self.seen_cps = where, seen_cps
+        left = f"the emitter estimate left the region the run may search ({where})"
+        if seen_cps is None:
+            super().__init__(f"{left}: no emitter there")
+        else:
+            super().__init__(f"{left}, though a sample saw {seen_cps / 1e3:.3g} kcps: the "
+                             f"emitter's peak may lie beyond the box (widen the bounding box, "
+                             f"or check the start's depth)")
 
 
 @dataclass(frozen=True)
@@ -176,9 +189,8 @@ class FindLoop:
             try:
                 self.rig.safe.check_target_only(self.rig.start_um + cal.to_um(estimate[0]))
             except MotionRefused as exc:
-                raise EstimateOutside(f"the emitter estimate left the region the run may "
-                                      f"search ({exc.reason}: axis {exc.axis} at "
-                                      f"{exc.value_um:.4g} µm): no emitter there") from exc
+                raise EstimateOutside(f"{exc.reason}: axis {exc.axis} at "
+                                      f"{exc.value_um:.4g} µm") from exc
         measured = samples
         if not self.wants_centre:  # a model-based method fits where the samples really were:
             lower, upper = self.rig.safe.limits_um()  # one outside the box is measured at its edge
