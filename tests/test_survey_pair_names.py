@@ -177,7 +177,7 @@ def test_a_flickering_pair_is_measured_on_until_its_members_are_located():
     cases = [_shape_case(4200 + seed, 1.3, 5.0, flicker=0.15) for seed in range(24)]
     located = [(v, t) for v, t in cases if v.kind == "pair"]
     assert all(_members_right(v, t) for v, t in located), [v.describe() for v, _ in located]
-    assert sum(v.kind == "blend" for v, _ in cases) <= 4, [v.describe() for v, _ in cases]
+    assert sum(v.kind == "blend" for v, _ in cases) <= 2, [v.describe() for v, _ in cases]
 
 
 def test_a_pair_located_late_is_judged_on_the_late_limits(monkeypatch):
