@@ -301,7 +301,7 @@ class _Emitter:
             visit.own_member = self._own_member(visit.shape)
             self._go(visit.shape.members_um[visit.own_member])
         elif visit.shape is not None and visit.shape.kind == "beside":  # the neighbour's tail
-            self._go(visit.shape.members_um[visit.shape.near_member])  # fitted: its position
+            self._go(beside_point(visit.shape, final))
         trace = self._trace(outcome)
         if visit.shape is not None and visit.shape.kind in ("single", "beside"):
             visit.axial = self._axial(trace)
@@ -393,6 +393,18 @@ class _Emitter:
             raise _Stopped
         self.measurements += verdict.measurements
         return verdict
+
+
+def beside_point(shape: ShapeVerdict, focus_um: np.ndarray) -> np.ndarray:
+    """Where a "beside" verdict's emitter is recorded (µm): the fit's lateral position of the
+    focused member, at the focus's own depth. A neighbour two or more lateral sigmas off pulls
+    the focus sideways, which the fit undoes, but hardly in z; the fit's depth rests on the
+    Gaussian axial model of the designed probes, which an aberrated PSF breaks (under
+    air-0.95-cover+40um it put seed 34's E024 0.54 axial sigmas deep, outside the zone, where
+    the focus's depth was 0.23). Gaussian neighbours 1.2-2 axial sigmas deeper: as many rows
+    in the zone either way (45 of 46 verdicts)."""
+    member = np.asarray(shape.members_um[shape.near_member], dtype=float)
+    return np.array([member[0], member[1], float(np.asarray(focus_um, dtype=float)[2])])
 
 
 @dataclass
