@@ -53,7 +53,21 @@ def test_a_region_survey_finds_focuses_and_reports_the_emitters_in_it(tmp_path):
     html = report.read_text(encoding="utf-8")
     assert html.count("data:image/png;base64,") >= 3
 
-    # rerun the same command: the survey resumes on the same candidates, no second scan
+    # a neighbour queued beside a candidate but not surveyed when the survey stopped: its line
+    # in the queue file (here at a dark spot of the region, 1.5 µm from every emitter)
+    grid = np.stack(np.meshgrid(np.arange(45.5, 54.6, 0.25), np.arange(45.5, 54.6, 0.25)),
+                    -1).reshape(-1, 2)
+    clear = grid[np.min(np.linalg.norm(grid[:, None] - truth[None, :, :2], axis=2), 1) > 1.5]
+    queue = tmp_path / "s_queued.csv"
+    assert not queue.exists() or all(t.name in {r[C.NAME] for r in rows}
+                                     for t in read_emitter_list(queue))
+    if not queue.exists():
+        queue.write_text("name,x_um,y_um,z_um\n")
+    with queue.open("a") as fh:
+        fh.write(f"{targets[0].name}.n,{clear[0][0]:.4f},{clear[0][1]:.4f},50.0\n")
+
+    # rerun the same command: the survey resumes on the same candidates, no second scan, and
+    # surveys the queued neighbour it had not reached
     before = candidates.read_bytes()
     again = find_plugin("survey", "--region", REGION, "--z", "50", "--output", str(out),
                         "--quiet")
@@ -61,7 +75,9 @@ def test_a_region_survey_finds_focuses_and_reports_the_emitters_in_it(tmp_path):
     assert "resuming the survey" in again.stdout
     assert candidates.read_bytes() == before
     resumed = read_survey_rows(tmp_path / "s_1.csv")
-    assert sorted(r[C.NAME] for r in resumed) == sorted(r[C.NAME] for r in rows)
+    assert sorted(r[C.NAME] for r in resumed) == sorted(
+        [r[C.NAME] for r in rows] + [f"{targets[0].name}.n"])
+    assert {r[C.NAME]: r[C.OUTCOME] for r in resumed}[f"{targets[0].name}.n"] != "focused"
 
 
 def test_no_follow_drift_and_no_search_reach_the_survey(tmp_path):

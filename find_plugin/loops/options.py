@@ -273,7 +273,9 @@ class SurveyOptions(RunOptions):
     already recorded (skipped: a resume). ``shape_test``: test each focused peak for two
     emitters (:mod:`.survey_pair`); ``queue_beside``: a neighbour it locates beside a focused
     emitter, where no target is listed, is queued as a target of its own (a scan's list:
-    :mod:`.survey_beside`). ``on_row`` gets each SURVEY_COLUMNS row; ``keep_rows``:
+    :mod:`.survey_beside`), and ``on_queued`` (None: nothing) gets each queued
+    :class:`~.emitters.EmitterTarget` before the row that found it is given to ``on_row`` (a
+    resumable survey writes its queue down). ``on_row`` gets each SURVEY_COLUMNS row; ``keep_rows``:
     the outcome keeps them too (``SurveyOutcome.rows``; False: its memory does not grow with
     the rows, the summary's figures are tallied).
     """
@@ -294,6 +296,7 @@ class SurveyOptions(RunOptions):
     done_names: Any = ()
     shape_test: bool = True
     queue_beside: bool = False
+    on_queued: Callable[[Any], object] | None = None
     keep_rows: bool = True
 
     def __post_init__(self) -> None:
@@ -311,6 +314,7 @@ class SurveyOptions(RunOptions):
             raise ValueError(f"done_names must be a collection of names, got "
                              f"{self.done_names!r}")
         _set(self, "done_names", frozenset(self.done_names))
+        _callable(self, "on_queued", none_ok=True)
         for name in ("follow_drift", "search", "shape_test", "queue_beside", "keep_rows"):
             _set(self, name, bool(getattr(self, name)))
 

@@ -55,7 +55,7 @@ from .survey_emitter import (
     emitter_settings,
     survey_emitter,
 )
-from .survey_listing import SurveyListing
+from .survey_listing import PEAK_STATUSES, SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
 from .survey_place import Place, judge_place, record_search
@@ -129,9 +129,6 @@ NEIGHBOUR_REACH = 7.0
 _PLACE_STATUS = {"neighbour": Status.NEIGHBOUR, "moved off": Status.MOVED_OFF,
                  "ambiguous": Status.PAIR_UNRESOLVED}
 #: the outcomes whose final positions are peaks a later row may end on again
-_PEAK_STATUSES = (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR)
-
-
 class _SurveyRun:
     """One :func:`survey`: its settings, drift follower, listing and outcome, and the steps
     of each emitter (start, focus, place, drift, rows, log). The listing (the targets, their
@@ -206,9 +203,12 @@ class _SurveyRun:
         rows = self._rows(target, res, start, place, t_end)
         self._record(target, res, rows, start.correction_um)
         if self.o.queue_beside and res.focused and place.kind() == "own":  # a scan's list
-            self.listing.extend(beside_target(target.name, res.shape, start.listed_time_s,
-                                              start.correction_um, self.listing,
-                                              self.calibration.sigma_um, self.transit))
+            queued = beside_target(target.name, res.shape, start.listed_time_s,
+                                   start.correction_um, self.listing, self.calibration.sigma_um,
+                                   self.transit)
+            self.listing.extend(queued)
+            for t in queued if self.o.on_queued is not None else ():
+                self.o.on_queued(t)  # written down before the row that found it
         self._log(target, rows[0])
         if self.o.on_row is not None:
             for r in rows:
@@ -399,7 +399,7 @@ class _SurveyRun:
         """Tally the rows, keep the peaks they ended on and the target as surveyed."""
         for r in rows:
             self.result.add(r)
-        if res.status in _PEAK_STATUSES:
+        if res.status in PEAK_STATUSES:
             for r in rows:
                 self.listing.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
                                        correction_um)

@@ -23,6 +23,7 @@ import logging
 import numpy as np
 
 from .emitters import EmitterTarget
+from .row_names import QUEUED_SUFFIX
 from .survey_listing import SurveyListing
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,7 @@ LISTED_REACH = 1.5
 #: dimmer "neighbour" is more likely the PSF's own non-Gaussian tail than an emitter.
 MIN_SHARE = 0.25
 #: The suffix of a queued target's name (after the candidate's).
-SUFFIX = ".n"
+SUFFIX = QUEUED_SUFFIX
 
 
 def beside_target(name: str, shape, listed_time_s: float | None, correction_um,

@@ -36,12 +36,25 @@ from pathlib import Path
 
 import numpy as np
 
-from .columns import NAME
+from .columns import (
+    DRIFT_COLUMNS,
+    FINAL_X,
+    FINAL_Y,
+    FINAL_Z,
+    LIST_OFFSET_COLUMNS,
+    NAME,
+    OUTCOME,
+)
 from .emitters import EmitterTarget
+from .outcome import Status
+from .row_names import listed_root
 from .survey_place import CELL_UM, same_peak_in
 
 #: Targets streamed into the database per insert, and read back per page.
 BATCH = 2000
+#: The statuses of rows that ended on an emitter's peak: a later focus ending there is on that
+#: row's peak.
+PEAK_STATUSES = (Status.FOCUSED, Status.PAIR_UNRESOLVED, Status.NEIGHBOUR)
 #: The most memory (KiB) SQLite's page cache of the listing may take.
 CACHE_KIB = 2048
 
@@ -274,20 +287,42 @@ class SurveyListing:
 
     def keep_resumed(self, rows: Iterable[Mapping]) -> None:
         """Keep an earlier run's rows (dicts of numbers and text, streamed) to copy into a
-        resumed run: the first row of each listed name (the rows of names not listed are
-        dropped), its name marked surveyed."""
+        resumed run: the first row of each listed name and of each name derived from a listed
+        one (a pair partner's ``<name>.b``, a queued neighbour's ``<name>.n``:
+        :func:`~.row_names.listed_root`; the rows of other names are dropped), its name marked
+        surveyed, and the peak a row ended on (focused, pair, neighbour) kept as this run's
+        own rows' peaks are, so that a resumed focus ending there is that row's peak, not a
+        second claim on it."""
         keep = ("insert or ignore into resumed (name, row) select ?, ? where exists "
-                "(select 1 from target where name = ?)")
+                "(select 1 from target where name = ? or name = ?)")
         self._db.execute("begin")
         try:
-            for chunk in _chunks(((str(r[NAME]), json.dumps(dict(r)), str(r[NAME]))
-                                  for r in rows), BATCH):
-                self._db.executemany(keep, chunk)
+            for chunk in _chunks(rows, BATCH):
+                for r in chunk:
+                    name = str(r[NAME])
+                    cursor = self._db.execute(keep, (name, json.dumps(dict(r)), name,
+                                                     listed_root(name)))
+                    if cursor.rowcount == 1 and r.get(OUTCOME) in PEAK_STATUSES:
+                        self._resumed_peak(name, r)
             self._db.execute("insert or ignore into surveyed select name from resumed")
         except BaseException:
             self._db.execute("rollback")
             raise
         self._db.execute("commit")
+
+    def _resumed_peak(self, name: str, row: Mapping) -> None:
+        """Keep the peak a resumed ``row`` ended on, in the listing's frame: its final
+        position less the start's correction then (the drift since listing plus the list's
+        offset, which the row records)."""
+        try:
+            final = np.array([float(row[k]) for k in (FINAL_X, FINAL_Y, FINAL_Z)])
+            correction = np.array([float(row[d]) + float(row[o]) for d, o in
+                                   zip(DRIFT_COLUMNS, LIST_OFFSET_COLUMNS, strict=True)])
+        except (KeyError, TypeError, ValueError):
+            return
+        correction[~np.isfinite(correction)] = 0.0
+        if np.all(np.isfinite(final)):
+            self.peaks.add(name, final, correction)
 
     def resumed_rows(self) -> Iterator[dict]:
         """Yield the rows kept by :meth:`keep_resumed`, in the order they were read."""
@@ -306,6 +341,13 @@ class SurveyListing:
     def n_resumed(self) -> int:
         """Get the number of rows kept by :meth:`keep_resumed`."""
         return self._db.execute("select count(*) from resumed").fetchone()[0]
+
+    @property
+    def n_resumed_listed(self) -> int:
+        """Get the number of listed targets :meth:`keep_resumed` kept a row of (its partners'
+        and queued neighbours' rows not counted)."""
+        return self._db.execute("select count(*) from resumed where exists (select 1 from "
+                                "target where target.name = resumed.name)").fetchone()[0]
 
     def clear_survey(self) -> None:
         """Forget what a survey on this listing recorded (surveyed names, peaks, resumed rows):

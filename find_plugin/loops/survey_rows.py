@@ -14,6 +14,7 @@ import numpy as np
 from . import columns as C
 from .emitters import EmitterTarget
 from .outcome import Status, format_figure, format_rate
+from .row_names import PARTNER_SUFFIXES
 from .survey_emitter import EmitterResult
 
 
@@ -84,10 +85,10 @@ def resolved_pair(res: EmitterResult) -> bool:
 
 def partner_name(name: str, names: Container[str]) -> str:
     """The row name of ``name``'s pair partner: ``name.b`` (``.c``, ... if listed already)."""
-    for suffix in "bcdefghijklmnopqrstuvwxyz":
+    for suffix in PARTNER_SUFFIXES[:-1]:
         if f"{name}.{suffix}" not in names:
             return f"{name}.{suffix}"
-    return f"{name}.pair"
+    return f"{name}.{PARTNER_SUFFIXES[-1]}"
 
 
 def partner_row(row: dict, res: EmitterResult, name: str, partner: str) -> dict:

@@ -5,7 +5,8 @@ summary row each, resumable.
 finds the candidates (:func:`~find_plugin.loops.discover.discover`), written beside the
 output CSV as ``<stem>_candidates.csv`` (an emitter list) and ``<stem>_map.npz`` (the coarse
 map), and the survey runs on them; a resumed region survey re-reads the earlier run's
-candidates instead of scanning again. The survey follows the sample drift (``Follow drift``,
+candidates instead of scanning again, and the neighbours the earlier run queued beside them
+(``<stem>_queued.csv``, written as they are queued: :mod:`.survey_queue`). The survey follows the sample drift (``Follow drift``,
 optionally re-focusing a reference emitter every ``Reference interval``) and searches around a
 start without signal (``Search``). :meth:`SurveyProcedure.write_report` writes the HTML report.
 ``Emitter list`` "" on the simulator generates the "field" scenario's coarse list and writes it
@@ -13,7 +14,8 @@ next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names a
 (interrupted) survey CSV: its complete rows, and those of its numbered siblings
 (``k.csv``, ``k_1.csv``, ``k_2.csv``: what earlier resumes of it wrote), are copied first into
 this run's CSV and those emitters are skipped, so the new file holds exactly one row per
-emitter. Every listed position is checked against the opened stage's travel in ``prepare()``,
+emitter (with the rows of their resolved pairs' partners and queued neighbours, whose peaks a
+focus after the resume is judged against as it is against its own rows'). Every listed position is checked against the opened stage's travel in ``prepare()``,
 before the CSV is made.
 
 Memory: the list is read once, streaming, into an on-disk
@@ -27,6 +29,7 @@ nothing per listed target or resumed row in memory (:attr:`SurveyProcedure.targe
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import logging
 import tempfile
 from collections.abc import Iterator
@@ -61,6 +64,7 @@ from ..loops.survey_csv import iter_survey_rows
 from ..loops.survey_listing import SurveyListing
 from .base import SCENARIOS, FindProcedure
 from .resume_check import ResumeMismatch, check_resumable
+from .survey_queue import QUEUE_SUFFIX, QueueFile, earlier_queues, queued_targets
 from .survey_resume import iter_resume_rows, resume_family
 from .survey_resume import read_resume_rows as read_resume_rows  # importable from here
 from .validation import AutoFloatParameter, AutoIntegerParameter, ParameterError
@@ -159,6 +163,7 @@ class SurveyProcedure(FindProcedure):
         #: rows a resume copies: nothing per listed target or resumed row in memory
         self.listing: SurveyListing | None = None
         self._own_listing: SurveyListing | None = None  # made here: closed at shutdown
+        self._queue: QueueFile | None = None  # the queue file, once a neighbour is queued
         self.generated_list: Path | None = None
         self.resumed_files: list[Path] = []
         self._generated_text: str | None = None
@@ -234,7 +239,7 @@ class SurveyProcedure(FindProcedure):
         self.listing.clear_survey()  # a list read before serves this run afresh
         self.listing.keep_resumed(iter_resume_rows(self.resumed_files))
         self.emitters_total = len(self.listing)
-        self.emitters_done_before = self.listing.n_resumed
+        self.emitters_done_before = self.listing.n_resumed_listed
 
     def _read_listing(self) -> SurveyListing | None:
         """Return the listing of the emitter list, of an earlier run's candidates (a resumed
@@ -266,6 +271,13 @@ class SurveyProcedure(FindProcedure):
                                 "replaces Background used")
             return None
         listing = emitter_listing(earlier, self.travel_um)
+        queued = [t for t in queued_targets(earlier_queues(self.resumed_files), self.travel_um)
+                  if t.name not in listing]
+        if queued:  # the neighbours queued beside candidates, after them (as they were)
+            listing = self._own(SurveyListing(itertools.chain(listing.targets(), queued),
+                                              unique_names=True))
+            log.info("SurveyProcedure: %d queued neighbours of the earlier run listed after "
+                     "its candidates", len(queued))
         self.emitter_list_used = str(earlier)
         self.candidates_path = earlier
         earlier_map = earlier.with_name(earlier.name.replace("_candidates.csv", "_map.npz"))
@@ -428,7 +440,7 @@ class SurveyProcedure(FindProcedure):
         for row in listing.resumed_rows():  # one per name; their names are marked surveyed
             self.emit("results", row)
             done += 1
-        self.emit("progress", 100.0 * done / total)
+        self.emit("progress", min(100.0, 100.0 * done / total))
 
         def on_emitter(row: dict) -> None:
             nonlocal done
@@ -459,8 +471,15 @@ class SurveyProcedure(FindProcedure):
             reference_interval_s=(float(self.reference_interval)
                                   if self.reference_interval > 0 else None),
             search=bool(self.search), queue_beside=self.region_um is not None,
+            on_queued=self._queue_file().write if self.region_um is not None else None,
             search_budget=int(self.search_budget) if self.search_budget > 0 else None,
             should_stop=self.should_stop, on_row=on_row, keep_rows=False, clock=self.clock())
+
+    def _queue_file(self) -> QueueFile:
+        """The queue file beside the output (``<stem>_queued.csv``: what a resume reads)."""
+        if self._queue is None:
+            self._queue = QueueFile(self._beside_output(QUEUE_SUFFIX))
+        return self._queue
 
     def shutdown(self) -> None:
         """Halt, go back unless completed and close the hardware (FindProcedure.shutdown);
@@ -468,5 +487,7 @@ class SurveyProcedure(FindProcedure):
         try:
             super().shutdown()
         finally:
+            if self._queue is not None:
+                self._queue.close()
             if self._own_listing is not None:
                 self._own_listing.close()
