@@ -141,3 +141,35 @@ def test_a_queued_target_names_the_candidate_it_was_found_beside():
                                searched_radius=None, explained=explained).kind
         assert judged("") == "ambiguous"
         assert judged(queued_from("C097.n")) == "own"
+
+
+def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_focus_depth(
+        monkeypatch):
+    """The row of an emitter located beside a neighbour ends at the fit's lateral position of
+    the emitter and at the depth its focus found, not the fit's depth (a Gaussian axial model,
+    which an aberrated PSF breaks: benchmarks/survey_aberrated.py seed 34's E024 ended 0.54
+    axial sigmas deep with it, 0.23 with the focus's)."""
+    import find_plugin.loops.survey_emitter as survey_emitter
+
+    seen = []
+    real = survey_emitter.measure_shape
+
+    def spy(*args, **kwargs):
+        verdict = real(*args, **kwargs)
+        seen.append((np.array(args[3], dtype=float), verdict))
+        return verdict
+
+    monkeypatch.setattr(survey_emitter, "measure_shape", spy)
+    checked = 0
+    for seed in range(40, 44):
+        seen.clear()
+        rows, _ = _survey(seed, queue=False)
+        focus, verdict = seen[0]
+        if verdict is None or verdict.kind != "beside" or rows[0][C.OUTCOME] != "focused":
+            continue
+        member = verdict.members_um[verdict.near_member]
+        at = np.array([rows[0][C.FINAL_X], rows[0][C.FINAL_Y], rows[0][C.FINAL_Z]])
+        assert np.allclose(at[:2], member[:2], atol=1e-3), (seed, at, member)
+        assert abs(at[2] - focus[2]) < 1e-3, (seed, at, focus)
+        checked += 1
+    assert checked >= 2
