@@ -6,16 +6,17 @@ finds the candidates (:func:`~find_plugin.loops.discover.discover`), written bes
 output CSV as ``<stem>_candidates.csv`` (an emitter list) and ``<stem>_map.npz`` (the coarse
 map), and the survey runs on them; a resumed region survey re-reads the earlier run's
 candidates instead of scanning again, and the neighbours the earlier run queued beside them
-(``<stem>_queued.csv``, written as they are queued: :mod:`.survey_queue`). The survey follows the sample drift (``Follow drift``,
-optionally re-focusing a reference emitter every ``Reference interval``) and searches around a
-start without signal (``Search``). :meth:`SurveyProcedure.write_report` writes the HTML report.
+(``<stem>_queued.csv``, written as they are queued: :mod:`.survey_queue`). The survey
+follows the sample drift (``Follow drift``, optionally re-focusing a reference emitter every
+``Reference interval``) and searches around a start without signal (``Search``). :meth:`SurveyProcedure.write_report` writes the HTML report.
 ``Emitter list`` "" on the simulator generates the "field" scenario's coarse list and writes it
 next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names an earlier
 (interrupted) survey CSV: its complete rows, and those of its numbered siblings
 (``k.csv``, ``k_1.csv``, ``k_2.csv``: what earlier resumes of it wrote), are copied first into
 this run's CSV and those emitters are skipped, so the new file holds exactly one row per
 emitter (with the rows of their resolved pairs' partners and queued neighbours, whose peaks a
-focus after the resume is judged against as it is against its own rows'). Every listed position is checked against the opened stage's travel in ``prepare()``,
+focus after the resume is judged against as it is against its own rows'). Every listed
+position is checked against the opened stage's travel in ``prepare()``,
 before the CSV is made.
 
 Memory: the list is read once, streaming, into an on-disk
