@@ -8,7 +8,8 @@ map), and the survey runs on them; a resumed region survey re-reads the earlier 
 candidates instead of scanning again, and the neighbours the earlier run queued beside them
 (``<stem>_queued.csv``, written as they are queued: :mod:`.survey_queue`). The survey
 follows the sample drift (``Follow drift``, optionally re-focusing a reference emitter every
-``Reference interval``) and searches around a start without signal (``Search``). :meth:`SurveyProcedure.write_report` writes the HTML report.
+``Reference interval``) and searches around a start without signal (``Search``).
+:meth:`SurveyProcedure.write_report` writes the HTML report.
 ``Emitter list`` "" on the simulator generates the "field" scenario's coarse list and writes it
 next to the output CSV (``<output stem>_emitters.csv``). ``Resume from`` names an earlier
 (interrupted) survey CSV: its complete rows, and those of its numbered siblings
