@@ -78,6 +78,16 @@ def test_a_region_survey_finds_focuses_and_reports_the_emitters_in_it(tmp_path):
     assert sorted(r[C.NAME] for r in resumed) == sorted(
         [r[C.NAME] for r in rows] + [f"{targets[0].name}.n"])
     assert {r[C.NAME]: r[C.OUTCOME] for r in resumed}[f"{targets[0].name}.n"] != "focused"
+    assert f"used {candidates} (the earlier run's)" in again.stdout  # not "wrote": no scan
+    assert "region scan of" not in again.stdout
+
+    # a queue file mangled by hand: refused with one line naming its line, nothing written
+    queue.write_text(queue.read_text() + "C009.n,47.0,not-a-number,50\n")
+    bad = find_plugin("survey", "--region", REGION, "--z", "50", "--output", str(out),
+                      "--quiet")
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and f"{queue.name}: line " in bad.stderr, bad.stderr
+    assert not (tmp_path / "s_2.csv").exists()
 
 
 def test_no_follow_drift_and_no_search_reach_the_survey(tmp_path):

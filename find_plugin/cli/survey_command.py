@@ -143,9 +143,13 @@ def _write_survey_files(procedure: Procedure, args: argparse.Namespace, out: Tex
     a report that cannot be written is exit 3, the survey's CSV being complete)."""
     from ..io.checked import WriteFailed
 
+    scanned = getattr(procedure, "discovery", None) is not None  # not an earlier run's scan
     for path in (procedure.candidates_path, procedure.map_path):
         if path is not None and Path(path).is_file():
-            out.write(f"wrote {path}\n")
+            out.write(f"wrote {path}\n" if scanned else f"used {path} (the earlier run's)\n")
+    queue = procedure.queue_written
+    if queue is not None:
+        out.write(f"wrote {queue} (the neighbours queued beside candidates)\n")
     if args.no_report:
         return EXIT_OK
     try:

@@ -72,7 +72,8 @@ class SurveyOutcome:
     def summary(self) -> str:
         """Return a one-line human summary."""
         parts = ", ".join(f"{n} {k}" for k, n in sorted(self.counts.items()))
-        return (f"survey of {self.n_rows} emitters{self._ending()}: {parts or 'none'}"
+        return (f"survey of {self.n_rows} emitter{'' if self.n_rows == 1 else 's'}"
+                f"{self._ending()}: {parts or 'none'}"
                 f"{self._extra()}")
 
     def _ending(self) -> str:

@@ -52,7 +52,7 @@ from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
 from ..loops.discover import discover
 from ..loops.emitter_listing import emitter_listing, text_listing
-from ..loops.emitters import EmitterTarget
+from ..loops.emitters import EmitterListError, EmitterTarget
 from ..loops.options import (
     DEFAULT_DWELL_S,
     DEFAULT_PIXEL_UM,
@@ -273,8 +273,13 @@ class SurveyProcedure(FindProcedure):
                                 "replaces Background used")
             return None
         listing = emitter_listing(earlier, self.travel_um)
-        queued = [t for t in queued_targets(earlier_queues(self.resumed_files), self.travel_um)
-                  if t.name not in listing]
+        try:
+            queued = [t for t in queued_targets(earlier_queues(self.resumed_files),
+                                                self.travel_um) if t.name not in listing]
+        except EmitterListError as exc:
+            raise ParameterError("resume_from", "Resume from", str(self.resumed_files[0]),
+                                 f"a survey whose queue of neighbours reads ({exc}); mend or "
+                                 "remove that line of the queue file") from None
         if queued:  # the neighbours queued beside candidates, after them (as they were)
             listing = self._own(SurveyListing(itertools.chain(listing.targets(), queued),
                                               unique_names=True))
@@ -305,8 +310,14 @@ class SurveyProcedure(FindProcedure):
     def _check_scan_cost(self) -> None:
         """Estimate the coarse scan (pixels, time, map size: :attr:`scan_estimate`, one line)
         and refuse it above ``Max scan hours`` (ParameterError naming the region), before any
-        hardware is opened."""
+        hardware is opened; none when this run resumes one whose candidates are there (no
+        scan: they are re-used)."""
         assert self.region_um is not None
+        previous = str(self.resume_from).strip()
+        if previous and any(p.with_name(f"{p.stem}_candidates.csv").is_file()
+                            for p in resume_family(previous)):
+            self.scan_estimate = ""
+            return
         pixel = (float(self.scan_pixel_x), float(self.scan_pixel_y))
         (ny, nx), seconds, size = scan_cost(*self.region_um, pixel, float(self.scan_dwell))
         self.scan_estimate = (f"region scan of {nx} x {ny} = {nx * ny:,} pixels "
@@ -476,6 +487,12 @@ class SurveyProcedure(FindProcedure):
             on_queued=self._queue_file().write if self.region_um is not None else None,
             search_budget=int(self.search_budget) if self.search_budget > 0 else None,
             should_stop=self.should_stop, on_row=on_row, keep_rows=False, clock=self.clock())
+
+    @property
+    def queue_written(self) -> Path | None:
+        """Get the queue file this run wrote neighbours to (None: it queued none)."""
+        queue = self._queue
+        return queue.path if queue is not None and queue.written else None
 
     def _queue_file(self) -> QueueFile:
         """The queue file beside the output (``<stem>_queued.csv``: what a resume reads)."""

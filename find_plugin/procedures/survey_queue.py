@@ -52,6 +52,11 @@ class QueueFile:
             [target.name, *(f"{float(v):.6f}" for v in target.position_um)])
         self._rows.write_row(line.getvalue())
 
+    @property
+    def written(self) -> bool:
+        """Get whether a target has been written (the file is there)."""
+        return self._rows is not None and bool(self._rows.rows)
+
     def close(self) -> None:
         """Close the file (nothing when none was written)."""
         if self._rows is not None:
