@@ -52,3 +52,17 @@ def test_missing_file_and_binary_file(tmp_path):
     bad.write_bytes(b"\xff\xfe\x00\x01")
     with pytest.raises(EmitterListError):
         read_emitter_list(bad)
+
+
+def test_a_close_pair_column_flags_its_candidates_as_a_scans_list_writes_them(tmp_path):
+    """A scan's candidate list (``close_pair`` 0 or 1) keeps its flags when read back, so a
+    resumed region survey tests a merged candidate's shape as the first run did; another
+    value is refused naming the line and field."""
+    path = write(tmp_path, "name,x_um,y_um,z_um,rate_cps,close_pair,t_s\n"
+                           "C001,1,2,3,5e4,0,12.5\nC002,4,5,6,6e4,1,13.0\n")
+    assert [t.close_pair for t in read_emitter_list(path, LIMITS)] == [False, True]
+    assert [t.close_pair for t in read_emitter_list(write(tmp_path, "name,x,y,z\nA,1,2,3\n"))
+            ] == [False]
+    bad = write(tmp_path, "name,x,y,z,close_pair\nA,1,2,3,0\nB,1,2,3,yes\n")
+    with pytest.raises(EmitterListError, match=r"line 3, field 'close_pair': 0 or 1"):
+        read_emitter_list(bad, LIMITS)

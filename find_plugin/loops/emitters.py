@@ -1,7 +1,9 @@
 """Emitter lists: CSV files of named coarse emitter positions (µm), read strictly.
 
 Format: a header line ``name,x_um,y_um,z_um`` (``x,y,z`` also accepted; column order free, extra
-columns ignored), then one emitter per line (LF, CR LF or CR line ends). Blank lines and lines
+columns ignored but for an optional ``close_pair``, 0 or 1: the coarse map merged two maxima
+into this one, as a scan's candidate list writes it, and the survey tests its shape with more
+rounds), then one emitter per line (LF, CR LF or CR line ends). Blank lines and lines
 starting with ``#`` are skipped. Numbers are plain decimals (``12.5``, ``-3``, ``1e-2``); names are
 at most 100 characters without commas, double quotes or control characters and do not start with
 ``#`` (they go unquoted into PyMeasure CSV rows). Every problem raises :class:`EmitterListError`
@@ -27,6 +29,9 @@ import numpy as np
 
 _AXIS_FIELDS = {"x": ("x_um", "x"), "y": ("y_um", "y"), "z": ("z_um", "z")}
 _NAME_FIELD = "name"
+#: the optional flag column (0 or 1) of a likely close pair
+_CLOSE_PAIR_FIELD = "close_pair"
+_FLAGS = {"0": False, "1": True}
 _NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 MAX_NAME_LENGTH = 100
 #: the control characters (Unicode category Cc: U+0000-U+001F and U+007F-U+009F)
@@ -190,6 +195,8 @@ def _column_index(label: str, header_line: int, header: list[str]) -> dict[str, 
             raise EmitterListError(label, header_line, " or ".join(aliases),
                                    f"missing column (header is {','.join(header)[:200]!r})")
         index[field_name] = keys.index(found[0])
+    if _CLOSE_PAIR_FIELD in keys:
+        index[_CLOSE_PAIR_FIELD] = keys.index(_CLOSE_PAIR_FIELD)
     return index
 
 
@@ -208,6 +215,7 @@ class _Rows:
                       else (float(bounds[0][k]), float(bounds[1][k])))
                      for k, axis in enumerate("xyz")]
         self.earlier_line = earlier_line
+        self.flag_index = index.get(_CLOSE_PAIR_FIELD)
 
     def _cell(self, line: int, row: list[str], i: int) -> str:
         """The stripped cell ``i`` of ``row``; EmitterListError when it is empty."""
@@ -230,7 +238,18 @@ class _Rows:
                 raise EmitterListError(self.label, line, "name",
                                        duplicate_problem(name, first)) from None
             raise
-        return EmitterTarget(name, position, line)
+        return EmitterTarget(name, position, line, close_pair=self._close_pair(line, row))
+
+    def _close_pair(self, line: int, row: list[str]) -> bool:
+        """The row's ``close_pair`` flag (False without the column); EmitterListError unless
+        it is 0 or 1."""
+        if self.flag_index is None:
+            return False
+        cell = self._cell(line, row, self.flag_index)
+        if cell not in _FLAGS:
+            raise EmitterListError(self.label, line, self.header[self.flag_index].strip(),
+                                   f"0 or 1, not {cell[:20]!r}")
+        return _FLAGS[cell]
 
     def _coordinate(self, line: int, row: list[str], k: int, i: int, field_label: str,
                     travel: tuple[float, float]) -> float:
