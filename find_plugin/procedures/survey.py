@@ -278,8 +278,9 @@ class SurveyProcedure(FindProcedure):
                                                 self.travel_um) if t.name not in listing]
         except EmitterListError as exc:
             raise ParameterError("resume_from", "Resume from", str(self.resumed_files[0]),
-                                 f"a survey whose queue of neighbours reads ({exc}); mend or "
-                                 "remove that line of the queue file") from None
+                                 f"a survey whose queue of neighbours can be read ({exc}); "
+                                 "mend the queue file, or remove it (its neighbours are then "
+                                 "not surveyed)") from None
         if queued:  # the neighbours queued beside candidates, after them (as they were)
             listing = self._own(SurveyListing(itertools.chain(listing.targets(), queued),
                                               unique_names=True))

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from ..io.checked import RowFile, write_atomic
 from ..loops.emitter_listing import text_listing
-from ..loops.emitters import EmitterTarget
+from ..loops.emitters import EmitterListError, EmitterTarget
 
 #: The queue's file name after the output's stem.
 QUEUE_SUFFIX = "_queued.csv"
@@ -74,7 +74,11 @@ def queued_targets(paths: Iterable[Path], limits_um=None) -> Iterator[EmitterTar
     line."""
     seen: set[str] = set()
     for path in paths:
-        listing = text_listing(path.read_text(encoding="utf-8"), limits_um, str(path))
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeError) as exc:
+            raise EmitterListError(str(path), 0, "file", f"cannot be read ({exc})") from None
+        listing = text_listing(text, limits_um, str(path))
         try:
             for target in listing.targets():
                 if target.name not in seen:
