@@ -36,7 +36,7 @@ def main(psf: str, seed: int, out: Path, queue_beside: bool = False) -> str:
                       peak_rate_cps=base.peak_rate_cps, background_cps=base.background_cps,
                       dwell_s=0.01)
     peaks = (np.array([e.position_um for e in scenario.emitters])
-             + np.asarray(scenario.psf.peak_offset_um))
+             + (0.0 if scenario.psf is None else np.asarray(scenario.psf.peak_offset_um)))
     sigma = np.array([e.sigma_um for e in scenario.emitters])
     starts = peaks + sigma * np.random.default_rng(seed + 7).normal(0.0, 0.7, peaks.shape)
     hw = open_field(scenario, seed)
