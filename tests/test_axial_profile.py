@@ -251,3 +251,100 @@ def test_a_probe_counts_one_dwell_scaled_to_the_dwell_asked_for():
     counter = Short(10e-3)
     assert count_at(_Stage(stop_after=0), counter, goal, 10e-3, **kw) is None
     assert counter.dwells == 0
+
+
+@pytest.mark.parametrize("x", [-0.8, -0.4, 0.0, 0.4, 0.8])
+def test_the_axial_offset_of_a_peak_is_found_from_the_two_probes(x):
+    """A Gaussian peak x axial sigmas from the probes' centre (600 counts at its maximum, 10 %
+    flicker): over 200 draws the offset's mean is within 0.02 of x (its sd is about 0.055, so
+    the mean's is 0.004) and a correction leaves at most 0.1 sd of error; a centred peak is
+    moved in at most a quarter of the draws, never by more than 0.3."""
+    from find_plugin.core.survey.axial_profile import axial_offset
+
+    rng = np.random.default_rng(int(17 + 10 * x))
+    level = 600.0 * np.exp(-0.5 * (np.array([1.0, -1.0]) - x) ** 2)
+    found, moves = [], []
+    for _ in range(200):
+        rounds = []
+        while True:
+            bright = np.clip(1.0 + 0.1 * rng.standard_normal(2), 0.0, None)
+            rounds.append(rng.poisson(level * bright + BACKGROUND))
+            offset = axial_offset(np.array(rounds), BACKGROUND)
+            if offset.decided:
+                break
+        found.append(offset.offset)
+        moves.append(offset.move)
+    moves = np.array(moves)
+    assert abs(np.mean(found) - x) < 0.02
+    assert np.std(x - moves) < 0.1
+    if x == 0.0:
+        assert np.mean(moves != 0.0) < 0.25 and np.max(np.abs(moves)) < 0.3
+
+
+def test_no_signal_at_a_probe_gives_no_offset_and_no_move():
+    from find_plugin.core.survey.axial_profile import axial_offset
+
+    dark = axial_offset(np.array([[BACKGROUND, 300.0], [BACKGROUND - 2, 310.0]]), BACKGROUND)
+    assert math.isnan(dark.offset) and dark.decided and dark.move == 0.0
+    assert axial_offset(np.zeros((0, 2)), BACKGROUND).move == 0.0
+
+
+def test_centre_depth_moves_the_stage_to_the_peak_along_z():
+    """A point 0.5 axial sigmas above the emitter: the probes bracket it, the stage ends
+    within 0.15 axial sigmas of its depth; a probe outside the box: no dwell, no move; a
+    stop: None."""
+    from find_plugin.loops.survey_axial import centre_depth
+
+    cal = Calibration(sigma_um=tuple(SIGMA), peak_rate_cps=100e3, background_cps=1100.0,
+                      dwell_s=10e-3)
+    emitter = np.array([50.0, 50.0, 50.0])
+    start = emitter + [0.0, 0.0, 0.5 * SIGMA[2]]
+    stage = _Stage()
+    point, offsets, spent = centre_depth(stage, _Counter(stage, emitter), cal, start,
+                                         inside=lambda p: True, settle_timeout_s=1.0,
+                                         should_stop=lambda: False)
+    assert abs(point[2] - emitter[2]) < 0.15 * SIGMA[2] and np.allclose(point[:2], start[:2])
+    assert np.allclose(stage.visits[-1], point) and offsets[0].offset < -0.3
+    assert spent == 2 * sum(o.rounds for o in offsets)
+    boxed = _Stage()
+    point, offsets, spent = centre_depth(boxed, _Counter(boxed, emitter), cal, start,
+                                         inside=lambda p: p[2] < start[2] + 0.1,
+                                         settle_timeout_s=1.0, should_stop=lambda: False)
+    assert np.allclose(point, start) and offsets == [] and spent == 0
+    stopped = _Stage(stop_after=1)
+    assert centre_depth(stopped, _Counter(stopped, emitter), cal, start, inside=lambda p: True,
+                        settle_timeout_s=1.0, should_stop=lambda: True) is None
+
+
+@pytest.mark.parametrize("off", [0.5, -0.5])
+def test_centre_depth_finds_an_aberrated_psfs_peak_over_the_real_drivers(monkeypatch, tmp_path,
+                                                                         off):
+    """Under a strongly aberrated vectorial PSF (air-0.95-cover+40um: asymmetric along z, not
+    the Gaussian the offset's formula assumes), through the E-727 and SR400 drivers and their
+    emulators: from 0.5 fitted axial sigmas above or below the emitter's peak, centre_depth
+    ends within 0.2 of it (needs the ``psf`` extra)."""
+    pytest.importorskip("psfmodels")
+    from find_plugin.loops.safety import SafeCounter, SafeStage
+    from find_plugin.loops.survey_axial import centre_depth
+    from find_plugin.sim import vectorial
+    from find_plugin.sim.scenarios import with_psf
+
+    monkeypatch.setenv(vectorial.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(vectorial, "_MEMORY", {})
+    scene = with_psf(_scene(120, 0.0), "air-0.95-cover+40um")
+    sigma = np.asarray(scene.emitters[0].sigma_um)  # the PSF's fitted sigmas
+    cal = Calibration(sigma_um=tuple(sigma * [1.05, 0.95, 1.06]), peak_rate_cps=200e3,
+                      background_cps=1100.0, dwell_s=10e-3)
+    hw = open_hardware(scenario=scene, seed=120)
+    try:
+        peak = hw.microscope.true_peak_position_um(0)
+        start = peak + [0.0, 0.0, off * sigma[2]]
+        stage = SafeStage(hw.stage, max_step_um=10.0)
+        stage.travel_to_um(start, lambda: False, 5.0)
+        point, offsets, _ = centre_depth(stage, SafeCounter(hw.counter, 5e6), cal, start,
+                                         inside=lambda p: True, settle_timeout_s=5.0,
+                                         should_stop=lambda: False)
+    finally:
+        hw.close()
+    assert abs(point[2] - peak[2]) < 0.2 * sigma[2], (offsets, point - peak)
+    assert np.sign(offsets[0].offset) == -np.sign(off)

@@ -143,12 +143,14 @@ def test_a_queued_target_names_the_candidate_it_was_found_beside():
         assert judged(queued_from("C097.n")) == "own"
 
 
-def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_focus_depth(
+def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_probed_depth(
         monkeypatch):
-    """The row of an emitter located beside a neighbour ends at the fit's lateral position of
-    the emitter and at the depth its focus found, not the fit's depth (a Gaussian axial model,
-    which an aberrated PSF breaks: benchmarks/survey_aberrated.py seed 34's E024 ended 0.54
-    axial sigmas deep with it, 0.23 with the focus's)."""
+    """The row of an emitter located beside a neighbour (1.3-1.8 axial sigmas deeper here)
+    ends at the fit's lateral position of the emitter and at the depth the two axial probes
+    centre there, within 0.2 axial sigmas of the emitter's (the fit's depth is a Gaussian axial
+    model's, which an aberrated PSF breaks: benchmarks/survey_aberrated.py seed 34's E024
+    ended 0.54 axial sigmas deep with it; the focus's depth is pulled by the deeper neighbour:
+    discovery seed 3141's E120 ended 0.46 deep with it)."""
     import find_plugin.loops.survey_emitter as survey_emitter
 
     seen = []
@@ -156,20 +158,20 @@ def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_focus_d
 
     def spy(*args, **kwargs):
         verdict = real(*args, **kwargs)
-        seen.append((np.array(args[3], dtype=float), verdict))
+        seen.append(verdict)
         return verdict
 
     monkeypatch.setattr(survey_emitter, "measure_shape", spy)
     checked = 0
     for seed in range(40, 44):
         seen.clear()
-        rows, _ = _survey(seed, queue=False)
-        focus, verdict = seen[0]
+        rows, truth = _survey(seed, queue=False)
+        verdict = seen[0]
         if verdict is None or verdict.kind != "beside" or rows[0][C.OUTCOME] != "focused":
             continue
         member = verdict.members_um[verdict.near_member]
         at = np.array([rows[0][C.FINAL_X], rows[0][C.FINAL_Y], rows[0][C.FINAL_Z]])
         assert np.allclose(at[:2], member[:2], atol=1e-3), (seed, at, member)
-        assert abs(at[2] - focus[2]) < 1e-3, (seed, at, focus)
+        assert abs(at[2] - truth[0][2]) < 0.2 * SIGMA[2], (seed, at, truth[0])
         checked += 1
     assert checked >= 2

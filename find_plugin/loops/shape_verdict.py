@@ -56,7 +56,7 @@ class ShapeVerdict:
             return (f"one emitter located and light {f.separation:.2g} sigma beside it fitted as "
                     f"a second emitter (a neighbour or the PSF's own tail; likelihood ratio "
                     f"{f.ratio:.3g} in {self.rounds} ring rounds): the emitter's fitted lateral "
-                    "position is recorded at the focus's depth")
+                    "position is recorded at the depth its axial probes centre")
         if self.kind == "blend" and math.isfinite(self.third_evidence):
             return head + (f"; the counts show a third emitter under the two (evidence "
                            f"{self.third_evidence:.3g}): the peak is recorded")

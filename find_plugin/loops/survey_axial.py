@@ -5,7 +5,9 @@ emitters at different depths that the lateral ring took for one
 After the shape test has found one emitter (or one beside a neighbour) and the trace has been
 recorded at the focus, :func:`measure_axial` measures rounds of two probes, one calibrated
 axial sigma above and below the focus, until the axial height says "one emitter" or "blend" or
-the rounds are spent, and returns the stage to the focus. The trace gives the centre's rate and
+the rounds are spent, and returns the stage to the focus. :func:`centre_depth` measures the same
+probes around a "beside" verdict's emitter and moves the stage to the depth they centre
+(:func:`~find_plugin.core.survey.axial_profile.axial_offset`). The trace gives the centre's rate and
 the emitter's flicker; without one, :data:`CENTRE_DWELLS` dwells at the focus do.
 
 Positions in µm, rates in counts/s, times in s.
@@ -20,7 +22,9 @@ import numpy as np
 from ..core import Calibration
 from ..core.survey.axial_profile import (
     PROBE_Z,
+    AxialOffset,
     AxialProfile,
+    axial_offset,
     axial_profile,
     centre_from_trace,
 )
@@ -69,3 +73,54 @@ def measure_axial(transit: SafeStage, counter: SafeCounter, calibration: Calibra
     if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
         return None
     return profile, spent
+
+
+#: Corrections :func:`centre_depth` makes at most (the second only after a first of more than
+#: :data:`SECOND_LOOK` axial sigmas, whose probes no longer bracketed the peak evenly).
+CENTRE_STEPS = 2
+SECOND_LOOK = 0.3
+
+
+def centre_depth(transit: SafeStage, counter: SafeCounter, calibration: Calibration, at_um, *,
+                 inside: Callable[[np.ndarray], bool], settle_timeout_s: float,
+                 should_stop: Callable[[], bool]
+                 ) -> tuple[np.ndarray, list[AxialOffset], int] | None:
+    """Centre the depth of the point ``at_um`` (µm) on the peak the two axial probes see:
+    return (the point the stage ends at, µm; the offsets measured; dwells spent), or None when
+    stopped. A probe or a corrected point outside the emitter's box (``inside``) ends the
+    corrections where the stage is."""
+    point = np.asarray(at_um, dtype=float).copy()
+    sigma_z = float(calibration.sigma_um[2])
+    dz = np.array([0.0, 0.0, PROBE_Z * sigma_z])
+    dwell = calibration.dwell_s
+    background = calibration.background_cps * dwell
+    offsets: list[AxialOffset] = []
+    spent = 0
+    for _ in range(CENTRE_STEPS):
+        probes = (point + dz, point - dz)
+        if not all(inside(p) for p in probes):
+            break
+        rounds: list[list[float]] = []
+        while True:
+            row = []
+            for goal in probes:
+                counts = count_at(transit, counter, goal, dwell, should_stop=should_stop,
+                                  settle_timeout_s=settle_timeout_s)
+                if counts is None:
+                    return None
+                spent += 1
+                row.append(counts)
+            rounds.append(row)
+            found = axial_offset(np.array(rounds), background)
+            if found.decided or should_stop():
+                break
+        offsets.append(found)
+        moved = point + np.array([0.0, 0.0, found.move * sigma_z])
+        if found.move == 0.0 or not inside(moved):
+            break
+        point = moved
+        if abs(found.move) <= SECOND_LOOK:
+            break
+    if not transit.travel_to_um(point, should_stop, settle_timeout_s):
+        return None
+    return point, offsets, spent

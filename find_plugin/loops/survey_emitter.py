@@ -50,7 +50,7 @@ from .safety import (
     travel_quietly,
 )
 from .shape_verdict import ShapeVerdict
-from .survey_axial import measure_axial
+from .survey_axial import centre_depth, measure_axial
 from .survey_judge import Judging, focus_point, judge, unconfirmed_in_box, worth_tracing
 from .survey_naming import own_member
 from .survey_pair import measure_shape
@@ -301,11 +301,27 @@ class _Emitter:
             visit.own_member = self._own_member(visit.shape)
             self._go(visit.shape.members_um[visit.own_member])
         elif visit.shape is not None and visit.shape.kind == "beside":  # the neighbour's tail
-            self._go(beside_point(visit.shape, final))
+            self._go(visit.shape.members_um[visit.shape.near_member])  # fitted: its position
+            self._centre_depth()
         trace = self._trace(outcome)
         if visit.shape is not None and visit.shape.kind in ("single", "beside"):
             visit.axial = self._axial(trace)
         return trace
+
+    def _centre_depth(self) -> None:
+        """Move the stage to the depth the two axial probes centre around where it stands
+        (:func:`~.survey_axial.centre_depth`): a "beside" verdict's depth is the ring fit's,
+        from a Gaussian axial model, which an aberrated PSF breaks (under air-0.95-cover+40um
+        it put seed 34's E024 0.54 axial sigmas deep, outside the zone), and the focus's own
+        depth is pulled by a neighbour at another depth (discovery seed 3141's E120, 0.46
+        deep). Stopped raises."""
+        centred = centre_depth(self.transit, self.counter, self.cal, self.transit.target_um(),
+                               inside=self._in_box, settle_timeout_s=self.s.settle_timeout_s,
+                               should_stop=self.should_stop)
+        if centred is None:
+            raise _Stopped
+        _, _, spent = centred
+        self.measurements += spent
 
     def _axial(self, trace: np.ndarray) -> AxialProfile | None:
         """Test the one emitter's peak along z where the trace was recorded (None: a probe
@@ -393,18 +409,6 @@ class _Emitter:
             raise _Stopped
         self.measurements += verdict.measurements
         return verdict
-
-
-def beside_point(shape: ShapeVerdict, focus_um: np.ndarray) -> np.ndarray:
-    """Where a "beside" verdict's emitter is recorded (µm): the fit's lateral position of the
-    focused member, at the focus's own depth. A neighbour two or more lateral sigmas off pulls
-    the focus sideways, which the fit undoes, but hardly in z; the fit's depth rests on the
-    Gaussian axial model of the designed probes, which an aberrated PSF breaks (under
-    air-0.95-cover+40um it put seed 34's E024 0.54 axial sigmas deep, outside the zone, where
-    the focus's depth was 0.23). Gaussian neighbours 1.2-2 axial sigmas deeper: as many rows
-    in the zone either way (45 of 46 verdicts)."""
-    member = np.asarray(shape.members_um[shape.near_member], dtype=float)
-    return np.array([member[0], member[1], float(np.asarray(focus_um, dtype=float)[2])])
 
 
 @dataclass

@@ -18,6 +18,10 @@ probes' counting statistics and that flicker, and the centre's. The peak is a bl
 height is below :data:`HEIGHT_FLOOR` by more than :data:`BLEND_Z` of its standard deviations;
 it is decided one emitter when it is above the floor by :data:`SINGLE_Z` of them.
 
+:func:`axial_offset` uses the same two probes to say where the peak lies along z: the depth of
+a "beside" verdict's emitter, which the ring's two-emitter fit sets from a Gaussian axial
+model that an aberrated PSF breaks, is centred with it before the trace is recorded.
+
 Normalised units: probe offsets in calibrated axial sigmas; counts per dwell.
 """
 
@@ -124,3 +128,65 @@ def axial_profile(probes, centre: Centre, background: float) -> AxialProfile:
     height = 1.0 - probe / c
     var_h = 0.25 * (var[0] + var[1]) / c**2 + probe**2 * centre.counts_var / c**4
     return AxialProfile(float(height), float(math.sqrt(var_h)), k, measured)
+
+
+#: :func:`axial_offset`: rounds measured at least and at most, and the offset's standard
+#: deviation (axial sigmas) that ends the rounds early.
+OFFSET_MIN_ROUNDS, OFFSET_MAX_ROUNDS = 2, 8
+OFFSET_SD = 0.06
+#: The most one correction moves (axial sigmas): the probes' own distance, beyond which the
+#: two rates no longer bracket the peak.
+OFFSET_LIMIT = PROBE_Z
+
+
+@dataclass(frozen=True)
+class AxialOffset:
+    """Where the peak lies along z from the probes' centre, in calibrated axial sigmas (+: up,
+    towards the probe above): ``offset`` and its standard deviation ``sd`` from ``rounds``
+    rounds of the two probes."""
+
+    offset: float
+    sd: float
+    rounds: int
+
+    @property
+    def decided(self) -> bool:
+        """Whether more rounds are not needed (precise enough, or the rounds are spent)."""
+        if self.rounds >= OFFSET_MAX_ROUNDS or not math.isfinite(self.offset):
+            return True
+        return self.rounds >= OFFSET_MIN_ROUNDS and self.sd <= OFFSET_SD
+
+    @property
+    def move(self) -> float:
+        """The correction to make (axial sigmas): the offset when it is more than twice its
+        standard deviation (0 otherwise, or without a finite offset), at most
+        :data:`OFFSET_LIMIT` either way."""
+        if not (math.isfinite(self.offset) and abs(self.offset) > 2.0 * self.sd):
+            return 0.0
+        return float(np.clip(self.offset, -OFFSET_LIMIT, OFFSET_LIMIT))
+
+
+def axial_offset(probes, background: float) -> AxialOffset:
+    """Estimate where the peak lies along z from rounds of the probes' ``probes`` (k, 2)
+    counts per dwell (:data:`PROBE_Z` calibrated axial sigmas above the centre, then below;
+    ``background`` the background's counts per dwell).
+
+    For a Gaussian peak at offset x, the rates above background one probe distance a above
+    and below are in the ratio exp(2 a x), so x = ln(s+ / s-) / (2 a): no amplitude or width
+    is assumed beyond the calibrated axial sigma, and under a PSF that is not Gaussian along z
+    the sign, and roughly the size, still hold. The counts' variance per probe is the larger
+    of Poisson's and their scatter over the rounds (which carries the emitter's flicker)."""
+    n = np.asarray(probes, dtype=float).reshape(-1, 2)
+    n = n[np.all(np.isfinite(n), axis=1)]
+    k = n.shape[0]
+    if k == 0:
+        return AxialOffset(math.nan, math.inf, 0)
+    mean = n.mean(axis=0)
+    signal = mean - background
+    if not np.all(signal > 0):
+        return AxialOffset(math.nan, math.inf, k)
+    scatter = n.var(axis=0, ddof=1) if k > 1 else np.zeros(2)
+    var = np.maximum(np.maximum(mean, 1.0), scatter) / k
+    offset = math.log(signal[0] / signal[1]) / (2.0 * PROBE_Z)
+    sd = math.sqrt(float(np.sum(var / signal**2))) / (2.0 * PROBE_Z)
+    return AxialOffset(float(offset), float(sd), k)
