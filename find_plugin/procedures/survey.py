@@ -31,7 +31,6 @@ nothing per listed target or resumed row in memory (:attr:`SurveyProcedure.targe
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
 import tempfile
 from collections.abc import Iterator
@@ -52,7 +51,7 @@ from ..io.checked import atomic_path, write_atomic
 from ..loops import columns as C
 from ..loops.discover import discover
 from ..loops.emitter_listing import emitter_listing, text_listing
-from ..loops.emitters import EmitterListError, EmitterTarget
+from ..loops.emitters import EmitterTarget
 from ..loops.options import (
     DEFAULT_DWELL_S,
     DEFAULT_PIXEL_UM,
@@ -66,7 +65,7 @@ from ..loops.survey_csv import iter_survey_rows
 from ..loops.survey_listing import SurveyListing
 from .base import SCENARIOS, FindProcedure
 from .resume_check import ResumeMismatch, check_resumable
-from .survey_queue import QUEUE_SUFFIX, QueueFile, earlier_queues, queued_targets
+from .survey_queue import QUEUE_SUFFIX, QueueFile, listing_with_queue
 from .survey_resume import iter_resume_rows, resume_family
 from .survey_resume import read_resume_rows as read_resume_rows  # importable from here
 from .validation import AutoFloatParameter, AutoIntegerParameter, ParameterError
@@ -273,19 +272,8 @@ class SurveyProcedure(FindProcedure):
                                 "replaces Background used")
             return None
         listing = emitter_listing(earlier, self.travel_um)
-        try:
-            queued = [t for t in queued_targets(earlier_queues(self.resumed_files),
-                                                self.travel_um) if t.name not in listing]
-        except EmitterListError as exc:
-            raise ParameterError("resume_from", "Resume from", str(self.resumed_files[0]),
-                                 f"a survey whose queue of neighbours can be read ({exc}); "
-                                 "mend the queue file, or remove it (its neighbours are then "
-                                 "not surveyed)") from None
-        if queued:  # the neighbours queued beside candidates, after them (as they were)
-            listing = self._own(SurveyListing(itertools.chain(listing.targets(), queued),
-                                              unique_names=True))
-            log.info("SurveyProcedure: %d queued neighbours of the earlier run listed after "
-                     "its candidates", len(queued))
+        with_queue = listing_with_queue(listing, self.resumed_files, self.travel_um)
+        listing = self._own(with_queue) if with_queue is not None else listing
         self.emitter_list_used = str(earlier)
         self.candidates_path = earlier
         earlier_map = earlier.with_name(earlier.name.replace("_candidates.csv", "_map.npz"))
@@ -492,13 +480,11 @@ class SurveyProcedure(FindProcedure):
     @property
     def queue_written(self) -> Path | None:
         """Get the queue file this run wrote neighbours to (None: it queued none)."""
-        queue = self._queue
-        return queue.path if queue is not None and queue.written else None
+        return self._queue.path if self._queue is not None and self._queue.written else None
 
     def _queue_file(self) -> QueueFile:
         """The queue file beside the output (``<stem>_queued.csv``: what a resume reads)."""
-        if self._queue is None:
-            self._queue = QueueFile(self._beside_output(QUEUE_SUFFIX))
+        self._queue = self._queue or QueueFile(self._beside_output(QUEUE_SUFFIX))
         return self._queue
 
     def shutdown(self) -> None:

@@ -13,12 +13,18 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
+import logging
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from ..io.checked import RowFile, write_atomic
 from ..loops.emitter_listing import text_listing
 from ..loops.emitters import EmitterListError, EmitterTarget
+from ..loops.survey_listing import SurveyListing
+from .validation import ParameterError
+
+log = logging.getLogger(__name__)
 
 #: The queue's file name after the output's stem.
 QUEUE_SUFFIX = "_queued.csv"
@@ -86,3 +92,24 @@ def queued_targets(paths: Iterable[Path], limits_um=None) -> Iterator[EmitterTar
                     yield target
         finally:
             listing.close()
+
+
+def listing_with_queue(listing: SurveyListing, resumed_files: list[Path],
+                       limits_um=None) -> SurveyListing | None:
+    """A new listing (the caller closes it) of ``listing``'s targets followed by the targets
+    the queue files beside ``resumed_files`` hold and ``listing`` does not; None when there
+    are none. A queue file that cannot be read raises ParameterError (``Resume from``) naming
+    its line."""
+    try:
+        queued = [t for t in queued_targets(earlier_queues(resumed_files), limits_um)
+                  if t.name not in listing]
+    except EmitterListError as exc:
+        raise ParameterError("resume_from", "Resume from", str(resumed_files[0]),
+                             f"a survey whose queue of neighbours can be read ({exc}); mend "
+                             "the queue file, or remove it (its neighbours are then not "
+                             "surveyed)") from None
+    if not queued:
+        return None
+    log.info("SurveyProcedure: %d queued neighbours of the earlier run listed after its "
+             "candidates", len(queued))
+    return SurveyListing(itertools.chain(listing.targets(), queued), unique_names=True)
