@@ -16,6 +16,7 @@ Positions in µm, rates in counts/s, times in s.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -30,6 +31,8 @@ from ..core.survey.axial_profile import (
 )
 from .probe import count_at
 from .safety import SafeCounter, SafeStage
+
+T = TypeVar("T", AxialProfile, AxialOffset)
 
 #: Dwells at the focus that stand for the trace when none was recorded.
 CENTRE_DWELLS = 20
@@ -56,23 +59,34 @@ def measure_axial(transit: SafeStage, counter: SafeCounter, calibration: Calibra
         trace = np.array([counter.rate_cps(dwell) for _ in range(CENTRE_DWELLS)])
         trace_dwell_s, spent = dwell, CENTRE_DWELLS
     centre = centre_from_trace(trace * trace_dwell_s, dwell / trace_dwell_s, background)
+    measured = _probe_rounds(transit, counter, points, dwell,
+                             lambda rounds: axial_profile(rounds, centre, background),
+                             settle_timeout_s=settle_timeout_s, should_stop=should_stop)
+    if measured is None or not transit.travel_to_um(focus, should_stop, settle_timeout_s):
+        return None
+    profile, dwells = measured
+    return profile, spent + dwells
+
+
+def _probe_rounds(transit: SafeStage, counter: SafeCounter, points, dwell_s: float,
+                  judge: Callable[[np.ndarray], T], *, settle_timeout_s: float,
+                  should_stop: Callable[[], bool]) -> tuple[T, int] | None:
+    """Measure rounds of one dwell at each of ``points`` (µm) until ``judge`` of the rounds'
+    counts ((k, len(points)) per dwell) is ``decided`` or a stop is asked for; return (the
+    last judgement, dwells spent), or None when stopped mid-round."""
     rounds: list[list[float]] = []
     while True:
         row = []
         for goal in points:
-            counts = count_at(transit, counter, goal, dwell, should_stop=should_stop,
+            counts = count_at(transit, counter, goal, dwell_s, should_stop=should_stop,
                               settle_timeout_s=settle_timeout_s)
             if counts is None:
                 return None
-            spent += 1
             row.append(counts)
         rounds.append(row)
-        profile = axial_profile(np.array(rounds), centre, background)
-        if profile.decided or should_stop():
-            break
-    if not transit.travel_to_um(focus, should_stop, settle_timeout_s):
-        return None
-    return profile, spent
+        judged = judge(np.array(rounds))
+        if judged.decided or should_stop():
+            return judged, len(rounds) * len(points)
 
 
 #: Corrections :func:`centre_depth` makes at most (the second only after a first of more than
@@ -100,20 +114,13 @@ def centre_depth(transit: SafeStage, counter: SafeCounter, calibration: Calibrat
         probes = (point + dz, point - dz)
         if not all(inside(p) for p in probes):
             break
-        rounds: list[list[float]] = []
-        while True:
-            row = []
-            for goal in probes:
-                counts = count_at(transit, counter, goal, dwell, should_stop=should_stop,
-                                  settle_timeout_s=settle_timeout_s)
-                if counts is None:
-                    return None
-                spent += 1
-                row.append(counts)
-            rounds.append(row)
-            found = axial_offset(np.array(rounds), background)
-            if found.decided or should_stop():
-                break
+        measured = _probe_rounds(transit, counter, probes, dwell,
+                                 lambda rounds: axial_offset(rounds, background),
+                                 settle_timeout_s=settle_timeout_s, should_stop=should_stop)
+        if measured is None:
+            return None
+        found, dwells = measured
+        spent += dwells
         offsets.append(found)
         moved = point + np.array([0.0, 0.0, found.move * sigma_z])
         if found.move == 0.0 or not inside(moved):
