@@ -303,8 +303,7 @@ class SurveyProcedure(FindProcedure):
         scan: they are re-used)."""
         assert self.region_um is not None
         previous = str(self.resume_from).strip()
-        if previous and any(p.with_name(f"{p.stem}_candidates.csv").is_file()
-                            for p in resume_family(previous)):
+        if previous and _candidates_of(resume_family(previous)) is not None:
             self.scan_estimate = ""
             return
         pixel = (float(self.scan_pixel_x), float(self.scan_pixel_y))
@@ -340,11 +339,7 @@ class SurveyProcedure(FindProcedure):
 
     def _earlier_candidates(self) -> Path | None:
         """Return the candidate list an earlier run of this (resumed) survey wrote, if any."""
-        for path in self.resumed_files:
-            found = path.with_name(f"{path.stem}_candidates.csv")
-            if found.is_file():
-                return found
-        return None
+        return _candidates_of(self.resumed_files)
 
     def _beside_output(self, suffix: str) -> Path:
         """Return ``<output stem><suffix>`` beside the output (a temporary directory when the
@@ -497,3 +492,9 @@ class SurveyProcedure(FindProcedure):
                 self._queue.close()
             if self._own_listing is not None:
                 self._own_listing.close()
+
+
+def _candidates_of(files: list[Path]) -> Path | None:
+    """The first ``<stem>_candidates.csv`` beside ``files`` (a resume's family) that exists."""
+    found = (p.with_name(f"{p.stem}_candidates.csv") for p in files)
+    return next((c for c in found if c.is_file()), None)
