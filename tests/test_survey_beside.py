@@ -153,18 +153,25 @@ def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_probed_
     discovery seed 3141's E120 ended 0.46 deep with it)."""
     import find_plugin.loops.survey_emitter as survey_emitter
 
-    seen = []
-    real = survey_emitter.measure_shape
+    seen, centred = [], []
+    real_shape, real_centre = survey_emitter.measure_shape, survey_emitter.centre_depth
 
-    def spy(*args, **kwargs):
-        verdict = real(*args, **kwargs)
+    def spy_shape(*args, **kwargs):
+        verdict = real_shape(*args, **kwargs)
         seen.append(verdict)
         return verdict
 
-    monkeypatch.setattr(survey_emitter, "measure_shape", spy)
+    def spy_centre(*args, **kwargs):
+        done = real_centre(*args, **kwargs)
+        centred.append((np.array(args[3], dtype=float), done[0]))
+        return done
+
+    monkeypatch.setattr(survey_emitter, "measure_shape", spy_shape)
+    monkeypatch.setattr(survey_emitter, "centre_depth", spy_centre)
     checked = 0
     for seed in range(40, 44):
         seen.clear()
+        centred.clear()
         rows, truth = _survey(seed, queue=False)
         verdict = seen[0]
         if verdict is None or verdict.kind != "beside" or rows[0][C.OUTCOME] != "focused":
@@ -172,6 +179,9 @@ def test_a_beside_row_is_recorded_at_the_fitted_lateral_position_and_the_probed_
         member = verdict.members_um[verdict.near_member]
         at = np.array([rows[0][C.FINAL_X], rows[0][C.FINAL_Y], rows[0][C.FINAL_Z]])
         assert np.allclose(at[:2], member[:2], atol=1e-3), (seed, at, member)
+        # centred from the fitted member, and the row ends where the centring ended
+        assert centred and np.allclose(centred[0][0], member, atol=1e-3), (seed, centred)
+        assert np.allclose(at, centred[0][1], atol=1e-3), (seed, at, centred)
         assert abs(at[2] - truth[0][2]) < 0.2 * SIGMA[2], (seed, at, truth[0])
         checked += 1
     assert checked >= 2
