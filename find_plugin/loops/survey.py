@@ -44,8 +44,7 @@ from . import columns as C
 from .emitters import EmitterTarget
 from .options import SurveyOptions
 from .outcome import Status, count_measurements, describe_t_focus, format_seconds
-from .recovery import InstrumentFault
-from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
+from .safety import SafeCounter, SafeStage, halt_quietly
 from .survey_beside import beside_target, queued_from
 from .survey_csv import done_names_from_csv, read_survey_rows
 from .survey_emitter import (
@@ -59,6 +58,7 @@ from .survey_listing import PEAK_STATUSES, SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
 from .survey_place import Place, judge_place, record_search
+from .survey_reference import HARDWARE_FAULTS, check_reference
 from .survey_retry import RETRY_STEP_SIGMAS, new_evidence, retry_start_um, worth_retrying
 from .survey_rows import (
     clean_text,
@@ -67,6 +67,12 @@ from .survey_rows import (
     partner_name,
     partner_row,
     resolved_pair,
+)
+from .survey_shoulder import (
+    locate_in_shoulder,
+    shoulder_result,
+    shoulder_stage,
+    worth_locating,
 )
 from .survey_state import DriftFollower
 
@@ -80,10 +86,6 @@ SURVEY_ZONE_PROBABILITY = 0.995
 #: its emitters are of unknown brightness (the amplitude prior N(1, 1), fitted per emitter)
 #: and it must not move on too early.
 SURVEY_KNOWLEDGE = {"amplitude_sd": 1.0, "zone_probability": SURVEY_ZONE_PROBABILITY}
-
-#: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
-HARDWARE_FAULTS = (InstrumentFault, ServoOff)
-
 
 log = logging.getLogger(__name__)
 
@@ -192,6 +194,10 @@ class _SurveyRun:
             res, place = self._retry_beside(target, res, place, start)
             if res is None:
                 return False
+        if place.kind() == "neighbour" and self.population is not None:
+            res, place = self._in_shoulder(target, res, place, start)
+            if res is None:
+                return False
         t_end = self.now()
         if res.focused and place.kind() == "own":
             self.start_errors.record((res.final_um - target.position - start.correction_um)
@@ -238,7 +244,7 @@ class _SurveyRun:
         the emitter's (an ERROR result)."""
         try:
             if self.follower.reference_due(start.time_s, self.o.reference_interval_s):
-                if not _check_reference(self.transit, self.counter, self.calibration,
+                if not check_reference(self.transit, self.counter, self.calibration,
                                         self.settings, self.follower, self.result,
                                         self.o.should_stop, self.t0):
                     return None
@@ -355,6 +361,29 @@ class _SurveyRun:
                  "is the own emitter", target.name, place.neighbour())
         return res, again
 
+    def _in_shoulder(self, target: EmitterTarget, first: EmitterResult, place: _Place,
+                     start: _Start) -> tuple[EmitterResult | None, _Place]:
+        """Locate the target in the shoulder of the neighbour its focus ended on
+        (:mod:`.survey_shoulder`); taken when located and judged the own emitter's, otherwise
+        the first result is kept (its measurements added); (None, place) when stopped."""
+        begin = target.position + start.correction_um
+        if not worth_locating(begin, first.final_um, self.calibration):
+            return first, place
+        rig = shoulder_stage(self.transit, self.counter, self.calibration, self.settings,
+                             begin, self.o.should_stop, self.parameters.eps)
+        assert self.population is not None
+        found = locate_in_shoulder(rig, begin, first.final_um, self.population, target.name)
+        if found is None:
+            return None, place
+        first.measurements += found.measurements
+        if not found.located:
+            log.info("survey: %s: not located beside the neighbour %s: %s", target.name,
+                     place.neighbour(), found.reason)
+            return first, place
+        res = shoulder_result(found, first, place.neighbour())
+        again = self._judge(target, res, start)
+        return (res, again) if res.status is Status.FOCUSED else (first, place)
+
     def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
                        listed_time_s: float | None) -> None:
         """Offer a focused (or moved-off) position's offset to the drift follower; the first
@@ -465,36 +494,3 @@ def survey(
         return run.run()
     finally:
         run.close()
-
-
-def _check_reference(transit: SafeStage, counter: SafeCounter, calibration: Calibration,
-                     settings: EmitterSettings, follower: DriftFollower,
-                     result: SurveyOutcome, should_stop, t0: float) -> bool:
-    """Re-focus the reference emitter and feed its position to the drift tracker; False when
-    stopped. A reference that is no longer focused is dropped (the next focused emitter
-    becomes the reference)."""
-    ref = follower.reference
-    assert ref is not None
-    quick = EmitterSettings(**{**settings.__dict__, "trace_periods": 20, "search": False})
-    try:
-        res = survey_emitter(transit, counter, calibration,
-                             follower.reference_start_um(settings.now()), quick, should_stop)
-    except HARDWARE_FAULTS:
-        raise
-    except Exception:  # noqa: BLE001 - a failed reference check is no emitter's failure
-        log.exception("survey: re-focusing the reference %s failed; dropped", ref.name)
-        halt_quietly(transit)
-        follower.reference = None
-        return True
-    if res is None:
-        return False
-    if res.focused:
-        update = follower.observe_reference(res.focus_time_s, res.final_um)
-        verdict = update.status if update is not None else "-"
-    else:
-        follower.reference, verdict = None, "reference dropped"
-    t_check = res.focus_time_s if np.isfinite(res.focus_time_s) else settings.now()
-    check = ReferenceCheck(t_check - t0, ref.name, res.final_um, str(res.status), verdict)
-    result.reference_checks.append(check)
-    log.info("survey: reference %s re-focused (%s, %s)", ref.name, check.outcome, verdict)
-    return True

@@ -97,12 +97,15 @@ SECOND_LOOK = 0.3
 
 def centre_depth(transit: SafeStage, counter: SafeCounter, calibration: Calibration, at_um, *,
                  inside: Callable[[np.ndarray], bool], settle_timeout_s: float,
-                 should_stop: Callable[[], bool]
+                 should_stop: Callable[[], bool],
+                 known_counts: Callable[[np.ndarray], float] | None = None
                  ) -> tuple[np.ndarray, list[AxialOffset], int] | None:
     """Centre the depth of the point ``at_um`` (µm) on the peak the two axial probes see:
     return (the point the stage ends at, µm; the offsets measured; dwells spent), or None when
     stopped. A probe or a corrected point outside the emitter's box (``inside``) ends the
-    corrections where the stage is."""
+    corrections where the stage is. ``known_counts(point_um)``: counts per dwell of light
+    known not to be this emitter's (a neighbour's modelled light), taken off with the
+    background."""
     point = np.asarray(at_um, dtype=float).copy()
     sigma_z = float(calibration.sigma_um[2])
     dz = np.array([0.0, 0.0, PROBE_Z * sigma_z])
@@ -114,8 +117,10 @@ def centre_depth(transit: SafeStage, counter: SafeCounter, calibration: Calibrat
         probes = (point + dz, point - dz)
         if not all(inside(p) for p in probes):
             break
+        under = background + (np.zeros(2) if known_counts is None
+                              else np.array([known_counts(p) for p in probes], dtype=float))
         measured = _probe_rounds(transit, counter, probes, dwell,
-                                 lambda rounds: axial_offset(rounds, background),
+                                 lambda rounds, under=under: axial_offset(rounds, under),
                                  settle_timeout_s=settle_timeout_s, should_stop=should_stop)
         if measured is None:
             return None

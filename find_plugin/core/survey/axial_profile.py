@@ -166,10 +166,11 @@ class AxialOffset:
         return float(np.clip(self.offset, -OFFSET_LIMIT, OFFSET_LIMIT))
 
 
-def axial_offset(probes, background: float) -> AxialOffset:
+def axial_offset(probes, background) -> AxialOffset:
     """Estimate where the peak lies along z from rounds of the probes' ``probes`` (k, 2)
     counts per dwell (:data:`PROBE_Z` calibrated axial sigmas above the centre, then below;
-    ``background`` the background's counts per dwell).
+    ``background`` the background's counts per dwell, one for both or (2,) one per probe: a
+    neighbour's modelled light with it).
 
     For a Gaussian peak at offset x, the rates above background one probe distance a above
     and below are in the ratio exp(2 a x), so x = ln(s+ / s-) / (2 a): no amplitude or width
