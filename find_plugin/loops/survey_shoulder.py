@@ -127,8 +127,8 @@ def shoulder_result(found: ShoulderResult, first: EmitterResult, neighbour: str
                     ) -> EmitterResult:
     """The focused result of a located ``found`` (after ``first``, whose focus climbed to
     ``neighbour``; its measurements include ``found``'s)."""
-    return EmitterResult(Status.FOCUSED, found.final_um,
-                         reason=clean_text(found.reason.replace("neighbour,", f"neighbour {neighbour},", 1)),
+    reason = found.reason.replace("neighbour,", f"neighbour {neighbour},", 1)
+    return EmitterResult(Status.FOCUSED, found.final_um, reason=clean_text(reason),
                          i_max=found.i_max_cps, snr=found.snr,
                          measurements=first.measurements,
                          search_measurements=first.search_measurements, search=first.search,
