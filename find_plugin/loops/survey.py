@@ -29,7 +29,7 @@ Positions in µm, rates in counts/s, times in s.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +43,7 @@ from ..instruments.interfaces import Counter, Stage
 from . import columns as C
 from .emitters import EmitterTarget
 from .options import SurveyOptions
-from .outcome import Status, count_measurements, describe_t_focus, format_seconds
+from .outcome import Status
 from .safety import SafeCounter, SafeStage, halt_quietly
 from .survey_beside import beside_target, queued_from
 from .survey_csv import done_names_from_csv, read_survey_rows
@@ -62,13 +62,14 @@ from .survey_reference import HARDWARE_FAULTS, check_reference
 from .survey_retry import RETRY_STEP_SIGMAS, new_evidence, retry_start_um, worth_retrying
 from .survey_rows import (
     clean_text,
-    describe_signal,
+    log_row,
     make_row,
     partner_name,
     partner_row,
     resolved_pair,
 )
 from .survey_shoulder import (
+    LocatedTwo,
     locate_in_shoulder,
     shoulder_result,
     shoulder_stage,
@@ -194,7 +195,7 @@ class _SurveyRun:
             res, place = self._retry_beside(target, res, place, start)
             if res is None:
                 return False
-        if place.kind() == "neighbour" and self.population is not None:
+        if place.kind() in ("neighbour", "ambiguous") and self.population is not None:
             res, place = self._in_shoulder(target, res, place, start)
             if res is None:
                 return False
@@ -215,7 +216,7 @@ class _SurveyRun:
             self.listing.extend(queued)
             for t in queued if self.o.on_queued is not None else ():
                 self.o.on_queued(t)  # written down before the row that found it
-        self._log(target, rows[0])
+        log_row(target.name, rows[0])
         if self.o.on_row is not None:
             for r in rows:
                 self.o.on_row(r)
@@ -315,9 +316,17 @@ class _SurveyRun:
 
     def _pair_explains(self, target: EmitterTarget, res: EmitterResult, neighbour: str,
                        start: _Start) -> bool:
-        """:func:`~.survey_naming.pair_names_both` for this survey's listing and errors."""
-        return resolved_pair(res) and pair_names_both(
-            target.position + start.correction_um, res.shape, res.own_member, neighbour,
+        """:func:`~.survey_naming.pair_names_both` for this survey's listing and errors, for a
+        resolved pair's members or an emitter located in a neighbour's shoulder and that
+        neighbour's peak (:mod:`.survey_shoulder`)."""
+        if resolved_pair(res):
+            members, own = res.shape, res.own_member
+        elif res.focused and res.beside_peak_um is not None:
+            members, own = LocatedTwo(np.array([res.final_um, res.beside_peak_um])), 0
+        else:
+            return False
+        return pair_names_both(
+            target.position + start.correction_um, members, own, neighbour,
             start.correction_um, start.start_sd_um, self.listing, self.calibration.sigma_um,
             self.start_errors)
 
@@ -363,9 +372,11 @@ class _SurveyRun:
 
     def _in_shoulder(self, target: EmitterTarget, first: EmitterResult, place: _Place,
                      start: _Start) -> tuple[EmitterResult | None, _Place]:
-        """Locate the target in the shoulder of the neighbour its focus ended on
-        (:mod:`.survey_shoulder`); taken when located and judged the own emitter's, otherwise
-        the first result is kept (its measurements added); (None, place) when stopped."""
+        """Locate the target in the shoulder of the neighbour (or the rival of an ambiguous
+        verdict) whose peak its focus ended on (:mod:`.survey_shoulder`); taken when located
+        and judged the own emitter's, otherwise the first result is kept (its measurements
+        added); (None, place) when stopped."""
+        rival = place.place.neighbour if place.place is not None else ""
         begin = target.position + start.correction_um
         if not worth_locating(begin, first.final_um, self.calibration):
             return first, place
@@ -378,9 +389,9 @@ class _SurveyRun:
         first.measurements += found.measurements
         if not found.located:
             log.info("survey: %s: not located beside the neighbour %s: %s", target.name,
-                     place.neighbour(), found.reason)
+                     rival, found.reason)
             return first, place
-        res = shoulder_result(found, first, place.neighbour())
+        res = shoulder_result(found, first, rival)
         again = self._judge(target, res, start)
         return (res, again) if res.status is Status.FOCUSED else (first, place)
 
@@ -433,17 +444,6 @@ class _SurveyRun:
                 self.listing.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
                                        correction_um)
         self.listing.mark_surveyed(target.name)
-
-    @staticmethod
-    def _log(target: EmitterTarget, row: Mapping) -> None:
-        """Log the emitter's row in one line for people."""
-        log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
-                 "focus) and %s%s", target.name, row[C.OUTCOME],
-                 describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
-                 describe_signal(row), count_measurements(row[C.MEASUREMENTS]
-                                                          + row[C.SEARCH_MEASUREMENTS]),
-                 format_seconds(row[C.DURATION]),
-                 "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
 
 
 def survey(

@@ -132,6 +132,9 @@ class EmitterResult:
     own_member: int = 0
     #: the axial test's profile of a peak the shape test found one emitter's (None: not tested)
     axial: AxialProfile | None = None
+    #: located in the shoulder of a neighbour (:mod:`.survey_shoulder`): that neighbour's peak
+    #: (µm), the second emitter of the fit that located this one (None: not so located)
+    beside_peak_um: np.ndarray | None = None
 
     @property
     def focused(self) -> bool:

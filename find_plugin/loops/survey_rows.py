@@ -6,6 +6,7 @@ Positions in µm, rates in counts/s, times in s from the survey's start.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Container, Mapping, Sequence
 
@@ -13,9 +14,30 @@ import numpy as np
 
 from . import columns as C
 from .emitters import EmitterTarget
-from .outcome import Status, format_figure, format_rate
+from .outcome import (
+    Status,
+    count_measurements,
+    describe_t_focus,
+    format_figure,
+    format_rate,
+    format_seconds,
+)
 from .row_names import PARTNER_SUFFIXES
 from .survey_emitter import EmitterResult
+
+#: the survey's own logger: a row's line is the survey's
+log = logging.getLogger("find_plugin.loops.survey")
+
+
+def log_row(name: str, row: Mapping) -> None:
+    """Log emitter ``name``'s row in one line for people."""
+    log.info("survey: emitter %s: %s, t_focus %s%s; the emitter took %s (probe, search, "
+             "focus) and %s%s", name, row[C.OUTCOME],
+             describe_t_focus(row[C.T_FOCUS_MEASUREMENTS], row[C.T_FOCUS_S]),
+             describe_signal(row), count_measurements(row[C.MEASUREMENTS]
+                                                      + row[C.SEARCH_MEASUREMENTS]),
+             format_seconds(row[C.DURATION]),
+             "" if row[C.REASON] == "-" else f"; {row[C.REASON]}")
 
 
 def clean_text(text: str, limit: int = 200) -> str:

@@ -45,12 +45,17 @@ log = logging.getLogger(__name__)
 
 #: The neighbour's peak lies this far from the target's start (lateral sigmas): nearer, the
 #: two are a close pair (the ring test's); farther, the own emitter makes a peak of its own.
-NEAREST, FARTHEST = 1.2, 3.5
+NEAREST, FARTHEST = 0.5, 3.5
 #: Rounds of the designed probes: at least, at most; they end early once the own emitter's
 #: lateral sd is at most :data:`GOAL_SD` (lateral sigmas) on both axes, or, after
 #: :data:`GIVE_UP_ROUNDS`, when its evidence is below :data:`HOPELESS_EVIDENCE`.
-MIN_ROUNDS, MAX_ROUNDS, GOAL_SD = 3, 12, 0.1
+MIN_ROUNDS, MAX_ROUNDS, GOAL_SD = 3, 20, 0.1
 GIVE_UP_ROUNDS, HOPELESS_EVIDENCE = 4, 6.0
+#: The own emitter must be fitted at least this far from the neighbour's fitted centre (lateral
+#: sigmas): nearer, the two are a close pair, and an aberrated peak split in two fits as one
+#: (air-0.95-cover+40um, the own emitter absent: a phantom 1.1 sigma from the neighbour at
+#: 39 % of its light, likelihood ratio 119).
+MIN_SEPARATION = 1.5
 #: The least evidence (twice the log likelihood ratio over the neighbour alone; 3 parameters
 #: more) for an emitter located in the shoulder: as a resolved pair's, since a false one is a
 #: false claim.
@@ -132,7 +137,16 @@ def shoulder_result(found: ShoulderResult, first: EmitterResult, neighbour: str
                          i_max=found.i_max_cps, snr=found.snr,
                          measurements=first.measurements,
                          search_measurements=first.search_measurements, search=first.search,
-                         focus_time_s=found.focus_time_s, focus_s=first.focus_s)
+                         focus_time_s=found.focus_time_s, focus_s=first.focus_s,
+                         beside_peak_um=np.asarray(first.final_um, dtype=float).copy())
+
+
+@dataclass(frozen=True)
+class LocatedTwo:
+    """The two emitters a shoulder fit located, as the naming of a pair takes them
+    (:func:`~.survey_naming.pair_names_both`): ``members_um`` (2, 3) µm, the own first."""
+
+    members_um: np.ndarray
 
 
 def locate_in_shoulder(rig: ShoulderStage, start_um, neighbour_peak_um,
@@ -183,6 +197,10 @@ def _locate(rig: ShoulderStage, start_um, neighbour_peak_um,
         return ShoulderResult(False, f"no emitter beside the neighbour (likelihood ratio "
                               f"{fit.evidence:.3g} in {len(rounds)} rounds)", start, spent,
                               fit=fit)
+    apart = float(np.hypot(*(fit.own_xy - fit.neighbour_xy)))
+    if not apart >= MIN_SEPARATION:
+        return ShoulderResult(False, f"the emitter fitted {apart:.2g} sigma from the neighbour: "
+                              "a close pair's, not a shoulder's", start, spent, fit=fit)
     return _visit(rig, start, fit, spent, len(rounds))
 
 
