@@ -57,8 +57,8 @@ from .survey_emitter import (
 from .survey_listing import PEAK_STATUSES, SurveyListing
 from .survey_naming import StartErrors, member_place, pair_names_both
 from .survey_outcome import ReferenceCheck, SurveyOutcome
-from .survey_place import Place, judge_place, record_search
-from .survey_reference import HARDWARE_FAULTS, check_reference
+from .survey_place import Place, claimed_elsewhere, judge_place, record_search
+from .survey_reference import HARDWARE_FAULTS, check_reference, feed_follower
 from .survey_retry import RETRY_STEP_SIGMAS, new_evidence, retry_start_um, worth_retrying
 from .survey_rows import (
     clean_text,
@@ -206,7 +206,8 @@ class _SurveyRun:
         record_search(self.searches, res.search, res.search_measurements, res.final_um,
                       target.position + start.correction_um, self.calibration.sigma_um,
                       self.o.search_radius)
-        self._feed_follower(target, res, place, start.listed_time_s)
+        feed_follower(self.follower, target, res, place.kind(), start.listed_time_s,
+                      self.o.reference_interval_s)
         rows = self._rows(target, res, start, place, t_end)
         self._record(target, res, rows, start.correction_um)
         if self.o.queue_beside and res.focused and place.kind() == "own":  # a scan's list
@@ -286,7 +287,7 @@ class _SurveyRun:
                             start.correction_um, start.start_sd_um, self.listing,
                             sigma_um=self.calibration.sigma_um, searched_radius=searched,
                             searches=self.searches,
-                            explained=queued_from(target.name) if self.o.queue_beside else "")
+                            explained=self._explained(target, res, start))
         if place.kind == "ambiguous" and self._pair_explains(target, res, place.neighbour,
                                                                start):
             place = Place("own")  # the two listed names are the pair's two members
@@ -304,6 +305,13 @@ class _SurveyRun:
             res.status = Status.PAIR_UNRESOLVED
             res.reason = f"same peak as {earlier}'s row: two listed emitters under one peak"
         return _Place(place, earlier)
+
+    def _explained(self, target: EmitterTarget, res: EmitterResult, start: _Start) -> set[str]:
+        """The listed names no rival of ``res``'s focus: rows claimed focused on another peak
+        (:func:`~.survey_place.claimed_elsewhere`), and a queued target's candidate."""
+        names = claimed_elsewhere(self.listing.claims, res.final_um, start.correction_um,
+                                  self.calibration.sigma_um)
+        return names | ({queued_from(target.name)} if self.o.queue_beside else set())
 
     def _member_place(self, target: EmitterTarget, res: EmitterResult, start: _Start
                       ) -> Place | None:
@@ -395,22 +403,6 @@ class _SurveyRun:
         again = self._judge(target, res, start)
         return (res, again) if res.status is Status.FOCUSED else (first, place)
 
-    def _feed_follower(self, target: EmitterTarget, res: EmitterResult, place: _Place,
-                       listed_time_s: float | None) -> None:
-        """Offer a focused (or moved-off) position's offset to the drift follower; the first
-        focused emitter becomes the reference when references are re-focused."""
-        if not (res.focused or place.kind() == "moved off"):
-            return
-        # a moved-off offset is offered too: the tracker's gate rejects it, or takes it with
-        # others that agree as a jump of the sample
-        update = self.follower.observe(res.focus_time_s, target.position, res.final_um,
-                                       listed_time_s)
-        if update is not None and not update.accepted:
-            log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
-                     np.round(res.final_um - target.position, 3).tolist(), update.status)
-        if self.o.reference_interval_s is not None and self.follower.reference is None:
-            self.follower.set_reference(target.name, res.focus_time_s, res.final_um)
-
     def _rows(self, target: EmitterTarget, res: EmitterResult, start: _Start, place: _Place,
               t_end: float) -> list[dict]:
         """The emitter's row, and its resolved pair partner's when it has one (not when the
@@ -439,10 +431,11 @@ class _SurveyRun:
         """Tally the rows, keep the peaks they ended on and the target as surveyed."""
         for r in rows:
             self.result.add(r)
-        if res.status in PEAK_STATUSES:
-            for r in rows:
-                self.listing.peaks.add(r[C.NAME], [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]],
-                                       correction_um)
+        for r in rows if res.status in PEAK_STATUSES else ():
+            final = [r[C.FINAL_X], r[C.FINAL_Y], r[C.FINAL_Z]]
+            self.listing.peaks.add(r[C.NAME], final, correction_um)
+            if res.status is Status.FOCUSED:
+                self.listing.claims.add(r[C.NAME], final, correction_um)
         self.listing.mark_surveyed(target.name)
 
 

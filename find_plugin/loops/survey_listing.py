@@ -65,6 +65,9 @@ _SCHEMA = (
     "create table peak (id integer primary key, cx integer not null, cy integer not null, "
     "name text not null, x real not null, y real not null, z real not null)",
     "create index peak_cell on peak (cx, cy)",
+    "create table claim (id integer primary key, cx integer not null, cy integer not null, "
+    "name text not null, x real not null, y real not null, z real not null)",
+    "create index claim_cell on claim (cx, cy)",
     "create table surveyed (name text primary key) without rowid",
     "create table resumed (id integer primary key, name text not null unique, row text not null)",
 )
@@ -75,7 +78,7 @@ _CELL_INDEX = "create index target_cell on target (cx, cy)"
 _NAME_INDEX = {True: "create unique index target_name on target (name)",
                False: "create index target_name on target (name)"}
 #: the per-survey tables (:meth:`SurveyListing.clear_survey`)
-_SURVEY_TABLES = ("surveyed", "peak", "resumed")
+_SURVEY_TABLES = ("surveyed", "peak", "claim", "resumed")
 
 
 class DuplicateName(ValueError):
@@ -157,6 +160,11 @@ class SurveyPeaks:
         p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
         self._positions.insert([(name, float(p[0]), float(p[1]), float(p[2]))])
 
+    def near(self, p, radius_um: float) -> list[tuple[str, np.ndarray]]:
+        """The (name, position without its drift, µm) of the rows' peaks within ``radius_um``
+        laterally of ``p`` (µm, without its drift)."""
+        return self._positions.near(p, radius_um)
+
     def same_peak(self, final_um, drift_um, sigma_um) -> str:
         """Return the name of an earlier row that ended on the same peak ("" if none):
         nearer than :data:`~.survey_place.SAME_PEAK` calibrated sigmas after the drift."""
@@ -173,7 +181,8 @@ class SurveyListing:
     :meth:`targets` reads them back in the listed order; :meth:`has_name` tells a listed name;
     :meth:`mark_surveyed` and :meth:`surveyed` keep the names surveyed so far (a resume's
     too); :meth:`keep_resumed` an earlier run's rows; :attr:`peaks` the peaks earlier rows
-    ended on. The memory held in Python is a page of :data:`BATCH` targets, whatever the
+    ended on, :attr:`claims` those of the rows claimed focused. The memory held in Python is a
+    page of :data:`BATCH` targets, whatever the
     list's length, plus SQLite's page cache (at most :data:`CACHE_KIB`).
     """
 
@@ -191,6 +200,7 @@ class SurveyListing:
                 self._db.execute(statement)
             self._listed = _Positions(self._db, "target", 9)
             self.peaks = SurveyPeaks(_Positions(self._db, "peak", 6))
+            self.claims = SurveyPeaks(_Positions(self._db, "claim", 6))
             if unique_names:
                 self._db.execute(_NAME_INDEX[True])
             self.extend(targets)
@@ -323,6 +333,8 @@ class SurveyListing:
         correction[~np.isfinite(correction)] = 0.0
         if np.all(np.isfinite(final)):
             self.peaks.add(name, final, correction)
+            if row.get(OUTCOME) == Status.FOCUSED:
+                self.claims.add(name, final, correction)
 
     def resumed_rows(self) -> Iterator[dict]:
         """Yield the rows kept by :meth:`keep_resumed`, in the order they were read."""

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,7 +108,8 @@ class ListedPositions:
 
 def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
                 listed: ListedPositions | None, *, sigma_um, searched_radius: float | None,
-                searches: SearchLedger | None = None, explained: str = "") -> Place:
+                searches: SearchLedger | None = None,
+                explained: str | Collection[str] = "") -> Place:
     """Judge where the focus of ``name`` ended.
 
     ``final_um``: the final position; ``start_um``: its corrected start; ``correction_um``: the
@@ -116,11 +117,12 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
     the start's expected error per axis; ``sigma_um``: the calibration's PSF sigmas;
     ``searched_radius``: the normalised radius of the lost-start search that ran (None: none);
     ``searches``: the survey's earlier searches (None: a hit within the radius is the own
-    emitter); ``explained``: a listed name that is no rival (its row has ended on its own
-    peak, which the caller checks as an earlier row's; "" for none).
+    emitter); ``explained``: a listed name, or names, that are no rivals (their rows have
+    ended on their own peaks, which the caller checks as earlier rows'; "" for none).
     """
     final = np.asarray(final_um, dtype=float)
     start = np.asarray(start_um, dtype=float)
+    explained = {explained} if isinstance(explained, str) else set(explained)
     sd = np.maximum(np.asarray(start_sd_um, dtype=float), np.asarray(sigma_um, dtype=float))
     own = float(np.sum(((final - start) / sd) ** 2))
     if listed is not None:
@@ -129,7 +131,7 @@ def judge_place(name: str, final_um, start_um, correction_um, start_sd_um,
         reach = 2.0 * float(np.linalg.norm(final[:2] - start[:2])) + 3.0 * float(np.max(sd[:2]))
         best = None
         for other, q in listed.near(final - corr, reach):
-            if other in (name, explained):
+            if other == name or other in explained:
                 continue
             d = float(np.sum(((final - q - corr) / sd) ** 2))
             if d < own + AMBIGUOUS_CHI2 and (best is None or d < best[1]):
@@ -227,9 +229,33 @@ class PeakRegistry:
         """Record that ``name``'s row ended at ``final_um`` with the drift ``drift_um`` (µm)."""
         self._peaks.add(name, np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float))
 
+    def near(self, p, radius_um: float) -> list[tuple[str, np.ndarray]]:
+        """The (name, position without its drift, µm) of the peaks within ``radius_um``
+        laterally of ``p`` (µm, without its drift)."""
+        return self._peaks.near(p, radius_um)
+
     def same_peak(self, final_um, drift_um, sigma_um) -> str:
         """Return the name of an earlier row that ended on the same peak ("" if none)."""
         return same_peak_in(self._peaks, final_um, drift_um, sigma_um)
+
+
+#: A row claimed focused within this many lateral sigmas of a focus, on another peak, names an
+#: emitter that is not that focus's (:func:`claimed_elsewhere`).
+CLAIM_REACH = 4.0
+
+
+def claimed_elsewhere(claims, final_um, drift_um, sigma_um) -> set[str]:
+    """The names of earlier rows claimed focused (``claims``: anything with ``near(p,
+    radius_um)``, positions without their drift, µm) within :data:`CLAIM_REACH` lateral
+    sigmas of ``final_um`` (with the drift ``drift_um``) but not on its peak (farther than
+    :data:`SAME_PEAK` calibrated sigmas): those names' emitters are where their rows say, so
+    their listed positions are no rivals of a focus that ended here. (Listed 0.8-1.5 sigma
+    apart, the second of two emitters' rows is otherwise "pair (unresolved)" after the first
+    has focused on its own emitter: bench survey's drift run, seed 7788, E228 beside E375.)"""
+    sigma = np.asarray(sigma_um, dtype=float)
+    p = np.asarray(final_um, dtype=float) - np.asarray(drift_um, dtype=float)
+    return {name for name, q in claims.near(p, CLAIM_REACH * float(sigma[:2].max()))
+            if float(np.linalg.norm((p - q) / sigma)) > SAME_PEAK}
 
 
 def same_peak_in(peaks, final_um, drift_um, sigma_um) -> str:

@@ -1,6 +1,6 @@
-"""A survey's reference emitter, re-focused every ``reference_interval_s``: its position feeds
-the drift tracker (:mod:`.survey_state`), and one no longer focused is dropped. Positions in
-µm, times in s.
+"""A survey's drift follower fed: each focused emitter's offset (:func:`feed_follower`), and the
+reference emitter re-focused every ``reference_interval_s`` (:func:`check_reference`; one no
+longer focused is dropped). Positions in µm, times in s.
 """
 
 from __future__ import annotations
@@ -10,9 +10,10 @@ import logging
 import numpy as np
 
 from ..core import Calibration
+from .emitters import EmitterTarget
 from .recovery import InstrumentFault
 from .safety import SafeCounter, SafeStage, ServoOff, halt_quietly
-from .survey_emitter import EmitterSettings, survey_emitter
+from .survey_emitter import EmitterResult, EmitterSettings, survey_emitter
 from .survey_outcome import ReferenceCheck, SurveyOutcome
 from .survey_state import DriftFollower
 
@@ -20,6 +21,24 @@ log = logging.getLogger(__name__)
 
 #: Exceptions that stop a survey (hardware state), as opposed to an emitter's failure.
 HARDWARE_FAULTS = (InstrumentFault, ServoOff)
+
+
+def feed_follower(follower: DriftFollower, target: EmitterTarget, res: EmitterResult,
+                  place: str, listed_time_s: float | None,
+                  reference_interval_s: float | None) -> None:
+    """Offer a focused (or moved-off: ``place``, the verdict's kind) position's offset to the
+    drift follower; the first focused emitter becomes the reference when references are
+    re-focused (every ``reference_interval_s``; None: never)."""
+    if not (res.focused or place == "moved off"):
+        return
+    # a moved-off offset is offered too: the tracker's gate rejects it, or takes it with
+    # others that agree as a jump of the sample
+    update = follower.observe(res.focus_time_s, target.position, res.final_um, listed_time_s)
+    if update is not None and not update.accepted:
+        log.info("survey: %s offset %s µm not taken as drift (%s)", target.name,
+                 np.round(res.final_um - target.position, 3).tolist(), update.status)
+    if reference_interval_s is not None and follower.reference is None:
+        follower.set_reference(target.name, res.focus_time_s, res.final_um)
 
 
 def check_reference(transit: SafeStage, counter: SafeCounter, calibration: Calibration,

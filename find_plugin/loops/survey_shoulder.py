@@ -65,6 +65,11 @@ ZONE_PROBABILITY = 0.98
 #: The fit's lateral covariance is taken this many times over: the neighbour's light at the
 #: own emitter is modelled as a Gaussian tail, which a realistic PSF's is not.
 COVARIANCE_INFLATION = 2.0
+#: The depth centring's sd is taken at least this (axial sigmas): the neighbour's light it
+#: takes off is modelled along z as a Gaussian about its focus, which a realistic PSF's is
+#: not (air-0.95-cover-20um, a dim emitter 2.7 sigma beside one 4.2 times brighter: centred
+#: 0.42 axial sigmas deep, the statistical sd 0.05).
+DEPTH_MODEL_SD = 0.15
 #: Rounds of the check points (lateral sigmas from the located point, in its plane).
 CHECK_ROUNDS, CHECK_STEP = 2, 0.75
 CHECK_POINTS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]) * CHECK_STEP
@@ -234,7 +239,7 @@ def _visit(rig: ShoulderStage, start: np.ndarray, fit: ShoulderFit, spent: int,
         return None
     point, offsets, dwells = centred
     spent += dwells
-    depth_sd = offsets[-1].sd if offsets else math.inf
+    depth_sd = max(offsets[-1].sd, DEPTH_MODEL_SD) if offsets else math.inf
     trace = rig.counter.trace_cps(rig.trace_periods, rig.trace_dwell_s)
     spent += rig.trace_periods
     t_trace = rig.now()
