@@ -39,7 +39,7 @@ def format_rate(value):
 
 
 def describe_signal(row):
-    return importlib.import_module("find_plugin.loops.survey").describe_signal(row)
+    return importlib.import_module("find_plugin.loops.survey_rows").describe_signal(row)
 
 
 CAL = Calibration(peak_rate_cps=200e3, background_cps=1100.0, dwell_s=10e-3)
