@@ -303,6 +303,13 @@ class _PairJudging:
                 fit, p, members = self.refit()
                 located = (_located(fit, p, self.eps, late)
                            and all(ring.inside(m) for m in members))
+                if located and fit.separation >= SEPARATE_PEAK:  # two peaks: a neighbour
+                    near = _beside(fit, p, members, ring.inside, self.eps, late)
+                    if near is not None:
+                        return ShapeVerdict("beside", fit, ring.measurements, rounds, members,
+                                            fit.pair_amplitudes / ring.calibration.dwell_s, p,
+                                            near_member=near)
+                    located = False
                 if not located and again and ring.rounds < PAIR_ROUNDS:
                     return self._measured_on(again=False)
         return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
