@@ -195,6 +195,21 @@ def test_a_pair_located_late_is_judged_on_the_late_limits(monkeypatch):
     assert late.count("pair") == 0 and "beside" not in late, late
 
 
+def test_a_pair_refitted_two_peaks_apart_is_no_pair(monkeypatch):
+    """A located pair whose refit (on the members' check counts too) puts its members
+    ``SEPARATE_PEAK`` or more apart is two peaks: the far one is a neighbour ("beside"), or
+    the fit is a blend, never two focused rows (air-0.95-cover+40um, seed 36: a bright
+    neighbour's aberrated tail 4.5 sigma off refitted 2.56 fitted widths from the dim emitter
+    and claimed as its partner). With the limit lowered to 1.4, 6 pairs 1.5 sigma apart
+    (3 : 1) that are located at the default are none of them a pair."""
+    cases = [(1.5, 3.0, seed) for seed in range(6)]
+    first = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
+    assert first.count("pair") >= 5, first
+    monkeypatch.setattr(survey_pair, "SEPARATE_PEAK", 1.4)
+    apart = [_shape_case(seed, sep, ratio)[0].kind for sep, ratio, seed in cases]
+    assert "pair" not in apart and "beside" in apart, apart
+
+
 def _pair_beside_a_third(seed: int, listed: bool):
     """The shape test on an equal pair 1.15 sigma apart (0.4 axial sigma in depth), a third
     emitter twice as bright 3.9 sigma beyond one member on the pair's axis: (the verdict, the
