@@ -3,9 +3,8 @@ a neighbour, or a blend.
 
 After the final check has confirmed a focus, :func:`measure_shape` measures rounds of the lateral
 ring of :mod:`find_plugin.core.survey.pair_fit` (the centre and eight points at 1.25
-calibrated sigmas, in the focal plane) and fits one and two emitters to the counts. A single
-emitter's fitted widths teach the survey's
-:class:`~find_plugin.core.survey.pair_fit.WidthPopulation`; a pair is *resolved* when both
+calibrated sigmas, in the focal plane) and fits one and two emitters to the counts. Single
+emitters' fitted widths teach the survey's ``WidthPopulation``; a pair is *resolved* when both
 fitted members lie, with probability >= :data:`MEMBER_PROBABILITY`, inside the target zone of
 the positions the survey records for them and the counts show no third emitter under the two,
 else it is a blend the survey must not call focused. A candidate the coarse map flagged as a
@@ -285,14 +284,14 @@ class _PairJudging:
 
     def pair(self, fit: ShapeFit, rounds: int, *, again: bool = True) -> ShapeVerdict | None:
         """The verdict on ``fit``: "pair" when both members are located, inside the box, the
-        pair's model predicts the members' check counts and the refit with them still
-        locates both; else "blend". A refit that no longer locates both (``again``) is
-        measured on in the pair's rounds left and judged once more. None when stopped."""
+        members' check counts fit and the refit with them locates both, less than
+        :data:`SEPARATE_PEAK` apart (beyond: "beside" or "blend"); else "blend". A refit that
+        no longer locates both (``again``) is measured on and judged once more; None: stopped."""
         ring = self.ring
         p, members = _members_p_in_zone(fit, self.eps), ring._members_um(fit)
         late = _late(ring.rounds)
         located = _located(fit, p, self.eps, late) and all(ring.inside(m) for m in members)
-        failed = None
+        failed = near = None
         if located:  # two focused rows are claimed only where the model predicts fresh counts
             checked = _check_members(ring, fit, ring.inside)
             if checked is None or not ring.back():
@@ -304,16 +303,13 @@ class _PairJudging:
                 located = (_located(fit, p, self.eps, late)
                            and all(ring.inside(m) for m in members))
                 if located and fit.separation >= SEPARATE_PEAK:  # two peaks: a neighbour
-                    near = _beside(fit, p, members, ring.inside, self.eps, late)
-                    if near is not None:
-                        return ShapeVerdict("beside", fit, ring.measurements, rounds, members,
-                                            fit.pair_amplitudes / ring.calibration.dwell_s, p,
-                                            near_member=near)
-                    located = False
-                if not located and again and ring.rounds < PAIR_ROUNDS:
+                    near, located = _beside(fit, p, members, ring.inside, self.eps, late), False
+                if not located and near is None and again and ring.rounds < PAIR_ROUNDS:
                     return self._measured_on(again=False)
-        return ShapeVerdict("pair" if located else "blend", fit, ring.measurements, rounds,
-                            members, fit.pair_amplitudes / ring.calibration.dwell_s, p, failed)
+        kind = "beside" if near is not None else "pair" if located else "blend"
+        return ShapeVerdict(kind, fit, ring.measurements, rounds, members,
+                            fit.pair_amplitudes / ring.calibration.dwell_s, p, failed,
+                            near_member=near or 0)
 
 
 def _beside(fit: ShapeFit, p_in_zone: np.ndarray, members_um: np.ndarray,
