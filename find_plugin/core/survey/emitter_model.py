@@ -133,8 +133,19 @@ def minimise(theta0, xyz, counts, background, n_emitters, priors, weights=None,
     """Levenberg-Marquardt on the (weighted) Poisson likelihood with Fisher scoring; returns
     the parameters, the negative log posterior and the Fisher information there. ``free``: a
     mask of the parameters fitted (the others stay at ``theta0``; default all)."""
-    theta = clip_parameters(np.asarray(theta0, dtype=float), n_emitters)
-    nll, grad, info = evaluate(theta, xyz, counts, background, n_emitters, priors, weights)
+    return levenberg_marquardt(
+        lambda th: evaluate(th, xyz, counts, background, n_emitters, priors, weights),
+        lambda th: clip_parameters(th, n_emitters), theta0,
+        None if free is None else np.asarray(free, dtype=bool), iterations, tolerance=1e-3)
+
+
+def levenberg_marquardt(evaluate, clip, theta0, free, iterations: int, *, tolerance: float):
+    """Levenberg-Marquardt with Fisher scoring: ``evaluate(theta)`` gives (negative log
+    posterior, gradient, information), ``clip(theta)`` the bounds; ``free`` a mask of the
+    parameters fitted (None: all); stops when a step gains less than ``tolerance``. Returns
+    (parameters, negative log posterior, information)."""
+    theta = clip(np.asarray(theta0, dtype=float))
+    nll, grad, info = evaluate(theta)
     fit = np.ones(theta.size, dtype=bool) if free is None else np.asarray(free, dtype=bool)
     mu = 1e-2
     for _ in range(iterations):
@@ -144,10 +155,10 @@ def minimise(theta0, xyz, counts, background, n_emitters, priors, weights=None,
             step[fit] = np.linalg.solve(damped, -grad[fit])
         except np.linalg.LinAlgError:
             break
-        trial = clip_parameters(theta + step, n_emitters)
-        f, g, i = evaluate(trial, xyz, counts, background, n_emitters, priors, weights)
+        trial = clip(theta + step)
+        f, g, i = evaluate(trial)
         if f < nll:
-            converged = nll - f < 1e-3
+            converged = nll - f < tolerance
             theta, nll, grad, info, mu = trial, f, g, i, max(mu / 5.0, 1e-7)
             if converged:
                 break

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .emitter_model import levenberg_marquardt
 from .widths import WidthPrior
 
 #: The ring around the own start: its radius (lateral sigmas) and points (with the start).
@@ -137,8 +138,8 @@ def _clip(theta: np.ndarray, neighbour_xy: np.ndarray) -> np.ndarray:
 
 def _minimise(theta0, xy, n, weights, background, prior, neighbour_xy, free,
               iterations: int = 60):
-    """Levenberg-Marquardt with Fisher scoring on the weighted Poisson likelihood; returns
-    (parameters, negative log posterior, information)."""
+    """:func:`~.emitter_model.levenberg_marquardt` on the weighted Poisson likelihood of the
+    two emitters; returns (parameters, negative log posterior, information)."""
     mean, sd = prior
 
     def evaluate(th):
@@ -150,28 +151,8 @@ def _minimise(theta0, xy, n, weights, background, prior, neighbour_xy, free,
         p_nll, p_grad, p_info = _prior(th, mean, sd)
         return nll + p_nll, grad + p_grad, info + p_info
 
-    theta = _clip(np.asarray(theta0, dtype=float), neighbour_xy)
-    f, g, info = evaluate(theta)
-    mu = 1e-2
-    for _ in range(iterations):
-        sub = info[np.ix_(free, free)]
-        step = np.zeros_like(theta)
-        try:
-            step[free] = np.linalg.solve(sub + mu * np.diag(np.diag(sub) + 1e-9), -g[free])
-        except np.linalg.LinAlgError:
-            break
-        trial = _clip(theta + step, neighbour_xy)
-        f2, g2, i2 = evaluate(trial)
-        if f2 < f:
-            done = f - f2 < 1e-4
-            theta, f, g, info, mu = trial, f2, g2, i2, max(mu / 5.0, 1e-7)
-            if done:
-                break
-        else:
-            mu *= 5.0
-            if mu > 1e6:
-                break
-    return theta, f, info
+    return levenberg_marquardt(evaluate, lambda th: _clip(th, neighbour_xy), theta0, free,
+                               iterations, tolerance=1e-4)
 
 
 def fit_shoulder(offsets_xy, rounds, background: float, neighbour_xy, neighbour_depth: float,
